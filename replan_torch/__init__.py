@@ -1,0 +1,20 @@
+"""replan-torch: learning replanning policies with direct policy search (contextual MORE)."""
+
+from replan_torch.dmp import DMP, DMPState, DMPTrajectory
+from replan_torch.dual import WhitenedDual
+from replan_torch.more import MORE
+from replan_torch.policy import ReplanningGaussian, ReplanningPolicy
+from replan_torch.reward_model import QuadraticRewardModel, RewardMatrices
+
+__all__ = [
+    "DMP",
+    "DMPState",
+    "DMPTrajectory",
+    "MORE",
+    "QuadraticRewardModel",
+    "ReplanningGaussian",
+    "ReplanningPolicy",
+    "RewardMatrices",
+    "WhitenedDual",
+]
+__version__ = "0.1.0"

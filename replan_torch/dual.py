@@ -1,0 +1,141 @@
+"""The contextual MORE dual (thesis §2.1.2, SPEC §4), in whitened and diagonalised form.
+
+In coordinates whitened by the old policy, ``u = L^-1 (theta - K c - b)``, the old
+policy is ``N(0, I)`` for every context, and with the (negative definite) model term
+``Ruu = Q diag(lam) Q'`` every quantity of the update is diagonal in ``Q``:
+
+    F = (eta I - 2 Ruu)^-1 = Q diag(1 / d) Q',     d = eta - 2 lam > 0,
+    E_z[m' F m] = sum_j q_j / d_j,                 q_j = E_z[(Q' (Ruz z + ru))_j^2],
+    Sigma_u = (eta + omega) F,                     mu_u(z) = F (Ruz z + ru).
+
+So one evaluation of the dual and its gradient costs O(d) however many blocks and
+contexts there are. The blocks of a non-stationary policy simply stack their
+eigenvalues: the dual is a sum of per-block terms with one shared ``(eta, omega)``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from scipy.optimize import minimize
+from torch import Tensor
+
+_LOG_2PI = math.log(2.0 * math.pi)
+
+
+@dataclass
+class DualSolution:
+    eta: float
+    omega: float
+    kl: float
+    entropy: float
+    success: bool
+    message: str
+
+
+class WhitenedDual:
+    """The MORE dual of one update, for all blocks of a policy at once.
+
+    Args:
+        Ruu: negative definite quadratic model terms ``[n_blocks, d, d]`` (whitened).
+        Ruz: cross terms ``[n_blocks, d, d_z]`` (``u' Ruz z``).
+        ru: linear terms ``[n_blocks, d]``.
+        z_mean: mean of the (standardised) contexts per block ``[n_blocks, d_z]``.
+        z_second: second moment ``E[z z']`` per block ``[n_blocks, d_z, d_z]``.
+        epsilon: bound on the expected KL (summed over blocks).
+        beta: lower bound on the entropy in whitened coordinates (summed over blocks).
+    """
+
+    def __init__(
+        self,
+        Ruu: Tensor,
+        Ruz: Tensor,
+        ru: Tensor,
+        z_mean: Tensor,
+        z_second: Tensor,
+        epsilon: float,
+        beta: float,
+    ) -> None:
+        lam, vecs = torch.linalg.eigh(Ruu.to(torch.float64))
+        if bool((lam >= 0).any()):
+            raise ValueError("Ruu must be negative definite (project it before building the dual)")
+        a_lin = torch.einsum("bji,bjk->bik", vecs, Ruz.to(torch.float64))  # Q' Ruz
+        a0 = torch.einsum("bji,bj->bi", vecs, ru.to(torch.float64))  # Q' ru
+        q = (
+            torch.einsum("bik,bkl,bil->bi", a_lin, z_second.to(torch.float64), a_lin)
+            + 2.0 * torch.einsum("bik,bk->bi", a_lin, z_mean.to(torch.float64)) * a0
+            + a0**2
+        )
+        self.vecs, self.a_lin, self.a0 = vecs, a_lin, a0
+        self.lam = lam.reshape(-1).numpy()
+        self.q = q.clamp_min(0.0).reshape(-1).numpy()
+        self.n = self.lam.size
+        self.epsilon, self.beta = float(epsilon), float(beta)
+
+    # --- the dual and its parts ---------------------------------------------------------
+    def _d(self, eta: float) -> np.ndarray:
+        return eta - 2.0 * self.lam
+
+    def kl(self, eta: float, omega: float) -> float:
+        """Expected ``KL(pi_new || pi_old)`` over the contexts."""
+        d = self._d(eta)
+        var = (eta + omega) / d
+        return 0.5 * float(np.sum(var + self.q / d**2 - 1.0 - np.log(var)))
+
+    def entropy(self, eta: float, omega: float) -> float:
+        """Entropy of the new policy (whitened coordinates)."""
+        var = (eta + omega) / self._d(eta)
+        return 0.5 * self.n * (_LOG_2PI + 1.0) + 0.5 * float(np.sum(np.log(var)))
+
+    def __call__(self, x: np.ndarray) -> tuple[float, np.ndarray]:
+        """Dual value and analytic gradient at ``x = (eta, omega)``."""
+        eta, omega = float(x[0]), float(x[1])
+        d = self._d(eta)
+        s = eta + omega
+        log_2pi_var = _LOG_2PI + math.log(s) - np.log(d)
+        g = (
+            eta * self.epsilon
+            - omega * self.beta
+            + 0.5 * float(np.sum(self.q / d))
+            + 0.5 * s * float(np.sum(log_2pi_var))
+            - 0.5 * eta * self.n * _LOG_2PI
+        )
+        grad = np.array([self.epsilon - self.kl(eta, omega), self.entropy(eta, omega) - self.beta])
+        return g, grad
+
+    # --- solving ------------------------------------------------------------------------
+    def solve(
+        self, x0: tuple[float, float] = (1.0, 0.0), kl_tol: float = 1e-4, entropy_tol: float = 1e-6
+    ) -> DualSolution:
+        """Minimise the dual with L-BFGS-B from ``x0``, then check the bounds.
+
+        ``success`` is False when the optimiser failed or the solution breaks a bound
+        by more than the tolerances (``kl_tol`` relative to ``epsilon``, ``entropy_tol``
+        in nats).
+        """
+        x0 = np.array([max(float(x0[0]), 1e-6), max(float(x0[1]), 0.0)])
+        res = minimize(
+            self,
+            x0,
+            jac=True,
+            method="L-BFGS-B",
+            bounds=[(1e-10, 1e12), (0.0, 1e12)],
+            options={"ftol": 1e-15, "gtol": 1e-11, "maxiter": 2000, "maxls": 50},
+        )
+        eta, omega = float(res.x[0]), float(res.x[1])
+        kl, ent = self.kl(eta, omega), self.entropy(eta, omega)
+        ok = bool(np.isfinite([eta, omega, kl, ent]).all())
+        ok = ok and kl <= self.epsilon * (1.0 + kl_tol) and ent >= self.beta - entropy_tol
+        return DualSolution(eta, omega, kl, ent, ok, str(res.message))
+
+    def policy(self, eta: float, omega: float) -> tuple[Tensor, Tensor, Tensor]:
+        """New policy in whitened coordinates: ``K_u [nb, d, d_z]``, ``b_u [nb, d]`` and
+        the Cholesky factor of ``Sigma_u [nb, d, d]``."""
+        d = torch.as_tensor(self._d(eta)).reshape(self.a0.shape)
+        gain = torch.einsum("bij,bj,bjk->bik", self.vecs, 1.0 / d, self.a_lin)
+        bias = torch.einsum("bij,bj,bj->bi", self.vecs, 1.0 / d, self.a0)
+        cov = torch.einsum("bij,bj,bkj->bik", self.vecs, (eta + omega) / d, self.vecs)
+        return gain, bias, torch.linalg.cholesky(0.5 * (cov + cov.transpose(-1, -2)))

@@ -1,0 +1,184 @@
+"""Quadratic reward model of MORE (thesis Eq. 2 and 5, §3.1, §3.2), fitted by ridge regression.
+
+    R(theta, c) ~ theta' Rtt theta + theta' Rtc c + c' Rcc c + theta' rt + c' rc + r0
+
+The features of one planning step are ``x = (theta_k, c_k)`` and ``vech(x x')``. A
+non-stationary model concatenates them over the planning steps (block-diagonal
+``Rtt, Rtc, Rcc``: only within-step terms); a stationary model sums them over the steps,
+so that one set of matrices serves every step. One shared bias ``r0``.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+from torch import Tensor, nn
+
+
+class RewardMatrices(NamedTuple):
+    """Per-block model matrices; leading dim ``n_blocks``."""
+
+    Rtt: Tensor  # [nb, dt, dt], symmetric
+    Rtc: Tensor  # [nb, dt, dc]
+    Rcc: Tensor  # [nb, dc, dc], symmetric
+    rt: Tensor  # [nb, dt]
+    rc: Tensor  # [nb, dc]
+    r0: Tensor  # []
+
+
+class QuadraticRewardModel(nn.Module):
+    """A ``torch.nn.Linear`` over quadratic features of ``(theta_k, c_k)``, float64.
+
+    Args:
+        context_dim: ``d_c`` of one planning step.
+        param_dim: ``d_theta`` of one planning step.
+        n_plans: number of planning steps ``rho``.
+        stationary: sum the features over the steps (one block) instead of keeping one
+            block per step.
+        ridge: ridge penalty on the features' normalised Gram matrix
+            ``Phi' Phi / n``; the bias is not penalised.
+
+    Examples:
+        >>> model = QuadraticRewardModel(context_dim=1, param_dim=2, n_plans=1)
+        >>> theta, c = torch.randn(100, 1, 2, dtype=torch.float64), torch.randn(100, 1, 1, dtype=torch.float64)
+        >>> r = -(theta[:, 0] ** 2).sum(-1) + theta[:, 0, 0] * c[:, 0, 0]
+        >>> r2 = model.fit(theta, c, r)
+        >>> torch.allclose(model.matrices().Rtt[0], -torch.eye(2, dtype=torch.float64), atol=1e-4)
+        True
+    """
+
+    def __init__(
+        self,
+        context_dim: int,
+        param_dim: int,
+        n_plans: int = 1,
+        stationary: bool = False,
+        ridge: float = 1e-6,
+    ) -> None:
+        super().__init__()
+        if context_dim < 0 or param_dim < 1 or n_plans < 1:
+            raise ValueError(
+                f"need context_dim >= 0, param_dim >= 1, n_plans >= 1; got {context_dim}, {param_dim}, {n_plans}"
+            )
+        if ridge < 0:
+            raise ValueError(f"ridge must be >= 0, got {ridge}")
+        self.context_dim, self.param_dim, self.n_plans = context_dim, param_dim, n_plans
+        self.stationary = bool(stationary)
+        self.ridge = float(ridge)
+        d = param_dim + context_dim
+        rows, cols = torch.triu_indices(d, d)
+        self.register_buffer("_rows", rows, persistent=False)
+        self.register_buffer("_cols", cols, persistent=False)
+        self.block_features = d + rows.numel()
+        self.linear = nn.Linear(self.n_blocks * self.block_features, 1, dtype=torch.float64)
+        nn.init.zeros_(self.linear.weight)
+        nn.init.zeros_(self.linear.bias)
+        # Mask of the theta-theta quadratic features within a block (fixed when refitting).
+        tt = (rows < param_dim) & (cols < param_dim)
+        self.register_buffer("_tt_mask", torch.cat([torch.zeros(d, dtype=torch.bool), tt]), persistent=False)
+
+    @property
+    def n_blocks(self) -> int:
+        return 1 if self.stationary else self.n_plans
+
+    @property
+    def n_features(self) -> int:
+        """Number of regression features, the bias included."""
+        return 1 + self.linear.in_features
+
+    def _check(self, theta: Tensor, context: Tensor) -> None:
+        want_t = (self.n_plans, self.param_dim)
+        want_c = (self.n_plans, self.context_dim)
+        if theta.shape[-2:] != want_t or context.shape[-2:] != want_c or theta.shape[:-2] != context.shape[:-2]:
+            raise ValueError(
+                f"theta and context must have shapes [*N, {want_t[0]}, {want_t[1]}] and "
+                f"[*N, {want_c[0]}, {want_c[1]}], got {tuple(theta.shape)} and {tuple(context.shape)}"
+            )
+
+    def step_features(self, theta: Tensor, context: Tensor) -> Tensor:
+        """Per-step features ``[*N, n_plans, block_features]``: ``x`` then ``vech(x x')``."""
+        self._check(theta, context)
+        x = torch.cat([theta, context], -1).to(torch.float64)
+        return torch.cat([x, x[..., self._rows] * x[..., self._cols]], -1)
+
+    def features(self, theta: Tensor, context: Tensor) -> Tensor:
+        """Regression features without the bias column: ``[*N, n_features - 1]``."""
+        phi = self.step_features(theta, context)
+        return phi.sum(-2) if self.stationary else phi.flatten(-2)
+
+    def forward(self, theta: Tensor, context: Tensor) -> Tensor:
+        """Predicted return ``[*N]``."""
+        return self.linear(self.features(theta, context)).squeeze(-1)
+
+    def fit(self, theta: Tensor, context: Tensor, returns: Tensor, fixed_Rtt: Tensor | None = None) -> Tensor:
+        """Ridge-fit the coefficients; returns the coefficient of determination R^2.
+
+        With ``fixed_Rtt [n_blocks, dt, dt]`` the theta-theta terms are set to it and only
+        the other coefficients are refitted (used after projecting ``Rtt`` to be
+        negative definite).
+        """
+        phi = self.features(theta, context)
+        y = returns.to(torch.float64).reshape(-1)
+        if y.shape[0] != phi.shape[0] or phi.dim() != 2:
+            raise ValueError(f"returns must have shape [{phi.shape[0]}], got {tuple(returns.shape)}")
+        free = torch.ones(phi.shape[-1], dtype=torch.bool)
+        coef = torch.zeros(phi.shape[-1], dtype=torch.float64)
+        target = y
+        if fixed_Rtt is not None:
+            fixed = self._vech_coefficients(fixed_Rtt)
+            free = ~self._tt_mask.repeat(self.n_blocks)
+            coef[~free] = fixed
+            target = y - phi[:, ~free] @ fixed
+        a = torch.cat([torch.ones_like(y)[:, None], phi[:, free]], 1)
+        n = a.shape[0]
+        gram = a.T @ a / n
+        penalty = torch.full((a.shape[1],), self.ridge, dtype=torch.float64)
+        penalty[0] = 0.0
+        gram.diagonal().add_(penalty)
+        sol = _solve_psd(gram, a.T @ target / n)
+        coef[free] = sol[1:]
+        with torch.no_grad():
+            self.linear.weight.copy_(coef[None])
+            self.linear.bias.fill_(sol[0])
+        resid = y - (phi @ coef + sol[0])
+        ss_tot = (y - y.mean()).pow(2).sum().clamp_min(1e-300)
+        return 1.0 - resid.pow(2).sum() / ss_tot
+
+    def _vech_coefficients(self, Rtt: Tensor) -> Tensor:
+        """Coefficients of the theta-theta features that reproduce ``theta' Rtt theta``."""
+        dt = self.param_dim
+        if Rtt.shape != (self.n_blocks, dt, dt):
+            raise ValueError(f"fixed_Rtt must have shape ({self.n_blocks}, {dt}, {dt}), got {tuple(Rtt.shape)}")
+        # The theta-theta features in the order they have inside a block's vech(x x').
+        quad_tt = self._tt_mask[dt + self.context_dim :]
+        rows, cols = self._rows[quad_tt], self._cols[quad_tt]
+        scale = torch.where(rows == cols, 1.0, 2.0).to(torch.float64)
+        return (Rtt[:, rows, cols] * scale).reshape(-1)
+
+    def matrices(self) -> RewardMatrices:
+        """The model as matrices, with ``R[i, j] = R[j, i] = w_ij / 2`` off the diagonal."""
+        dt, dc = self.param_dim, self.context_dim
+        d = dt + dc
+        w = self.linear.weight.detach().reshape(self.n_blocks, self.block_features)
+        lin, quad = w[:, :d], w[:, d:]
+        sym = torch.zeros(self.n_blocks, d, d, dtype=torch.float64)
+        half = torch.where(self._rows == self._cols, 1.0, 0.5).to(torch.float64)
+        sym[:, self._rows, self._cols] = quad * half
+        sym[:, self._cols, self._rows] = quad * half
+        return RewardMatrices(
+            Rtt=sym[:, :dt, :dt],
+            Rtc=2.0 * sym[:, :dt, dt:],
+            Rcc=sym[:, dt:, dt:],
+            rt=lin[:, :dt],
+            rc=lin[:, dt:],
+            r0=self.linear.bias.detach()[0].clone(),
+        )
+
+
+def _solve_psd(a: Tensor, b: Tensor) -> Tensor:
+    """Solve a symmetric positive (semi-)definite system, falling back to least squares."""
+    chol, info = torch.linalg.cholesky_ex(a)
+    if int(info) == 0:
+        return torch.cholesky_solve(b[:, None], chol).squeeze(-1)
+    return torch.linalg.lstsq(a, b[:, None]).solution.squeeze(-1)

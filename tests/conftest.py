@@ -1,0 +1,39 @@
+import pytest
+import torch
+from tensordict import TensorDict
+
+
+def quadratic_batch(policy, A, a0, Q, n, context_sampler=None, generator=None):
+    """Collect ``n`` episodes of ``R = -sum_k (theta_k - A_k c_k - a0_k)' Q (theta_k - A_k c_k - a0_k)``."""
+    rho, dc = policy.n_plans, policy.context_dim
+    if context_sampler is None:
+        c = torch.randn(n, rho, dc, dtype=torch.float64, generator=generator)
+    else:
+        c = context_sampler(n)
+    td = TensorDict(context=c, plan_step=torch.arange(rho).expand(n, rho), batch_size=[n, rho])
+    td = policy(td)
+    err = td["action"] - torch.einsum("kij,nkj->nki", A, c) - a0
+    td["next", "reward"] = -torch.einsum("nki,ij,nkj->nk", err, Q, err).unsqueeze(-1)
+    return td
+
+
+def expected_kl(old, new, context):
+    """E_c KL(new || old) of two stacked policies, computed from scratch in raw coordinates.
+
+    ``old``/``new``: (gain, bias, cov) per block; ``context [N, n_blocks_or_steps, dc]``
+    already arranged so that ``context[:, j]`` belongs to block ``j``.
+    """
+    total = 0.0
+    for j in range(old[0].shape[0]):
+        c = context[:, j]
+        mu_o = c @ old[0][j].T + old[1][j]
+        mu_n = c @ new[0][j].T + new[1][j]
+        p = torch.distributions.MultivariateNormal(mu_n, covariance_matrix=new[2][j])
+        q = torch.distributions.MultivariateNormal(mu_o, covariance_matrix=old[2][j])
+        total += float(torch.distributions.kl_divergence(p, q).mean())
+    return total
+
+
+@pytest.fixture(autouse=True)
+def _seed():
+    torch.manual_seed(0)

@@ -1,0 +1,66 @@
+import pytest
+import torch
+
+from replan_torch import QuadraticRewardModel
+
+
+def _sym(n, nb):
+    a = torch.randn(nb, n, n, dtype=torch.float64)
+    return a + a.transpose(-1, -2)
+
+
+@pytest.mark.parametrize("stationary", [False, True])
+def test_recovers_a_noise_free_quadratic(stationary):
+    dt, dc, rho, n = 4, 2, 3, 600
+    nb = 1 if stationary else rho
+    true = dict(
+        Rtt=_sym(dt, nb),
+        Rtc=torch.randn(nb, dt, dc, dtype=torch.float64),
+        Rcc=_sym(dc, nb),
+        rt=torch.randn(nb, dt, dtype=torch.float64),
+        rc=torch.randn(nb, dc, dtype=torch.float64),
+    )
+    theta = torch.randn(n, rho, dt, dtype=torch.float64)
+    c = torch.randn(n, rho, dc, dtype=torch.float64)
+    idx = torch.zeros(rho, dtype=torch.long) if stationary else torch.arange(rho)
+    r = (
+        torch.einsum("nki,kij,nkj->n", theta, true["Rtt"][idx], theta)
+        + torch.einsum("nki,kij,nkj->n", theta, true["Rtc"][idx], c)
+        + torch.einsum("nki,kij,nkj->n", c, true["Rcc"][idx], c)
+        + torch.einsum("nki,ki->n", theta, true["rt"][idx])
+        + torch.einsum("nki,ki->n", c, true["rc"][idx])
+        + 1.5
+    )
+    model = QuadraticRewardModel(dc, dt, rho, stationary=stationary, ridge=0.0)
+    per_block = dt + dc + (dt + dc) * (dt + dc + 1) // 2
+    assert model.n_features == 1 + nb * per_block
+    r2 = model.fit(theta, c, r)
+    assert r2 > 1 - 1e-12
+    got = model.matrices()
+    for name, value in true.items():
+        torch.testing.assert_close(getattr(got, name), value, rtol=1e-8, atol=1e-8, msg=name)
+    torch.testing.assert_close(got.r0, torch.tensor(1.5, dtype=torch.float64), rtol=1e-8, atol=1e-8)
+    torch.testing.assert_close(model(theta, c), r, rtol=1e-8, atol=1e-8)
+
+
+def test_refit_with_fixed_quadratic_keeps_it():
+    dt, dc, n = 3, 1, 300
+    theta = torch.randn(n, 2, dt, dtype=torch.float64)
+    c = torch.randn(n, 2, dc, dtype=torch.float64)
+    r = -(theta**2).sum((1, 2)) + 2 * theta[:, :, 0].sum(1) + c[:, :, 0].sum(1)
+    model = QuadraticRewardModel(dc, dt, 2, ridge=0.0)
+    fixed = -2.0 * torch.eye(dt, dtype=torch.float64).expand(2, dt, dt).clone()
+    fixed[:, 0, 1] = fixed[:, 1, 0] = 0.25
+    model.fit(theta, c, r, fixed_Rtt=fixed)
+    m = model.matrices()
+    torch.testing.assert_close(m.Rtt, fixed)
+    with pytest.raises(ValueError, match="fixed_Rtt must have shape"):
+        model.fit(theta, c, r, fixed_Rtt=fixed[:1])
+
+
+def test_shape_errors():
+    model = QuadraticRewardModel(3, 12, 4)
+    with pytest.raises(ValueError, match=r"theta and context must have shapes \[\*N, 4, 12\]"):
+        model.features(torch.zeros(10, 4, 11), torch.zeros(10, 4, 3))
+    with pytest.raises(ValueError, match="returns must have shape"):
+        model.fit(torch.zeros(10, 4, 12), torch.zeros(10, 4, 3), torch.zeros(9))
