@@ -191,10 +191,7 @@ class MORE:
         r_std = returns.std() if returns.numel() > 1 else returns.new_tensor(1.0)
         y = (returns - returns.mean()) / (r_std if r_std > 0 else 1.0)
 
-        self.model.fit(u, z, y)
-        lam, vecs = torch.linalg.eigh(self.model.matrices().Rtt)
-        Ruu = vecs @ torch.diag_embed(lam.clamp_max(self.max_eigenvalue)) @ vecs.transpose(-1, -2)
-        r2 = self.model.fit(u, z, y, fixed_Rtt=Ruu)
+        r2 = self.model.fit(u, z, y, max_eigenvalue=self.max_eigenvalue)
         M = self.model.matrices()
 
         z_mean = z.mean(pool).reshape(g.n_blocks, g.context_dim)
@@ -203,7 +200,7 @@ class MORE:
         log_det_l = torch.diagonal(tril, dim1=-2, dim2=-1).log().sum()
         h_old = float(g.entropy())
         beta = self.gamma * (h_old - self.h0) + self.h0
-        dual = WhitenedDual(Ruu, M.Rtc, M.rt, z_mean, z_second, self.epsilon, beta - float(log_det_l))
+        dual = WhitenedDual(M.Rtt, M.Rtc, M.rt, z_mean, z_second, self.epsilon, beta - float(log_det_l))
 
         sol = dual.solve(self._warm)
         for start in ((1.0, 0.0), (1.0, 1.0), (100.0, 0.0), (1e-2, 0.0)):

@@ -111,45 +111,48 @@ class QuadraticRewardModel(nn.Module):
         """Predicted return ``[*N]``."""
         return self.linear(self.features(theta, context)).squeeze(-1)
 
-    def fit(self, theta: Tensor, context: Tensor, returns: Tensor, fixed_Rtt: Tensor | None = None) -> Tensor:
+    def fit(self, theta: Tensor, context: Tensor, returns: Tensor, max_eigenvalue: float | None = None) -> Tensor:
         """Ridge-fit the coefficients; returns the coefficient of determination R^2.
 
-        With ``fixed_Rtt [n_blocks, dt, dt]`` the theta-theta terms are set to it and only
-        the other coefficients are refitted (used after projecting ``Rtt`` to be
-        negative definite).
+        With ``max_eigenvalue`` (< 0) the fitted ``Rtt`` of every block is projected to
+        eigenvalues at most that value (negative definite, so that the MORE update is a
+        proper Gaussian) and the other coefficients are refitted with it held fixed, from
+        the same Gram matrix.
         """
         phi = self.features(theta, context)
         y = returns.to(torch.float64).reshape(-1)
         if y.shape[0] != phi.shape[0] or phi.dim() != 2:
             raise ValueError(f"returns must have shape [{phi.shape[0]}], got {tuple(returns.shape)}")
-        free = torch.ones(phi.shape[-1], dtype=torch.bool)
-        coef = torch.zeros(phi.shape[-1], dtype=torch.float64)
-        target = y
-        if fixed_Rtt is not None:
-            fixed = self._vech_coefficients(fixed_Rtt)
-            free = ~self._tt_mask.repeat(self.n_blocks)
-            coef[~free] = fixed
-            target = y - phi[:, ~free] @ fixed
-        a = torch.cat([torch.ones_like(y)[:, None], phi[:, free]], 1)
-        n = a.shape[0]
+        n = phi.shape[0]
+        a = torch.cat([torch.ones_like(y)[:, None], phi], 1)
         gram = a.T @ a / n
+        rhs = a.T @ y / n
         penalty = torch.full((a.shape[1],), self.ridge, dtype=torch.float64)
-        penalty[0] = 0.0
-        gram.diagonal().add_(penalty)
-        sol = _solve_psd(gram, a.T @ target / n)
-        coef[free] = sol[1:]
-        with torch.no_grad():
-            self.linear.weight.copy_(coef[None])
-            self.linear.bias.fill_(sol[0])
-        resid = y - (phi @ coef + sol[0])
+        penalty[0] = 0.0  # the bias is not penalised
+        coef = _solve_psd(gram + torch.diag(penalty), rhs)
+        if max_eigenvalue is not None:
+            self._set(coef)
+            lam, vecs = torch.linalg.eigh(self.matrices().Rtt)
+            Rtt = vecs @ torch.diag_embed(lam.clamp_max(max_eigenvalue)) @ vecs.transpose(-1, -2)
+            tt = torch.cat([torch.zeros(1, dtype=torch.bool), self._tt_mask.repeat(self.n_blocks)])
+            coef = torch.zeros_like(coef)
+            coef[tt] = self._vech_coefficients(Rtt)
+            free = ~tt
+            sub = gram[free][:, free] + torch.diag(penalty[free])
+            coef[free] = _solve_psd(sub, rhs[free] - gram[free][:, tt] @ coef[tt])
+        self._set(coef)
+        resid = y - a @ coef
         ss_tot = (y - y.mean()).pow(2).sum().clamp_min(1e-300)
         return 1.0 - resid.pow(2).sum() / ss_tot
+
+    def _set(self, coef: Tensor) -> None:
+        with torch.no_grad():
+            self.linear.bias.fill_(coef[0])
+            self.linear.weight.copy_(coef[None, 1:])
 
     def _vech_coefficients(self, Rtt: Tensor) -> Tensor:
         """Coefficients of the theta-theta features that reproduce ``theta' Rtt theta``."""
         dt = self.param_dim
-        if Rtt.shape != (self.n_blocks, dt, dt):
-            raise ValueError(f"fixed_Rtt must have shape ({self.n_blocks}, {dt}, {dt}), got {tuple(Rtt.shape)}")
         # The theta-theta features in the order they have inside a block's vech(x x').
         quad_tt = self._tt_mask[dt + self.context_dim :]
         rows, cols = self._rows[quad_tt], self._cols[quad_tt]

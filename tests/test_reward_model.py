@@ -43,19 +43,33 @@ def test_recovers_a_noise_free_quadratic(stationary):
     torch.testing.assert_close(model(theta, c), r, rtol=1e-8, atol=1e-8)
 
 
-def test_refit_with_fixed_quadratic_keeps_it():
-    dt, dc, n = 3, 1, 300
+def test_projection_to_negative_definite_then_refit():
+    dt, dc, n = 3, 1, 400
     theta = torch.randn(n, 2, dt, dtype=torch.float64)
     c = torch.randn(n, 2, dc, dtype=torch.float64)
-    r = -(theta**2).sum((1, 2)) + 2 * theta[:, :, 0].sum(1) + c[:, :, 0].sum(1)
+    # One direction of positive curvature that the projection must remove.
+    r = -(theta[..., 0] ** 2).sum(1) + 0.5 * (theta[..., 1] ** 2).sum(1) + 2 * theta[..., 2].sum(1) + c[..., 0].sum(1)
     model = QuadraticRewardModel(dc, dt, 2, ridge=0.0)
-    fixed = -2.0 * torch.eye(dt, dtype=torch.float64).expand(2, dt, dt).clone()
-    fixed[:, 0, 1] = fixed[:, 1, 0] = 0.25
-    model.fit(theta, c, r, fixed_Rtt=fixed)
+    model.fit(theta, c, r, max_eigenvalue=-1e-3)
     m = model.matrices()
-    torch.testing.assert_close(m.Rtt, fixed)
-    with pytest.raises(ValueError, match="fixed_Rtt must have shape"):
-        model.fit(theta, c, r, fixed_Rtt=fixed[:1])
+    lam = torch.linalg.eigvalsh(m.Rtt)
+    assert lam.max() <= -1e-3 + 1e-12
+    expected = torch.diag(torch.tensor([-1.0, -1e-3, -1e-3 + 0.0], dtype=torch.float64))
+    expected[2, 2] = -1e-3
+    torch.testing.assert_close(m.Rtt, expected.expand(2, 3, 3), atol=1e-8, rtol=0)
+    # The rest is the least-squares fit given the projected quadratic: here still exact
+    # for the linear terms, which are orthogonal to the removed curvature.
+    torch.testing.assert_close(m.rt, torch.tensor([[0.0, 0.0, 2.0]] * 2, dtype=torch.float64), atol=0.1, rtol=0)
+    torch.testing.assert_close(m.rc, torch.ones(2, 1, dtype=torch.float64), atol=0.1, rtol=0)
+    # And it is no worse than any other fit with that quadratic: compare with lstsq.
+    fixed = torch.einsum("nki,kij,nkj->n", theta, m.Rtt, theta)
+    resid_model = (r - model(theta, c)).pow(2).sum()
+    model_free = QuadraticRewardModel(dc, dt, 2, ridge=0.0)
+    phi = torch.cat([torch.ones(n, 1, dtype=torch.float64), model_free.features(theta, c)], 1)
+    keep = torch.cat([torch.ones(1, dtype=torch.bool), ~model_free._tt_mask.repeat(2)])
+    sol = torch.linalg.lstsq(phi[:, keep], (r - fixed)[:, None]).solution
+    resid_lstsq = (r - fixed - (phi[:, keep] @ sol).squeeze(-1)).pow(2).sum()
+    assert resid_model <= resid_lstsq * (1 + 1e-8) + 1e-10
 
 
 def test_shape_errors():

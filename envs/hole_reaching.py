@@ -1,0 +1,315 @@
+"""Planar hole reaching with replanning (thesis §5.1, §5.2; SPEC §6.1), pure torch and batched.
+
+A 3-link planar arm (links of 1 m, base at the origin, starting upright) follows a DMP
+kinematically and must put its end-effector at the bottom centre of a hole in the ground
+without touching the ground or the hole's walls. One TorchRL step is one *planning
+segment*: the action is the DMP parameter vector ``theta_k`` (3 weights and a goal per
+joint, 12 numbers), the env integrates the DMP until the next planning step and returns
+the segment's reward and the next context.
+
+Variants:
+    ``static``: the hole stays put and the context is exact.
+    ``perturbed`` (§5.1): at a random step the hole moves once by a small random distance.
+    ``partial`` (§5.2): the hole stays put, but the context carries additive uniform noise
+    whose level is proportional to the distance from the end-effector to the hole's entry
+    (a camera on the end-effector).
+
+With ``oracle=True`` the context is the true *final* hole position, noise-free, from
+the first step: an upper bound for policies that must discover it.
+
+The constants (:class:`HoleReachingConfig`) are the setting SPEC §6.1 measured to work:
+the reward is ``-100 d^2`` for the end-effector's distance ``d`` to the bottom centre at
+step 190 of 200 (shortly before the end, so that the arm has to be there and settled),
+``-1`` for every step in which any of 10 points per link touches the ground or a wall
+(one unit per step, so a brush costs about as much as 10 cm of final error), and
+``-1e-4 sum qdd^2`` over joints and steps (a mild smoothness prior: about 1 for a
+typical reaching movement).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torch import Tensor
+from torchrl.data import Bounded, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from replan_torch.dmp import DMP, DMPState
+
+VARIANTS = ("static", "perturbed", "partial")
+
+
+@dataclass(frozen=True)
+class HoleReachingConfig:
+    """Constants of the task; defaults are SPEC §6.1's measured setting."""
+
+    link_length: float = 1.0
+    dt: float = 0.01
+    n_steps: int = 200
+    hole_width: float = 0.4
+    hole_depth: float = 1.0
+    hole_range: tuple[float, float] = (1.6, 2.2)
+    move_range: tuple[float, float] = (-0.3, 0.3)
+    move_step_range: tuple[int, int] = (40, 120)
+    move_bounds: tuple[float, float] = (1.3, 2.2)
+    reward_step: int = 190
+    distance_weight: float = 100.0
+    contact_penalty: float = 1.0
+    accel_weight: float = 1e-4
+    points_per_link: int = 10
+    rbf_centres: tuple[float, ...] = (1.3, 1.75, 2.2)
+    rbf_width: float = 0.45
+    noise_per_metre: float = 0.15  # partial: noise half-width per metre of ee-to-hole distance
+    dmp_damping: float = 20.0
+    dmp_alpha_s: float = 4.0
+    dmp_tau: float = 2.0
+    n_basis: int = 3
+
+    def make_dmp(self) -> DMP:
+        """The DMP of the arm: basis centres evenly in time over the movement (t = 0, 1, 2 s)."""
+        times = torch.linspace(0.0, self.n_steps * self.dt, self.n_basis, dtype=torch.float64)
+        return DMP(3, self.n_basis, self.dt, self.dmp_tau, self.dmp_alpha_s, self.dmp_damping, basis_times=times)
+
+    @property
+    def start_q(self) -> Tensor:
+        return torch.tensor([math.pi / 2, 0.0, 0.0], dtype=torch.float64)
+
+    def initial_params(self) -> Tensor:
+        """The hand-defined initial DMP (§4.2): no forcing, goal = an elbow-up pose whose
+        last link points straight down into a hole at the middle of the range."""
+        x = 0.5 * sum(self.hole_range)
+        half = x / 2.0  # links 1 and 2 reach (x, 0) with the elbow up
+        phi1 = math.acos(min(half / self.link_length, 1.0))
+        goal = torch.tensor([phi1, -2 * phi1, -math.pi / 2 + phi1], dtype=torch.float64)
+        return torch.cat([torch.zeros(3 * self.n_basis, dtype=torch.float64), goal])
+
+
+def plan_times(n_plans: int, n_steps: int) -> list[int]:
+    """Control steps of the planning steps, spaced uniformly, plus the end: ``[s_1=0, .., T]``."""
+    return [round(k * n_steps / n_plans) for k in range(n_plans)] + [n_steps]
+
+
+class HoleReachingEnv(EnvBase):
+    """Batched hole reaching, one TorchRL step per planning segment.
+
+    Args:
+        n_envs: number of episodes simulated at once (the env's batch size).
+        n_plans: planning steps ``rho``, spaced uniformly over the episode.
+        variant: ``"static"``, ``"perturbed"`` or ``"partial"``.
+        replan_mode: ``"replace"`` (``theta_k = action``) or ``"add"``
+            (``theta_k = theta_{k-1} + action``).
+        oracle: the context is the final hole position, exact, at every step.
+        config: the task's constants.
+        seed: seed of the env's own random generator.
+
+    Keys: ``"context"`` [3] (radial-basis features of the hole's x position),
+    ``"plan_step"`` [1], ``"action"`` [12], ``("next", "reward")`` [1].
+    """
+
+    def __init__(
+        self,
+        n_envs: int = 50,
+        n_plans: int = 4,
+        variant: str = "perturbed",
+        replan_mode: str = "replace",
+        oracle: bool = False,
+        config: HoleReachingConfig | None = None,
+        seed: int | None = None,
+        dtype: torch.dtype = torch.float32,
+    ) -> None:
+        if variant not in VARIANTS:
+            raise ValueError(f"variant must be one of {VARIANTS}, got {variant!r}")
+        if replan_mode not in ("replace", "add"):
+            raise ValueError(f"replan_mode must be 'replace' or 'add', got {replan_mode!r}")
+        self.config = config or HoleReachingConfig()
+        if not 1 <= n_plans <= self.config.n_steps:
+            raise ValueError(f"n_plans must lie in [1, {self.config.n_steps}], got {n_plans}")
+        super().__init__(batch_size=torch.Size([n_envs]))
+        self.n_envs, self.n_plans, self.variant = n_envs, n_plans, variant
+        self.replan_mode, self.oracle = replan_mode, oracle
+        self.sim_dtype = dtype
+        self.dmp = self.config.make_dmp()
+        self.times = plan_times(n_plans, self.config.n_steps)
+        self.context_dim = len(self.config.rbf_centres)
+        self.param_dim = self.dmp.param_dim
+        self.record = False
+        self.trajectory: list[TensorDict] = []
+        self.rng = torch.Generator()
+        self.rng.manual_seed(0 if seed is None else int(seed))
+        self._make_specs()
+        self._alloc()
+
+    # --- specs and state -------------------------------------------------------------------
+    def _make_specs(self) -> None:
+        b = self.batch_size
+        self.observation_spec = Composite(
+            context=Unbounded(shape=(*b, self.context_dim), dtype=self.sim_dtype),
+            plan_step=Bounded(low=0, high=self.n_plans - 1, shape=(*b, 1), dtype=torch.int64),
+            shape=b,
+        )
+        self.action_spec = Unbounded(shape=(*b, self.param_dim), dtype=self.sim_dtype)
+        self.reward_spec = Unbounded(shape=(*b, 1), dtype=self.sim_dtype)
+
+    def _alloc(self) -> None:
+        n, f = self.n_envs, self.sim_dtype
+        self.hole_start = torch.zeros(n, dtype=f)
+        self.hole_shift = torch.zeros(n, dtype=f)
+        self.move_step = torch.zeros(n, dtype=torch.long)
+        self.theta = torch.zeros(n, self.param_dim, dtype=f)
+        self.plan_step = torch.zeros(n, dtype=torch.long)
+        q0 = self.config.start_q.to(f).expand(n, 3)
+        self.state = self.dmp.reset(q0)
+
+    def _set_seed(self, seed: int | None) -> None:
+        self.rng.manual_seed(0 if seed is None else int(seed))
+
+    def _uniform(self, n: int, low: float, high: float) -> Tensor:
+        return low + (high - low) * torch.rand(n, generator=self.rng, dtype=self.sim_dtype)
+
+    # --- geometry --------------------------------------------------------------------------
+    def hole_x(self, t: Tensor | int, idx: Tensor | None = None) -> Tensor:
+        """The hole's centre at control step(s) ``t`` (broadcast against the batch)."""
+        sl = slice(None) if idx is None else idx
+        start, shift, move = self.hole_start[sl], self.hole_shift[sl], self.move_step[sl]
+        t = torch.as_tensor(t)
+        if t.dim() == 1:
+            t = t.unsqueeze(0)
+            start, shift, move = start[:, None], shift[:, None], move[:, None]
+        return start + shift * (t >= move).to(start.dtype)
+
+    def link_points(self, q: Tensor) -> tuple[Tensor, Tensor]:
+        """Joint positions ``[*, 4, 2]`` (base to end-effector) and the contact points of
+        every link ``[*, 3 * points_per_link, 2]`` for joint angles ``q [*, 3]``."""
+        cfg = self.config
+        phi = torch.cumsum(q, -1)
+        step = cfg.link_length * torch.stack([phi.cos(), phi.sin()], -1)  # [*, 3, 2]
+        joints = torch.cat([torch.zeros_like(step[..., :1, :]), torch.cumsum(step, -2)], -2)
+        frac = torch.arange(1, cfg.points_per_link + 1, dtype=q.dtype) / cfg.points_per_link
+        pts = joints[..., :-1, None, :] + frac[:, None] * step[..., None, :]
+        return joints, pts.flatten(-3, -2)
+
+    def in_contact(self, points: Tensor, hole_x: Tensor) -> Tensor:
+        """Whether any point ``[*, P, 2]`` is inside the ground (outside the hole's opening)."""
+        cfg = self.config
+        px, py = points[..., 0], points[..., 1]
+        inside_hole = ((px - hole_x[..., None]).abs() < cfg.hole_width / 2) & (py > -cfg.hole_depth)
+        return ((py < 0) & ~inside_hole).any(-1)
+
+    def features(self, x: Tensor) -> Tensor:
+        """Radial-basis features of hole positions ``x [*] -> [*, 3]``."""
+        c = torch.tensor(self.config.rbf_centres, dtype=x.dtype)
+        return torch.exp(-0.5 * ((x[..., None] - c) / self.config.rbf_width) ** 2)
+
+    def _context(self, t: int, idx: Tensor, ee: Tensor) -> Tensor:
+        """The context measured at control step ``t`` for the envs ``idx``."""
+        if self.oracle:
+            return self.features(self.hole_start[idx] + self.hole_shift[idx])
+        x = self.hole_x(t, idx)
+        feats = self.features(x)
+        if self.variant == "partial":
+            entry = torch.stack([x, torch.zeros_like(x)], -1)
+            level = self.config.noise_per_metre * (ee - entry).norm(dim=-1, keepdim=True)
+            noise = 2 * torch.rand(feats.shape, generator=self.rng, dtype=feats.dtype) - 1
+            feats = feats + level * noise
+        return feats
+
+    # --- TorchRL interface -------------------------------------------------------------------
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDict:
+        cfg = self.config
+        mask = None if tensordict is None else tensordict.get("_reset", None)
+        idx = torch.arange(self.n_envs) if mask is None else mask.reshape(self.n_envs).nonzero().squeeze(-1)
+        n = idx.numel()
+        start = self._uniform(n, *cfg.hole_range)
+        shift = torch.zeros(n, dtype=self.sim_dtype)
+        move = torch.full((n,), cfg.n_steps + 1, dtype=torch.long)
+        if self.variant == "perturbed":
+            shift = self._uniform(n, *cfg.move_range)
+            lo, hi = cfg.move_bounds
+            leaves = (start + shift < lo) | (start + shift > hi)
+            shift = torch.where(leaves, -shift, shift)  # mirror a move that would leave the range
+            move = torch.randint(cfg.move_step_range[0], cfg.move_step_range[1] + 1, (n,), generator=self.rng)
+        self.hole_start[idx], self.hole_shift[idx], self.move_step[idx] = start, shift, move
+        self.theta[idx] = 0.0
+        self.plan_step[idx] = 0
+        q0 = cfg.start_q.to(self.sim_dtype).expand(n, 3)
+        fresh = self.dmp.reset(q0)
+        self.state = DMPState(*(_scatter(old, idx, new) for old, new in zip(self.state, fresh, strict=True)))
+        if self.record:
+            self.trajectory = []
+        ee = self.link_points(q0)[0][..., -1, :]
+        context = torch.zeros(self.n_envs, self.context_dim, dtype=self.sim_dtype)
+        context[idx] = self._context(0, idx, ee)
+        self._last_context = context
+        return TensorDict(
+            context=context.clone(),
+            plan_step=self.plan_step.unsqueeze(-1).clone(),
+            done=torch.zeros(self.n_envs, 1, dtype=torch.bool),
+            terminated=torch.zeros(self.n_envs, 1, dtype=torch.bool),
+            batch_size=self.batch_size,
+        )
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDict:
+        action = tensordict.get("action").to(self.sim_dtype)
+        if action.shape != (self.n_envs, self.param_dim):
+            raise ValueError(f"action must have shape ({self.n_envs}, {self.param_dim}), got {tuple(action.shape)}")
+        if not bool(torch.isfinite(action).all()):
+            raise ValueError("action contains non-finite values")
+        reward = torch.zeros(self.n_envs, dtype=self.sim_dtype)
+        context = self._last_context.clone()
+        # Normally every env is at the same planning step; after a partial reset they are
+        # grouped by step so that each group integrates a segment of its own length.
+        for k in torch.unique(self.plan_step).tolist():
+            idx = (self.plan_step == k).nonzero().squeeze(-1)
+            reward[idx], next_ctx = self._segment(k, idx, action[idx])
+            if next_ctx is not None:
+                context[idx] = next_ctx
+        self.plan_step = self.plan_step + 1
+        done = (self.plan_step >= self.n_plans).unsqueeze(-1)
+        self._last_context = context
+        return TensorDict(
+            context=context.clone(),
+            plan_step=self.plan_step.clamp_max(self.n_plans - 1).unsqueeze(-1),
+            reward=reward.unsqueeze(-1),
+            done=done,
+            terminated=done.clone(),
+            batch_size=self.batch_size,
+        )
+
+    def _segment(self, k: int, idx: Tensor, action: Tensor) -> tuple[Tensor, Tensor | None]:
+        """Integrate planning segment ``k`` for the envs ``idx``; returns reward and next context."""
+        cfg = self.config
+        theta = action if self.replan_mode == "replace" or k == 0 else self.theta[idx] + action
+        self.theta[idx] = theta
+        weights, goal = self.dmp.split_params(theta)
+        state = DMPState(*(s[idx] for s in self.state))
+        start, end = self.times[k], self.times[k + 1]
+        traj = self.dmp.segment(state, goal, weights, end - start)
+        if not all(bool(torch.isfinite(t).all()) for t in (traj.x, traj.xdd)):
+            raise FloatingPointError(f"DMP integration diverged in planning segment {k}")
+        self.state = DMPState(*(_scatter(o, idx, n) for o, n in zip(self.state, traj.final, strict=True)))
+        steps = torch.arange(start + 1, end + 1)
+        hole = self.hole_x(steps, idx)  # [n, T_seg]
+        joints, points = self.link_points(traj.x)
+        contacts = self.in_contact(points, hole).sum(-1).to(self.sim_dtype)
+        accel = traj.xdd.pow(2).sum((-1, -2))
+        reward = -cfg.contact_penalty * contacts - cfg.accel_weight * accel
+        if start < cfg.reward_step <= end:
+            j = cfg.reward_step - start - 1
+            ee = joints[:, j, -1, :]
+            bottom = torch.stack([hole[:, j], torch.full_like(hole[:, j], -cfg.hole_depth)], -1)
+            reward = reward - cfg.distance_weight * (ee - bottom).pow(2).sum(-1)
+        if self.record:
+            self.trajectory.append(TensorDict(q=traj.x, hole_x=hole, batch_size=[idx.numel()]))
+        next_ctx = None
+        if k + 1 < self.n_plans:
+            next_ctx = self._context(end, idx, joints[:, -1, -1, :])
+        return reward, next_ctx
+
+
+def _scatter(old: Tensor, idx: Tensor, new: Tensor) -> Tensor:
+    out = old.clone()
+    out[idx] = new.to(old.dtype)
+    return out

@@ -1,0 +1,284 @@
+"""Contextual MORE for replanning policies on hole reaching (thesis §5.1, §5.2).
+
+    python trainers/more.py                          # the quick experiment (a few minutes)
+    python trainers/more.py --experiment thesis --workers 2
+    python trainers/more.py --experiment quick --n-iterations 50 --trials 2 --out runs/try
+
+Per trial: a TorchRL ``Collector`` gathers ``n_samples`` complete episodes per
+iteration (one TorchRL step per planning segment), ``MORE.step`` updates the policy in
+place, metrics go to TorchRL's CSV logger and a checkpoint is written every
+``checkpoint_every`` iterations. An interrupted run resumes from its checkpoints with
+the same result as an uninterrupted one: every iteration's randomness is seeded from
+``(seed, iteration)``. At the end: ``summary.json`` (final returns over trials, wall
+times, the full configs), a results table and ``learning_curves.png``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+import multiprocessing as mp
+import os
+import sys
+import time
+from pathlib import Path
+
+import torch
+from torchrl.collectors import Collector
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.record.loggers import CSVLogger
+from tqdm.auto import tqdm
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # runnable from a checkout too
+
+from envs.hole_reaching import HoleReachingEnv  # noqa: E402
+from replan_torch import MORE, QuadraticRewardModel, ReplanningPolicy  # noqa: E402
+from trainers.configs import TrialConfig, experiments  # noqa: E402
+
+METRICS = ("mean_return", "eta", "omega", "kl", "entropy", "beta", "r2")
+EVAL_SEED = 1_000_003  # the same evaluation episodes for every configuration and trial
+
+
+def iteration_seed(seed: int, iteration: int) -> int:
+    return seed * 1_000_003 + iteration
+
+
+def make_env(cfg: TrialConfig, n_envs: int, seed: int) -> HoleReachingEnv:
+    return HoleReachingEnv(
+        n_envs=n_envs,
+        n_plans=cfg.n_plans,
+        variant=cfg.variant,
+        replan_mode=cfg.replan_mode,
+        oracle=cfg.oracle,
+        seed=seed,
+    )
+
+
+@torch.no_grad()
+def evaluate(policy: ReplanningPolicy, cfg: TrialConfig) -> float:
+    """Mean return of the policy's mean on ``n_eval`` fixed episodes."""
+    env = make_env(cfg, cfg.n_eval, EVAL_SEED)
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        td = env.rollout(cfg.n_plans, policy, break_when_any_done=False)
+    return float(td["next", "reward"].sum((1, 2)).mean())
+
+
+def run_trial(cfg: TrialConfig, out_dir: Path, progress: bool = True, stop_after: int | None = None) -> dict:
+    """Run (or resume) one trial; returns its per-iteration history and final numbers.
+
+    ``stop_after`` ends the run after that many iterations of this call, as an
+    interruption would (used by the resume test).
+    """
+    out_dir.mkdir(parents=True, exist_ok=True)
+    torch.set_num_threads(1)  # small dense algebra: one thread is fastest, and trials run side by side
+    env = make_env(cfg, cfg.n_samples, cfg.seed)
+    theta0 = env.config.initial_params()
+    policy = ReplanningPolicy(
+        env.context_dim, env.param_dim, cfg.n_plans, cfg.stationary, theta0, cfg.init_std, cfg.replan_mode
+    )
+    policy.generator = torch.Generator()
+    model = QuadraticRewardModel(env.context_dim, env.param_dim, cfg.n_plans, cfg.stationary, ridge=cfg.ridge)
+    more = MORE(policy, model, cfg.epsilon, cfg.gamma, cfg.h0, cfg.buffer_size)
+    history = {k: [] for k in METRICS}
+    start, wall = 0, 0.0
+
+    ckpt_path = out_dir / "checkpoint.pt"
+    if ckpt_path.exists():
+        ckpt = torch.load(ckpt_path, weights_only=False)
+        if ckpt["config"] != dataclasses.asdict(cfg):
+            raise ValueError(f"{ckpt_path} belongs to another configuration; use another --out or delete it")
+        policy.load_state_dict(ckpt["policy"])
+        more.load_state_dict(ckpt["more"])
+        history, start, wall = ckpt["history"], ckpt["iteration"], ckpt["wall"]
+
+    collector = Collector(
+        env,
+        policy,
+        frames_per_batch=cfg.n_samples * cfg.n_plans,  # one complete episode per env
+        total_frames=-1,
+        reset_at_each_iter=True,
+        auto_register_policy_transforms=False,
+    )
+    logger = CSVLogger(exp_name="metrics", log_dir=str(out_dir))
+    batches = iter(collector)
+    end = cfg.n_iterations if stop_after is None else min(cfg.n_iterations, start + stop_after)
+    bar = tqdm(range(start, end), desc=cfg.name, disable=not progress, leave=False, initial=start, total=end)
+    t0 = time.perf_counter()
+    for it in bar:
+        env.set_seed(iteration_seed(cfg.seed, it))
+        policy.generator.manual_seed(iteration_seed(cfg.seed, it) + 1)
+        batch = next(batches)  # [n_samples, n_plans]: context, plan_step, action, ("next", "reward")
+        info = more.step(batch)
+        for k in METRICS:
+            history[k].append(float(info[k]))
+            logger.log_scalar(k, float(info[k]), step=it)
+        if not bool(info["solved"]):
+            tqdm.write(f"{cfg.name} seed {cfg.seed} iteration {it}: {info['message']}")
+        bar.set_postfix(ret=f"{history['mean_return'][-1]:.2f}", H=f"{history['entropy'][-1]:.1f}")
+        if (it + 1) % cfg.checkpoint_every == 0 or it + 1 == end:
+            state = {
+                "config": dataclasses.asdict(cfg),
+                "policy": policy.state_dict(),
+                "more": more.state_dict(),
+                "history": history,
+                "iteration": it + 1,
+                "wall": wall + time.perf_counter() - t0,
+            }
+            torch.save(state, ckpt_path.with_suffix(".tmp"))
+            os.replace(ckpt_path.with_suffix(".tmp"), ckpt_path)  # never a half-written checkpoint
+    collector.shutdown()
+    wall += time.perf_counter() - t0
+    done = len(history["mean_return"]) == cfg.n_iterations
+    return {
+        "config": dataclasses.asdict(cfg),
+        "history": history,
+        "complete": done,
+        "final_return": sum(history["mean_return"][-10:]) / max(1, len(history["mean_return"][-10:])),
+        "eval_return": evaluate(policy, cfg) if done else float("nan"),
+        "wall": wall,
+    }
+
+
+def _run(args):
+    cfg, out, progress = args
+    logging.getLogger("torchrl").setLevel(logging.WARNING)
+    return run_trial(cfg, out, progress=progress)
+
+
+def run_experiment(configs: list[TrialConfig], n_trials: int, out: Path, workers: int = 1) -> dict:
+    """All trials of all configurations, ``workers`` processes side by side; writes the summary."""
+    jobs = []
+    for cfg in configs:
+        for trial in range(n_trials):
+            tcfg = dataclasses.replace(cfg, seed=cfg.seed + trial)
+            jobs.append((tcfg, out / cfg.name / f"seed{tcfg.seed}", workers == 1))
+    t0 = time.perf_counter()
+    if workers == 1:
+        results = [_run(job) for job in tqdm(jobs, desc="trials")]
+    else:
+        with mp.get_context("spawn").Pool(workers) as pool:
+            results = list(tqdm(pool.imap(_run, jobs), total=len(jobs), desc="trials"))
+    summary = summarise(configs, results, time.perf_counter() - t0)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    plot_learning_curves(summary, out / "learning_curves.png")
+    return summary
+
+
+def _stats(values: list[float]) -> dict:
+    t = torch.tensor(values, dtype=torch.float64)
+    std = float(t.std()) if t.numel() > 1 else 0.0
+    return {"mean": float(t.mean()), "std": std, "stderr": std / max(1, t.numel()) ** 0.5, "n": t.numel()}
+
+
+def summarise(configs: list[TrialConfig], results: list[dict], wall: float) -> dict:
+    by_name: dict[str, list[dict]] = {}
+    for r in results:
+        by_name.setdefault(r["config"]["name"], []).append(r)
+    out = {"wall_seconds": wall, "configs": {}}
+    for cfg in configs:
+        rs = by_name[cfg.name]
+        curves = torch.tensor([r["history"]["mean_return"] for r in rs], dtype=torch.float64)
+        out["configs"][cfg.name] = {
+            "config": dataclasses.asdict(cfg),
+            "final_return": _stats([r["final_return"] for r in rs]),
+            "eval_return": _stats([r["eval_return"] for r in rs]),
+            "trial_wall_seconds": _stats([r["wall"] for r in rs]),
+            "curve_mean": curves.mean(0).tolist(),
+            "curve_std": (curves.std(0) if len(rs) > 1 else torch.zeros(curves.shape[1])).tolist(),
+            "seeds": [r["config"]["seed"] for r in rs],
+        }
+    return out
+
+
+def results_table(summary: dict) -> str:
+    rows = [
+        "| configuration | planning steps | final return (mean ± s.e.) | mean-policy return (± s.e.) | s / trial |",
+        "|---|---|---|---|---|",
+    ]
+    for name, s in summary["configs"].items():
+        f, e, w = s["final_return"], s["eval_return"], s["trial_wall_seconds"]
+        rows.append(
+            f"| {name} | {s['config']['n_plans']} | {f['mean']:.2f} ± {f['stderr']:.2f} | "
+            f"{e['mean']:.2f} ± {e['stderr']:.2f} | {w['mean']:.1f} |"
+        )
+    return "\n".join(rows)
+
+
+def plot_learning_curves(summary: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    variants = sorted({s["config"]["variant"] for s in summary["configs"].values()})
+    fig, axes = plt.subplots(1, len(variants), figsize=(6.5 * len(variants), 4.5), squeeze=False)
+    for ax, variant in zip(axes[0], variants, strict=True):
+        for name, s in summary["configs"].items():
+            if s["config"]["variant"] != variant:
+                continue
+            m, sd = torch.tensor(s["curve_mean"]), torch.tensor(s["curve_std"])
+            x = torch.arange(1, m.numel() + 1)
+            style = "--" if s["config"]["oracle"] else "-"
+            (line,) = ax.plot(x, m, style, label=name.split("/", 1)[1], lw=1.2)
+            ax.fill_between(x, m - sd, m + sd, color=line.get_color(), alpha=0.15)
+        ax.set_title(f"hole reaching, {variant}")
+        ax.set_xlabel("iteration")
+        ax.set_ylabel("mean return of the iteration's samples")
+        lows = [min(s["curve_mean"][len(s["curve_mean"]) // 10 :]) for s in summary["configs"].values()]
+        ax.set_ylim(bottom=max(min(lows) * 1.2, -150), top=0)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    exps = experiments()
+    p = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        epilog="Experiments: " + "; ".join(f"{k}: {v.description}" for k, v in exps.items()),
+    )
+    p.add_argument("--experiment", default="quick", choices=sorted(exps), help="named experiment to run")
+    p.add_argument("--only", default=None, help="run only configurations whose name contains this text")
+    p.add_argument("--trials", type=int, default=None, help="trials per configuration (default: the experiment's)")
+    p.add_argument("--workers", type=int, default=2, help="trials run side by side in processes")
+    p.add_argument("--out", type=Path, default=None, help="output folder (default: runs/<experiment>)")
+    overrides = p.add_argument_group("overrides of every configuration of the experiment")
+    for f in dataclasses.fields(TrialConfig):
+        if f.name in ("name", "seed"):
+            continue
+        kind = (lambda s: s.lower() in ("1", "true", "yes")) if f.type in (bool, "bool") else type(f.default)
+        overrides.add_argument(
+            f"--{f.name.replace('_', '-')}", type=kind, default=None, help=f"{f.metadata['help']} [{f.default}]"
+        )
+    return p.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> dict:
+    args = parse_args(argv)
+    logging.getLogger("torchrl").setLevel(logging.WARNING)
+    exp = experiments()[args.experiment]
+    changes = {
+        f.name: getattr(args, f.name)
+        for f in dataclasses.fields(TrialConfig)
+        if getattr(args, f.name, None) is not None
+    }
+    configs = [dataclasses.replace(c, **changes) for c in exp.configs if args.only is None or args.only in c.name]
+    if not configs:
+        raise SystemExit(f"no configuration of {args.experiment!r} matches --only {args.only!r}")
+    out = args.out or Path("runs") / args.experiment
+    n_trials = args.trials or exp.n_trials
+    print(f"{args.experiment}: {len(configs)} configurations x {n_trials} trials -> {out}")
+    summary = run_experiment(configs, n_trials, out, workers=max(1, args.workers))
+    print(results_table(summary))
+    print(f"wall time {summary['wall_seconds']:.0f} s; curves: {out / 'learning_curves.png'}")
+    return summary
+
+
+if __name__ == "__main__":
+    main()
