@@ -180,16 +180,35 @@ class HoleReachingEnv(EnvBase):
             start, shift, move = start[:, None], shift[:, None], move[:, None]
         return start + shift * (t >= move).to(start.dtype)
 
-    def link_points(self, q: Tensor) -> tuple[Tensor, Tensor]:
-        """Joint positions ``[*, 4, 2]`` (base to end-effector) and the contact points of
-        every link ``[*, 3 * points_per_link, 2]`` for joint angles ``q [*, 3]``."""
-        cfg = self.config
+    def kinematics(self, q: Tensor) -> tuple[Tensor, Tensor]:
+        """Joint positions ``[*, 4, 2]`` (base to end-effector) and link vectors ``[*, 3, 2]``."""
         phi = torch.cumsum(q, -1)
-        step = cfg.link_length * torch.stack([phi.cos(), phi.sin()], -1)  # [*, 3, 2]
+        step = self.config.link_length * torch.stack([phi.cos(), phi.sin()], -1)
         joints = torch.cat([torch.zeros_like(step[..., :1, :]), torch.cumsum(step, -2)], -2)
-        frac = torch.arange(1, cfg.points_per_link + 1, dtype=q.dtype) / cfg.points_per_link
-        pts = joints[..., :-1, None, :] + frac[:, None] * step[..., None, :]
-        return joints, pts.flatten(-3, -2)
+        return joints, step
+
+    def _points(self, start: Tensor, step: Tensor) -> Tensor:
+        """``points_per_link`` contact points along links ``start + f step``, ``f`` in (0, 1]."""
+        n = self.config.points_per_link
+        frac = torch.arange(1, n + 1, dtype=start.dtype) / n
+        return start[..., None, :] + frac[:, None] * step[..., None, :]
+
+    def link_points(self, q: Tensor) -> tuple[Tensor, Tensor]:
+        """Joint positions ``[*, 4, 2]`` and the contact points of every link
+        ``[*, 3 * points_per_link, 2]`` for joint angles ``q [*, 3]``."""
+        joints, step = self.kinematics(q)
+        return joints, self._points(joints[..., :-1, :], step).flatten(-3, -2)
+
+    def contacts(self, joints: Tensor, step: Tensor, hole_x: Tensor) -> Tensor:
+        """Whether any contact point of the arm is in the ground, ``[*]``; the same as
+        ``in_contact(link_points(q)[1], hole_x)`` but only links that reach below the
+        ground (a straight link's lowest point is an end) get their points computed."""
+        low = torch.minimum(joints[..., :-1, 1], joints[..., 1:, 1]) < 0  # [*, 3]
+        hit = torch.zeros(low.shape, dtype=torch.bool)
+        if bool(low.any()):
+            pts = self._points(joints[..., :-1, :][low], step[low])  # [M, P, 2]
+            hit[low] = self.in_contact(pts, hole_x.unsqueeze(-1).expand(low.shape)[low])
+        return hit.any(-1)
 
     def in_contact(self, points: Tensor, hole_x: Tensor) -> Tensor:
         """Whether any point ``[*, P, 2]`` is inside the ground (outside the hole's opening)."""
@@ -239,7 +258,7 @@ class HoleReachingEnv(EnvBase):
         self.state = DMPState(*(_scatter(old, idx, new) for old, new in zip(self.state, fresh, strict=True)))
         if self.record:
             self.trajectory = []
-        ee = self.link_points(q0)[0][..., -1, :]
+        ee = self.kinematics(q0)[0][..., -1, :]
         context = torch.zeros(self.n_envs, self.context_dim, dtype=self.sim_dtype)
         context[idx] = self._context(0, idx, ee)
         self._last_context = context
@@ -292,8 +311,8 @@ class HoleReachingEnv(EnvBase):
         self.state = DMPState(*(_scatter(o, idx, n) for o, n in zip(self.state, traj.final, strict=True)))
         steps = torch.arange(start + 1, end + 1)
         hole = self.hole_x(steps, idx)  # [n, T_seg]
-        joints, points = self.link_points(traj.x)
-        contacts = self.in_contact(points, hole).sum(-1).to(self.sim_dtype)
+        joints, step = self.kinematics(traj.x)
+        contacts = self.contacts(joints, step, hole).sum(-1).to(self.sim_dtype)
         accel = traj.xdd.pow(2).sum((-1, -2))
         reward = -cfg.contact_penalty * contacts - cfg.accel_weight * accel
         if start < cfg.reward_step <= end:

@@ -19,7 +19,9 @@ def test_plan_times_are_uniform_and_cover_the_episode():
     assert plan_times(4, 200) == [0, 50, 100, 150, 200]
     assert plan_times(1, 200) == [0, 200]
     t = plan_times(9, 200)
-    assert t[0] == 0 and t[-1] == 200 and len(t) == 10 and all(b - a in (22, 23) for a, b in zip(t, t[1:]))
+    assert (
+        t[0] == 0 and t[-1] == 200 and len(t) == 10 and all(b - a in (22, 23) for a, b in zip(t, t[1:], strict=False))
+    )
 
 
 def _rollout(env, policy):
@@ -144,3 +146,13 @@ def test_bad_actions_raise():
         env.step(TensorDict(action=torch.full((3, 12), math.nan), batch_size=[3]))
     with pytest.raises(ValueError, match="variant must be one of"):
         HoleReachingEnv(variant="windy")
+
+
+def test_pruned_contact_check_equals_the_full_one():
+    env = HoleReachingEnv(n_envs=4, n_plans=1, seed=0)
+    q = torch.stack([torch.rand(4000) * math.pi, (torch.rand(4000) - 0.5) * 4, (torch.rand(4000) - 0.5) * 4], -1)
+    hole = 1.3 + 0.9 * torch.rand(4000)
+    joints, step = env.kinematics(q)
+    fast = env.contacts(joints, step, hole)
+    full = env.in_contact(env.link_points(q)[1], hole)
+    assert torch.equal(fast, full) and 0.2 < full.float().mean() < 0.9
