@@ -60,7 +60,7 @@ def main(argv=None) -> None:
             (
                 f"model fit, 1000 episodes, {model.n_features} features",
                 rho,
-                median_time(lambda: model.fit(u, z, y)),
+                median_time(lambda m=model, u=u, z=z, y=y: m.fit(u, z, y)),
                 None,
             )
         )
