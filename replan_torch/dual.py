@@ -21,9 +21,13 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 from scipy.optimize import minimize
+from threadpoolctl import ThreadpoolController
 from torch import Tensor
 
 _LOG_2PI = math.log(2.0 * math.pi)
+# L-BFGS-B calls BLAS on vectors of length 2: with several BLAS threads (and other
+# processes busy) each call can cost a millisecond of thread hand-offs.
+_BLAS = ThreadpoolController()
 
 
 @dataclass
@@ -117,14 +121,15 @@ class WhitenedDual:
         in nats).
         """
         x0 = np.array([max(float(x0[0]), 1e-6), max(float(x0[1]), 0.0)])
-        res = minimize(
-            self,
-            x0,
-            jac=True,
-            method="L-BFGS-B",
-            bounds=[(1e-10, 1e12), (0.0, 1e12)],
-            options={"ftol": 1e-15, "gtol": 1e-11, "maxiter": 2000, "maxls": 50},
-        )
+        with _BLAS.limit(limits=1, user_api="blas"):
+            res = minimize(
+                self,
+                x0,
+                jac=True,
+                method="L-BFGS-B",
+                bounds=[(1e-10, 1e12), (0.0, 1e12)],
+                options={"ftol": 1e-15, "gtol": 1e-11, "maxiter": 2000, "maxls": 50},
+            )
         eta, omega = float(res.x[0]), float(res.x[1])
         kl, ent = self.kl(eta, omega), self.entropy(eta, omega)
         ok = bool(np.isfinite([eta, omega, kl, ent]).all())
