@@ -1,0 +1,177 @@
+"""The Barrett WAM (7 DoF), written from its DH table (SPEC §6.2; Barrett WAM manual).
+
+One table of numbers generates both the MuJoCo model (MJCF) and the URDF that
+pytorch-kinematics reads, so the two cannot drift apart. Standard DH: frame ``i`` is
+frame ``i-1`` times ``Rz(q_i) Tz(d_i) Tx(a_i) Rx(alpha_i)``; joint ``i`` turns about the
+z axis of frame ``i-1``. In both files link ``i`` therefore carries joint ``i``, and link
+``i+1`` is placed in it at ``(a_i, 0, d_i)`` turned by ``Rx(alpha_i)``. The geometry is
+capsules between the frame origins (no third-party meshes).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import torch
+from torch import Tensor
+
+N_JOINTS = 7
+
+
+@dataclass(frozen=True)
+class WAMParams:
+    """DH table, limits and masses of the WAM (libbarrett values where SPEC names them)."""
+
+    a: tuple[float, ...] = (0.0, 0.0, 0.045, -0.045, 0.0, 0.0, 0.0)
+    alpha: tuple[float, ...] = (-math.pi / 2, math.pi / 2, -math.pi / 2, math.pi / 2, -math.pi / 2, math.pi / 2, 0.0)
+    d: tuple[float, ...] = (0.0, 0.0, 0.55, 0.0, 0.3, 0.0, 0.0609)
+    shoulder_height: float = 0.346
+    lower: tuple[float, ...] = (-2.6, -2.0, -2.8, -0.9, -4.76, -1.6, -3.0)
+    upper: tuple[float, ...] = (2.6, 2.0, 2.8, 3.1, 1.24, 1.6, 3.0)
+    mass: tuple[float, ...] = (10.7677, 3.8749, 1.8023, 2.1727, 0.3566, 0.4092, 0.0755)
+    torque_limit: tuple[float, ...] = (150.0, 125.0, 40.0, 60.0, 5.0, 5.0, 2.0)
+    # PD gains of the position servos: chosen for this simulation, not from the manual.
+    kp: tuple[float, ...] = (900.0, 2500.0, 600.0, 500.0, 50.0, 50.0, 8.0)
+    kd: tuple[float, ...] = (10.0, 20.0, 5.0, 2.0, 0.5, 0.5, 0.05)
+    link_radius: tuple[float, ...] = field(default=(0.08, 0.07, 0.06, 0.05, 0.045, 0.04, 0.03))
+
+    @property
+    def limits(self) -> tuple[Tensor, Tensor]:
+        return torch.tensor(self.lower, dtype=torch.float64), torch.tensor(self.upper, dtype=torch.float64)
+
+
+def _fmt(values) -> str:
+    return " ".join(f"{v:.10g}" for v in values)
+
+
+def _quat_rx(angle: float) -> tuple[float, float, float, float]:
+    return (math.cos(angle / 2), math.sin(angle / 2), 0.0, 0.0)
+
+
+def _capsule(i: int, p: WAMParams) -> str:
+    """A capsule from the origin of link ``i``'s frame to the next frame's origin."""
+    a, d = p.a[i], p.d[i]
+    length = math.hypot(a, d)
+    r = p.link_radius[i]
+    if length < 1e-9:  # the joints of the shoulder and wrist share an origin: a sphere
+        return f'<geom name="link{i + 1}_geom" type="sphere" size="{r:.4g}" mass="{p.mass[i]:.6g}"/>'
+    return (
+        f'<geom name="link{i + 1}_geom" type="capsule" fromto="0 0 0 {a:.10g} 0 {d:.10g}" '
+        f'size="{r:.4g}" mass="{p.mass[i]:.6g}"/>'
+    )
+
+
+def wam_body_xml(p: WAMParams | None = None, mount: str = "floor", tool: str = "", pos=(0.0, 0.0, 0.0)) -> str:
+    """The WAM's kinematic tree as an MJCF ``<body>`` element.
+
+    Args:
+        p: the robot's numbers.
+        mount: ``"floor"`` (base below the shoulder, z up) or ``"ceiling"`` (hanging,
+            turned upside down about x).
+        tool: MJCF inside the last link, expressed in the end-effector frame (frame 7),
+            e.g. a racket or a cup.
+        pos: position of the base in the world.
+    """
+    p = p or WAMParams()
+    if mount not in ("floor", "ceiling"):
+        raise ValueError(f"mount must be 'floor' or 'ceiling', got {mount!r}")
+    quat = (1.0, 0.0, 0.0, 0.0) if mount == "floor" else (0.0, 1.0, 0.0, 0.0)
+    lines = [
+        f'<body name="wam_base" pos="{_fmt(pos)}" quat="{_fmt(quat)}">',
+        '<geom name="base_geom" type="cylinder" size="0.1 0.05" pos="0 0 0.05" mass="10"/>',
+        f'<body name="link1" pos="0 0 {p.shoulder_height:.10g}">',
+    ]
+    for i in range(N_JOINTS):
+        lines += [
+            f'<joint name="j{i + 1}" type="hinge" axis="0 0 1" range="{p.lower[i]:.10g} {p.upper[i]:.10g}" '
+            f'limited="true" armature="0.01" damping="0.1"/>',
+            _capsule(i, p),
+        ]
+        child = f'pos="{p.a[i]:.10g} 0 {p.d[i]:.10g}" quat="{_fmt(_quat_rx(p.alpha[i]))}"'
+        if i + 1 < N_JOINTS:
+            lines.append(f'<body name="link{i + 2}" {child}>')
+        else:
+            lines.append(f'<body name="ee" {child}><site name="ee_site" size="0.01"/>{tool}</body>')
+    lines += ["</body>"] * N_JOINTS + ["</body>"]
+    return "\n".join(lines)
+
+
+def wam_actuators_xml(p: WAMParams | None = None) -> str:
+    """Position servos (PD in the setpoint) with the WAM's torque limits."""
+    p = p or WAMParams()
+    return "\n".join(
+        f'<position name="servo{i + 1}" joint="j{i + 1}" kp="{p.kp[i]:.6g}" kv="{p.kd[i]:.6g}" '
+        f'ctrlrange="{p.lower[i]:.10g} {p.upper[i]:.10g}" forcerange="{-p.torque_limit[i]:.6g} '
+        f'{p.torque_limit[i]:.6g}" forcelimited="true"/>'
+        for i in range(N_JOINTS)
+    )
+
+
+def wam_mjcf(p: WAMParams | None = None, mount: str = "floor", tool: str = "", timestep: float = 0.002) -> str:
+    """A complete MuJoCo model of the WAM alone (a floor or ceiling mount)."""
+    p = p or WAMParams()
+    base_z = 0.0 if mount == "floor" else 2.5
+    return f"""<mujoco model="wam">
+<compiler angle="radian" inertiafromgeom="true"/>
+<option timestep="{timestep}" integrator="implicitfast" gravity="0 0 -9.81"/>
+<worldbody>
+{wam_body_xml(p, mount, tool, pos=(0.0, 0.0, base_z))}
+</worldbody>
+<actuator>
+{wam_actuators_xml(p)}
+</actuator>
+</mujoco>"""
+
+
+def wam_urdf(p: WAMParams | None = None) -> str:
+    """The same kinematic chain as a URDF (for pytorch-kinematics); base frame = MJCF's ``wam_base``."""
+    p = p or WAMParams()
+    parts = ['<robot name="wam">', '<link name="wam_base"/>']
+    parent = "wam_base"
+    origin = f'xyz="0 0 {p.shoulder_height:.10g}" rpy="0 0 0"'
+    for i in range(N_JOINTS):
+        link = f"link{i + 1}"
+        parts += [
+            f'<link name="{link}"/>',
+            f'<joint name="j{i + 1}" type="revolute"><parent link="{parent}"/><child link="{link}"/>'
+            f'<origin {origin}/><axis xyz="0 0 1"/>'
+            f'<limit lower="{p.lower[i]:.10g}" upper="{p.upper[i]:.10g}" effort="{p.torque_limit[i]:.6g}" '
+            f'velocity="10"/></joint>',
+        ]
+        parent = link
+        origin = f'xyz="{p.a[i]:.10g} 0 {p.d[i]:.10g}" rpy="{p.alpha[i]:.10g} 0 0"'
+    parts += [
+        '<link name="ee"/>',
+        f'<joint name="ee_fixed" type="fixed"><parent link="link7"/><child link="ee"/><origin {origin}/></joint>',
+        "</robot>",
+    ]
+    return "\n".join(parts)
+
+
+class WAMKinematics:
+    """Batched forward kinematics of the WAM in torch (pytorch-kinematics on :func:`wam_urdf`).
+
+    Examples:
+        >>> fk = WAMKinematics()
+        >>> fk.ee_position(torch.zeros(4, 7)).shape
+        torch.Size([4, 3])
+    """
+
+    def __init__(self, p: WAMParams | None = None, dtype: torch.dtype = torch.float64) -> None:
+        import pytorch_kinematics as pk
+
+        self.params = p or WAMParams()
+        self.chain = pk.build_serial_chain_from_urdf(wam_urdf(self.params), "ee").to(dtype=dtype)
+        self.dtype = dtype
+
+    def ee_transform(self, q: Tensor) -> Tensor:
+        """Homogeneous end-effector transforms ``[*, 4, 4]`` in the base frame for ``q [*, 7]``."""
+        if q.shape[-1] != N_JOINTS:
+            raise ValueError(f"q must have last dim {N_JOINTS}, got {tuple(q.shape)}")
+        batch = q.shape[:-1]
+        m = self.chain.forward_kinematics(q.reshape(-1, N_JOINTS).to(self.dtype)).get_matrix()
+        return m.reshape(*batch, 4, 4)
+
+    def ee_position(self, q: Tensor) -> Tensor:
+        return self.ee_transform(q)[..., :3, 3]
