@@ -1,0 +1,145 @@
+"""An extended Kalman filter for a flying, bouncing ball (thesis §5.3), batched in torch.
+
+State ``x = (p, v)`` in metres and m/s. Flight: ``dp/dt = v``, ``dv/dt = g - k |v| v``
+(quadratic air drag, ``k = rho C_d A / (2 m)``). A bounce on a horizontal plane
+(the table top raised by the ball's radius, within the table's extent) reflects the
+vertical velocity with restitution ``e`` and scales the horizontal one by ``mu``.
+Measurements are noisy positions. The Jacobians of the motion model come from
+``torch.func`` (forward-mode over the exact step function), so the flight, the drag and
+the bounce are linearised consistently with what is predicted.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+
+@dataclass(frozen=True)
+class BallModel:
+    """Constants of the ball's motion; defaults: a 40 mm, 2.7 g ball over a 0.76 m table."""
+
+    gravity: float = 9.81
+    drag: float = 0.06  # k in 1/m; 0.5 * 1.2 * 0.47 * pi * 0.02^2 / 0.0027 = 0.131 in still air
+    bounce_height: float = 0.78  # table top + ball radius
+    table_x: tuple[float, float] = (-1.37, 1.37)
+    table_y: tuple[float, float] = (-0.7625, 0.7625)
+    restitution: float = 0.9
+    friction: float = 0.8
+
+
+def ballistic_step(state: Tensor, dt: float, model: BallModel) -> Tensor:
+    """Advance ``state [*, 6]`` by ``dt`` (semi-implicit Euler, then the bounce)."""
+    p, v = state[..., :3], state[..., 3:]
+    g = torch.zeros_like(v)
+    g[..., 2] = -model.gravity
+    speed = torch.sqrt((v * v).sum(-1, keepdim=True) + 1e-12)
+    v = v + dt * (g - model.drag * speed * v)
+    p = p + dt * v
+    h = model.bounce_height
+    over = (
+        (p[..., 0] > model.table_x[0])
+        & (p[..., 0] < model.table_x[1])
+        & (p[..., 1] > model.table_y[0])
+        & (p[..., 1] < model.table_y[1])
+    )
+    hit = (p[..., 2] < h) & (v[..., 2] < 0) & over
+    bounced_p = torch.cat([p[..., :2], (2 * h - p[..., 2:3])], -1)
+    bounced_v = torch.cat([model.friction * v[..., :2], -model.restitution * v[..., 2:3]], -1)
+    p = torch.where(hit[..., None], bounced_p, p)
+    v = torch.where(hit[..., None], bounced_v, v)
+    return torch.cat([p, v], -1)
+
+
+class BallEKF:
+    """Extended Kalman filter of a ball's position and velocity from noisy positions.
+
+    Args:
+        model: the motion model.
+        dt: time between measurements.
+        meas_std: standard deviation of each measured coordinate (m).
+        accel_std: white acceleration noise of the process model (m/s^2), which covers
+            model errors (spin, drag mismatch).
+        bounce_std: extra velocity uncertainty (m/s) added when a bounce falls into, or
+            is imminent after, a prediction step: the linearisation cannot know on which
+            side of the bounce the true ball is.
+        substeps: integration steps per ``dt``.
+
+    Examples:
+        >>> ekf = BallEKF(BallModel(), dt=0.01, meas_std=0.01)
+        >>> z = torch.tensor([[0.0, 0.0, 1.0]])
+        >>> mean, cov = ekf.init(z, velocity=torch.tensor([4.0, 0.0, 1.0]), velocity_std=1.0)
+        >>> mean, cov = ekf.update(*ekf.predict(mean, cov), z + 0.04)
+        >>> mean.shape, cov.shape
+        (torch.Size([1, 6]), torch.Size([1, 6, 6]))
+    """
+
+    def __init__(
+        self,
+        model: BallModel,
+        dt: float,
+        meas_std: float,
+        accel_std: float = 0.5,
+        bounce_std: float = 1.0,
+        substeps: int = 5,
+    ) -> None:
+        if dt <= 0 or meas_std <= 0 or accel_std < 0 or substeps < 1:
+            raise ValueError("need dt > 0, meas_std > 0, accel_std >= 0 and substeps >= 1")
+        self.model, self.dt, self.substeps = model, float(dt), int(substeps)
+        self.meas_std, self.accel_std = float(meas_std), float(accel_std)
+        q = torch.zeros(6, 6, dtype=torch.float64)
+        eye = torch.eye(3, dtype=torch.float64)
+        q[:3, :3], q[:3, 3:], q[3:, :3], q[3:, 3:] = dt**3 / 3 * eye, dt**2 / 2 * eye, dt**2 / 2 * eye, dt * eye
+        self.process_cov = accel_std**2 * q
+        self.meas_cov = meas_std**2 * eye
+        self.bounce_cov = torch.diag(torch.tensor([0.0, 0.0, (bounce_std * dt) ** 2] + [bounce_std**2] * 3)).double()
+
+    def motion(self, state: Tensor) -> Tensor:
+        """The state one measurement interval later."""
+        h = self.dt / self.substeps
+        for _ in range(self.substeps):
+            state = ballistic_step(state, h, self.model)
+        return state
+
+    def init(self, z: Tensor, velocity: Tensor, velocity_std: float) -> tuple[Tensor, Tensor]:
+        """Start from a first measured position ``z [*, 3]`` and a prior velocity."""
+        z = z.to(torch.float64)
+        mean = torch.cat([z, torch.as_tensor(velocity, dtype=torch.float64).expand_as(z)], -1)
+        var = torch.tensor([self.meas_std**2] * 3 + [velocity_std**2] * 3, dtype=torch.float64)
+        return mean, torch.diag_embed(var.expand_as(mean)).clone()
+
+    def predict(self, mean: Tensor, cov: Tensor) -> tuple[Tensor, Tensor]:
+        flat = mean.reshape(-1, 6)
+        jac = torch.func.vmap(torch.func.jacfwd(self.motion))(flat).reshape(*mean.shape, 6)
+        new_mean = self.motion(mean)
+        new_cov = jac @ cov @ jac.transpose(-1, -2) + self.process_cov
+        h, vz = self.model.bounce_height, new_mean[..., 5]
+        bounced = (mean[..., 5] < 0) & (vz > 0)
+        imminent = (vz < 0) & (new_mean[..., 2] - h < -vz * self.dt)
+        new_cov = new_cov + (bounced | imminent)[..., None, None] * self.bounce_cov
+        return new_mean, 0.5 * (new_cov + new_cov.transpose(-1, -2))
+
+    def update(self, mean: Tensor, cov: Tensor, z: Tensor) -> tuple[Tensor, Tensor]:
+        """Fuse a measured position ``z [*, 3]``."""
+        innov = z.to(torch.float64) - mean[..., :3]
+        s = cov[..., :3, :3] + self.meas_cov
+        gain = torch.linalg.solve(s, cov[..., :3, :]).transpose(-1, -2)  # P H' S^-1 (S symmetric)
+        new_mean = mean + (gain @ innov.unsqueeze(-1)).squeeze(-1)
+        eye = torch.eye(6, dtype=torch.float64)
+        ikh = eye - torch.cat([gain, torch.zeros_like(gain)], -1)  # I - K H, H = [I 0]
+        # Joseph form: stays symmetric positive definite however small P gets.
+        new_cov = ikh @ cov @ ikh.transpose(-1, -2) + gain @ self.meas_cov @ gain.transpose(-1, -2)
+        return new_mean, new_cov
+
+    def filter(self, z: Tensor, velocity: Tensor, velocity_std: float) -> tuple[Tensor, Tensor]:
+        """Filter measurements ``z [*, T, 3]`` taken every ``dt``; returns means ``[*, T, 6]``
+        and covariances ``[*, T, 6, 6]`` after each measurement."""
+        mean, cov = self.init(z[..., 0, :], velocity, velocity_std)
+        means, covs = [mean], [cov]
+        for t in range(1, z.shape[-2]):
+            mean, cov = self.update(*self.predict(mean, cov), z[..., t, :])
+            means.append(mean)
+            covs.append(cov)
+        return torch.stack(means, -2), torch.stack(covs, -3)
