@@ -25,6 +25,9 @@ from trainers.configs import TrialConfig  # noqa: E402
 from trainers.more import make_env  # noqa: E402
 
 DOCS = Path(__file__).resolve().parents[1] / "docs" / "results"
+# Thesis Table 1 (perturbed hole reaching, final rewards on the thesis's own reward scale),
+# quoted for comparison of the ordering, not of the values.
+THESIS_TABLE1 = {"stationary": (-70.0, -64.3, -82.8), "nonstationary": (-44.4, -12.2, -50.0), "none": -111.4}
 
 
 def _fmt(s: dict) -> str:
@@ -50,6 +53,11 @@ def variant_tables(summary: dict, variant: str) -> str:
     for kind in ("stationary", "nonstationary"):
         row = [_fmt(cfgs[f"{kind}-r{r}"]["final_return"]) for r in replans]
         lines.append(f"| {kind.replace('non', 'non-')} | " + " | ".join(row) + " |")
+    if variant == "perturbed" and replans == [1, 4, 9]:
+        for kind in ("stationary", "nonstationary"):
+            row = " | ".join(f"{v:.1f}" for v in THESIS_TABLE1[kind])
+            lines.append(f"| thesis Table 1, {kind.replace('non', 'non-')} (own scale) | {row} |")
+        lines.append(f"| thesis Table 1, no replanning (own scale) | {THESIS_TABLE1['none']:.1f} | | |")
     lines += [
         f"| no replanning | {_fmt(none['final_return'])} |" + " |" * (len(replans) - 1),
         f"| oracle (final hole position known) | {_fmt(oracle['final_return'])} |" + " |" * (len(replans) - 1),
@@ -65,7 +73,31 @@ def variant_tables(summary: dict, variant: str) -> str:
             f"| {name} | {s['config']['n_plans']} | {_fmt(s['eval_return'])} | {gap(s):.0f} % | "
             f"{s['trial_wall_seconds']['mean']:.0f} |"
         )
+    lines += ["", "What came out (differences of mean-policy returns in units of their standard error):", ""]
+    lines += [f"- {claim}" for claim in orderings(cfgs, replans)]
     return "\n".join(lines)
+
+
+def orderings(cfgs: dict, replans: list[int]) -> list[str]:
+    """The thesis's claims, checked on the run's numbers."""
+
+    def cmp(a: str, b: str) -> str:
+        x, y = cfgs[a]["eval_return"], cfgs[b]["eval_return"]
+        se = (x["stderr"] ** 2 + y["stderr"] ** 2) ** 0.5
+        if se == 0:  # a single trial: no standard error to judge by
+            return f"{a}: {x['mean']:.2f}, {b}: {y['mean']:.2f} (one trial)"
+        z = (x["mean"] - y["mean"]) / se
+        word = "better than" if z > 2 else ("worse than" if z < -2 else "not distinguishable from")
+        return f"{a} is {word} {b} ({z:+.1f} s.e.)"
+
+    out = []
+    for r in replans:
+        out.append(cmp(f"nonstationary-r{r}", f"stationary-r{r}"))
+        out.append(cmp(f"stationary-r{r}", "no-replanning"))
+    best = max(replans, key=lambda r: cfgs[f"nonstationary-r{r}"]["eval_return"]["mean"])
+    out.append(f"the best non-stationary policy has {best} replanning steps")
+    out.append(cmp("oracle", f"nonstationary-r{best}"))
+    return out
 
 
 def episode_picture(run: Path, summary: dict, path: Path) -> str | None:
