@@ -9,8 +9,6 @@ MORE.step in 30 ms at n_plans = 4 and 200 ms at n_plans = 9.
 
 from __future__ import annotations
 
-import argparse
-import logging
 import sys
 from pathlib import Path
 
@@ -20,7 +18,7 @@ from tensordict import TensorDict
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from _timing import median_time  # noqa: E402
+from _timing import median_time, setup  # noqa: E402
 
 from replan_torch import DMP, MORE, QuadraticRewardModel, ReplanningPolicy  # noqa: E402
 
@@ -34,11 +32,7 @@ def batch_for(policy: ReplanningPolicy, n: int) -> TensorDict:
 
 
 def main(argv=None) -> None:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--threads", type=int, default=1, help="torch threads (the trainer uses 1 per trial)")
-    args = p.parse_args(argv)
-    torch.set_num_threads(args.threads)
-    logging.getLogger("torchrl").setLevel(logging.WARNING)
+    args = setup(__doc__, argv)
     rows = []
     dmp = DMP(n_dofs=3, n_basis=3, dt=0.01, tau=2.0)
     x0, goal, w = torch.zeros(1000, 3), torch.ones(1000, 3), torch.randn(1000, 3, 3)

@@ -9,8 +9,6 @@ one 1000-iteration trial at n_plans = 4 within 60 s.
 
 from __future__ import annotations
 
-import argparse
-import logging
 import sys
 from pathlib import Path
 
@@ -21,7 +19,7 @@ from torchrl.collectors import Collector
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from _timing import median_time  # noqa: E402
+from _timing import median_time, setup  # noqa: E402
 
 from envs.hole_reaching import HoleReachingEnv  # noqa: E402
 from replan_torch import MORE, ReplanningPolicy  # noqa: E402
@@ -66,11 +64,7 @@ def trainer_iteration(n_plans: int, n_iter: int = 20) -> float:
 
 
 def main(argv=None) -> None:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--threads", type=int, default=1, help="torch threads")
-    args = p.parse_args(argv)
-    torch.set_num_threads(args.threads)
-    logging.getLogger("torchrl").setLevel(logging.WARNING)
+    args = setup(__doc__, argv)
     print(f"torch {torch.__version__}, {args.threads} thread(s), 4 planning steps for the env rows\n")
     print("| parallel episodes | env episodes/s | env + policy (TorchRL rollout) episodes/s |")
     print("|---|---|---|")
