@@ -207,13 +207,26 @@ def results_table(summary: dict) -> str:
     return "\n".join(rows)
 
 
+def _curve_style(cfg: dict) -> tuple:
+    """The thesis's colours: black without replanning, red stationary, blue non-stationary
+    (darker with more replanning steps); the oracle grey and dashed."""
+    import matplotlib
+
+    if cfg["oracle"]:
+        return "0.5", "--"
+    if cfg["n_plans"] == 1:
+        return "black", "-"
+    shade = min(1.0, 0.45 + 0.06 * cfg["n_plans"])
+    return matplotlib.colormaps["Reds" if cfg["stationary"] else "Blues"](shade), "-"
+
+
 def plot_learning_curves(summary: dict, path: Path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    variants = sorted({s["config"]["variant"] for s in summary["configs"].values()})
+    variants = list(dict.fromkeys(s["config"]["variant"] for s in summary["configs"].values()))
     fig, axes = plt.subplots(1, len(variants), figsize=(6.5 * len(variants), 4.5), squeeze=False)
     for ax, variant in zip(axes[0], variants, strict=True):
         for name, s in summary["configs"].items():
@@ -221,9 +234,9 @@ def plot_learning_curves(summary: dict, path: Path) -> None:
                 continue
             m, sd = torch.tensor(s["curve_mean"]), torch.tensor(s["curve_std"])
             x = torch.arange(1, m.numel() + 1)
-            style = "--" if s["config"]["oracle"] else "-"
-            (line,) = ax.plot(x, m, style, label=name.split("/", 1)[1], lw=1.2)
-            ax.fill_between(x, m - sd, m + sd, color=line.get_color(), alpha=0.15)
+            color, style = _curve_style(s["config"])
+            ax.plot(x, m, style, color=color, label=name.split("/", 1)[-1], lw=1.2)
+            ax.fill_between(x, m - sd, m + sd, color=color, alpha=0.12)
         ax.set_title(f"hole reaching, {variant}")
         ax.set_xlabel("iteration")
         ax.set_ylabel("mean return of the iteration's samples")
