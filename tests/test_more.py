@@ -192,3 +192,16 @@ def test_buffer_is_a_fifo_of_the_last_episodes():
     expected = torch.cat([b["next", "reward"].sum((1, 2)) for b in batches])[-50:]
     assert len(more.buffer) == 50
     assert torch.equal(torch.sort(stored).values, torch.sort(expected.double()).values)
+
+
+def test_set_keys_reads_renamed_entries():
+    A, a0, Q = _problem(2, 1, 2)
+    policy = ReplanningPolicy(1, 2, 2, init_mean=torch.zeros(2))
+    more = MORE(policy, buffer_size=100).set_keys(reward=("next", "task_reward"), context="obs")
+    batch = quadratic_batch(policy, A, a0, Q, 30)
+    batch.rename_key_(("next", "reward"), ("next", "task_reward"))
+    batch.rename_key_("context", "obs")
+    info = more.step(batch)
+    assert bool(info["solved"]) and len(more.buffer) == 30
+    with pytest.raises(ValueError, match="is not a MORE key"):
+        more.set_keys(rewards="x")
