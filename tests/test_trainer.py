@@ -3,32 +3,51 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 import torch
 
+from replan_torch import MORE
 from trainers.configs import TrialConfig, experiments
 from trainers.more import main, run_trial
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def test_resume_gives_the_same_result_as_an_uninterrupted_run(tmp_path):
+def test_resume_gives_the_same_result_as_an_uninterrupted_run(tmp_path, monkeypatch):
     cfg = TrialConfig(
         name="resume", n_plans=3, n_iterations=7, n_samples=20, buffer_size=60, checkpoint_every=2, n_eval=50
     )
     whole = run_trial(cfg, tmp_path / "whole", progress=False)
-    part = run_trial(cfg, tmp_path / "split", progress=False, stop_after=3)  # checkpoint at 2, then "killed"
+    # A clean stop after 3 iterations writes a checkpoint there ...
+    part = run_trial(cfg, tmp_path / "split", progress=False, stop_after=3)
     assert not part["complete"] and len(part["history"]["mean_return"]) == 3
-    ckpt = torch.load(tmp_path / "split" / "checkpoint.pt", weights_only=False)
-    assert ckpt["iteration"] == 3
-    # Simulate losing the last checkpoint's successor: go back to the one at iteration 2.
+    assert torch.load(tmp_path / "split" / "checkpoint.pt", weights_only=False)["iteration"] == 3
+    # ... and a crash in iteration 5 leaves the checkpoint of iteration 4 behind.
+    real_step, calls = MORE.step, []
+
+    def crashing_step(self, batch):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real_step(self, batch)
+
+    monkeypatch.setattr(MORE, "step", crashing_step)
+    with pytest.raises(KeyboardInterrupt):
+        run_trial(cfg, tmp_path / "split", progress=False)
+    monkeypatch.setattr(MORE, "step", real_step)
+    assert torch.load(tmp_path / "split" / "checkpoint.pt", weights_only=False)["iteration"] == 4
     resumed = run_trial(cfg, tmp_path / "split", progress=False)
     assert resumed["complete"]
     assert resumed["history"] == whole["history"]
     assert resumed["eval_return"] == whole["eval_return"]
-    a = torch.load(tmp_path / "whole" / "checkpoint.pt", weights_only=False)["policy"]
-    b = torch.load(tmp_path / "split" / "checkpoint.pt", weights_only=False)["policy"]
-    for k in a:
-        assert torch.equal(a[k], b[k]), k
+    a = torch.load(tmp_path / "whole" / "checkpoint.pt", weights_only=False)
+    b = torch.load(tmp_path / "split" / "checkpoint.pt", weights_only=False)
+    for k in a["policy"]:
+        assert torch.equal(a["policy"][k], b["policy"][k]), k
+    # No sample is lost: the replay buffers hold the same episodes.
+    assert torch.equal(
+        a["more"]["buffer"]["_storage"]["_storage"]["returns"], b["more"]["buffer"]["_storage"]["_storage"]["returns"]
+    )
 
 
 def test_replanning_beats_no_replanning_on_perturbed_holes(tmp_path):
