@@ -42,9 +42,10 @@ def variant_tables(summary: dict, variant: str) -> str:
         lo, hi = none["eval_return"]["mean"], oracle["eval_return"]["mean"]
         return 100.0 * (s["eval_return"]["mean"] - lo) / (hi - lo)
 
+    analogue = {"perturbed": "thesis Table 1 and Fig. 3", "partial": "thesis Fig. 4"}.get(variant, "no thesis figure")
     lines = [
         f"Final return (mean over the last 10 iterations of the sampled episodes), mean ± standard error "
-        f"over {none['final_return']['n']} trials; thesis Table 1 is the analogue for `perturbed`.",
+        f"over {none['final_return']['n']} trials; the analogue of {analogue}.",
         "",
         "| replanning steps | " + " | ".join(str(r) for r in replans) + " |",
         "|---|" + "---|" * len(replans),
@@ -74,7 +75,38 @@ def variant_tables(summary: dict, variant: str) -> str:
         )
     lines += ["", "What came out (differences of mean-policy returns in units of their standard error):", ""]
     lines += [f"- {claim}" for claim in orderings(cfgs, replans)]
+    lines += ["", "The thesis's claims for this variant, checked (2 s.e.):", ""]
+    lines += [f"- {claim}" for claim in thesis_claims(variant, cfgs, replans)]
     return "\n".join(lines)
+
+
+def _better(cfgs: dict, a: str, b: str) -> bool:
+    x, y = cfgs[a]["eval_return"], cfgs[b]["eval_return"]
+    return x["mean"] - y["mean"] > 2 * (x["stderr"] ** 2 + y["stderr"] ** 2) ** 0.5
+
+
+def thesis_claims(variant: str, cfgs: dict, replans: list[int]) -> list[str]:
+    def verdict(ok: bool) -> str:
+        return "holds here" if ok else "does not hold here"
+
+    ns = [f"nonstationary-r{r}" for r in replans]
+    st = [f"stationary-r{r}" for r in replans]
+    best = max(ns, key=lambda k: cfgs[k]["eval_return"]["mean"])
+    if variant == "perturbed":
+        order = all(_better(cfgs, n, s) and _better(cfgs, s, "no-replanning") for n, s in zip(ns, st, strict=True))
+        return [
+            f"non-stationary > stationary > no replanning at every number of replanning steps: {verdict(order)}",
+            f"4 replanning steps are best for the non-stationary policy: {verdict(best == 'nonstationary-r4')} "
+            f"(best: {best})",
+        ]
+    if variant == "partial":
+        no_gain = not any(_better(cfgs, s, "no-replanning") for s in st)
+        ns_best = all(_better(cfgs, best, k) or k == best for k in st + ["no-replanning"])
+        return [
+            f"stationary replanning is no better than no replanning: {verdict(no_gain)}",
+            f"non-stationary replanning is best: {verdict(ns_best)}",
+        ]
+    return []
 
 
 def orderings(cfgs: dict, replans: list[int]) -> list[str]:
@@ -154,9 +186,13 @@ def main(argv=None) -> None:
         f"iteration, the last {any_cfg['buffer_size']} kept; epsilon {any_cfg['epsilon']}, gamma {any_cfg['gamma']}, "
         f"h0 {any_cfg['h0']}, initial std {any_cfg['init_std']}. Replanning steps are the planning steps after the "
         "first (4 replanning steps = 5 planning steps), spaced uniformly over the 200 control steps. "
-        f"Total wall time {summary['wall_seconds'] / 60:.1f} min on this 2-core machine (trials 2 at a time); "
-        f"the full protocol (10 trials x 1000 iterations) would take about {full_hours(summary):.1f} h here "
-        "(this run's wall time scaled by trials and iterations).",
+        f"Total wall time {summary['wall_seconds'] / 60:.1f} min on this 2-core machine (trials 2 at a time)"
+        + (
+            "."
+            if abs(full_hours(summary) * 3600 - summary["wall_seconds"]) < 1
+            else f"; the full protocol (10 trials x 1000 iterations) would take about {full_hours(summary):.1f} h "
+            "here (this run's wall time scaled by trials and iterations)."
+        ),
         "",
     ]
     for variant in variants:
