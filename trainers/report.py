@@ -80,9 +80,16 @@ def variant_tables(summary: dict, variant: str) -> str:
     return "\n".join(lines)
 
 
-def _better(cfgs: dict, a: str, b: str) -> bool:
+def _z(cfgs: dict, a: str, b: str) -> float | None:
+    """Difference of mean-policy returns ``a - b`` in standard errors (None for one trial)."""
     x, y = cfgs[a]["eval_return"], cfgs[b]["eval_return"]
-    return x["mean"] - y["mean"] > 2 * (x["stderr"] ** 2 + y["stderr"] ** 2) ** 0.5
+    se = (x["stderr"] ** 2 + y["stderr"] ** 2) ** 0.5
+    return None if se == 0 else (x["mean"] - y["mean"]) / se
+
+
+def _better(cfgs: dict, a: str, b: str) -> bool:
+    z = _z(cfgs, a, b)
+    return z is not None and z > 2
 
 
 def thesis_claims(variant: str, cfgs: dict, replans: list[int]) -> list[str]:
@@ -110,14 +117,13 @@ def thesis_claims(variant: str, cfgs: dict, replans: list[int]) -> list[str]:
 
 
 def orderings(cfgs: dict, replans: list[int]) -> list[str]:
-    """The thesis's claims, checked on the run's numbers."""
+    """Pairwise comparisons of the configurations, in standard errors."""
 
     def cmp(a: str, b: str) -> str:
-        x, y = cfgs[a]["eval_return"], cfgs[b]["eval_return"]
-        se = (x["stderr"] ** 2 + y["stderr"] ** 2) ** 0.5
-        if se == 0:  # a single trial: no standard error to judge by
+        z = _z(cfgs, a, b)
+        if z is None:  # a single trial: no standard error to judge by
+            x, y = cfgs[a]["eval_return"], cfgs[b]["eval_return"]
             return f"{a}: {x['mean']:.2f}, {b}: {y['mean']:.2f} (one trial)"
-        z = (x["mean"] - y["mean"]) / se
         word = "better than" if z > 2 else ("worse than" if z < -2 else "not distinguishable from")
         return f"{a} is {word} {b} ({z:+.1f} s.e.)"
 
@@ -172,6 +178,7 @@ def main(argv=None) -> None:
     picture = episode_picture(args.run, summary, DOCS / "hole_reaching_episode.png")
     variants = list(dict.fromkeys(s["config"]["variant"] for s in summary["configs"].values()))
     any_cfg = next(iter(summary["configs"].values()))["config"]
+    hours = full_hours(summary)
     page = [
         "# Hole reaching results (thesis §5.1, §5.2)",
         "",
@@ -189,8 +196,8 @@ def main(argv=None) -> None:
         f"Total wall time {summary['wall_seconds'] / 60:.1f} min on this 2-core machine (trials 2 at a time)"
         + (
             "."
-            if abs(full_hours(summary) * 3600 - summary["wall_seconds"]) < 1
-            else f"; the full protocol (10 trials x 1000 iterations) would take about {full_hours(summary):.1f} h "
+            if abs(hours * 3600 - summary["wall_seconds"]) < 1
+            else f"; the full protocol (10 trials x 1000 iterations) would take about {hours:.1f} h "
             "here (this run's wall time scaled by trials and iterations)."
         ),
         "",
