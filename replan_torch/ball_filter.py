@@ -111,9 +111,12 @@ class BallEKF:
         return mean, torch.diag_embed(var.expand_as(mean)).clone()
 
     def predict(self, mean: Tensor, cov: Tensor) -> tuple[Tensor, Tensor]:
-        flat = mean.reshape(-1, 6)
-        jac = torch.func.vmap(torch.func.jacfwd(self.motion))(flat).reshape(*mean.shape, 6)
-        new_mean = self.motion(mean)
+        def motion_twice(x):  # the Jacobian and the predicted mean from one forward pass
+            y = self.motion(x)
+            return y, y
+
+        jac, new_mean = torch.func.vmap(torch.func.jacfwd(motion_twice, has_aux=True))(mean.reshape(-1, 6))
+        jac, new_mean = jac.reshape(*mean.shape, 6), new_mean.reshape(mean.shape)
         new_cov = jac @ cov @ jac.transpose(-1, -2) + self.process_cov
         h, vz = self.model.bounce_height, new_mean[..., 5]
         bounced = (mean[..., 5] < 0) & (vz > 0)
