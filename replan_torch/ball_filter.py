@@ -4,9 +4,10 @@ State ``x = (p, v)`` in metres and m/s. Flight: ``dp/dt = v``, ``dv/dt = g - k |
 (quadratic air drag, ``k = rho C_d A / (2 m)``). A bounce on a horizontal plane
 (the table top raised by the ball's radius, within the table's extent) reflects the
 vertical velocity with restitution ``e`` and scales the horizontal one by ``mu``.
-Measurements are noisy positions. The Jacobians of the motion model come from
-``torch.func`` (forward-mode over the exact step function), so the flight, the drag and
-the bounce are linearised consistently with what is predicted.
+Measurements are noisy positions. The Jacobian of the motion model is the exact,
+analytic derivative of the step function that predicts (:func:`ballistic_step_jacobian`;
+tested against autograd), so the flight, the drag and the bounce are linearised
+consistently with what is predicted, at the cost of a few batched 6x6 products.
 """
 
 from __future__ import annotations
@@ -30,14 +31,60 @@ class BallModel:
     friction: float = 0.8
 
 
+def fit_ball_model(times: Tensor, states: Tensor, template: BallModel | None = None) -> BallModel:
+    """Calibrate the drag, restitution and friction of :class:`BallModel` to one simulated
+    or recorded flight ``states [T, 6]`` (positions, velocities) at ``times [T]`` with one
+    bounce: ``dv/dt = g - k |v| v`` by least squares on the flight before the bounce, then
+    the ratios of the vertical and horizontal velocities across it."""
+    template = template or BallModel()
+    states, times = states.to(torch.float64), times.to(torch.float64)
+    v = states[:, 3:]
+    up = ((v[1:, 2] > 0) & (v[:-1, 2] < 0)).nonzero()
+    if up.numel() == 0:
+        raise ValueError("the flight has no bounce to calibrate restitution and friction on")
+    b = int(up[0])
+    dt = times[1:] - times[:-1]
+    acc = (v[1:] - v[:-1]) / dt[:, None]
+    g = torch.tensor([0.0, 0.0, -template.gravity], dtype=torch.float64)
+    mid = 0.5 * (v[1:] + v[:-1])
+    x = -(mid.norm(dim=-1, keepdim=True) * mid)[: b - 5].reshape(-1)  # clear of the contact
+    y = (acc - g)[: b - 5].reshape(-1)
+    drag = float((x @ y) / (x @ x))
+    # Velocities just outside the contact, carried to the moment of the bounce by gravity.
+    i, j = max(b - 10, 0), min(b + 10, v.shape[0] - 1)
+    before, after = v[i].clone(), v[j].clone()
+    before[2] -= template.gravity * float(times[b] - times[i])
+    after[2] += template.gravity * float(times[j] - times[b])
+    return BallModel(
+        gravity=template.gravity,
+        drag=drag,
+        bounce_height=template.bounce_height,
+        table_x=template.table_x,
+        table_y=template.table_y,
+        restitution=float(-after[2] / before[2]),
+        friction=float(after[:2].norm() / before[:2].norm()),
+    )
+
+
 def ballistic_step(state: Tensor, dt: float, model: BallModel) -> Tensor:
     """Advance ``state [*, 6]`` by ``dt`` (semi-implicit Euler, then the bounce)."""
+    return ballistic_step_jacobian(state, dt, model, jacobian=False)[0]
+
+
+def ballistic_step_jacobian(
+    state: Tensor, dt: float, model: BallModel, jacobian: bool = True
+) -> tuple[Tensor, Tensor | None]:
+    """:func:`ballistic_step` and its exact Jacobian ``[*, 6, 6]`` (analytic, batched).
+
+    With ``A = dv'/dv = I - dt k (|v| I + v v' / |v|)`` the flight step's Jacobian is
+    ``[[I, dt A], [0, A]]``; a bounce then multiplies by ``diag(1, 1, -1, mu, mu, -e)``.
+    """
     p, v = state[..., :3], state[..., 3:]
     g = torch.zeros_like(v)
     g[..., 2] = -model.gravity
     speed = torch.sqrt((v * v).sum(-1, keepdim=True) + 1e-12)
-    v = v + dt * (g - model.drag * speed * v)
-    p = p + dt * v
+    new_v = v + dt * (g - model.drag * speed * v)
+    p = p + dt * new_v
     h = model.bounce_height
     over = (
         (p[..., 0] > model.table_x[0])
@@ -45,12 +92,23 @@ def ballistic_step(state: Tensor, dt: float, model: BallModel) -> Tensor:
         & (p[..., 1] > model.table_y[0])
         & (p[..., 1] < model.table_y[1])
     )
-    hit = (p[..., 2] < h) & (v[..., 2] < 0) & over
+    hit = (p[..., 2] < h) & (new_v[..., 2] < 0) & over
     bounced_p = torch.cat([p[..., :2], (2 * h - p[..., 2:3])], -1)
-    bounced_v = torch.cat([model.friction * v[..., :2], -model.restitution * v[..., 2:3]], -1)
-    p = torch.where(hit[..., None], bounced_p, p)
-    v = torch.where(hit[..., None], bounced_v, v)
-    return torch.cat([p, v], -1)
+    bounced_v = torch.cat([model.friction * new_v[..., :2], -model.restitution * new_v[..., 2:3]], -1)
+    out = torch.cat([torch.where(hit[..., None], bounced_p, p), torch.where(hit[..., None], bounced_v, new_v)], -1)
+    if not jacobian:
+        return out, None
+    eye = torch.eye(3, dtype=state.dtype)
+    a = eye - dt * model.drag * (speed[..., None] * eye + v[..., :, None] * v[..., None, :] / speed[..., None])
+    top = torch.cat([eye.expand_as(a), dt * a], -1)
+    bottom = torch.cat([torch.zeros_like(a), a], -1)
+    jac = torch.cat([top, bottom], -2)
+    one = torch.ones(3, dtype=state.dtype)
+    flip = torch.cat(
+        [torch.tensor([1.0, 1.0, -1.0], dtype=state.dtype), model.friction * one[:2], -model.restitution * one[:1]]
+    )
+    scale = torch.where(hit[..., None], flip, torch.ones(6, dtype=state.dtype))
+    return out, scale[..., :, None] * jac
 
 
 class BallEKF:
@@ -59,7 +117,8 @@ class BallEKF:
     Args:
         model: the motion model.
         dt: time between measurements.
-        meas_std: standard deviation of each measured coordinate (m).
+        meas_std: standard deviation of each measured coordinate (m): a number, or a
+            tensor ``[*]`` with one value per tracked ball (the batch of the states).
         accel_std: white acceleration noise of the process model (m/s^2), which covers
             model errors (spin, drag mismatch).
         bounce_std: extra velocity uncertainty (m/s) added when a bounce falls into, or
@@ -80,43 +139,43 @@ class BallEKF:
         self,
         model: BallModel,
         dt: float,
-        meas_std: float,
+        meas_std: float | Tensor,
         accel_std: float = 0.5,
         bounce_std: float = 1.0,
         substeps: int = 5,
     ) -> None:
-        if dt <= 0 or meas_std <= 0 or accel_std < 0 or substeps < 1:
+        meas_std = torch.as_tensor(meas_std, dtype=torch.float64)
+        if dt <= 0 or bool((meas_std <= 0).any()) or accel_std < 0 or substeps < 1:
             raise ValueError("need dt > 0, meas_std > 0, accel_std >= 0 and substeps >= 1")
         self.model, self.dt, self.substeps = model, float(dt), int(substeps)
-        self.meas_std, self.accel_std = float(meas_std), float(accel_std)
+        self.meas_std, self.accel_std = meas_std, float(accel_std)
         q = torch.zeros(6, 6, dtype=torch.float64)
         eye = torch.eye(3, dtype=torch.float64)
         q[:3, :3], q[:3, 3:], q[3:, :3], q[3:, 3:] = dt**3 / 3 * eye, dt**2 / 2 * eye, dt**2 / 2 * eye, dt * eye
         self.process_cov = accel_std**2 * q
-        self.meas_cov = meas_std**2 * eye
+        self.meas_cov = meas_std[..., None, None] ** 2 * eye  # [*, 3, 3] or [3, 3]
         self.bounce_cov = torch.diag(torch.tensor([0.0, 0.0, (bounce_std * dt) ** 2] + [bounce_std**2] * 3)).double()
 
-    def motion(self, state: Tensor) -> Tensor:
-        """The state one measurement interval later."""
+    def motion(self, state: Tensor) -> tuple[Tensor, Tensor]:
+        """The state one measurement interval later and the Jacobian of that map."""
         h = self.dt / self.substeps
+        jac = torch.eye(6, dtype=state.dtype).expand(*state.shape, 6).clone()
         for _ in range(self.substeps):
-            state = ballistic_step(state, h, self.model)
-        return state
+            state, step_jac = ballistic_step_jacobian(state, h, self.model)
+            jac = step_jac @ jac
+        return state, jac
 
     def init(self, z: Tensor, velocity: Tensor, velocity_std: float) -> tuple[Tensor, Tensor]:
         """Start from a first measured position ``z [*, 3]`` and a prior velocity."""
         z = z.to(torch.float64)
         mean = torch.cat([z, torch.as_tensor(velocity, dtype=torch.float64).expand_as(z)], -1)
-        var = torch.tensor([self.meas_std**2] * 3 + [velocity_std**2] * 3, dtype=torch.float64)
+        pos_var = (self.meas_std**2)[..., None].expand(*self.meas_std.shape, 3)
+        vel_var = torch.full_like(pos_var, float(velocity_std) ** 2)
+        var = torch.cat([pos_var, vel_var], -1)
         return mean, torch.diag_embed(var.expand_as(mean)).clone()
 
     def predict(self, mean: Tensor, cov: Tensor) -> tuple[Tensor, Tensor]:
-        def motion_twice(x):  # the Jacobian and the predicted mean from one forward pass
-            y = self.motion(x)
-            return y, y
-
-        jac, new_mean = torch.func.vmap(torch.func.jacfwd(motion_twice, has_aux=True))(mean.reshape(-1, 6))
-        jac, new_mean = jac.reshape(*mean.shape, 6), new_mean.reshape(mean.shape)
+        new_mean, jac = self.motion(mean)
         new_cov = jac @ cov @ jac.transpose(-1, -2) + self.process_cov
         h, vz = self.model.bounce_height, new_mean[..., 5]
         bounced = (mean[..., 5] < 0) & (vz > 0)

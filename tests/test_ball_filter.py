@@ -1,6 +1,6 @@
 import torch
 
-from replan_torch.ball_filter import BallEKF, BallModel, ballistic_step
+from replan_torch.ball_filter import BallEKF, BallModel, ballistic_step, ballistic_step_jacobian
 
 
 def _flights(n, steps, dt, model, gen, accel_std=0.5):
@@ -44,3 +44,16 @@ def test_filter_error_shrinks_and_covariance_is_consistent():
     # The covariance's trace shrinks over the flight, as the context of the policy says.
     trace = torch.diagonal(cov, dim1=-2, dim2=-1).sum(-1).mean(0)
     assert trace[-1] < 0.05 * trace[0]
+
+
+def test_analytic_jacobian_matches_autograd_in_flight_and_bounce():
+    model = BallModel()
+    gen = torch.Generator().manual_seed(1)
+    flying = torch.tensor([0.3, 0.1, 1.0, 4.0, 0.5, 1.0], dtype=torch.float64)
+    bouncing = torch.tensor([0.3, 0.1, 0.781, 4.0, 0.5, -2.0], dtype=torch.float64)  # hits within 2 ms
+    for state in (flying, bouncing, flying + 0.1 * torch.randn(6, dtype=torch.float64, generator=gen)):
+        out, jac = ballistic_step_jacobian(state[None], 0.002, model)
+        ref = torch.autograd.functional.jacobian(lambda s: ballistic_step(s, 0.002, model), state)
+        assert torch.allclose(out[0], ballistic_step(state, 0.002, model))
+        assert torch.allclose(jac[0], ref, atol=1e-12)
+    assert ballistic_step(bouncing, 0.002, model)[5] > 0  # the bounce case did bounce

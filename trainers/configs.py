@@ -13,12 +13,15 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
 
+TT_SHORT_ITERATIONS = 200
+
 
 @dataclass
 class TrialConfig:
-    """One MORE run on hole reaching; every field is a command-line option of trainers/more.py."""
+    """One MORE run; every field is a command-line option of trainers/more.py."""
 
     name: str = field(default="nonstationary-r4", metadata={"help": "label of the configuration"})
+    task: str = field(default="hole_reaching", metadata={"help": "hole_reaching or table_tennis"})
     variant: str = field(default="perturbed", metadata={"help": "hole reaching variant: static, perturbed or partial"})
     n_plans: int = field(default=5, metadata={"help": "planning steps rho (1 = no replanning; 5 = 4 replans)"})
     stationary: bool = field(default=False, metadata={"help": "share one sub-policy over all planning steps"})
@@ -35,6 +38,7 @@ class TrialConfig:
     n_eval: int = field(default=1000, metadata={"help": "episodes of the final evaluation of the mean policy"})
     seed: int = field(default=0, metadata={"help": "seed of the trial (env, policy noise)"})
     checkpoint_every: int = field(default=50, metadata={"help": "iterations between checkpoints"})
+    sim_threads: int = field(default=0, metadata={"help": "MuJoCo threads per trial (0: cores / workers)"})
 
 
 def _hole_reaching(variant: str, replans: tuple[int, ...], **common) -> list[TrialConfig]:
@@ -46,6 +50,15 @@ def _hole_reaching(variant: str, replans: tuple[int, ...], **common) -> list[Tri
         configs.append(replace(base, name=f"{variant}/nonstationary-r{r}", n_plans=r + 1))
     configs.append(replace(base, name=f"{variant}/oracle", n_plans=1, oracle=True))
     return configs
+
+
+def _table_tennis(replans: int, **common) -> list[TrialConfig]:
+    """§5.3: no replanning vs a non-stationary policy whose context adds the filter's trace."""
+    base = TrialConfig(task="table_tennis", variant="table_tennis", init_std=0.1, **common)
+    return [
+        replace(base, name="table_tennis/no-replanning", n_plans=1),
+        replace(base, name=f"table_tennis/nonstationary-r{replans}", n_plans=replans + 1),
+    ]
 
 
 @dataclass
@@ -68,5 +81,17 @@ def experiments() -> dict[str, Experiment]:
             n_trials=10,
             description="thesis §5.1 and §5.2: 10 trials x 1000 iterations x 50 samples (last 1000 kept), "
             "1 / 4 / 9 replanning steps, stationary and non-stationary, perturbed and partial, with oracle",
+        ),
+        "table_tennis": Experiment(
+            _table_tennis(2, n_iterations=TT_SHORT_ITERATIONS, n_samples=100, buffer_size=500, n_eval=500),
+            n_trials=5,
+            description=f"thesis §5.3 shortened to fit a 2-core machine: 5 trials x {TT_SHORT_ITERATIONS} "
+            "iterations x 100 samples (last 500 kept), no replanning vs non-stationary with 2 replans",
+        ),
+        "table_tennis_thesis": Experiment(
+            _table_tennis(2, n_iterations=1000, n_samples=100, buffer_size=500, n_eval=1000),
+            n_trials=7,
+            description="thesis §5.3: 7 trials x 1000 iterations x 100 samples (last 500 kept), "
+            "no replanning vs non-stationary with 2 replans",
         ),
     }

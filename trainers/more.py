@@ -1,7 +1,8 @@
-"""Contextual MORE for replanning policies on hole reaching (thesis §5.1, §5.2).
+"""Contextual MORE for replanning policies: hole reaching and table tennis (thesis §5.1-5.3).
 
     python trainers/more.py                          # the quick experiment (a few minutes)
     python trainers/more.py --experiment thesis --workers 2
+    python trainers/more.py --experiment table_tennis --workers 1
     python trainers/more.py --experiment quick --n-iterations 50 --trials 2 --out runs/try
 
 Per trial: a TorchRL ``Collector`` gathers ``n_samples`` complete episodes per
@@ -34,6 +35,7 @@ from tqdm.auto import tqdm
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # runnable from a checkout too
 
 from envs.hole_reaching import HoleReachingEnv  # noqa: E402
+from envs.table_tennis import TableTennisEnv  # noqa: E402
 from replan_torch import MORE, QuadraticRewardModel, ReplanningPolicy  # noqa: E402
 from trainers.configs import TrialConfig, experiments  # noqa: E402
 
@@ -45,7 +47,12 @@ def iteration_seed(seed: int, iteration: int) -> int:
     return seed * 1_000_003 + iteration
 
 
-def make_env(cfg: TrialConfig, n_envs: int, seed: int) -> HoleReachingEnv:
+def make_env(cfg: TrialConfig, n_envs: int, seed: int) -> HoleReachingEnv | TableTennisEnv:
+    if cfg.task == "table_tennis":
+        threads = cfg.sim_threads or None
+        return TableTennisEnv(n_envs, cfg.n_plans, replan_mode=cfg.replan_mode, seed=seed, nthread=threads)
+    if cfg.task != "hole_reaching":
+        raise ValueError(f"task must be 'hole_reaching' or 'table_tennis', got {cfg.task!r}")
     return HoleReachingEnv(
         n_envs=n_envs,
         n_plans=cfg.n_plans,
@@ -56,13 +63,30 @@ def make_env(cfg: TrialConfig, n_envs: int, seed: int) -> HoleReachingEnv:
     )
 
 
+def outcomes(batch) -> dict[str, float]:
+    """Episode outcomes of a table tennis batch ``[n, n_plans]``: hit and return rates, and
+    the landing error of the returned balls (NaN when none came back)."""
+    last = batch["next"][:, -1]
+    if "hit" not in last.keys():
+        return {}
+    returned = last["returned"].squeeze(-1) > 0
+    error = last["landing_error"].squeeze(-1)[returned]
+    return {
+        "hit_rate": float(last["hit"].mean()),
+        "return_rate": float(returned.float().mean()),
+        "landing_error": float(error.mean()) if error.numel() else float("nan"),
+        "unstable_rate": float(last["unstable"].mean()),
+    }
+
+
 @torch.no_grad()
-def evaluate(policy: ReplanningPolicy, cfg: TrialConfig) -> float:
-    """Mean return of the policy's mean on ``n_eval`` fixed episodes."""
+def evaluate(policy: ReplanningPolicy, cfg: TrialConfig) -> dict[str, float]:
+    """Mean return (and the task's outcomes) of the policy's mean on ``n_eval`` fixed episodes."""
     env = make_env(cfg, cfg.n_eval, EVAL_SEED)
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         td = env.rollout(cfg.n_plans, policy, break_when_any_done=False)
-    return float(td["next", "reward"].sum((1, 2)).mean())
+    env.close()
+    return {"return": float(td["next", "reward"].sum((1, 2)).mean()), **outcomes(td)}
 
 
 def run_trial(cfg: TrialConfig, out_dir: Path, progress: bool = True, stop_after: int | None = None) -> dict:
@@ -111,9 +135,10 @@ def run_trial(cfg: TrialConfig, out_dir: Path, progress: bool = True, stop_after
         policy.generator.manual_seed(iteration_seed(cfg.seed, it) + 1)
         batch = next(batches)  # [n_samples, n_plans]: context, plan_step, action, ("next", "reward")
         info = more.step(batch)
-        for k in METRICS:
-            history[k].append(float(info[k]))
-            logger.log_scalar(k, float(info[k]), step=it)
+        values = {k: float(info[k]) for k in METRICS} | outcomes(batch)
+        for k, value in values.items():
+            history.setdefault(k, []).append(value)
+            logger.log_scalar(k, value, step=it)
         if not bool(info["solved"]):
             tqdm.write(f"{cfg.name} seed {cfg.seed} iteration {it}: {info['message']}")
         bar.set_postfix(ret=f"{history['mean_return'][-1]:.2f}", H=f"{history['entropy'][-1]:.1f}")
@@ -131,12 +156,14 @@ def run_trial(cfg: TrialConfig, out_dir: Path, progress: bool = True, stop_after
     collector.shutdown()
     wall += time.perf_counter() - t0
     done = len(history["mean_return"]) == cfg.n_iterations
+    evaluation = evaluate(policy, cfg) if done else {"return": float("nan")}
     return {
         "config": dataclasses.asdict(cfg),
         "history": history,
         "complete": done,
         "final_return": sum(history["mean_return"][-10:]) / max(1, len(history["mean_return"][-10:])),
-        "eval_return": evaluate(policy, cfg) if done else float("nan"),
+        "eval_return": evaluation.pop("return"),
+        "eval": evaluation,
         "wall": wall,
     }
 
@@ -151,6 +178,8 @@ def run_experiment(configs: list[TrialConfig], n_trials: int, out: Path, workers
     """All trials of all configurations, ``workers`` processes side by side; writes the summary."""
     jobs = []
     for cfg in configs:
+        if cfg.task == "table_tennis" and cfg.sim_threads == 0:  # share the cores between the workers
+            cfg = dataclasses.replace(cfg, sim_threads=max(1, (os.cpu_count() or 1) // workers))
         for trial in range(n_trials):
             tcfg = dataclasses.replace(cfg, seed=cfg.seed + trial)
             jobs.append((tcfg, out / cfg.name / f"seed{tcfg.seed}", workers == 1))
@@ -182,9 +211,16 @@ def summarise(configs: list[TrialConfig], results: list[dict], wall: float) -> d
         rs = by_name[cfg.name]
         curves = torch.tensor([r["history"]["mean_return"] for r in rs], dtype=torch.float64)
         out["configs"][cfg.name] = {
-            "config": dataclasses.asdict(cfg),
+            "config": rs[0]["config"] | {"seed": cfg.seed},
             "final_return": _stats([r["final_return"] for r in rs]),
             "eval_return": _stats([r["eval_return"] for r in rs]),
+            "eval": {k: _stats([r["eval"][k] for r in rs]) for k in rs[0]["eval"]},
+            "curves": {
+                k: {"mean": c.mean(0).tolist(), "std": (c.std(0) if len(rs) > 1 else torch.zeros(c.shape[1])).tolist()}
+                for k in rs[0]["history"]
+                if k != "mean_return"
+                for c in [torch.tensor([r["history"][k] for r in rs], dtype=torch.float64)]
+            },
             "trial_wall_seconds": _stats([r["wall"] for r in rs]),
             "curve_mean": curves.mean(0).tolist(),
             "curve_std": (curves.std(0) if len(rs) > 1 else torch.zeros(curves.shape[1])).tolist(),
@@ -194,15 +230,22 @@ def summarise(configs: list[TrialConfig], results: list[dict], wall: float) -> d
 
 
 def results_table(summary: dict) -> str:
+    extra = list(dict.fromkeys(k for s in summary["configs"].values() for k in s.get("eval", {})))
     rows = [
-        "| configuration | planning steps | final return (mean ± s.e.) | mean-policy return (± s.e.) | s / trial |",
-        "|---|---|---|---|---|",
+        "| configuration | planning steps | final return (mean ± s.e.) | mean-policy return (± s.e.) | "
+        + "".join(f"{k.replace('_', ' ')} | " for k in extra)
+        + "s / trial |",
+        "|---|---|---|---|" + "---|" * len(extra) + "---|",
     ]
     for name, s in summary["configs"].items():
         f, e, w = s["final_return"], s["eval_return"], s["trial_wall_seconds"]
+        cells = "".join(
+            f"{s['eval'][k]['mean']:.3f} ± {s['eval'][k]['stderr']:.3f} | " if k in s.get("eval", {}) else " | "
+            for k in extra
+        )
         rows.append(
-            f"| {name} | {s['config']['n_plans']} | {f['mean']:.2f} ± {f['stderr']:.2f} | "
-            f"{e['mean']:.2f} ± {e['stderr']:.2f} | {w['mean']:.1f} |"
+            f"| {name} | {s['config']['n_plans']} | {f['mean']:.3f} ± {f['stderr']:.3f} | "
+            f"{e['mean']:.3f} ± {e['stderr']:.3f} | {cells}{w['mean']:.1f} |"
         )
     return "\n".join(rows)
 
@@ -237,7 +280,9 @@ def plot_learning_curves(summary: dict, path: Path) -> None:
             color, style = _curve_style(s["config"])
             ax.plot(x, m, style, color=color, label=name.split("/", 1)[-1], lw=1.2)
             ax.fill_between(x, m - sd, m + sd, color=color, alpha=0.12)
-        ax.set_title(f"hole reaching, {variant}")
+        ax.set_title(
+            f"hole reaching, {variant}" if variant in ("static", "perturbed", "partial") else variant.replace("_", " ")
+        )
         ax.set_xlabel("iteration")
         ax.set_ylabel("mean return of the iteration's samples")
         lows = [min(s["curve_mean"][len(s["curve_mean"]) // 10 :]) for s in summary["configs"].values()]

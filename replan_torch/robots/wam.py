@@ -62,7 +62,13 @@ def _capsule(i: int, p: WAMParams) -> str:
     )
 
 
-def wam_body_xml(p: WAMParams | None = None, mount: str = "floor", tool: str = "", pos=(0.0, 0.0, 0.0)) -> str:
+def wam_body_xml(
+    p: WAMParams | None = None,
+    mount: str = "floor",
+    tool: str = "",
+    pos=(0.0, 0.0, 0.0),
+    gravcomp: bool = False,
+) -> str:
     """The WAM's kinematic tree as an MJCF ``<body>`` element.
 
     Args:
@@ -72,15 +78,18 @@ def wam_body_xml(p: WAMParams | None = None, mount: str = "floor", tool: str = "
         tool: MJCF inside the last link, expressed in the end-effector frame (frame 7),
             e.g. a racket or a cup.
         pos: position of the base in the world.
+        gravcomp: compensate the links' weight (the WAM's controller does; MuJoCo applies it
+            as a passive force, outside the actuators' torque limits).
     """
     p = p or WAMParams()
     if mount not in ("floor", "ceiling"):
         raise ValueError(f"mount must be 'floor' or 'ceiling', got {mount!r}")
     quat = (1.0, 0.0, 0.0, 0.0) if mount == "floor" else (0.0, 1.0, 0.0, 0.0)
+    comp = ' gravcomp="1"' if gravcomp else ""
     lines = [
         f'<body name="wam_base" pos="{_fmt(pos)}" quat="{_fmt(quat)}">',
         '<geom name="base_geom" type="cylinder" size="0.1 0.05" pos="0 0 0.05" mass="10"/>',
-        f'<body name="link1" pos="0 0 {p.shoulder_height:.10g}">',
+        f'<body name="link1" pos="0 0 {p.shoulder_height:.10g}"{comp}>',
     ]
     for i in range(N_JOINTS):
         lines += [
@@ -90,22 +99,35 @@ def wam_body_xml(p: WAMParams | None = None, mount: str = "floor", tool: str = "
         ]
         child = f'pos="{p.a[i]:.10g} 0 {p.d[i]:.10g}" quat="{_fmt(_quat_rx(p.alpha[i]))}"'
         if i + 1 < N_JOINTS:
-            lines.append(f'<body name="link{i + 2}" {child}>')
+            lines.append(f'<body name="link{i + 2}" {child}{comp}>')
         else:
-            lines.append(f'<body name="ee" {child}><site name="ee_site" size="0.01"/>{tool}</body>')
+            lines.append(f'<body name="ee" {child}{comp}><site name="ee_site" size="0.01"/>{tool}</body>')
     lines += ["</body>"] * N_JOINTS + ["</body>"]
     return "\n".join(lines)
 
 
-def wam_actuators_xml(p: WAMParams | None = None) -> str:
-    """Position servos (PD in the setpoint) with the WAM's torque limits."""
+def wam_actuators_xml(p: WAMParams | None = None, ctrl_limited: bool = True) -> str:
+    """Position servos (PD in the setpoint) with the WAM's torque limits.
+
+    A servo applies ``kp (u - q) - kd qdot``. With ``u = q_d + (kd / kp) qdot_d`` that is
+    PD tracking of a desired velocity too (:func:`servo_command`); such commands may leave
+    the joint range, so ``ctrl_limited=False`` lifts the control range.
+    """
     p = p or WAMParams()
     return "\n".join(
         f'<position name="servo{i + 1}" joint="j{i + 1}" kp="{p.kp[i]:.6g}" kv="{p.kd[i]:.6g}" '
-        f'ctrlrange="{p.lower[i]:.10g} {p.upper[i]:.10g}" forcerange="{-p.torque_limit[i]:.6g} '
-        f'{p.torque_limit[i]:.6g}" forcelimited="true"/>'
+        + (f'ctrlrange="{p.lower[i]:.10g} {p.upper[i]:.10g}" ' if ctrl_limited else 'ctrllimited="false" ')
+        + f'forcerange="{-p.torque_limit[i]:.6g} {p.torque_limit[i]:.6g}" forcelimited="true"/>'
         for i in range(N_JOINTS)
     )
+
+
+def servo_command(q_desired: Tensor, qd_desired: Tensor, p: WAMParams | None = None) -> Tensor:
+    """The servo input ``u = q_d + (kd / kp) qdot_d`` that makes :func:`wam_actuators_xml`'s
+    servos track a desired joint position *and* velocity (PD with velocity feed-forward)."""
+    p = p or WAMParams()
+    ratio = torch.tensor(p.kd, dtype=q_desired.dtype) / torch.tensor(p.kp, dtype=q_desired.dtype)
+    return q_desired + ratio * qd_desired
 
 
 def wam_mjcf(p: WAMParams | None = None, mount: str = "floor", tool: str = "", timestep: float = 0.002) -> str:

@@ -1,0 +1,107 @@
+"""Batched open-loop MuJoCo segments on threads, with instability detection.
+
+One TorchRL step of the MuJoCo tasks is one planning segment: the servo setpoints of the
+whole segment are known when it starts, so all episodes of a batch can be integrated at
+once by ``mujoco.rollout`` (C++ threads, no Python per physics step).
+
+MuJoCo handles a diverging simulation by resetting that data to the model's default
+pose and carrying on, with a warning only in the data; a rollout would hide it. The
+tasks put the ball's default position far below the world
+(:data:`envs.table_tennis_scene.BALL_SENTINEL_Z`) so that a reset is visible in the
+states, and :meth:`BatchedMuJoCo.run` also flags non-finite or absurdly fast states.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+from mujoco import rollout
+
+STATE_SPEC = mujoco.mjtState.mjSTATE_FULLPHYSICS
+
+
+@dataclass
+class Segment:
+    """What a rollout returns: ``states [B, T, nstate]`` (after each step), ``sensors
+    [B, T, nsensordata]`` and ``unstable [B]`` (the episode diverged in this segment)."""
+
+    states: np.ndarray
+    sensors: np.ndarray
+    unstable: np.ndarray
+
+    @property
+    def final(self) -> np.ndarray:
+        return self.states[:, -1]
+
+
+class BatchedMuJoCo:
+    """A model, one ``MjData`` per thread and a persistent thread pool.
+
+    Args:
+        model: the compiled model.
+        nthread: worker threads (default: the machine's cores).
+        max_speed: any generalised velocity above this (rad/s or m/s) counts as unstable.
+        sentinel: ``(qpos index, threshold)``: a state with ``qpos[index] < threshold``
+            was reset by MuJoCo after a divergence.
+
+    Examples:
+        >>> m = mujoco.MjModel.from_xml_string("<mujoco><worldbody><body><freejoint/>"
+        ...     "<geom size='0.1'/></body></worldbody></mujoco>")
+        >>> sim = BatchedMuJoCo(m, nthread=1)
+        >>> seg = sim.run(np.tile(sim.default_state(), (3, 1)), nstep=10)
+        >>> seg.states.shape, seg.unstable.tolist()
+        ((3, 10, 14), [False, False, False])
+    """
+
+    def __init__(
+        self,
+        model: mujoco.MjModel,
+        nthread: int | None = None,
+        max_speed: float = 1e3,
+        sentinel: tuple[int, float] | None = None,
+    ) -> None:
+        import os
+
+        self.model = model
+        self.nthread = max(1, nthread or os.cpu_count() or 1)
+        self.datas = [mujoco.MjData(model) for _ in range(self.nthread)]
+        self.pool = rollout.Rollout(nthread=self.nthread)
+        self.nstate = mujoco.mj_stateSize(model, STATE_SPEC)
+        self.max_speed, self.sentinel = max_speed, sentinel
+        self.qpos = slice(1, 1 + model.nq)  # state layout: time, qpos, qvel, act
+        self.qvel = slice(1 + model.nq, 1 + model.nq + model.nv)
+
+    def default_state(self) -> np.ndarray:
+        """The state of a freshly reset data (the model's default pose at rest)."""
+        data = mujoco.MjData(self.model)
+        mujoco.mj_forward(self.model, data)
+        state = np.empty(self.nstate)
+        mujoco.mj_getState(self.model, data, state, STATE_SPEC)
+        return state
+
+    def run(self, initial_state: np.ndarray, control: np.ndarray | None = None, nstep: int | None = None) -> Segment:
+        """Integrate every row of ``initial_state [B, nstate]`` under ``control [B, T, nu]``
+        (or ``nstep`` steps without control)."""
+        initial_state = np.ascontiguousarray(initial_state, dtype=np.float64)
+        if initial_state.ndim != 2 or initial_state.shape[1] != self.nstate:
+            raise ValueError(f"initial_state must have shape (B, {self.nstate}), got {initial_state.shape}")
+        if control is not None:
+            control = np.ascontiguousarray(control, dtype=np.float64)
+            if control.shape[0] != initial_state.shape[0] or control.shape[2] != self.model.nu:
+                raise ValueError(
+                    f"control must have shape ({initial_state.shape[0]}, T, {self.model.nu}), got {control.shape}"
+                )
+        states, sensors = self.pool.rollout(
+            self.model, self.datas, initial_state, control, nstep=nstep, control_spec=mujoco.mjtState.mjSTATE_CTRL
+        )
+        bad = ~np.isfinite(states).all((1, 2))
+        bad |= np.abs(np.nan_to_num(states[..., self.qvel], nan=np.inf)).max((1, 2)) > self.max_speed
+        if self.sentinel is not None:
+            index, threshold = self.sentinel
+            bad |= (np.nan_to_num(states[..., self.qpos.start + index], nan=-np.inf) < threshold).any(1)
+        return Segment(states, sensors, bad)
+
+    def close(self) -> None:
+        self.pool.close()

@@ -1,0 +1,144 @@
+"""The MuJoCo scene of the table tennis task (thesis Fig. 5; SPEC §6.2), written as MJCF.
+
+World frame: the table's centre on the floor below it is the origin, x along the table
+towards the robot, z up. The robot's half is ``x > 0``, the opponent's (and the ball
+cannon's) ``x < 0``; the net stands at ``x = 0``. A ceiling-mounted WAM hangs behind the
+robot's end with a racket on its last link.
+
+Contacts: every geom has collisions off; the only contacts are the explicit ``<pair>``s
+ball-table and ball-racket, so the arm cannot knock the ball off its path and the solver
+has little to do. The recipe (timestep, air, solver settings, ball-table contact) is SPEC
+§6.2's, with two changes measured by ``python benchmarks/mujoco_contact.py``: the ball's
+``fluidcoef`` (:data:`BALL_FLUIDCOEF`; with MuJoCo's default drag, twice the real one, the
+SPEC's ball-table contact rebounds 231 mm from 305 mm, with real drag 250 mm, inside the
+240-260 mm rule) and ball-racket ``solref="0.02 0.05"`` (the SPEC's ``0.04 0.05`` lets a
+20 m/s ball pass the racket).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from replan_torch.robots.wam import WAMParams, wam_actuators_xml, wam_body_xml
+
+# Far below the world: MuJoCo resets an unstable simulation to the model's default pose,
+# so a ball found near here was reset, not simulated (see envs/mujoco_batch.py).
+BALL_SENTINEL_Z = -100.0
+# MuJoCo's ellipsoid fluid model (blunt drag, slender drag, angular drag, Kutta lift,
+# Magnus lift). Its blunt drag is rho C A v^2 without the usual 1/2, so a sphere's
+# C_d = 0.47 is 0.235 here (the default 0.5 decelerates a 6 m/s ball twice as fast as air
+# does), and its Magnus force rho C V (w x v) with C = 3/8 matches the lift of a spinning
+# ball, 1/2 rho A C_L v^2 with C_L ~ r w / v.
+BALL_FLUIDCOEF = "0.235 0.25 1.5 1.0 0.375"
+
+
+@dataclass(frozen=True)
+class SceneConfig:
+    """Geometry and contact constants of the scene."""
+
+    table_length: float = 2.74
+    table_width: float = 1.525
+    table_height: float = 0.76
+    net_height: float = 0.1525
+    ball_radius: float = 0.02
+    ball_mass: float = 0.0027
+    robot_base: tuple[float, float, float] = (1.75, 0.3, 2.05)  # hanging from the ceiling
+    paddle_radius: float = 0.075
+    paddle_half_thickness: float = 0.006
+    paddle_offset: float = 0.17  # paddle centre along the end-effector's z axis
+    racket_mass: float = 0.17
+    timestep: float = 0.0005
+    flight_timestep: float = 0.002  # the free flight after the stroke: no contacts to resolve
+    table_solref: str = "0.064 0.02"
+    racket_solref: str = "0.02 0.05"
+
+    @property
+    def table_top(self) -> float:
+        return self.table_height
+
+    @property
+    def half_length(self) -> float:
+        return self.table_length / 2
+
+
+def racket_xml(cfg: SceneConfig) -> str:
+    """A racket in the end-effector frame: a handle along z, a paddle disc whose face
+    normal is the frame's x axis, and a site ``paddle`` at the disc's centre."""
+    c, r, h = cfg.paddle_offset, cfg.paddle_radius, cfg.paddle_half_thickness
+    handle = c - r
+    return (
+        f'<geom name="handle" type="capsule" fromto="0 0 0 0 0 {handle:.4g}" size="0.015" '
+        f'mass="{0.4 * cfg.racket_mass:.4g}" rgba="0.6 0.4 0.2 1"/>'
+        f'<geom name="paddle" type="cylinder" pos="0 0 {c:.4g}" euler="0 1.5707963 0" '
+        f'size="{r:.4g} {h:.4g}" mass="{0.6 * cfg.racket_mass:.4g}" rgba="0.8 0.1 0.1 1"/>'
+        f'<site name="paddle" pos="0 0 {c:.4g}" size="0.005"/>'
+    )
+
+
+PARTS = ("full", "ball", "flight")
+
+
+def table_tennis_mjcf(cfg: SceneConfig | None = None, wam: WAMParams | None = None, part: str = "full") -> str:
+    """The scene as MJCF.
+
+    Args:
+        cfg: the scene's constants.
+        wam: the robot's numbers.
+        part: ``"full"``: ceiling WAM with racket, table, net, ball and a (visual) cannon;
+            ``"ball"``: the ball and the table only, for the flight before the stroke, while
+            the arm stands still (4-5x cheaper per step); ``"flight"``: the ball alone, no
+            contacts, at ``flight_timestep``, for its flight after the stroke (drag and the
+            spin's Magnus force as in the full scene).
+    """
+    if part not in PARTS:
+        raise ValueError(f"part must be one of {PARTS}, got {part!r}")
+    cfg = cfg or SceneConfig()
+    wam = wam or WAMParams()
+    top, hl, hw = cfg.table_top, cfg.half_length, cfg.table_width / 2
+    timestep = cfg.flight_timestep if part == "flight" else cfg.timestep
+    robot = actuators = sensors = racket_pair = table_pair = ""
+    if part == "full":
+        robot = wam_body_xml(wam, mount="ceiling", tool=racket_xml(cfg), pos=cfg.robot_base, gravcomp=True)
+        robot += (
+            f'\n<geom name="ceiling_mount" type="box" size="0.15 0.15 0.02" rgba="0.4 0.4 0.4 1" '
+            f'pos="{cfg.robot_base[0]:.6g} {cfg.robot_base[1]:.6g} {cfg.robot_base[2] + 0.02:.6g}"/>'
+        )
+        actuators = f"<actuator>\n{wam_actuators_xml(wam, ctrl_limited=False)}\n</actuator>"
+        sensors = (
+            '<sensor><framepos name="paddle_pos" objtype="site" objname="paddle"/>'
+            '<framexaxis name="paddle_normal" objtype="site" objname="paddle"/></sensor>'
+        )
+        racket_pair = f'<pair geom1="ball" geom2="paddle" solref="{cfg.racket_solref}"/>'
+    if part != "flight":
+        table_pair = (
+            f'<pair geom1="ball" geom2="table" solref="{cfg.table_solref}" solreffriction="0.01 1" '
+            'solimp="0.99 0.99 0.001"/>'
+        )
+    return f"""<mujoco model="table_tennis_{part}">
+<compiler angle="radian" inertiafromgeom="true"/>
+<option timestep="{timestep}" integrator="implicitfast" cone="elliptic" density="1.2" viscosity="1.8e-5"
+ gravity="0 0 -9.81"/>
+<visual><global offwidth="1280" offheight="960"/></visual>
+<default><geom contype="0" conaffinity="0"/></default>
+<worldbody>
+<light pos="0 0 4" dir="0 0 -1" diffuse="0.8 0.8 0.8"/>
+<geom name="floor" type="plane" size="4 3 0.1" rgba="0.85 0.85 0.8 1"/>
+<geom name="table" type="box" size="{hl:.6g} {hw:.6g} 0.02" pos="0 0 {top - 0.02:.6g}" rgba="0.1 0.25 0.55 1"/>
+<geom name="table_leg" type="box" size="{hl - 0.2:.6g} {hw - 0.2:.6g} {(top - 0.04) / 2:.6g}"
+ pos="0 0 {(top - 0.04) / 2:.6g}" rgba="0.3 0.3 0.3 1"/>
+<geom name="net" type="box" size="0.004 {hw + 0.15:.6g} {cfg.net_height / 2:.6g}"
+ pos="0 0 {top + cfg.net_height / 2:.6g}" rgba="0.95 0.95 0.95 0.6"/>
+<geom name="centre_line" type="box" size="{hl:.6g} 0.003 0.0005" pos="0 0 {top + 0.0005:.6g}" rgba="1 1 1 1"/>
+<geom name="cannon" type="cylinder" size="0.05 0.15" pos="{-hl - 0.4:.6g} 0 {top + 0.45:.6g}"
+ euler="0 1.5707963 0" rgba="0.2 0.6 0.2 1"/>
+{robot}
+<body name="ball" pos="0 0 {BALL_SENTINEL_Z}">
+<freejoint name="ball"/>
+<geom name="ball" type="sphere" size="{cfg.ball_radius}" mass="{cfg.ball_mass}" shellinertia="true"
+ fluidshape="ellipsoid" fluidcoef="{BALL_FLUIDCOEF}" rgba="1 0.55 0 1"/>
+</body>
+</worldbody>
+<contact>{table_pair}{racket_pair}</contact>
+{actuators}
+{sensors}
+</mujoco>"""

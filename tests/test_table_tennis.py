@@ -1,0 +1,161 @@
+import mujoco
+import numpy as np
+import pytest
+import torch
+from torchrl.envs.utils import ExplorationType, check_env_specs, set_exploration_type, step_mdp
+
+from envs.mujoco_batch import BatchedMuJoCo
+from envs.table_tennis import TableTennisConfig, TableTennisEnv, prepare
+from envs.table_tennis_scene import SceneConfig, table_tennis_mjcf
+from envs.table_tennis_stroke import PaddleKinematics
+from replan_torch import ReplanningPolicy
+from replan_torch.robots.wam import WAMParams
+
+# The cannon without noise: the nominal ball the demonstration was planned for.
+CLEAN = TableTennisConfig(cannon_pos_std=1e-9, cannon_vel_std=(1e-9,) * 3, cannon_spin_std=0.0)
+
+
+def _rebounds(drops_mm, part="ball"):
+    """Highest point of the ball's bottom above the table after its first bounce (mm)."""
+    sc = SceneConfig()
+    sim = BatchedMuJoCo(mujoco.MjModel.from_xml_string(table_tennis_mjcf(sc, part=part)), nthread=1)
+    z = sim.qpos.start + (7 if part == "full" else 0) + 2
+    states = np.tile(sim.default_state(), (len(drops_mm), 1))
+    states[:, z] = sc.table_top + sc.ball_radius + np.asarray(drops_mm) / 1000
+    heights = sim.run(states, nstep=round(1.2 / sc.timestep)).states[:, :, z] - sc.table_top - sc.ball_radius
+    first = heights[:, : round(0.8 / sc.timestep)].argmin(1)
+    return np.array([1000 * h[f:].max() for h, f in zip(heights, first, strict=True)])
+
+
+@pytest.mark.parametrize("part", ["ball", "full"])
+def test_ball_dropped_from_305_mm_rebounds_240_to_260_mm(part):
+    low, rule, high = _rebounds([300, 305, 310], part)
+    assert 240 <= rule <= 260, rule
+    assert low < rule < high and high - low < 20  # smooth in the drop height, no erratic contact
+
+
+def test_fast_ball_does_not_pass_through_the_racket():
+    sc = SceneConfig()
+    model = mujoco.MjModel.from_xml_string(table_tennis_mjcf(sc, part="full"))
+    sim = BatchedMuJoCo(model, nthread=1)
+    q = prepare(CLEAN).stroke.q_hit.numpy()
+    data = mujoco.MjData(model)
+    data.qpos[:7] = q
+    mujoco.mj_forward(model, data)
+    centre = data.site("paddle").xpos.copy()
+    normal = data.site("paddle").xmat.reshape(3, 3)[:, 0].copy()
+    state = sim.default_state()
+    state[sim.qpos][:7] = q
+    state[sim.qpos.start + 7 : sim.qpos.start + 10] = centre + 0.1 * normal
+    state[sim.qvel.start + 7 : sim.qvel.start + 10] = -20.0 * normal
+    steps = round(0.05 / sc.timestep)
+    control = np.tile(q, (1, steps, 1))  # the servos hold the racket where it is
+    seg = sim.run(state[None], control)
+    ball = seg.states[0, :, 8:11]
+    side = (ball - centre) @ normal
+    assert side.min() > -sc.paddle_half_thickness - sc.ball_radius  # never behind the paddle
+    assert seg.states[0, -1, sim.qvel.start + 7 : sim.qvel.start + 10] @ normal > 5.0  # sent back
+    assert not seg.unstable.any()
+
+
+def test_paddle_kinematics_match_mujoco():
+    sc, wam = SceneConfig(), WAMParams()
+    model = mujoco.MjModel.from_xml_string(table_tennis_mjcf(sc, part="full"))
+    data = mujoco.MjData(model)
+    lo, hi = wam.limits
+    q = lo + (hi - lo) * torch.rand(50, 7, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    pos, normal = PaddleKinematics(sc, wam)(q)
+    for qi, p, n in zip(q.numpy(), pos.numpy(), normal.numpy(), strict=True):
+        data.qpos[:7] = qi
+        mujoco.mj_kinematics(model, data)
+        assert np.abs(data.site("paddle").xpos - p).max() < 1e-6
+        assert np.abs(data.site("paddle").xmat.reshape(3, 3)[:, 0] - n).max() < 1e-6
+
+
+def test_filter_model_is_calibrated_to_the_simulator():
+    model = prepare(CLEAN).ball_model
+    # 0.5 rho C_d A / m for a 40 mm, 2.7 g ball with C_d = 0.47 in air of 1.2 kg/m^3.
+    assert model.drag == pytest.approx(0.5 * 1.2 * 0.47 * np.pi * 0.02**2 / 0.0027, rel=0.05)
+    assert 0.85 < model.restitution < 0.97 and 0.5 < model.friction < 0.95
+
+
+def _mean_rollout(env, config):
+    policy = ReplanningPolicy(env.context_dim, env.param_dim, env.n_plans, False, config.initial_params(), 0.05)
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        return env.rollout(env.n_plans, policy, break_when_any_done=False)
+
+
+def test_env_specs_and_the_demonstrated_stroke_returns_the_nominal_ball():
+    env = TableTennisEnv(n_envs=4, n_plans=3, config=CLEAN, seed=0, nthread=1)
+    check_env_specs(env)
+    assert env.context_dim == 7 and env.param_dim == 7
+    td = _mean_rollout(env, CLEAN)
+    last = td["next"][:, -1]
+    assert bool((last["hit"] == 1).all() and (last["returned"] == 1).all())
+    assert float(last["landing_error"].max()) < 0.05  # lands within 5 cm of the target
+    assert float(td["next", "reward"].sum(1).min()) > -0.03
+    assert not bool(last["unstable"].any())
+    # The filter's uncertainty (the last context entry) jumps with the bounce (between the
+    # first and the second plan) and shrinks again as the camera sees the ball fly on.
+    trace = td["context"][..., -1]
+    assert bool((trace[:, 1] > trace[:, 0]).all() and (trace[:, 2] < 0.5 * trace[:, 1]).all())
+    env.close()
+
+
+def test_replanned_setpoints_stay_continuous():
+    """A new goal at every planning step changes the DMP's acceleration, never its
+    position or velocity (SPEC §1): the servo setpoints have no velocity jump at a seam."""
+    env = TableTennisEnv(n_envs=3, n_plans=3, config=CLEAN, seed=1, nthread=1)
+    env.record = True
+    td = env.reset()
+    goal = CLEAN.initial_params().float()
+    for k in range(3):
+        td["action"] = (goal + 0.15 * k * torch.tensor([1.0, -1.0, 1.0, 0.5, -0.5, 1.0, -1.0])).expand(3, -1)
+        td = step_mdp(env.step(td))
+    segs = [t["q_des"] for t in env.trajectory[1:4]]
+    vel = np.diff(np.concatenate(segs, 1), axis=1) / CLEAN.control_dt  # [B, T-1, 7] rad/s
+    for seam in (segs[0].shape[1] - 1, segs[0].shape[1] + segs[1].shape[1] - 1):
+        assert np.abs(vel[:, seam]).max() > 0.3  # the arm is moving there
+        assert np.abs(vel[:, seam] - vel[:, seam - 1]).max() < 0.2  # and its velocity carries on
+    env.close()
+
+
+def test_unstable_simulation_is_detected_and_penalised():
+    env = TableTennisEnv(n_envs=3, n_plans=2, config=CLEAN, seed=2, nthread=1)
+    td = env.reset()
+    env.state[1, env.full_sim.qvel.start] = 1e9  # a blown-up joint velocity in episode 1
+    td["action"] = CLEAN.initial_params().float().expand(3, -1)
+    td = step_mdp(env.step(td))
+    td["action"] = CLEAN.initial_params().float().expand(3, -1)
+    out = env.step(td)["next"]
+    assert out["unstable"].squeeze(-1).tolist() == [0.0, 1.0, 0.0]
+    assert float(out["reward"][1]) == CLEAN.unstable_reward
+    assert bool(torch.isfinite(out["reward"]).all() and torch.isfinite(out["context"]).all())
+    assert out["hit"].squeeze(-1).tolist() == [1.0, 0.0, 1.0]
+
+
+def test_rewards_are_ordered_miss_hit_return():
+    config = TableTennisConfig()
+    env = TableTennisEnv(n_envs=64, n_plans=1, config=config, seed=3, nthread=1)
+    policy = ReplanningPolicy(env.context_dim, env.param_dim, 1, False, config.initial_params(), 0.1)
+    policy.generator = torch.Generator().manual_seed(0)
+    td = env.rollout(1, policy, break_when_any_done=False)["next"][:, -1]
+    r, hit, ret = td["reward"].squeeze(-1), td["hit"].squeeze(-1) > 0, td["returned"].squeeze(-1) > 0
+    assert hit.any() and (~hit).any() and ret.any()
+    assert bool((r[~hit] <= -2).all() and (r[hit & ~ret] <= -1).all() and (r[hit & ~ret] >= -2).all())
+    assert bool((r[ret] >= -1).all())
+    assert bool((td["landing_error"].squeeze(-1)[ret] < 2).all())
+
+
+def test_bad_input_raises():
+    env = TableTennisEnv(n_envs=2, n_plans=2, config=CLEAN, seed=0, nthread=1)
+    td = env.reset()
+    td["action"] = torch.zeros(2, 5)
+    with pytest.raises(ValueError, match="action must have shape"):
+        env.step(td)
+    with pytest.raises(ValueError, match="reset every env"):
+        env.reset(td.set("_reset", torch.tensor([[True], [False]])))
+    with pytest.raises(ValueError, match="replan_mode"):
+        TableTennisEnv(n_envs=2, replan_mode="swap")
+    with pytest.raises(ValueError, match="do not fit"):
+        TableTennisEnv(n_envs=2, n_plans=40, config=CLEAN)
