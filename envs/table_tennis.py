@@ -16,8 +16,8 @@ Timeline of an episode (times from the launch):
     ``t_hit + end_after_hit``: the simulation of the stroke ends; a returned ball's flight
     is simulated on (ball alone) until it comes down to the table's height.
 
-One TorchRL step is one planning segment, integrated for the whole batch by
-``mujoco.rollout`` threads (:class:`envs.mujoco_batch.BatchedMuJoCo`).
+One TorchRL step is one planning segment (the machinery shared with ball catching is
+:class:`envs.ball_task.BallTaskEnv`).
 
 Context: the filtered ball state ``(p, v)`` at the planning step and, with
 ``trace_context`` (the thesis's non-stationary policy), the trace of the filter's covariance.
@@ -41,17 +41,15 @@ from dataclasses import dataclass, field
 import mujoco
 import numpy as np
 import torch
-from tensordict import TensorDict, TensorDictBase
 from torch import Tensor
-from torchrl.data import Bounded, Composite, Unbounded
-from torchrl.envs import EnvBase
 
-from replan_torch.ball_filter import BallEKF, BallModel, fit_ball_model
+from replan_torch.ball_filter import BallModel, fit_ball_model
 from replan_torch.dmp import DMP
-from replan_torch.robots.wam import N_JOINTS, WAMParams, servo_command
+from replan_torch.robots.wam import N_JOINTS
 
-from .mujoco_batch import BatchedMuJoCo
-from .table_tennis_scene import BALL_SENTINEL_Z, SceneConfig, table_tennis_mjcf
+from .ball_task import BallTaskEnv
+from .mujoco_batch import BatchedMuJoCo, Segment
+from .table_tennis_scene import SceneConfig, table_tennis_mjcf
 from .table_tennis_stroke import Stroke, plan_stroke
 
 EPISODE_INFO = ("hit", "returned", "landing_error", "unstable")
@@ -147,13 +145,14 @@ def make_dmp(cfg: TableTennisConfig) -> DMP:
     return DMP(N_JOINTS, cfg.n_basis, cfg.control_dt, duration, cfg.dmp_alpha_s, cfg.dmp_damping)
 
 
-class TableTennisEnv(EnvBase):
+class TableTennisEnv(BallTaskEnv):
     """Batched table tennis, one TorchRL step per planning segment.
 
     Args:
         n_envs: episodes simulated at once (the env's batch size).
         n_plans: planning steps ``rho`` (1 = plan once at the stroke's start).
-        trace_context: append the trace of the filter's covariance to the context.
+        trace_context: append the trace of the filter's covariance to the context
+            (default: with replanning, as the thesis's non-stationary policy).
         replan_mode: ``"replace"`` (``g_k = action``) or ``"add"`` (``g_k = g_{k-1} + action``).
         config: the task's constants.
         seed: seed of the env's own random generator (cannon, camera).
@@ -178,83 +177,46 @@ class TableTennisEnv(EnvBase):
         seed: int | None = None,
         nthread: int | None = None,
     ) -> None:
-        if replan_mode not in ("replace", "add"):
-            raise ValueError(f"replan_mode must be 'replace' or 'add', got {replan_mode!r}")
-        if n_plans < 1:
-            raise ValueError(f"n_plans must be >= 1, got {n_plans}")
-        if n_envs < 1:
-            raise ValueError(f"n_envs must be >= 1, got {n_envs}")
-        super().__init__(batch_size=torch.Size([n_envs]))
         self.config = cfg = config or TableTennisConfig()
-        self.n_envs, self.n_plans, self.replan_mode = n_envs, n_plans, replan_mode
+        self.task = task = prepare(cfg)
         self.trace_context = n_plans > 1 if trace_context is None else bool(trace_context)
-        self.task = prepare(cfg)
-        self.wam = WAMParams()
-        self.limits = self.wam.limits
-        self.dmp, self.weights = self.task.dmp, self.task.weights.expand(n_envs, -1, -1)
-        self.context_dim = 7 if self.trace_context else 6
-        self.param_dim = N_JOINTS
-        self._schedule()
-        self.ball_sim = BatchedMuJoCo(
-            mujoco.MjModel.from_xml_string(self.task.xml["ball"]), nthread, sentinel=(2, BALL_SENTINEL_Z / 2)
+        super().__init__(
+            n_envs,
+            n_plans,
+            replan_mode,
+            task.xml,
+            task.dmp,
+            task.weights,
+            task.goal,
+            task.stroke.q[0],
+            task.hit_time,
+            cfg.pre_hit,
+            cfg.last_replan_lead,
+            cfg.end_after_hit,
+            cfg.control_dt,
+            cfg.camera_dt,
+            cfg.scene.timestep,
+            task.ball_model,
+            cfg.filter_accel_std,
+            cfg.filter_bounce_std,
+            context_dim=7 if self.trace_context else 6,
+            info_keys=EPISODE_INFO,
+            seed=seed,
+            nthread=nthread,
         )
-        self.full_sim = BatchedMuJoCo(
-            mujoco.MjModel.from_xml_string(self.task.xml["full"]), nthread, sentinel=(9, BALL_SENTINEL_Z / 2)
-        )
-        self.flight_sim = BatchedMuJoCo(mujoco.MjModel.from_xml_string(self.task.xml["flight"]), nthread)
-        self.record = False
-        self.trajectory: list[dict] = []
-        self.rng = torch.Generator()
-        self.rng.manual_seed(0 if seed is None else int(seed))
-        self._make_specs()
+        self.flight_sim = BatchedMuJoCo(mujoco.MjModel.from_xml_string(task.xml["flight"]), nthread)
 
-    # --- schedule ---------------------------------------------------------------------------
-    def _schedule(self) -> None:
-        """Planning steps, in control steps from the launch, on camera frames."""
+    def _launch(self, n: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         cfg = self.config
-        self.substeps = round(cfg.control_dt / cfg.scene.timestep)
-        self.frame = round(cfg.camera_dt / cfg.control_dt)  # control steps per camera frame
-        hit = round(self.task.hit_time / cfg.control_dt)
-        start = round((self.task.hit_time - cfg.pre_hit) / cfg.camera_dt) * self.frame
-        last = round((self.task.hit_time - cfg.last_replan_lead) / cfg.camera_dt) * self.frame
-        if start < self.frame:
-            raise ValueError("the stroke would start before the first camera frame; lower pre_hit")
-        if self.n_plans > 1 and last <= start:
-            raise ValueError("no time to replan between the stroke's start and last_replan_lead")
-        span = (last - start) / max(1, self.n_plans - 1)
-        plans = [start + round(k * span / self.frame) * self.frame for k in range(self.n_plans)]
-        if len(set(plans)) != len(plans):
-            raise ValueError(f"n_plans = {self.n_plans} planning steps do not fit on distinct camera frames")
-        self.plan_times = plans + [hit + round(cfg.end_after_hit / cfg.control_dt)]
-        self.stroke_start = start
+        lo, hi = cfg.meas_std_range
+        meas_std = lo + (hi - lo) * torch.rand(n, generator=self.rng, dtype=torch.float64)
+        pos = torch.tensor(cfg.cannon_pos, dtype=torch.float64) + cfg.cannon_pos_std * self._randn(n, 3)
+        vel = torch.tensor(cfg.cannon_vel, dtype=torch.float64) + torch.tensor(cfg.cannon_vel_std) * self._randn(n, 3)
+        spin = cfg.cannon_spin_std * self._randn(n, 3)
+        return pos, vel, spin, meas_std
 
-    def _make_specs(self) -> None:
-        b = self.batch_size
-        info = {k: Unbounded(shape=(*b, 1), dtype=torch.float32) for k in EPISODE_INFO}
-        self.observation_spec = Composite(
-            context=Unbounded(shape=(*b, self.context_dim), dtype=torch.float32),
-            plan_step=Bounded(low=0, high=self.n_plans - 1, shape=(*b, 1), dtype=torch.int64),
-            **info,
-            shape=b,
-        )
-        self.action_spec = Unbounded(shape=(*b, self.param_dim), dtype=torch.float32)
-        self.reward_spec = Unbounded(shape=(*b, 1), dtype=torch.float32)
-
-    def _set_seed(self, seed: int | None) -> None:
-        self.rng.manual_seed(0 if seed is None else int(seed))
-
-    def _randn(self, *shape: int) -> Tensor:
-        return torch.randn(*shape, generator=self.rng, dtype=torch.float64)
-
-    # --- tracking -----------------------------------------------------------------------------
-    def _measure(self, positions: np.ndarray) -> Tensor:
-        """Noisy camera measurements of true positions ``[B, F, 3]``."""
-        p = torch.as_tensor(positions, dtype=torch.float64)
-        return p + self.meas_std[:, None, None] * self._randn(*p.shape)
-
-    def _track(self, z: Tensor) -> None:
-        for f in range(z.shape[1]):
-            self.mean, self.cov = self.ekf.update(*self.ekf.predict(self.mean, self.cov), z[:, f])
+    def _prior_velocity(self) -> tuple[Tensor, float]:
+        return torch.tensor(self.config.cannon_vel, dtype=torch.float64), 3 * max(self.config.cannon_vel_std)
 
     def _context(self) -> Tensor:
         parts = [self.mean]
@@ -262,108 +224,12 @@ class TableTennisEnv(EnvBase):
             parts.append(torch.diagonal(self.cov, dim1=-2, dim2=-1).sum(-1, keepdim=True))
         return torch.cat(parts, -1).float()
 
-    # --- TorchRL interface ----------------------------------------------------------------------
-    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDict:
-        mask = None if tensordict is None else tensordict.get("_reset", None)
-        if mask is not None and not bool(mask.all()):
-            raise ValueError("TableTennisEnv's episodes all last n_plans steps: reset every env at once")
-        cfg, n = self.config, self.n_envs
-        lo, hi = cfg.meas_std_range
-        self.meas_std = lo + (hi - lo) * torch.rand(n, generator=self.rng, dtype=torch.float64)
-        state = np.tile(self.ball_sim.default_state(), (n, 1))
-        pos = torch.tensor(cfg.cannon_pos, dtype=torch.float64) + cfg.cannon_pos_std * self._randn(n, 3)
-        vel = torch.tensor(cfg.cannon_vel, dtype=torch.float64) + torch.tensor(cfg.cannon_vel_std) * self._randn(n, 3)
-        spin = cfg.cannon_spin_std * self._randn(n, 3)
-        qp, qv = self.ball_sim.qpos, self.ball_sim.qvel
-        state[:, qp.start : qp.start + 3] = pos.numpy()
-        state[:, qv] = torch.cat([vel, spin], -1).numpy()
-        # The flight before the stroke, with the arm standing still: the ball alone.
-        steps = self.stroke_start * self.substeps
-        seg = self.ball_sim.run(state, nstep=steps)
-        every = self.frame * self.substeps  # physics steps per camera frame
-        frames = np.concatenate([state[:, None, qp.start : qp.start + 3], seg.states[:, every - 1 :: every, 1:4]], 1)
-        self.ekf = BallEKF(
-            self.task.ball_model,
-            cfg.camera_dt,
-            self.meas_std,
-            accel_std=cfg.filter_accel_std,
-            bounce_std=cfg.filter_bounce_std,
-        )
-        z = self._measure(frames)
-        vel_prior = torch.tensor(cfg.cannon_vel, dtype=torch.float64)
-        self.mean, self.cov = self.ekf.init(z[:, 0], vel_prior, velocity_std=3 * max(cfg.cannon_vel_std))
-        self._track(z[:, 1:])
-        # Hand the ball over to the full scene, with the arm at the stroke's start, at rest.
-        ball = seg.final
-        self.state = np.tile(self.full_sim.default_state(), (n, 1))
-        self.state[:, 0] = ball[:, 0]
-        fq, fv = self.full_sim.qpos, self.full_sim.qvel
-        self.state[:, fq.start : fq.start + N_JOINTS] = self.task.stroke.q[0].numpy()
-        self.state[:, fq.start + N_JOINTS : fq.stop] = ball[:, qp]
-        self.state[:, fv.start + N_JOINTS : fv.stop] = ball[:, qv]
-        self.unstable = torch.as_tensor(seg.unstable)
-        self.min_distance = torch.full((n,), float("inf"), dtype=torch.float64)
-        q0 = self.task.stroke.q[0].expand(n, -1)
-        self.dmp_state = self.dmp.reset(q0)
-        self.goal = self.task.goal.expand(n, -1).clone()
-        self.plan_step = 0
-        if self.record:
-            self.trajectory = [{"ball": seg.states[:, :, 1:4], "t": seg.states[:, :, 0]}]
-        zeros = torch.zeros(n, 1)
-        return TensorDict(
-            context=self._context(),
-            plan_step=torch.zeros(n, 1, dtype=torch.int64),
-            done=torch.zeros(n, 1, dtype=torch.bool),
-            terminated=torch.zeros(n, 1, dtype=torch.bool),
-            **{k: zeros.clone() for k in EPISODE_INFO},
-            batch_size=self.batch_size,
-        )
+    def _begin(self) -> None:
+        self.min_distance = torch.full((self.n_envs,), float("inf"), dtype=torch.float64)
 
-    def _step(self, tensordict: TensorDictBase) -> TensorDict:
-        action = tensordict.get("action")
-        n, k = self.n_envs, self.plan_step
-        if action.shape != (n, self.param_dim):
-            raise ValueError(f"action must have shape ({n}, {self.param_dim}), got {tuple(action.shape)}")
-        if not bool(torch.isfinite(action).all()):
-            raise ValueError("action contains non-finite values")
-        if k >= self.n_plans:
-            raise RuntimeError("the episode is over: reset the env")
-        action = action.to(torch.float64)
-        self.goal = action if self.replan_mode == "replace" or k == 0 else self.goal + action
-        length = self.plan_times[k + 1] - self.plan_times[k]
-        traj = self.dmp.segment(self.dmp_state, self.goal, self.weights, length)
-        self.dmp_state = traj.final
-        lo, hi = self.limits
-        q_des = torch.minimum(torch.maximum(traj.x, lo), hi)
-        u = servo_command(q_des, traj.xd, self.wam).numpy().repeat(self.substeps, axis=1)
-        seg = self.full_sim.run(self.state, u)
-        self.state = seg.final.copy()
-        self.unstable |= torch.as_tensor(seg.unstable)
-        ball = seg.states[:, :, 8:11]
+    def _observe(self, seg: Segment) -> None:
+        ball = seg.states[:, :, self.ball_qpos.start : self.ball_qpos.start + 3]
         self.min_distance = torch.minimum(self.min_distance, self._paddle_distance(ball, seg.sensors))
-        if self.record:
-            self.trajectory.append(
-                {"ball": ball, "t": seg.states[:, :, 0], "q": seg.states[:, :, 1:8], "q_des": q_des.numpy()}
-            )
-        self.plan_step = k + 1
-        done = self.plan_step == self.n_plans
-        info = {key: torch.zeros(n, 1) for key in EPISODE_INFO}
-        reward = torch.zeros(n, 1)
-        if done:
-            reward, info = self._outcome()
-        else:
-            frames = ball[:, self.frame * self.substeps - 1 :: self.frame * self.substeps]
-            self._track(self._measure(frames))
-        flag = torch.full((n, 1), done, dtype=torch.bool)
-        return TensorDict(
-            context=self._context(),
-            plan_step=torch.full((n, 1), min(self.plan_step, self.n_plans - 1), dtype=torch.int64),
-            reward=reward,
-            done=flag,
-            terminated=flag.clone(),
-            **info,
-            batch_size=self.batch_size,
-        )
 
     # --- outcome ----------------------------------------------------------------------------
     def _paddle_distance(self, ball: np.ndarray, sensors: np.ndarray) -> Tensor:
@@ -380,9 +246,7 @@ class TableTennisEnv(EnvBase):
 
     def _outcome(self) -> tuple[Tensor, dict[str, Tensor]]:
         cfg, sc = self.config, self.config.scene
-        fq, fv = self.full_sim.qpos, self.full_sim.qvel
-        ball_q = self.state[:, fq.start + N_JOINTS : fq.stop]
-        ball_v = self.state[:, fv.start + N_JOINTS : fv.stop]
+        ball_q, ball_v = self.state[:, self.ball_qpos], self.state[:, self.ball_qvel]
         unstable = self.unstable.clone()
         hit = torch.as_tensor(ball_v[:, 0] < 0) & ~unstable  # only the racket can send it back
         landing = torch.full((self.n_envs, 2), float("nan"), dtype=torch.float64)
@@ -436,9 +300,3 @@ class TableTennisEnv(EnvBase):
         net_top = sc.table_top + sc.net_height + sc.ball_radius
         clears = cross.any(1) & (path[rows, jc, 2] > net_top) & (path[rows, jc + 1, 2] > net_top)
         return land, clears | ~cross.any(1)
-
-    def close(self, *args, **kwargs) -> None:
-        for sim in ("ball_sim", "full_sim", "flight_sim"):
-            if hasattr(self, sim):
-                getattr(self, sim).close()
-        super().close(*args, **kwargs)

@@ -118,7 +118,9 @@ def table_tennis_mjcf(cfg: SceneConfig | None = None, wam: WAMParams | None = No
 <compiler angle="radian" inertiafromgeom="true"/>
 <option timestep="{timestep}" integrator="implicitfast" cone="elliptic" density="1.2" viscosity="1.8e-5"
  gravity="0 0 -9.81"/>
-<visual><global offwidth="1280" offheight="960"/></visual>
+<visual><global offwidth="1280" offheight="960"/><headlight ambient="0.35 0.35 0.35"/></visual>
+<asset><texture type="skybox" builtin="gradient" rgb1="0.75 0.8 0.88" rgb2="0.3 0.32 0.38" width="64"
+ height="64"/></asset>
 <default><geom contype="0" conaffinity="0"/></default>
 <worldbody>
 <light pos="0 0 4" dir="0 0 -1" diffuse="0.8 0.8 0.8"/>

@@ -1,18 +1,22 @@
-"""Write ``docs/results/hole_reaching.md`` from a run of ``trainers/more.py``.
+"""Write a results page under ``docs/results/`` from a run of ``trainers/more.py``.
 
     python trainers/more.py --experiment thesis --trials 5 --n-iterations 400 --out runs/thesis
     python trainers/report.py runs/thesis --command "python trainers/more.py --experiment thesis ..."
 
-Every number on the page comes from the run's ``summary.json``; the episode picture
-comes from the checkpoint of the first non-stationary trial with 4 replans.
+Hole reaching runs give ``hole_reaching.md``, table tennis runs ``table_tennis.md``
+(:mod:`trainers.report_table_tennis`). Every number on the page comes from the run's
+``summary.json``; the episode pictures come from the checkpoints of the first trials.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "osmesa")  # offscreen rendering; must precede importing mujoco
 
 import torch
 
@@ -174,6 +178,12 @@ def main(argv=None) -> None:
     args = p.parse_args(argv)
     summary = json.loads((args.run / "summary.json").read_text())
     DOCS.mkdir(parents=True, exist_ok=True)
+    if any(s["config"].get("task") == "table_tennis" for s in summary["configs"].values()):
+        from trainers.report_table_tennis import page
+
+        (DOCS / "table_tennis.md").write_text(page(args.run, summary, args.command, args.note, DOCS))
+        print(f"wrote {DOCS / 'table_tennis.md'}")
+        return
     plot_learning_curves(summary, DOCS / "hole_reaching_curves.png")
     picture = episode_picture(args.run, summary, DOCS / "hole_reaching_episode.png")
     variants = list(dict.fromkeys(s["config"]["variant"] for s in summary["configs"].values()))

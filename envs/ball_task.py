@@ -1,0 +1,289 @@
+"""What the MuJoCo ball tasks share (table tennis §5.3, ball catching §5.4).
+
+A ball flies; a camera measures its position every ``camera_dt`` with Gaussian noise and
+an EKF filters it; a WAM follows a DMP through PD servos with velocity feed-forward and
+torque limits. One TorchRL step is one planning segment, integrated for the whole batch
+by ``mujoco.rollout`` threads (:class:`envs.mujoco_batch.BatchedMuJoCo`):
+
+    reset: the ball alone flies from its launch to the first planning step (the arm stands
+        still at the movement's start, so the cheap ball-only model suffices);
+    step k: the action sets (replaces or adds to) the DMP goal; the DMP is integrated for
+        the segment, its setpoints are clamped to the joint limits, the full scene is
+        simulated, the camera's frames of the segment go through the filter.
+
+A subclass says how balls are launched (:meth:`_launch`), what the context is
+(:meth:`_context`), what to keep from every segment (:meth:`_observe`) and how an episode
+ends (:meth:`_outcome`).
+"""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torch import Tensor
+from torchrl.data import Bounded, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from replan_torch.ball_filter import BallEKF, BallModel
+from replan_torch.dmp import DMP
+from replan_torch.robots.wam import N_JOINTS, WAMParams, servo_command
+
+from .mujoco_batch import BatchedMuJoCo, Segment
+from .table_tennis_scene import BALL_SENTINEL_Z
+
+
+class BallTaskEnv(EnvBase):
+    """Base class of the MuJoCo ball tasks (see the module's docstring).
+
+    Args:
+        n_envs: episodes simulated at once (the env's batch size).
+        n_plans: planning steps ``rho``.
+        replan_mode: ``"replace"`` (``g_k = action``) or ``"add"`` (``g_k = g_{k-1} + action``).
+        xml: MJCF of the ``"full"`` scene (arm, ball first among the free bodies after the
+            arm's 7 joints) and of the ``"ball"`` alone.
+        dmp, weights, goal: the movement primitive, its imitated weights ``[7, n_basis]``
+            and goal ``[7]``; the arm starts at rest at ``start_q``.
+        event_time: nominal hit or catch, from the launch; planning steps start
+            ``pre_event`` before it and are spaced uniformly up to ``last_replan_lead``
+            before it; the simulation ends ``end_after`` after it.
+        ball_model: the filter's motion model.
+        joint_limits: bounds ``(low, high)`` of the servo setpoints (default: the WAM's).
+        info_keys: the episode outcomes the last step reports, each ``[1]``.
+    """
+
+    def __init__(
+        self,
+        n_envs: int,
+        n_plans: int,
+        replan_mode: str,
+        xml: dict[str, str],
+        dmp: DMP,
+        weights: Tensor,
+        goal: Tensor,
+        start_q: Tensor,
+        event_time: float,
+        pre_event: float,
+        last_replan_lead: float,
+        end_after: float,
+        control_dt: float,
+        camera_dt: float,
+        timestep: float,
+        ball_model: BallModel,
+        filter_accel_std: float,
+        filter_bounce_std: float,
+        context_dim: int,
+        info_keys: tuple[str, ...],
+        wam: WAMParams | None = None,
+        joint_limits: tuple[Tensor, Tensor] | None = None,
+        seed: int | None = None,
+        nthread: int | None = None,
+    ) -> None:
+        if replan_mode not in ("replace", "add"):
+            raise ValueError(f"replan_mode must be 'replace' or 'add', got {replan_mode!r}")
+        if n_plans < 1:
+            raise ValueError(f"n_plans must be >= 1, got {n_plans}")
+        if n_envs < 1:
+            raise ValueError(f"n_envs must be >= 1, got {n_envs}")
+        super().__init__(batch_size=torch.Size([n_envs]))
+        self.n_envs, self.n_plans, self.replan_mode = n_envs, n_plans, replan_mode
+        self.wam = wam or WAMParams()
+        self.limits = joint_limits if joint_limits is not None else self.wam.limits
+        self.dmp, self.weights = dmp, weights.expand(n_envs, -1, -1)
+        self.initial_goal, self.start_q = goal, start_q
+        self.ball_model, self.camera_dt = ball_model, camera_dt
+        self.filter_accel_std, self.filter_bounce_std = filter_accel_std, filter_bounce_std
+        self.context_dim, self.param_dim, self.info_keys = context_dim, N_JOINTS, info_keys
+        self._schedule(event_time, pre_event, last_replan_lead, end_after, control_dt, camera_dt, timestep)
+        self.ball_sim = BatchedMuJoCo(
+            mujoco.MjModel.from_xml_string(xml["ball"]), nthread, sentinel=(2, BALL_SENTINEL_Z / 2)
+        )
+        self.full_sim = BatchedMuJoCo(
+            mujoco.MjModel.from_xml_string(xml["full"]), nthread, sentinel=(N_JOINTS + 2, BALL_SENTINEL_Z / 2)
+        )
+        fq, fv = self.full_sim.qpos, self.full_sim.qvel
+        self.ball_qpos = slice(fq.start + N_JOINTS, fq.start + N_JOINTS + 7)  # position and quaternion
+        self.ball_qvel = slice(fv.start + N_JOINTS, fv.start + N_JOINTS + 6)
+        self.record = False
+        self.trajectory: list[dict] = []
+        self.rng = torch.Generator()
+        self.rng.manual_seed(0 if seed is None else int(seed))
+        self._make_specs()
+
+    # --- schedule and specs --------------------------------------------------------------------
+    def _schedule(self, event, pre, lead, after, control_dt, camera_dt, timestep) -> None:
+        """Planning steps, in control steps from the launch, on camera frames."""
+        self.control_dt = control_dt
+        self.substeps = round(control_dt / timestep)
+        self.frame = round(camera_dt / control_dt)  # control steps per camera frame
+        start = round((event - pre) / camera_dt) * self.frame
+        last = round((event - lead) / camera_dt) * self.frame
+        if start < self.frame:
+            raise ValueError("the movement would start before the first camera frame; lower pre_event")
+        if self.n_plans > 1 and last <= start:
+            raise ValueError("no time to replan between the movement's start and last_replan_lead")
+        span = (last - start) / max(1, self.n_plans - 1)
+        plans = [start + round(k * span / self.frame) * self.frame for k in range(self.n_plans)]
+        if len(set(plans)) != len(plans):
+            raise ValueError(f"n_plans = {self.n_plans} planning steps do not fit on distinct camera frames")
+        self.plan_times = plans + [round(event / control_dt) + round(after / control_dt)]
+        self.stroke_start = start
+
+    def _make_specs(self) -> None:
+        b = self.batch_size
+        info = {k: Unbounded(shape=(*b, 1), dtype=torch.float32) for k in self.info_keys}
+        self.observation_spec = Composite(
+            context=Unbounded(shape=(*b, self.context_dim), dtype=torch.float32),
+            plan_step=Bounded(low=0, high=self.n_plans - 1, shape=(*b, 1), dtype=torch.int64),
+            **info,
+            shape=b,
+        )
+        self.action_spec = Unbounded(shape=(*b, self.param_dim), dtype=torch.float32)
+        self.reward_spec = Unbounded(shape=(*b, 1), dtype=torch.float32)
+
+    def _set_seed(self, seed: int | None) -> None:
+        self.rng.manual_seed(0 if seed is None else int(seed))
+
+    def _randn(self, *shape: int) -> Tensor:
+        return torch.randn(*shape, generator=self.rng, dtype=torch.float64)
+
+    # --- what a task says -------------------------------------------------------------------
+    def _launch(self, n: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """Ball positions, velocities, spins ``[n, 3]`` at the launch and the camera's noise ``[n]``."""
+        raise NotImplementedError
+
+    def _prior_velocity(self) -> tuple[Tensor, float]:
+        """The filter's prior on the launch velocity: mean ``[3]`` and standard deviation."""
+        raise NotImplementedError
+
+    def _context(self) -> Tensor:
+        raise NotImplementedError
+
+    def _begin(self) -> None:
+        """Reset the task's per-episode bookkeeping (called at every reset)."""
+
+    def _observe(self, seg: Segment) -> None:
+        """Keep what the task needs from a simulated segment."""
+
+    def _outcome(self) -> tuple[Tensor, dict[str, Tensor]]:
+        """Reward ``[n, 1]`` and the episode's outcomes (each ``[n, 1]``) after the last segment."""
+        raise NotImplementedError
+
+    # --- tracking -----------------------------------------------------------------------------
+    def _measure(self, positions: np.ndarray) -> Tensor:
+        """Noisy camera measurements of true positions ``[B, F, 3]``."""
+        p = torch.as_tensor(positions, dtype=torch.float64)
+        return p + self.meas_std[:, None, None] * self._randn(*p.shape)
+
+    def _track(self, z: Tensor) -> None:
+        for f in range(z.shape[1]):
+            self.mean, self.cov = self.ekf.update(*self.ekf.predict(self.mean, self.cov), z[:, f])
+            self.estimates.append(self.mean)
+
+    # --- TorchRL interface ----------------------------------------------------------------------
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDict:
+        mask = None if tensordict is None else tensordict.get("_reset", None)
+        if mask is not None and not bool(mask.all()):
+            raise ValueError(f"{type(self).__name__}'s episodes all last n_plans steps: reset every env at once")
+        n = self.n_envs
+        pos, vel, spin, self.meas_std = self._launch(n)
+        state = np.tile(self.ball_sim.default_state(), (n, 1))
+        qp, qv = self.ball_sim.qpos, self.ball_sim.qvel
+        state[:, qp.start : qp.start + 3] = pos.numpy()
+        state[:, qv] = torch.cat([vel, spin], -1).numpy()
+        seg = self.ball_sim.run(state, nstep=self.stroke_start * self.substeps)
+        every = self.frame * self.substeps  # physics steps per camera frame
+        frames = np.concatenate([state[:, None, qp.start : qp.start + 3], seg.states[:, every - 1 :: every, 1:4]], 1)
+        self.ekf = BallEKF(
+            self.ball_model, self.camera_dt, self.meas_std, self.filter_accel_std, self.filter_bounce_std
+        )
+        z = self._measure(frames)
+        prior, prior_std = self._prior_velocity()
+        self.mean, self.cov = self.ekf.init(z[:, 0], prior, velocity_std=prior_std)
+        self.estimates = [self.mean]
+        self._track(z[:, 1:])
+        # Hand the ball over to the full scene, with the arm at the movement's start, at rest.
+        ball = seg.final
+        self.state = np.tile(self.full_sim.default_state(), (n, 1))
+        self.state[:, 0] = ball[:, 0]
+        fq = self.full_sim.qpos
+        self.state[:, fq.start : fq.start + N_JOINTS] = self.start_q.numpy()
+        self.state[:, self.ball_qpos] = ball[:, qp]
+        self.state[:, self.ball_qvel] = ball[:, qv]
+        self.unstable = torch.as_tensor(seg.unstable)
+        self.limited = torch.zeros(n, dtype=torch.bool)
+        self.dmp_state = self.dmp.reset(self.start_q.expand(n, -1))
+        self.goal = self.initial_goal.expand(n, -1).clone()
+        self.plan_step = 0
+        self._begin()
+        if self.record:
+            self.trajectory = [{"ball": seg.states[:, :, 1:4], "t": seg.states[:, :, 0]}]
+        zeros = torch.zeros(n, 1)
+        return TensorDict(
+            context=self._context(),
+            plan_step=torch.zeros(n, 1, dtype=torch.int64),
+            done=torch.zeros(n, 1, dtype=torch.bool),
+            terminated=torch.zeros(n, 1, dtype=torch.bool),
+            **{k: zeros.clone() for k in self.info_keys},
+            batch_size=self.batch_size,
+        )
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDict:
+        action = tensordict.get("action")
+        n, k = self.n_envs, self.plan_step
+        if action.shape != (n, self.param_dim):
+            raise ValueError(f"action must have shape ({n}, {self.param_dim}), got {tuple(action.shape)}")
+        if not bool(torch.isfinite(action).all()):
+            raise ValueError("action contains non-finite values")
+        if k >= self.n_plans:
+            raise RuntimeError("the episode is over: reset the env")
+        action = action.to(torch.float64)
+        self.goal = action if self.replan_mode == "replace" or k == 0 else self.goal + action
+        length = self.plan_times[k + 1] - self.plan_times[k]
+        traj = self.dmp.segment(self.dmp_state, self.goal, self.weights, length)
+        self.dmp_state = traj.final
+        lo, hi = self.limits
+        q_des = torch.minimum(torch.maximum(traj.x, lo), hi)
+        self.limited |= (q_des != traj.x).any(-1).any(-1)
+        u = servo_command(q_des, traj.xd, self.wam).numpy().repeat(self.substeps, axis=1)
+        seg = self.full_sim.run(self.state, u)
+        self.state = seg.final.copy()
+        self.unstable |= torch.as_tensor(seg.unstable)
+        self._observe(seg)
+        ball = seg.states[:, :, self.ball_qpos.start : self.ball_qpos.start + 3]
+        if self.record:
+            self.trajectory.append(
+                {
+                    "ball": ball,
+                    "t": seg.states[:, :, 0],
+                    "q": seg.states[:, :, 1 : 1 + N_JOINTS],
+                    "q_des": q_des.numpy(),
+                    "sensors": seg.sensors,
+                }
+            )
+        self.plan_step = k + 1
+        done = self.plan_step == self.n_plans
+        info = {key: torch.zeros(n, 1) for key in self.info_keys}
+        reward = torch.zeros(n, 1)
+        if done:
+            reward, info = self._outcome()
+        else:
+            every = self.frame * self.substeps
+            self._track(self._measure(ball[:, every - 1 :: every]))
+        flag = torch.full((n, 1), done, dtype=torch.bool)
+        return TensorDict(
+            context=self._context(),
+            plan_step=torch.full((n, 1), min(self.plan_step, self.n_plans - 1), dtype=torch.int64),
+            reward=reward,
+            done=flag,
+            terminated=flag.clone(),
+            **info,
+            batch_size=self.batch_size,
+        )
+
+    def close(self, *args, **kwargs) -> None:
+        for sim in ("ball_sim", "full_sim", "flight_sim"):
+            if hasattr(self, sim):
+                getattr(self, sim).close()
+        super().close(*args, **kwargs)

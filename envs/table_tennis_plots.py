@@ -1,0 +1,134 @@
+"""Pictures of table tennis episodes: a MuJoCo rendering with trails (cf. thesis Fig. 5) and a
+matplotlib 3-D plot of the ball's and the paddle's paths (works without any GL).
+
+Both take an episode recorded by :class:`envs.table_tennis.TableTennisEnv` with
+``env.record = True``; :func:`record_episode` runs one with a policy's mean.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import torch
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from .table_tennis import TableTennisEnv
+
+
+def record_episode(env: TableTennisEnv, policy) -> dict:
+    """Run the policy's mean on the env's batch; the recorded paths of every episode."""
+    env.record = True
+    with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
+        td = env.rollout(env.n_plans, policy, break_when_any_done=False)
+    env.record = False
+    pre, segments = env.trajectory[0], [t for t in env.trajectory[1:] if "q" in t]
+    flight = next((t for t in env.trajectory if "flight" in t), None)
+    last = td["next"][:, -1]
+    return {
+        "ball_before": pre["ball"],
+        "ball_stroke": np.concatenate([s["ball"] for s in segments], 1),
+        "paddle": np.concatenate([s["sensors"][..., :3] for s in segments], 1),
+        "q": np.concatenate([s["q"] for s in segments], 1),
+        "plan_index": np.cumsum([0] + [s["ball"].shape[1] for s in segments[:-1]]),
+        "flight": {} if flight is None else dict(zip(flight["flight_index"].tolist(), flight["flight"], strict=True)),
+        "returned": last["returned"].squeeze(-1).numpy() > 0,
+        "hit": last["hit"].squeeze(-1).numpy() > 0,
+        "landing_error": last["landing_error"].squeeze(-1).numpy(),
+        "context": td["context"].numpy(),
+    }
+
+
+def plot_paths_3d(env: TableTennisEnv, rec: dict, episodes: list[int], path: Path, title: str = "") -> None:
+    """Ball (orange: before the stroke, red: during it, green: after the hit) and paddle
+    (blue) paths, the table, the net and the target (star); dots mark the planning steps."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    sc, cfg = env.config.scene, env.config
+    fig = plt.figure(figsize=(9, 5.5))
+    ax = fig.add_subplot(projection="3d")
+    hl, hw, top = sc.half_length, sc.table_width / 2, sc.table_top
+    ax.plot([-hl, hl, hl, -hl, -hl], [-hw, -hw, hw, hw, -hw], [top] * 5, color="navy", lw=1)
+    ax.plot([0, 0, 0, 0], [-hw, -hw, hw, hw], [top, top + sc.net_height, top + sc.net_height, top], color="0.4")
+    ax.scatter([cfg.target[0]], [cfg.target[1]], [top], marker="*", s=120, color="gold", edgecolor="k")
+    for e in episodes:
+        ax.plot(*rec["ball_before"][e].T, color="orange", lw=1)
+        ax.plot(*rec["ball_stroke"][e].T, color="red", lw=1)
+        ax.plot(*rec["paddle"][e].T, color="tab:blue", lw=1.2)
+        marks = rec["paddle"][e][rec["plan_index"]]
+        ax.scatter(*marks.T, color="tab:blue", s=12)
+        if e in rec["flight"]:
+            fl = rec["flight"][e]
+            down = np.nonzero(fl[:, 2] < top + sc.ball_radius)[0]
+            ax.plot(*fl[: (down[0] + 1 if down.size else None)].T, color="green", lw=1)
+    ax.set_xlim(-hl - 0.4, hl + 0.5)
+    ax.set_ylim(-1.0, 1.0)
+    ax.set_zlim(top - 0.1, top + 1.3)
+    ax.set_box_aspect((hl * 2 + 0.9, 2.0, 1.4))
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_zlabel("z (m)")
+    ax.view_init(elev=22, azim=-60)
+    ax.set_title(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def render_episode(env: TableTennisEnv, rec: dict, episode: int, path: Path, hit_frame: int | None = None) -> bool:
+    """Render the scene at the hit of ``episode`` with the ball's and the paddle's trails
+    (needs offscreen GL: ``MUJOCO_GL=osmesa`` with Debian's libosmesa6, or EGL). Returns
+    whether a picture was written."""
+    os.environ.setdefault("MUJOCO_GL", "osmesa")
+    import mujoco
+
+    model = env.full_sim.model
+    data = mujoco.MjData(model)
+    ball, paddle, q = rec["ball_stroke"][episode], rec["paddle"][episode], rec["q"][episode]
+    if hit_frame is None:
+        hit_frame = int(np.linalg.norm(ball - paddle, axis=1).argmin())
+    data.qpos[:7] = q[hit_frame]
+    data.qpos[7:10] = ball[hit_frame]
+    data.qpos[10:14] = (1.0, 0.0, 0.0, 0.0)
+    mujoco.mj_forward(model, data)
+    try:
+        renderer = mujoco.Renderer(model, 720, 1080)
+    except Exception:  # no offscreen GL on this machine: the 3-D plot stands in
+        return False
+    cam = mujoco.MjvCamera()
+    cam.lookat[:] = (0.3, 0.0, 0.95)
+    cam.distance, cam.azimuth, cam.elevation = 4.0, 145.0, -18.0
+    renderer.update_scene(data, cam)
+    trail = [(p, (1.0, 0.5, 0.0, 0.8)) for p in rec["ball_before"][episode][::40]]
+    trail += [(p, (1.0, 0.1, 0.1, 0.9)) for p in ball[:hit_frame:20]]
+    trail += [(p, (0.1, 0.3, 1.0, 0.9)) for p in paddle[::20]]
+    if episode in rec["flight"]:
+        fl = rec["flight"][episode]
+        down = np.nonzero(fl[:, 2] < env.config.scene.table_top + env.config.scene.ball_radius)[0]
+        trail += [(p, (0.1, 0.7, 0.1, 0.9)) for p in fl[: (down[0] + 1 if down.size else None) : 10]]
+    scene = renderer.scene
+    for pos, rgba in trail:
+        if scene.ngeom >= scene.maxgeom:
+            break
+        mujoco.mjv_initGeom(
+            scene.geoms[scene.ngeom],
+            mujoco.mjtGeom.mjGEOM_SPHERE,
+            np.array([0.008, 0.0, 0.0]),
+            np.asarray(pos, dtype=np.float64),
+            np.eye(3).reshape(-1),
+            np.asarray(rgba, dtype=np.float32),
+        )
+        scene.ngeom += 1
+    image = renderer.render()
+    renderer.close()
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    plt.imsave(path, image)
+    return True
