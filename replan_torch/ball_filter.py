@@ -72,9 +72,10 @@ def ballistic_step(state: Tensor, dt: float, model: BallModel) -> Tensor:
 
 
 def ballistic_step_jacobian(
-    state: Tensor, dt: float, model: BallModel, jacobian: bool = True
+    state: Tensor, dt: float | Tensor, model: BallModel, jacobian: bool = True
 ) -> tuple[Tensor, Tensor | None]:
-    """:func:`ballistic_step` and its exact Jacobian ``[*, 6, 6]`` (analytic, batched).
+    """:func:`ballistic_step` and its exact Jacobian ``[*, 6, 6]`` (analytic, batched; ``dt``
+    a number or one step per state ``[*]``).
 
     With ``A = dv'/dv = I - dt k (|v| I + v v' / |v|)`` the flight step's Jacobian is
     ``[[I, dt A], [0, A]]``; a bounce then multiplies by ``diag(1, 1, -1, mu, mu, -e)``.
@@ -83,8 +84,10 @@ def ballistic_step_jacobian(
     g = torch.zeros_like(v)
     g[..., 2] = -model.gravity
     speed = torch.sqrt((v * v).sum(-1, keepdim=True) + 1e-12)
-    new_v = v + dt * (g - model.drag * speed * v)
-    p = p + dt * new_v
+    dt_t = torch.as_tensor(dt, dtype=state.dtype)
+    hv = dt_t[..., None] if dt_t.dim() else dt_t  # a step per state [*] or one for all
+    new_v = v + hv * (g - model.drag * speed * v)
+    p = p + hv * new_v
     h = model.bounce_height
     over = (
         (p[..., 0] > model.table_x[0])
@@ -99,8 +102,9 @@ def ballistic_step_jacobian(
     if not jacobian:
         return out, None
     eye = torch.eye(3, dtype=state.dtype)
-    a = eye - dt * model.drag * (speed[..., None] * eye + v[..., :, None] * v[..., None, :] / speed[..., None])
-    top = torch.cat([eye.expand_as(a), dt * a], -1)
+    hm = hv[..., None] if dt_t.dim() else dt_t
+    a = eye - hm * model.drag * (speed[..., None] * eye + v[..., :, None] * v[..., None, :] / speed[..., None])
+    top = torch.cat([eye.expand_as(a), hm * a], -1)
     bottom = torch.cat([torch.zeros_like(a), a], -1)
     jac = torch.cat([top, bottom], -2)
     one = torch.ones(3, dtype=state.dtype)
@@ -109,6 +113,34 @@ def ballistic_step_jacobian(
     )
     scale = torch.where(hit[..., None], flip, torch.ones(6, dtype=state.dtype))
     return out, scale[..., :, None] * jac
+
+
+def aim_velocity(
+    start: Tensor, target: Tensor, flight_time: float | Tensor, model: BallModel, dt: float = 0.002
+) -> Tensor:
+    """The velocity at ``start [*, 3]`` that reaches ``target [*, 3]`` after ``flight_time``
+    (s; a number or one per throw ``[*]``) of flight with drag (no bounce), by Gauss-Newton
+    shooting from the drag-free answer; all throws at once."""
+    start, target = torch.broadcast_tensors(start.to(torch.float64), target.to(torch.float64))
+    time = torch.as_tensor(flight_time, dtype=torch.float64).expand(start.shape[:-1])
+    g = torch.tensor([0.0, 0.0, -model.gravity], dtype=torch.float64)
+    v = (target - start - 0.5 * g * time[..., None] ** 2) / time[..., None]
+    n = max(1, round(float(time.max()) / dt))
+    step_dt = time / n  # every throw in n equal steps
+    free = BallModel(model.gravity, model.drag, bounce_height=-1e9)
+
+    def end(v0):
+        s = torch.cat([start, v0], -1)
+        jac = torch.eye(6, dtype=torch.float64).expand(*s.shape, 6)
+        for _ in range(n):
+            s, step = ballistic_step_jacobian(s, step_dt, free)
+            jac = step @ jac
+        return s[..., :3], jac[..., :3, 3:]
+
+    for _ in range(6):
+        pos, jac = end(v)
+        v = v - torch.linalg.solve(jac, (pos - target).unsqueeze(-1)).squeeze(-1)
+    return v
 
 
 class BallEKF:

@@ -7,7 +7,7 @@ from torchrl.envs.utils import ExplorationType, check_env_specs, set_exploration
 from envs.mujoco_batch import BatchedMuJoCo
 from envs.table_tennis import TableTennisConfig, TableTennisEnv, prepare
 from envs.table_tennis_scene import SceneConfig, table_tennis_mjcf
-from envs.table_tennis_stroke import PaddleKinematics
+from envs.table_tennis_stroke import paddle_kinematics
 from replan_torch import ReplanningPolicy
 from replan_torch.robots.wam import WAMParams
 
@@ -64,7 +64,7 @@ def test_paddle_kinematics_match_mujoco():
     data = mujoco.MjData(model)
     lo, hi = wam.limits
     q = lo + (hi - lo) * torch.rand(50, 7, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
-    pos, normal = PaddleKinematics(sc, wam)(q)
+    pos, normal = paddle_kinematics(sc, wam)(q)
     for qi, p, n in zip(q.numpy(), pos.numpy(), normal.numpy(), strict=True):
         data.qpos[:7] = qi
         mujoco.mj_kinematics(model, data)

@@ -21,7 +21,7 @@ class TrialConfig:
     """One MORE run; every field is a command-line option of trainers/more.py."""
 
     name: str = field(default="nonstationary-r4", metadata={"help": "label of the configuration"})
-    task: str = field(default="hole_reaching", metadata={"help": "hole_reaching or table_tennis"})
+    task: str = field(default="hole_reaching", metadata={"help": "hole_reaching, table_tennis or ball_catching"})
     variant: str = field(default="perturbed", metadata={"help": "hole reaching variant: static, perturbed or partial"})
     n_plans: int = field(default=5, metadata={"help": "planning steps rho (1 = no replanning; 5 = 4 replans)"})
     stationary: bool = field(default=False, metadata={"help": "share one sub-policy over all planning steps"})
@@ -39,6 +39,11 @@ class TrialConfig:
     seed: int = field(default=0, metadata={"help": "seed of the trial (env, policy noise)"})
     checkpoint_every: int = field(default=50, metadata={"help": "iterations between checkpoints"})
     sim_threads: int = field(default=0, metadata={"help": "MuJoCo threads per trial (0: cores / workers)"})
+    domain: str = field(default="pretrain", metadata={"help": "ball catching domain: pretrain or deploy"})
+    init_from: str = field(
+        default="",
+        metadata={"help": "configuration whose trained K, b (same seed) start this one; Sigma = init_std^2 I"},
+    )
 
 
 def _hole_reaching(variant: str, replans: tuple[int, ...], **common) -> list[TrialConfig]:
@@ -58,6 +63,26 @@ def _table_tennis(replans: int, **common) -> list[TrialConfig]:
     return [
         replace(base, name="table_tennis/no-replanning", n_plans=1),
         replace(base, name=f"table_tennis/nonstationary-r{replans}", n_plans=replans + 1),
+    ]
+
+
+def _ball_catching(**common) -> list[TrialConfig]:
+    """§5.4: pretrain on the recorded throws, transfer K, b to the deployment domain with a
+    fresh Sigma, against learning there from scratch and against no replanning."""
+    base = TrialConfig(task="ball_catching", variant="ball_catching", replan_mode="add", **common)
+    pre = replace(base, domain="pretrain", n_iterations=106)
+    deploy = replace(base, domain="deploy", n_iterations=41)
+    return [
+        replace(pre, name="ball_catching/pretrain-r2", n_plans=3),
+        replace(pre, name="ball_catching/pretrain-no-replanning", n_plans=1),
+        replace(deploy, name="ball_catching/transfer-r2", n_plans=3, init_from="ball_catching/pretrain-r2"),
+        replace(
+            deploy,
+            name="ball_catching/transfer-no-replanning",
+            n_plans=1,
+            init_from="ball_catching/pretrain-no-replanning",
+        ),
+        replace(deploy, name="ball_catching/scratch-r2", n_plans=3),
     ]
 
 
@@ -87,6 +112,13 @@ def experiments() -> dict[str, Experiment]:
             n_trials=5,
             description=f"thesis §5.3 shortened to fit a 2-core machine: 5 trials x {TT_SHORT_ITERATIONS} "
             "iterations x 100 samples (last 500 kept), no replanning vs non-stationary with 2 replans",
+        ),
+        "ball_catching": Experiment(
+            _ball_catching(n_samples=40, buffer_size=400, init_std=0.05, n_eval=500),
+            n_trials=5,
+            description="thesis §5.4: pretrain 106 iterations on 100 recorded throws (2 replans by addition, "
+            "and without replanning), transfer K, b to a shifted deployment domain for 41 iterations, "
+            "against 41 iterations from scratch there; 40 samples per iteration, 5 trials",
         ),
         "table_tennis_thesis": Experiment(
             _table_tennis(2, n_iterations=1000, n_samples=100, buffer_size=500, n_eval=1000),

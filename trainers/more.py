@@ -34,6 +34,7 @@ from tqdm.auto import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # runnable from a checkout too
 
+from envs.ball_catching import BallCatchingEnv  # noqa: E402
 from envs.hole_reaching import HoleReachingEnv  # noqa: E402
 from envs.table_tennis import TableTennisEnv  # noqa: E402
 from replan_torch import MORE, QuadraticRewardModel, ReplanningPolicy  # noqa: E402
@@ -47,12 +48,16 @@ def iteration_seed(seed: int, iteration: int) -> int:
     return seed * 1_000_003 + iteration
 
 
-def make_env(cfg: TrialConfig, n_envs: int, seed: int) -> HoleReachingEnv | TableTennisEnv:
+def make_env(cfg: TrialConfig, n_envs: int, seed: int) -> HoleReachingEnv | TableTennisEnv | BallCatchingEnv:
+    threads = cfg.sim_threads or None
     if cfg.task == "table_tennis":
-        threads = cfg.sim_threads or None
         return TableTennisEnv(n_envs, cfg.n_plans, replan_mode=cfg.replan_mode, seed=seed, nthread=threads)
+    if cfg.task == "ball_catching":
+        return BallCatchingEnv(
+            n_envs, cfg.n_plans, domain=cfg.domain, replan_mode=cfg.replan_mode, seed=seed, nthread=threads
+        )
     if cfg.task != "hole_reaching":
-        raise ValueError(f"task must be 'hole_reaching' or 'table_tennis', got {cfg.task!r}")
+        raise ValueError(f"task must be 'hole_reaching', 'table_tennis' or 'ball_catching', got {cfg.task!r}")
     return HoleReachingEnv(
         n_envs=n_envs,
         n_plans=cfg.n_plans,
@@ -64,19 +69,31 @@ def make_env(cfg: TrialConfig, n_envs: int, seed: int) -> HoleReachingEnv | Tabl
 
 
 def outcomes(batch) -> dict[str, float]:
-    """Episode outcomes of a table tennis batch ``[n, n_plans]``: hit and return rates, and
-    the landing error of the returned balls (NaN when none came back)."""
+    """Episode outcomes of a MuJoCo task's batch ``[n, n_plans]``. Table tennis: hit and
+    return rates and the landing error of the returned balls (NaN when none came back);
+    ball catching: catch rate, mean closest ball-cup distance, how often the +-10 degree
+    limit was hit and the mean peak torque (share of the limit)."""
     last = batch["next"][:, -1]
-    if "hit" not in last.keys():
-        return {}
-    returned = last["returned"].squeeze(-1) > 0
-    error = last["landing_error"].squeeze(-1)[returned]
-    return {
-        "hit_rate": float(last["hit"].mean()),
-        "return_rate": float(returned.float().mean()),
-        "landing_error": float(error.mean()) if error.numel() else float("nan"),
-        "unstable_rate": float(last["unstable"].mean()),
-    }
+    keys = last.keys()
+    out = {}
+    if "hit" in keys:
+        returned = last["returned"].squeeze(-1) > 0
+        error = last["landing_error"].squeeze(-1)[returned]
+        out = {
+            "hit_rate": float(last["hit"].mean()),
+            "return_rate": float(returned.float().mean()),
+            "landing_error": float(error.mean()) if error.numel() else float("nan"),
+        }
+    if "caught" in keys:
+        out = {
+            "catch_rate": float(last["caught"].mean()),
+            "min_distance": float(last["min_distance"].mean()),
+            "limit_rate": float(last["limit_hit"].mean()),
+            "peak_torque": float(last["peak_torque"].mean()),
+        }
+    if "unstable" in keys:
+        out["unstable_rate"] = float(last["unstable"].mean())
+    return out
 
 
 @torch.no_grad()
@@ -109,6 +126,12 @@ def run_trial(cfg: TrialConfig, out_dir: Path, progress: bool = True, stop_after
     start, wall = 0, 0.0
 
     ckpt_path = out_dir / "checkpoint.pt"
+    if cfg.init_from and not ckpt_path.exists():  # transfer (§5.4): K, b of a trained policy, a fresh Sigma
+        source = out_dir.parents[len(Path(cfg.name).parts)] / cfg.init_from / f"seed{cfg.seed}" / "checkpoint.pt"
+        if not source.exists():
+            raise FileNotFoundError(f"{cfg.name} starts from {source}, which does not exist: run {cfg.init_from} first")
+        policy.load_state_dict(torch.load(source, weights_only=False)["policy"])
+        policy.reset_covariance(cfg.init_std)
     if ckpt_path.exists():
         ckpt = torch.load(ckpt_path, weights_only=False)
         if ckpt["config"] != dataclasses.asdict(cfg):
@@ -178,17 +201,22 @@ def run_experiment(configs: list[TrialConfig], n_trials: int, out: Path, workers
     """All trials of all configurations, ``workers`` processes side by side; writes the summary."""
     jobs = []
     for cfg in configs:
-        if cfg.task == "table_tennis" and cfg.sim_threads == 0:  # share the cores between the workers
+        if cfg.task != "hole_reaching" and cfg.sim_threads == 0:  # share the cores between the workers
             cfg = dataclasses.replace(cfg, sim_threads=max(1, (os.cpu_count() or 1) // workers))
         for trial in range(n_trials):
             tcfg = dataclasses.replace(cfg, seed=cfg.seed + trial)
             jobs.append((tcfg, out / cfg.name / f"seed{tcfg.seed}", workers == 1))
     t0 = time.perf_counter()
-    if workers == 1:
-        results = [_run(job) for job in tqdm(jobs, desc="trials")]
-    else:
-        with mp.get_context("spawn").Pool(workers) as pool:
-            results = list(tqdm(pool.imap(_run, jobs), total=len(jobs), desc="trials"))
+    results = []
+    # Transferred configurations start from others' checkpoints: those run in a second stage.
+    for stage in ([j for j in jobs if not j[0].init_from], [j for j in jobs if j[0].init_from]):
+        if not stage:
+            continue
+        if workers == 1:
+            results += [_run(job) for job in tqdm(stage, desc="trials")]
+        else:
+            with mp.get_context("spawn").Pool(workers) as pool:
+                results += list(tqdm(pool.imap(_run, stage), total=len(stage), desc="trials"))
     summary = summarise(configs, results, time.perf_counter() - t0)
     out.mkdir(parents=True, exist_ok=True)
     (out / "summary.json").write_text(json.dumps(summary, indent=1))

@@ -197,3 +197,76 @@ class WAMKinematics:
 
     def ee_position(self, q: Tensor) -> Tensor:
         return self.ee_transform(q)[..., :3, 3]
+
+
+class WAMToolKinematics:
+    """A tool point and one of its axes in the world, for joint angles ``q [*, 7]``.
+
+    Args:
+        base: the base's position in the world.
+        mount: ``"floor"`` or ``"ceiling"`` (as :func:`wam_body_xml`).
+        offset: the tool point along the end-effector's z axis (m), e.g. a paddle's or a
+            cup's centre.
+        axis: the end-effector axis (0, 1, 2 = x, y, z) returned in world coordinates,
+            e.g. a paddle's face normal or a cup's opening direction.
+        p: the robot's numbers.
+    """
+
+    def __init__(self, base, mount: str = "floor", offset: float = 0.0, axis: int = 2, p: WAMParams | None = None):
+        if mount not in ("floor", "ceiling"):
+            raise ValueError(f"mount must be 'floor' or 'ceiling', got {mount!r}")
+        if axis not in (0, 1, 2):
+            raise ValueError(f"axis must be 0, 1 or 2, got {axis}")
+        self.fk = WAMKinematics(p)
+        self.params = self.fk.params
+        self.base = torch.as_tensor(base, dtype=torch.float64)
+        flip = (1.0, -1.0, -1.0) if mount == "ceiling" else (1.0, 1.0, 1.0)  # the ceiling mount is Rx(pi)
+        self.rotation = torch.diag(torch.tensor(flip, dtype=torch.float64))
+        self.offset, self.axis = float(offset), axis
+
+    def __call__(self, q: Tensor) -> tuple[Tensor, Tensor]:
+        m = self.fk.ee_transform(q)
+        rot = self.rotation @ m[..., :3, :3]
+        pos = self.base + (self.rotation @ m[..., :3, 3:4]).squeeze(-1) + self.offset * rot[..., :, 2]
+        return pos, rot[..., :, self.axis]
+
+    def jacobian(self, q: Tensor) -> Tensor:
+        """``d(point, axis) / dq``: ``[6, 7]`` for one configuration ``q [7]``."""
+
+        def f(x):
+            pos, axis = self(x.unsqueeze(0))
+            return torch.cat([pos[0], axis[0]])
+
+        return torch.autograd.functional.jacobian(f, q)  # pytorch-kinematics' FK has no functorch rule
+
+    def inverse(
+        self, point: Tensor, direction: Tensor, q_ref: Tensor, restarts: int = 64, near: float = 1e-2
+    ) -> Tensor:
+        """Joint angles with the tool point on ``point [3]`` and its axis along ``direction
+        [3]``, near ``q_ref``, inside the joint limits: the best of ``restarts`` L-BFGS runs
+        (one batch) in coordinates that map onto the limits. The cost is the pose error in
+        mm and centiradians squared plus ``near`` times ``|q - q_ref|^2``."""
+        lo, hi = self.params.limits
+        gen = torch.Generator().manual_seed(0)
+        noise = 0.5 * torch.randn(restarts - 1, N_JOINTS, dtype=torch.float64, generator=gen)
+        starts = torch.cat([q_ref[None], q_ref + noise])
+        z = torch.atanh((2 * (starts - lo) / (hi - lo) - 1).clamp(-0.95, 0.95)).requires_grad_(True)
+
+        def cost(z):
+            q = lo + (hi - lo) * (torch.tanh(z) + 1) / 2  # inside the limits by construction
+            pos, axis = self(q)
+            per = ((pos - point) / 0.001).pow(2).sum(-1) + ((axis - direction) / 0.01).pow(2).sum(-1)
+            return per + near * (q - q_ref).pow(2).sum(-1), q
+
+        opt = torch.optim.LBFGS([z], max_iter=300, line_search_fn="strong_wolfe", tolerance_grad=1e-12)
+
+        def closure():
+            opt.zero_grad()
+            c = cost(z)[0].sum()
+            c.backward()
+            return c
+
+        opt.step(closure)
+        with torch.no_grad():
+            total, q = cost(z)
+        return q[total.argmin()].detach()

@@ -1,0 +1,333 @@
+"""Ball catching with additive replanning and domain transfer (thesis §5.4; SPEC §6.3).
+
+A thrower about 3 m in front of a floor-mounted WAM throws a table tennis ball; the robot
+must catch it in a cup on its end-effector. About 0.5 s pass from the first detection (the
+release) to the catch. The camera's frames are filtered by the EKF of
+:mod:`replan_torch.ball_filter`; the context of every planning step is the filtered ball
+position (3 numbers). The policy's action is the DMP goal (7 joint angles) and replanning
+*adds* to it (``g_k = g_{k-1} + a_k``), so ``d_theta = 7``, ``d_c = 3`` and with ``rho = 3``
+the policy has 3 x (7 x 3 + 7) = 84 parameters, as in the thesis. The servo setpoints are
+limited to +-10 degrees around the start configuration (§5.4); how often the limit is hit
+and the torque peaks are reported.
+
+Throws: a throw model (:class:`Thrower`: a release point, a catch point drawn uniformly in
+a disc of 0.5 m diameter in front of the robot, a flight time, the release velocity that
+connects them under drag, and release noise) and a dataset of 100 throws recorded once
+from it (:func:`write_throws`, shipped as ``envs/data/ball_catching_throws.csv``).
+
+Domains (:class:`CatchDomain`): ``pretrain`` (the recorded throws, the camera at 1 cm, no
+lag, nominal servo gains) and ``deploy`` ("the real thing differs": another thrower of the
+same kind, 15 cm to the side and 5 cm lower, less consistent, with a wider spread of flight
+times; a camera at 2 cm whose estimates reach the policy one frame (10 ms) late; servos at
+80 % of the gains, so the cup lags its setpoints more).
+
+Reward (at the last step): ``-(d / 0.1)^2 + 0.5 * caught``, ``d`` the closest distance of
+the ball's centre to the centre of the cup's opening; ``caught``: the ball ends inside the
+cup. The last step also reports ``min_distance``, ``limit_hit``, ``peak_torque`` (the
+largest servo torque over the torque limit) and ``unstable``.
+"""
+
+from __future__ import annotations
+
+import csv
+import functools
+import math
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import torch
+from torch import Tensor
+
+from replan_torch.ball_filter import BallModel, aim_velocity, ballistic_step
+from replan_torch.dmp import DMP
+from replan_torch.robots.wam import N_JOINTS, WAMParams, WAMToolKinematics
+
+from .ball_catching_scene import CatchSceneConfig, ball_catching_mjcf
+from .ball_task import BallTaskEnv
+from .mujoco_batch import Segment
+from .table_tennis_stroke import quintic
+
+EPISODE_INFO = ("caught", "min_distance", "limit_hit", "peak_torque", "unstable")
+THROWS_FILE = Path(__file__).resolve().parent / "data" / "ball_catching_throws.csv"
+DOMAINS = ("pretrain", "deploy")
+
+
+def air_drag(radius: float, mass: float, drag_coefficient: float = 0.47, air_density: float = 1.2) -> float:
+    """``k = rho C_d A / (2 m)`` of ``dv/dt = g - k |v| v`` for a sphere."""
+    return air_density * drag_coefficient * math.pi * radius**2 / (2 * mass)
+
+
+@dataclass(frozen=True)
+class Thrower:
+    """A throw model: release point ``N(release, release_std^2)``, a catch point uniform in
+    a disc of ``catch_radius`` (in the plane ``x = catch_point.x``), a flight time uniform in
+    ``flight_time``, the drag-aware release velocity that connects them, plus
+    ``velocity_std`` of release noise (no spin)."""
+
+    release: tuple[float, float, float] = (3.0, 0.0, 1.3)
+    release_std: float = 0.03
+    catch_point: tuple[float, float, float] = (0.8, 0.0, 1.3)
+    catch_radius: float = 0.25
+    flight_time: tuple[float, float] = (0.48, 0.52)
+    velocity_std: float = 0.05
+
+    def sample(self, n: int, gen: torch.Generator, drag: float) -> tuple[Tensor, Tensor]:
+        """Release positions and velocities ``[n, 3]``."""
+        f64 = torch.float64
+        release = torch.tensor(self.release, dtype=f64) + self.release_std * torch.randn(n, 3, generator=gen, dtype=f64)
+        r = self.catch_radius * torch.rand(n, generator=gen, dtype=f64).sqrt()  # uniform in the disc
+        phi = 2 * math.pi * torch.rand(n, generator=gen, dtype=f64)
+        target = torch.tensor(self.catch_point, dtype=f64).expand(n, 3).clone()
+        target[:, 1] += r * phi.cos()
+        target[:, 2] += r * phi.sin()
+        lo, hi = self.flight_time
+        t = lo + (hi - lo) * torch.rand(n, generator=gen, dtype=f64)
+        model = BallModel(drag=drag, bounce_height=-1e9)
+        velocity = aim_velocity(release, target, t, model)
+        velocity = velocity + self.velocity_std * torch.randn(n, 3, generator=gen, dtype=f64)
+        return release, velocity
+
+
+@dataclass(frozen=True)
+class CatchDomain:
+    """Where the throws come from and how the robot perceives and moves."""
+
+    throws: str = "dataset"  # "dataset": the recorded throws; "model": fresh throws of the thrower
+    thrower: Thrower = field(default_factory=Thrower)
+    meas_std: float = 0.01
+    camera_lag: int = 0  # camera frames between a measurement and its use by the policy
+    gain_scale: float = 1.0  # servo gains relative to the nominal ones
+
+
+def make_domain(name: str) -> CatchDomain:
+    """The named domains of the transfer experiment (module docstring)."""
+    if name == "pretrain":
+        return CatchDomain()
+    if name == "deploy":
+        other = Thrower(release=(3.05, 0.15, 1.25), release_std=0.05, flight_time=(0.46, 0.54), velocity_std=0.1)
+        return CatchDomain(throws="model", thrower=other, meas_std=0.02, camera_lag=1, gain_scale=0.8)
+    raise ValueError(f"domain must be one of {DOMAINS}, got {name!r}")
+
+
+@dataclass(frozen=True)
+class CatchingConfig:
+    """Constants of the task (times in seconds, lengths in metres)."""
+
+    scene: CatchSceneConfig = field(default_factory=CatchSceneConfig)
+    nominal_flight_time: float = 0.5
+    pre_catch: float = 0.35  # the first plan, after 15 camera frames
+    last_replan_lead: float = 0.12
+    end_after_catch: float = 0.25  # the ball settles in the cup or falls past it
+    control_dt: float = 0.002
+    camera_dt: float = 0.01
+    filter_accel_std: float = 0.5
+    joint_range: float = math.radians(10.0)  # around the start configuration
+    approach: float = 0.015  # the demonstration moves the cup this far along its axis to the catch
+    dmp_damping: float = 25.0
+    dmp_alpha_s: float = 4.0
+    n_basis: int = 8
+    ik_reference: tuple[float, ...] = (0.0, 0.6, 0.0, 1.6, 0.0, 0.5, 0.0)
+    distance_scale: float = 0.1
+    catch_bonus: float = 0.5
+    unstable_reward: float = -10.0
+
+    def initial_params(self) -> Tensor:
+        """The demonstration's DMP goal: the first sub-policy's initial mean (§4.2)."""
+        return prepare(self).goal.clone()
+
+
+@dataclass
+class CatchPrepared:
+    ball_model: BallModel
+    start_q: Tensor
+    catch_q: Tensor
+    demo: Tensor  # [T, 7]
+    dmp: DMP
+    weights: Tensor
+    goal: Tensor
+
+
+def make_dmp(cfg: CatchingConfig) -> DMP:
+    return DMP(
+        N_JOINTS, cfg.n_basis, cfg.control_dt, cfg.pre_catch + cfg.end_after_catch, cfg.dmp_alpha_s, cfg.dmp_damping
+    )
+
+
+@functools.lru_cache(maxsize=4)
+def prepare(cfg: CatchingConfig) -> CatchPrepared:
+    """Plan the demonstration for the nominal throw and imitate it (once per configuration)."""
+    sc = cfg.scene
+    ball_model = BallModel(drag=air_drag(sc.ball_radius, sc.ball_mass), bounce_height=-1e9)
+    thrower = Thrower()
+    release = torch.tensor(thrower.release, dtype=torch.float64)
+    catch = torch.tensor(thrower.catch_point, dtype=torch.float64)
+    v0 = aim_velocity(release, catch, cfg.nominal_flight_time, ball_model)
+    state = torch.cat([release, v0])
+    for _ in range(round(cfg.nominal_flight_time / 0.002)):
+        state = ballistic_step(state, 0.002, ball_model)
+    axis = -state[3:] / state[3:].norm()  # the cup opens against the arriving ball
+    tool = WAMToolKinematics(sc.robot_base, "floor", sc.opening_offset, axis=2)
+    ref = torch.tensor(cfg.ik_reference, dtype=torch.float64)
+    catch_q = tool.inverse(catch, axis, ref, restarts=32, near=10.0)
+    # The start: the cup ``approach`` back along its axis, by the smallest joint motion
+    # (pseudo-inverse steps), so that the catch lies well inside the +-10 degree box.
+    start_q = catch_q.clone()
+    for _ in range(3):
+        pos, now = tool(start_q[None])
+        error = torch.cat([catch - cfg.approach * axis - pos[0], axis - now[0]])
+        start_q = start_q + torch.linalg.pinv(tool.jacobian(start_q)) @ error
+    n1, n2 = round(cfg.pre_catch / cfg.control_dt), round(cfg.end_after_catch / cfg.control_dt)
+    t1 = torch.arange(n1 + 1, dtype=torch.float64) * cfg.control_dt
+    zero = torch.zeros(N_JOINTS, dtype=torch.float64)
+    demo = torch.cat([quintic(start_q, zero, catch_q, zero, cfg.pre_catch, t1), catch_q.expand(n2, -1)])
+    dmp = make_dmp(cfg)
+    weights, goal = dmp.imitate(demo)
+    return CatchPrepared(ball_model, start_q, catch_q, demo, dmp, weights, goal)
+
+
+def write_throws(path: Path = THROWS_FILE, n: int = 100, seed: int = 2015) -> Path:
+    """Record ``n`` throws of the nominal thrower once, with its seed (the thesis pretrained
+    on 100 recorded throws): columns release x, y, z (m) and velocity x, y, z (m/s)."""
+    sc = CatchSceneConfig()
+    gen = torch.Generator().manual_seed(seed)
+    pos, vel = Thrower().sample(n, gen, air_drag(sc.ball_radius, sc.ball_mass))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open("w", newline="") as f:
+        out = csv.writer(f)
+        out.writerow(["x", "y", "z", "vx", "vy", "vz"])
+        for row in torch.cat([pos, vel], -1).tolist():
+            out.writerow([f"{v:.6f}" for v in row])
+    return path
+
+
+def read_throws(path: Path = THROWS_FILE) -> Tensor:
+    """The recorded throws ``[n, 6]`` (release position, velocity)."""
+    with path.open() as f:
+        rows = list(csv.reader(f))[1:]
+    return torch.tensor([[float(v) for v in row] for row in rows], dtype=torch.float64)
+
+
+class BallCatchingEnv(BallTaskEnv):
+    """Batched ball catching, one TorchRL step per planning segment.
+
+    Args:
+        n_envs: episodes simulated at once.
+        n_plans: planning steps ``rho`` (the thesis: 3).
+        domain: ``"pretrain"`` or ``"deploy"`` (or a :class:`CatchDomain`).
+        replan_mode: ``"add"`` (the thesis) or ``"replace"``.
+        config: the task's constants.
+        seed: seed of the env's own generator (throws drawn, camera noise).
+        nthread: MuJoCo threads.
+
+    Keys: ``"context"`` [3] (filtered ball position), ``"plan_step"`` [1], ``"action"``
+    [7], ``("next", "reward")`` [1] and the outcomes ``"caught"``, ``"min_distance"``,
+    ``"limit_hit"``, ``"peak_torque"``, ``"unstable"`` [1] (zero before the last step).
+    """
+
+    def __init__(
+        self,
+        n_envs: int = 40,
+        n_plans: int = 3,
+        domain: str | CatchDomain = "pretrain",
+        replan_mode: str = "add",
+        config: CatchingConfig | None = None,
+        seed: int | None = None,
+        nthread: int | None = None,
+    ) -> None:
+        self.config = cfg = config or CatchingConfig()
+        self.domain = make_domain(domain) if isinstance(domain, str) else domain
+        self.task = task = prepare(cfg)
+        nominal = WAMParams()
+        wam = replace(nominal, kp=tuple(k * self.domain.gain_scale for k in nominal.kp))
+        wam = replace(wam, kd=tuple(k * self.domain.gain_scale for k in nominal.kd))
+        xml = {part: ball_catching_mjcf(cfg.scene, wam, part) for part in ("full", "ball")}
+        limits = (task.start_q - cfg.joint_range, task.start_q + cfg.joint_range)
+        self.throws = read_throws() if self.domain.throws == "dataset" else None
+        super().__init__(
+            n_envs,
+            n_plans,
+            replan_mode,
+            xml,
+            task.dmp,
+            task.weights,
+            task.goal,
+            task.start_q,
+            cfg.nominal_flight_time,
+            cfg.pre_catch,
+            cfg.last_replan_lead,
+            cfg.end_after_catch,
+            cfg.control_dt,
+            cfg.camera_dt,
+            cfg.scene.timestep,
+            task.ball_model,
+            cfg.filter_accel_std,
+            1.0,  # no bounce to be unsure about
+            context_dim=3,
+            info_keys=EPISODE_INFO,
+            wam=wam,
+            joint_limits=limits,
+            seed=seed,
+            nthread=nthread,
+        )
+        self.torque_limit = torch.tensor(wam.torque_limit, dtype=torch.float64)
+
+    def _launch(self, n: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        sc = self.config.scene
+        if self.throws is not None:
+            rows = self.throws[torch.randint(self.throws.shape[0], (n,), generator=self.rng)]
+            pos, vel = rows[:, :3], rows[:, 3:]
+        else:
+            pos, vel = self.domain.thrower.sample(n, self.rng, air_drag(sc.ball_radius, sc.ball_mass))
+        spin = torch.zeros(n, 3, dtype=torch.float64)
+        return pos, vel, spin, torch.full((n,), self.domain.meas_std, dtype=torch.float64)
+
+    def _prior_velocity(self) -> tuple[Tensor, float]:
+        t = Thrower()
+        direction = torch.tensor(t.catch_point, dtype=torch.float64) - torch.tensor(t.release, dtype=torch.float64)
+        return direction / self.config.nominal_flight_time, 2.0
+
+    def _context(self) -> Tensor:
+        lag = min(self.domain.camera_lag, len(self.estimates) - 1)
+        return self.estimates[-1 - lag][:, :3].float()
+
+    def _begin(self) -> None:
+        self.min_distance = torch.full((self.n_envs,), float("inf"), dtype=torch.float64)
+        self.peak_torque = torch.zeros(self.n_envs, dtype=torch.float64)
+
+    def _observe(self, seg: Segment) -> None:
+        ball = torch.as_tensor(seg.states[:, :, self.ball_qpos.start : self.ball_qpos.start + 3])
+        sensors = torch.as_tensor(seg.sensors)
+        distance = (ball - sensors[..., :3]).norm(dim=-1).amin(-1)
+        self.min_distance = torch.minimum(self.min_distance, distance)
+        torque = (sensors[..., 9:16].abs() / self.torque_limit).amax((-1, -2))
+        self.peak_torque = torch.maximum(self.peak_torque, torque)
+        self._last_sensors = sensors[:, -1]
+
+    def inside_cup(self) -> Tensor:
+        """Whether the ball is inside the cup now, ``[n]``."""
+        sc = self.config.scene
+        ball = torch.as_tensor(self.state[:, self.ball_qpos][:, :3])
+        axis, floor = self._last_sensors[:, 3:6], self._last_sensors[:, 6:9]
+        rel = ball - floor
+        height = (rel * axis).sum(-1)
+        lateral = (rel - height[:, None] * axis).norm(dim=-1)
+        return (height > 0) & (height < sc.cup_depth) & (lateral < sc.cup_half_width)
+
+    def _outcome(self) -> tuple[Tensor, dict[str, Tensor]]:
+        cfg = self.config
+        unstable = self.unstable.clone()
+        caught = self.inside_cup() & ~unstable
+        reward = -((self.min_distance / cfg.distance_scale) ** 2) + cfg.catch_bonus * caught
+        reward = torch.where(unstable, torch.full_like(reward, cfg.unstable_reward), reward)
+        info = {
+            "caught": caught.float()[:, None],
+            "min_distance": self.min_distance.float()[:, None],
+            "limit_hit": self.limited.float()[:, None],
+            "peak_torque": self.peak_torque.float()[:, None],
+            "unstable": unstable.float()[:, None],
+        }
+        return reward.float()[:, None], info
+
+
+if __name__ == "__main__":
+    print(f"wrote {write_throws()}")

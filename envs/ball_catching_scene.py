@@ -1,0 +1,111 @@
+"""The MuJoCo scene of the ball catching task (thesis §5.4; SPEC §6.3), written as MJCF.
+
+A floor-mounted WAM on a pedestal holds a cup of primitive boxes (a floor plate and four
+walls) on its last link; a thrower stands about 3 m in front of it (``+x``). The ball is
+the table tennis ball of :mod:`envs.table_tennis_scene`, with the same air model.
+
+The cup's opening is a square of half-width ``2 r`` (about twice the ball's radius, as
+the thesis's cup); a cup of boxes keeps a ball only if its contacts are soft and damped
+(restitution ~0.2 here: ``solref`` damping ratio 0.45 gives ``e = exp(-pi z / sqrt(1 -
+z^2)) = 0.21``), at 0.9 the ball bounces out (SPEC §6.3).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from replan_torch.robots.wam import WAMParams, wam_actuators_xml, wam_body_xml
+
+from .table_tennis_scene import BALL_FLUIDCOEF, BALL_SENTINEL_Z
+
+CUP_WALLS = ("cup_floor", "cup_wall_px", "cup_wall_nx", "cup_wall_py", "cup_wall_ny")
+
+
+@dataclass(frozen=True)
+class CatchSceneConfig:
+    """Geometry and contact constants of the scene."""
+
+    robot_base: tuple[float, float, float] = (0.0, 0.0, 0.6)  # on a pedestal
+    thrower: tuple[float, float, float] = (3.0, 0.0, 1.3)
+    ball_radius: float = 0.02
+    ball_mass: float = 0.0027
+    cup_half_width: float = 0.04  # inside: twice the ball's radius
+    cup_depth: float = 0.08
+    cup_wall: float = 0.005  # half-thickness of the plates
+    cup_offset: float = 0.03  # the cup's floor along the end-effector's z axis
+    cup_solref: str = "0.004 0.45"
+    timestep: float = 0.0005
+
+    @property
+    def opening_offset(self) -> float:
+        """The centre of the cup's opening along the end-effector's z axis."""
+        return self.cup_offset + self.cup_wall + self.cup_depth
+
+
+def cup_xml(cfg: CatchSceneConfig) -> str:
+    """The cup in the end-effector frame, opening along ``+z``; sites at its floor and opening."""
+    a, h, t, c = cfg.cup_half_width, cfg.cup_depth, cfg.cup_wall, cfg.cup_offset
+    wall_z = c + t + h / 2
+    rgba = 'rgba="0.85 0.85 0.9 0.8"'
+    parts = [
+        f'<geom name="cup_floor" type="box" size="{a + 2 * t:.4g} {a + 2 * t:.4g} {t:.4g}" pos="0 0 {c:.4g}" '
+        f'mass="0.05" {rgba}/>',
+        f'<geom name="cup_wall_px" type="box" size="{t:.4g} {a + 2 * t:.4g} {h / 2:.4g}" '
+        f'pos="{a + t:.4g} 0 {wall_z:.4g}" mass="0.02" {rgba}/>',
+        f'<geom name="cup_wall_nx" type="box" size="{t:.4g} {a + 2 * t:.4g} {h / 2:.4g}" '
+        f'pos="{-a - t:.4g} 0 {wall_z:.4g}" mass="0.02" {rgba}/>',
+        f'<geom name="cup_wall_py" type="box" size="{a:.4g} {t:.4g} {h / 2:.4g}" '
+        f'pos="0 {a + t:.4g} {wall_z:.4g}" mass="0.02" {rgba}/>',
+        f'<geom name="cup_wall_ny" type="box" size="{a:.4g} {t:.4g} {h / 2:.4g}" '
+        f'pos="0 {-a - t:.4g} {wall_z:.4g}" mass="0.02" {rgba}/>',
+        f'<site name="cup_floor" pos="0 0 {c + t:.4g}" size="0.004"/>',
+        f'<site name="cup_opening" pos="0 0 {cfg.opening_offset:.4g}" size="0.004"/>',
+    ]
+    return "".join(parts)
+
+
+def ball_catching_mjcf(cfg: CatchSceneConfig | None = None, wam: WAMParams | None = None, part: str = "full") -> str:
+    """``"full"``: the WAM with its cup, the ball and a (visual) thrower; ``"ball"``: the
+    ball alone (its flight before the arm moves; nothing to touch there)."""
+    if part not in ("full", "ball"):
+        raise ValueError(f"part must be 'full' or 'ball', got {part!r}")
+    cfg = cfg or CatchSceneConfig()
+    wam = wam or WAMParams()
+    robot = actuators = sensors = pairs = ""
+    if part == "full":
+        bx, by, bz = cfg.robot_base
+        robot = wam_body_xml(wam, mount="floor", tool=cup_xml(cfg), pos=cfg.robot_base, gravcomp=True)
+        robot += f'\n<geom name="pedestal" type="cylinder" size="0.12 {bz / 2:.4g}" pos="{bx} {by} {bz / 2:.4g}"/>'
+        actuators = f"<actuator>\n{wam_actuators_xml(wam, ctrl_limited=False)}\n</actuator>"
+        torques = "".join(f'<actuatorfrc name="torque{i + 1}" actuator="servo{i + 1}"/>' for i in range(7))
+        sensors = (
+            '<sensor><framepos name="opening_pos" objtype="site" objname="cup_opening"/>'
+            '<framezaxis name="cup_axis" objtype="site" objname="cup_opening"/>'
+            f'<framepos name="floor_pos" objtype="site" objname="cup_floor"/>{torques}</sensor>'
+        )
+        pairs = "".join(f'<pair geom1="ball" geom2="{g}" solref="{cfg.cup_solref}"/>' for g in CUP_WALLS)
+    tx, ty, tz = cfg.thrower
+    return f"""<mujoco model="ball_catching_{part}">
+<compiler angle="radian" inertiafromgeom="true"/>
+<option timestep="{cfg.timestep}" integrator="implicitfast" cone="elliptic" density="1.2" viscosity="1.8e-5"
+ gravity="0 0 -9.81"/>
+<visual><global offwidth="1280" offheight="960"/><headlight ambient="0.35 0.35 0.35"/></visual>
+<asset><texture type="skybox" builtin="gradient" rgb1="0.75 0.8 0.88" rgb2="0.3 0.32 0.38" width="64"
+ height="64"/></asset>
+<default><geom contype="0" conaffinity="0" rgba="0.45 0.45 0.5 1"/></default>
+<worldbody>
+<light pos="1.5 0 4" dir="0 0 -1" diffuse="0.8 0.8 0.8"/>
+<geom name="floor" type="plane" size="4 3 0.1" rgba="0.85 0.85 0.8 1"/>
+<geom name="thrower" type="capsule" fromto="{tx + 0.1} {ty} 0 {tx + 0.1} {ty} {tz - 0.1}" size="0.12"
+ rgba="0.2 0.6 0.2 1"/>
+{robot}
+<body name="ball" pos="0 0 {BALL_SENTINEL_Z}">
+<freejoint name="ball"/>
+<geom name="ball" type="sphere" size="{cfg.ball_radius}" mass="{cfg.ball_mass}" shellinertia="true"
+ fluidshape="ellipsoid" fluidcoef="{BALL_FLUIDCOEF}" rgba="1 0.55 0 1"/>
+</body>
+</worldbody>
+<contact>{pairs}</contact>
+{actuators}
+{sensors}
+</mujoco>"""

@@ -1,0 +1,123 @@
+import dataclasses
+import math
+
+import mujoco
+import numpy as np
+import torch
+from torchrl.envs.utils import check_env_specs, step_mdp
+
+from envs.ball_catching import (
+    BallCatchingEnv,
+    CatchingConfig,
+    Thrower,
+    air_drag,
+    make_domain,
+    prepare,
+    read_throws,
+    write_throws,
+)
+from envs.ball_catching_scene import CatchSceneConfig, ball_catching_mjcf
+from envs.mujoco_batch import BatchedMuJoCo
+from replan_torch import ReplanningPolicy
+from trainers.configs import TrialConfig
+from trainers.more import run_experiment
+
+
+def _drop_into_cup(solref: str) -> np.ndarray:
+    """Drop a ball from 20 cm above the opening of the cup held still at the catch pose;
+    the ball's height above the opening over 1 s."""
+    sc = dataclasses.replace(CatchSceneConfig(), cup_solref=solref)
+    sim = BatchedMuJoCo(mujoco.MjModel.from_xml_string(ball_catching_mjcf(sc)), nthread=1)
+    q = prepare(CatchingConfig()).catch_q.numpy()
+    data = mujoco.MjData(sim.model)
+    data.qpos[:7] = q
+    mujoco.mj_kinematics(sim.model, data)
+    opening = data.site("cup_opening").xpos.copy()
+    state = sim.default_state()
+    state[1:8] = q
+    state[8:11] = opening + np.array([0.005, -0.005, 0.2])
+    seg = sim.run(state[None], np.tile(q, (1, 2000, 1)))
+    assert not seg.unstable.any()
+    return seg.states[0, :, 10] - seg.sensors[0, :, 2]
+
+
+def test_cup_keeps_a_dropped_ball_only_with_low_restitution():
+    kept = _drop_into_cup(CatchSceneConfig().cup_solref)  # damping ratio 0.45: restitution ~0.2
+    assert kept[-1] < 0 and kept[1000:].max() < 0.01  # inside at the end, never bounced out
+    lively = _drop_into_cup("0.004 0.03")  # restitution ~0.9
+    assert lively[-1] > 0.05  # the ball bounces out of the cup
+
+
+def test_shipped_throws_are_the_seeded_throw_model(tmp_path):
+    path = write_throws(tmp_path / "throws.csv")
+    assert torch.allclose(read_throws(path), read_throws(), atol=1e-6)
+    assert read_throws().shape == (100, 6)
+
+
+def test_throws_cross_the_catch_disc_after_about_half_a_second():
+    """The thrower aims with the drag model; MuJoCo's flight (its own fluid model) must agree."""
+    sc, thrower = CatchSceneConfig(), Thrower(release_std=0.0, velocity_std=0.0)
+    pos, vel = thrower.sample(50, torch.Generator().manual_seed(0), air_drag(sc.ball_radius, sc.ball_mass))
+    sim = BatchedMuJoCo(mujoco.MjModel.from_xml_string(ball_catching_mjcf(sc, part="ball")), nthread=1)
+    state = np.tile(sim.default_state(), (50, 1))
+    state[:, 1:4], state[:, 8:11] = pos.numpy(), vel.numpy()
+    path = sim.run(state, nstep=round(0.6 / sc.timestep)).states[:, :, 1:4]
+    cross = np.argmax(path[:, :, 0] <= thrower.catch_point[0], axis=1)
+    at = path[np.arange(50), cross]
+    offset = np.linalg.norm(at[:, 1:] - np.array(thrower.catch_point[1:]), axis=1)
+    assert offset.max() < thrower.catch_radius + 0.02 and offset.mean() > 0.1  # spread over the disc
+    times = (cross + 1) * sc.timestep
+    assert times.min() > 0.45 and times.max() < 0.56
+
+
+def test_env_specs_policy_size_and_the_joint_box():
+    cfg = CatchingConfig()
+    env = BallCatchingEnv(n_envs=4, n_plans=3, seed=0, nthread=1)
+    check_env_specs(env)
+    policy = ReplanningPolicy(env.context_dim, env.param_dim, 3, False, cfg.initial_params(), 0.05, "add")
+    n_params = sum(policy.block(k)[0].numel() + policy.block(k)[1].numel() for k in range(3))
+    assert (env.context_dim, env.param_dim, n_params) == (3, 7, 84)  # thesis §5.4
+    # Huge additive replans: the setpoints stay within +-10 degrees of the start, flagged.
+    env.record = True
+    td = env.reset()
+    for k in range(3):
+        td["action"] = (cfg.initial_params() if k == 0 else torch.full((7,), 0.5)).float().expand(4, -1)
+        td = step_mdp(env.step(td))
+    q_des = np.concatenate([t["q_des"] for t in env.trajectory[1:]], 1)
+    start = prepare(cfg).start_q.numpy()
+    assert np.abs(q_des - start).max() <= math.radians(10) + 1e-9
+    assert bool(env.limited.all())
+    env.close()
+
+
+def test_deployment_domain_differs_from_pretraining():
+    pre, dep = make_domain("pretrain"), make_domain("deploy")
+    assert pre.throws == "dataset" and dep.throws == "model"
+    assert dep.meas_std > pre.meas_std and dep.camera_lag > pre.camera_lag and dep.gain_scale < 1.0
+    assert dep.thrower.release != pre.thrower.release
+
+
+def test_transfer_copies_gains_and_biases_and_resets_the_covariance(tmp_path):
+    base = TrialConfig(
+        task="ball_catching",
+        variant="ball_catching",
+        replan_mode="add",
+        n_plans=3,
+        n_samples=12,
+        buffer_size=60,
+        n_eval=12,
+        init_std=0.02,
+        sim_threads=1,
+    )
+    pre = dataclasses.replace(base, name="bc/pre", n_iterations=3, init_std=0.05)
+    transfer = dataclasses.replace(base, name="bc/transfer", n_iterations=1, domain="deploy", init_from="bc/pre")
+    summary = run_experiment([pre, transfer], n_trials=1, out=tmp_path, workers=1)
+    assert set(summary["configs"]) == {"bc/pre", "bc/transfer"}
+    a = torch.load(tmp_path / "bc/pre/seed0/checkpoint.pt", weights_only=False)["policy"]
+    b = torch.load(tmp_path / "bc/transfer/seed0/checkpoint.pt", weights_only=False)["policy"]
+    assert summary["configs"]["bc/transfer"]["eval"]["catch_rate"]["n"] == 1
+    # One MORE step moved the transferred policy, but it started from the pretrained K, b:
+    # closer to them than to the initial demonstration policy.
+    init = ReplanningPolicy(3, 7, 3, False, CatchingConfig().initial_params(), 0.02, "add").state_dict()
+    key = next(k for k in a if k.endswith("bias"))
+    assert (b[key] - a[key]).norm() < (b[key] - init[key]).norm()
