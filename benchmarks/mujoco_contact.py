@@ -7,13 +7,23 @@ of a ball dropped from 305 mm onto the table (the rule: 240-260 mm), also from 3
 310 mm to show how smooth the response is, and whether a ball at 20 m/s passes through a
 1 cm racket. Physics as SPEC §6.2: timestep 0.0005, implicitfast, elliptic cones, air
 density 1.2 and viscosity 1.8e-5, a 2.7 g ball of 20 mm radius with ``shellinertia``
-and ``fluidshape="ellipsoid"``.
+and ``fluidshape="ellipsoid"``, with MuJoCo's default ``fluidcoef`` (whose blunt drag is
+twice a sphere's) or the scene's :data:`envs.table_tennis_scene.BALL_FLUIDCOEF` (real drag).
 """
 
 from __future__ import annotations
 
+import sys
+from pathlib import Path
+
 import mujoco
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from envs.table_tennis_scene import BALL_FLUIDCOEF  # noqa: E402
+
+MUJOCO_DEFAULT_FLUIDCOEF = "0.5 0.25 1.5 1.0 1.0"
 
 TABLE_TOP = 0.76
 RADIUS = 0.02
@@ -25,7 +35,7 @@ SCENE = """<mujoco>
 <body name="ball" pos="0 0 {ball_z}">
 <freejoint/>
 <geom name="ball" type="sphere" size="{r}" mass="0.0027" shellinertia="true" fluidshape="ellipsoid"
- contype="0" conaffinity="0"/>
+ fluidcoef="{fluidcoef}" contype="0" conaffinity="0"/>
 </body>
 <body name="racket" pos="0.5 0 1.2">
 <geom name="racket" type="cylinder" size="0.08 0.005" euler="0 1.5708 0" contype="0" conaffinity="0"/>
@@ -38,9 +48,16 @@ SCENE = """<mujoco>
 </mujoco>"""
 
 
-def scene(table_solref: str, racket_solref: str = "0.04 0.05", ball_z: float = 1.2, air: bool = True) -> str:
+def scene(
+    table_solref: str,
+    racket_solref: str = "0.04 0.05",
+    ball_z: float = 1.2,
+    air: bool = True,
+    fluidcoef: str = MUJOCO_DEFAULT_FLUIDCOEF,
+) -> str:
     return SCENE.format(
         air='density="1.2" viscosity="1.8e-5"' if air else "",
+        fluidcoef=fluidcoef,
         table_z=TABLE_TOP - 0.02,
         ball_z=ball_z,
         r=RADIUS,
@@ -49,9 +66,12 @@ def scene(table_solref: str, racket_solref: str = "0.04 0.05", ball_z: float = 1
     )
 
 
-def rebound_mm(table_solref: str, drop: float = 0.305, air: bool = True) -> float:
+def rebound_mm(
+    table_solref: str, drop: float = 0.305, air: bool = True, fluidcoef: str = MUJOCO_DEFAULT_FLUIDCOEF
+) -> float:
     """Highest point of the ball's bottom above the table after the first bounce."""
-    model = mujoco.MjModel.from_xml_string(scene(table_solref, ball_z=TABLE_TOP + drop + RADIUS, air=air))
+    xml = scene(table_solref, ball_z=TABLE_TOP + drop + RADIUS, air=air, fluidcoef=fluidcoef)
+    model = mujoco.MjModel.from_xml_string(xml)
     data = mujoco.MjData(model)
     z = np.empty(int(1.2 / model.opt.timestep))
     for i in range(z.size):
@@ -74,13 +94,16 @@ def passes_racket(racket_solref: str, speed: float = 20.0) -> tuple[bool, float]
 
 def main() -> None:
     print(f"mujoco {mujoco.__version__}\n")
-    print("| ball-table solref | air | rebound from 300 / 305 / 310 mm (rule at 305: 240-260) |")
-    print("|---|---|---|")
-    settings = [("0.064 0.02", True), ("0.064 0.02", False)]
-    settings += [(f"{tc} {dr}", True) for tc in (0.064, 0.08) for dr in (0.006, 0.008, 0.01, 0.012)]
-    for solref, air in settings:
-        heights = " / ".join(f"{rebound_mm(solref, drop, air):.0f}" for drop in (0.300, 0.305, 0.310))
-        print(f"| {solref} | {'on' if air else 'off'} | {heights} |")
+    print("| ball-table solref | air | ball fluidcoef | rebound from 300 / 305 / 310 mm (rule at 305: 240-260) |")
+    print("|---|---|---|---|")
+    default, real = MUJOCO_DEFAULT_FLUIDCOEF, BALL_FLUIDCOEF
+    settings = [("0.064 0.02", True, real), ("0.064 0.02", True, default), ("0.064 0.02", False, default)]
+    settings += [(f"0.064 {dr}", True, real) for dr in (0.015, 0.025)]
+    settings += [(f"{tc} {dr}", True, default) for tc in (0.064, 0.08) for dr in (0.006, 0.01)]
+    for solref, air, coef in settings:
+        heights = " / ".join(f"{rebound_mm(solref, drop, air, coef):.0f}" for drop in (0.300, 0.305, 0.310))
+        name = "real drag" if coef == real else "MuJoCo default"
+        print(f"| {solref} | {'on' if air else 'off'} | {name} ({coef}) | {heights} |")
     print("\n| ball-racket solref | 20 m/s ball passes a 1 cm racket | final x velocity m/s |")
     print("|---|---|---|")
     for solref in ("0.04 0.05", "0.02 0.05", "0.01 0.05"):

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 from replan_torch.robots.wam import WAMParams, wam_actuators_xml, wam_body_xml
 
-from .table_tennis_scene import BALL_FLUIDCOEF, BALL_SENTINEL_Z
+from .table_tennis_scene import ball_xml, scene_header
 
 CUP_WALLS = ("cup_floor", "cup_wall_px", "cup_wall_nx", "cup_wall_py", "cup_wall_ny")
 
@@ -85,13 +85,7 @@ def ball_catching_mjcf(cfg: CatchSceneConfig | None = None, wam: WAMParams | Non
         )
         pairs = "".join(f'<pair geom1="ball" geom2="{g}" solref="{cfg.cup_solref}"/>' for g in CUP_WALLS)
     tx, ty, tz = cfg.thrower
-    return f"""<mujoco model="ball_catching_{part}">
-<compiler angle="radian" inertiafromgeom="true"/>
-<option timestep="{cfg.timestep}" integrator="implicitfast" cone="elliptic" density="1.2" viscosity="1.8e-5"
- gravity="0 0 -9.81"/>
-<visual><global offwidth="1280" offheight="960"/><headlight ambient="0.35 0.35 0.35"/></visual>
-<asset><texture type="skybox" builtin="gradient" rgb1="0.75 0.8 0.88" rgb2="0.3 0.32 0.38" width="64"
- height="64"/></asset>
+    return f"""{scene_header(f"ball_catching_{part}", cfg.timestep)}
 <default><geom contype="0" conaffinity="0" rgba="0.45 0.45 0.5 1"/></default>
 <worldbody>
 <light pos="1.5 0 4" dir="0 0 -1" diffuse="0.8 0.8 0.8"/>
@@ -99,11 +93,7 @@ def ball_catching_mjcf(cfg: CatchSceneConfig | None = None, wam: WAMParams | Non
 <geom name="thrower" type="capsule" fromto="{tx + 0.1} {ty} 0 {tx + 0.1} {ty} {tz - 0.1}" size="0.12"
  rgba="0.2 0.6 0.2 1"/>
 {robot}
-<body name="ball" pos="0 0 {BALL_SENTINEL_Z}">
-<freejoint name="ball"/>
-<geom name="ball" type="sphere" size="{cfg.ball_radius}" mass="{cfg.ball_mass}" shellinertia="true"
- fluidshape="ellipsoid" fluidcoef="{BALL_FLUIDCOEF}" rgba="1 0.55 0 1"/>
-</body>
+{ball_xml(cfg.ball_radius, cfg.ball_mass)}
 </worldbody>
 <contact>{pairs}</contact>
 {actuators}

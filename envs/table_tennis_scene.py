@@ -78,6 +78,27 @@ def racket_xml(cfg: SceneConfig) -> str:
 PARTS = ("full", "ball", "flight")
 
 
+def scene_header(name: str, timestep: float) -> str:
+    """The opening of a ball scene: SPEC §6.2's physics (implicitfast, elliptic cones, air)
+    and the look of the pictures."""
+    return f"""<mujoco model="{name}">
+<compiler angle="radian" inertiafromgeom="true"/>
+<option timestep="{timestep}" integrator="implicitfast" cone="elliptic" density="1.2" viscosity="1.8e-5"
+ gravity="0 0 -9.81"/>
+<visual><global offwidth="1280" offheight="960"/><headlight ambient="0.35 0.35 0.35"/></visual>
+<asset><texture type="skybox" builtin="gradient" rgb1="0.75 0.8 0.88" rgb2="0.3 0.32 0.38" width="64"
+ height="64"/></asset>"""
+
+
+def ball_xml(radius: float, mass: float) -> str:
+    """The ball: a free body whose default position is the sentinel far below the world."""
+    return f"""<body name="ball" pos="0 0 {BALL_SENTINEL_Z}">
+<freejoint name="ball"/>
+<geom name="ball" type="sphere" size="{radius}" mass="{mass}" shellinertia="true"
+ fluidshape="ellipsoid" fluidcoef="{BALL_FLUIDCOEF}" rgba="1 0.55 0 1"/>
+</body>"""
+
+
 def table_tennis_mjcf(cfg: SceneConfig | None = None, wam: WAMParams | None = None, part: str = "full") -> str:
     """The scene as MJCF.
 
@@ -114,13 +135,7 @@ def table_tennis_mjcf(cfg: SceneConfig | None = None, wam: WAMParams | None = No
             f'<pair geom1="ball" geom2="table" solref="{cfg.table_solref}" solreffriction="0.01 1" '
             'solimp="0.99 0.99 0.001"/>'
         )
-    return f"""<mujoco model="table_tennis_{part}">
-<compiler angle="radian" inertiafromgeom="true"/>
-<option timestep="{timestep}" integrator="implicitfast" cone="elliptic" density="1.2" viscosity="1.8e-5"
- gravity="0 0 -9.81"/>
-<visual><global offwidth="1280" offheight="960"/><headlight ambient="0.35 0.35 0.35"/></visual>
-<asset><texture type="skybox" builtin="gradient" rgb1="0.75 0.8 0.88" rgb2="0.3 0.32 0.38" width="64"
- height="64"/></asset>
+    return f"""{scene_header(f"table_tennis_{part}", timestep)}
 <default><geom contype="0" conaffinity="0"/></default>
 <worldbody>
 <light pos="0 0 4" dir="0 0 -1" diffuse="0.8 0.8 0.8"/>
@@ -134,11 +149,7 @@ def table_tennis_mjcf(cfg: SceneConfig | None = None, wam: WAMParams | None = No
 <geom name="cannon" type="cylinder" size="0.05 0.15" pos="{-hl - 0.4:.6g} 0 {top + 0.45:.6g}"
  euler="0 1.5707963 0" rgba="0.2 0.6 0.2 1"/>
 {robot}
-<body name="ball" pos="0 0 {BALL_SENTINEL_Z}">
-<freejoint name="ball"/>
-<geom name="ball" type="sphere" size="{cfg.ball_radius}" mass="{cfg.ball_mass}" shellinertia="true"
- fluidshape="ellipsoid" fluidcoef="{BALL_FLUIDCOEF}" rgba="1 0.55 0 1"/>
-</body>
+{ball_xml(cfg.ball_radius, cfg.ball_mass)}
 </worldbody>
 <contact>{table_pair}{racket_pair}</contact>
 {actuators}

@@ -159,3 +159,27 @@ def test_bad_input_raises():
         TableTennisEnv(n_envs=2, replan_mode="swap")
     with pytest.raises(ValueError, match="do not fit"):
         TableTennisEnv(n_envs=2, n_plans=40, config=CLEAN)
+
+
+def test_more_learns_to_hit_more_balls(tmp_path):
+    """A short MORE run of the non-stationary policy (2 replans): hits and returns climb."""
+    from trainers.configs import TrialConfig
+    from trainers.more import run_trial
+
+    cfg = TrialConfig(
+        name="tt",
+        task="table_tennis",
+        variant="table_tennis",
+        n_plans=3,
+        n_iterations=30,
+        n_samples=100,
+        buffer_size=500,
+        init_std=0.1,
+        n_eval=100,
+        sim_threads=1,
+    )
+    out = run_trial(cfg, tmp_path, progress=False)
+    ret, hits = out["history"]["mean_return"], out["history"]["hit_rate"]
+    assert sum(ret[-5:]) / 5 > sum(ret[:5]) / 5 + 0.25, ret
+    assert sum(hits[-5:]) / 5 > sum(hits[:5]) / 5 + 0.1, hits
+    assert out["eval"]["unstable_rate"] == 0.0

@@ -34,9 +34,7 @@ from tqdm.auto import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # runnable from a checkout too
 
-from envs.ball_catching import BallCatchingEnv  # noqa: E402
 from envs.hole_reaching import HoleReachingEnv  # noqa: E402
-from envs.table_tennis import TableTennisEnv  # noqa: E402
 from replan_torch import MORE, QuadraticRewardModel, ReplanningPolicy  # noqa: E402
 from trainers.configs import TrialConfig, experiments  # noqa: E402
 
@@ -48,11 +46,17 @@ def iteration_seed(seed: int, iteration: int) -> int:
     return seed * 1_000_003 + iteration
 
 
-def make_env(cfg: TrialConfig, n_envs: int, seed: int) -> HoleReachingEnv | TableTennisEnv | BallCatchingEnv:
+def make_env(cfg: TrialConfig, n_envs: int, seed: int):
+    """The configuration's env; the MuJoCo tasks are imported only when asked for, so that
+    hole reaching needs no ``robots`` extra."""
     threads = cfg.sim_threads or None
     if cfg.task == "table_tennis":
+        from envs.table_tennis import TableTennisEnv
+
         return TableTennisEnv(n_envs, cfg.n_plans, replan_mode=cfg.replan_mode, seed=seed, nthread=threads)
     if cfg.task == "ball_catching":
+        from envs.ball_catching import BallCatchingEnv
+
         return BallCatchingEnv(
             n_envs, cfg.n_plans, domain=cfg.domain, replan_mode=cfg.replan_mode, seed=seed, nthread=threads
         )

@@ -4,7 +4,8 @@
     python trainers/report.py runs/thesis --command "python trainers/more.py --experiment thesis ..."
 
 Hole reaching runs give ``hole_reaching.md``, table tennis runs ``table_tennis.md``
-(:mod:`trainers.report_table_tennis`). Every number on the page comes from the run's
+(:mod:`trainers.report_table_tennis`), ball catching runs ``ball_catching.md``
+(:mod:`trainers.report_ball_catching`). Every number on the page comes from the run's
 ``summary.json``; the episode pictures come from the checkpoints of the first trials.
 """
 
@@ -178,11 +179,14 @@ def main(argv=None) -> None:
     args = p.parse_args(argv)
     summary = json.loads((args.run / "summary.json").read_text())
     DOCS.mkdir(parents=True, exist_ok=True)
-    if any(s["config"].get("task") == "table_tennis" for s in summary["configs"].values()):
-        from trainers.report_table_tennis import page
-
-        (DOCS / "table_tennis.md").write_text(page(args.run, summary, args.command, args.note, DOCS))
-        print(f"wrote {DOCS / 'table_tennis.md'}")
+    task = next(iter(summary["configs"].values()))["config"].get("task", "hole_reaching")
+    if task in ("table_tennis", "ball_catching"):
+        if task == "table_tennis":
+            from trainers.report_table_tennis import page
+        else:
+            from trainers.report_ball_catching import page
+        (DOCS / f"{task}.md").write_text(page(args.run, summary, args.command, args.note, DOCS))
+        print(f"wrote {DOCS / f'{task}.md'}")
         return
     plot_learning_curves(summary, DOCS / "hole_reaching_curves.png")
     picture = episode_picture(args.run, summary, DOCS / "hole_reaching_episode.png")
