@@ -103,6 +103,34 @@ def plot_policy(state: dict, path: Path, title: str) -> list[str]:
     return sentences
 
 
+def torque_split(run: Path, s: dict, n: int = 300) -> str:
+    """Peak servo torques of the trained policy's mean with and without the +-10 degree
+    clamp acting (the spikes §6 discusses), on ``n`` throws of its domain."""
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    from replan_torch import ReplanningPolicy
+    from trainers.configs import TrialConfig
+    from trainers.more import make_env
+
+    cfg = TrialConfig(**{**s["config"], "seed": s["seeds"][0]})
+    env = make_env(cfg, n, seed=13)
+    policy = ReplanningPolicy(env.context_dim, env.param_dim, cfg.n_plans, cfg.stationary, replan_mode=cfg.replan_mode)
+    policy.load_state_dict(policy_of(run, s))
+    with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
+        last = env.rollout(cfg.n_plans, policy, break_when_any_done=False)["next"][:, -1]
+    env.close()
+    limited = last["limit_hit"].squeeze(-1) > 0
+    peak, caught = last["peak_torque"].squeeze(-1), last["caught"].squeeze(-1)
+    parts = [f"{int(limited.sum())} of {n} episodes hit the limit"]
+    for label, mask in (("with the clamp acting", limited), ("without", ~limited)):
+        if mask.any():
+            parts.append(
+                f"{label}: catch rate {float(caught[mask].mean()):.0%}, peak torque mean "
+                f"{float(peak[mask].mean()):.2f} and max {float(peak[mask].max()):.2f} of the limit"
+            )
+    return "; ".join(parts)
+
+
 def page(run: Path, summary: dict, command: str, note: str, docs: Path) -> str:
     plot_curves(summary, docs / "ball_catching_curves.png")
     cfgs = summary["configs"]
@@ -190,4 +218,10 @@ def page(run: Path, summary: dict, command: str, note: str, docs: Path) -> str:
     )
     lines += ["![policy](ball_catching_policy.png)", ""]
     lines += [f"- {x}" for x in sentences]
+    lines += [
+        "",
+        "## The ±10° limit and torque spikes (cf. §6)",
+        "",
+        f"The transferred policy's mean on 300 deployment throws (first trial): {torque_split(run, s)}.",
+    ]
     return "\n".join(lines)
