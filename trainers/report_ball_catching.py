@@ -78,17 +78,17 @@ def plot_policy(state: dict, path: Path, title: str) -> list[str]:
 
     gain, bias = state["module.gain"], state["module.bias"]  # [rho, 7, 3], [rho, 7]
     rho = gain.shape[0]
-    fig, axes = plt.subplots(1, rho, figsize=(3.6 * rho, 4.2), squeeze=False)
+    fig, axes = plt.subplots(1, rho, figsize=(3.3 * rho + 1.5, 4.4), squeeze=False, sharey=True)
     scale = float(gain.abs().max())
     sentences = []
     for k, ax in enumerate(axes[0]):
         im = ax.imshow(gain[k].numpy(), cmap="RdBu_r", vmin=-scale, vmax=scale, aspect="auto")
         for j in range(7):
-            ax.text(3.1, j, f"{float(bias[k, j]):+.2f}", va="center", fontsize=8)
-        ax.set_xticks(range(3), [f"ball {c}" for c in COORDS])
+            ax.text(2.7, j, f"{float(bias[k, j]):+.2f}", va="center", ha="left", fontsize=8)
+        ax.set_xticks(range(4), [f"ball {c}" for c in COORDS] + ["b (rad)"], fontsize=8)
         ax.set_yticks(range(7), [f"joint {j + 1}" for j in range(7)])
-        ax.set_xlim(-0.5, 3.9)
-        ax.set_title(f"planning step {k + 1}: K (colour, rad/m) | b (rad)", fontsize=9)
+        ax.set_xlim(-0.5, 3.6)
+        ax.set_title(f"planning step {k + 1}", fontsize=9)
         j, c = divmod(int(gain[k].abs().argmax()), 3)
         column = gain[k].abs().sum(0)
         sentences.append(
@@ -96,7 +96,7 @@ def plot_policy(state: dict, path: Path, title: str) -> list[str]:
             f"(sum |K| per coordinate: {', '.join(f'{COORDS[i]} {float(column[i]):.2f}' for i in range(3))}); the "
             f"largest gain maps ball {COORDS[c]} to joint {j + 1} ({float(gain[k, j, c]):+.2f} rad/m)"
         )
-    fig.colorbar(im, ax=axes[0].tolist(), shrink=0.8)
+    fig.colorbar(im, ax=axes[0].tolist(), shrink=0.8, label="K (rad of DMP goal per m of ball position)")
     fig.suptitle(title, fontsize=10)
     fig.savefig(path, dpi=120)
     plt.close(fig)
@@ -218,10 +218,26 @@ def page(run: Path, summary: dict, command: str, note: str, docs: Path) -> str:
     )
     lines += ["![policy](ball_catching_policy.png)", ""]
     lines += [f"- {x}" for x in sentences]
+    best = cfgs["ball_catching/pretrain-r2"]["eval"]
+    from envs.ball_catching import CatchSceneConfig
+
+    half = CatchSceneConfig().cup_half_width
     lines += [
         "",
         "## The ±10° limit and torque spikes (cf. §6)",
         "",
         f"The transferred policy's mean on 300 deployment throws (first trial): {torque_split(run, s)}.",
+        "",
+        "## What limits the catch rate",
+        "",
+        f"The best policy here (pretraining, 2 replans) catches {best['catch_rate']['mean']:.0%} of the throws with "
+        f"its mean (the thesis: about 10 % on its real robot). Measured: its setpoints run into the ±10° box in "
+        f"{best['limit_rate']['mean']:.0%} of the episodes, and its mean closest ball-opening distance, "
+        f"{100 * best['min_distance']['mean']:.1f} cm, is of the order of the opening's half-width "
+        f"({100 * half:.0f} cm). The likely limits, not separated by an experiment here: the box (the catch points "
+        "spread over a disc of 0.5 m diameter, and the policy pushes against the box for most balls), the "
+        "linear map from three filtered positions to seven joint goals, which has to serve the whole disc, and, "
+        "in the deployment domain, the estimate's lag, the doubled camera noise, the softer servos and a budget "
+        "of 41 iterations of 40 throws for 84 parameters.",
     ]
     return "\n".join(lines)

@@ -85,13 +85,16 @@ def pictures(run: Path, summary: dict, docs: Path) -> list[str]:
             "![scene](table_tennis_scene.png)",
             "",
         ]
+    lines += [
+        "The same 6 balls for both policies (means, first trials): the ball before the stroke (orange), during it "
+        "(red), after the hit until it comes down to the table's height (green), the paddle (blue; dots mark the "
+        "planning steps), the target (star).",
+        "",
+    ]
     for name, (env, rec) in recs.items():
         short = name.split("/", 1)[-1]
         file = f"table_tennis_paths_{short}.png"
-        title = (
-            f"{short}: 6 balls, {int(rec['hit'][:6].sum())} hit, {int(rec['returned'][:6].sum())} returned "
-            "(orange before / red during the stroke, green after the hit, blue paddle, dots: planning steps)"
-        )
+        title = f"{short}: 6 balls, {int(rec['hit'][:6].sum())} hit, {int(rec['returned'][:6].sum())} returned"
         plot_paths_3d(env, rec, list(range(6)), docs / file, title)
         lines += [f"![{short}]({file})", ""]
         env.close()
