@@ -61,7 +61,9 @@ def test_stationary_converges_with_identically_distributed_contexts():
         # KL of the shared sub-policy with its contexts pooled over the planning steps.
         pooled = more.buffer[:]["context"].reshape(-1, 1, dc)
         assert expected_kl(old, _blocks(policy), pooled) <= 0.5 * (1 + 1e-4)
-        assert float(info["kl"]) == pytest.approx(expected_kl(old, _blocks(policy), pooled), rel=1e-6, abs=1e-9)
+        assert float(info["kl"]) == pytest.approx(
+            expected_kl(old, _blocks(policy), pooled), rel=1e-5, abs=1e-9
+        )  # float noise of 1 vs 2 threads: ~2e-6
     torch.testing.assert_close(policy.gain[0], A[0], atol=1e-3, rtol=0)
     torch.testing.assert_close(policy.bias[0], a0[0], atol=1e-3, rtol=0)
 
