@@ -114,7 +114,6 @@ class BallTaskEnv(EnvBase):
     # --- schedule and specs --------------------------------------------------------------------
     def _schedule(self, event, pre, lead, after, control_dt, camera_dt, timestep) -> None:
         """Planning steps, in control steps from the launch, on camera frames."""
-        self.control_dt = control_dt
         self.substeps = round(control_dt / timestep)
         self.frame = round(camera_dt / control_dt)  # control steps per camera frame
         start = round((event - pre) / camera_dt) * self.frame

@@ -72,14 +72,14 @@ class BatchedMuJoCo:
         self.max_speed, self.sentinel = max_speed, sentinel
         self.qpos = slice(1, 1 + model.nq)  # state layout: time, qpos, qvel, act
         self.qvel = slice(1 + model.nq, 1 + model.nq + model.nv)
+        data = mujoco.MjData(model)
+        mujoco.mj_forward(model, data)
+        self._default = np.empty(self.nstate)
+        mujoco.mj_getState(model, data, self._default, STATE_SPEC)
 
     def default_state(self) -> np.ndarray:
-        """The state of a freshly reset data (the model's default pose at rest)."""
-        data = mujoco.MjData(self.model)
-        mujoco.mj_forward(self.model, data)
-        state = np.empty(self.nstate)
-        mujoco.mj_getState(self.model, data, state, STATE_SPEC)
-        return state
+        """The state of a freshly reset data (the model's default pose at rest), a copy."""
+        return self._default.copy()
 
     def run(self, initial_state: np.ndarray, control: np.ndarray | None = None, nstep: int | None = None) -> Segment:
         """Integrate every row of ``initial_state [B, nstate]`` under ``control [B, T, nu]``
@@ -96,11 +96,12 @@ class BatchedMuJoCo:
         states, sensors = self.pool.rollout(
             self.model, self.datas, initial_state, control, nstep=nstep, control_spec=mujoco.mjtState.mjSTATE_CTRL
         )
+        # A NaN fails the first check; in the others it compares False, so no cleaned copies.
         bad = ~np.isfinite(states).all((1, 2))
-        bad |= np.abs(np.nan_to_num(states[..., self.qvel], nan=np.inf)).max((1, 2)) > self.max_speed
+        bad |= np.abs(states[..., self.qvel]).max((1, 2)) > self.max_speed
         if self.sentinel is not None:
             index, threshold = self.sentinel
-            bad |= (np.nan_to_num(states[..., self.qpos.start + index], nan=-np.inf) < threshold).any(1)
+            bad |= (states[..., self.qpos.start + index] < threshold).any(1)
         return Segment(states, sensors, bad)
 
     def close(self) -> None:

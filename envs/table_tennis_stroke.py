@@ -42,7 +42,7 @@ def quintic(p0, v0, p1, v1, duration: float, t: Tensor) -> Tensor:
     a0, a1 = p0, v0 * T
     # Solve the remaining coefficients of p(s) = sum a_i s^i for the end conditions.
     m = torch.tensor([[1.0, 1.0, 1.0], [3.0, 4.0, 5.0], [6.0, 12.0, 20.0]], dtype=torch.float64)
-    rhs = torch.stack([p1 - a0 - a1, v1 * T - a1, -torch.zeros_like(p0)], 0)
+    rhs = torch.stack([p1 - a0 - a1, v1 * T - a1, torch.zeros_like(p0)], 0)
     a3, a4, a5 = torch.linalg.solve(m, rhs)
     return a0 + a1 * s + a3 * s**3 + a4 * s**4 + a5 * s**5
 
@@ -51,8 +51,7 @@ def quintic(p0, v0, p1, v1, duration: float, t: Tensor) -> Tensor:
 class Stroke:
     """A planned forehand: the demonstration and what it was planned for."""
 
-    times: Tensor  # [T] from the stroke's start
-    q: Tensor  # [T, 7] demonstrated joint angles
+    q: Tensor  # [T, 7] demonstrated joint angles, every control step from the stroke's start
     hit_time: float  # from the stroke's start
     q_hit: Tensor
     qd_hit: Tensor
@@ -102,8 +101,7 @@ def plan_stroke(
     q = torch.cat(
         [quintic(q_start, zero, q_hit, qd_hit, pre_hit, t1), quintic(q_hit, qd_hit, q_end, zero, post_hit, t2)]
     )
-    times = torch.arange(q.shape[0], dtype=torch.float64) * dt
-    stroke = Stroke(times, q, n1 * dt, q_hit, qd_hit, p_in, normal, speed)
+    stroke = Stroke(q, n1 * dt, q_hit, qd_hit, p_in, normal, speed)
     return stroke, t_hit
 
 
