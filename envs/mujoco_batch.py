@@ -9,10 +9,15 @@ pose and carrying on, with a warning only in the data; a rollout would hide it. 
 tasks put the ball's default position far below the world
 (:data:`envs.table_tennis_scene.BALL_SENTINEL_Z`) so that a reset is visible in the
 states, and :meth:`BatchedMuJoCo.run` also flags non-finite or absurdly fast states.
+
+MuJoCo's own warnings go to Python's ``logging`` (logger ``envs.mujoco``) instead of
+stdout and a ``MUJOCO_LOG.TXT`` in the working directory, unless the user has installed
+a warning handler of their own.
 """
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 
 import mujoco
@@ -20,6 +25,17 @@ import numpy as np
 from mujoco import rollout
 
 STATE_SPEC = mujoco.mjtState.mjSTATE_FULLPHYSICS
+_log = logging.getLogger("envs.mujoco")
+
+
+def _log_warning(message: str) -> None:
+    _log.warning("MuJoCo: %s", message.strip())
+
+
+def route_mujoco_warnings() -> None:
+    """Send MuJoCo's warnings to ``logging`` (called when a simulation is built, not at import)."""
+    if mujoco.get_mju_user_warning() is None:
+        mujoco.set_mju_user_warning(_log_warning)
 
 
 @dataclass
@@ -64,6 +80,7 @@ class BatchedMuJoCo:
     ) -> None:
         import os
 
+        route_mujoco_warnings()
         self.model = model
         self.nthread = max(1, nthread or os.cpu_count() or 1)
         self.datas = [mujoco.MjData(model) for _ in range(self.nthread)]

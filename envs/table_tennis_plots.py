@@ -7,13 +7,13 @@ Both take an episode recorded by :class:`envs.table_tennis.TableTennisEnv` with
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
 import torch
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
+from .rendering import render_offscreen
 from .table_tennis import TableTennisEnv
 
 
@@ -79,30 +79,23 @@ def plot_paths_3d(env: TableTennisEnv, rec: dict, episodes: list[int], path: Pat
     plt.close(fig)
 
 
-def render_episode(env: TableTennisEnv, rec: dict, episode: int, path: Path, hit_frame: int | None = None) -> bool:
-    """Render the scene at the hit of ``episode`` with the ball's and the paddle's trails
-    (needs offscreen GL: ``MUJOCO_GL=osmesa`` with Debian's libosmesa6, or EGL). Returns
-    whether a picture was written."""
-    os.environ.setdefault("MUJOCO_GL", "osmesa")
-    import mujoco
+def render_episode(
+    env: TableTennisEnv, rec: dict, episode: int, path: Path, hit_frame: int | None = None
+) -> str | None:
+    """Render the scene at the hit of ``episode`` with the ball's and the paddle's trails.
 
-    model = env.full_sim.model
-    data = mujoco.MjData(model)
+    Needs offscreen GL (EGL, or OSMesa with Debian's ``libosmesa6``); the backend is chosen
+    when rendering, in a child process (:mod:`envs.rendering`). Returns ``None`` when the
+    picture was written, otherwise the reason it could not be.
+    """
     ball, paddle, q = rec["ball_stroke"][episode], rec["paddle"][episode], rec["q"][episode]
     if hit_frame is None:
         hit_frame = int(np.linalg.norm(ball - paddle, axis=1).argmin())
-    data.qpos[:7] = q[hit_frame]
-    data.qpos[7:10] = ball[hit_frame]
-    data.qpos[10:14] = (1.0, 0.0, 0.0, 0.0)
-    mujoco.mj_forward(model, data)
-    try:
-        renderer = mujoco.Renderer(model, 720, 1080)
-    except Exception:  # no offscreen GL on this machine: the 3-D plot stands in
-        return False
-    cam = mujoco.MjvCamera()
-    cam.lookat[:] = (0.3, 0.0, 0.95)
-    cam.distance, cam.azimuth, cam.elevation = 4.0, 145.0, -18.0
-    renderer.update_scene(data, cam)
+    model = env.full_sim.model
+    qpos = model.qpos0.copy()
+    qpos[:7] = q[hit_frame]
+    qpos[7:10] = ball[hit_frame]
+    qpos[10:14] = (1.0, 0.0, 0.0, 0.0)
     trail = [(p, (1.0, 0.5, 0.0, 0.8)) for p in rec["ball_before"][episode][::40]]
     trail += [(p, (1.0, 0.1, 0.1, 0.9)) for p in ball[:hit_frame:20]]
     trail += [(p, (0.1, 0.3, 1.0, 0.9)) for p in paddle[::20]]
@@ -110,25 +103,5 @@ def render_episode(env: TableTennisEnv, rec: dict, episode: int, path: Path, hit
         fl = rec["flight"][episode]
         down = np.nonzero(fl[:, 2] < env.config.scene.table_top + env.config.scene.ball_radius)[0]
         trail += [(p, (0.1, 0.7, 0.1, 0.9)) for p in fl[: (down[0] + 1 if down.size else None) : 10]]
-    scene = renderer.scene
-    for pos, rgba in trail:
-        if scene.ngeom >= scene.maxgeom:
-            break
-        mujoco.mjv_initGeom(
-            scene.geoms[scene.ngeom],
-            mujoco.mjtGeom.mjGEOM_SPHERE,
-            np.array([0.008, 0.0, 0.0]),
-            np.asarray(pos, dtype=np.float64),
-            np.eye(3).reshape(-1),
-            np.asarray(rgba, dtype=np.float32),
-        )
-        scene.ngeom += 1
-    image = renderer.render()
-    renderer.close()
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    plt.imsave(path, image)
-    return True
+    camera = {"lookat": (0.3, 0.0, 0.95), "distance": 4.0, "azimuth": 145.0, "elevation": -18.0}
+    return render_offscreen(model, qpos, path, camera, trail)

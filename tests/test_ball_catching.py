@@ -23,9 +23,10 @@ from trainers.configs import TrialConfig
 from trainers.more import run_experiment
 
 
-def _drop_into_cup(solref: str) -> np.ndarray:
+def _drop_into_cup(solref: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Drop a ball from 20 cm above the opening of the cup held still at the catch pose;
-    the ball's height above the opening over 1 s."""
+    over 1 s: the ball's height above the opening, its horizontal distance from the
+    opening's centre and its speed."""
     sc = dataclasses.replace(CatchSceneConfig(), cup_solref=solref)
     sim = BatchedMuJoCo(mujoco.MjModel.from_xml_string(ball_catching_mjcf(sc)), nthread=1)
     q = prepare(CatchingConfig()).catch_q.numpy()
@@ -38,14 +39,24 @@ def _drop_into_cup(solref: str) -> np.ndarray:
     state[8:11] = opening + np.array([0.005, -0.005, 0.2])
     seg = sim.run(state[None], np.tile(q, (1, 2000, 1)))
     assert not seg.unstable.any()
-    return seg.states[0, :, 10] - seg.sensors[0, :, 2]
+    ball, rim = seg.states[0, :, 8:11], seg.sensors[0, :, :3]
+    speed = np.linalg.norm(seg.states[0, :, sim.qvel.start + 7 : sim.qvel.start + 10], axis=1)
+    return ball[:, 2] - rim[:, 2], np.linalg.norm(ball[:, :2] - rim[:, :2], axis=1), speed
 
 
-def test_cup_keeps_a_dropped_ball_only_with_low_restitution():
-    kept = _drop_into_cup(CatchSceneConfig().cup_solref)  # damping ratio 0.45: restitution ~0.2
-    assert kept[-1] < 0 and kept[1000:].max() < 0.01  # inside at the end, never bounced out
-    lively = _drop_into_cup("0.004 0.03")  # restitution ~0.9
-    assert lively[-1] > 0.05  # the ball bounces out of the cup
+def test_cup_keeps_a_dropped_ball_and_a_lively_contact_throws_it_up():
+    """The scene's damped cup contact keeps a dropped ball at the bottom; an underdamped one
+    (damping ratio 0.05) throws it back above the rim. Neither may add energy: a drop of
+    28 cm reaches 2.3 m/s (MuJoCo contacts damped less than this blow up, e.g. "0.004 0.03"
+    sends the ball off at 250 m/s)."""
+    height, off_axis, speed = _drop_into_cup(CatchSceneConfig().cup_solref)  # damping ratio 0.45
+    impact = int(np.argmax(height < -0.04))
+    assert impact > 0 and speed.max() < 2.5
+    assert height[impact:].max() < -0.03 and height[-1] < -0.04 and off_axis[-1] < 0.06  # stays at the bottom
+    height, off_axis, speed = _drop_into_cup("0.02 0.05")
+    impact = int(np.argmax(height < -0.04))
+    assert impact > 0 and speed.max() < 2.5
+    assert height[impact:].max() > 0.0  # back above the rim
 
 
 def test_shipped_throws_are_the_seeded_throw_model(tmp_path):

@@ -11,39 +11,139 @@ steps" is ``n_plans = 5`` here, and ``n_plans = 1`` is the non-replanning baseli
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+import math
+from dataclasses import dataclass, field, fields, replace
 
 TT_SHORT_ITERATIONS = 200
+TASKS = ("hole_reaching", "table_tennis", "ball_catching")
+HOLE_VARIANTS = ("static", "perturbed", "partial")
+
+
+# Each field's check returns None for a valid value, else what a valid value is; the same
+# checks serve the dataclass (Python API) and the command line (argparse types).
+def _integer(low: int):
+    def check(v):
+        ok = isinstance(v, int) and not isinstance(v, bool) and v >= low
+        return None if ok else f"an integer >= {low}"
+
+    return check
+
+
+def _real(low: float | None = None, high: float | None = None, open_low: bool = True):
+    def check(v):
+        ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+        if ok and low is not None:
+            ok = v > low if open_low else v >= low
+        if ok and high is not None:
+            ok = v <= high
+        if ok:
+            return None
+        if low is None:
+            return "a finite number"
+        lo = f"{'(' if open_low else '['}{low:g}"
+        return (
+            f"a finite number in {lo}, {high:g}]"
+            if high is not None
+            else f"a finite number {'>' if open_low else '>='} {low:g}"
+        )
+
+    return check
+
+
+def _choice(*values: str):
+    def check(v):
+        return None if v in values else "one of " + ", ".join(repr(x) for x in values)
+
+    return check
+
+
+def _boolean(v):
+    return None if isinstance(v, bool) else "true or false"
+
+
+def _text(v):
+    return None if isinstance(v, str) else "a string"
+
+
+def _option(default, help: str, check, identity: bool = True):
+    """A config field: its default, help, validity check, and whether it is part of a trial's
+    identity (changing it changes the trial's results, so a checkpoint made with another
+    value cannot be resumed)."""
+    return field(default=default, metadata={"help": help, "check": check, "identity": identity})
 
 
 @dataclass
 class TrialConfig:
-    """One MORE run; every field is a command-line option of trainers/more.py."""
+    """One MORE run; every field is a command-line option of trainers/more.py.
 
-    name: str = field(default="nonstationary-r4", metadata={"help": "label of the configuration"})
-    task: str = field(default="hole_reaching", metadata={"help": "hole_reaching, table_tennis or ball_catching"})
-    variant: str = field(default="perturbed", metadata={"help": "hole reaching variant: static, perturbed or partial"})
-    n_plans: int = field(default=5, metadata={"help": "planning steps rho (1 = no replanning; 5 = 4 replans)"})
-    stationary: bool = field(default=False, metadata={"help": "share one sub-policy over all planning steps"})
-    oracle: bool = field(default=False, metadata={"help": "context = true final hole position from the start"})
-    replan_mode: str = field(default="replace", metadata={"help": "'replace' or 'add' the replanned parameters"})
-    n_iterations: int = field(default=1000, metadata={"help": "MORE iterations per trial"})
-    n_samples: int = field(default=50, metadata={"help": "new episodes per iteration"})
-    buffer_size: int = field(default=1000, metadata={"help": "episodes kept for the model fit (FIFO)"})
-    epsilon: float = field(default=0.5, metadata={"help": "KL bound per update"})
-    gamma: float = field(default=0.999, metadata={"help": "entropy schedule factor (SPEC: 0.999 beats 0.99)"})
-    h0: float = field(default=-75.0, metadata={"help": "asymptotic entropy of the schedule"})
-    init_std: float = field(default=0.3, metadata={"help": "initial exploration standard deviation"})
-    ridge: float = field(default=1e-6, metadata={"help": "ridge penalty of the reward model fit"})
-    n_eval: int = field(default=1000, metadata={"help": "episodes of the final evaluation of the mean policy"})
-    seed: int = field(default=0, metadata={"help": "seed of the trial (env, policy noise)"})
-    checkpoint_every: int = field(default=50, metadata={"help": "iterations between checkpoints"})
-    sim_threads: int = field(default=0, metadata={"help": "MuJoCo threads per trial (0: cores / workers)"})
-    domain: str = field(default="pretrain", metadata={"help": "ball catching domain: pretrain or deploy"})
-    init_from: str = field(
-        default="",
-        metadata={"help": "configuration whose trained K, b (same seed) start this one; Sigma = init_std^2 I"},
+    Invalid values raise ``ValueError`` naming the field and the allowed range.
+    """
+
+    name: str = _option("nonstationary-r4", "label of the configuration", _text)
+    task: str = _option("hole_reaching", "hole_reaching, table_tennis or ball_catching", _choice(*TASKS))
+    variant: str = _option(
+        "perturbed",
+        "hole reaching variant: static, perturbed or partial (the MuJoCo tasks: their task name)",
+        _choice(*HOLE_VARIANTS, "table_tennis", "ball_catching"),
     )
+    n_plans: int = _option(5, "planning steps rho (1 = no replanning; 5 = 4 replans)", _integer(1))
+    stationary: bool = _option(False, "share one sub-policy over all planning steps", _boolean)
+    oracle: bool = _option(False, "context = true final hole position from the start", _boolean)
+    replan_mode: str = _option("replace", "'replace' or 'add' the replanned parameters", _choice("replace", "add"))
+    n_iterations: int = _option(
+        1000,
+        "MORE iterations per trial; on ball_catching it sets both phases, pretraining and deployment, to this "
+        "number; raising it on a finished run continues the run",
+        _integer(1),
+        identity=False,
+    )
+    n_samples: int = _option(50, "new episodes per iteration", _integer(2))
+    buffer_size: int = _option(1000, "episodes kept for the model fit (FIFO)", _integer(2))
+    epsilon: float = _option(0.5, "KL bound per update", _real(0.0))
+    gamma: float = _option(0.999, "entropy schedule factor (SPEC: 0.999 beats 0.99)", _real(0.0, 1.0))
+    h0: float = _option(-75.0, "asymptotic entropy of the schedule", _real())
+    init_std: float = _option(0.3, "initial exploration standard deviation", _real(0.0))
+    ridge: float = _option(1e-6, "ridge penalty of the reward model fit", _real(0.0, open_low=False))
+    n_eval: int = _option(1000, "episodes of the final evaluation of the mean policy", _integer(1), identity=False)
+    seed: int = _option(0, "seed of the trial (env, policy noise)", _integer(0))
+    checkpoint_every: int = _option(50, "iterations between checkpoints", _integer(1), identity=False)
+    sim_threads: int = _option(0, "MuJoCo threads per trial (0: cores / workers)", _integer(0), identity=False)
+    domain: str = _option("pretrain", "ball catching domain: pretrain or deploy", _choice("pretrain", "deploy"))
+    init_from: str = _option(
+        "",
+        "configuration whose trained K, b (same seed) start this one; Sigma = init_std^2 I",
+        _text,
+    )
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if isinstance(value, int) and not isinstance(value, bool) and f.type in (float, "float"):
+                value = float(value)
+                setattr(self, f.name, value)
+            expected = f.metadata["check"](value)
+            if expected is not None:
+                raise ValueError(f"{f.name} must be {expected}, got {value!r}")
+        if self.task == "hole_reaching" and self.variant not in HOLE_VARIANTS:
+            raise ValueError(f"variant must be one of {HOLE_VARIANTS} for hole_reaching, got {self.variant!r}")
+        if self.task != "hole_reaching" and self.variant != self.task:
+            raise ValueError(f"variant must be {self.task!r} for task {self.task!r}, got {self.variant!r}")
+        if self.oracle and self.task != "hole_reaching":
+            raise ValueError(f"oracle exists for hole_reaching only, got task {self.task!r}")
+        if self.replan_mode == "add" and self.stationary and self.n_plans > 1:
+            raise ValueError("replan_mode 'add' needs stationary false (its later blocks hold increments)")
+
+    def identity(self) -> dict:
+        """The fields that decide a trial's results (what a checkpoint must agree on)."""
+        return {f.name: getattr(self, f.name) for f in fields(self) if f.metadata["identity"]}
+
+
+def identity_of(config: dict) -> dict:
+    """:meth:`TrialConfig.identity` of a stored config dict (fields it lacks count as defaults)."""
+    defaults = TrialConfig()
+    return {
+        f.name: config.get(f.name, getattr(defaults, f.name)) for f in fields(TrialConfig) if f.metadata["identity"]
+    }
 
 
 def _hole_reaching(variant: str, replans: tuple[int, ...], **common) -> list[TrialConfig]:

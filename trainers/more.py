@@ -1,27 +1,30 @@
-"""Contextual MORE for replanning policies: hole reaching and table tennis (thesis §5.1-5.3).
+"""Contextual MORE for replanning policies: hole reaching, table tennis and ball catching (thesis §5).
 
     python trainers/more.py                          # the quick experiment (a few minutes)
     python trainers/more.py --experiment thesis --workers 2
     python trainers/more.py --experiment table_tennis --workers 1
+    python trainers/more.py --experiment ball_catching
     python trainers/more.py --experiment quick --n-iterations 50 --trials 2 --out runs/try
 
 Per trial: a TorchRL ``Collector`` gathers ``n_samples`` complete episodes per
 iteration (one TorchRL step per planning segment), ``MORE.step`` updates the policy in
 place, metrics go to TorchRL's CSV logger and a checkpoint is written every
-``checkpoint_every`` iterations. An interrupted run resumes from its checkpoints with
-the same result as an uninterrupted one: every iteration's randomness is seeded from
-``(seed, iteration)``. At the end: ``summary.json`` (final returns over trials, wall
+``checkpoint_every`` iterations (the previous one kept, :mod:`trainers.checkpoints`). An
+interrupted run, even one killed with ``SIGKILL``, resumes from its checkpoints with the
+same result and the same CSVs as an uninterrupted one: every iteration's randomness is
+seeded from ``(seed, iteration)``. Workers die with the trainer and one run holds an
+output folder at a time (:mod:`trainers.workers`). At the end: ``summary.json`` (final returns over trials, wall
 times, the full configs), a results table and ``learning_curves.png``.
 """
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import logging
 import multiprocessing as mp
 import os
+import shlex
 import sys
 import time
 from pathlib import Path
@@ -36,7 +39,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # runnable from a 
 
 from envs.hole_reaching import HoleReachingEnv  # noqa: E402
 from replan_torch import MORE, QuadraticRewardModel, ReplanningPolicy  # noqa: E402
+from trainers.checkpoints import CheckpointError, check_config, load_checkpoint, save_checkpoint, trim_metrics  # noqa: E402
+from trainers.cli import overrides, parse_args  # noqa: E402
 from trainers.configs import TrialConfig, experiments  # noqa: E402
+from trainers.workers import RunLocked, init_worker, run_lock  # noqa: E402
 
 METRICS = ("mean_return", "eta", "omega", "kl", "entropy", "beta", "r2")
 EVAL_SEED = 1_000_003  # the same evaluation episodes for every configuration and trial
@@ -129,20 +135,23 @@ def run_trial(cfg: TrialConfig, out_dir: Path, progress: bool = True, stop_after
     history = {k: [] for k in METRICS}
     start, wall = 0, 0.0
 
-    ckpt_path = out_dir / "checkpoint.pt"
-    if cfg.init_from and not ckpt_path.exists():  # transfer (§5.4): K, b of a trained policy, a fresh Sigma
-        source = out_dir.parents[len(Path(cfg.name).parts)] / cfg.init_from / f"seed{cfg.seed}" / "checkpoint.pt"
-        if not source.exists():
-            raise FileNotFoundError(f"{cfg.name} starts from {source}, which does not exist: run {cfg.init_from} first")
-        policy.load_state_dict(torch.load(source, weights_only=False)["policy"])
+    if cfg.init_from and load_checkpoint(out_dir, tqdm.write) is None:
+        # Transfer (§5.4): K, b of the same seed's trained policy, a fresh Sigma.
+        source = out_dir.parents[len(Path(cfg.name).parts)] / cfg.init_from / f"seed{cfg.seed}"
+        trained = load_checkpoint(source, tqdm.write)
+        if trained is None:
+            raise FileNotFoundError(
+                f"{cfg.name} starts from {source}, which has no checkpoint: run {cfg.init_from} first"
+            )
+        policy.load_state_dict(trained["policy"])
         policy.reset_covariance(cfg.init_std)
-    if ckpt_path.exists():
-        ckpt = torch.load(ckpt_path, weights_only=False)
-        if ckpt["config"] != dataclasses.asdict(cfg):
-            raise ValueError(f"{ckpt_path} belongs to another configuration; use another --out or delete it")
+    ckpt = load_checkpoint(out_dir, tqdm.write)
+    if ckpt is not None:
+        check_config(ckpt, dataclasses.asdict(cfg), out_dir / "checkpoint.pt")
         policy.load_state_dict(ckpt["policy"])
         more.load_state_dict(ckpt["more"])
         history, start, wall = ckpt["history"], ckpt["iteration"], ckpt["wall"]
+    trim_metrics(out_dir, start)  # rows written after that checkpoint are written again
 
     collector = Collector(
         env,
@@ -178,8 +187,7 @@ def run_trial(cfg: TrialConfig, out_dir: Path, progress: bool = True, stop_after
                 "iteration": it + 1,
                 "wall": wall + time.perf_counter() - t0,
             }
-            torch.save(state, ckpt_path.with_suffix(".tmp"))
-            os.replace(ckpt_path.with_suffix(".tmp"), ckpt_path)  # never a half-written checkpoint
+            save_checkpoint(state, out_dir)
     collector.shutdown()
     wall += time.perf_counter() - t0
     done = len(history["mean_return"]) == cfg.n_iterations
@@ -201,8 +209,20 @@ def _run(args):
     return run_trial(cfg, out, progress=progress)
 
 
-def run_experiment(configs: list[TrialConfig], n_trials: int, out: Path, workers: int = 1) -> dict:
-    """All trials of all configurations, ``workers`` processes side by side; writes the summary."""
+def run_experiment(
+    configs: list[TrialConfig], n_trials: int, out: Path, workers: int = 1, command: str | None = None
+) -> dict:
+    """All trials of all configurations, ``workers`` processes side by side; writes the summary.
+
+    Holds a lock on ``out`` (a second live run there is refused); the workers die with
+    this process.
+    """
+    if n_trials < 1 or workers < 1:
+        raise ValueError(f"n_trials and workers must be >= 1, got {n_trials} and {workers}")
+    names = {c.name for c in configs}
+    for cfg in configs:
+        if cfg.init_from and cfg.init_from not in names:
+            raise ValueError(f"{cfg.name} starts from {cfg.init_from!r}, which is not a configuration of this run")
     jobs = []
     for cfg in configs:
         if cfg.task != "hole_reaching" and cfg.sim_threads == 0:  # share the cores between the workers
@@ -210,21 +230,31 @@ def run_experiment(configs: list[TrialConfig], n_trials: int, out: Path, workers
         for trial in range(n_trials):
             tcfg = dataclasses.replace(cfg, seed=cfg.seed + trial)
             jobs.append((tcfg, out / cfg.name / f"seed{tcfg.seed}", workers == 1))
-    t0 = time.perf_counter()
-    results = []
-    # Transferred configurations start from others' checkpoints: those run in a second stage.
-    for stage in ([j for j in jobs if not j[0].init_from], [j for j in jobs if j[0].init_from]):
-        if not stage:
-            continue
-        if workers == 1:
-            results += [_run(job) for job in tqdm(stage, desc="trials")]
-        else:
-            with mp.get_context("spawn").Pool(workers) as pool:
+    with run_lock(out):
+        t0 = time.perf_counter()
+        results = []
+        # Transferred configurations start from others' checkpoints: those run in a second stage.
+        for stage in ([j for j in jobs if not j[0].init_from], [j for j in jobs if j[0].init_from]):
+            if not stage:
+                continue
+            if workers == 1:
+                results += [_run(job) for job in tqdm(stage, desc="trials")]
+                continue
+            pool = mp.get_context("spawn").Pool(min(workers, len(stage)), init_worker, (os.getpid(),))
+            finished = False
+            try:
                 results += list(tqdm(pool.imap(_run, stage), total=len(stage), desc="trials"))
-    summary = summarise(configs, results, time.perf_counter() - t0)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "summary.json").write_text(json.dumps(summary, indent=1))
-    plot_learning_curves(summary, out / "learning_curves.png")
+                finished = True
+            finally:
+                # Finished workers exit on their own (a terminated one leaves semaphores behind);
+                # after an error or an interrupt they are stopped.
+                pool.close() if finished else pool.terminate()
+                pool.join()
+        summary = summarise(configs, results, time.perf_counter() - t0)
+        if command is not None:
+            summary["command"] = command
+        (out / "summary.json").write_text(json.dumps(summary, indent=1))
+        plot_learning_curves(summary, out / "learning_curves.png")
     return summary
 
 
@@ -326,45 +356,26 @@ def plot_learning_curves(summary: dict, path: Path) -> None:
     plt.close(fig)
 
 
-def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
-    exps = experiments()
-    p = argparse.ArgumentParser(
-        description=__doc__.split("\n\n")[0],
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
-        epilog="Experiments: " + "; ".join(f"{k}: {v.description}" for k, v in exps.items()),
-    )
-    p.add_argument("--experiment", default="quick", choices=sorted(exps), help="named experiment to run")
-    p.add_argument("--only", default=None, help="run only configurations whose name contains this text")
-    p.add_argument("--trials", type=int, default=None, help="trials per configuration (default: the experiment's)")
-    p.add_argument("--workers", type=int, default=2, help="trials run side by side in processes")
-    p.add_argument("--out", type=Path, default=None, help="output folder (default: runs/<experiment>)")
-    overrides = p.add_argument_group("overrides of every configuration of the experiment")
-    for f in dataclasses.fields(TrialConfig):
-        if f.name in ("name", "seed"):
-            continue
-        kind = (lambda s: s.lower() in ("1", "true", "yes")) if f.type in (bool, "bool") else type(f.default)
-        overrides.add_argument(
-            f"--{f.name.replace('_', '-')}", type=kind, default=None, help=f"{f.metadata['help']} [{f.default}]"
-        )
-    return p.parse_args(argv)
-
-
 def main(argv: list[str] | None = None) -> dict:
     args = parse_args(argv)
     logging.getLogger("torchrl").setLevel(logging.WARNING)
     exp = experiments()[args.experiment]
-    changes = {
-        f.name: getattr(args, f.name)
-        for f in dataclasses.fields(TrialConfig)
-        if getattr(args, f.name, None) is not None
-    }
-    configs = [dataclasses.replace(c, **changes) for c in exp.configs if args.only is None or args.only in c.name]
-    if not configs:
+    changes = overrides(args)
+    picked = [c for c in exp.configs if args.only is None or args.only in c.name]
+    if not picked:
         raise SystemExit(f"no configuration of {args.experiment!r} matches --only {args.only!r}")
+    try:
+        configs = [dataclasses.replace(c, **changes) for c in picked]
+    except ValueError as err:  # a combination no single option could rule out, e.g. --task with --variant
+        raise SystemExit(f"trainers/more.py: error: {err}") from None
     out = args.out or Path("runs") / args.experiment
     n_trials = args.trials or exp.n_trials
+    command = shlex.join(["python", "trainers/more.py", *(sys.argv[1:] if argv is None else argv)])
     print(f"{args.experiment}: {len(configs)} configurations x {n_trials} trials -> {out}")
-    summary = run_experiment(configs, n_trials, out, workers=max(1, args.workers))
+    try:
+        summary = run_experiment(configs, n_trials, out, workers=args.workers, command=command)
+    except (CheckpointError, RunLocked) as err:
+        raise SystemExit(f"trainers/more.py: error: {err}") from None
     print(results_table(summary))
     print(f"wall time {summary['wall_seconds']:.0f} s; curves: {out / 'learning_curves.png'}")
     return summary

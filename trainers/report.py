@@ -13,11 +13,8 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 from pathlib import Path
-
-os.environ.setdefault("MUJOCO_GL", "osmesa")  # offscreen rendering; must precede importing mujoco
 
 import torch
 

@@ -9,16 +9,12 @@ checkpoints of the first trial of each configuration, run on fixed episodes.
 
 from __future__ import annotations
 
-import os
+from pathlib import Path
 
-os.environ.setdefault("MUJOCO_GL", "osmesa")  # offscreen rendering, before mujoco is imported
+import torch
 
-from pathlib import Path  # noqa: E402
-
-import torch  # noqa: E402
-
-from envs.table_tennis_plots import plot_paths_3d, record_episode, render_episode  # noqa: E402
-from trainers.report_common import fmt, header, trial_policy  # noqa: E402
+from envs.table_tennis_plots import plot_paths_3d, record_episode, render_episode
+from trainers.report_common import fmt, header, trial_policy
 
 OUTCOMES = ("hit_rate", "return_rate", "landing_error")
 
@@ -61,7 +57,12 @@ def pictures(run: Path, summary: dict, docs: Path) -> list[str]:
     name = max(recs, key=lambda k: summary["configs"][k]["config"]["n_plans"])
     env, rec = recs[name]
     returned = rec["returned"].nonzero()[0]
-    if returned.size and render_episode(env, rec, int(returned[0]), docs / "table_tennis_scene.png"):
+    failure = "no ball of the recorded episodes was returned" if not returned.size else None
+    if failure is None:
+        failure = render_episode(env, rec, int(returned[0]), docs / "table_tennis_scene.png")
+    if failure is not None:
+        print(f"table tennis page: no rendered scene ({failure}); the 3-D plots stand in")
+    else:
         lines += [
             f"A learned stroke of `{name}` (its mean, first trial), rendered by MuJoCo offscreen at the hit: "
             "the ball's path before the stroke (orange), during it (red), after the hit (green), the paddle's "
