@@ -27,6 +27,7 @@ from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from replan_torch.ball_filter import BallEKF, BallModel
+from replan_torch.checks import positive_int
 from replan_torch.dmp import DMP
 from replan_torch.robots.wam import N_JOINTS, WAMParams, servo_command
 
@@ -82,10 +83,7 @@ class BallTaskEnv(EnvBase):
     ) -> None:
         if replan_mode not in ("replace", "add"):
             raise ValueError(f"replan_mode must be 'replace' or 'add', got {replan_mode!r}")
-        if n_plans < 1:
-            raise ValueError(f"n_plans must be >= 1, got {n_plans}")
-        if n_envs < 1:
-            raise ValueError(f"n_envs must be >= 1, got {n_envs}")
+        n_envs, n_plans = positive_int("n_envs", n_envs), positive_int("n_plans", n_plans)
         super().__init__(batch_size=torch.Size([n_envs]))
         self.n_envs, self.n_plans, self.replan_mode = n_envs, n_plans, replan_mode
         self.wam = wam or WAMParams()

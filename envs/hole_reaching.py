@@ -37,6 +37,7 @@ from torch import Tensor
 from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 
+from replan_torch.checks import positive_int
 from replan_torch.dmp import DMP, DMPState
 
 VARIANTS = ("static", "perturbed", "partial")
@@ -124,6 +125,7 @@ class HoleReachingEnv(EnvBase):
             raise ValueError(f"variant must be one of {VARIANTS}, got {variant!r}")
         if replan_mode not in ("replace", "add"):
             raise ValueError(f"replan_mode must be 'replace' or 'add', got {replan_mode!r}")
+        n_envs, n_plans = positive_int("n_envs", n_envs), positive_int("n_plans", n_plans)
         self.config = config or HoleReachingConfig()
         if not 1 <= n_plans <= self.config.n_steps:
             raise ValueError(f"n_plans must lie in [1, {self.config.n_steps}], got {n_plans}")

@@ -8,6 +8,7 @@ writes ``K', b', Sigma'`` into the policy in place.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -88,12 +89,17 @@ class MORE:
                 f"{layout} does not match the policy's "
                 f"{(g.context_dim, g.param_dim, g.n_plans, g.stationary)}"
             )
+        for name, value in (("epsilon", epsilon), ("gamma", gamma), ("h0", h0), ("max_eigenvalue", max_eigenvalue)):
+            if not math.isfinite(float(value)):
+                raise ValueError(f"{name} must be finite, got {value}")
         if epsilon <= 0:
             raise ValueError(f"epsilon must be positive, got {epsilon}")
         if not 0 < gamma <= 1:
             raise ValueError(f"gamma must lie in (0, 1], got {gamma}")
-        if buffer_size < 1:
-            raise ValueError(f"buffer_size must be >= 1, got {buffer_size}")
+        if isinstance(buffer_size, bool) or int(buffer_size) != buffer_size or buffer_size < 2:
+            raise ValueError(
+                f"buffer_size must be an integer >= 2 (the model fit needs two episodes), got {buffer_size}"
+            )
         if max_eigenvalue >= 0:
             raise ValueError(f"max_eigenvalue must be negative, got {max_eigenvalue}")
         self.policy, self.model = policy, model
@@ -116,6 +122,16 @@ class MORE:
         return self
 
     # --- input -------------------------------------------------------------------------
+    def _get(self, batch: TensorDictBase, name: str) -> Tensor:
+        key = getattr(self.tensor_keys, name)
+        value = batch.get(key, None)
+        if value is None:
+            raise KeyError(
+                f"the batch has no {name} key {key!r} (its keys: {list(batch.keys(True, True))[:12]}); "
+                f"rename it with more.set_keys({name}=...)"
+            )
+        return value
+
     def episodes(self, batch: TensorDictBase) -> TensorDict:
         """Check a collector batch ``[n_samples, n_plans]`` and reduce it to episodes."""
         g, keys = self.policy.module, self.tensor_keys
@@ -123,18 +139,25 @@ class MORE:
             raise ValueError(
                 f"batch must have shape [n_samples, n_plans={g.n_plans}] (complete episodes), got {list(batch.shape)}"
             )
-        context, action = batch.get(keys.context), batch.get(keys.action)
+        context, action = self._get(batch, "context"), self._get(batch, "action")
         if context.shape[2:] != (g.context_dim,):
             raise ValueError(f"context must have last dim context_dim={g.context_dim}, got {tuple(context.shape)}")
         if action.shape[2:] != (g.param_dim,):
             raise ValueError(f"action must have last dim param_dim={g.param_dim}, got {tuple(action.shape)}")
-        plan_step = batch.get(keys.plan_step).reshape(batch.shape)
+        for name, value in (("context", context), ("action", action)):
+            bad = ~torch.isfinite(value).reshape(batch.shape[0], -1).all(-1)
+            if bad.any():  # checked before anything is stored: the FIFO would poison every fit
+                raise ValueError(
+                    f"non-finite {name} ({getattr(keys, name)!r}) for samples {bad.nonzero().flatten().tolist()[:10]}; "
+                    "nothing was stored"
+                )
+        plan_step = self._get(batch, "plan_step").reshape(batch.shape)
         if not torch.equal(plan_step, torch.arange(g.n_plans).expand(batch.shape)):
             raise ValueError(
                 f"plan_step must run 0..{g.n_plans - 1} along dim 1 of the batch (one episode per row); "
                 "collect with frames_per_batch = n_envs * n_plans from a fresh reset"
             )
-        reward = batch.get(keys.reward)
+        reward = self._get(batch, "reward")
         if reward.shape not in (batch.shape, batch.shape + (1,)):
             raise ValueError(
                 f"reward must have shape {list(batch.shape)} (or with a trailing 1), got {tuple(reward.shape)}"

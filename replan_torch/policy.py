@@ -20,6 +20,15 @@ from torch import Tensor, nn
 _MEAN_TYPES = (InteractionType.DETERMINISTIC, InteractionType.MODE, InteractionType.MEAN, InteractionType.MEDIAN)
 
 
+def _check_std(name: str, value: float) -> None:
+    try:
+        v = float(value)
+    except (TypeError, ValueError, RuntimeError):  # RuntimeError: a tensor of several values
+        v = math.nan
+    if isinstance(value, bool) or not (math.isfinite(v) and v > 0):
+        raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
+
+
 def block_diag_stack(blocks: Tensor) -> Tensor:
     """``[n, r, c] -> [n r, n c]`` block-diagonal matrix."""
     return torch.block_diag(*blocks.unbind(0))
@@ -193,8 +202,7 @@ class ReplanningPolicy(TensorDictModule):
                 "replan_mode='add' needs stationary=False: its first block holds the initial "
                 "parameters and the later blocks hold increments"
             )
-        if init_std <= 0:
-            raise ValueError(f"init_std must be positive, got {init_std}")
+        _check_std("init_std", init_std)
         module = ReplanningGaussian(context_dim, param_dim, n_plans, stationary)
         super().__init__(module, in_keys=[context_key, plan_step_key], out_keys=[action_key, log_prob_key])
         self.replan_mode = replan_mode
@@ -202,10 +210,13 @@ class ReplanningPolicy(TensorDictModule):
 
     def reset_parameters(self, init_mean: Tensor | None = None, init_std: float = 1.0) -> None:
         """Initialise per thesis §4.2: ``K = 0``, ``b`` from ``init_mean``, ``Sigma = init_std^2 I``."""
+        _check_std("init_std", init_std)
         g = self.module
         bias = torch.zeros(g.n_plans, g.param_dim, dtype=torch.float64)
         if init_mean is not None:
             init_mean = torch.as_tensor(init_mean, dtype=torch.float64)
+            if not bool(torch.isfinite(init_mean).all()):
+                raise ValueError("init_mean has non-finite values")
             if init_mean.shape not in ((g.param_dim,), (g.n_plans, g.param_dim)):
                 raise ValueError(
                     f"init_mean must have shape ({g.param_dim},) or ({g.n_plans}, {g.param_dim}), "
@@ -220,6 +231,7 @@ class ReplanningPolicy(TensorDictModule):
 
     def reset_covariance(self, std: float) -> None:
         """``Sigma_k = std^2 I`` while keeping ``K, b`` (transfer to a new domain, §5.4)."""
+        _check_std("std", std)
         g = self.module
         g.scale_tril.copy_(std * torch.eye(g.param_dim, dtype=torch.float64).expand_as(g.scale_tril))
 

@@ -124,6 +124,11 @@ class QuadraticRewardModel(nn.Module):
         if y.shape[0] != phi.shape[0] or phi.dim() != 2:
             raise ValueError(f"returns must have shape [{phi.shape[0]}], got {tuple(returns.shape)}")
         n = phi.shape[0]
+        if n < 2:
+            raise ValueError(f"fit needs at least 2 samples, got {n}")
+        for name, value in (("theta", theta), ("context", context), ("returns", returns)):
+            if not bool(torch.isfinite(value).all()):
+                raise ValueError(f"{name} has non-finite values: the fit would be NaN")
         a = torch.cat([torch.ones_like(y)[:, None], phi], 1)
         gram = a.T @ a / n
         rhs = a.T @ y / n

@@ -1,3 +1,5 @@
+import os
+
 import pytest
 import torch
 from tensordict import TensorDict
@@ -37,3 +39,15 @@ def expected_kl(old, new, context):
 @pytest.fixture(autouse=True)
 def _seed():
     torch.manual_seed(0)
+
+
+@pytest.fixture(autouse=True)
+def _isolated():
+    """Fail a test that leaks environment variables or a working directory into the next ones
+    (use ``monkeypatch`` and ``tmp_path``). Set up before, so torn down after, ``monkeypatch``."""
+    env, cwd = dict(os.environ), os.getcwd()
+    yield
+    keys = (set(env) | set(os.environ)) - {"PYTEST_CURRENT_TEST"}  # pytest's own, per phase
+    changed = sorted(k for k in keys if env.get(k) != os.environ.get(k))
+    assert not changed, f"the test changed environment variables {changed}"
+    assert os.getcwd() == cwd, f"the test left the working directory at {os.getcwd()}"

@@ -174,6 +174,16 @@ def test_bad_batches_raise_and_leave_state_alone():
     wrong["action"] = torch.zeros(20, 2, 4)
     with pytest.raises(ValueError, match="action must have last dim param_dim=3"):
         more.step(wrong)
+    for key in ("context", "action"):  # refused before anything is stored
+        wrong = good.clone()
+        wrong[key][5, 0, 1] = float("inf") if key == "action" else float("nan")
+        with pytest.raises(ValueError, match=rf"non-finite {key} \('{key}'\) for samples \[5\]; nothing was stored"):
+            more.step(wrong)
+    for key in ("context", "action", "plan_step", ("next", "reward")):
+        missing = good.clone()
+        del missing[key]
+        with pytest.raises(KeyError, match=r"the batch has no .* key .*more\.set_keys\("):
+            more.step(missing)
     assert len(more.buffer) == n
     for x, y in zip(before, _blocks(policy), strict=True):
         assert torch.equal(x, y)
@@ -181,6 +191,14 @@ def test_bad_batches_raise_and_leave_state_alone():
         MORE(policy, QuadraticRewardModel(2, 3, 2, stationary=True))
     with pytest.raises(ValueError, match="gamma must lie in"):
         MORE(policy, gamma=1.5)
+    for name in ("epsilon", "gamma", "h0"):
+        for value in (float("nan"), float("inf")):
+            with pytest.raises(ValueError, match=f"{name} must be finite"):
+                MORE(policy, **{name: value})
+    with pytest.raises(ValueError, match="buffer_size must be an integer >= 2"):
+        MORE(policy, buffer_size=1)
+    # Training goes on normally after the refused batches.
+    assert bool(more.step(good)["solved"])
 
 
 def test_buffer_is_a_fifo_of_the_last_episodes():

@@ -1,7 +1,15 @@
-"""The results pages build from tiny runs (numbers meaningless, every code path taken)."""
+"""The results pages build from tiny runs (numbers meaningless, every code path taken), only
+from runs that can make them, and never half-written."""
 
 import dataclasses
+import re
 
+import mujoco
+import numpy as np
+import pytest
+
+from envs.rendering import render_offscreen
+from trainers import report
 from trainers.configs import experiments
 from trainers.more import run_experiment
 
@@ -13,23 +21,79 @@ def _tiny(name: str, **changes):
     ]
 
 
-def test_table_tennis_page(tmp_path):
-    from trainers import report_table_tennis
+def _pictures_agree(page, folder):
+    """Every picture the page shows is in its folder, and every picture of the page's task there is shown."""
+    shown = set(re.findall(r"!\[[^\]]*\]\(([^)]+)\)", page.read_text()))
+    task = page.stem
+    present = {p.name for p in folder.glob(f"{task}*.png")}
+    assert shown == present, (shown, present)
+    assert not list(folder.glob(".staging-*"))
 
+
+def test_table_tennis_page_without_gl_keeps_the_3d_plots(tmp_path, monkeypatch, capsys):
     run = tmp_path / "run"
-    summary = run_experiment(_tiny("table_tennis", n_iterations=2), n_trials=1, out=run, workers=1)
-    text = report_table_tennis.page(run, summary, "python trainers/more.py ...", "a tiny run", tmp_path)
-    assert "| table_tennis/nonstationary-r2 | 3 |" in text and "claims, checked" in text
-    assert (tmp_path / "table_tennis_curves.png").stat().st_size > 10_000
-    assert (tmp_path / "table_tennis_paths_no-replanning.png").exists()
+    run_experiment(_tiny("table_tennis", n_iterations=2), n_trials=1, out=run, workers=1, command="python x")
+    docs = tmp_path / "docs"
+    docs.mkdir()
+    (docs / "table_tennis_scene.png").write_bytes(b"an old rendering")  # the new page has none: removed
+    monkeypatch.setenv("MUJOCO_GL", "disable")  # GL unavailable, as on a machine without EGL and OSMesa
+    report.main([str(run), "--out-dir", str(docs)])
+    text = (docs / "table_tennis.md").read_text()
+    assert "| table_tennis/nonstationary-r2 | 3 |" in text and "claims, checked" in text and "    python x" in text
+    printed = capsys.readouterr().out
+    assert "table tennis page: no rendered scene (" in printed and "the 3-D plots stand in" in printed
+    assert (docs / "table_tennis_curves.png").stat().st_size > 10_000
+    assert (docs / "table_tennis_paths_no-replanning.png").exists()
+    _pictures_agree(docs / "table_tennis.md", docs)
 
 
 def test_ball_catching_page(tmp_path):
-    from trainers import report_ball_catching
-
     run = tmp_path / "run"
     configs = [dataclasses.replace(c, n_iterations=2) for c in _tiny("ball_catching")]
-    summary = run_experiment(configs, n_trials=1, out=run, workers=1)
-    text = report_ball_catching.page(run, summary, "python trainers/more.py ...", "a tiny run", tmp_path)
+    run_experiment(configs, n_trials=1, out=run, workers=1)
+    report.main([str(run), "--out-dir", str(tmp_path), "--command", "python trainers/more.py ..."])
+    text = (tmp_path / "ball_catching.md").read_text()
     assert "| ball_catching/transfer-r2 | deploy | 3 |" in text and "step 3: most sensitive" in text
     assert (tmp_path / "ball_catching_policy.png").stat().st_size > 10_000
+    _pictures_agree(tmp_path / "ball_catching.md", tmp_path)
+
+
+def test_quick_run_gets_a_page_and_a_lacking_run_a_message(tmp_path):
+    run = tmp_path / "quick"
+    configs = [dataclasses.replace(c, n_iterations=2, n_eval=20) for c in experiments()["quick"].configs]
+    run_experiment(configs, n_trials=2, out=run, workers=1, command="python trainers/more.py --n-iterations 2")
+    docs = tmp_path / "docs"
+    report.main([str(run), "--out-dir", str(docs)])
+    text = (docs / "hole_reaching.md").read_text()
+    assert "python trainers/more.py --n-iterations 2" in text and "| nonstationary-r4 | 5 |" in text
+    assert "not tested here (only 4 replanning steps were run)" in text
+    _pictures_agree(docs / "hole_reaching.md", docs)
+    before = {p.name: p.read_bytes() for p in docs.iterdir()}
+    oracle_only = tmp_path / "oracle"
+    run_experiment([configs[-1]], n_trials=1, out=oracle_only, workers=1)
+    with pytest.raises(SystemExit, match="lacks: configuration perturbed/no-replanning"):
+        report.main([str(oracle_only), "--out-dir", str(docs)])
+    assert {p.name: p.read_bytes() for p in docs.iterdir()} == before  # nothing touched
+    with pytest.raises(SystemExit, match="summary.json does not exist"):
+        report.main([str(tmp_path / "nowhere"), "--out-dir", str(docs)])
+
+
+def test_rendering_reports_why_it_failed_or_writes_a_picture(tmp_path, monkeypatch):
+    model = mujoco.MjModel.from_xml_string(
+        "<mujoco><worldbody><light pos='0 0 3'/><geom type='plane' size='2 2 .1'/>"
+        "<body pos='0 0 .5'><freejoint/><geom size='0.1' rgba='1 0 0 1'/></body></worldbody></mujoco>"
+    )
+    camera = {"lookat": (0, 0, 0.3), "distance": 2.0, "azimuth": 90.0, "elevation": -20.0}
+    marker = [(np.array([0.2, 0.0, 0.5]), (0.0, 0.0, 1.0, 1.0))]
+    monkeypatch.setenv("MUJOCO_GL", "no-such-backend")
+    reason = render_offscreen(model, model.qpos0, tmp_path / "a.png", camera, marker, size=(60, 80))
+    assert reason.startswith("no-such-backend: ") and "MUJOCO_GL" in reason and not (tmp_path / "a.png").exists()
+    monkeypatch.delenv("MUJOCO_GL")
+    reason = render_offscreen(model, model.qpos0, tmp_path / "b.png", camera, marker, size=(60, 80))
+    if reason is None:  # this machine has offscreen GL: a real picture of the red ball
+        import matplotlib.pyplot as plt
+
+        image = plt.imread(tmp_path / "b.png")
+        assert image.shape[:2] == (60, 80) and (image[..., 0] > 0.5).any()
+    else:  # no GL here: every default backend was tried and named
+        assert reason.startswith("egl: ") and "; osmesa: " in reason

@@ -1,19 +1,29 @@
-"""Write a results page under ``docs/results/`` from a run of ``trainers/more.py``.
+"""Write a results page under ``docs/results/`` (or ``--out-dir``) from a run of ``trainers/more.py``.
 
     python trainers/more.py --experiment thesis --trials 5 --n-iterations 400 --out runs/thesis
-    python trainers/report.py runs/thesis --command "python trainers/more.py --experiment thesis ..."
+    python trainers/report.py runs/thesis
+    python trainers/report.py runs/quick --out-dir /tmp/pages
 
 Hole reaching runs give ``hole_reaching.md``, table tennis runs ``table_tennis.md``
 (:mod:`trainers.report_table_tennis`), ball catching runs ``ball_catching.md``
 (:mod:`trainers.report_ball_catching`). Every number on the page comes from the run's
 ``summary.json``; the episode pictures come from the checkpoints of the first trials.
+The page quotes the command that made the run (recorded in ``summary.json`` by
+``trainers/more.py``; ``--command`` overrides it).
+
+A page and its pictures never disagree: the run is checked for everything the page needs
+before anything is written, the page is built in a staging folder, and only then moved in
+(pictures of the page that the new page no longer shows are removed).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
+import shutil
 import sys
+import tempfile
 from pathlib import Path
 
 import torch
@@ -24,6 +34,7 @@ from envs.plotting import plot_episode  # noqa: E402
 from replan_torch import ReplanningPolicy  # noqa: E402
 from trainers.configs import TrialConfig  # noqa: E402
 from trainers.more import make_env, plot_learning_curves  # noqa: E402
+from trainers.report_common import checkpoints_lacking  # noqa: E402
 
 DOCS = Path(__file__).resolve().parents[1] / "docs" / "results"
 # Thesis Table 1 (perturbed hole reaching, final rewards on the thesis's own reward scale),
@@ -98,6 +109,8 @@ def thesis_claims(variant: str, cfgs: dict, replans: list[int]) -> list[str]:
     def verdict(ok: bool) -> str:
         return "holds here" if ok else "does not hold here"
 
+    if cfgs["no-replanning"]["eval_return"]["n"] < 2:
+        return ["not judged: a run of one trial has no standard errors"]
     ns = [f"nonstationary-r{r}" for r in replans]
     st = [f"stationary-r{r}" for r in replans]
     best = max(ns, key=lambda k: cfgs[k]["eval_return"]["mean"])
@@ -106,7 +119,10 @@ def thesis_claims(variant: str, cfgs: dict, replans: list[int]) -> list[str]:
         return [
             f"non-stationary > stationary > no replanning at every number of replanning steps: {verdict(order)}",
             f"4 replanning steps are best for the non-stationary policy: {verdict(best == 'nonstationary-r4')} "
-            f"(best: {best})",
+            f"(best: {best})"
+            if len(replans) > 1
+            else f"4 replanning steps are best for the non-stationary policy: not tested here (only {replans[0]} "
+            "replanning steps were run)",
         ]
     if variant == "partial":
         no_gain = not any(_better(cfgs, s, "no-replanning") for s in st)
@@ -135,10 +151,11 @@ def orderings(cfgs: dict, replans: list[int]) -> list[str]:
         out.append(cmp(f"stationary-r{r}", "no-replanning"))
     ranked = sorted(replans, key=lambda r: -cfgs[f"nonstationary-r{r}"]["eval_return"]["mean"])
     best = ranked[0]
-    out.append(
-        f"the best non-stationary policy has {best} replanning steps; "
-        + cmp(f"nonstationary-r{best}", f"nonstationary-r{ranked[1]}")
-    )
+    if len(ranked) > 1:
+        out.append(
+            f"the best non-stationary policy has {best} replanning steps; "
+            + cmp(f"nonstationary-r{best}", f"nonstationary-r{ranked[1]}")
+        )
     out.append(cmp("oracle", f"nonstationary-r{best}"))
     return out
 
@@ -164,29 +181,30 @@ def episode_picture(run: Path, summary: dict, path: Path) -> str | None:
 
 def full_hours(summary: dict) -> float:
     cfg = next(iter(summary["configs"].values()))
-    scale = (10 / cfg["final_return"]["n"]) * (1000 / cfg["config"]["n_iterations"])
+    scale = (10 / cfg["final_return"]["n"]) * (1000 / cfg["config"]["n_iterations"]) * (16 / len(summary["configs"]))
     return summary["wall_seconds"] * scale / 3600
 
 
-def main(argv=None) -> None:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("run", type=Path, help="output folder of trainers/more.py (with summary.json)")
-    p.add_argument("--command", required=True, help="the command that produced the run, quoted on the page")
-    p.add_argument("--note", default="", help="a sentence on how the run differs from the thesis protocol")
-    args = p.parse_args(argv)
-    summary = json.loads((args.run / "summary.json").read_text())
-    DOCS.mkdir(parents=True, exist_ok=True)
-    task = next(iter(summary["configs"].values()))["config"].get("task", "hole_reaching")
-    if task in ("table_tennis", "ball_catching"):
-        if task == "table_tennis":
-            from trainers.report_table_tennis import page
-        else:
-            from trainers.report_ball_catching import page
-        (DOCS / f"{task}.md").write_text(page(args.run, summary, args.command, args.note, DOCS))
-        print(f"wrote {DOCS / f'{task}.md'}")
-        return
-    plot_learning_curves(summary, DOCS / "hole_reaching_curves.png")
-    picture = episode_picture(args.run, summary, DOCS / "hole_reaching_episode.png")
+def requirements(run: Path, summary: dict) -> list[str]:
+    """What a hole reaching page needs and the run lacks (empty: the page can be made)."""
+    lacking = []
+    variants = list(dict.fromkeys(s["config"]["variant"] for s in summary["configs"].values()))
+    for variant in variants:
+        names = {n.split("/", 1)[1] for n, s in summary["configs"].items() if s["config"]["variant"] == variant}
+        lacking += [f"configuration {variant}/{k}" for k in ("no-replanning", "oracle") if k not in names]
+        st = {k.split("-r", 1)[1] for k in names if k.startswith("stationary-r")}
+        ns = {k.split("-r", 1)[1] for k in names if k.startswith("nonstationary-r")}
+        if not st or st != ns:
+            lacking.append(f"stationary and non-stationary configurations of {variant} with the same replanning steps")
+    name = "perturbed/nonstationary-r4"
+    if name in summary["configs"]:
+        lacking += checkpoints_lacking(run, summary, [name])
+    return lacking
+
+
+def hole_reaching_page(run: Path, summary: dict, command: str, note: str, docs: Path) -> str:
+    plot_learning_curves(summary, docs / "hole_reaching_curves.png")
+    picture = episode_picture(run, summary, docs / "hole_reaching_episode.png")
     variants = list(dict.fromkeys(s["config"]["variant"] for s in summary["configs"].values()))
     any_cfg = next(iter(summary["configs"].values()))["config"]
     hours = full_hours(summary)
@@ -195,21 +213,22 @@ def main(argv=None) -> None:
         "",
         "Generated by `trainers/report.py` from the run",
         "",
-        f"    {args.command}",
-        f"    python trainers/report.py {args.run} --command ...",
+        f"    {command}",
+        f"    python trainers/report.py {run}",
         "",
-        f"{args.note}".strip(),
+        f"{note}".strip(),
         "",
-        f"Protocol of this run: {any_cfg['n_iterations']} iterations x {any_cfg['n_samples']} new episodes per "
+        f"Protocol of this run: {len(summary['configs'])} configurations x {any_cfg['n_iterations']} iterations x "
+        f"{any_cfg['n_samples']} new episodes per "
         f"iteration, the last {any_cfg['buffer_size']} kept; epsilon {any_cfg['epsilon']}, gamma {any_cfg['gamma']}, "
         f"h0 {any_cfg['h0']}, initial std {any_cfg['init_std']}. Replanning steps are the planning steps after the "
         "first (4 replanning steps = 5 planning steps), spaced uniformly over the 200 control steps. "
-        f"Total wall time {summary['wall_seconds'] / 60:.1f} min on this 2-core machine (trials 2 at a time)"
+        f"Total wall time {summary['wall_seconds'] / 60:.1f} min on this 2-core machine"
         + (
             "."
             if abs(hours * 3600 - summary["wall_seconds"]) < 1
-            else f"; the full protocol (10 trials x 1000 iterations) would take about {hours:.1f} h "
-            "here (this run's wall time scaled by trials and iterations)."
+            else f"; the full protocol (16 configurations x 10 trials x 1000 iterations) would take about "
+            f"{hours:.1f} h here (this run's wall time scaled by configurations, trials and iterations)."
         ),
         "",
     ]
@@ -228,8 +247,68 @@ def main(argv=None) -> None:
             picture,
             "",
         ]
-    (DOCS / "hole_reaching.md").write_text("\n".join(page))
-    print(f"wrote {DOCS / 'hole_reaching.md'}")
+    return "\n".join(page)
+
+
+def publish(stage: Path, out_dir: Path, prefix: str) -> list[Path]:
+    """Move the staged page and pictures into ``out_dir``; remove ``prefix*`` pictures the page
+    no longer has. Returns the files written."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    staged = sorted(p for p in stage.iterdir() if p.is_file())
+    names = {p.name for p in staged}
+    for old in out_dir.glob(f"{prefix}*.png"):
+        if old.name not in names:
+            old.unlink()
+    written = []
+    for p in staged:
+        os.replace(p, out_dir / p.name)  # the stage lies in out_dir: a rename, never half a file
+        written.append(out_dir / p.name)
+    return written
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(prog="trainers/report.py", description=__doc__.split("\n\n")[0])
+    p.add_argument("run", type=Path, help="output folder of trainers/more.py (with summary.json)")
+    p.add_argument(
+        "--command", default=None, help="the command that produced the run (default: the one in summary.json)"
+    )
+    p.add_argument("--note", default="", help="a sentence on how the run differs from the thesis protocol")
+    p.add_argument(
+        "--out-dir", type=Path, default=DOCS, help="where the page goes (default: docs/results/ of this checkout)"
+    )
+    args = p.parse_args(argv)
+    path = args.run / "summary.json"
+    if not path.exists():
+        raise SystemExit(f"trainers/report.py: error: {path} does not exist: run trainers/more.py --out {args.run}")
+    summary = json.loads(path.read_text())
+    task = next(iter(summary["configs"].values()))["config"].get("task", "hole_reaching")
+    if task in ("table_tennis", "ball_catching"):
+        try:
+            if task == "table_tennis":
+                from trainers import report_table_tennis as module
+            else:
+                from trainers import report_ball_catching as module
+        except ImportError as err:  # mujoco missing: name the extra
+            raise SystemExit(
+                f"trainers/report.py: error: a {task} page needs the robots extra (pip install -e '.[robots]'): {err}"
+            ) from None
+        make, lacking = module.page, module.requirements(args.run, summary)
+    else:
+        make, lacking = hole_reaching_page, requirements(args.run, summary)
+    if lacking:
+        raise SystemExit(
+            f"trainers/report.py: error: {args.run} cannot make the {task} page; it lacks: " + "; ".join(lacking)
+        )
+    command = args.command or summary.get("command") or "(command not recorded in summary.json)"
+    args.out_dir.mkdir(parents=True, exist_ok=True)
+    stage = Path(tempfile.mkdtemp(prefix=".staging-", dir=args.out_dir))
+    try:
+        text = make(args.run, summary, command, args.note, stage)
+        (stage / f"{task}.md").write_text(text)
+        publish(stage, args.out_dir, task)
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)
+    print(f"wrote {args.out_dir / f'{task}.md'}")
 
 
 if __name__ == "__main__":

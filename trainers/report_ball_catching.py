@@ -13,10 +13,20 @@ from pathlib import Path
 import torch
 
 from envs.ball_catching import make_domain
-from trainers.report_common import fmt, header, trial_policy
+from trainers.report_common import checkpoints_lacking, fmt, header, trial_policy
 
 COORDS = ("x", "y", "z")
 COLOURS = {"r2": "tab:blue", "no-replanning": "black", "scratch": "tab:orange"}
+
+
+NEEDED = ("pretrain-r2", "pretrain-no-replanning", "transfer-r2", "transfer-no-replanning", "scratch-r2")
+
+
+def requirements(run: Path, summary: dict) -> list[str]:
+    """What the page needs and the run lacks: the experiment's five configurations and the
+    transferred policy's checkpoint."""
+    lacking = [f"configuration ball_catching/{n}" for n in NEEDED if f"ball_catching/{n}" not in summary["configs"]]
+    return lacking or checkpoints_lacking(run, summary, ["ball_catching/transfer-r2"])
 
 
 def _colour(name: str) -> str:

@@ -14,9 +14,18 @@ from pathlib import Path
 import torch
 
 from envs.table_tennis_plots import plot_paths_3d, record_episode, render_episode
-from trainers.report_common import fmt, header, trial_policy
+from trainers.report_common import checkpoints_lacking, fmt, header, trial_policy
 
 OUTCOMES = ("hit_rate", "return_rate", "landing_error")
+
+
+def requirements(run: Path, summary: dict) -> list[str]:
+    """What the page needs and the run lacks: a configuration without and one with replanning,
+    and the first trials' checkpoints."""
+    plans = [s["config"]["n_plans"] for s in summary["configs"].values()]
+    lacking = [] if 1 in plans else ["a configuration without replanning (n_plans 1)"]
+    lacking += [] if any(n > 1 for n in plans) else ["a configuration with replanning (n_plans > 1)"]
+    return lacking + checkpoints_lacking(run, summary, list(summary["configs"]))
 
 
 def plot_curves(summary: dict, path: Path) -> None:
