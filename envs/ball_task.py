@@ -29,10 +29,22 @@ from torchrl.envs import EnvBase
 from replan_torch.ball_filter import BallEKF, BallModel
 from replan_torch.checks import positive_int
 from replan_torch.dmp import DMP
-from replan_torch.robots.wam import N_JOINTS, WAMParams, servo_command
+from replan_torch.robots.wam import N_JOINTS, WAMParams, limit_rate, servo_command
 
+from .ball_scene import BALL_SENTINEL_Z
 from .mujoco_batch import BatchedMuJoCo, Segment
-from .table_tennis_scene import BALL_SENTINEL_Z
+
+
+def quintic(p0, v0, p1, v1, duration: float, t: Tensor) -> Tensor:
+    """Quintic ``[len(t), D]`` from ``(p0, v0, 0)`` to ``(p1, v1, 0)`` (zero accelerations)."""
+    T = duration
+    s = (t / T).unsqueeze(-1)
+    a0, a1 = p0, v0 * T
+    # Solve the remaining coefficients of p(s) = sum a_i s^i for the end conditions.
+    m = torch.tensor([[1.0, 1.0, 1.0], [3.0, 4.0, 5.0], [6.0, 12.0, 20.0]], dtype=torch.float64)
+    rhs = torch.stack([p1 - a0 - a1, v1 * T - a1, torch.zeros_like(p0)], 0)
+    a3, a4, a5 = torch.linalg.solve(m, rhs)
+    return a0 + a1 * s + a3 * s**3 + a4 * s**4 + a5 * s**5
 
 
 class BallTaskEnv(EnvBase):
@@ -50,8 +62,17 @@ class BallTaskEnv(EnvBase):
             ``pre_event`` before it and are spaced uniformly up to ``last_replan_lead``
             before it; the simulation ends ``end_after`` after it.
         ball_model: the filter's motion model.
-        joint_limits: bounds ``(low, high)`` of the servo setpoints (default: the WAM's).
-        info_keys: the episode outcomes the last step reports, each ``[1]``.
+        joint_limits: bounds ``(low, high)`` of the servo setpoints (default: the WAM's); where they cut
+            the trajectory, the desired velocity is zero.
+        info_keys: the episode outcomes the last step reports, each ``[1]``; the base adds
+            ``"rate_limited"``, the share of control steps whose command the joint
+            velocity and acceleration limits changed.
+        filter_meas_std: the measurement noise the filter assumes (m); ``None``: each ball's
+            true camera noise (a filter told what it cannot know).
+        detection_delay: seconds of flight before the camera's first detection; tracking
+            starts there from a generic prior (:meth:`_prior_velocity`).
+        enforce_rate_limits: bound the commanded trajectory by the WAM's joint velocity and
+            acceleration limits (:func:`replan_torch.robots.wam.limit_rate`).
     """
 
     def __init__(
@@ -80,6 +101,9 @@ class BallTaskEnv(EnvBase):
         joint_limits: tuple[Tensor, Tensor] | None = None,
         seed: int | None = None,
         nthread: int | None = None,
+        filter_meas_std: float | None = None,
+        detection_delay: float = 0.0,
+        enforce_rate_limits: bool = True,
     ) -> None:
         if replan_mode not in ("replace", "add"):
             raise ValueError(f"replan_mode must be 'replace' or 'add', got {replan_mode!r}")
@@ -92,7 +116,10 @@ class BallTaskEnv(EnvBase):
         self.initial_goal, self.start_q = goal, start_q
         self.ball_model, self.camera_dt = ball_model, camera_dt
         self.filter_accel_std, self.filter_bounce_std = filter_accel_std, filter_bounce_std
-        self.context_dim, self.param_dim, self.info_keys = context_dim, N_JOINTS, info_keys
+        self.context_dim, self.param_dim, self.info_keys = context_dim, N_JOINTS, (*info_keys, "rate_limited")
+        self.filter_meas_std, self.enforce_rate_limits = filter_meas_std, bool(enforce_rate_limits)
+        self.control_dt = control_dt
+        self.detection_frames = round(detection_delay / camera_dt)
         self._schedule(event_time, pre_event, last_replan_lead, end_after, control_dt, camera_dt, timestep)
         self.ball_sim = BatchedMuJoCo(
             mujoco.MjModel.from_xml_string(xml["ball"]), nthread, sentinel=(2, BALL_SENTINEL_Z / 2)
@@ -116,8 +143,8 @@ class BallTaskEnv(EnvBase):
         self.frame = round(camera_dt / control_dt)  # control steps per camera frame
         start = round((event - pre) / camera_dt) * self.frame
         last = round((event - lead) / camera_dt) * self.frame
-        if start < self.frame:
-            raise ValueError("the movement would start before the first camera frame; lower pre_event")
+        if start < self.frame * (getattr(self, "detection_frames", 0) + 2):
+            raise ValueError("the movement would start before the camera has seen the ball twice; lower pre_event")
         if self.n_plans > 1 and last <= start:
             raise ValueError("no time to replan between the movement's start and last_replan_lead")
         span = (last - start) / max(1, self.n_plans - 1)
@@ -178,24 +205,60 @@ class BallTaskEnv(EnvBase):
             self.mean, self.cov = self.ekf.update(*self.ekf.predict(self.mean, self.cov), z[:, f])
             self.estimates.append(self.mean)
 
+    def _launch_ok(self, states: np.ndarray) -> np.ndarray:
+        """Which flights ``states [B, T, nstate]`` of the ball alone (from the launch, at least
+        ``launch_check_steps`` physics steps) make a valid episode; the others are drawn anew."""
+        return np.ones(states.shape[0], dtype=bool)
+
+    launch_check_steps = 0  # physics steps of the ball's flight that _launch_ok looks at
+    max_redraws = 20
+
+    def _fly(self) -> tuple[Segment, Tensor]:
+        """Launch every episode's ball and fly it (ball alone) to the stroke's start; launches
+        the task rejects (:meth:`_launch_ok`) are drawn again. Returns the flight up to the
+        stroke's start and the number of redraws per episode."""
+        n = self.n_envs
+        stroke_steps = self.stroke_start * self.substeps
+        steps = max(stroke_steps, self.launch_check_steps)
+        qp, qv = self.ball_sim.qpos, self.ball_sim.qvel
+        pos, vel, spin, self.meas_std = self._launch(n)
+        state = np.tile(self.ball_sim.default_state(), (n, 1))
+        state[:, qp.start : qp.start + 3] = pos.numpy()
+        state[:, qv] = torch.cat([vel, spin], -1).numpy()
+        seg = self.ball_sim.run(state, nstep=steps)
+        redrawn = torch.zeros(n, dtype=torch.long)
+        for _ in range(self.max_redraws + 1):
+            bad = ~self._launch_ok(seg.states)
+            if not bad.any():
+                break
+            idx = np.nonzero(bad)[0]
+            p, v, w, m = self._launch(idx.size)
+            state[idx, qp.start : qp.start + 3] = p.numpy()
+            state[idx, qv] = torch.cat([v, w], -1).numpy()
+            self.meas_std[torch.as_tensor(idx)] = m
+            again = self.ball_sim.run(state[idx], nstep=steps)
+            seg.states[idx], seg.sensors[idx], seg.unstable[idx] = again.states, again.sensors, again.unstable
+            redrawn[idx] += 1
+        else:
+            raise RuntimeError(f"{int(bad.sum())} launches were rejected {self.max_redraws} times in a row")
+        self.launch_pos = state[:, qp.start : qp.start + 3].copy()
+        return Segment(seg.states[:, :stroke_steps], seg.sensors[:, :stroke_steps], seg.unstable), redrawn
+
     # --- TorchRL interface ----------------------------------------------------------------------
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDict:
         mask = None if tensordict is None else tensordict.get("_reset", None)
         if mask is not None and not bool(mask.all()):
             raise ValueError(f"{type(self).__name__}'s episodes all last n_plans steps: reset every env at once")
         n = self.n_envs
-        pos, vel, spin, self.meas_std = self._launch(n)
-        state = np.tile(self.ball_sim.default_state(), (n, 1))
+        seg, self.redrawn = self._fly()
         qp, qv = self.ball_sim.qpos, self.ball_sim.qvel
-        state[:, qp.start : qp.start + 3] = pos.numpy()
-        state[:, qv] = torch.cat([vel, spin], -1).numpy()
-        seg = self.ball_sim.run(state, nstep=self.stroke_start * self.substeps)
         every = self.frame * self.substeps  # physics steps per camera frame
-        frames = np.concatenate([state[:, None, qp.start : qp.start + 3], seg.states[:, every - 1 :: every, 1:4]], 1)
-        self.ekf = BallEKF(
-            self.ball_model, self.camera_dt, self.meas_std, self.filter_accel_std, self.filter_bounce_std
+        frames = np.concatenate([self.launch_pos[:, None], seg.states[:, every - 1 :: every, 1:4]], 1)
+        assumed = (
+            self.meas_std if self.filter_meas_std is None else torch.full_like(self.meas_std, self.filter_meas_std)
         )
-        z = self._measure(frames)
+        self.ekf = BallEKF(self.ball_model, self.camera_dt, assumed, self.filter_accel_std, self.filter_bounce_std)
+        z = self._measure(frames)[:, self.detection_frames :]  # unseen until the first detection
         prior, prior_std = self._prior_velocity()
         self.mean, self.cov = self.ekf.init(z[:, 0], prior, velocity_std=prior_std)
         self.estimates = [self.mean]
@@ -210,6 +273,8 @@ class BallTaskEnv(EnvBase):
         self.state[:, self.ball_qvel] = ball[:, qv]
         self.unstable = torch.as_tensor(seg.unstable)
         self.limited = torch.zeros(n, dtype=torch.bool)
+        self.cmd_q, self.cmd_qd = self.start_q.expand(n, -1).clone(), torch.zeros(n, N_JOINTS, dtype=torch.float64)
+        self.rate_limited_steps = torch.zeros(n, dtype=torch.float64)
         self.dmp_state = self.dmp.reset(self.start_q.expand(n, -1))
         self.goal = self.initial_goal.expand(n, -1).clone()
         self.plan_step = 0
@@ -240,10 +305,19 @@ class BallTaskEnv(EnvBase):
         length = self.plan_times[k + 1] - self.plan_times[k]
         traj = self.dmp.segment(self.dmp_state, self.goal, self.weights, length)
         self.dmp_state = traj.final
+        q_des, qd_des = traj.x, traj.xd
+        if self.enforce_rate_limits:  # the robot's velocity and acceleration limits first ...
+            q_des, qd_des, capped = limit_rate(q_des, qd_des, self.cmd_q, self.cmd_qd, self.wam, self.control_dt)
+            self.cmd_q, self.cmd_qd = q_des[:, -1], qd_des[:, -1]
+            self.rate_limited_steps += capped.sum(-1)
+        # ... then the box: where it cuts the trajectory the desired velocity becomes zero
+        # (thesis §6: the PD servo then brakes hard, the torque spikes the thesis reports).
         lo, hi = self.limits
-        q_des = torch.minimum(torch.maximum(traj.x, lo), hi)
-        self.limited |= (q_des != traj.x).any(-1).any(-1)
-        u = servo_command(q_des, traj.xd, self.wam).numpy().repeat(self.substeps, axis=1)
+        box = torch.minimum(torch.maximum(q_des, lo), hi)
+        cut = box != q_des
+        q_des, qd_des = box, torch.where(cut, torch.zeros_like(qd_des), qd_des)
+        self.limited |= cut.any(-1).any(-1)
+        u = servo_command(q_des, qd_des, self.wam).numpy().repeat(self.substeps, axis=1)
         seg = self.full_sim.run(self.state, u)
         self.state = seg.final.copy()
         self.unstable |= torch.as_tensor(seg.unstable)
@@ -256,6 +330,7 @@ class BallTaskEnv(EnvBase):
                     "t": seg.states[:, :, 0],
                     "q": seg.states[:, :, 1 : 1 + N_JOINTS],
                     "q_des": q_des.numpy(),
+                    "qd_des": qd_des.numpy(),
                     "sensors": seg.sensors,
                 }
             )
@@ -265,6 +340,8 @@ class BallTaskEnv(EnvBase):
         reward = torch.zeros(n, 1)
         if done:
             reward, info = self._outcome()
+            steps = self.plan_times[-1] - self.stroke_start
+            info["rate_limited"] = (self.rate_limited_steps / steps).float()[:, None]
         else:
             every = self.frame * self.substeps
             self._track(self._measure(ball[:, every - 1 :: every]))

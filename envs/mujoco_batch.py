@@ -7,7 +7,7 @@ once by ``mujoco.rollout`` (C++ threads, no Python per physics step).
 MuJoCo handles a diverging simulation by resetting that data to the model's default
 pose and carrying on, with a warning only in the data; a rollout would hide it. The
 tasks put the ball's default position far below the world
-(:data:`envs.table_tennis_scene.BALL_SENTINEL_Z`) so that a reset is visible in the
+(:data:`envs.ball_scene.BALL_SENTINEL_Z`) so that a reset is visible in the
 states, and :meth:`BatchedMuJoCo.run` also flags non-finite or absurdly fast states.
 
 MuJoCo's own warnings go to Python's ``logging`` (logger ``envs.mujoco``) instead of

@@ -3,6 +3,7 @@ import math
 
 import mujoco
 import numpy as np
+import pytest
 import torch
 from torchrl.envs.utils import check_env_specs, step_mdp
 
@@ -16,7 +17,7 @@ from envs.ball_catching import (
     read_throws,
     write_throws,
 )
-from envs.ball_catching_scene import CatchSceneConfig, ball_catching_mjcf
+from envs.ball_catching.scene import CatchSceneConfig, ball_catching_mjcf
 from envs.mujoco_batch import BatchedMuJoCo
 from replan_torch import ReplanningPolicy
 from trainers.configs import TrialConfig
@@ -95,9 +96,20 @@ def test_env_specs_policy_size_and_the_joint_box():
         td["action"] = (cfg.initial_params() if k == 0 else torch.full((7,), 0.5)).float().expand(4, -1)
         td = step_mdp(env.step(td))
     q_des = np.concatenate([t["q_des"] for t in env.trajectory[1:]], 1)
+    qd_des = np.concatenate([t["qd_des"] for t in env.trajectory[1:]], 1)
     start = prepare(cfg).start_q.numpy()
-    assert np.abs(q_des - start).max() <= math.radians(10) + 1e-9
+    box = math.radians(10)
+    assert np.abs(q_des - start).max() <= box + 1e-9
     assert bool(env.limited.all())
+    # Where the box cuts the trajectory the desired velocity is zero (thesis §6) ...
+    at_bound = np.isclose(np.abs(q_des - start), box, atol=1e-12)
+    assert at_bound.any() and (qd_des[at_bound] == 0).all()
+    # ... so the servos brake hard at the bound, with a torque spike; a joint arriving at speed
+    # still overshoots (measured 3.7 degrees under these adversarial replans), reported as max_excursion.
+    q = np.concatenate([t["q"] for t in env.trajectory[1:]], 1)
+    assert np.abs(q - start).max() < box + math.radians(5)
+    assert float(env.excursion.max()) == pytest.approx(np.abs(q - start).max(), rel=1e-6)
+    assert float(env.torque_jump.max()) > 0.1
     env.close()
 
 

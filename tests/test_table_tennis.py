@@ -6,10 +6,10 @@ from torchrl.envs.utils import ExplorationType, check_env_specs, set_exploration
 
 from envs.mujoco_batch import BatchedMuJoCo
 from envs.table_tennis import TableTennisConfig, TableTennisEnv, prepare
-from envs.table_tennis_scene import SceneConfig, table_tennis_mjcf
-from envs.table_tennis_stroke import paddle_kinematics
+from envs.table_tennis.scene import SceneConfig, table_tennis_mjcf
+from envs.table_tennis.stroke import paddle_kinematics, racket_restitution
 from replan_torch import ReplanningPolicy
-from replan_torch.robots.wam import WAMParams
+from replan_torch.robots.wam import WAMParams, limit_rate
 
 # The cannon without noise: the nominal ball the demonstration was planned for.
 CLEAN = TableTennisConfig(cannon_pos_std=1e-9, cannon_vel_std=(1e-9,) * 3, cannon_spin_std=0.0)
@@ -21,6 +21,7 @@ def _rebounds(drops_mm, part="ball"):
     sim = BatchedMuJoCo(mujoco.MjModel.from_xml_string(table_tennis_mjcf(sc, part=part)), nthread=1)
     z = sim.qpos.start + (7 if part == "full" else 0) + 2
     states = np.tile(sim.default_state(), (len(drops_mm), 1))
+    states[:, z - 2] = 0.5  # on the robot's half, clear of the net
     states[:, z] = sc.table_top + sc.ball_radius + np.asarray(drops_mm) / 1000
     heights = sim.run(states, nstep=round(1.2 / sc.timestep)).states[:, :, z] - sc.table_top - sc.ball_radius
     first = heights[:, : round(0.8 / sc.timestep)].argmin(1)
@@ -58,6 +59,60 @@ def test_fast_ball_does_not_pass_through_the_racket():
     assert not seg.unstable.any()
 
 
+@pytest.mark.parametrize("part", ["ball", "full", "flight"])
+def test_the_net_stops_a_low_ball_and_lets_a_high_one_pass(part):
+    """The net is a contact body in every part of the scene (the return flight's too)."""
+    sc = SceneConfig()
+    sim = BatchedMuJoCo(mujoco.MjModel.from_xml_string(table_tennis_mjcf(sc, part=part)), nthread=1)
+    ball = sim.qpos.start + (7 if part == "full" else 0)
+    vel = sim.qvel.start + (7 if part == "full" else 0)
+    net_top = sc.table_top + sc.net_height
+    states = np.tile(sim.default_state(), (3, 1))
+    for row, (z, speed) in enumerate([(net_top - 0.06, 5.0), (net_top - 0.06, 12.0), (net_top + 0.15, 5.0)]):
+        states[row, ball : ball + 3] = (-0.5, 0.0, z)  # the ball's centre below / above the net's top
+        states[row, vel : vel + 3] = (speed, 0.0, 0.0)
+    timestep = sc.flight_timestep if part == "flight" else sc.timestep
+    seg = sim.run(states, nstep=round(0.25 / timestep))
+    x = seg.states[:, :, ball]
+    assert x[0].max() < 0.004 + sc.ball_radius and x[1].max() < 0.004 + sc.ball_radius  # stopped by the net
+    assert x[2, -1] > 0.5  # flew over it
+    assert np.abs(seg.states[:2, :, vel : vel + 3]).max() < 12.5 and not seg.unstable.any()
+
+
+def test_the_nominal_ball_clears_the_net_and_launches_into_it_are_drawn_again():
+    sc = SceneConfig()
+    task = prepare(CLEAN)
+    sim = BatchedMuJoCo(mujoco.MjModel.from_xml_string(task.xml["ball"]), nthread=1)
+    state = sim.default_state()
+    state[1:4], state[8:11] = CLEAN.cannon_pos, CLEAN.cannon_vel
+    path = sim.run(state[None], nstep=round(0.5 / sc.timestep)).states[0]
+    at_net = int(np.argmax(path[:, 1] > 0))
+    assert path[at_net, 3] - sc.ball_radius - (sc.table_top + sc.net_height) >= 0.10  # clears by >= 10 cm
+    # A cannon aimed low: most of its balls hit the net; each is drawn again until it clears.
+    low = TableTennisConfig(cannon_vel=(7.0, 0.3, 0.45), cannon_vel_std=(0.3, 0.2, 0.3))
+    env = TableTennisEnv(n_envs=40, n_plans=1, config=low, seed=0, nthread=1)
+    env.record = True
+    td = _mean_rollout(env, low)
+    redrawn = td["next", "redrawn"][:, -1].squeeze(-1)
+    assert float(redrawn.sum()) >= 10 and float(redrawn.max()) >= 1
+    for flight in (env.trajectory[0]["ball"], env.trajectory[1]["ball"]):
+        near = np.abs(flight[..., 0]) <= 0.004 + sc.ball_radius
+        assert not (near & (flight[..., 2] - sc.table_top - sc.net_height <= sc.ball_radius)).any()
+    env.close()
+
+
+def test_the_stroke_uses_the_simulated_racket_restitution():
+    task = prepare(CLEAN)
+    speeds = np.array([2.0, 5.0, 10.0, 15.0])
+    e = racket_restitution(CLEAN.scene, task.stroke.q_hit, speeds)
+    assert ((e > 0.75) & (e < 0.95)).all()  # a lively racket, as MuJoCo simulates it
+    assert np.ptp(e) < 0.05  # nearly independent of the speed
+    assert 0.75 < task.stroke.restitution < 0.95
+    grid = np.linspace(2.0, 15.0, 14)
+    near = np.interp(task.stroke.restitution, np.sort(racket_restitution(CLEAN.scene, task.stroke.q_hit, grid)), grid)
+    assert 2.0 <= near <= 15.0
+
+
 def test_paddle_kinematics_match_mujoco():
     sc, wam = SceneConfig(), WAMParams()
     model = mujoco.MjModel.from_xml_string(table_tennis_mjcf(sc, part="full"))
@@ -92,14 +147,70 @@ def test_env_specs_and_the_demonstrated_stroke_returns_the_nominal_ball():
     td = _mean_rollout(env, CLEAN)
     last = td["next"][:, -1]
     assert bool((last["hit"] == 1).all() and (last["returned"] == 1).all())
-    assert float(last["landing_error"].max()) < 0.05  # lands within 5 cm of the target
-    assert float(td["next", "reward"].sum(1).min()) > -0.03
-    assert not bool(last["unstable"].any())
-    # The filter's uncertainty (the last context entry) jumps with the bounce (between the
-    # first and the second plan) and shrinks again as the camera sees the ball fly on.
+    # Within 10 cm of the target: the planner's mirror law ignores the servos' tracking of a
+    # wrist-heavy swing (the swing that fits the acceleration limits), measured 8 cm.
+    assert float(last["landing_error"].max()) < 0.10
+    assert float(td["next", "reward"].sum(1).min()) > -0.06
+    assert not bool(last["unstable"].any()) and float(last["rate_limited"].max()) == 0.0  # a feasible swing
+    # The filter's uncertainty (the last context entry) shrinks while the camera sees the ball
+    # fly (first to second plan) and jumps with the bounce (between the second and the third).
     trace = td["context"][..., -1]
-    assert bool((trace[:, 1] > trace[:, 0]).all() and (trace[:, 2] < 0.5 * trace[:, 1]).all())
+    assert bool((trace[:, 1] < trace[:, 0]).all() and (trace[:, 2] > trace[:, 1]).all())
     env.close()
+
+
+def test_the_filter_assumes_one_noise_level_and_starts_after_the_detection_delay():
+    env = TableTennisEnv(n_envs=8, n_plans=1, seed=4, nthread=1)
+    env.record = True
+    env.reset()
+    assert env.meas_std.std() > 0.003  # the cameras' true noise differs from ball to ball ...
+    assert bool((env.ekf.meas_std == env.config.filter_meas_std).all())  # ... the filter is not told
+    flight, t = env.trajectory[0]["ball"], env.trajectory[0]["t"]
+    first = env.estimates[0][:, :3].numpy()
+    seen = flight[:, int(np.argmin(np.abs(t[0] - env.config.detection_delay)))]
+    assert np.abs(first - seen).max() < 0.15 and np.linalg.norm(first - env.launch_pos, axis=1).min() > 0.2
+    assert bool((env.estimates[0][:, 3:] == 0).all())  # the generic prior: no velocity known
+    env.close()
+
+
+def test_joint_limits_are_enforced_on_the_commanded_trajectory():
+    wam = WAMParams()
+    dt = 0.002
+    vmax, amax = np.array(wam.velocity_limit), np.array(wam.accel_limit)
+    # A feasible target passes unchanged; a jump is followed within the limits, smoothly.
+    t = torch.arange(1, 301, dtype=torch.float64)[:, None] * dt
+    speed = (0.4 * torch.cos(2 * t)).expand(-1, 7)[None]
+    slow = torch.cumsum(speed * dt, -2)  # integrated as the DMP does: q_t = q_(t-1) + dt qd_t
+    start = torch.zeros(1, 7, dtype=torch.float64)
+    q, qd, hit = limit_rate(slow, speed, start, torch.full((1, 7), 0.4, dtype=torch.float64), wam, dt)
+    assert torch.allclose(q, slow, atol=1e-12) and not bool(hit.any())
+    jump = torch.ones(1, 600, 7, dtype=torch.float64)  # 1 rad at once; J1 needs 0.77 s at its limit
+    q, qd, hit = limit_rate(
+        jump,
+        torch.zeros_like(jump),
+        torch.zeros(1, 7, dtype=torch.float64),
+        torch.zeros(1, 7, dtype=torch.float64),
+        wam,
+        dt,
+    )
+    v = np.diff(np.concatenate([np.zeros((1, 1, 7)), q.numpy()], 1), axis=1) / dt
+    a = np.diff(np.concatenate([np.zeros((1, 1, 7)), v], 1), axis=1) / dt
+    assert (np.abs(v) <= vmax * (1 + 1e-9)).all() and (np.abs(a) <= amax * (1 + 1e-6)).all() and bool(hit.any())
+    assert np.abs(q[0, -1].numpy() - 1.0).max() < 0.01 and float(q.max()) < 1.02  # gets there, overshoot < 2 %
+    # In the env: the late single plan compresses the swing 4.5x; its command keeps to the limits.
+    env = TableTennisEnv(n_envs=3, n_plans=1, config=CLEAN, seed=0, nthread=1, late_start=True)
+    env.record = True
+    last = _mean_rollout(env, CLEAN)["next"][:, -1]
+    q_des = env.trajectory[1]["q_des"]
+    v = np.diff(q_des, axis=1) / dt
+    a = np.diff(v, axis=1) / dt
+    assert (np.abs(v) <= vmax * (1 + 1e-6)).all() and (np.abs(a) <= amax * (1 + 1e-6)).all()
+    assert float(last["rate_limited"].min()) > 0.5 and float(last["returned"].max()) == 0.0
+    env.close()
+    with pytest.raises(ValueError, match="late_start plans once"):
+        TableTennisEnv(n_envs=2, n_plans=2, late_start=True)
+    with pytest.raises(ValueError, match="exceeds the WAM's limits"):
+        prepare(TableTennisConfig(pre_hit=0.2))
 
 
 def test_replanned_setpoints_stay_continuous():
@@ -180,6 +291,8 @@ def test_more_learns_to_hit_more_balls(tmp_path):
     )
     out = run_trial(cfg, tmp_path, progress=False)
     ret, hits = out["history"]["mean_return"], out["history"]["hit_rate"]
-    assert sum(ret[-5:]) / 5 > sum(ret[:5]) / 5 + 0.25, ret
-    assert sum(hits[-5:]) / 5 > sum(hits[:5]) / 5 + 0.1, hits
+    # Slow within the joint limits (a replanned goal saturates the shoulder's acceleration),
+    # but clear: the demonstration's mean hits 48 % of these balls.
+    assert sum(ret[-5:]) / 5 > sum(ret[:5]) / 5 + 0.1, ret
+    assert out["eval"]["hit_rate"] > 0.58, out["eval"]
     assert out["eval"]["unstable_rate"] == 0.0

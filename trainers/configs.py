@@ -109,6 +109,14 @@ class TrialConfig:
     checkpoint_every: int = _option(50, "iterations between checkpoints", _integer(1), identity=False)
     sim_threads: int = _option(0, "MuJoCo threads per trial (0: cores / workers)", _integer(0), identity=False)
     domain: str = _option("pretrain", "ball catching domain: pretrain or deploy", _choice("pretrain", "deploy"))
+    trace: str = _option(
+        "auto",
+        "table tennis: the filter covariance's trace in the context: on, off, or auto (on with replanning)",
+        _choice("auto", "on", "off"),
+    )
+    late_start: bool = _option(
+        False, "table tennis: plan once at the last replanning time (the late single plan; n_plans 1)", _boolean
+    )
     init_from: str = _option(
         "",
         "configuration whose trained K, b (same seed) start this one; Sigma = init_std^2 I",
@@ -130,6 +138,8 @@ class TrialConfig:
             raise ValueError(f"variant must be {self.task!r} for task {self.task!r}, got {self.variant!r}")
         if self.oracle and self.task != "hole_reaching":
             raise ValueError(f"oracle exists for hole_reaching only, got task {self.task!r}")
+        if self.late_start and (self.task != "table_tennis" or self.n_plans != 1):
+            raise ValueError("late_start is a table_tennis option with n_plans 1")
         if self.replan_mode == "add" and self.stationary and self.n_plans > 1:
             raise ValueError("replan_mode 'add' needs stationary false (its later blocks hold increments)")
 
@@ -158,11 +168,17 @@ def _hole_reaching(variant: str, replans: tuple[int, ...], **common) -> list[Tri
 
 
 def _table_tennis(replans: int, **common) -> list[TrialConfig]:
-    """§5.3: no replanning vs a non-stationary policy whose context adds the filter's trace."""
+    """§5.3: no replanning vs a non-stationary policy whose context adds the filter's trace,
+    with the ablations that separate what the trace and what the timing buy: no replanning
+    with the trace, replanning without it, and one plan at the last replanning time."""
     base = TrialConfig(task="table_tennis", variant="table_tennis", init_std=0.1, **common)
+    ns = f"table_tennis/nonstationary-r{replans}"
     return [
         replace(base, name="table_tennis/no-replanning", n_plans=1),
-        replace(base, name=f"table_tennis/nonstationary-r{replans}", n_plans=replans + 1),
+        replace(base, name=ns, n_plans=replans + 1),
+        replace(base, name=f"{ns}-no-trace", n_plans=replans + 1, trace="off"),
+        replace(base, name="table_tennis/no-replanning-trace", n_plans=1, trace="on"),
+        replace(base, name="table_tennis/late-single-plan", n_plans=1, late_start=True),
     ]
 
 
@@ -209,9 +225,10 @@ def experiments() -> dict[str, Experiment]:
         ),
         "table_tennis": Experiment(
             _table_tennis(2, n_iterations=TT_SHORT_ITERATIONS, n_samples=100, buffer_size=500, n_eval=500),
-            n_trials=5,
-            description=f"thesis §5.3 shortened to fit a 2-core machine: 5 trials x {TT_SHORT_ITERATIONS} "
-            "iterations x 100 samples (last 500 kept), no replanning vs non-stationary with 2 replans",
+            n_trials=7,
+            description=f"thesis §5.3 shortened to fit a 2-core machine: 7 trials x {TT_SHORT_ITERATIONS} "
+            "iterations x 100 samples (last 500 kept), no replanning vs non-stationary with 2 replans, and the "
+            "ablations (trace on/off, the late single plan)",
         ),
         "ball_catching": Experiment(
             _ball_catching(n_samples=40, buffer_size=400, init_std=0.05, n_eval=500),
@@ -224,6 +241,6 @@ def experiments() -> dict[str, Experiment]:
             _table_tennis(2, n_iterations=1000, n_samples=100, buffer_size=500, n_eval=1000),
             n_trials=7,
             description="thesis §5.3: 7 trials x 1000 iterations x 100 samples (last 500 kept), "
-            "no replanning vs non-stationary with 2 replans",
+            "no replanning vs non-stationary with 2 replans, and the ablations",
         ),
     }

@@ -59,7 +59,16 @@ def make_env(cfg: TrialConfig, n_envs: int, seed: int):
     if cfg.task == "table_tennis":
         from envs.table_tennis import TableTennisEnv
 
-        return TableTennisEnv(n_envs, cfg.n_plans, replan_mode=cfg.replan_mode, seed=seed, nthread=threads)
+        trace = {"auto": None, "on": True, "off": False}[cfg.trace]
+        return TableTennisEnv(
+            n_envs,
+            cfg.n_plans,
+            trace_context=trace,
+            replan_mode=cfg.replan_mode,
+            seed=seed,
+            nthread=threads,
+            late_start=cfg.late_start,
+        )
     if cfg.task == "ball_catching":
         from envs.ball_catching import BallCatchingEnv
 
@@ -80,9 +89,11 @@ def make_env(cfg: TrialConfig, n_envs: int, seed: int):
 
 def outcomes(batch) -> dict[str, float]:
     """Episode outcomes of a MuJoCo task's batch ``[n, n_plans]``. Table tennis: hit and
-    return rates and the landing error of the returned balls (NaN when none came back);
-    ball catching: catch rate, mean closest ball-cup distance, how often the +-10 degree
-    limit was hit and the mean peak torque (share of the limit)."""
+    return rates, the landing error of the returned balls (NaN when none came back) and the
+    launches redrawn because they hit the net; ball catching: catch rate, mean closest
+    ball-cup distance, how often the +-10 degree limit was hit and the mean peak torque
+    (share of the limit); both: the share of control steps the joint velocity and
+    acceleration limits changed."""
     last = batch["next"][:, -1]
     keys = last.keys()
     out = {}
@@ -100,9 +111,15 @@ def outcomes(batch) -> dict[str, float]:
             "min_distance": float(last["min_distance"].mean()),
             "limit_rate": float(last["limit_hit"].mean()),
             "peak_torque": float(last["peak_torque"].mean()),
+            "torque_jump": float(last["torque_jump"].mean()),
+            "max_excursion": float(last["max_excursion"].mean()),
         }
     if "unstable" in keys:
         out["unstable_rate"] = float(last["unstable"].mean())
+    if "rate_limited" in keys:  # share of control steps whose command the joint limits changed
+        out["rate_limited"] = float(last["rate_limited"].mean())
+    if "redrawn" in keys:  # launches drawn again per episode (their balls hit the net)
+        out["redrawn"] = float(last["redrawn"].mean())
     return out
 
 

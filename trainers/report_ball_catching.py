@@ -148,7 +148,7 @@ def page(run: Path, summary: dict, command: str, note: str, docs: Path) -> str:
         "goal (3 planning steps, 84 parameters); setpoints are limited to ±10° around the start. Wall time "
         f"{summary['wall_seconds'] / 60:.1f} min on this 2-core machine.",
         "",
-        "The shift from pretraining to deployment (`envs/ball_catching.py`, `make_domain`):",
+        "The shift from pretraining to deployment (`envs/ball_catching/env.py`, `make_domain`):",
         "",
         "| | pretraining | deployment |",
         "|---|---|---|",

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import torch
 
-from envs.table_tennis_plots import plot_paths_3d, record_episode, render_episode
+from envs.table_tennis.plots import plot_paths_3d, record_episode, render_episode
 from trainers.report_common import checkpoints_lacking, fmt, header, trial_policy
 
 OUTCOMES = ("hit_rate", "return_rate", "landing_error")
@@ -112,7 +112,7 @@ def page(run: Path, summary: dict, command: str, note: str, docs: Path) -> str:
         f"thread each); the thesis protocol (7 trials x 1000 iterations, `--experiment table_tennis_thesis`) "
         f"would take about {full:.1f} h here.",
         "",
-        "The task (`envs/table_tennis.py`): a cannon shoots balls with noisy position, velocity and spin; the "
+        "The task (`envs/table_tennis/`): a cannon shoots balls with noisy position, velocity and spin; the "
         "camera's noise level is drawn per ball; an EKF filters it. The first plan is made 0.4 s before the "
         "nominal hit, before the bounce; the non-stationary policy replans twice after it, with the filter's "
         "newer estimate and its covariance's trace in the context. Reward: miss `-2 - min(d, 1)`, hit but not "

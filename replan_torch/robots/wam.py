@@ -31,6 +31,15 @@ class WAMParams:
     upper: tuple[float, ...] = (2.6, 2.0, 2.8, 3.1, 1.24, 1.6, 3.0)
     mass: tuple[float, ...] = (10.7677, 3.8749, 1.8023, 2.1727, 0.3566, 0.4092, 0.0755)
     torque_limit: tuple[float, ...] = (150.0, 125.0, 40.0, 60.0, 5.0, 5.0, 2.0)
+    # Joint velocity (rad/s) and acceleration (rad/s^2) bounds of the commanded trajectory.
+    # Barrett publishes no per-joint figures (its manual gives position and torque limits;
+    # its safety board trips at 1 m/s measured 350 mm from the elbow, configurable). These
+    # are the empirically determined limits of a real WAM swinging a racket, from the
+    # MoveIt configuration of CORE Robotics Lab's wheelchair tennis robot
+    # (software/wam_moveit/config/joint_limits.yaml), the fastest published set found;
+    # the OpenWAM driver's defaults (2.5 rad/s) are deliberately conservative.
+    velocity_limit: tuple[float, ...] = (3.5, 6.3, 10.0, 10.0, 24.0, 19.0, 27.0)
+    accel_limit: tuple[float, ...] = (6.82, 11.5, 17.0, 21.5, 84.0, 110.0, 100.0)
     # PD gains of the position servos: chosen for this simulation, not from the manual.
     kp: tuple[float, ...] = (900.0, 2500.0, 600.0, 500.0, 50.0, 50.0, 8.0)
     kd: tuple[float, ...] = (10.0, 20.0, 5.0, 2.0, 0.5, 0.5, 0.05)
@@ -120,6 +129,45 @@ def wam_actuators_xml(p: WAMParams | None = None, ctrl_limited: bool = True) -> 
         + f'forcerange="{-p.torque_limit[i]:.6g} {p.torque_limit[i]:.6g}" forcelimited="true"/>'
         for i in range(N_JOINTS)
     )
+
+
+def limit_rate(
+    q_target: Tensor,
+    qd_target: Tensor,
+    q0: Tensor,
+    qd0: Tensor,
+    p: WAMParams | None = None,
+    dt: float = 0.002,
+    catch_up: int = 10,
+) -> tuple[Tensor, Tensor, Tensor]:
+    """The commanded trajectory that follows ``q_target, qd_target [B, T, 7]`` as closely as
+    the joint velocity and acceleration limits allow, from the command state ``q0, qd0 [B, 7]``.
+
+    Each control step asks for the target's velocity plus a correction that closes the
+    position error over ``catch_up`` steps (a first-order follower: no chatter after a
+    limit let go), but never faster than it could still brake to a stop at the target
+    (``sqrt(2 a |e|)``: no overshoot), bounded by the acceleration limit around the previous
+    velocity and by the velocity limit. A target that respects the limits (``q_t = q_{t-1} + dt qd_t``, as the
+    DMP integrates) is returned unchanged. Returns positions and velocities ``[B, T, 7]``
+    and which steps a limit changed ``[B, T]``.
+    """
+    p = p or WAMParams()
+    vmax = torch.tensor(p.velocity_limit, dtype=q_target.dtype)
+    amax = torch.tensor(p.accel_limit, dtype=q_target.dtype)
+    dv = amax * dt
+    q, qd = q0.to(q_target.dtype), qd0.to(q_target.dtype)
+    qs, qds, hit = [], [], []
+    for t in range(q_target.shape[-2]):  # a recursion in time; batched over episodes and joints
+        v_t = qd_target[..., t, :]
+        err = q_target[..., t, :] - q - dt * v_t
+        closing = torch.minimum(err.abs() / (catch_up * dt), torch.sqrt(2 * amax * err.abs()))
+        want = v_t + torch.sign(err) * closing
+        v = torch.minimum(torch.maximum(want, qd - dv), qd + dv).clamp(-vmax, vmax)
+        hit.append(((v - want).abs() > 1e-9).any(-1))
+        q, qd = q + v * dt, v
+        qs.append(q)
+        qds.append(v)
+    return torch.stack(qs, -2), torch.stack(qds, -2), torch.stack(hit, -1)
 
 
 def servo_command(q_desired: Tensor, qd_desired: Tensor, p: WAMParams | None = None) -> Tensor:

@@ -2,7 +2,7 @@
 
 A ball cannon behind the opponent's end shoots a ball (noisy position, velocity and
 spin) that bounces once on the robot's half. A ceiling-mounted WAM with a racket follows a
-DMP (imitated from a planned forehand, :mod:`envs.table_tennis_stroke`) through PD servos
+DMP (imitated from a planned forehand, :mod:`envs.table_tennis.stroke`) through PD servos
 with velocity feed-forward and torque limits, and must return the ball to a target point
 on the opponent's half. The policy's action is the DMP's goal (7 joint angles).
 
@@ -10,7 +10,8 @@ Timeline of an episode (times from the launch):
     ``0 .. t_1``: the ball flies, a camera measures its position every ``camera_dt`` with
     Gaussian noise (its level drawn per episode), an EKF filters it; the arm waits.
     ``t_1 = t_hit - pre_hit``: the stroke starts, *before* the bounce, because the arm
-    needs that long to reach the ball (torque limits); first planning step.
+    needs that long to reach the ball (its joint acceleration limits, enforced on the
+    commanded trajectory); first planning step.
     ``t_2 .. t_rho``: replanning steps, spaced uniformly up to ``last_replan_lead`` before
     the nominal hit, each with the filter's newer estimate.
     ``t_hit + end_after_hit``: the simulation of the stroke ends; a returned ball's flight
@@ -30,7 +31,8 @@ near the target are rewarded in that order:
     returned (over the net onto the opponent's half): ``-min(e, 2) / 2``;
     a simulation that went unstable: ``-3``, and it is counted in ``"unstable"``.
 The final step also carries ``hit``, ``returned``, ``landing_error`` (``min(e, 2)`` of a hit
-ball, else 0) and ``unstable``.
+ball, else 0), ``unstable`` and ``redrawn`` (how often the cannon's launch was drawn again
+because its ball hit the net on the way in: such a launch is no episode).
 """
 
 from __future__ import annotations
@@ -47,12 +49,12 @@ from replan_torch.ball_filter import BallModel, fit_ball_model
 from replan_torch.dmp import DMP
 from replan_torch.robots.wam import N_JOINTS
 
-from .ball_task import BallTaskEnv
-from .mujoco_batch import BatchedMuJoCo, Segment
-from .table_tennis_scene import SceneConfig, table_tennis_mjcf
-from .table_tennis_stroke import Stroke, plan_stroke
+from ..ball_task import BallTaskEnv
+from ..mujoco_batch import BatchedMuJoCo, Segment
+from .scene import SceneConfig, table_tennis_mjcf
+from .stroke import Stroke, plan_stroke
 
-EPISODE_INFO = ("hit", "returned", "landing_error", "unstable")
+EPISODE_INFO = ("hit", "returned", "landing_error", "unstable", "redrawn")
 
 
 @dataclass(frozen=True)
@@ -61,20 +63,30 @@ class TableTennisConfig:
 
     scene: SceneConfig = field(default_factory=SceneConfig)
     cannon_pos: tuple[float, float, float] = (-1.75, -0.1, 1.2)
-    cannon_vel: tuple[float, float, float] = (7.0, 0.3, 0.5)
+    cannon_vel: tuple[float, float, float] = (7.0, 0.3, 0.9)  # the nominal ball clears the net by 13 cm
     cannon_pos_std: float = 0.02
     cannon_vel_std: tuple[float, float, float] = (0.3, 0.2, 0.2)
     cannon_spin_std: float = 60.0  # rad/s about each axis: unobservable, bends flight and bounce
     target: tuple[float, float] = (-0.7, 0.0)  # on the opponent's half
     hit_x: float = 1.4  # the demonstration hits the nominal ball in this plane
     return_flight_time: float = 0.55
-    pre_hit: float = 0.4  # stroke start to hit: the first plan is made before the bounce
-    post_hit: float = 0.25
+    # Stroke start to hit. Within the WAM's acceleration limits the swing needs at least
+    # ~0.38 s, far more than the 0.21 s from the nominal bounce to the hit: the first plan
+    # must be made before the bounce (measured by planning shorter swings: plan_stroke refuses
+    # them; python benchmarks/table_tennis_limits.py prints the table).
+    pre_hit: float = 0.45
+    post_hit: float = 0.45  # the follow-through to rest (the simulation ends end_after_hit after the hit)
     control_dt: float = 0.002  # the servo setpoints' rate (500 Hz, the WAM's)
     camera_dt: float = 0.01
     meas_std_range: tuple[float, float] = (0.005, 0.03)  # per episode: lighting, distance
     filter_accel_std: float = 0.5  # white process noise for the spin the model lacks (measured best)
     filter_bounce_std: float = 0.5
+    # The filter is not told each ball's camera noise: it assumes one level for all (inside
+    # meas_std_range) and starts after a detection delay from a generic prior that knows
+    # neither the launch point nor the cannon's aim.
+    filter_meas_std: float = 0.02
+    detection_delay: float = 0.05
+    prior_velocity_std: float = 10.0  # m/s about zero, on every axis
     last_replan_lead: float = 0.1
     end_after_hit: float = 0.1
     landing_horizon: float = 1.2
@@ -97,6 +109,8 @@ class Prepared:
     ball_model: BallModel
     stroke: Stroke
     hit_time: float  # nominal, from the launch
+    net_time: float  # the nominal ball crosses the net's plane, from the launch
+    bounce_time: float  # the nominal ball bounces on the robot's half, from the launch
     dmp: DMP
     weights: Tensor  # [7, n_basis]
     goal: Tensor  # [7]
@@ -137,11 +151,18 @@ def prepare(cfg: TableTennisConfig) -> Prepared:
     )
     dmp = make_dmp(cfg)
     weights, goal = dmp.imitate(stroke.q)
-    return Prepared(xml, ball_model, stroke, hit_time, dmp, weights, goal)
+    net_time = float(times[int(np.argmax(seg.states[0, :, 1] > 0))])
+    vz = seg.states[0, :, 10]
+    bounce_time = float(times[int(np.argmax((vz[1:] > 0) & (vz[:-1] < 0))) + 1])
+    return Prepared(xml, ball_model, stroke, hit_time, net_time, bounce_time, dmp, weights, goal)
 
 
-def make_dmp(cfg: TableTennisConfig) -> DMP:
-    duration = cfg.pre_hit + cfg.post_hit
+def make_dmp(cfg: TableTennisConfig, pre_hit: float | None = None) -> DMP:
+    """The stroke's DMP. With a shorter ``pre_hit`` the same weights replay the whole stroke
+    faster, time-scaled so that the hit comes ``pre_hit`` after its start (a DMP's shape does
+    not depend on its time constant)."""
+    pre = cfg.pre_hit if pre_hit is None else pre_hit
+    duration = (cfg.pre_hit + cfg.post_hit) * pre / cfg.pre_hit
     return DMP(N_JOINTS, cfg.n_basis, cfg.control_dt, duration, cfg.dmp_alpha_s, cfg.dmp_damping)
 
 
@@ -153,6 +174,9 @@ class TableTennisEnv(BallTaskEnv):
         n_plans: planning steps ``rho`` (1 = plan once at the stroke's start).
         trace_context: append the trace of the filter's covariance to the context
             (default: with replanning, as the thesis's non-stationary policy).
+        late_start: plan once, at the last replanning time (``last_replan_lead`` before the
+            nominal hit), and play the stroke in the time left (the *late single plan*
+            baseline: the best information, the least time); needs ``n_plans = 1``.
         replan_mode: ``"replace"`` (``g_k = action``) or ``"add"`` (``g_k = g_{k-1} + action``).
         config: the task's constants.
         seed: seed of the env's own random generator (cannon, camera).
@@ -176,21 +200,26 @@ class TableTennisEnv(BallTaskEnv):
         config: TableTennisConfig | None = None,
         seed: int | None = None,
         nthread: int | None = None,
+        late_start: bool = False,
     ) -> None:
         self.config = cfg = config or TableTennisConfig()
         self.task = task = prepare(cfg)
+        if late_start and n_plans != 1:
+            raise ValueError(f"late_start plans once: n_plans must be 1, got {n_plans}")
+        self.late_start = bool(late_start)
+        pre_hit = cfg.last_replan_lead if late_start else cfg.pre_hit
         self.trace_context = n_plans > 1 if trace_context is None else bool(trace_context)
         super().__init__(
             n_envs,
             n_plans,
             replan_mode,
             task.xml,
-            task.dmp,
+            make_dmp(cfg, pre_hit) if late_start else task.dmp,
             task.weights,
             task.goal,
             task.stroke.q[0],
             task.hit_time,
-            cfg.pre_hit,
+            pre_hit,
             cfg.last_replan_lead,
             cfg.end_after_hit,
             cfg.control_dt,
@@ -203,8 +232,21 @@ class TableTennisEnv(BallTaskEnv):
             info_keys=EPISODE_INFO,
             seed=seed,
             nthread=nthread,
+            filter_meas_std=cfg.filter_meas_std,
+            detection_delay=cfg.detection_delay,
         )
         self.flight_sim = BatchedMuJoCo(mujoco.MjModel.from_xml_string(task.xml["flight"]), nthread)
+        # Launches are checked until well after the nominal ball has passed the net.
+        self.launch_check_steps = round((task.net_time + 0.15) / cfg.scene.timestep)
+
+    def _launch_ok(self, states: np.ndarray) -> np.ndarray:
+        """A launch is an episode only if its ball passes the net without touching it: a
+        ball that hits the net on its way in is the cannon's miss, drawn again."""
+        sc = self.config.scene
+        x, z = states[:, :, 1], states[:, :, 3]
+        near = np.abs(x) <= 0.004 + sc.ball_radius  # the net's half-thickness plus the ball's radius
+        low = near & (z - (sc.table_top + sc.net_height) <= sc.ball_radius)
+        return (x[:, -1] > 0.004 + sc.ball_radius) & ~low.any(1)
 
     def _launch(self, n: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         cfg = self.config
@@ -216,7 +258,7 @@ class TableTennisEnv(BallTaskEnv):
         return pos, vel, spin, meas_std
 
     def _prior_velocity(self) -> tuple[Tensor, float]:
-        return torch.tensor(self.config.cannon_vel, dtype=torch.float64), 3 * max(self.config.cannon_vel_std)
+        return torch.zeros(3, dtype=torch.float64), self.config.prior_velocity_std
 
     def _context(self) -> Tensor:
         parts = [self.mean]
@@ -278,6 +320,7 @@ class TableTennisEnv(BallTaskEnv):
             "returned": returned.float()[:, None],
             "landing_error": torch.where(hit, 2 * capped, 0.0).float()[:, None],
             "unstable": unstable.float()[:, None],
+            "redrawn": self.redrawn.float()[:, None],
         }
         return reward.float()[:, None], info
 

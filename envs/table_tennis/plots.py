@@ -13,8 +13,8 @@ import numpy as np
 import torch
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from .rendering import render_offscreen
-from .table_tennis import TableTennisEnv
+from ..rendering import render_offscreen
+from .env import TableTennisEnv
 
 
 def record_episode(env: TableTennisEnv, policy) -> dict:

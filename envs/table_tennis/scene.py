@@ -6,13 +6,15 @@ cannon's) ``x < 0``; the net stands at ``x = 0``. A ceiling-mounted WAM hangs be
 robot's end with a racket on its last link.
 
 Contacts: every geom has collisions off; the only contacts are the explicit ``<pair>``s
-ball-table and ball-racket, so the arm cannot knock the ball off its path and the solver
-has little to do. The recipe (timestep, air, solver settings, ball-table contact) is SPEC
-§6.2's, with two changes measured by ``python benchmarks/mujoco_contact.py``: the ball's
-``fluidcoef`` (:data:`BALL_FLUIDCOEF`; with MuJoCo's default drag, twice the real one, the
-SPEC's ball-table contact rebounds 231 mm from 305 mm, with real drag 250 mm, inside the
+ball-table, ball-net (in every part, the return flight's too) and ball-racket, so the arm
+cannot knock the ball off its path and the solver has little to do. The recipe (timestep,
+air, solver settings, ball-table contact) is SPEC §6.2's, with two changes measured by
+``python benchmarks/mujoco_contact.py``: the ball's ``fluidcoef``
+(:data:`envs.ball_scene.BALL_FLUIDCOEF`; with MuJoCo's default drag, twice the real one,
+the SPEC's ball-table contact rebounds 231 mm from 305 mm, with real drag 250 mm, inside the
 240-260 mm rule) and ball-racket ``solref="0.02 0.05"`` (the SPEC's ``0.04 0.05`` lets a
-20 m/s ball pass the racket).
+20 m/s ball pass the racket). The net's contact is critically damped and stiff enough to
+stop a 12 m/s ball (``net_solref``).
 """
 
 from __future__ import annotations
@@ -21,15 +23,7 @@ from dataclasses import dataclass
 
 from replan_torch.robots.wam import WAMParams, wam_actuators_xml, wam_body_xml
 
-# Far below the world: MuJoCo resets an unstable simulation to the model's default pose,
-# so a ball found near here was reset, not simulated (see envs/mujoco_batch.py).
-BALL_SENTINEL_Z = -100.0
-# MuJoCo's ellipsoid fluid model (blunt drag, slender drag, angular drag, Kutta lift,
-# Magnus lift). Its blunt drag is rho C A v^2 without the usual 1/2, so a sphere's
-# C_d = 0.47 is 0.235 here (the default 0.5 decelerates a 6 m/s ball twice as fast as air
-# does), and its Magnus force rho C V (w x v) with C = 3/8 matches the lift of a spinning
-# ball, 1/2 rho A C_L v^2 with C_L ~ r w / v.
-BALL_FLUIDCOEF = "0.235 0.25 1.5 1.0 0.375"
+from ..ball_scene import ball_xml, scene_header
 
 
 @dataclass(frozen=True)
@@ -51,6 +45,7 @@ class SceneConfig:
     flight_timestep: float = 0.002  # the free flight after the stroke: no contacts to resolve
     table_solref: str = "0.064 0.02"
     racket_solref: str = "0.02 0.05"
+    net_solref: str = "0.004 1"  # critically damped, stiff enough to stop a 12 m/s ball at 2 ms steps
 
     @property
     def table_top(self) -> float:
@@ -78,27 +73,6 @@ def racket_xml(cfg: SceneConfig) -> str:
 PARTS = ("full", "ball", "flight")
 
 
-def scene_header(name: str, timestep: float) -> str:
-    """The opening of a ball scene: SPEC §6.2's physics (implicitfast, elliptic cones, air)
-    and the look of the pictures."""
-    return f"""<mujoco model="{name}">
-<compiler angle="radian" inertiafromgeom="true"/>
-<option timestep="{timestep}" integrator="implicitfast" cone="elliptic" density="1.2" viscosity="1.8e-5"
- gravity="0 0 -9.81"/>
-<visual><global offwidth="1280" offheight="960"/><headlight ambient="0.35 0.35 0.35"/></visual>
-<asset><texture type="skybox" builtin="gradient" rgb1="0.75 0.8 0.88" rgb2="0.3 0.32 0.38" width="64"
- height="64"/></asset>"""
-
-
-def ball_xml(radius: float, mass: float) -> str:
-    """The ball: a free body whose default position is the sentinel far below the world."""
-    return f"""<body name="ball" pos="0 0 {BALL_SENTINEL_Z}">
-<freejoint name="ball"/>
-<geom name="ball" type="sphere" size="{radius}" mass="{mass}" shellinertia="true"
- fluidshape="ellipsoid" fluidcoef="{BALL_FLUIDCOEF}" rgba="1 0.55 0 1"/>
-</body>"""
-
-
 def table_tennis_mjcf(cfg: SceneConfig | None = None, wam: WAMParams | None = None, part: str = "full") -> str:
     """The scene as MJCF.
 
@@ -118,6 +92,7 @@ def table_tennis_mjcf(cfg: SceneConfig | None = None, wam: WAMParams | None = No
     top, hl, hw = cfg.table_top, cfg.half_length, cfg.table_width / 2
     timestep = cfg.flight_timestep if part == "flight" else cfg.timestep
     robot = actuators = sensors = racket_pair = table_pair = ""
+    net_pair = f'<pair geom1="ball" geom2="net" solref="{cfg.net_solref}"/>'  # every part: the net is real
     if part == "full":
         robot = wam_body_xml(wam, mount="ceiling", tool=racket_xml(cfg), pos=cfg.robot_base, gravcomp=True)
         robot += (
@@ -151,7 +126,7 @@ def table_tennis_mjcf(cfg: SceneConfig | None = None, wam: WAMParams | None = No
 {robot}
 {ball_xml(cfg.ball_radius, cfg.ball_mass)}
 </worldbody>
-<contact>{table_pair}{racket_pair}</contact>
+<contact>{table_pair}{racket_pair}{net_pair}</contact>
 {actuators}
 {sensors}
 </mujoco>"""

@@ -24,7 +24,9 @@ times; a camera at 2 cm whose estimates reach the policy one frame (10 ms) late;
 Reward (at the last step): ``-(d / 0.1)^2 + 0.5 * caught``, ``d`` the closest distance of
 the ball's centre to the centre of the cup's opening; ``caught``: the ball ends inside the
 cup. The last step also reports ``min_distance``, ``limit_hit``, ``peak_torque`` (the
-largest servo torque over the torque limit) and ``unstable``.
+largest servo torque over the torque limit), ``torque_jump``, ``max_excursion`` and
+``unstable``. Where the box cuts the (rate-limited) trajectory the desired velocity is zero,
+as on the thesis's robot.
 """
 
 from __future__ import annotations
@@ -42,13 +44,12 @@ from replan_torch.ball_filter import BallModel, aim_velocity, ballistic_step
 from replan_torch.dmp import DMP
 from replan_torch.robots.wam import N_JOINTS, WAMParams, WAMToolKinematics
 
-from .ball_catching_scene import CatchSceneConfig, ball_catching_mjcf
-from .ball_task import BallTaskEnv
-from .mujoco_batch import Segment
-from .table_tennis_stroke import quintic
+from ..ball_task import BallTaskEnv, quintic
+from ..mujoco_batch import Segment
+from .scene import CatchSceneConfig, ball_catching_mjcf
 
-EPISODE_INFO = ("caught", "min_distance", "limit_hit", "peak_torque", "unstable")
-THROWS_FILE = Path(__file__).resolve().parent / "data" / "ball_catching_throws.csv"
+EPISODE_INFO = ("caught", "min_distance", "limit_hit", "peak_torque", "torque_jump", "max_excursion", "unstable")
+THROWS_FILE = Path(__file__).resolve().parents[1] / "data" / "ball_catching_throws.csv"
 DOMAINS = ("pretrain", "deploy")
 
 
@@ -221,7 +222,9 @@ class BallCatchingEnv(BallTaskEnv):
 
     Keys: ``"context"`` [3] (filtered ball position), ``"plan_step"`` [1], ``"action"``
     [7], ``("next", "reward")`` [1] and the outcomes ``"caught"``, ``"min_distance"``,
-    ``"limit_hit"``, ``"peak_torque"``, ``"unstable"`` [1] (zero before the last step).
+    ``"limit_hit"``, ``"peak_torque"``, ``"torque_jump"`` (the largest change of a servo's
+    torque within a control step, over its limit), ``"max_excursion"`` (the joints' largest
+    actual distance from the start, rad), ``"unstable"`` [1] (zero before the last step).
     """
 
     def __init__(
@@ -293,14 +296,27 @@ class BallCatchingEnv(BallTaskEnv):
     def _begin(self) -> None:
         self.min_distance = torch.full((self.n_envs,), float("inf"), dtype=torch.float64)
         self.peak_torque = torch.zeros(self.n_envs, dtype=torch.float64)
+        self.torque_jump = torch.zeros(self.n_envs, dtype=torch.float64)
+        self.excursion = torch.zeros(self.n_envs, dtype=torch.float64)
+        self._prev_torque = None
 
     def _observe(self, seg: Segment) -> None:
         ball = torch.as_tensor(seg.states[:, :, self.ball_qpos.start : self.ball_qpos.start + 3])
         sensors = torch.as_tensor(seg.sensors)
         distance = (ball - sensors[..., :3]).norm(dim=-1).amin(-1)
         self.min_distance = torch.minimum(self.min_distance, distance)
-        torque = (sensors[..., 9:16].abs() / self.torque_limit).amax((-1, -2))
-        self.peak_torque = torch.maximum(self.peak_torque, torque)
+        share = sensors[..., 9:16] / self.torque_limit  # servo torque over its limit, [B, T, 7]
+        self.peak_torque = torch.maximum(self.peak_torque, share.abs().amax((-1, -2)))
+        # The largest change of a servo torque within one control step (a share of its limit):
+        # the spikes a cut trajectory causes (thesis §6).
+        per_step = share[:, self.substeps - 1 :: self.substeps]
+        if self._prev_torque is not None:
+            per_step = torch.cat([self._prev_torque[:, None], per_step], 1)
+        if per_step.shape[1] > 1:
+            self.torque_jump = torch.maximum(self.torque_jump, per_step.diff(dim=1).abs().amax((-1, -2)))
+        self._prev_torque = per_step[:, -1]
+        q = torch.as_tensor(seg.states[:, :, 1 : 1 + N_JOINTS])
+        self.excursion = torch.maximum(self.excursion, (q - self.start_q).abs().amax((-1, -2)))
         self._last_sensors = sensors[:, -1]
 
     def inside_cup(self) -> Tensor:
@@ -324,10 +340,8 @@ class BallCatchingEnv(BallTaskEnv):
             "min_distance": self.min_distance.float()[:, None],
             "limit_hit": self.limited.float()[:, None],
             "peak_torque": self.peak_torque.float()[:, None],
+            "torque_jump": self.torque_jump.float()[:, None],
+            "max_excursion": self.excursion.float()[:, None],
             "unstable": unstable.float()[:, None],
         }
         return reward.float()[:, None], info
-
-
-if __name__ == "__main__":
-    print(f"wrote {write_throws()}")

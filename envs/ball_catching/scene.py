@@ -2,7 +2,7 @@
 
 A floor-mounted WAM on a pedestal holds a cup of primitive boxes (a floor plate and four
 walls) on its last link; a thrower stands about 3 m in front of it (``+x``). The ball is
-the table tennis ball of :mod:`envs.table_tennis_scene`, with the same air model.
+the table tennis ball of :mod:`envs.ball_scene`, with the same air model.
 
 The cup's opening is a square of half-width ``2 r`` (about twice the ball's radius, as
 the thesis's cup); a cup of boxes keeps a ball only if its contacts are soft and damped
@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 from replan_torch.robots.wam import WAMParams, wam_actuators_xml, wam_body_xml
 
-from .table_tennis_scene import ball_xml, scene_header
+from ..ball_scene import ball_xml, scene_header
 
 CUP_WALLS = ("cup_floor", "cup_wall_px", "cup_wall_nx", "cup_wall_py", "cup_wall_ny")
 

@@ -1,0 +1,76 @@
+"""Does the WAM's table tennis stroke have to start before the bounce? Swing lengths against
+the joint velocity and acceleration limits, and the late single plan.
+
+    python benchmarks/table_tennis_limits.py
+
+For swings (stroke start to hit) of several lengths, the planned demonstration's peak joint
+velocity and acceleration as shares of the WAM's limits (``WAMParams``; planning refuses a
+swing above 100 %), then the nominal ball with the demonstration's mean: hit and return
+with the early start (``pre_hit``) and with one plan at the last replanning time (the
+stroke compressed into the time left; the command limited).
+"""
+
+from __future__ import annotations
+
+import re
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import torch
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from benchmarks._timing import setup  # noqa: E402
+from envs.table_tennis import TableTennisConfig, TableTennisEnv, prepare  # noqa: E402
+from replan_torch import ReplanningPolicy  # noqa: E402
+from replan_torch.robots.wam import WAMParams  # noqa: E402
+
+
+def usage(cfg: TableTennisConfig, pre_hit: float) -> tuple[float, float]:
+    """Peak |qd| and |qdd| of the swing, as the largest share of any joint's limit."""
+    task = prepare(replace(cfg, pre_hit=pre_hit, post_hit=max(pre_hit, cfg.post_hit)))  # may refuse
+    q, dt, wam = task.stroke.q, cfg.control_dt, WAMParams()
+    qd = torch.diff(q, dim=0) / dt
+    qdd = torch.diff(qd, dim=0) / dt
+    v = float((qd.abs().amax(0) / torch.tensor(wam.velocity_limit, dtype=q.dtype)).max())
+    a = float((qdd.abs().amax(0) / torch.tensor(wam.accel_limit, dtype=q.dtype)).max())
+    return v, a
+
+
+def nominal(cfg: TableTennisConfig, late: bool) -> dict:
+    env = TableTennisEnv(n_envs=1, n_plans=1, config=cfg, seed=0, nthread=1, late_start=late)
+    policy = ReplanningPolicy(env.context_dim, env.param_dim, 1, False, cfg.initial_params(), 0.1)
+    with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
+        last = env.rollout(1, policy, break_when_any_done=False)["next"][:, -1]
+    env.close()
+    return {k: float(last[k][0]) for k in ("hit", "returned", "rate_limited")}
+
+
+def main(argv=None) -> None:
+    setup(__doc__, argv)
+    clean = TableTennisConfig(cannon_pos_std=1e-9, cannon_vel_std=(1e-9,) * 3, cannon_spin_std=0.0)
+    task = prepare(clean)
+    print(
+        f"nominal ball: bounce {task.hit_time - task.bounce_time:.2f} s before the hit; configured swing "
+        f"{clean.pre_hit} s, last replanning {clean.last_replan_lead} s before the hit\n"
+    )
+    print("| swing (s) | peak velocity / limit | peak acceleration / limit | plannable |")
+    print("|---|---|---|---|")
+    for pre in (0.1, 0.2, 0.3, 0.35, 0.4, 0.45, 0.5):
+        try:
+            v, a = usage(clean, pre)
+            print(f"| {pre:.2f} | {v:.0%} | {a:.0%} | yes |")
+        except ValueError as err:  # planning refused: the message carries the shares
+            v, a = re.search(r"peak velocity (\d+)%, acceleration (\d+)%", str(err)).groups()
+            print(f"| {pre:.2f} | {v}% | {a}% | no |")
+    print("\n| nominal ball, demonstration's mean | hit | returned | share of control steps limited |")
+    print("|---|---|---|---|")
+    for label, late in (("early start (configured swing)", False), ("late single plan (0.1 s swing)", True)):
+        r = nominal(clean, late)
+        print(f"| {label} | {r['hit']:.0f} | {r['returned']:.0f} | {r['rate_limited']:.0%} |")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,5 @@
+"""``python -m envs.ball_catching`` writes the recorded throws (``envs/data/ball_catching_throws.csv``)."""
+
+from .env import write_throws
+
+print(f"wrote {write_throws()}")
