@@ -290,7 +290,7 @@ def test_more_learns_to_hit_more_balls(tmp_path):
         sim_threads=1,
     )
     out = run_trial(cfg, tmp_path, progress=False)
-    ret, hits = out["history"]["mean_return"], out["history"]["hit_rate"]
+    ret = out["history"]["mean_return"]
     # Slow within the joint limits (a replanned goal saturates the shoulder's acceleration),
     # but clear: the demonstration's mean hits 48 % of these balls.
     assert sum(ret[-5:]) / 5 > sum(ret[:5]) / 5 + 0.1, ret
