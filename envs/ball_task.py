@@ -212,13 +212,25 @@ class BallTaskEnv(EnvBase):
 
     launch_check_steps = 0  # physics steps of the ball's flight that _launch_ok looks at
     max_redraws = 20
+    # The movement's start: None, at the schedule's fixed time; or ``(axis, plane, sign)``: at
+    # the first camera frame at which the *filtered* ball has crossed the plane
+    # ``sign * (x[axis] - plane) >= 0`` (thesis §5.4), within ``trigger_window`` frames of the
+    # schedule's time either way (a ball not seen to cross by then starts at the latest).
+    trigger: tuple[int, float, float] | None = None
+    trigger_window = 10
+    max_lag = 5  # camera frames of estimates kept before the start (a lagging camera)
+
+    @property
+    def latest_start(self) -> int:
+        """The latest control step of the movement's start, from the launch."""
+        return self.stroke_start + (self.trigger_window * self.frame if self.trigger else 0)
 
     def _fly(self) -> tuple[Segment, Tensor]:
-        """Launch every episode's ball and fly it (ball alone) to the stroke's start; launches
-        the task rejects (:meth:`_launch_ok`) are drawn again. Returns the flight up to the
-        stroke's start and the number of redraws per episode."""
+        """Launch every episode's ball and fly it (ball alone) to the latest possible start of
+        the movement; launches the task rejects (:meth:`_launch_ok`) are drawn again. Returns
+        that flight and the number of redraws per episode."""
         n = self.n_envs
-        stroke_steps = self.stroke_start * self.substeps
+        stroke_steps = self.latest_start * self.substeps
         steps = max(stroke_steps, self.launch_check_steps)
         qp, qv = self.ball_sim.qpos, self.ball_sim.qvel
         pos, vel, spin, self.meas_std = self._launch(n)
@@ -254,17 +266,38 @@ class BallTaskEnv(EnvBase):
         qp, qv = self.ball_sim.qpos, self.ball_sim.qvel
         every = self.frame * self.substeps  # physics steps per camera frame
         frames = np.concatenate([self.launch_pos[:, None], seg.states[:, every - 1 :: every, 1:4]], 1)
+        frames = frames[:, : self.latest_start // self.frame + 1]  # no further than the latest start
         assumed = (
             self.meas_std if self.filter_meas_std is None else torch.full_like(self.meas_std, self.filter_meas_std)
         )
         self.ekf = BallEKF(self.ball_model, self.camera_dt, assumed, self.filter_accel_std, self.filter_bounce_std)
         z = self._measure(frames)[:, self.detection_frames :]  # unseen until the first detection
         prior, prior_std = self._prior_velocity()
-        self.mean, self.cov = self.ekf.init(z[:, 0], prior, velocity_std=prior_std)
-        self.estimates = [self.mean]
-        self._track(z[:, 1:])
+        mean, cov = self.ekf.init(z[:, 0], prior, velocity_std=prior_std)
+        means, covs = [mean], [cov]
+        for f in range(1, z.shape[1]):
+            mean, cov = self.ekf.update(*self.ekf.predict(mean, cov), z[:, f])
+            means.append(mean)
+            covs.append(cov)
+        means, covs = torch.stack(means, 1), torch.stack(covs, 1)  # per frame since the detection
+        # The movement's start, per episode, in camera frames from the launch.
+        nominal = self.stroke_start // self.frame
+        start = torch.full((n,), nominal, dtype=torch.long)
+        if self.trigger is not None:
+            axis, plane, sign = self.trigger
+            first = nominal - self.trigger_window
+            crossed = sign * (means[..., axis] - plane) >= 0  # [n, frames]
+            frame = torch.arange(crossed.shape[1]) + self.detection_frames
+            crossed &= frame >= max(first, self.detection_frames + 2)
+            start = torch.where(crossed.any(1), frame[crossed.float().argmax(1)], frame[-1])
+        self.start_frame = start
+        rows = torch.arange(n)
+        k = start - self.detection_frames
+        self.mean, self.cov = means[rows, k], covs[rows, k]
+        lags = [torch.clamp(k - j, min=0) for j in range(self.max_lag, -1, -1)]
+        self.estimates = [means[rows, i] for i in lags]
         # Hand the ball over to the full scene, with the arm at the movement's start, at rest.
-        ball = seg.final
+        ball = seg.states[rows.numpy(), (start * every - 1).numpy()]
         self.state = np.tile(self.full_sim.default_state(), (n, 1))
         self.state[:, 0] = ball[:, 0]
         fq = self.full_sim.qpos
@@ -279,8 +312,12 @@ class BallTaskEnv(EnvBase):
         self.goal = self.initial_goal.expand(n, -1).clone()
         self.plan_step = 0
         self._begin()
-        if self.record:
-            self.trajectory = [{"ball": seg.states[:, :, 1:4], "t": seg.states[:, :, 0]}]
+        if self.record:  # the flight before the movement (beyond an episode's own start: NaN)
+            before = seg.states[:, : self.latest_start * self.substeps, 1:4].copy()
+            late = np.arange(before.shape[1])[None] >= (start * every).numpy()[:, None]
+            before[late] = np.nan
+            times = seg.states[:, : self.latest_start * self.substeps, 0]
+            self.trajectory = [{"ball": before, "t": times, "start_frame": start.numpy()}]
         zeros = torch.zeros(n, 1)
         return TensorDict(
             context=self._context(),

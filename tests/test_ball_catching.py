@@ -8,10 +8,12 @@ import torch
 from torchrl.envs.utils import check_env_specs, step_mdp
 
 from envs.ball_catching import (
+    SHIFT_PARTS,
     BallCatchingEnv,
     CatchingConfig,
     Thrower,
     air_drag,
+    cup_restitution,
     make_domain,
     prepare,
     read_throws,
@@ -45,19 +47,20 @@ def _drop_into_cup(solref: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return ball[:, 2] - rim[:, 2], np.linalg.norm(ball[:, :2] - rim[:, :2], axis=1), speed
 
 
-def test_cup_keeps_a_dropped_ball_and_a_lively_contact_throws_it_up():
-    """The scene's damped cup contact keeps a dropped ball at the bottom; an underdamped one
-    (damping ratio 0.05) throws it back above the rim. Neither may add energy: a drop of
-    28 cm reaches 2.3 m/s (MuJoCo contacts damped less than this blow up, e.g. "0.004 0.03"
-    sends the ball off at 250 m/s)."""
-    height, off_axis, speed = _drop_into_cup(CatchSceneConfig().cup_solref)  # damping ratio 0.45
+def test_the_round_cup_keeps_a_dropped_ball_and_its_restitution_follows_the_damping():
+    """The scene's damped cup keeps a dropped ball at the bottom without adding energy (a drop
+    of 28 cm reaches 2.3 m/s); the cup's restitution falls with the contact's damping ratio
+    over the stable range the results page sweeps (damping ratios below ~0.45 at these
+    stiffnesses gain energy or let the ball through the floor, and come back NaN)."""
+    height, _, speed = _drop_into_cup(CatchSceneConfig().cup_solref)
     impact = int(np.argmax(height < -0.04))
     assert impact > 0 and speed.max() < 2.5
-    assert height[impact:].max() < -0.03 and height[-1] < -0.04 and off_axis[-1] < 0.06  # stays at the bottom
-    height, off_axis, speed = _drop_into_cup("0.02 0.05")
-    impact = int(np.argmax(height < -0.04))
-    assert impact > 0 and speed.max() < 2.5
-    assert height[impact:].max() > 0.0  # back above the rim
+    assert height[impact:].max() < -0.03 and height[-1] < -0.04  # stays at the bottom
+    sweep = ("0.002 0.45", "0.004 0.45", "0.004 0.7", "0.004 1")
+    e = cup_restitution(solrefs=sweep)
+    assert np.isfinite(e).all() and (np.diff(e) < 0).all() and 0.1 < e[-1] and e[0] < 0.6
+    assert np.isnan(cup_restitution(solrefs=("0.004 0.05",))).all()  # an unstable contact is not a number
+    assert 2 * CatchSceneConfig().ball_radius == CatchSceneConfig().cup_half_width  # the opening: radius 2 r
 
 
 def test_shipped_throws_are_the_seeded_throw_model(tmp_path):
@@ -113,11 +116,21 @@ def test_env_specs_policy_size_and_the_joint_box():
     env.close()
 
 
-def test_deployment_domain_differs_from_pretraining():
+def test_deployment_domain_differs_from_pretraining_and_its_parts_add_up():
     pre, dep = make_domain("pretrain"), make_domain("deploy")
     assert pre.throws == "dataset" and dep.throws == "model"
     assert dep.meas_std > pre.meas_std and dep.camera_lag > pre.camera_lag and dep.gain_scale < 1.0
-    assert dep.thrower.release != pre.thrower.release
+    assert dep.thrower.release != pre.thrower.release and dep.filter_meas_std == pre.meas_std
+    # The human's throws are shifted but overlap the recorded thrower's: the release points
+    # differ by less than the two spreads together.
+    shift = np.linalg.norm(np.subtract(dep.thrower.release, pre.thrower.release))
+    assert shift < 2 * (dep.thrower.release_std + pre.thrower.release_std)
+    parts = {name: make_domain(name) for name in SHIFT_PARTS}
+    assert parts["deploy-thrower"].thrower == dep.thrower and parts["deploy-lag"].camera_lag == dep.camera_lag
+    assert parts["deploy-camera"].meas_std == dep.meas_std and parts["deploy-servos"].gain_scale == dep.gain_scale
+    assert parts["deploy-filter"].filter_meas_std == dep.filter_meas_std
+    with pytest.raises(ValueError, match="domain must be one of"):
+        make_domain("moon")
 
 
 def test_transfer_copies_gains_and_biases_and_resets_the_covariance(tmp_path):
@@ -144,3 +157,19 @@ def test_transfer_copies_gains_and_biases_and_resets_the_covariance(tmp_path):
     init = ReplanningPolicy(3, 7, 3, False, CatchingConfig().initial_params(), 0.02, "add").state_dict()
     key = next(k for k in a if k.endswith("bias"))
     assert (b[key] - a[key]).norm() < (b[key] - init[key]).norm()
+
+
+def test_the_movement_starts_when_the_filtered_ball_crosses_the_plane():
+    env = BallCatchingEnv(n_envs=60, n_plans=3, domain="deploy", seed=5, nthread=1)
+    env.record = True
+    env.reset()
+    plane = prepare(CatchingConfig()).trigger_x
+    now, before = env.estimates[-1][:, 0], env.estimates[-2][:, 0]
+    assert bool((now <= plane).all() and (before > plane).all())  # the first frame past the plane
+    start = env.start_frame.numpy()
+    assert np.ptp(start) >= 2  # throws of different speeds start the arm at different times
+    # The arm starts later for slower throws: the handed-over time follows the start frame.
+    assert np.allclose(env.state[:, 0], start * CatchingConfig().camera_dt, atol=1e-9)
+    speed = -torch.as_tensor(env.trajectory[0]["ball"][:, 1, 0] - env.trajectory[0]["ball"][:, 0, 0]).numpy()
+    assert np.corrcoef(speed, start)[0, 1] < -0.3
+    env.close()

@@ -108,7 +108,15 @@ class TrialConfig:
     seed: int = _option(0, "seed of the trial (env, policy noise)", _integer(0))
     checkpoint_every: int = _option(50, "iterations between checkpoints", _integer(1), identity=False)
     sim_threads: int = _option(0, "MuJoCo threads per trial (0: cores / workers)", _integer(0), identity=False)
-    domain: str = _option("pretrain", "ball catching domain: pretrain or deploy", _choice("pretrain", "deploy"))
+    domain: str = _option(
+        "pretrain",
+        "ball catching domain: pretrain, deploy, or one part of the shift (deploy-thrower, -camera, -lag, "
+        "-filter, -servos)",
+        # envs.ball_catching.DOMAINS, spelled out so that hole reaching needs no MuJoCo
+        _choice(
+            "pretrain", "deploy", "deploy-thrower", "deploy-camera", "deploy-lag", "deploy-filter", "deploy-servos"
+        ),
+    )
     trace: str = _option(
         "auto",
         "table tennis: the filter covariance's trace in the context: on, off, or auto (on with replanning)",
@@ -188,12 +196,15 @@ def _ball_catching(**common) -> list[TrialConfig]:
     base = TrialConfig(task="ball_catching", variant="ball_catching", replan_mode="add", **common)
     pre = replace(base, domain="pretrain", n_iterations=106)
     deploy = replace(base, domain="deploy", n_iterations=41)
+    # Transfer resets Sigma to a scaled identity that explores more than the converged policy
+    # (std ~0.044 rad after pretraining) as the thesis did; from scratch starts as pretraining.
+    transfer = replace(deploy, init_std=0.1)
     return [
         replace(pre, name="ball_catching/pretrain-r2", n_plans=3),
         replace(pre, name="ball_catching/pretrain-no-replanning", n_plans=1),
-        replace(deploy, name="ball_catching/transfer-r2", n_plans=3, init_from="ball_catching/pretrain-r2"),
+        replace(transfer, name="ball_catching/transfer-r2", n_plans=3, init_from="ball_catching/pretrain-r2"),
         replace(
-            deploy,
+            transfer,
             name="ball_catching/transfer-no-replanning",
             n_plans=1,
             init_from="ball_catching/pretrain-no-replanning",

@@ -4,12 +4,15 @@
 """
 
 from .env import (
+    DOMAINS,
+    SHIFT_PARTS,
     THROWS_FILE,
     BallCatchingEnv,
     CatchDomain,
     CatchingConfig,
     Thrower,
     air_drag,
+    cup_restitution,
     make_domain,
     prepare,
     read_throws,
@@ -18,6 +21,8 @@ from .env import (
 from .scene import CatchSceneConfig, ball_catching_mjcf
 
 __all__ = [
+    "DOMAINS",
+    "SHIFT_PARTS",
     "THROWS_FILE",
     "BallCatchingEnv",
     "CatchDomain",
@@ -25,6 +30,7 @@ __all__ = [
     "CatchingConfig",
     "Thrower",
     "air_drag",
+    "cup_restitution",
     "ball_catching_mjcf",
     "make_domain",
     "prepare",

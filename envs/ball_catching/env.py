@@ -8,18 +8,20 @@ position (3 numbers). The policy's action is the DMP goal (7 joint angles) and r
 *adds* to it (``g_k = g_{k-1} + a_k``), so ``d_theta = 7``, ``d_c = 3`` and with ``rho = 3``
 the policy has 3 x (7 x 3 + 7) = 84 parameters, as in the thesis. The servo setpoints are
 limited to +-10 degrees around the start configuration (§5.4); how often the limit is hit
-and the torque peaks are reported.
+and the torque peaks are reported. The movement starts when the filtered ball crosses the
+plane ``x = trigger_x`` (where the nominal throw is ``pre_catch`` before the catch), as on
+the thesis's robot, so a slow throw starts the arm later and a fast one earlier.
 
 Throws: a throw model (:class:`Thrower`: a release point, a catch point drawn uniformly in
 a disc of 0.5 m diameter in front of the robot, a flight time, the release velocity that
 connects them under drag, and release noise) and a dataset of 100 throws recorded once
 from it (:func:`write_throws`, shipped as ``envs/data/ball_catching_throws.csv``).
 
-Domains (:class:`CatchDomain`): ``pretrain`` (the recorded throws, the camera at 1 cm, no
-lag, nominal servo gains) and ``deploy`` ("the real thing differs": another thrower of the
-same kind, 15 cm to the side and 5 cm lower, less consistent, with a wider spread of flight
-times; a camera at 2 cm whose estimates reach the policy one frame (10 ms) late; servos at
-80 % of the gains, so the cup lags its setpoints more).
+Domains (:class:`CatchDomain`, :func:`make_domain`): ``pretrain`` (the recorded throws,
+the camera at 1 cm, no lag, nominal servo gains) and ``deploy`` (the gap the thesis names
+between the lab and the real robot: a human thrower whose throws are shifted but overlap
+the recorded ones, a noisier camera, one frame of lag, a filter tuned for the lab's camera,
+softer servos), and each part of that shift alone.
 
 Reward (at the last step): ``-(d / 0.1)^2 + 0.5 * caught``, ``d`` the closest distance of
 the ball's centre to the centre of the cup's opening; ``caught``: the ball ends inside the
@@ -37,6 +39,8 @@ import math
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
+import mujoco
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -45,12 +49,12 @@ from replan_torch.dmp import DMP
 from replan_torch.robots.wam import N_JOINTS, WAMParams, WAMToolKinematics
 
 from ..ball_task import BallTaskEnv, quintic
-from ..mujoco_batch import Segment
+from ..mujoco_batch import BatchedMuJoCo, Segment
 from .scene import CatchSceneConfig, ball_catching_mjcf
 
 EPISODE_INFO = ("caught", "min_distance", "limit_hit", "peak_torque", "torque_jump", "max_excursion", "unstable")
 THROWS_FILE = Path(__file__).resolve().parents[1] / "data" / "ball_catching_throws.csv"
-DOMAINS = ("pretrain", "deploy")
+DOMAINS = ("pretrain", "deploy", "deploy-thrower", "deploy-camera", "deploy-lag", "deploy-filter", "deploy-servos")
 
 
 def air_drag(radius: float, mass: float, drag_coefficient: float = 0.47, air_density: float = 1.2) -> float:
@@ -98,16 +102,40 @@ class CatchDomain:
     meas_std: float = 0.01
     camera_lag: int = 0  # camera frames between a measurement and its use by the policy
     gain_scale: float = 1.0  # servo gains relative to the nominal ones
+    filter_meas_std: float | None = None  # the noise the filter assumes (None: the camera's true one)
 
 
 def make_domain(name: str) -> CatchDomain:
-    """The named domains of the transfer experiment (module docstring)."""
-    if name == "pretrain":
-        return CatchDomain()
-    if name == "deploy":
-        other = Thrower(release=(3.05, 0.15, 1.25), release_std=0.05, flight_time=(0.46, 0.54), velocity_std=0.1)
-        return CatchDomain(throws="model", thrower=other, meas_std=0.02, camera_lag=1, gain_scale=0.8)
-    raise ValueError(f"domain must be one of {DOMAINS}, got {name!r}")
+    """The named domains of the transfer experiment (module docstring).
+
+    ``deploy`` models the gap between the lab and the real robot that the thesis names (a
+    human's throws vary, the tracking filter differs, so does the robot): a thrower of the
+    same kind standing 5 cm to the side and 3 cm lower, less consistent, with a wider spread
+    of flight times (shifted, but overlapping the recorded throws); a camera at 2 cm whose
+    estimates reach the policy one frame late, tracked by a filter still tuned for the lab's
+    1 cm; servos at 85 % of the gains. ``deploy-thrower``, ``deploy-camera``,
+    ``deploy-lag``, ``deploy-filter`` and ``deploy-servos`` apply one part of that shift
+    alone (fresh throws of the recorded thrower otherwise), to measure what each costs.
+    """
+    lab = Thrower()
+    human = Thrower(release=(3.0, 0.05, 1.27), release_std=0.05, flight_time=(0.46, 0.54), velocity_std=0.08)
+    parts = {
+        "pretrain": CatchDomain(),
+        "deploy": CatchDomain(
+            throws="model", thrower=human, meas_std=0.02, camera_lag=1, gain_scale=0.85, filter_meas_std=0.01
+        ),
+        "deploy-thrower": CatchDomain(throws="model", thrower=human),
+        "deploy-camera": CatchDomain(throws="model", thrower=lab, meas_std=0.02),
+        "deploy-lag": CatchDomain(throws="model", thrower=lab, camera_lag=1),
+        "deploy-filter": CatchDomain(throws="model", thrower=lab, meas_std=0.02, filter_meas_std=0.01),
+        "deploy-servos": CatchDomain(throws="model", thrower=lab, gain_scale=0.85),
+    }
+    if name not in parts:
+        raise ValueError(f"domain must be one of {tuple(parts)}, got {name!r}")
+    return parts[name]
+
+
+SHIFT_PARTS = ("deploy-thrower", "deploy-camera", "deploy-lag", "deploy-filter", "deploy-servos")
 
 
 @dataclass(frozen=True)
@@ -146,6 +174,7 @@ class CatchPrepared:
     dmp: DMP
     weights: Tensor
     goal: Tensor
+    trigger_x: float  # the plane whose crossing by the filtered ball starts the movement
 
 
 def make_dmp(cfg: CatchingConfig) -> DMP:
@@ -164,8 +193,11 @@ def prepare(cfg: CatchingConfig) -> CatchPrepared:
     catch = torch.tensor(thrower.catch_point, dtype=torch.float64)
     v0 = aim_velocity(release, catch, cfg.nominal_flight_time, ball_model)
     state = torch.cat([release, v0])
-    for _ in range(round(cfg.nominal_flight_time / 0.002)):
+    trigger_x = float(release[0])
+    for step in range(round(cfg.nominal_flight_time / 0.002)):
         state = ballistic_step(state, 0.002, ball_model)
+        if abs((step + 1) * 0.002 - (cfg.nominal_flight_time - cfg.pre_catch)) < 1e-9:
+            trigger_x = float(state[0])  # where the nominal ball is when the movement starts
     axis = -state[3:] / state[3:].norm()  # the cup opens against the arriving ball
     tool = WAMToolKinematics(sc.robot_base, "floor", sc.opening_offset, axis=2)
     ref = torch.tensor(cfg.ik_reference, dtype=torch.float64)
@@ -183,7 +215,39 @@ def prepare(cfg: CatchingConfig) -> CatchPrepared:
     demo = torch.cat([quintic(start_q, zero, catch_q, zero, cfg.pre_catch, t1), catch_q.expand(n2, -1)])
     dmp = make_dmp(cfg)
     weights, goal = dmp.imitate(demo)
-    return CatchPrepared(ball_model, start_q, catch_q, demo, dmp, weights, goal)
+    return CatchPrepared(ball_model, start_q, catch_q, demo, dmp, weights, goal, trigger_x)
+
+
+def cup_restitution(cfg: CatchingConfig | None = None, solrefs=("0.004 0.45",), speed: float = 2.0) -> np.ndarray:
+    """The cup's restitution for each contact ``solref``: a ball sent from the opening's
+    centre at ``speed`` along the cup's axis onto its floor, the cup held at the catch pose;
+    its rebound speed along the axis over its impact speed. NaN where the contact is
+    unstable (the ball gains energy, or passes through the floor within 1 s)."""
+    cfg = cfg or CatchingConfig()
+    q = prepare(cfg).catch_q.numpy()
+    out = []
+    for solref in solrefs:
+        sc = replace(cfg.scene, cup_solref=solref)
+        sim = BatchedMuJoCo(mujoco.MjModel.from_xml_string(ball_catching_mjcf(sc)), nthread=1)
+        data = mujoco.MjData(sim.model)
+        data.qpos[:N_JOINTS] = q
+        mujoco.mj_kinematics(sim.model, data)
+        opening, floor = data.site("cup_opening").xpos.copy(), data.site("cup_floor").xpos.copy()
+        axis = (opening - floor) / np.linalg.norm(opening - floor)
+        state = sim.default_state()
+        state[sim.qpos.start : sim.qpos.start + N_JOINTS] = q
+        ball, vel = sim.qpos.start + N_JOINTS, sim.qvel.start + N_JOINTS
+        state[ball : ball + 3] = opening
+        state[vel : vel + 3] = -speed * axis
+        seg = sim.run(state[None], np.tile(q, (1, round(1.0 / sc.timestep), 1)))
+        sim.close()
+        along = seg.states[0, :, vel : vel + 3] @ axis
+        height = (seg.states[0, :, ball : ball + 3] - floor) @ axis
+        impact = int(np.argmax(along > 0))  # the first time the ball moves out again
+        rebound = along[impact : impact + round(0.05 / sc.timestep)].max()
+        ok = impact > 0 and not seg.unstable.any() and rebound < speed and height.min() > -sc.ball_radius
+        out.append(rebound / -along[:impact].min() if ok else float("nan"))
+    return np.array(out)
 
 
 def write_throws(path: Path = THROWS_FILE, n: int = 100, seed: int = 2015) -> Path:
@@ -271,8 +335,12 @@ class BallCatchingEnv(BallTaskEnv):
             joint_limits=limits,
             seed=seed,
             nthread=nthread,
+            filter_meas_std=self.domain.filter_meas_std,
         )
         self.torque_limit = torch.tensor(wam.torque_limit, dtype=torch.float64)
+        # Thesis §5.4: the movement starts when the filtered ball crosses a plane (where the
+        # nominal throw is pre_catch before the catch), not at a fixed time after the release.
+        self.trigger = (0, task.trigger_x, -1.0)
 
     def _launch(self, n: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         sc = self.config.scene

@@ -1,24 +1,29 @@
 """The MuJoCo scene of the ball catching task (thesis §5.4; SPEC §6.3), written as MJCF.
 
-A floor-mounted WAM on a pedestal holds a cup of primitive boxes (a floor plate and four
-walls) on its last link; a thrower stands about 3 m in front of it (``+x``). The ball is
-the table tennis ball of :mod:`envs.ball_scene`, with the same air model.
+A floor-mounted WAM on a pedestal holds a round cup (a disc floor and a ring of
+:data:`CUP_STAVES` thin staves) on its last link; a thrower stands about 3 m in front of it
+(``+x``). The ball is the table tennis ball of :mod:`envs.ball_scene`, with the same air
+model.
 
-The cup's opening is a square of half-width ``2 r`` (about twice the ball's radius, as
-the thesis's cup); a cup of boxes keeps a ball only if its contacts are soft and damped
-(restitution ~0.2 here: ``solref`` damping ratio 0.45 gives ``e = exp(-pi z / sqrt(1 -
-z^2)) = 0.21``), at 0.9 the ball bounces out (SPEC §6.3).
+The cup's opening is round, of radius ``2 r`` (twice the ball's radius, as the thesis's
+cup: 50 cm^2). It keeps a ball only if its contacts are damped: with ``solref`` damping
+ratio 0.45 a dropped ball rebounds with ``e ~ 0.18`` (measured; the textbook
+``exp(-pi z / sqrt(1 - z^2))`` says 0.21). Contacts damped much less than 0.1 at this
+stiffness gain energy in MuJoCo (the ball leaves at tens of m/s), so the page's sweep of
+the catch rate over the cup's restitution stays within the stable range.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 from replan_torch.robots.wam import WAMParams, wam_actuators_xml, wam_body_xml
 
 from ..ball_scene import ball_xml, scene_header
 
-CUP_WALLS = ("cup_floor", "cup_wall_px", "cup_wall_nx", "cup_wall_py", "cup_wall_ny")
+CUP_STAVES = 16
+CUP_WALLS = ("cup_floor", *(f"cup_wall_{i:02d}" for i in range(CUP_STAVES)))
 
 
 @dataclass(frozen=True)
@@ -29,7 +34,7 @@ class CatchSceneConfig:
     thrower: tuple[float, float, float] = (3.0, 0.0, 1.3)
     ball_radius: float = 0.02
     ball_mass: float = 0.0027
-    cup_half_width: float = 0.04  # inside: twice the ball's radius
+    cup_half_width: float = 0.04  # the opening's inner radius: twice the ball's radius
     cup_depth: float = 0.08
     cup_wall: float = 0.005  # half-thickness of the plates
     cup_offset: float = 0.03  # the cup's floor along the end-effector's z axis
@@ -48,16 +53,17 @@ def cup_xml(cfg: CatchSceneConfig) -> str:
     wall_z = c + t + h / 2
     rgba = 'rgba="0.85 0.85 0.9 0.8"'
     parts = [
-        f'<geom name="cup_floor" type="box" size="{a + 2 * t:.4g} {a + 2 * t:.4g} {t:.4g}" pos="0 0 {c:.4g}" '
-        f'mass="0.05" {rgba}/>',
-        f'<geom name="cup_wall_px" type="box" size="{t:.4g} {a + 2 * t:.4g} {h / 2:.4g}" '
-        f'pos="{a + t:.4g} 0 {wall_z:.4g}" mass="0.02" {rgba}/>',
-        f'<geom name="cup_wall_nx" type="box" size="{t:.4g} {a + 2 * t:.4g} {h / 2:.4g}" '
-        f'pos="{-a - t:.4g} 0 {wall_z:.4g}" mass="0.02" {rgba}/>',
-        f'<geom name="cup_wall_py" type="box" size="{a:.4g} {t:.4g} {h / 2:.4g}" '
-        f'pos="0 {a + t:.4g} {wall_z:.4g}" mass="0.02" {rgba}/>',
-        f'<geom name="cup_wall_ny" type="box" size="{a:.4g} {t:.4g} {h / 2:.4g}" '
-        f'pos="0 {-a - t:.4g} {wall_z:.4g}" mass="0.02" {rgba}/>',
+        f'<geom name="cup_floor" type="cylinder" size="{a + 2 * t:.4g} {t:.4g}" pos="0 0 {c:.4g}" mass="0.05" {rgba}/>'
+    ]
+    half = (a + 2 * t) * math.tan(math.pi / CUP_STAVES) + 0.0005  # the staves overlap at their edges
+    for i in range(CUP_STAVES):
+        phi = 2 * math.pi * i / CUP_STAVES
+        x, y = (a + t) * math.cos(phi), (a + t) * math.sin(phi)
+        parts.append(
+            f'<geom name="cup_wall_{i:02d}" type="box" size="{t:.4g} {half:.4g} {h / 2:.4g}" '
+            f'pos="{x:.5g} {y:.5g} {wall_z:.4g}" euler="0 0 {phi:.6g}" mass="{0.08 / CUP_STAVES:.4g}" {rgba}/>'
+        )
+    parts += [
         f'<site name="cup_floor" pos="0 0 {c + t:.4g}" size="0.004"/>',
         f'<site name="cup_opening" pos="0 0 {cfg.opening_offset:.4g}" size="0.004"/>',
     ]
