@@ -47,13 +47,18 @@ def test_table_tennis_page_without_gl_keeps_the_3d_plots(tmp_path, monkeypatch, 
     _pictures_agree(docs / "table_tennis.md", docs)
 
 
-def test_ball_catching_page(tmp_path):
+def test_ball_catching_page(tmp_path, monkeypatch):
+    from trainers import report_ball_catching
+
+    monkeypatch.setattr(report_ball_catching, "SWEEP_THROWS", 6)
     run = tmp_path / "run"
     configs = [dataclasses.replace(c, n_iterations=2) for c in _tiny("ball_catching")]
     run_experiment(configs, n_trials=1, out=run, workers=1)
     report.main([str(run), "--out-dir", str(tmp_path), "--command", "python trainers/more.py ..."])
     text = (tmp_path / "ball_catching.md").read_text()
     assert "| ball_catching/transfer-r2 | deploy | 3 |" in text and "step 3: most sensitive" in text
+    assert "| only the deployment's lag |" in text and "| the whole deployment shift |" in text
+    assert "| 0.004 0.45 (the scene's) | 0.3" in text  # the sweep, with the measured restitution
     assert (tmp_path / "ball_catching_policy.png").stat().st_size > 10_000
     _pictures_agree(tmp_path / "ball_catching.md", tmp_path)
 
@@ -97,3 +102,13 @@ def test_rendering_reports_why_it_failed_or_writes_a_picture(tmp_path, monkeypat
         assert image.shape[:2] == (60, 80) and (image[..., 0] > 0.5).any()
     else:  # no GL here: every default backend was tried and named
         assert reason.startswith("egl: ") and "; osmesa: " in reason
+
+
+def test_the_variance_ratio_interval_brackets_the_ratio():
+    from trainers.report_common import std_ratio_interval
+
+    a, b = [1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0], [10.0, 30.0, 20.0, 50.0, 40.0, 70.0, 60.0]
+    ratio, lo, hi = std_ratio_interval(a, b)
+    assert abs(ratio - 0.1) < 1e-12 and lo < ratio < hi and hi < 1  # a tenth of the spread: clear
+    ratio, lo, hi = std_ratio_interval(a, [x * 1.1 for x in a])
+    assert lo < 1 < hi  # nearly equal spreads: no claim either way

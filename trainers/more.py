@@ -301,6 +301,7 @@ def summarise(configs: list[TrialConfig], results: list[dict], wall: float) -> d
                 for c in [torch.tensor([r["history"][k] for r in rs], dtype=torch.float64)]
             },
             "trial_wall_seconds": _stats([r["wall"] for r in rs]),
+            "trials": {k: [r[k] for r in rs] for k in ("final_return", "eval_return")},
             "curve_mean": curves.mean(0).tolist(),
             "curve_std": (curves.std(0) if len(rs) > 1 else torch.zeros(curves.shape[1])).tolist(),
             "seeds": [r["config"]["seed"] for r in rs],

@@ -8,6 +8,7 @@ Every number on the page comes from the run's ``summary.json`` and the trials' c
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import torch
@@ -110,6 +111,74 @@ def plot_policy(state: dict, path: Path, title: str) -> list[str]:
     return sentences
 
 
+SWEEP_THROWS = 200  # throws per trial in the shift table and the restitution sweep
+
+
+def catch_rates(run: Path, s: dict, domain: str, config=None, n: int | None = None, seed: int = 17) -> dict:
+    """Mean-policy catch rate of every trial of configuration ``s`` on ``n`` fresh throws of
+    ``domain`` (and a changed task ``config``); mean and standard error over trials."""
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    from envs.ball_catching import BallCatchingEnv
+    from replan_torch import ReplanningPolicy
+
+    c, n = s["config"], n or SWEEP_THROWS
+    rates = []
+    for trial_seed in s["seeds"]:
+        state = torch.load(run / c["name"] / f"seed{trial_seed}" / "checkpoint.pt", weights_only=False)["policy"]
+        env = BallCatchingEnv(n, c["n_plans"], domain=domain, replan_mode=c["replan_mode"], config=config, seed=seed)
+        policy = ReplanningPolicy(
+            env.context_dim, env.param_dim, c["n_plans"], c["stationary"], replan_mode=c["replan_mode"]
+        )
+        policy.load_state_dict(state)
+        with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
+            last = env.rollout(env.n_plans, policy, break_when_any_done=False)["next"][:, -1]
+        env.close()
+        rates.append(float(last["caught"].mean()))
+    t = torch.tensor(rates, dtype=torch.float64)
+    std = float(t.std()) if t.numel() > 1 else 0.0
+    return {"mean": float(t.mean()), "stderr": std / t.numel() ** 0.5, "n": t.numel()}
+
+
+def shift_table(run: Path, cfgs: dict) -> list[str]:
+    """The pretrained policy's catch rate under each part of the deployment shift."""
+    from envs.ball_catching import SHIFT_PARTS
+
+    s = cfgs["ball_catching/pretrain-r2"]
+    rows = [
+        "| throws and robot | pretrained policy's catch rate (mean policy, ± s.e. over trials) |",
+        "|---|---|",
+    ]
+    for domain, label in (
+        [("pretrain", "pretraining domain (recorded throws)")]
+        + [(d, d.replace("deploy-", "only the deployment's ")) for d in SHIFT_PARTS]
+        + [("deploy", "the whole deployment shift")]
+    ):
+        rows.append(f"| {label} | {fmt(catch_rates(run, s, domain))} |")
+    return rows
+
+
+def restitution_sweep(run: Path, cfgs: dict) -> list[str]:
+    """The pretrained policy's catch rate in its own domain with cups of other restitutions."""
+    from dataclasses import replace
+
+    from envs.ball_catching import CatchingConfig, cup_restitution
+
+    base = CatchingConfig()
+    solrefs = ("0.002 0.45", "0.004 0.45", "0.004 0.7", "0.004 1")
+    e = cup_restitution(base, solrefs)
+    pre = cfgs["ball_catching/pretrain-r2"]
+    rows = [
+        "| cup contact `solref` | measured restitution | catch rate (mean policy, ± s.e. over trials) |",
+        "|---|---|---|",
+    ]
+    for solref, ei in zip(solrefs, e, strict=True):
+        cfg = replace(base, scene=replace(base.scene, cup_solref=solref))
+        mark = " (the scene's)" if solref == base.scene.cup_solref else ""
+        rows.append(f"| {solref}{mark} | {ei:.2f} | {fmt(catch_rates(run, pre, 'pretrain', cfg))} |")
+    return rows
+
+
 def torque_split(run: Path, s: dict, n: int = 300) -> str:
     """Peak servo torques of the trained policy's mean with and without the +-10 degree
     clamp acting (the spikes §6 discusses), on ``n`` throws of its domain."""
@@ -140,19 +209,23 @@ def page(run: Path, summary: dict, command: str, note: str, docs: Path) -> str:
     pre = make_domain("pretrain")
     lines = header("Ball catching results (thesis §5.4)", run, command, note) + [
         f"Protocol: {n_trials} trials; {any_cfg['n_samples']} new episodes per iteration, the last "
-        f"{any_cfg['buffer_size']} kept; epsilon {any_cfg['epsilon']}; initial (and, on transfer, reset) std "
-        f"{any_cfg['init_std']} rad on the DMP goal. Pretraining: "
+        f"{any_cfg['buffer_size']} kept; epsilon {any_cfg['epsilon']}; initial std {any_cfg['init_std']} rad on "
+        f"the DMP goal, reset on transfer to {cfgs['ball_catching/transfer-r2']['config']['init_std']} rad (a scaled "
+        "identity that explores more than the converged policy, as the thesis did). Pretraining: "
         f"{cfgs['ball_catching/pretrain-r2']['config']['n_iterations']} iterations on the 100 recorded throws "
         "(`envs/data/ball_catching_throws.csv`); deployment: "
         f"{cfgs['ball_catching/transfer-r2']['config']['n_iterations']} iterations. Replanning adds to the DMP "
-        "goal (3 planning steps, 84 parameters); setpoints are limited to ±10° around the start. Wall time "
+        "goal (3 planning steps, 84 parameters). The commanded trajectory is held to the WAM's joint velocity and "
+        "acceleration limits, then cut to ±10° around the start with the desired velocity zero where it is cut "
+        "(as on the thesis's robot). The movement starts when the filtered ball crosses the plane where the "
+        "nominal throw is 0.35 s before the catch. The cup is round, its opening of radius 2 r. Wall time "
         f"{summary['wall_seconds'] / 60:.1f} min on this 2-core machine.",
         "",
         "The shift from pretraining to deployment (`envs/ball_catching/env.py`, `make_domain`):",
         "",
         "| | pretraining | deployment |",
         "|---|---|---|",
-        "| throws | the 100 recorded throws of thrower A | fresh throws of thrower B |",
+        "| throws | the 100 recorded throws of the lab's thrower | fresh throws of a human thrower |",
         f"| release point (m) | {pre.thrower.release} ± {pre.thrower.release_std} | "
         f"{dep.thrower.release} ± {dep.thrower.release_std} |",
         f"| release velocity noise (m/s) | {pre.thrower.velocity_std} | {dep.thrower.velocity_std} |",
@@ -160,6 +233,12 @@ def page(run: Path, summary: dict, command: str, note: str, docs: Path) -> str:
         f"| camera noise (m) | {pre.meas_std} | {dep.meas_std} |",
         f"| estimate's lag (camera frames of 10 ms) | {pre.camera_lag} | {dep.camera_lag} |",
         f"| servo gains (share of nominal) | {pre.gain_scale} | {dep.gain_scale} |",
+        f"| noise the filter assumes (m) | the camera's ({pre.meas_std}) | {dep.filter_meas_std} (tuned for the lab) |",
+        "",
+        "The pretrained policy (`pretrain-r2`, every trial's mean) under each part of the shift alone, on 200 "
+        "fresh throws:",
+        "",
+        *shift_table(run, cfgs),
         "",
         "## Final numbers",
         "",
@@ -169,15 +248,17 @@ def page(run: Path, summary: dict, command: str, note: str, docs: Path) -> str:
         "clamped by the ±10° box; peak torque: the largest servo torque as a share of its limit.",
         "",
         "| configuration | domain | planning steps | final return | mean-policy return | catch rate | "
-        "min distance (m) | limit hit | peak torque |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "min distance (m) | limit hit | peak torque | largest torque jump | max excursion (deg) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name, s in cfgs.items():
         e = s["eval"]
+        jump = fmt(e["torque_jump"], 2) if "torque_jump" in e else ""
+        excursion = f"{math.degrees(e['max_excursion']['mean']):.1f}" if "max_excursion" in e else ""
         lines.append(
             f"| {name} | {s['config']['domain']} | {s['config']['n_plans']} | {fmt(s['final_return'])} | "
             f"{fmt(s['eval_return'])} | {fmt(e['catch_rate'])} | {fmt(e['min_distance'])} | "
-            f"{fmt(e['limit_rate'], 2)} | {fmt(e['peak_torque'], 2)} |"
+            f"{fmt(e['limit_rate'], 2)} | {fmt(e['peak_torque'], 2)} | {jump} | {excursion} |"
         )
 
     def z(a: str, b: str, key: str = "catch_rate") -> str:
@@ -217,7 +298,19 @@ def page(run: Path, summary: dict, command: str, note: str, docs: Path) -> str:
         "",
         "## The ±10° limit and torque spikes (cf. §6)",
         "",
-        f"The transferred policy's mean on 300 deployment throws (first trial): {torque_split(run, s)}.",
+        f"The transferred policy's mean on 300 deployment throws (first trial): {torque_split(run, s)}. The table "
+        "above gives the largest change of a servo torque within one control step (a share of its limit) and the "
+        "joints' largest actual distance from the start (the box acts on the command; a joint arriving at speed "
+        "overshoots it).",
+        "",
+        "## The cup's restitution",
+        "",
+        "The pretrained policy in its own domain (200 fresh throws) with cups of other contact damping; restitution "
+        "measured by `envs.ball_catching.cup_restitution` (a ball sent at 2 m/s along the cup's axis). Livelier cups "
+        "cannot be simulated here: damping ratios below ~0.45 at these stiffnesses gain energy or let the ball "
+        "through the floor.",
+        "",
+        *restitution_sweep(run, cfgs),
         "",
         "## What limits the catch rate",
         "",

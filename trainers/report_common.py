@@ -49,3 +49,24 @@ def trial_policy(run: Path, s: dict, n_envs: int, seed: int):
     policy = ReplanningPolicy(env.context_dim, env.param_dim, cfg.n_plans, cfg.stationary, replan_mode=cfg.replan_mode)
     policy.load_state_dict(ckpt["policy"])
     return env, policy
+
+
+def compare(x: dict, y: dict, digits: int = 3) -> tuple[str, float]:
+    """``"x vs y, +z s.e."`` of two summary statistics and the difference in standard errors."""
+    se = (x["stderr"] ** 2 + y["stderr"] ** 2) ** 0.5
+    z = (x["mean"] - y["mean"]) / se if se > 0 else float("nan")
+    return f"{x['mean']:.{digits}f} vs {y['mean']:.{digits}f}, {z:+.1f} s.e.", z
+
+
+def std_ratio_interval(
+    a: list[float], b: list[float], n_boot: int = 10_000, seed: int = 0
+) -> tuple[float, float, float]:
+    """The ratio ``std(a) / std(b)`` over trials and its 95 % bootstrap interval (trials
+    resampled with replacement within each group, percentile interval)."""
+    g = torch.Generator().manual_seed(seed)
+    ta, tb = torch.tensor(a, dtype=torch.float64), torch.tensor(b, dtype=torch.float64)
+    ia = torch.randint(len(a), (n_boot, len(a)), generator=g)
+    ib = torch.randint(len(b), (n_boot, len(b)), generator=g)
+    ratios = ta[ia].std(1) / tb[ib].std(1).clamp_min(1e-12)
+    lo, hi = torch.quantile(ratios, torch.tensor([0.025, 0.975], dtype=torch.float64)).tolist()
+    return float(ta.std() / tb.std()), lo, hi
