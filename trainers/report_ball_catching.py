@@ -14,7 +14,7 @@ from pathlib import Path
 import torch
 
 from envs.ball_catching import make_domain
-from trainers.report_common import checkpoints_lacking, fmt, header, trial_policy
+from trainers.report_common import checkpoints_lacking, compare, fmt, header, trial_policy
 
 COORDS = ("x", "y", "z")
 COLOURS = {"r2": "tab:blue", "no-replanning": "black", "scratch": "tab:orange"}
@@ -262,9 +262,9 @@ def page(run: Path, summary: dict, command: str, note: str, docs: Path) -> str:
         )
 
     def z(a: str, b: str, key: str = "catch_rate") -> str:
-        x, y = cfgs[a]["eval"][key], cfgs[b]["eval"][key]
-        se = (x["stderr"] ** 2 + y["stderr"] ** 2) ** 0.5
-        return f"{x['mean']:.3f} vs {y['mean']:.3f}" + (f", {(x['mean'] - y['mean']) / se:+.1f} s.e." if se else "")
+        text, score = compare(cfgs[a]["eval"][key], cfgs[b]["eval"][key])
+        verdict = "holds" if score > 2 else "does not hold"
+        return f"{text}; the thesis's claim that the first is better {verdict} here"
 
     lines += [
         "",
@@ -317,7 +317,7 @@ def page(run: Path, summary: dict, command: str, note: str, docs: Path) -> str:
         f"The best policy here (pretraining, 2 replans) catches {best['catch_rate']['mean']:.0%} of the throws with "
         f"its mean (the thesis: about 10 % on its real robot). Measured: its setpoints run into the ±10° box in "
         f"{best['limit_rate']['mean']:.0%} of the episodes, and its mean closest ball-opening distance, "
-        f"{100 * best['min_distance']['mean']:.1f} cm, is of the order of the opening's half-width "
+        f"{100 * best['min_distance']['mean']:.1f} cm, is of the order of the opening's radius "
         f"({100 * half:.0f} cm). The likely limits, not separated by an experiment here: the box (the catch points "
         "spread over a disc of 0.5 m diameter, and the policy pushes against the box for most balls), the "
         "linear map from three filtered positions to seven joint goals, which has to serve the whole disc, and, "
