@@ -168,6 +168,14 @@ def page(run: Path, summary: dict, command: str, note: str, docs: Path) -> str:
         f"- replanning is clearly better than no replanning: {'holds' if z > 2 else 'does not hold'} here "
         f"({text}; return rate {ns['eval']['return_rate']['mean']:.0%} vs {none['eval']['return_rate']['mean']:.0%})."
     )
+    plain = _find(cfgs, ns["config"]["name"].split("/", 1)[-1] + "-no-trace")
+    if plain is not None:
+        text, z = compare(plain["eval_return"], none["eval_return"])
+        lines.append(
+            f"- the same with replanning whose context lacks the trace: {'holds' if z > 2 else 'does not hold'} "
+            f"({text}; return rate {plain['eval']['return_rate']['mean']:.0%} vs "
+            f"{none['eval']['return_rate']['mean']:.0%})."
+        )
     if "trials" in ns and n_trials > 2:
         ratio, lo, hi = std_ratio_interval(ns["trials"]["final_return"], none["trials"]["final_return"])
         verdict = "holds" if hi < 1 else ("does not hold" if lo > 1 else "is not supported by this run")
