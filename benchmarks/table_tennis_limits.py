@@ -24,19 +24,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from benchmarks._timing import setup  # noqa: E402
 from envs.table_tennis import TableTennisConfig, TableTennisEnv, prepare  # noqa: E402
+from envs.table_tennis.stroke import limit_usage  # noqa: E402
 from replan_torch import ReplanningPolicy  # noqa: E402
-from replan_torch.robots.wam import WAMParams  # noqa: E402
 
 
 def usage(cfg: TableTennisConfig, pre_hit: float) -> tuple[float, float]:
     """Peak |qd| and |qdd| of the swing, as the largest share of any joint's limit."""
     task = prepare(replace(cfg, pre_hit=pre_hit, post_hit=max(pre_hit, cfg.post_hit)))  # may refuse
-    q, dt, wam = task.stroke.q, cfg.control_dt, WAMParams()
-    qd = torch.diff(q, dim=0) / dt
-    qdd = torch.diff(qd, dim=0) / dt
-    v = float((qd.abs().amax(0) / torch.tensor(wam.velocity_limit, dtype=q.dtype)).max())
-    a = float((qdd.abs().amax(0) / torch.tensor(wam.accel_limit, dtype=q.dtype)).max())
-    return v, a
+    return limit_usage(task.stroke.q, cfg.control_dt)
 
 
 def nominal(cfg: TableTennisConfig, late: bool) -> dict:

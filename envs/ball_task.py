@@ -143,7 +143,7 @@ class BallTaskEnv(EnvBase):
         self.frame = round(camera_dt / control_dt)  # control steps per camera frame
         start = round((event - pre) / camera_dt) * self.frame
         last = round((event - lead) / camera_dt) * self.frame
-        if start < self.frame * (getattr(self, "detection_frames", 0) + 2):
+        if start < self.frame * (self.detection_frames + 2):
             raise ValueError("the movement would start before the camera has seen the ball twice; lower pre_event")
         if self.n_plans > 1 and last <= start:
             raise ValueError("no time to replan between the movement's start and last_replan_lead")
@@ -200,10 +200,20 @@ class BallTaskEnv(EnvBase):
         p = torch.as_tensor(positions, dtype=torch.float64)
         return p + self.meas_std[:, None, None] * self._randn(*p.shape)
 
-    def _track(self, z: Tensor) -> None:
+    def _filter(self, mean: Tensor, cov: Tensor, z: Tensor) -> tuple[list[Tensor], list[Tensor]]:
+        """The filter's means and covariances after each camera frame of ``z [B, F, 3]``."""
+        means, covs = [], []
         for f in range(z.shape[1]):
-            self.mean, self.cov = self.ekf.update(*self.ekf.predict(self.mean, self.cov), z[:, f])
-            self.estimates.append(self.mean)
+            mean, cov = self.ekf.update(*self.ekf.predict(mean, cov), z[:, f])
+            means.append(mean)
+            covs.append(cov)
+        return means, covs
+
+    def _track(self, z: Tensor) -> None:
+        means, covs = self._filter(self.mean, self.cov, z)
+        if means:
+            self.mean, self.cov = means[-1], covs[-1]
+        self.estimates += means
 
     def _launch_ok(self, states: np.ndarray) -> np.ndarray:
         """Which flights ``states [B, T, nstate]`` of the ball alone (from the launch, at least
@@ -228,7 +238,8 @@ class BallTaskEnv(EnvBase):
     def _fly(self) -> tuple[Segment, Tensor]:
         """Launch every episode's ball and fly it (ball alone) to the latest possible start of
         the movement; launches the task rejects (:meth:`_launch_ok`) are drawn again. Returns
-        that flight and the number of redraws per episode."""
+        that flight (``latest_start`` control steps, whatever ``_launch_ok`` looked at) and the
+        number of redraws per episode."""
         n = self.n_envs
         stroke_steps = self.latest_start * self.substeps
         steps = max(stroke_steps, self.launch_check_steps)
@@ -266,7 +277,6 @@ class BallTaskEnv(EnvBase):
         qp, qv = self.ball_sim.qpos, self.ball_sim.qvel
         every = self.frame * self.substeps  # physics steps per camera frame
         frames = np.concatenate([self.launch_pos[:, None], seg.states[:, every - 1 :: every, 1:4]], 1)
-        frames = frames[:, : self.latest_start // self.frame + 1]  # no further than the latest start
         assumed = (
             self.meas_std if self.filter_meas_std is None else torch.full_like(self.meas_std, self.filter_meas_std)
         )
@@ -274,12 +284,8 @@ class BallTaskEnv(EnvBase):
         z = self._measure(frames)[:, self.detection_frames :]  # unseen until the first detection
         prior, prior_std = self._prior_velocity()
         mean, cov = self.ekf.init(z[:, 0], prior, velocity_std=prior_std)
-        means, covs = [mean], [cov]
-        for f in range(1, z.shape[1]):
-            mean, cov = self.ekf.update(*self.ekf.predict(mean, cov), z[:, f])
-            means.append(mean)
-            covs.append(cov)
-        means, covs = torch.stack(means, 1), torch.stack(covs, 1)  # per frame since the detection
+        means, covs = self._filter(mean, cov, z[:, 1:])
+        means, covs = torch.stack([mean, *means], 1), torch.stack([cov, *covs], 1)  # per frame since the detection
         # The movement's start, per episode, in camera frames from the launch.
         nominal = self.stroke_start // self.frame
         start = torch.full((n,), nominal, dtype=torch.long)
@@ -313,11 +319,10 @@ class BallTaskEnv(EnvBase):
         self.plan_step = 0
         self._begin()
         if self.record:  # the flight before the movement (beyond an episode's own start: NaN)
-            before = seg.states[:, : self.latest_start * self.substeps, 1:4].copy()
+            before = seg.states[:, :, 1:4].copy()
             late = np.arange(before.shape[1])[None] >= (start * every).numpy()[:, None]
             before[late] = np.nan
-            times = seg.states[:, : self.latest_start * self.substeps, 0]
-            self.trajectory = [{"ball": before, "t": times, "start_frame": start.numpy()}]
+            self.trajectory = [{"ball": before, "t": seg.states[:, :, 0], "start_frame": start.numpy()}]
         zeros = torch.zeros(n, 1)
         return TensorDict(
             context=self._context(),

@@ -74,7 +74,8 @@ def test_the_net_stops_a_low_ball_and_lets_a_high_one_pass(part):
     timestep = sc.flight_timestep if part == "flight" else sc.timestep
     seg = sim.run(states, nstep=round(0.25 / timestep))
     x = seg.states[:, :, ball]
-    assert x[0].max() < 0.004 + sc.ball_radius and x[1].max() < 0.004 + sc.ball_radius  # stopped by the net
+    reach = sc.net_half_thickness + sc.ball_radius
+    assert x[0].max() < reach and x[1].max() < reach  # stopped by the net
     assert x[2, -1] > 0.5  # flew over it
     assert np.abs(seg.states[:2, :, vel : vel + 3]).max() < 12.5 and not seg.unstable.any()
 
@@ -96,7 +97,7 @@ def test_the_nominal_ball_clears_the_net_and_launches_into_it_are_drawn_again():
     redrawn = td["next", "redrawn"][:, -1].squeeze(-1)
     assert float(redrawn.sum()) >= 10 and float(redrawn.max()) >= 1
     for flight in (env.trajectory[0]["ball"], env.trajectory[1]["ball"]):
-        near = np.abs(flight[..., 0]) <= 0.004 + sc.ball_radius
+        near = np.abs(flight[..., 0]) <= sc.net_half_thickness + sc.ball_radius
         assert not (near & (flight[..., 2] - sc.table_top - sc.net_height <= sc.ball_radius)).any()
     env.close()
 

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import shutil
 import sys
@@ -34,7 +35,7 @@ from envs.plotting import plot_episode  # noqa: E402
 from replan_torch import ReplanningPolicy  # noqa: E402
 from trainers.configs import TrialConfig  # noqa: E402
 from trainers.more import make_env, plot_learning_curves  # noqa: E402
-from trainers.report_common import checkpoints_lacking  # noqa: E402
+from trainers.report_common import checkpoints_lacking, compare  # noqa: E402
 
 DOCS = Path(__file__).resolve().parents[1] / "docs" / "results"
 # Thesis Table 1 (perturbed hole reaching, final rewards on the thesis's own reward scale),
@@ -95,9 +96,8 @@ def variant_tables(summary: dict, variant: str) -> str:
 
 def _z(cfgs: dict, a: str, b: str) -> float | None:
     """Difference of mean-policy returns ``a - b`` in standard errors (None for one trial)."""
-    x, y = cfgs[a]["eval_return"], cfgs[b]["eval_return"]
-    se = (x["stderr"] ** 2 + y["stderr"] ** 2) ** 0.5
-    return None if se == 0 else (x["mean"] - y["mean"]) / se
+    _, z = compare(cfgs[a]["eval_return"], cfgs[b]["eval_return"])
+    return None if math.isnan(z) else z
 
 
 def _better(cfgs: dict, a: str, b: str) -> bool:

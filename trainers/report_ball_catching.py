@@ -14,7 +14,7 @@ from pathlib import Path
 import torch
 
 from envs.ball_catching import make_domain
-from trainers.report_common import checkpoints_lacking, compare, fmt, header, trial_policy
+from trainers.report_common import checkpoints_lacking, compare, fmt, header, trained_policy, trial_policy
 
 COORDS = ("x", "y", "z")
 COLOURS = {"r2": "tab:blue", "no-replanning": "black", "scratch": "tab:orange"}
@@ -120,17 +120,12 @@ def catch_rates(run: Path, s: dict, domain: str, config=None, n: int | None = No
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
     from envs.ball_catching import BallCatchingEnv
-    from replan_torch import ReplanningPolicy
 
     c, n = s["config"], n or SWEEP_THROWS
     rates = []
     for trial_seed in s["seeds"]:
-        state = torch.load(run / c["name"] / f"seed{trial_seed}" / "checkpoint.pt", weights_only=False)["policy"]
         env = BallCatchingEnv(n, c["n_plans"], domain=domain, replan_mode=c["replan_mode"], config=config, seed=seed)
-        policy = ReplanningPolicy(
-            env.context_dim, env.param_dim, c["n_plans"], c["stationary"], replan_mode=c["replan_mode"]
-        )
-        policy.load_state_dict(state)
+        policy = trained_policy(run, s, trial_seed, env)
         with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
             last = env.rollout(env.n_plans, policy, break_when_any_done=False)["next"][:, -1]
         env.close()

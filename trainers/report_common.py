@@ -37,18 +37,27 @@ def checkpoints_lacking(run: Path, summary: dict, names) -> list[str]:
     return out
 
 
+def trained_policy(run: Path, s: dict, trial_seed: int, env):
+    """The policy that trial ``trial_seed`` of configuration ``s`` ended with, for ``env``."""
+    from replan_torch import ReplanningPolicy
+
+    c = s["config"]
+    ckpt = torch.load(run / c["name"] / f"seed{trial_seed}" / "checkpoint.pt", weights_only=False)
+    policy = ReplanningPolicy(
+        env.context_dim, env.param_dim, c["n_plans"], c["stationary"], replan_mode=c["replan_mode"]
+    )
+    policy.load_state_dict(ckpt["policy"])
+    return policy
+
+
 def trial_policy(run: Path, s: dict, n_envs: int, seed: int):
     """The env of a configuration ``s`` of the summary and the policy its first trial ended with."""
-    from replan_torch import ReplanningPolicy
     from trainers.configs import TrialConfig
     from trainers.more import make_env
 
     cfg = TrialConfig(**{**s["config"], "seed": s["seeds"][0]})
-    ckpt = torch.load(run / cfg.name / f"seed{cfg.seed}" / "checkpoint.pt", weights_only=False)
     env = make_env(cfg, n_envs, seed=seed)
-    policy = ReplanningPolicy(env.context_dim, env.param_dim, cfg.n_plans, cfg.stationary, replan_mode=cfg.replan_mode)
-    policy.load_state_dict(ckpt["policy"])
-    return env, policy
+    return env, trained_policy(run, s, cfg.seed, env)
 
 
 def compare(x: dict, y: dict, digits: int = 3) -> tuple[str, float]:

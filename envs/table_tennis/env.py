@@ -71,7 +71,7 @@ class TableTennisConfig:
     hit_x: float = 1.4  # the demonstration hits the nominal ball in this plane
     return_flight_time: float = 0.55
     # Stroke start to hit. Within the WAM's acceleration limits the swing needs at least
-    # ~0.38 s, far more than the 0.21 s from the nominal bounce to the hit: the first plan
+    # ~0.40 s, far more than the 0.20 s from the nominal bounce to the hit: the first plan
     # must be made before the bounce (measured by planning shorter swings: plan_stroke refuses
     # them; python benchmarks/table_tennis_limits.py prints the table).
     pre_hit: float = 0.45
@@ -244,9 +244,9 @@ class TableTennisEnv(BallTaskEnv):
         ball that hits the net on its way in is the cannon's miss, drawn again."""
         sc = self.config.scene
         x, z = states[:, :, 1], states[:, :, 3]
-        near = np.abs(x) <= 0.004 + sc.ball_radius  # the net's half-thickness plus the ball's radius
-        low = near & (z - (sc.table_top + sc.net_height) <= sc.ball_radius)
-        return (x[:, -1] > 0.004 + sc.ball_radius) & ~low.any(1)
+        reach = sc.net_half_thickness + sc.ball_radius
+        low = (np.abs(x) <= reach) & (z - (sc.table_top + sc.net_height) <= sc.ball_radius)
+        return (x[:, -1] > reach) & ~low.any(1)
 
     def _launch(self, n: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         cfg = self.config

@@ -34,6 +34,7 @@ class SceneConfig:
     table_width: float = 1.525
     table_height: float = 0.76
     net_height: float = 0.1525
+    net_half_thickness: float = 0.004
     ball_radius: float = 0.02
     ball_mass: float = 0.0027
     robot_base: tuple[float, float, float] = (1.75, 0.3, 2.05)  # hanging from the ceiling
@@ -118,7 +119,7 @@ def table_tennis_mjcf(cfg: SceneConfig | None = None, wam: WAMParams | None = No
 <geom name="table" type="box" size="{hl:.6g} {hw:.6g} 0.02" pos="0 0 {top - 0.02:.6g}" rgba="0.1 0.25 0.55 1"/>
 <geom name="table_leg" type="box" size="{hl - 0.2:.6g} {hw - 0.2:.6g} {(top - 0.04) / 2:.6g}"
  pos="0 0 {(top - 0.04) / 2:.6g}" rgba="0.3 0.3 0.3 1"/>
-<geom name="net" type="box" size="0.004 {hw + 0.15:.6g} {cfg.net_height / 2:.6g}"
+<geom name="net" type="box" size="{cfg.net_half_thickness:.6g} {hw + 0.15:.6g} {cfg.net_height / 2:.6g}"
  pos="0 0 {top + cfg.net_height / 2:.6g}" rgba="0.95 0.95 0.95 0.6"/>
 <geom name="centre_line" type="box" size="{hl:.6g} 0.003 0.0005" pos="0 0 {top + 0.0005:.6g}" rgba="1 1 1 1"/>
 <geom name="cannon" type="cylinder" size="0.05 0.15" pos="{-hl - 0.4:.6g} 0 {top + 0.45:.6g}"

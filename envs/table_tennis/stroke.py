@@ -20,8 +20,8 @@ so that anyone can regenerate it:
    the follow-through, form the demonstrated joint trajectory that the DMP imitates; it
    must respect the WAM's joint velocity and acceleration limits
    (:class:`replan_torch.robots.wam.WAMParams`), else planning fails and says how long the
-   swing would have to be. With the limits the swing towards the hit needs about 0.38 s,
-   more than the nominal ball's 0.21 s from the bounce to the hit: the stroke must start
+   swing would have to be. With the limits the swing towards the hit needs about 0.40 s,
+   more than the nominal ball's 0.20 s from the bounce to the hit: the stroke must start
    before the bounce, before the estimate is good (``python benchmarks/table_tennis_limits.py``).
 """
 
@@ -151,17 +151,25 @@ def plan_stroke(
     return stroke, t_hit
 
 
-def _check_limits(q: Tensor, dt: float, wam: WAMParams, pre_hit: float, post_hit: float) -> None:
-    """The demonstration must be a trajectory the WAM can follow."""
+def limit_usage(q: Tensor, dt: float, wam: WAMParams | None = None) -> tuple[float, float]:
+    """Peak joint velocity and acceleration of a trajectory ``q [T, 7]`` sampled every ``dt``,
+    each as the largest share of any joint's limit (above 1: the WAM cannot follow it)."""
+    wam = wam or WAMParams()
     qd = torch.diff(q, dim=0) / dt
     qdd = torch.diff(qd, dim=0) / dt
     v = (qd.abs().amax(0) / torch.tensor(wam.velocity_limit, dtype=q.dtype)).max()
     a = (qdd.abs().amax(0) / torch.tensor(wam.accel_limit, dtype=q.dtype)).max()
+    return float(v), float(a)
+
+
+def _check_limits(q: Tensor, dt: float, wam: WAMParams, pre_hit: float, post_hit: float) -> None:
+    """The demonstration must be a trajectory the WAM can follow."""
+    v, a = limit_usage(q, dt, wam)
     if v > 1 or a > 1:
         # Peak velocity scales with 1/duration, peak acceleration with 1/duration^2.
-        scale = max(float(v), float(a) ** 0.5)
+        scale = max(v, a**0.5)
         raise ValueError(
-            f"the demonstrated stroke exceeds the WAM's limits (peak velocity {float(v):.0%}, acceleration "
-            f"{float(a):.0%} of the limit): make pre_hit and post_hit about {scale:.2f}x longer "
+            f"the demonstrated stroke exceeds the WAM's limits (peak velocity {v:.0%}, acceleration "
+            f"{a:.0%} of the limit): make pre_hit and post_hit about {scale:.2f}x longer "
             f"(now {pre_hit} s and {post_hit} s)"
         )
