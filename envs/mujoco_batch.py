@@ -58,7 +58,10 @@ class BatchedMuJoCo:
     Args:
         model: the compiled model.
         nthread: worker threads (default: the machine's cores).
-        max_speed: any generalised velocity above this (rad/s or m/s) counts as unstable.
+        max_speed: a linear velocity above this (m/s) or a joint's angular one (rad/s) counts
+            as unstable (nothing in these tasks moves faster than ~20 m/s or 10 rad/s).
+        max_spin: the same for a free body's angular velocity, rad/s (a table tennis ball
+            spins at up to a few hundred).
         sentinel: ``(qpos index, threshold)``: a state with ``qpos[index] < threshold``
             was reset by MuJoCo after a divergence.
 
@@ -75,7 +78,8 @@ class BatchedMuJoCo:
         self,
         model: mujoco.MjModel,
         nthread: int | None = None,
-        max_speed: float = 1e3,
+        max_speed: float = 100.0,
+        max_spin: float = 2000.0,
         sentinel: tuple[int, float] | None = None,
     ) -> None:
         import os
@@ -86,7 +90,12 @@ class BatchedMuJoCo:
         self.datas = [mujoco.MjData(model) for _ in range(self.nthread)]
         self.pool = rollout.Rollout(nthread=self.nthread)
         self.nstate = mujoco.mj_stateSize(model, STATE_SPEC)
-        self.max_speed, self.sentinel = max_speed, sentinel
+        self.sentinel = sentinel
+        # One bound per degree of freedom: a free joint's last three dofs are its spin.
+        self.max_speed = np.full(model.nv, float(max_speed))
+        for j in np.flatnonzero(model.jnt_type == mujoco.mjtJoint.mjJNT_FREE):
+            start = model.jnt_dofadr[j] + 3
+            self.max_speed[start : start + 3] = max_spin
         self.qpos = slice(1, 1 + model.nq)  # state layout: time, qpos, qvel, act
         self.qvel = slice(1 + model.nq, 1 + model.nq + model.nv)
         data = mujoco.MjData(model)
@@ -115,7 +124,7 @@ class BatchedMuJoCo:
         )
         # A NaN fails the first check; in the others it compares False, so no cleaned copies.
         bad = ~np.isfinite(states).all((1, 2))
-        bad |= np.abs(states[..., self.qvel]).max((1, 2)) > self.max_speed
+        bad |= (np.abs(states[..., self.qvel]) > self.max_speed).any((1, 2))
         if self.sentinel is not None:
             index, threshold = self.sentinel
             bad |= (states[..., self.qpos.start + index] < threshold).any(1)

@@ -107,10 +107,10 @@ def test_env_specs_policy_size_and_the_joint_box():
     # Where the box cuts the trajectory the desired velocity is zero (thesis §6) ...
     at_bound = np.isclose(np.abs(q_des - start), box, atol=1e-12)
     assert at_bound.any() and (qd_des[at_bound] == 0).all()
-    # ... so the servos brake hard at the bound, with a torque spike; a joint arriving at speed
-    # still overshoots (measured 3.7 degrees under these adversarial replans), reported as max_excursion.
+    # ... so the servos brake hard at the bound, with a torque spike; the joints stop at the box
+    # (without the stops they overshot by 3.7 degrees here), within the stops' give.
     q = np.concatenate([t["q"] for t in env.trajectory[1:]], 1)
-    assert np.abs(q - start).max() < box + math.radians(5)
+    assert np.abs(q - start).max() < box + math.radians(0.3)
     assert float(env.excursion.max()) == pytest.approx(np.abs(q - start).max(), rel=1e-6)
     assert float(env.torque_jump.max()) > 0.1
     env.close()

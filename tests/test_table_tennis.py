@@ -253,6 +253,19 @@ def test_unstable_simulation_is_detected_and_penalised():
     assert out["hit"].squeeze(-1).tolist() == [1.0, 0.0, 1.0]
 
 
+def test_a_ball_flying_off_is_unstable_but_a_fast_spin_is_not():
+    model = mujoco.MjModel.from_xml_string(
+        "<mujoco><option gravity='0 0 0'/><worldbody><body><freejoint/><geom size='0.02'/></body></worldbody></mujoco>"
+    )
+    sim = BatchedMuJoCo(model, nthread=1)
+    state = np.tile(sim.default_state(), (3, 1))
+    v = sim.qvel.start
+    state[0, v] = 20.0  # a fast smash
+    state[1, v] = 150.0  # a contact that blew up (well below the old 1000 m/s bound)
+    state[2, v + 3 : v + 6] = 500.0  # a heavily spun ball
+    assert sim.run(state, nstep=5).unstable.tolist() == [False, True, False]
+
+
 def test_rewards_are_ordered_miss_hit_return():
     config = TableTennisConfig()
     env = TableTennisEnv(n_envs=64, n_plans=1, config=config, seed=3, nthread=1)

@@ -212,7 +212,9 @@ def page(run: Path, summary: dict, command: str, note: str, docs: Path) -> str:
         f"{cfgs['ball_catching/transfer-r2']['config']['n_iterations']} iterations. Replanning adds to the DMP "
         "goal (3 planning steps, 84 parameters). The commanded trajectory is held to the WAM's joint velocity and "
         "acceleration limits, then cut to ±10° around the start with the desired velocity zero where it is cut "
-        "(as on the thesis's robot). The movement starts when the filtered ball crosses the plane where the "
+        "(as on the thesis's robot), and the simulated joints stop at the box (stiff joint stops: the servo lags its "
+        "setpoint, so without them a joint arriving at speed overshot the box by up to 3.7°). The movement starts "
+        "when the filtered ball crosses the plane where the "
         "nominal throw is 0.35 s before the catch. The cup is round, its opening of radius 2 r. Wall time "
         f"{summary['wall_seconds'] / 60:.1f} min on this 2-core machine.",
         "",

@@ -151,6 +151,7 @@ class CatchingConfig:
     camera_dt: float = 0.01
     filter_accel_std: float = 0.5
     joint_range: float = math.radians(10.0)  # around the start configuration
+    joint_stops: bool = True  # the simulated joints stop at the box (not only the setpoints)
     approach: float = 0.015  # the demonstration moves the cup this far along its axis to the catch
     dmp_damping: float = 25.0
     dmp_alpha_s: float = 4.0
@@ -307,8 +308,15 @@ class BallCatchingEnv(BallTaskEnv):
         nominal = WAMParams()
         wam = replace(nominal, kp=tuple(k * self.domain.gain_scale for k in nominal.kp))
         wam = replace(wam, kd=tuple(k * self.domain.gain_scale for k in nominal.kd))
-        xml = {part: ball_catching_mjcf(cfg.scene, wam, part) for part in ("full", "ball")}
         limits = (task.start_q - cfg.joint_range, task.start_q + cfg.joint_range)
+        # The box is also where the joints stop: cutting the setpoints alone lets a joint that
+        # arrives at speed overshoot (by up to 3.7 degrees), since the servo lags its setpoint.
+        stops = wam
+        if cfg.joint_stops:
+            low = torch.maximum(limits[0], torch.tensor(wam.lower, dtype=torch.float64))
+            high = torch.minimum(limits[1], torch.tensor(wam.upper, dtype=torch.float64))
+            stops = replace(wam, lower=tuple(low.tolist()), upper=tuple(high.tolist()))
+        xml = {part: ball_catching_mjcf(cfg.scene, stops, part) for part in ("full", "ball")}
         self.throws = read_throws() if self.domain.throws == "dataset" else None
         super().__init__(
             n_envs,

@@ -40,6 +40,9 @@ class CatchSceneConfig:
     cup_offset: float = 0.03  # the cup's floor along the end-effector's z axis
     cup_solref: str = "0.004 0.45"
     timestep: float = 0.0005
+    # The joint stops (at the +-10 degree box when the env has one): stiff, critically damped,
+    # time constant 4 simulation steps, so that a joint arriving at speed stops within ~0.1 deg.
+    stop_solref: str = "0.002 1"
 
     @property
     def opening_offset(self) -> float:
@@ -80,7 +83,9 @@ def ball_catching_mjcf(cfg: CatchSceneConfig | None = None, wam: WAMParams | Non
     robot = actuators = sensors = pairs = ""
     if part == "full":
         bx, by, bz = cfg.robot_base
-        robot = wam_body_xml(wam, mount="floor", tool=cup_xml(cfg), pos=cfg.robot_base, gravcomp=True)
+        robot = wam_body_xml(
+            wam, mount="floor", tool=cup_xml(cfg), pos=cfg.robot_base, gravcomp=True, limit_solref=cfg.stop_solref
+        )
         robot += f'\n<geom name="pedestal" type="cylinder" size="0.12 {bz / 2:.4g}" pos="{bx} {by} {bz / 2:.4g}"/>'
         actuators = f"<actuator>\n{wam_actuators_xml(wam, ctrl_limited=False)}\n</actuator>"
         torques = "".join(f'<actuatorfrc name="torque{i + 1}" actuator="servo{i + 1}"/>' for i in range(7))

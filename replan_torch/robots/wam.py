@@ -77,6 +77,7 @@ def wam_body_xml(
     tool: str = "",
     pos=(0.0, 0.0, 0.0),
     gravcomp: bool = False,
+    limit_solref: str | None = None,
 ) -> str:
     """The WAM's kinematic tree as an MJCF ``<body>`` element.
 
@@ -89,12 +90,16 @@ def wam_body_xml(
         pos: position of the base in the world.
         gravcomp: compensate the links' weight (the WAM's controller does; MuJoCo applies it
             as a passive force, outside the actuators' torque limits).
+        limit_solref: MuJoCo ``solreflimit`` of the joint stops at ``p.lower``/``p.upper``
+            (time constant and damping ratio; MuJoCo's default ``"0.02 1"`` lets a fast joint
+            sink far into its stop).
     """
     p = p or WAMParams()
     if mount not in ("floor", "ceiling"):
         raise ValueError(f"mount must be 'floor' or 'ceiling', got {mount!r}")
     quat = (1.0, 0.0, 0.0, 0.0) if mount == "floor" else (0.0, 1.0, 0.0, 0.0)
     comp = ' gravcomp="1"' if gravcomp else ""
+    stop = f' solreflimit="{limit_solref}"' if limit_solref else ""  # how hard the joint stops are
     lines = [
         f'<body name="wam_base" pos="{_fmt(pos)}" quat="{_fmt(quat)}">',
         '<geom name="base_geom" type="cylinder" size="0.1 0.05" pos="0 0 0.05" mass="10"/>',
@@ -103,7 +108,7 @@ def wam_body_xml(
     for i in range(N_JOINTS):
         lines += [
             f'<joint name="j{i + 1}" type="hinge" axis="0 0 1" range="{p.lower[i]:.10g} {p.upper[i]:.10g}" '
-            f'limited="true" armature="0.01" damping="0.1"/>',
+            f'limited="true"{stop} armature="0.01" damping="0.1"/>',
             _capsule(i, p),
         ]
         child = f'pos="{p.a[i]:.10g} 0 {p.d[i]:.10g}" quat="{_fmt(_quat_rx(p.alpha[i]))}"'
