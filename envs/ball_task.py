@@ -73,6 +73,10 @@ class BallTaskEnv(EnvBase):
             starts there from a generic prior (:meth:`_prior_velocity`).
         enforce_rate_limits: bound the commanded trajectory by the WAM's joint velocity and
             acceleration limits (:func:`replan_torch.robots.wam.limit_rate`).
+        brake_at_limits: the rate limit also brakes for ``joint_limits`` (never heads for one
+            faster than the joint can stop before it), so that they do not cut the command.
+        goal_bounds: ``(low, high)`` to which the DMP goal is clamped after every plan (the
+            thesis's "clamping the goal position", §6); clamped episodes count as ``limited``.
     """
 
     def __init__(
@@ -104,6 +108,8 @@ class BallTaskEnv(EnvBase):
         filter_meas_std: float | None = None,
         detection_delay: float = 0.0,
         enforce_rate_limits: bool = True,
+        goal_bounds: tuple[Tensor, Tensor] | None = None,
+        brake_at_limits: bool = False,
     ) -> None:
         if replan_mode not in ("replace", "add"):
             raise ValueError(f"replan_mode must be 'replace' or 'add', got {replan_mode!r}")
@@ -118,6 +124,9 @@ class BallTaskEnv(EnvBase):
         self.filter_accel_std, self.filter_bounce_std = filter_accel_std, filter_bounce_std
         self.context_dim, self.param_dim, self.info_keys = context_dim, N_JOINTS, (*info_keys, "rate_limited")
         self.filter_meas_std, self.enforce_rate_limits = filter_meas_std, bool(enforce_rate_limits)
+        self.goal_bounds, self.brake_at_limits = goal_bounds, bool(brake_at_limits)
+        if self.brake_at_limits and not self.enforce_rate_limits:
+            raise ValueError("brake_at_limits needs enforce_rate_limits")
         self.control_dt = control_dt
         self.detection_frames = round(detection_delay / camera_dt)
         self._schedule(event_time, pre_event, last_replan_lead, end_after, control_dt, camera_dt, timestep)
@@ -344,12 +353,19 @@ class BallTaskEnv(EnvBase):
             raise RuntimeError("the episode is over: reset the env")
         action = action.to(torch.float64)
         self.goal = action if self.replan_mode == "replace" or k == 0 else self.goal + action
+        if self.goal_bounds is not None:
+            clamped = torch.minimum(torch.maximum(self.goal, self.goal_bounds[0]), self.goal_bounds[1])
+            self.limited |= (clamped != self.goal).any(-1)
+            self.goal = clamped
         length = self.plan_times[k + 1] - self.plan_times[k]
         traj = self.dmp.segment(self.dmp_state, self.goal, self.weights, length)
         self.dmp_state = traj.final
         q_des, qd_des = traj.x, traj.xd
         if self.enforce_rate_limits:  # the robot's velocity and acceleration limits first ...
-            q_des, qd_des, capped = limit_rate(q_des, qd_des, self.cmd_q, self.cmd_qd, self.wam, self.control_dt)
+            box = self.limits if self.brake_at_limits else None
+            q_des, qd_des, capped = limit_rate(
+                q_des, qd_des, self.cmd_q, self.cmd_qd, self.wam, self.control_dt, box=box
+            )
             self.cmd_q, self.cmd_qd = q_des[:, -1], qd_des[:, -1]
             self.rate_limited_steps += capped.sum(-1)
         # ... then the box: where it cuts the trajectory the desired velocity becomes zero

@@ -5,6 +5,7 @@ from replan_torch.dual import WhitenedDual
 from replan_torch.more import MORE
 from replan_torch.policy import ReplanningGaussian, ReplanningPolicy
 from replan_torch.reward_model import QuadraticRewardModel, RewardMatrices
+from replan_torch.safe_dmp import SafeDMP, SafeDMPState
 
 __all__ = [
     "DMP",
@@ -15,6 +16,8 @@ __all__ = [
     "ReplanningGaussian",
     "ReplanningPolicy",
     "RewardMatrices",
+    "SafeDMP",
+    "SafeDMPState",
     "WhitenedDual",
 ]
 __version__ = "0.1.0"

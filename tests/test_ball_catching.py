@@ -22,6 +22,7 @@ from envs.ball_catching import (
 from envs.ball_catching.scene import CatchSceneConfig, ball_catching_mjcf
 from envs.mujoco_batch import BatchedMuJoCo
 from replan_torch import ReplanningPolicy
+from replan_torch.robots.wam import WAMParams
 from trainers.configs import TrialConfig
 from trainers.more import run_experiment
 
@@ -114,6 +115,49 @@ def test_env_specs_policy_size_and_the_joint_box():
     assert float(env.excursion.max()) == pytest.approx(np.abs(q - start).max(), rel=1e-6)
     assert float(env.torque_jump.max()) > 0.1
     env.close()
+
+
+def _replanned(bound, add=0.2):
+    """One episode pair replanned far towards the box's corner; the commanded trajectory."""
+    cfg = CatchingConfig()
+    env = BallCatchingEnv(n_envs=2, n_plans=3, seed=0, nthread=1, bound=bound)
+    env.record = True
+    td = env.reset()
+    for k in range(3):
+        td["action"] = (cfg.initial_params() if k == 0 else torch.full((7,), add)).float().expand(2, -1)
+        td = step_mdp(env.step(td))
+    q_des = np.concatenate([t["q_des"] for t in env.trajectory[1:]], 1)
+    qd_des = np.concatenate([t["qd_des"] for t in env.trajectory[1:]], 1)
+    env.close()
+    return env, q_des - prepare(cfg).start_q.numpy(), qd_des
+
+
+def test_the_ways_to_stay_near_the_start():
+    box, dt = math.radians(10), CatchingConfig().control_dt
+    amax = np.array(WAMParams().accel_limit)
+    # The thesis's box cuts the command (zero desired velocity there) ...
+    env, dq, qd = _replanned("box")
+    assert bool(env.limited.all()) and np.abs(dq).max() <= box + 1e-9
+    at = np.isclose(np.abs(dq), box, atol=1e-12)
+    assert at.any() and (qd[at] == 0).all()
+    jumps = np.abs(np.diff(qd, axis=1)) / dt
+    assert (jumps > 10 * amax).any()  # a velocity step the joint cannot make
+    # ... braking for it keeps the command inside without a cut, at the acceleration limits ...
+    env, dq, qd = _replanned("brake")
+    assert not bool(env.limited.any()) and np.abs(dq).max() <= box + 1e-9
+    assert (np.abs(np.diff(qd, axis=1)) / dt <= amax + 1e-6).all()
+    # ... the safe DMP's plan never reaches it; the clamped goal stays in it; nothing: far out.
+    env, dq, qd = _replanned("safe")
+    assert not bool(env.limited.any()) and np.abs(dq).max() < box
+    env, dq, _ = _replanned("goal")
+    assert bool(env.limited.all())
+    start = prepare(CatchingConfig()).start_q
+    assert bool(((env.goal - start).abs() <= box + 1e-9).all())
+    env, dq, _ = _replanned("none")
+    assert not bool(env.limited.any()) and np.abs(dq).max() > 2 * box
+    assert float(env.excursion.max()) > 2 * box  # no stops at the box either
+    with pytest.raises(ValueError, match="bound must be one of"):
+        BallCatchingEnv(n_envs=1, bound="clamp")
 
 
 def test_deployment_domain_differs_from_pretraining_and_its_parts_add_up():

@@ -125,6 +125,13 @@ class TrialConfig:
     late_start: bool = _option(
         False, "table tennis: plan once at the last replanning time (the late single plan; n_plans 1)", _boolean
     )
+    bound: str = _option(
+        "box",
+        "ball catching: how the trajectory is kept near the start: box (the thesis: cut at +-10 degrees, zero "
+        "desired velocity there), brake (the rate limit brakes for the box), goal (the DMP goal clamped), safe "
+        "(the safe DMP, braking), none",
+        _choice("box", "brake", "goal", "safe", "none"),  # envs.ball_catching.BOUNDS, spelled out (no MuJoCo needed)
+    )
     init_from: str = _option(
         "",
         "configuration whose trained K, b (same seed) start this one; Sigma = init_std^2 I",
@@ -148,6 +155,8 @@ class TrialConfig:
             raise ValueError(f"oracle exists for hole_reaching only, got task {self.task!r}")
         if self.late_start and (self.task != "table_tennis" or self.n_plans != 1):
             raise ValueError("late_start is a table_tennis option with n_plans 1")
+        if self.bound != "box" and self.task != "ball_catching":
+            raise ValueError(f"bound is a ball_catching option, got task {self.task!r}")
         if self.replan_mode == "add" and self.stationary and self.n_plans > 1:
             raise ValueError("replan_mode 'add' needs stationary false (its later blocks hold increments)")
 
@@ -213,6 +222,15 @@ def _ball_catching(**common) -> list[TrialConfig]:
     ]
 
 
+def _safe_replanning(**common) -> list[TrialConfig]:
+    """Thesis §6: the ways to keep a replanned ball catching movement near its start, each
+    learned as pretrain-r2 is: the thesis's joint box, the clamped goal, the safe DMP, none."""
+    base = TrialConfig(
+        task="ball_catching", variant="ball_catching", replan_mode="add", domain="pretrain", n_plans=3, **common
+    )
+    return [replace(base, name=f"safe_replanning/{b}", bound=b) for b in ("box", "brake", "goal", "safe", "none")]
+
+
 @dataclass
 class Experiment:
     configs: list[TrialConfig]
@@ -247,6 +265,13 @@ def experiments() -> dict[str, Experiment]:
             description="thesis §5.4: pretrain 106 iterations on 100 recorded throws (2 replans by addition, "
             "and without replanning), transfer K, b to a shifted deployment domain for 41 iterations, "
             "against 41 iterations from scratch there; 40 samples per iteration, 5 trials",
+        ),
+        "safe_replanning": Experiment(
+            _safe_replanning(n_iterations=106, n_samples=40, buffer_size=400, init_std=0.05, n_eval=500),
+            n_trials=5,
+            description="thesis §6 on ball catching: the joint box (cut, zero desired velocity), the clamped goal, "
+            "the safe DMP and no bound, each pretrained as ball_catching/pretrain-r2 (106 iterations x 40 "
+            "samples, 2 replans by addition), 5 trials",
         ),
         "table_tennis_thesis": Experiment(
             _table_tennis(2, n_iterations=1000, n_samples=100, buffer_size=500, n_eval=1000),

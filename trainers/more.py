@@ -73,7 +73,13 @@ def make_env(cfg: TrialConfig, n_envs: int, seed: int):
         from envs.ball_catching import BallCatchingEnv
 
         return BallCatchingEnv(
-            n_envs, cfg.n_plans, domain=cfg.domain, replan_mode=cfg.replan_mode, seed=seed, nthread=threads
+            n_envs,
+            cfg.n_plans,
+            domain=cfg.domain,
+            replan_mode=cfg.replan_mode,
+            seed=seed,
+            nthread=threads,
+            bound=cfg.bound,
         )
     if cfg.task != "hole_reaching":
         raise ValueError(f"task must be 'hole_reaching', 'table_tennis' or 'ball_catching', got {cfg.task!r}")
@@ -112,8 +118,12 @@ def outcomes(batch) -> dict[str, float]:
             "limit_rate": float(last["limit_hit"].mean()),
             "peak_torque": float(last["peak_torque"].mean()),
             "torque_jump": float(last["torque_jump"].mean()),
+            "torque_jump_max": float(last["torque_jump"].max()),
             "max_excursion": float(last["max_excursion"].mean()),
         }
+        for key in ("box_reached", "jerk_rms"):
+            if key in keys:
+                out[key] = float(last[key].mean())
     if "unstable" in keys:
         out["unstable_rate"] = float(last["unstable"].mean())
     if "rate_limited" in keys:  # share of control steps whose command the joint limits changed

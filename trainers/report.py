@@ -6,7 +6,8 @@
 
 Hole reaching runs give ``hole_reaching.md``, table tennis runs ``table_tennis.md``
 (:mod:`trainers.report_table_tennis`), ball catching runs ``ball_catching.md``
-(:mod:`trainers.report_ball_catching`). Every number on the page comes from the run's
+(:mod:`trainers.report_ball_catching`), ``--experiment safe_replanning`` runs
+``safe_replanning.md`` (:mod:`trainers.report_safe_replanning`). Every number on the page comes from the run's
 ``summary.json``; the episode pictures come from the checkpoints of the first trials.
 The page quotes the command that made the run (recorded in ``summary.json`` by
 ``trainers/more.py``; ``--command`` overrides it).
@@ -282,10 +283,14 @@ def main(argv=None) -> None:
         raise SystemExit(f"trainers/report.py: error: {path} does not exist: run trainers/more.py --out {args.run}")
     summary = json.loads(path.read_text())
     task = next(iter(summary["configs"].values()))["config"].get("task", "hole_reaching")
-    if task in ("table_tennis", "ball_catching"):
+    if any(name.startswith("safe_replanning/") for name in summary["configs"]):
+        task = "safe_replanning"  # the page is the experiment's, on ball catching
+    if task in ("table_tennis", "ball_catching", "safe_replanning"):
         try:
             if task == "table_tennis":
                 from trainers import report_table_tennis as module
+            elif task == "safe_replanning":
+                from trainers import report_safe_replanning as module
             else:
                 from trainers import report_ball_catching as module
         except ImportError as err:  # mujoco missing: name the extra

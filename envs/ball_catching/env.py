@@ -26,9 +26,10 @@ softer servos), and each part of that shift alone.
 Reward (at the last step): ``-(d / 0.1)^2 + 0.5 * caught``, ``d`` the closest distance of
 the ball's centre to the centre of the cup's opening; ``caught``: the ball ends inside the
 cup. The last step also reports ``min_distance``, ``limit_hit``, ``peak_torque`` (the
-largest servo torque over the torque limit), ``torque_jump``, ``max_excursion`` and
-``unstable``. Where the box cuts the (rate-limited) trajectory the desired velocity is zero,
-as on the thesis's robot.
+largest servo torque over the torque limit), ``torque_jump``, ``max_excursion``,
+``box_reached``, ``jerk_rms`` and ``unstable``. Where the box cuts the (rate-limited)
+trajectory the desired velocity is zero, as on the thesis's robot; the env's ``bound`` picks
+that box or one of the alternatives of thesis §6 (:data:`BOUNDS`).
 """
 
 from __future__ import annotations
@@ -47,13 +48,29 @@ from torch import Tensor
 from replan_torch.ball_filter import BallModel, aim_velocity, ballistic_step
 from replan_torch.dmp import DMP
 from replan_torch.robots.wam import N_JOINTS, WAMParams, WAMToolKinematics
+from replan_torch.safe_dmp import SafeDMP
 
 from ..ball_task import BallTaskEnv, quintic
 from ..mujoco_batch import BatchedMuJoCo, Segment
 from .scene import CatchSceneConfig, ball_catching_mjcf
 
-EPISODE_INFO = ("caught", "min_distance", "limit_hit", "peak_torque", "torque_jump", "max_excursion", "unstable")
+EPISODE_INFO = (
+    "caught",
+    "min_distance",
+    "limit_hit",
+    "peak_torque",
+    "torque_jump",
+    "max_excursion",
+    "box_reached",
+    "jerk_rms",
+    "unstable",
+)
 THROWS_FILE = Path(__file__).resolve().parents[1] / "data" / "ball_catching_throws.csv"
+# How the trajectory is kept near the start (thesis §6): the +-10 degree box that cuts it
+# (zero desired velocity where it cuts, the joints stopping there), the same box with a rate
+# limit that brakes for it, the DMP goal clamped to the box, the safe DMP (replan_torch.SafeDMP
+# on the box's range, braking as "brake" does) or nothing.
+BOUNDS = ("box", "brake", "goal", "safe", "none")
 DOMAINS = ("pretrain", "deploy", "deploy-thrower", "deploy-camera", "deploy-lag", "deploy-filter", "deploy-servos")
 
 
@@ -152,6 +169,11 @@ class CatchingConfig:
     filter_accel_std: float = 0.5
     joint_range: float = math.radians(10.0)  # around the start configuration
     joint_stops: bool = True  # the simulated joints stop at the box (not only the setpoints)
+    # SafeDMP's soft margin, a share of the box's half-width: all of it, because the output
+    # brakes over the margin and the WAM's shoulder (6.8 rad/s^2) needs ~10 degrees to stop
+    # from 1.5 rad/s; a narrower margin asks for more and the rate limit then overshoots the box.
+    safe_margin: float = 1.0
+    safe_attraction: float = 1.0  # SafeDMP's pull back into the box, a multiple of the DMP's spring
     approach: float = 0.015  # the demonstration moves the cup this far along its axis to the catch
     dmp_damping: float = 25.0
     dmp_alpha_s: float = 4.0
@@ -284,12 +306,21 @@ class BallCatchingEnv(BallTaskEnv):
         config: the task's constants.
         seed: seed of the env's own generator (throws drawn, camera noise).
         nthread: MuJoCo threads.
+        bound: how the trajectory is kept near the start (:data:`BOUNDS`): ``"box"`` (the
+            thesis: the setpoints cut at +-``joint_range`` with zero desired velocity, the
+            joints stopping there), ``"brake"`` (the same box, but the rate limit brakes for
+            it at the acceleration limits, so it never cuts), ``"goal"`` (the DMP goal clamped
+            to the box), ``"safe"`` (:class:`~replan_torch.SafeDMP` on the box's range, braking
+            as ``"brake"``) or ``"none"``.
 
     Keys: ``"context"`` [3] (filtered ball position), ``"plan_step"`` [1], ``"action"``
     [7], ``("next", "reward")`` [1] and the outcomes ``"caught"``, ``"min_distance"``,
     ``"limit_hit"``, ``"peak_torque"``, ``"torque_jump"`` (the largest change of a servo's
     torque within a control step, over its limit), ``"max_excursion"`` (the joints' largest
-    actual distance from the start, rad), ``"unstable"`` [1] (zero before the last step).
+    actual distance from the start, rad), ``"box_reached"`` (the joints came within 0.1
+    degree of the box), ``"jerk_rms"`` (the joints' RMS jerk, rad/s^3), ``"unstable"`` [1]
+    (zero before the last step). ``"limit_hit"``: the box cut the setpoints (``"goal"``: the
+    goal was clamped).
     """
 
     def __init__(
@@ -301,18 +332,31 @@ class BallCatchingEnv(BallTaskEnv):
         config: CatchingConfig | None = None,
         seed: int | None = None,
         nthread: int | None = None,
+        bound: str = "box",
     ) -> None:
+        if bound not in BOUNDS:
+            raise ValueError(f"bound must be one of {BOUNDS}, got {bound!r}")
         self.config = cfg = config or CatchingConfig()
+        self.bound = bound
         self.domain = make_domain(domain) if isinstance(domain, str) else domain
         self.task = task = prepare(cfg)
         nominal = WAMParams()
         wam = replace(nominal, kp=tuple(k * self.domain.gain_scale for k in nominal.kp))
         wam = replace(wam, kd=tuple(k * self.domain.gain_scale for k in nominal.kd))
-        limits = (task.start_q - cfg.joint_range, task.start_q + cfg.joint_range)
+        box = (task.start_q - cfg.joint_range, task.start_q + cfg.joint_range)
+        self.box = box
+        limits = box if bound in ("box", "brake", "safe") else None
+        dmp = task.dmp
+        if bound == "safe":
+            d = task.dmp
+            dmp = SafeDMP(
+                d.n_dofs, d.n_basis, d.dt, d.tau, d.alpha_s, d.damping, basis_times=None,
+                low=box[0], high=box[1], margin=cfg.safe_margin, attraction=cfg.safe_attraction,
+            )  # fmt: skip
         # The box is also where the joints stop: cutting the setpoints alone lets a joint that
         # arrives at speed overshoot (by up to 3.7 degrees), since the servo lags its setpoint.
         stops = wam
-        if cfg.joint_stops:
+        if cfg.joint_stops and limits is not None:
             low = torch.maximum(limits[0], torch.tensor(wam.lower, dtype=torch.float64))
             high = torch.minimum(limits[1], torch.tensor(wam.upper, dtype=torch.float64))
             stops = replace(wam, lower=tuple(low.tolist()), upper=tuple(high.tolist()))
@@ -323,7 +367,7 @@ class BallCatchingEnv(BallTaskEnv):
             n_plans,
             replan_mode,
             xml,
-            task.dmp,
+            dmp,
             task.weights,
             task.goal,
             task.start_q,
@@ -344,6 +388,8 @@ class BallCatchingEnv(BallTaskEnv):
             seed=seed,
             nthread=nthread,
             filter_meas_std=self.domain.filter_meas_std,
+            goal_bounds=box if bound == "goal" else None,
+            brake_at_limits=bound in ("brake", "safe"),
         )
         self.torque_limit = torch.tensor(wam.torque_limit, dtype=torch.float64)
         # Thesis §5.4: the movement starts when the filtered ball crosses a plane (where the
@@ -375,6 +421,7 @@ class BallCatchingEnv(BallTaskEnv):
         self.torque_jump = torch.zeros(self.n_envs, dtype=torch.float64)
         self.excursion = torch.zeros(self.n_envs, dtype=torch.float64)
         self._prev_torque = None
+        self.jerk_sq, self.jerk_steps, self._prev_qd = torch.zeros(self.n_envs, dtype=torch.float64), 0, None
 
     def _observe(self, seg: Segment) -> None:
         ball = torch.as_tensor(seg.states[:, :, self.ball_qpos.start : self.ball_qpos.start + 3])
@@ -393,6 +440,16 @@ class BallCatchingEnv(BallTaskEnv):
         self._prev_torque = per_step[:, -1]
         q = torch.as_tensor(seg.states[:, :, 1 : 1 + N_JOINTS])
         self.excursion = torch.maximum(self.excursion, (q - self.start_q).abs().amax((-1, -2)))
+        # Joint jerk: second differences of the joint velocities at the control rate.
+        qv = self.full_sim.qvel.start
+        qd = torch.as_tensor(seg.states[:, self.substeps - 1 :: self.substeps, qv : qv + N_JOINTS])
+        if self._prev_qd is not None:
+            qd = torch.cat([self._prev_qd, qd], 1)
+        if qd.shape[1] > 2:
+            jerk = qd.diff(n=2, dim=1) / self.config.control_dt**2
+            self.jerk_sq += jerk.pow(2).sum((1, 2))
+            self.jerk_steps += jerk.shape[1]
+        self._prev_qd = qd[:, -2:]
         self._last_sensors = sensors[:, -1]
 
     def inside_cup(self) -> Tensor:
@@ -418,6 +475,9 @@ class BallCatchingEnv(BallTaskEnv):
             "peak_torque": self.peak_torque.float()[:, None],
             "torque_jump": self.torque_jump.float()[:, None],
             "max_excursion": self.excursion.float()[:, None],
+            # the joints reached the +-10 degree box (within 0.1 degree), whatever keeps them near it
+            "box_reached": (self.excursion >= cfg.joint_range - math.radians(0.1)).float()[:, None],
+            "jerk_rms": (self.jerk_sq / max(self.jerk_steps * N_JOINTS, 1)).sqrt().float()[:, None],
             "unstable": unstable.float()[:, None],
         }
         return reward.float()[:, None], info

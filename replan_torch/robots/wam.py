@@ -144,6 +144,7 @@ def limit_rate(
     p: WAMParams | None = None,
     dt: float = 0.002,
     catch_up: int = 10,
+    box: tuple[Tensor, Tensor] | None = None,
 ) -> tuple[Tensor, Tensor, Tensor]:
     """The commanded trajectory that follows ``q_target, qd_target [B, T, 7]`` as closely as
     the joint velocity and acceleration limits allow, from the command state ``q0, qd0 [B, 7]``.
@@ -155,6 +156,11 @@ def limit_rate(
     velocity and by the velocity limit. A target that respects the limits (``q_t = q_{t-1} + dt qd_t``, as the
     DMP integrates) is returned unchanged. Returns positions and velocities ``[B, T, 7]``
     and which steps a limit changed ``[B, T]``.
+
+    ``box = (low, high)``: also never head for a bound faster than the joint can still stop
+    before it at its acceleration limit (``v dt + v^2 / 2a <= distance``), so that the command
+    stays inside the box however the target leaves it, and brakes smoothly instead of being
+    cut; the bound wins over the acceleration limit should the two disagree.
     """
     p = p or WAMParams()
     vmax = torch.tensor(p.velocity_limit, dtype=q_target.dtype)
@@ -168,6 +174,11 @@ def limit_rate(
         closing = torch.minimum(err.abs() / (catch_up * dt), torch.sqrt(2 * amax * err.abs()))
         want = v_t + torch.sign(err) * closing
         v = torch.minimum(torch.maximum(want, qd - dv), qd + dv).clamp(-vmax, vmax)
+        if box is not None:  # the largest speed towards each bound that still stops before it
+            room_hi, room_lo = (box[1] - q).clamp_min(0.0), (q - box[0]).clamp_min(0.0)
+            stop_hi = -amax * dt + torch.sqrt((amax * dt) ** 2 + 2 * amax * room_hi)
+            stop_lo = -amax * dt + torch.sqrt((amax * dt) ** 2 + 2 * amax * room_lo)
+            v = torch.minimum(torch.maximum(v, -stop_lo), stop_hi)
         hit.append(((v - want).abs() > 1e-9).any(-1))
         q, qd = q + v * dt, v
         qs.append(q)

@@ -1,0 +1,227 @@
+"""A DMP that stays in a band, however it is replanned (thesis §6).
+
+Thesis §6 proposes "a forcing term in the differential equation of the DMP that attracts
+the output values towards a range that is deemed safe", either a constant range or "a band
+around the trajectory of the same DMP without any adaptation", so that the DMP "can be
+smoothly replanned while guaranteeing that the resulting trajectory remains close to the
+initial trajectory". :class:`SafeDMP` does both parts:
+
+* an inner DMP ``z`` (the ordinary one, replanned as today) whose transformation system
+  gains the attracting term ``- kappa C (e - clip(e, -delta, delta))``, ``e = z - c``: outside
+  the band it pulls ``z`` back towards it (so a far-out goal does not wind ``z`` up far away);
+* the output ``x = c + sigma(z - c)`` through a smooth saturation ``sigma`` of the band's
+  half-width ``delta`` and soft margin ``m``: the identity on ``|e| <= delta - m`` and
+  ``sign(e) (delta - m + m tanh((|e| - delta + m) / m))`` beyond; ``sigma`` is twice
+  continuously differentiable, ``0 < sigma' <= 1`` and ``|sigma| < delta``.
+
+The band's centre ``c(t)`` is either constant (``low``/``high``: the centre of the range)
+or the trajectory of the same DMP with the parameters of the first plan and no replanning.
+
+**Guarantee** (by construction, for any goals and weights at any replans):
+``|x_t - c_t| < delta`` at every step; ``|dx/dt - dc/dt| <= |dz/dt - dc/dt|`` (the band never
+speeds the output up); position and velocity are continuous at every replan (``z``'s are,
+``c``'s are, and ``x`` is a smooth function of both), the acceleration jumps only as the
+plain DMP's does. Where ``z`` stays within ``delta - m`` of the centre the output *is* the
+plain DMP's, bit for bit, so an infinitely wide band gives today's :class:`~replan_torch.DMP`.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import torch
+from torch import Tensor
+
+from replan_torch.dmp import DMP, DMPState, DMPTrajectory
+
+
+class SafeDMPState(NamedTuple):
+    """Integration state of a batch of safe DMPs; every field has leading dims ``[*B]``.
+
+    ``x, v, s, x0`` are the *output*'s, as in :class:`~replan_torch.dmp.DMPState`; ``z``/``zv``
+    the inner DMP's position and scaled velocity, ``c``/``cv`` the band centre's, and
+    ``ref_goal``/``ref_weights`` the first plan's parameters (NaN until it is made)."""
+
+    x: Tensor
+    v: Tensor
+    s: Tensor
+    x0: Tensor
+    z: Tensor
+    zv: Tensor
+    c: Tensor
+    cv: Tensor
+    ref_goal: Tensor
+    ref_weights: Tensor
+
+
+class SafeDMP(DMP):
+    """:class:`~replan_torch.DMP` whose output stays within ``delta`` of a band centre.
+
+    Args:
+        n_dofs, n_basis, dt, tau, alpha_s, damping, basis_times: as :class:`~replan_torch.DMP`.
+        half_width: ``delta`` of a band around the trajectory of the first plan without any
+            replanning (scalar or ``[n_dofs]``; ``inf`` for no band).
+        low, high: a constant range ``[n_dofs]`` instead (centre ``(low + high) / 2``, ``delta``
+            its half-width); the start must lie strictly inside it.
+        margin: the soft margin ``m`` as a share of ``delta`` (``0 < margin <= 1``): the output
+            equals the plain DMP's within ``delta (1 - margin)`` of the centre.
+        attraction: ``kappa``, the attracting term's stiffness as a multiple of the DMP's spring
+            ``C`` (``0``: none; the output still stays inside, but ``z`` may wind up).
+
+    Examples:
+        >>> dmp = SafeDMP(n_dofs=1, n_basis=3, dt=0.01, tau=1.0, low=torch.tensor([-0.5]),
+        ...               high=torch.tensor([0.5]))
+        >>> traj = dmp.rollout(torch.zeros(4, 1), goal=torch.full((4, 1), 3.0),
+        ...                    weights=torch.zeros(4, 1, 3), n_steps=200)
+        >>> bool(traj.x.abs().max() < 0.5), bool(traj.x[:, -1].min() > 0.45)
+        (True, True)
+    """
+
+    def __init__(
+        self,
+        n_dofs: int,
+        n_basis: int,
+        dt: float,
+        tau: float = 1.0,
+        alpha_s: float = 4.0,
+        damping: float = 20.0,
+        basis_times: Tensor | None = None,
+        *,
+        half_width: float | Tensor | None = None,
+        low: Tensor | None = None,
+        high: Tensor | None = None,
+        margin: float = 0.25,
+        attraction: float = 1.0,
+    ) -> None:
+        super().__init__(n_dofs, n_basis, dt, tau, alpha_s, damping, basis_times)
+        if (half_width is None) == (low is None or high is None):
+            raise ValueError("give either half_width (a band around the first plan) or both low and high")
+        if not 0.0 < margin <= 1.0:
+            raise ValueError(f"margin must be in (0, 1], got {margin}")
+        if not (math.isfinite(attraction) and attraction >= 0.0):
+            raise ValueError(f"attraction must be a finite number >= 0, got {attraction}")
+        self.tracks_plan = half_width is not None
+        if self.tracks_plan:
+            delta = torch.as_tensor(half_width, dtype=torch.float64).expand(n_dofs).clone()
+            self.centre = None
+        else:
+            low, high = (torch.as_tensor(b, dtype=torch.float64) for b in (low, high))
+            if low.shape != (n_dofs,) or high.shape != (n_dofs,):
+                raise ValueError(
+                    f"low and high must have shape ({n_dofs},), got {tuple(low.shape)}, {tuple(high.shape)}"
+                )
+            delta, self.centre = (high - low) / 2, (high + low) / 2
+        if not bool((delta > 0).all()):
+            raise ValueError(f"the band's half-width must be > 0, got {delta.tolist()}")
+        self.delta, self.margin, self.attraction = delta, float(margin), float(attraction)
+
+    # --- the saturation -------------------------------------------------------------
+    def _sigma(self, e: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """``sigma(e) - e``, ``sigma'(e)`` and ``sigma''(e)`` (the differences keep the
+        identity region exact: ``z + (sigma(e) - e)`` is ``z`` itself there)."""
+        delta = self.delta.to(e)
+        m = delta * self.margin
+        inner = delta - m
+        over = (e.abs() - inner).clamp_min(0.0)
+        u = over / m
+        th = torch.tanh(u)
+        sech2 = 1.0 - th * th
+        sign = torch.sign(e)
+        outside = over > 0
+        gap = torch.where(outside, sign * (m * th - over), torch.zeros_like(e))  # sigma(e) - e
+        d1 = torch.where(outside, sech2, torch.ones_like(e))
+        d2 = torch.where(outside, -2.0 * sign * sech2 * th / m, torch.zeros_like(e))
+        return gap, d1, d2
+
+    def _sigma_inverse(self, y: Tensor) -> Tensor:
+        delta = self.delta.to(y)
+        m = delta * self.margin
+        inner = delta - m
+        over = (y.abs() - inner).clamp_min(0.0)
+        return torch.where(over > 0, torch.sign(y) * (inner + m * torch.atanh(over / m)), y)
+
+    # --- integration ----------------------------------------------------------------
+    def reset(self, x0: Tensor, v0: Tensor | None = None) -> SafeDMPState:  # type: ignore[override]
+        """Start at ``x0 [*B, n_dofs]`` (at rest, or with the output's scaled velocity ``v0``)."""
+        plain = super().reset(x0, v0)
+        nan = torch.full_like(x0, float("nan"))
+        weights = torch.full((*x0.shape, self.n_basis), float("nan"), dtype=x0.dtype, device=x0.device)
+        if self.tracks_plan:
+            c, z = x0.clone(), x0.clone()
+        else:
+            c = self.centre.to(x0).expand_as(x0).clone()
+            y = x0 - c
+            if not bool((y.abs() < self.delta.to(x0)).all()):
+                raise ValueError("x0 must lie strictly inside the range (low, high)")
+            z = c + self._sigma_inverse(y)
+        _, d1, _ = self._sigma(z - c)
+        zv = plain.v / d1  # the inner velocity that gives the output v0
+        cv = plain.v.clone() if self.tracks_plan else torch.zeros_like(c)  # the first plan starts as the output
+        return SafeDMPState(plain.x, plain.v, plain.s, plain.x0, z, zv, c, cv, nan, weights)
+
+    def segment(self, state: SafeDMPState, goal: Tensor, weights: Tensor, n_steps: int) -> DMPTrajectory:  # type: ignore[override]
+        """Integrate ``n_steps`` with fixed goal and weights; the first call (per batch entry)
+        fixes the plan whose unreplanned trajectory is the band's centre."""
+        if not isinstance(state, SafeDMPState):
+            raise TypeError(f"state must be a SafeDMPState (from SafeDMP.reset), got {type(state).__name__}")
+        if goal.shape[-1] != self.n_dofs or weights.shape[-2:] != (self.n_dofs, self.n_basis):
+            raise ValueError(
+                f"goal must end in ({self.n_dofs},) and weights in ({self.n_dofs}, {self.n_basis}), "
+                f"got {tuple(goal.shape)} and {tuple(weights.shape)}"
+            )
+        goal, weights = goal.expand_as(state.x), weights.expand_as(state.ref_weights)
+        fresh = torch.isnan(state.ref_goal)
+        ref_goal = torch.where(fresh, goal, state.ref_goal)
+        ref_weights = torch.where(fresh.unsqueeze(-1), weights, state.ref_weights)
+        # The band's centre: the first plan's trajectory (its own DMP), or the fixed range's.
+        if self.tracks_plan:
+            ref = super().segment(DMPState(state.c, state.cv, state.s, state.x0), ref_goal, ref_weights, n_steps)
+            c, cd, cdd = ref.x, ref.xd, ref.xdd
+            c_end, cv_end = ref.final.x, ref.final.v
+        else:
+            c = state.c.unsqueeze(-2).expand(*state.c.shape[:-1], n_steps, self.n_dofs)
+            cd = cdd = torch.zeros_like(c)
+            c_end, cv_end = state.c, state.cv
+        # The inner DMP with the attracting term (thesis §6), semi-implicit Euler as DMP.segment.
+        s = self.phases(state.s, n_steps)
+        forcing = torch.einsum("...tb,...db->...td", self.forcing_basis(s), weights)
+        drive = self.spring * (goal.unsqueeze(-2) - (goal - state.x0).unsqueeze(-2) * s.unsqueeze(-1) + forcing)
+        delta = self.delta.to(state.z)
+        pull = self.attraction * self.spring
+        h = self.dt / self.tau
+        c_before = torch.cat([state.c.unsqueeze(-2), c[..., :-1, :]], -2)  # the centre at each step's start
+        z, zv = state.z, state.zv
+        zs, zvs, zas = [], [], []
+        for t in range(n_steps):
+            acc = drive[..., t, :] - self.spring * z - self.damping * zv  # tau dv/dt, as DMP.segment
+            if pull:
+                e = z - c_before[..., t, :]
+                acc = acc - pull * (e - e.clamp(-delta, delta))
+            zv = zv + h * acc
+            z = z + h * zv
+            zs.append(z)
+            zvs.append(zv)
+            zas.append(acc)
+        zx = torch.stack(zs, -2)
+        zd = torch.stack(zvs, -2) / self.tau
+        zdd = torch.stack(zas, -2) / self.tau**2
+        # The output through the saturation, with its exact first and second derivatives.
+        e = zx - c
+        gap, d1, d2 = self._sigma(e)
+        x = zx + gap
+        xd = zd + (d1 - 1.0) * (zd - cd)
+        xdd = zdd + (d1 - 1.0) * (zdd - cdd) + d2 * (zd - cd) ** 2
+        final = SafeDMPState(
+            x[..., -1, :],
+            xd[..., -1, :] * self.tau,
+            state.s * self.phase_decay**n_steps,
+            state.x0,
+            z,
+            zv,
+            c_end,
+            cv_end,
+            ref_goal,
+            ref_weights,
+        )
+        return DMPTrajectory(x, xd, xdd, final)
