@@ -38,9 +38,21 @@ from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from replan_torch.checks import positive_int
-from replan_torch.dmp import DMP, DMPState
+from replan_torch.dmp import DMP
+from replan_torch.safe_dmp import SafeDMP
 
 VARIANTS = ("static", "perturbed", "partial")
+# Ways to keep the replanned movement near the first plan (thesis §6; see HoleReachingEnv).
+BOUNDS = ("none", "goal", "box", "safe")
+MOTION_OUTCOMES = (
+    "limit_hit",
+    "band_reached",
+    "accel_peak",
+    "accel_jump",
+    "jerk_rms",
+    "contact_steps",
+    "final_distance",
+)
 
 
 @dataclass(frozen=True)
@@ -68,11 +80,23 @@ class HoleReachingConfig:
     dmp_alpha_s: float = 4.0
     dmp_tau: float = 2.0
     n_basis: int = 3
+    band: float = 0.3  # rad: the half-width of the bounds around the first plan (thesis §6)
+    safe_margin: float = 0.5  # the safe DMP's soft margin, a share of the band
+    safe_attraction: float = 1.0
 
-    def make_dmp(self) -> DMP:
-        """The DMP of the arm: basis centres evenly in time over the movement (t = 0, 1, 2 s)."""
+    def make_dmp(self, bound: str = "none") -> DMP:
+        """The DMP of the arm: basis centres evenly in time over the movement (t = 0, 1, 2 s);
+        ``bound="safe"``/``"box"``: a :class:`~replan_torch.SafeDMP` in a band of ``band``
+        around the first plan, smooth or cut."""
         times = torch.linspace(0.0, self.n_steps * self.dt, self.n_basis, dtype=torch.float64)
-        return DMP(3, self.n_basis, self.dt, self.dmp_tau, self.dmp_alpha_s, self.dmp_damping, basis_times=times)
+        args = (3, self.n_basis, self.dt, self.dmp_tau, self.dmp_alpha_s, self.dmp_damping)
+        if bound == "safe":
+            return SafeDMP(
+                *args, basis_times=times, half_width=self.band, margin=self.safe_margin, attraction=self.safe_attraction
+            )
+        if bound == "box":
+            return SafeDMP(*args, basis_times=times, half_width=self.band, attraction=0.0, cut=True)
+        return DMP(*args, basis_times=times)
 
     @property
     def start_q(self) -> Tensor:
@@ -105,6 +129,14 @@ class HoleReachingEnv(EnvBase):
         oracle: the context is the final hole position, exact, at every step.
         config: the task's constants.
         seed: seed of the env's own random generator.
+        bound: ``None`` (today's DMP, nothing more reported) or how the replanned movement is
+            kept within ``config.band`` of the first plan's trajectory (thesis §6): ``"none"``,
+            ``"goal"`` (later goals clamped to the first plan's goal +- band), ``"box"`` (the
+            trajectory cut at the band) or ``"safe"`` (:class:`~replan_torch.SafeDMP`). With a
+            bound the last step also reports :data:`MOTION_OUTCOMES`: whether a bound acted
+            (``limit_hit``), whether the joints reached the band (``band_reached``), the largest
+            joint acceleration and its largest change in one step (``accel_peak``,
+            ``accel_jump``), the RMS jerk, the steps in contact and the final distance.
 
     Keys: ``"context"`` [3] (radial-basis features of the hole's x position),
     ``"plan_step"`` [1], ``"action"`` [12], ``("next", "reward")`` [1].
@@ -120,7 +152,10 @@ class HoleReachingEnv(EnvBase):
         config: HoleReachingConfig | None = None,
         seed: int | None = None,
         dtype: torch.dtype = torch.float32,
+        bound: str | None = None,
     ) -> None:
+        if bound is not None and bound not in BOUNDS:
+            raise ValueError(f"bound must be None or one of {BOUNDS}, got {bound!r}")
         if variant not in VARIANTS:
             raise ValueError(f"variant must be one of {VARIANTS}, got {variant!r}")
         if replan_mode not in ("replace", "add"):
@@ -133,7 +168,9 @@ class HoleReachingEnv(EnvBase):
         self.n_envs, self.n_plans, self.variant = n_envs, n_plans, variant
         self.replan_mode, self.oracle = replan_mode, oracle
         self.sim_dtype = dtype
-        self.dmp = self.config.make_dmp()
+        self.bound = bound
+        self.dmp = self.config.make_dmp(bound or "none")
+        self.plain = self.config.make_dmp()  # integrates the first plan alone: the band's centre
         self.times = plan_times(n_plans, self.config.n_steps)
         self.context_dim = len(self.config.rbf_centres)
         self.param_dim = self.dmp.param_dim
@@ -152,6 +189,9 @@ class HoleReachingEnv(EnvBase):
             plan_step=Bounded(low=0, high=self.n_plans - 1, shape=(*b, 1), dtype=torch.int64),
             shape=b,
         )
+        if self.bound is not None:
+            for key in MOTION_OUTCOMES:
+                self.observation_spec[key] = Unbounded(shape=(*b, 1), dtype=self.sim_dtype)
         self.action_spec = Unbounded(shape=(*b, self.param_dim), dtype=self.sim_dtype)
         self.reward_spec = Unbounded(shape=(*b, 1), dtype=self.sim_dtype)
 
@@ -164,6 +204,10 @@ class HoleReachingEnv(EnvBase):
         self.plan_step = torch.zeros(n, dtype=torch.long)
         q0 = self.config.start_q.to(f).expand(n, 3)
         self.state = self.dmp.reset(q0)
+        self.ref = self.plain.reset(q0)
+        self.first_theta = torch.zeros(n, self.param_dim, dtype=f)
+        self.motion = {key: torch.zeros(n, dtype=f) for key in MOTION_OUTCOMES}
+        self.last_qdd = torch.zeros(n, 3, dtype=f)
 
     def _set_seed(self, seed: int | None) -> None:
         self.rng.manual_seed(0 if seed is None else int(seed))
@@ -257,7 +301,12 @@ class HoleReachingEnv(EnvBase):
         self.plan_step[idx] = 0
         q0 = cfg.start_q.to(self.sim_dtype).expand(n, 3)
         fresh = self.dmp.reset(q0)
-        self.state = DMPState(*(_scatter(old, idx, new) for old, new in zip(self.state, fresh, strict=True)))
+        self.state = type(self.state)(*(_scatter(o, idx, new) for o, new in zip(self.state, fresh, strict=True)))
+        fresh = self.plain.reset(q0)
+        self.ref = type(self.ref)(*(_scatter(o, idx, new) for o, new in zip(self.ref, fresh, strict=True)))
+        for key in MOTION_OUTCOMES:
+            self.motion[key][idx] = 0.0
+        self.last_qdd[idx] = 0.0
         if self.record:
             self.trajectory = []
         ee = self.kinematics(q0)[0][..., -1, :]
@@ -269,8 +318,16 @@ class HoleReachingEnv(EnvBase):
             plan_step=self.plan_step.unsqueeze(-1).clone(),
             done=torch.zeros(self.n_envs, 1, dtype=torch.bool),
             terminated=torch.zeros(self.n_envs, 1, dtype=torch.bool),
+            **self._motion_out(last=False),
             batch_size=self.batch_size,
         )
+
+    def _motion_out(self, last: Tensor | bool) -> dict[str, Tensor]:
+        """The motion outcomes (with a bound), reported at an episode's last step only."""
+        if self.bound is None:
+            return {}
+        mask = torch.as_tensor(last).expand(self.n_envs).to(self.sim_dtype)
+        return {key: (value * mask).unsqueeze(-1) for key, value in self.motion.items()}
 
     def _step(self, tensordict: TensorDictBase) -> TensorDict:
         action = tensordict.get("action").to(self.sim_dtype)
@@ -296,6 +353,7 @@ class HoleReachingEnv(EnvBase):
             reward=reward.unsqueeze(-1),
             done=done,
             terminated=done.clone(),
+            **self._motion_out(done.squeeze(-1)),
             batch_size=self.batch_size,
         )
 
@@ -303,18 +361,31 @@ class HoleReachingEnv(EnvBase):
         """Integrate planning segment ``k`` for the envs ``idx``; returns reward and next context."""
         cfg = self.config
         theta = action if self.replan_mode == "replace" or k == 0 else self.theta[idx] + action
+        if k == 0:
+            self.first_theta[idx] = theta
+        elif self.bound == "goal":  # later goals within the band of the first plan's
+            first = self.first_theta[idx, -3:]
+            clamped = torch.minimum(torch.maximum(theta[:, -3:], first - self.config.band), first + self.config.band)
+            self.motion["limit_hit"][idx] = torch.maximum(
+                self.motion["limit_hit"][idx], (clamped != theta[:, -3:]).any(-1).to(self.sim_dtype)
+            )
+            theta = torch.cat([theta[:, :-3], clamped], -1)
         self.theta[idx] = theta
         weights, goal = self.dmp.split_params(theta)
-        state = DMPState(*(s[idx] for s in self.state))
+        state = type(self.state)(*(s[idx] for s in self.state))
         start, end = self.times[k], self.times[k + 1]
         traj = self.dmp.segment(state, goal, weights, end - start)
         if not all(bool(torch.isfinite(t).all()) for t in (traj.x, traj.xdd)):
             raise FloatingPointError(f"DMP integration diverged in planning segment {k}")
-        self.state = DMPState(*(_scatter(o, idx, n) for o, n in zip(self.state, traj.final, strict=True)))
+        self.state = type(self.state)(*(_scatter(o, idx, n) for o, n in zip(self.state, traj.final, strict=True)))
+        if self.bound is not None:
+            self._track_motion(idx, start, end, traj)
         steps = torch.arange(start + 1, end + 1)
         hole = self.hole_x(steps, idx)  # [n, T_seg]
         joints, step = self.kinematics(traj.x)
         contacts = self.contacts(joints, step, hole).sum(-1).to(self.sim_dtype)
+        if self.bound is not None:
+            self.motion["contact_steps"][idx] += contacts
         accel = traj.xdd.pow(2).sum((-1, -2))
         reward = -cfg.contact_penalty * contacts - cfg.accel_weight * accel
         if start < cfg.reward_step <= end:
@@ -322,12 +393,36 @@ class HoleReachingEnv(EnvBase):
             ee = joints[:, j, -1, :]
             bottom = torch.stack([hole[:, j], torch.full_like(hole[:, j], -cfg.hole_depth)], -1)
             reward = reward - cfg.distance_weight * (ee - bottom).pow(2).sum(-1)
+            if self.bound is not None:
+                self.motion["final_distance"][idx] = (ee - bottom).norm(dim=-1)
         if self.record:
-            self.trajectory.append(TensorDict(q=traj.x, hole_x=hole, batch_size=[idx.numel()]))
+            self.trajectory.append(TensorDict(q=traj.x, qdd=traj.xdd, hole_x=hole, batch_size=[idx.numel()]))
         next_ctx = None
         if k + 1 < self.n_plans:
             next_ctx = self._context(end, idx, joints[:, -1, -1, :])
         return reward, next_ctx
+
+    def _track_motion(self, idx: Tensor, start: int, end: int, traj) -> None:
+        """Update the motion outcomes of the envs ``idx`` with the trajectory of steps ``start..end``."""
+        n_steps = end - start
+        weights, goal = self.plain.split_params(self.first_theta[idx])
+        ref_state = type(self.ref)(*(s[idx] for s in self.ref))
+        ref = self.plain.segment(ref_state, goal, weights, n_steps)  # the first plan, never replanned
+        self.ref = type(self.ref)(*(_scatter(o, idx, n) for o, n in zip(self.ref, ref.final, strict=True)))
+        m, band = self.motion, self.config.band
+        off = (traj.x - ref.x).abs().amax((-1, -2))
+        m["band_reached"][idx] = torch.maximum(m["band_reached"][idx], (off >= band * (1 - 1e-4)).to(off.dtype))
+        if self.bound in ("box", "safe"):  # the cut or the saturation acted
+            acting = band * (1 - 1e-4) if self.bound == "box" else band * (1 - self.config.safe_margin)
+            m["limit_hit"][idx] = torch.maximum(m["limit_hit"][idx], (off > acting).to(off.dtype))
+        qdd = torch.cat([self.last_qdd[idx].unsqueeze(-2), traj.xdd], -2)
+        m["accel_peak"][idx] = torch.maximum(m["accel_peak"][idx], traj.xdd.abs().amax((-1, -2)))
+        jump = qdd.diff(dim=-2)
+        m["accel_jump"][idx] = torch.maximum(m["accel_jump"][idx], jump.abs().amax((-1, -2)))
+        # RMS jerk over the episode so far (the first step's jump from rest included).
+        total = m["jerk_rms"][idx].pow(2) * start * 3 + (jump / self.config.dt).pow(2).sum((-1, -2))
+        m["jerk_rms"][idx] = (total / (end * 3)).sqrt()
+        self.last_qdd[idx] = traj.xdd[:, -1]
 
 
 def _scatter(old: Tensor, idx: Tensor, new: Tensor) -> Tensor:

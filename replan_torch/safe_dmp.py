@@ -68,6 +68,10 @@ class SafeDMP(DMP):
             equals the plain DMP's within ``delta (1 - margin)`` of the centre.
         attraction: ``kappa``, the attracting term's stiffness as a multiple of the DMP's spring
             ``C`` (``0``: none; the output still stays inside, but ``z`` may wind up).
+        cut: instead of the saturation, *cut* the output at the band (``x = clip(z, c - delta,
+            c + delta)``, moving with the band's edge where cut): the thesis's joint box,
+            transplanted onto the band for comparison. Its velocity jumps where the cut
+            begins and ends; the accelerations reported there are the jumps over one step.
 
     Examples:
         >>> dmp = SafeDMP(n_dofs=1, n_basis=3, dt=0.01, tau=1.0, low=torch.tensor([-0.5]),
@@ -93,6 +97,7 @@ class SafeDMP(DMP):
         high: Tensor | None = None,
         margin: float = 0.25,
         attraction: float = 1.0,
+        cut: bool = False,
     ) -> None:
         super().__init__(n_dofs, n_basis, dt, tau, alpha_s, damping, basis_times)
         if (half_width is None) == (low is None or high is None):
@@ -114,7 +119,7 @@ class SafeDMP(DMP):
             delta, self.centre = (high - low) / 2, (high + low) / 2
         if not bool((delta > 0).all()):
             raise ValueError(f"the band's half-width must be > 0, got {delta.tolist()}")
-        self.delta, self.margin, self.attraction = delta, float(margin), float(attraction)
+        self.delta, self.margin, self.attraction, self.cut = delta, float(margin), float(attraction), bool(cut)
 
     # --- the saturation -------------------------------------------------------------
     def _sigma(self, e: Tensor) -> tuple[Tensor, Tensor, Tensor]:
@@ -206,12 +211,21 @@ class SafeDMP(DMP):
         zx = torch.stack(zs, -2)
         zd = torch.stack(zvs, -2) / self.tau
         zdd = torch.stack(zas, -2) / self.tau**2
-        # The output through the saturation, with its exact first and second derivatives.
         e = zx - c
-        gap, d1, d2 = self._sigma(e)
-        x = zx + gap
-        xd = zd + (d1 - 1.0) * (zd - cd)
-        xdd = zdd + (d1 - 1.0) * (zdd - cdd) + d2 * (zd - cd) ** 2
+        if self.cut:  # clip, and follow the band's edge where clipped
+            outside = e.abs() > delta
+            x = torch.where(outside, c + delta * torch.sign(e), zx)
+            xd = torch.where(outside, cd, zd)
+            previous = torch.cat([(state.v / self.tau).unsqueeze(-2), xd[..., :-1, :]], -2)
+            before = ((state.z - state.c).abs() > delta).unsqueeze(-2)  # cut at the end of the last segment
+            was_out = torch.cat([before, outside[..., :-1, :]], -2)
+            edge = outside | was_out
+            xdd = torch.where(edge, (xd - previous) / self.dt, zdd)
+        else:  # the output through the saturation, with its exact first and second derivatives
+            gap, d1, d2 = self._sigma(e)
+            x = zx + gap
+            xd = zd + (d1 - 1.0) * (zd - cd)
+            xdd = zdd + (d1 - 1.0) * (zdd - cdd) + d2 * (zd - cd) ** 2
         final = SafeDMPState(
             x[..., -1, :],
             xd[..., -1, :] * self.tau,

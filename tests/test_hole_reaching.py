@@ -156,3 +156,38 @@ def test_pruned_contact_check_equals_the_full_one():
     fast = env.contacts(joints, step, hole)
     full = env.in_contact(env.link_points(q)[1], hole)
     assert torch.equal(fast, full) and 0.2 < full.float().mean() < 0.9
+
+
+def _bounded_rollout(bound, n=64, std=0.4):
+    cfg = HoleReachingConfig()
+    env = HoleReachingEnv(n_envs=n, n_plans=5, variant="perturbed", seed=3, bound=bound)
+    env.record = True
+    policy = ReplanningPolicy(3, 12, 5, False, cfg.initial_params().float(), std)
+    td = env.rollout(5, policy, break_when_any_done=False)
+    q = torch.cat([p["q"] for p in env.trajectory], -2).double()
+    weights, goal = env.plain.split_params(td["action"][:, 0].double())
+    centre = env.plain.rollout(cfg.start_q.expand(n, 3), goal, weights, q.shape[-2]).x
+    return env, td, (q - centre).abs()
+
+
+def test_bounds_keep_the_replanned_arm_near_its_first_plan():
+    band = HoleReachingConfig().band
+    env, td, off = _bounded_rollout("none")
+    check_env_specs(env)
+    assert float(off.max()) > 2 * band  # wild replans leave the first plan far behind ...
+    last, earlier = td["next"][:, -1], td["next"][:, :-1]
+    assert bool((last["band_reached"] == 1).any()) and bool((earlier["jerk_rms"] == 0).all())  # reported once
+    for bound in ("box", "safe"):  # ... the cut and the safe DMP hold the band
+        env, td, off = _bounded_rollout(bound)
+        assert float(off.max()) <= band + 1e-6
+        assert bool((td["next"][:, -1]["limit_hit"] == 1).any())
+    cut_jump = float(_bounded_rollout("box")[1]["next"][:, -1]["accel_jump"].max())
+    safe_jump = float(_bounded_rollout("safe")[1]["next"][:, -1]["accel_jump"].max())
+    assert cut_jump > 3 * safe_jump  # the cut jerks (measured 7.5x), the safe DMP does not
+    env, td, _ = _bounded_rollout("goal")
+    goals = td["action"][..., -3:].double()
+    used = env.theta[:, -3:].double()  # the last plan's goal as the env used it
+    assert float((used - goals[:, 0]).abs().max()) <= band + 1e-6
+    assert float((goals[:, -1] - goals[:, 0]).abs().max()) > band  # the policy asked for more
+    with pytest.raises(ValueError, match="bound must be None or one of"):
+        HoleReachingEnv(n_envs=2, bound="brake")

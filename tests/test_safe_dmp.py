@@ -115,3 +115,20 @@ def test_bad_arguments_are_named():
         SafeDMP(**KW, half_width=0.1).segment(
             DMP(**KW).reset(torch.zeros(1, 3)), torch.zeros(1, 3), torch.zeros(1, 3, 5), 3
         )
+
+
+def test_the_cut_band_holds_too_but_its_velocity_jumps():
+    x0 = torch.zeros(1, 1, dtype=torch.float64)
+    w = torch.zeros(1, 1, 5, dtype=torch.float64)
+    kw = {**KW, "n_dofs": 1}
+    cut = SafeDMP(**kw, half_width=DELTA, attraction=0.0, cut=True)
+    smooth = SafeDMP(**kw, half_width=DELTA, margin=1.0)
+    steps = {}
+    for name, dmp in (("cut", cut), ("smooth", smooth)):
+        state = dmp.rollout(x0, x0, w, 1).final
+        out = dmp.segment(state, x0 + 1.0, w, 200)  # heads out of the band fast
+        assert float((out.x - x0).abs().max()) <= DELTA + 1e-12
+        steps[name] = float(out.xd.diff(dim=-2).abs().max())
+        if name == "cut":  # the reported acceleration is the velocity's jump over the step
+            assert float(out.xdd.abs().max()) == pytest.approx(steps["cut"] / dmp.dt, rel=1e-9)
+    assert steps["cut"] > 10 * steps["smooth"]  # measured 20x

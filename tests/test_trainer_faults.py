@@ -57,6 +57,10 @@ def test_booleans_and_combinations(tmp_path, capsys):
         main(["--task", "table_tennis", "--out", str(tmp_path / "run")])
     with pytest.raises(ValueError, match="buffer_size must be an integer >= 2, got 1"):
         TrialConfig(buffer_size=1)
+    with pytest.raises(ValueError, match="bound 'brake' is a ball_catching option"):
+        TrialConfig(bound="brake")
+    with pytest.raises(ValueError, match="bound is a ball_catching and hole_reaching option"):
+        TrialConfig(task="table_tennis", variant="table_tennis", bound="safe")
 
 
 def test_help_shows_one_default_and_the_experiments_values():

@@ -126,11 +126,12 @@ class TrialConfig:
         False, "table tennis: plan once at the last replanning time (the late single plan; n_plans 1)", _boolean
     )
     bound: str = _option(
-        "box",
-        "ball catching: how the trajectory is kept near the start: box (the thesis: cut at +-10 degrees, zero "
-        "desired velocity there), brake (the rate limit brakes for the box), goal (the DMP goal clamped), safe "
-        "(the safe DMP, braking), none",
-        _choice("box", "brake", "goal", "safe", "none"),  # envs.ball_catching.BOUNDS, spelled out (no MuJoCo needed)
+        "auto",
+        "how the replanned movement is kept near its start (thesis §6): auto (ball catching: box; hole reaching: "
+        "today's DMP), box (ball catching: the thesis's cut at +-10 degrees, zero desired velocity there; hole "
+        "reaching: the trajectory cut at a band around the first plan), brake (ball catching: the rate limit "
+        "brakes for the box), goal (the DMP goal clamped), safe (the safe DMP), none",
+        _choice("auto", "box", "brake", "goal", "safe", "none"),  # envs.*.BOUNDS, spelled out (no MuJoCo needed)
     )
     init_from: str = _option(
         "",
@@ -155,8 +156,10 @@ class TrialConfig:
             raise ValueError(f"oracle exists for hole_reaching only, got task {self.task!r}")
         if self.late_start and (self.task != "table_tennis" or self.n_plans != 1):
             raise ValueError("late_start is a table_tennis option with n_plans 1")
-        if self.bound != "box" and self.task != "ball_catching":
-            raise ValueError(f"bound is a ball_catching option, got task {self.task!r}")
+        if self.bound != "auto" and self.task == "table_tennis":
+            raise ValueError("bound is a ball_catching and hole_reaching option, got task 'table_tennis'")
+        if self.bound == "brake" and self.task != "ball_catching":
+            raise ValueError(f"bound 'brake' is a ball_catching option, got task {self.task!r}")
         if self.replan_mode == "add" and self.stationary and self.n_plans > 1:
             raise ValueError("replan_mode 'add' needs stationary false (its later blocks hold increments)")
 
@@ -224,11 +227,18 @@ def _ball_catching(**common) -> list[TrialConfig]:
 
 def _safe_replanning(**common) -> list[TrialConfig]:
     """Thesis §6: the ways to keep a replanned ball catching movement near its start, each
-    learned as pretrain-r2 is: the thesis's joint box, the clamped goal, the safe DMP, none."""
+    learned as pretrain-r2 is: the thesis's joint box, the box with a braking rate limit, the
+    clamped goal, the safe DMP, none."""
     base = TrialConfig(
         task="ball_catching", variant="ball_catching", replan_mode="add", domain="pretrain", n_plans=3, **common
     )
-    return [replace(base, name=f"safe_replanning/{b}", bound=b) for b in ("box", "brake", "goal", "safe", "none")]
+    catch = [
+        replace(base, name=f"safe_replanning/catch-{b}", bound=b) for b in ("box", "brake", "goal", "safe", "none")
+    ]
+    # Perturbed hole reaching, non-stationary with 4 replans (the hole page's protocol): the
+    # bounds of a band around the first plan, against today's unbounded DMP.
+    reach = TrialConfig(variant="perturbed", n_plans=5, n_iterations=1000, n_eval=1000)
+    return catch + [replace(reach, name=f"safe_replanning/reach-{b}", bound=b) for b in ("box", "goal", "safe", "none")]
 
 
 @dataclass
@@ -269,9 +279,11 @@ def experiments() -> dict[str, Experiment]:
         "safe_replanning": Experiment(
             _safe_replanning(n_iterations=106, n_samples=40, buffer_size=400, init_std=0.05, n_eval=500),
             n_trials=5,
-            description="thesis §6 on ball catching: the joint box (cut, zero desired velocity), the clamped goal, "
-            "the safe DMP and no bound, each pretrained as ball_catching/pretrain-r2 (106 iterations x 40 "
-            "samples, 2 replans by addition), 5 trials",
+            description="thesis §6, 5 trials: ball catching with the joint box (cut, zero desired velocity), the "
+            "box with a braking rate limit, the clamped goal, the safe DMP and no bound, each pretrained as "
+            "ball_catching/pretrain-r2 (106 iterations x 40 samples, 2 replans by addition); perturbed hole "
+            "reaching (1000 iterations x 50 samples, 4 replans) with a band around the first plan cut, the goal "
+            "clamped to it, the safe DMP in it, and no bound",
         ),
         "table_tennis_thesis": Experiment(
             _table_tennis(2, n_iterations=1000, n_samples=100, buffer_size=500, n_eval=1000),

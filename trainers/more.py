@@ -79,7 +79,7 @@ def make_env(cfg: TrialConfig, n_envs: int, seed: int):
             replan_mode=cfg.replan_mode,
             seed=seed,
             nthread=threads,
-            bound=cfg.bound,
+            bound="box" if cfg.bound == "auto" else cfg.bound,
         )
     if cfg.task != "hole_reaching":
         raise ValueError(f"task must be 'hole_reaching', 'table_tennis' or 'ball_catching', got {cfg.task!r}")
@@ -90,6 +90,7 @@ def make_env(cfg: TrialConfig, n_envs: int, seed: int):
         replan_mode=cfg.replan_mode,
         oracle=cfg.oracle,
         seed=seed,
+        bound=None if cfg.bound == "auto" else cfg.bound,
     )
 
 
@@ -124,6 +125,11 @@ def outcomes(batch) -> dict[str, float]:
         for key in ("box_reached", "jerk_rms"):
             if key in keys:
                 out[key] = float(last[key].mean())
+    if "band_reached" in keys:  # hole reaching with a bound (envs.hole_reaching.MOTION_OUTCOMES)
+        for key in ("limit_hit", "band_reached", "accel_peak", "accel_jump", "jerk_rms", "contact_steps"):
+            out["limit_rate" if key == "limit_hit" else key] = float(last[key].mean())
+        out["accel_jump_max"] = float(last["accel_jump"].max())
+        out["final_distance"] = float(last["final_distance"].mean())
     if "unstable" in keys:
         out["unstable_rate"] = float(last["unstable"].mean())
     if "rate_limited" in keys:  # share of control steps whose command the joint limits changed

@@ -3,9 +3,9 @@
     python trainers/more.py --experiment safe_replanning --workers 2 --out runs/safe
     python trainers/report.py runs/safe
 
-Thesis §6 on ball catching: the ways to keep a replanned movement near its start, each
-learned as ``ball_catching/pretrain-r2`` is. Every number on the page comes from the run's
-``summary.json`` and its trials' checkpoints.
+Thesis §6: the ways to keep a replanned movement near its start, on ball catching (each
+learned as ``ball_catching/pretrain-r2`` is) and on perturbed hole reaching. Every number on
+the page comes from the run's ``summary.json`` and its trials' checkpoints.
 """
 
 from __future__ import annotations
@@ -18,6 +18,13 @@ import torch
 from trainers.report_common import checkpoints_lacking, compare, fmt, header, trial_policy
 
 BOUNDS = ("box", "brake", "goal", "safe", "none")
+REACH_BOUNDS = ("box", "goal", "safe", "none")
+REACH_LABELS = {
+    "box": "band cut (the joint box's way)",
+    "goal": "clamped goal",
+    "safe": "safe DMP",
+    "none": "unbounded DMP",
+}
 LABELS = {
     "box": "joint box (thesis: cut, zero desired velocity)",
     "brake": "joint box, braking rate limit",
@@ -30,36 +37,42 @@ PLOT_THROWS = 3
 
 
 def requirements(run: Path, summary: dict) -> list[str]:
-    """The five configurations and their first trials' checkpoints (the trajectory plot)."""
-    names = [f"safe_replanning/{b}" for b in BOUNDS]
+    """The nine configurations and their first trials' checkpoints (the trajectory plots)."""
+    names = [f"safe_replanning/catch-{b}" for b in BOUNDS] + [f"safe_replanning/reach-{b}" for b in REACH_BOUNDS]
     lacking = [f"configuration {n}" for n in names if n not in summary["configs"]]
     return lacking or checkpoints_lacking(run, summary, names)
 
 
 def plot_curves(cfgs: dict, path: Path) -> None:
+    """Ball catching's return and catch rate, hole reaching's return, per iteration."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 2, figsize=(12, 4))
-    for b in BOUNDS:
-        s = cfgs[f"safe_replanning/{b}"]
-        for ax, (m, sd) in zip(
-            axes,
-            [(s["curve_mean"], s["curve_std"]), (s["curves"]["catch_rate"]["mean"], s["curves"]["catch_rate"]["std"])],
-            strict=True,
-        ):
+    fig, axes = plt.subplots(1, 3, figsize=(17, 4))
+    panels = [
+        (axes[0], "catch", BOUNDS, LABELS, None, "ball catching: mean return"),
+        (axes[1], "catch", BOUNDS, LABELS, "catch_rate", "ball catching: catch rate"),
+        (axes[2], "reach", REACH_BOUNDS, REACH_LABELS, None, "perturbed hole reaching: mean return"),
+    ]
+    for ax, task, bounds, labels, key, title in panels:
+        for b in bounds:
+            s = cfgs[f"safe_replanning/{task}-{b}"]
+            m, sd = (
+                (s["curve_mean"], s["curve_std"])
+                if key is None
+                else (s["curves"][key]["mean"], s["curves"][key]["std"])
+            )
             m, sd = torch.tensor(m), torch.tensor(sd)
             x = torch.arange(1, m.numel() + 1)
-            ax.plot(x, m, color=COLOURS[b], label=LABELS[b], lw=1.2)
+            ax.plot(x, m, color=COLOURS[b], label=labels[b], lw=1.2)
             ax.fill_between(x, m - sd, m + sd, color=COLOURS[b], alpha=0.12)
-    for ax, title in zip(axes, ("mean return", "catch rate"), strict=True):
-        ax.set_title(f"ball catching, 2 replans by addition: {title} of the iteration's samples", fontsize=10)
+        ax.set_title(f"{title} of the iteration's samples", fontsize=10)
         ax.set_xlabel("iteration")
         ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
     axes[0].set_ylabel("mean ± std over trials")
-    axes[1].legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
@@ -75,7 +88,7 @@ def _episodes(run: Path, cfgs: dict) -> dict:
     start = prepare(CatchingConfig()).start_q.numpy()
     out = {}
     for b in BOUNDS:
-        env, policy = trial_policy(run, cfgs[f"safe_replanning/{b}"], PLOT_THROWS, seed=23)
+        env, policy = trial_policy(run, cfgs[f"safe_replanning/catch-{b}"], PLOT_THROWS, seed=23)
         env.record = True
         with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
             last = env.rollout(env.n_plans, policy, break_when_any_done=False)["next"][:, -1]
@@ -134,14 +147,20 @@ def plot_trajectories(episodes: dict, box_deg: float, path: Path) -> int:
 def page(run: Path, summary: dict, command: str, note: str, docs: Path) -> str:
     from envs.ball_catching import CatchingConfig
 
-    cfgs = summary["configs"]
-    any_cfg = cfgs["safe_replanning/box"]["config"]
-    n_trials = len(cfgs["safe_replanning/box"]["seeds"])
+    cfgs = {name.removeprefix("safe_replanning/catch-"): s for name, s in summary["configs"].items()}
+    any_cfg = cfgs["box"]["config"]
+    n_trials = len(cfgs["box"]["seeds"])
     box_deg = math.degrees(CatchingConfig().joint_range)
-    plot_curves(cfgs, docs / "safe_replanning_curves.png")
-    joint = plot_trajectories(_episodes(run, cfgs), box_deg, docs / "safe_replanning_trajectories.png")
+    plot_curves(summary["configs"], docs / "safe_replanning_curves.png")
+    joint = plot_trajectories(_episodes(run, summary["configs"]), box_deg, docs / "safe_replanning_trajectories.png")
     cc = CatchingConfig()
-    lines = header("Safe replanning on ball catching (thesis §6)", run, command, note) + [
+    lines = header("Safe replanning (thesis §6)", run, command, note) + [
+        f"Wall time {summary['wall_seconds'] / 60:.1f} min on this 2-core machine.",
+        "",
+        "![learning curves](safe_replanning_curves.png)",
+        "",
+        "## Ball catching",
+        "",
         f"Protocol: every bound learned as `ball_catching/pretrain-r2` is: {n_trials} trials x "
         f"{any_cfg['n_iterations']} iterations x {any_cfg['n_samples']} episodes (the last {any_cfg['buffer_size']} "
         f"kept), epsilon {any_cfg['epsilon']}, initial std {any_cfg['init_std']} rad on the DMP goal, 3 planning "
@@ -159,12 +178,6 @@ def page(run: Path, summary: dict, command: str, note: str, docs: Path) -> str:
         "and stops as above.",
         "- **unbounded DMP**: none of these (the WAM's own joint ranges).",
         "",
-        f"Wall time {summary['wall_seconds'] / 60:.1f} min on this 2-core machine.",
-        "",
-        "![learning curves](safe_replanning_curves.png)",
-        "",
-        "## Final numbers",
-        "",
         f"The mean policy of every trial on the same {any_cfg['n_eval']} evaluation throws; mean ± standard error "
         f"over {n_trials} trials. Limit: share of episodes in which the box cut the command (clamped goal: the goal "
         f"was clamped); at the box: the joints came within 0.1° of ±{box_deg:.0f}°; torque jump: the largest "
@@ -177,7 +190,7 @@ def page(run: Path, summary: dict, command: str, note: str, docs: Path) -> str:
         "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for b in BOUNDS:
-        s = cfgs[f"safe_replanning/{b}"]
+        s = cfgs[b]
         e = s["eval"]
         lines.append(
             f"| {LABELS[b]} | {fmt(s['final_return'])} | {fmt(s['eval_return'])} | {fmt(e['catch_rate'])} | "
@@ -185,17 +198,17 @@ def page(run: Path, summary: dict, command: str, note: str, docs: Path) -> str:
             f"{fmt(e['torque_jump'], 3)} | {fmt(e['torque_jump_max'], 3)} | {e['jerk_rms']['mean']:.0f} ± "
             f"{e['jerk_rms']['stderr']:.0f} | {math.degrees(e['max_excursion']['mean']):.1f} |"
         )
-    safe, box = cfgs["safe_replanning/safe"]["eval"], cfgs["safe_replanning/box"]["eval"]
+    safe, box = cfgs["safe"]["eval"], cfgs["box"]["eval"]
     text, z = compare(safe["catch_rate"], box["catch_rate"])
     ratio = box["torque_jump"]["mean"] / safe["torque_jump"]["mean"]
     worst = box["torque_jump_max"]["mean"] / safe["torque_jump_max"]["mean"]
     held = "holds" if abs(z) <= 2 else "does not hold"
     cut = "met" if ratio >= 5 else f"missed (by a factor {5 / ratio:.1f})"
-    brake = cfgs["safe_replanning/brake"]["eval"]
+    brake = cfgs["brake"]["eval"]
     bt, bz = compare(safe["torque_jump"], brake["torque_jump"])
     lines += [
         "",
-        "## Verdicts",
+        "Verdicts:",
         "",
         f"- Target 1, the safe DMP catches as well as the joint box (within 2 s.e.): catch rate {text}; it {held}.",
         f"- Target 2, its largest torque jump at least 5x smaller than the box's: {ratio:.1f}x smaller per "
@@ -203,13 +216,120 @@ def page(run: Path, summary: dict, command: str, note: str, docs: Path) -> str:
         f"worst episode; the target is {cut}.",
         f"- What the braking rate limit alone does (same box, no safe DMP): torque jump safe DMP vs braking box {bt}.",
         "",
-        "## The same throws under every bound",
-        "",
-        f"The first trial's mean policy of each bound on {PLOT_THROWS} throws, joint {joint + 1} (the one the "
-        "bounds move furthest): commanded (dashed) and simulated (solid) angle from the start, and its servo "
-        f"torque. Dotted: ±{box_deg:.0f}°.",
+        f"The same throws under every bound: the first trial's mean policy of each bound on {PLOT_THROWS} throws, "
+        f"joint {joint + 1} (the one the bounds move furthest): commanded (dashed) and simulated (solid) angle "
+        f"from the start, and its servo torque. Dotted: ±{box_deg:.0f}°.",
         "",
         "![trajectories](safe_replanning_trajectories.png)",
         "",
+        *reach_section(run, summary, docs),
     ]
     return "\n".join(lines)
+
+
+def _reach_episodes(run: Path, cfgs: dict, n: int = PLOT_THROWS) -> dict:
+    """Each hole-reaching bound's trained mean policy (first trial) on the same ``n``
+    episodes: joint angles, the first plan's trajectory (the band's centre), the hole."""
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    out = {}
+    for b in REACH_BOUNDS:
+        env, policy = trial_policy(run, cfgs[f"safe_replanning/reach-{b}"], n, seed=29)
+        env.record = True
+        with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
+            td = env.rollout(env.n_plans, policy, break_when_any_done=False)
+        q = torch.cat([p["q"] for p in env.trajectory], -2).double()
+        first = td["action"][:, 0].double()
+        weights, goal = env.plain.split_params(first)
+        centre = env.plain.rollout(env.config.start_q.expand(n, 3), goal, weights, q.shape[-2]).x
+        out[b] = {"q": q, "centre": centre, "return": td["next", "reward"].sum((1, 2))}
+    return out
+
+
+def plot_reach(episodes: dict, band: float, path: Path) -> int:
+    """Joint angles of every bound on the same episodes, with the band around the first plan."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    spread = sum((e["q"] - e["centre"]).abs().amax((0, 1)) for e in episodes.values())
+    joint = int(spread.argmax())
+    n = next(iter(episodes.values()))["q"].shape[0]
+    fig, axes = plt.subplots(1, n, figsize=(4.6 * n, 3.8), squeeze=False)
+    for i, ax in enumerate(axes[0]):
+        for b, e in episodes.items():
+            t = torch.arange(1, e["q"].shape[1] + 1) * 0.01
+            ax.plot(t, e["q"][i, :, joint], color=COLOURS[b], lw=1.2, label=f"{REACH_LABELS[b]} ({e['return'][i]:.1f})")
+            c = e["centre"][i, :, joint]
+            for edge in (c - band, c + band):
+                ax.plot(t, edge, ":", color=COLOURS[b], lw=0.7)
+        ax.set_title(f"episode {i + 1}: joint {joint + 1} (dotted: each one's band)", fontsize=9)
+        ax.set_xlabel("time (s)")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=6)
+    axes[0, 0].set_ylabel("angle (rad)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return joint
+
+
+def reach_section(run: Path, summary: dict, docs: Path | None = None) -> list[str]:
+    from envs.hole_reaching import HoleReachingConfig
+
+    cfgs = {name.removeprefix("safe_replanning/reach-"): s for name, s in summary["configs"].items()}
+    hc = HoleReachingConfig()
+    c = cfgs["none"]["config"]
+    lines = [
+        "## Perturbed hole reaching",
+        "",
+        f"Protocol: {len(cfgs['none']['seeds'])} trials x {c['n_iterations']} iterations x {c['n_samples']} "
+        f"episodes (the last {c['buffer_size']} kept), non-stationary policy with 4 replans by replacement, "
+        f"epsilon {c['epsilon']}, initial std {c['init_std']}. The hole moves once during the movement, so the "
+        f"replans must change the plan; the bounds hold the joints within {hc.band} rad of the trajectory of the "
+        "first plan without replanning: **band cut** (the joint box's way: the trajectory clipped to the band, "
+        "following its edge, so the velocity jumps where the cut begins and ends), **clamped goal** (every later "
+        f"goal within {hc.band} rad of the first), **safe DMP** (`SafeDMP(half_width={hc.band}, "
+        f"margin={hc.safe_margin}, attraction={hc.safe_attraction})`) and the **unbounded DMP**. The arm is "
+        "kinematic: the accelerations are the trajectory's, penalised in the reward as on the hole reaching page.",
+        "",
+        f"The mean policy on the same {c['n_eval']} evaluation episodes; mean ± s.e. over trials. Limit: the "
+        "bound acted (cut, clamped, or the safe DMP's saturation engaged); at the band: the joints reached its "
+        "edge; acceleration jump: the largest change of a joint acceleration in one 10 ms step, per episode "
+        "(mean; worst: over all evaluation episodes, mean over trials).",
+        "",
+        "| bound | final return | mean-policy return | final distance (m) | contact steps | limit | at the band | "
+        "peak acceleration (rad/s²) | acceleration jump | worst acceleration jump | jerk RMS (rad/s³) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for b in REACH_BOUNDS:
+        s = cfgs[b]
+        e = s["eval"]
+        lines.append(
+            f"| {REACH_LABELS[b]} | {fmt(s['final_return'], 2)} | {fmt(s['eval_return'], 2)} | "
+            f"{fmt(e['final_distance'])} | {fmt(e['contact_steps'], 1)} | {fmt(e['limit_rate'], 2)} | "
+            f"{fmt(e['band_reached'], 2)} | {fmt(e['accel_peak'], 1)} | {fmt(e['accel_jump'], 1)} | "
+            f"{fmt(e['accel_jump_max'], 1)} | {fmt(e['jerk_rms'], 0)} |"
+        )
+    safe, box = cfgs["safe"], cfgs["box"]
+    text, z = compare(safe["eval_return"], box["eval_return"], 2)
+    ratio = box["eval"]["accel_jump"]["mean"] / safe["eval"]["accel_jump"]["mean"]
+    free, zf = compare(safe["eval_return"], cfgs["none"]["eval_return"], 2)
+    lines += [
+        "",
+        f"- The safe DMP against the band cut: mean-policy return {text} (within 2 s.e.: "
+        f"{'yes' if abs(z) <= 2 else 'no'}); its largest acceleration jump {ratio:.1f}x smaller.",
+        f"- What staying near the first plan costs: safe DMP vs unbounded, return {free}",
+        "",
+    ]
+    if docs is not None:
+        joint = plot_reach(_reach_episodes(run, summary["configs"]), hc.band, docs / "safe_replanning_reach.png")
+        lines += [
+            f"The first trial's mean policy of each bound on {PLOT_THROWS} episodes, joint {joint + 1} (the one "
+            "that leaves the first plan furthest); legend: each episode's return.",
+            "",
+            "![hole reaching trajectories](safe_replanning_reach.png)",
+            "",
+        ]
+    return lines
