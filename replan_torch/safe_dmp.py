@@ -18,7 +18,8 @@ The band's centre ``c(t)`` is either constant (``low``/``high``: the centre of t
 or the trajectory of the same DMP with the parameters of the first plan and no replanning.
 
 **Guarantee** (by construction, for any goals and weights at any replans):
-``|x_t - c_t| < delta`` at every step; ``|dx/dt - dc/dt| <= |dz/dt - dc/dt|`` (the band never
+``|x_t - c_t| <= delta`` at every step (strictly less in exact arithmetic; in floating point
+the saturation can round onto the edge); ``|dx/dt - dc/dt| <= |dz/dt - dc/dt|`` (the band never
 speeds the output up); position and velocity are continuous at every replan (``z``'s are,
 ``c``'s are, and ``x`` is a smooth function of both), the acceleration jumps only as the
 plain DMP's does. Where ``z`` stays within ``delta - m`` of the centre the output *is* the
@@ -78,7 +79,7 @@ class SafeDMP(DMP):
         ...               high=torch.tensor([0.5]))
         >>> traj = dmp.rollout(torch.zeros(4, 1), goal=torch.full((4, 1), 3.0),
         ...                    weights=torch.zeros(4, 1, 3), n_steps=200)
-        >>> bool(traj.x.abs().max() < 0.5), bool(traj.x[:, -1].min() > 0.45)
+        >>> bool(traj.x.abs().max() <= 0.5), bool(traj.x[:, -1].min() > 0.45)
         (True, True)
     """
 
