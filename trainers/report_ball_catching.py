@@ -297,8 +297,9 @@ def page(run: Path, summary: dict, command: str, note: str, docs: Path) -> str:
         "",
         f"The transferred policy's mean on 300 deployment throws (first trial): {torque_split(run, s)}. The table "
         "above gives the largest change of a servo torque within one control step (a share of its limit) and the "
-        "joints' largest actual distance from the start (the box acts on the command; a joint arriving at speed "
-        "overshoots it).",
+        "joints' largest actual distance from the start (the box cuts the command and the joints stop at it; "
+        "what lies beyond 10° is the stops' give). `docs/results/safe_replanning.md` compares the box with "
+        "the alternatives of §6.",
         "",
         "## The cup's restitution",
         "",
