@@ -15,7 +15,8 @@ import math
 from dataclasses import dataclass, field, fields, replace
 
 TT_SHORT_ITERATIONS = 200
-TASKS = ("hole_reaching", "table_tennis", "ball_catching")
+TASKS = ("hole_reaching", "table_tennis", "ball_catching", "gym")
+GYM_VARIANTS = ("static", "perturbed")  # envs.gym_replanning.VARIANTS, spelled out: no gymnasium needed here
 HOLE_VARIANTS = ("static", "perturbed", "partial")
 
 
@@ -80,10 +81,15 @@ class TrialConfig:
     """
 
     name: str = _option("nonstationary-r4", "label of the configuration", _text)
-    task: str = _option("hole_reaching", "hole_reaching, table_tennis or ball_catching", _choice(*TASKS))
+    task: str = _option(
+        "hole_reaching",
+        "hole_reaching, table_tennis, ball_catching or gym (a gymnasium arm, --env-id)",
+        _choice(*TASKS),
+    )
     variant: str = _option(
         "perturbed",
-        "hole reaching variant: static, perturbed or partial (the MuJoCo tasks: their task name)",
+        "hole reaching variant: static, perturbed or partial (gym: static or perturbed, the target moving once; "
+        "the MuJoCo tasks: their task name)",
         _choice(*HOLE_VARIANTS, "table_tennis", "ball_catching"),
     )
     n_plans: int = _option(5, "planning steps rho (1 = no replanning; 5 = 4 replans)", _integer(1))
@@ -125,6 +131,11 @@ class TrialConfig:
     late_start: bool = _option(
         False, "table tennis: plan once at the last replanning time (the late single plan; n_plans 1)", _boolean
     )
+    env_id: str = _option(
+        "Reacher-v5",
+        "task gym: the gymnasium arm (a built-in ArmTask of envs.gym_tasks)",
+        _choice("Reacher-v5", "Pusher-v5"),  # envs.gym_tasks.ARM_TASKS, spelled out: no gymnasium needed here
+    )
     init_from: str = _option(
         "",
         "configuration whose trained K, b (same seed) start this one; Sigma = init_std^2 I",
@@ -142,7 +153,9 @@ class TrialConfig:
                 raise ValueError(f"{f.name} must be {expected}, got {value!r}")
         if self.task == "hole_reaching" and self.variant not in HOLE_VARIANTS:
             raise ValueError(f"variant must be one of {HOLE_VARIANTS} for hole_reaching, got {self.variant!r}")
-        if self.task != "hole_reaching" and self.variant != self.task:
+        if self.task == "gym" and self.variant not in GYM_VARIANTS:
+            raise ValueError(f"variant must be one of {GYM_VARIANTS} for gym, got {self.variant!r}")
+        if self.task not in ("hole_reaching", "gym") and self.variant != self.task:
             raise ValueError(f"variant must be {self.task!r} for task {self.task!r}, got {self.variant!r}")
         if self.oracle and self.task != "hole_reaching":
             raise ValueError(f"oracle exists for hole_reaching only, got task {self.task!r}")

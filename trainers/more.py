@@ -75,8 +75,14 @@ def make_env(cfg: TrialConfig, n_envs: int, seed: int):
         return BallCatchingEnv(
             n_envs, cfg.n_plans, domain=cfg.domain, replan_mode=cfg.replan_mode, seed=seed, nthread=threads
         )
+    if cfg.task == "gym":
+        from envs.gym_replanning import GymReplanningEnv
+
+        return GymReplanningEnv(
+            cfg.env_id, n_envs, cfg.n_plans, variant=cfg.variant, replan_mode=cfg.replan_mode, seed=seed
+        )
     if cfg.task != "hole_reaching":
-        raise ValueError(f"task must be 'hole_reaching', 'table_tennis' or 'ball_catching', got {cfg.task!r}")
+        raise ValueError(f"task must be 'hole_reaching', 'table_tennis', 'ball_catching' or 'gym', got {cfg.task!r}")
     return HoleReachingEnv(
         n_envs=n_envs,
         n_plans=cfg.n_plans,
@@ -114,6 +120,8 @@ def outcomes(batch) -> dict[str, float]:
             "torque_jump": float(last["torque_jump"].mean()),
             "max_excursion": float(last["max_excursion"].mean()),
         }
+    if "final_distance" in keys:  # gym arms: the task's distance to success at the end of the episode
+        out["final_distance"] = float(last["final_distance"].mean())
     if "unstable" in keys:
         out["unstable_rate"] = float(last["unstable"].mean())
     if "rate_limited" in keys:  # share of control steps whose command the joint limits changed

@@ -1,0 +1,261 @@
+"""Replanning on any torque-controlled gymnasium arm: one TorchRL step per planning segment.
+
+:class:`GymReplanningEnv` turns a step-based gymnasium env into the planning-segment env
+of this library (the pattern of :class:`envs.hole_reaching.HoleReachingEnv`): the action
+is the DMP parameter vector of one segment, the env integrates this library's
+:class:`~replan_torch.dmp.DMP` over the segment and a PD law tracks it on the gymnasium
+env, control step by control step; the reward of the segment is the sum of the env's step
+rewards, the context of the next planning step a function of the observation
+(:class:`envs.gym_tasks.ArmTask`). At a replanning step the DMP's position, velocity and
+phase carry on, so the desired trajectory stays continuous in position and velocity;
+``replan_mode="add"`` adds the action to the previous segment's parameters.
+
+The episodes of the batch are the sub-envs of one ``gymnasium.vector.VectorEnv``
+(``SyncVectorEnv`` by default, or any vector env you pass), all stepped together: the DMP,
+the PD law and the context are batched torch, and the only loop over episodes is
+gymnasium's own loop over its sub-envs. (TorchRL's ``GymEnv(num_envs=N)`` would build an
+``AsyncVectorEnv`` of ``N`` spawned processes, far too many on a small machine, and a
+TensorDict per control step; a planning segment only needs the vector env's arrays.)
+
+Keys: ``"context"`` [context_dim], ``"plan_step"`` [1], ``"observation"`` (the raw
+observation after the segment), ``"action"`` [param_dim], ``("next", "reward")`` [1],
+``"final_distance"`` [1] (the task's distance at the end of the segment, where the task
+defines one) and ``"env_steps"`` [1] (control steps the segment ran).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import gymnasium as gym
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torch import Tensor
+from torchrl.data import Bounded, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from envs.gym_tasks import ArmTask, MovingTarget, arm_task
+from envs.hole_reaching import plan_times
+from replan_torch.checks import positive_int
+from replan_torch.dmp import DMP
+
+VARIANTS = ("static", "perturbed")
+
+
+class GymReplanningEnv(EnvBase):
+    """A replanning DMP with PD tracking on a batch of gymnasium envs; one step per segment.
+
+    Args:
+        task: an :class:`~envs.gym_tasks.ArmTask`, or the id of a built-in one
+            (``"Reacher-v5"``, ``"Pusher-v5"``).
+        n_envs: episodes simulated at once (sub-envs of the vector env, the batch size).
+        n_plans: planning steps ``rho``, spaced uniformly over the episode (1 = no replanning).
+        variant: ``"static"``, or ``"perturbed"``: the target moves once per episode
+            (:class:`~envs.gym_tasks.MovingTarget`; tasks with a ``moving_target`` only).
+        replan_mode: ``"replace"`` (``theta_k = action``) or ``"add"`` (``theta_k = theta_{k-1} + action``).
+        n_steps: control steps per episode (default: the env's ``max_episode_steps``).
+        seed: seed of the first reset; later resets continue the sub-envs' random streams
+            unless :meth:`set_seed` is called again (gymnasium's seeding rule).
+        env_fn: ``() -> gymnasium.Env`` for one sub-env (default: ``gymnasium.make(task.env_id)``,
+            wrapped in :class:`MovingTarget` for the perturbed variant).
+        vectorize: ``(list of env_fn) -> gymnasium.vector.VectorEnv`` (default ``SyncVectorEnv``).
+
+    Examples:
+        >>> from replan_torch import ReplanningPolicy
+        >>> env = GymReplanningEnv("Reacher-v5", n_envs=4, n_plans=5, variant="perturbed", seed=0)
+        >>> policy = ReplanningPolicy(env.context_dim, env.param_dim, 5, init_mean=env.config.initial_params(),
+        ...                           init_std=0.2)
+        >>> td = env.rollout(5, policy, break_when_any_done=False)
+        >>> td.shape, bool(td["next", "done"][:, -1].all())
+        (torch.Size([4, 5]), True)
+    """
+
+    def __init__(
+        self,
+        task: ArmTask | str = "Reacher-v5",
+        n_envs: int = 50,
+        n_plans: int = 5,
+        variant: str = "static",
+        replan_mode: str = "replace",
+        n_steps: int | None = None,
+        seed: int | None = None,
+        env_fn: Callable[[], gym.Env] | None = None,
+        vectorize: Callable[[list], gym.vector.VectorEnv] | None = None,
+        dtype: torch.dtype = torch.float32,
+    ) -> None:
+        task = arm_task(task) if isinstance(task, str) else task
+        if not isinstance(task, ArmTask):
+            raise TypeError(f"task must be an ArmTask or a built-in env id, got {type(task).__name__}")
+        if variant not in VARIANTS:
+            raise ValueError(f"variant must be one of {VARIANTS}, got {variant!r}")
+        if variant == "perturbed" and task.moving_target is None and env_fn is None:
+            raise ValueError(f"variant 'perturbed' needs a task with a moving target; {task.env_id} has none")
+        if replan_mode not in ("replace", "add"):
+            raise ValueError(f"replan_mode must be 'replace' or 'add', got {replan_mode!r}")
+        n_envs, n_plans = positive_int("n_envs", n_envs), positive_int("n_plans", n_plans)
+        super().__init__(batch_size=torch.Size([n_envs]))
+        self.config, self.task = task, task  # ``config.initial_params()`` as the other envs have it
+        self.n_envs, self.n_plans, self.variant, self.replan_mode = n_envs, n_plans, variant, replan_mode
+        self.sim_dtype = dtype
+        if env_fn is None:
+            env_fn = self._default_env_fn(task, variant)
+        self.vec = (vectorize or gym.vector.SyncVectorEnv)([env_fn] * n_envs)
+        space = self.vec.single_action_space
+        if not isinstance(space, gym.spaces.Box) or space.shape != (task.n_dofs,):
+            raise ValueError(f"the env's action space must be a Box of shape ({task.n_dofs},), got {space}")
+        self.u_low = torch.as_tensor(space.low, dtype=torch.float64)
+        self.u_high = torch.as_tensor(space.high, dtype=torch.float64)
+        self.obs_dim = int(np.prod(self.vec.single_observation_space.shape))
+        probe = env_fn()  # one sub-env tells the control step and the episode length
+        self.dt = float(probe.unwrapped.dt)
+        limit = probe.spec.max_episode_steps if probe.spec is not None else None
+        probe.close()
+        if n_steps is None and limit is None:
+            raise ValueError("n_steps must be given for an env without max_episode_steps")
+        n_steps = positive_int("n_steps", n_steps if n_steps is not None else limit)
+        if limit is not None and n_steps > limit:
+            raise ValueError(f"n_steps must be <= the env's max_episode_steps={limit}, got {n_steps}")
+        if n_plans > n_steps:
+            raise ValueError(f"n_plans must lie in [1, n_steps={n_steps}], got {n_plans}")
+        self.n_steps = n_steps
+        duration = n_steps * self.dt
+        self.dmp = DMP(
+            task.n_dofs,
+            task.n_basis,
+            self.dt,
+            tau=task.tau_fraction * duration,
+            basis_times=torch.linspace(0.0, duration, task.n_basis, dtype=torch.float64),
+        )
+        self.times = plan_times(n_plans, n_steps)
+        self.context_dim, self.param_dim = task.context_dim, task.param_dim
+        self.record = False
+        self.trajectory: list[TensorDict] = []
+        self._next_seed = seed
+        self._make_specs()
+
+    @staticmethod
+    def _default_env_fn(task: ArmTask, variant: str) -> Callable[[], gym.Env]:
+        def make() -> gym.Env:
+            env = gym.make(task.env_id, **task.make_kwargs)
+            return MovingTarget(env, task.moving_target) if variant == "perturbed" else env
+
+        return make
+
+    # --- specs --------------------------------------------------------------------------
+    def _make_specs(self) -> None:
+        b, f = self.batch_size, self.sim_dtype
+        self.observation_spec = Composite(
+            context=Unbounded(shape=(*b, self.context_dim), dtype=f),
+            plan_step=Bounded(low=0, high=self.n_plans - 1, shape=(*b, 1), dtype=torch.int64),
+            observation=Unbounded(shape=(*b, self.obs_dim), dtype=f),
+            final_distance=Unbounded(shape=(*b, 1), dtype=f),
+            env_steps=Unbounded(shape=(*b, 1), dtype=torch.int64),
+            shape=b,
+        )
+        self.action_spec = Unbounded(shape=(*b, self.param_dim), dtype=f)
+        self.reward_spec = Unbounded(shape=(*b, 1), dtype=f)
+
+    def _set_seed(self, seed: int | None) -> None:
+        self._next_seed = seed
+
+    def close(self, *, raise_if_closed: bool = True) -> None:
+        self.vec.close()
+        super().close(raise_if_closed=raise_if_closed)
+
+    # --- TorchRL interface ----------------------------------------------------------------
+    def _observe(self, obs: np.ndarray) -> dict[str, Tensor]:
+        obs64 = torch.as_tensor(obs, dtype=torch.float64).reshape(self.n_envs, self.obs_dim)
+        context = self.task.context(obs64)
+        if context.shape != (self.n_envs, self.context_dim):
+            raise ValueError(
+                f"task.context must map obs [{self.n_envs}, {self.obs_dim}] to [{self.n_envs}, {self.context_dim}], "
+                f"got {tuple(context.shape)}"
+            )
+        dist = self.task.distance(obs64) if self.task.distance is not None else torch.full((self.n_envs,), math.nan)
+        self._obs64 = obs64
+        return {
+            "context": context.to(self.sim_dtype),
+            "observation": obs64.to(self.sim_dtype),
+            "final_distance": dist.reshape(self.n_envs, 1).to(self.sim_dtype),
+        }
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDict:
+        mask = None if tensordict is None else tensordict.get("_reset", None)
+        if mask is not None and not bool(mask.all()):
+            # The episodes share the vector env's steps, so they start together.
+            raise ValueError("GymReplanningEnv resets all its episodes together; got a partial '_reset' mask")
+        obs, _ = self.vec.reset(seed=self._next_seed)
+        self._next_seed = None  # the next reset continues the seeded streams
+        out = self._observe(obs)
+        q, _ = self.task.joint_state(self._obs64)
+        self.state = self.dmp.reset(q)
+        self.theta = torch.zeros(self.n_envs, self.param_dim, dtype=torch.float64)
+        self.alive = torch.ones(self.n_envs, dtype=torch.bool)
+        self.plan_step = 0
+        if self.record:
+            self.trajectory = []
+        return TensorDict(
+            **out,
+            plan_step=torch.zeros(self.n_envs, 1, dtype=torch.int64),
+            env_steps=torch.zeros(self.n_envs, 1, dtype=torch.int64),
+            done=torch.zeros(self.n_envs, 1, dtype=torch.bool),
+            terminated=torch.zeros(self.n_envs, 1, dtype=torch.bool),
+            batch_size=self.batch_size,
+        )
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDict:
+        action = tensordict.get("action").to(torch.float64)
+        if action.shape != (self.n_envs, self.param_dim):
+            raise ValueError(f"action must have shape ({self.n_envs}, {self.param_dim}), got {tuple(action.shape)}")
+        if not bool(torch.isfinite(action).all()):
+            raise ValueError("action contains non-finite values")
+        if self.plan_step >= self.n_plans:
+            raise RuntimeError("the episode is over: reset the env before stepping it again")
+        k = self.plan_step
+        self.theta = action if self.replan_mode == "replace" or k == 0 else self.theta + action
+        weights, goal = self.dmp.split_params(self.theta)
+        start, end = self.times[k], self.times[k + 1]
+        # The DMP does not depend on the robot's state: the segment's whole desired
+        # trajectory is one batched call, the loop below only tracks it.
+        traj = self.dmp.segment(self.state, goal, weights, end - start)
+        if not bool(torch.isfinite(traj.x).all()):
+            raise FloatingPointError(f"DMP integration diverged in planning segment {k}")
+        self.state = traj.final
+        reward = torch.zeros(self.n_envs, dtype=torch.float64)
+        steps = torch.zeros(self.n_envs, dtype=torch.int64)
+        record = [] if self.record else None
+        obs = self._obs64
+        for t in range(end - start):
+            q, qd = self.task.joint_state(obs)
+            err = traj.x[:, t] - q
+            if self.task.wrap_angles:
+                err = torch.remainder(err + math.pi, 2 * math.pi) - math.pi
+            u = self.task.kp * err + self.task.kd * (traj.xd[:, t] - qd)
+            u = torch.minimum(torch.maximum(u, self.u_low), self.u_high)
+            obs_np, r, terminated, truncated, _ = self.vec.step(u.numpy().astype(self.vec.single_action_space.dtype))
+            # An episode that ended inside the env counts no more rewards (its sub-env resets
+            # itself on the next step, whose output is ignored).
+            r = torch.as_tensor(r, dtype=torch.float64)
+            reward += torch.where(self.alive, r, 0.0)
+            steps += self.alive.long()
+            self.alive &= ~torch.as_tensor(terminated | truncated)
+            obs = torch.as_tensor(obs_np, dtype=torch.float64).reshape(self.n_envs, self.obs_dim)
+            if record is not None:
+                record.append((traj.x[:, t], traj.xd[:, t], q, u, r))
+        if record is not None:
+            xs, xds, qs, us, rs = (torch.stack(z, 1) for z in zip(*record, strict=True))
+            self.trajectory.append(TensorDict(q_des=xs, qd_des=xds, q=qs, u=us, reward=rs, batch_size=[self.n_envs]))
+        self.plan_step += 1
+        out = self._observe(obs_np)
+        done = torch.full((self.n_envs, 1), self.plan_step >= self.n_plans, dtype=torch.bool)
+        return TensorDict(
+            **out,
+            plan_step=torch.full((self.n_envs, 1), min(self.plan_step, self.n_plans - 1), dtype=torch.int64),
+            env_steps=steps.unsqueeze(-1),
+            reward=reward.unsqueeze(-1).to(self.sim_dtype),
+            done=done,
+            terminated=done.clone(),
+            batch_size=self.batch_size,
+        )

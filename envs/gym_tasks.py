@@ -1,0 +1,231 @@
+"""Gymnasium arm tasks the replanning wrapper knows: how to read their joints and context.
+
+:class:`ArmTask` tells :class:`envs.gym_replanning.GymReplanningEnv` what it cannot guess
+from a step-based gymnasium env: which observation entries are the joint positions and
+velocities of the torque-controlled joints, the context of a planning step (a function of
+the observation), the PD gains, the DMP's settings and the initial plan. Two of
+gymnasium's MuJoCo arm tasks are built in (:data:`ARM_TASKS`):
+
+``Reacher-v5``: 2 torque-controlled joints, 50 steps of 0.02 s; the fingertip must reach a
+target drawn uniformly in a disc of radius 0.2 around the base. Context: the target in
+polar coordinates ``(angle, radius)`` around the base (the target's position, in the
+coordinates in which the goal joint angles are nearly linear: a linear policy on ``(x, y)``
+cannot produce the first joint's angle, ``atan2(y, x)``, over the whole disc), the angle
+taken within ``+-pi`` of the first joint's angle.
+
+``Pusher-v5``: 7 torque-controlled joints, 100 steps of 0.05 s; the arm must push a
+cylinder, drawn in a box, to a fixed goal. Context: the cylinder's ``(x, y)``.
+
+:class:`MovingTarget` is the perturbation (thesis §5.1's moving hole, here a moving
+target): once, at a random control step, the target jumps to a new place, as an ordinary
+``gymnasium.Wrapper`` so that the plain env and the replanning env see the same episodes.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+import torch
+from torch import Tensor
+
+
+@dataclass(frozen=True)
+class ArmTask:
+    """What the replanning wrapper needs to know about a torque-controlled gymnasium arm.
+
+    Args:
+        env_id: the gymnasium id (``gymnasium.make(env_id, **make_kwargs)``).
+        n_dofs: number of controlled joints (the action's length).
+        joint_state: ``obs [N, obs_dim] -> (q [N, n_dofs], qd [N, n_dofs])``, joint angles
+            (rad) and velocities (rad/s) read from the observation.
+        context: ``obs [N, obs_dim] -> c [N, context_dim]``, the context of a planning step.
+        context_dim: length of the context.
+        kp, kd: PD gains, ``u = kp (q_des - q) + kd (qd_des - qd)``, clipped to the action space.
+        initial_goal: the initial plan's goal joint angles (its forcing weights are zero).
+        n_basis: basis functions per joint of the DMP.
+        tau_fraction: the DMP's time constant as a fraction of the episode's duration.
+        wrap_angles: take the position error modulo ``2 pi`` (joints without limits whose
+            angle is read back with ``atan2``).
+        distance: ``obs -> [N]``, the task's distance to success, reported at the end of
+            an episode as ``final_distance`` (``None``: not reported).
+        moving_target: the qpos index of the target's ``x`` slide joint (``y`` follows) for
+            :class:`MovingTarget`; ``None``: the task has no moving-target variant.
+        make_kwargs: keyword arguments of ``gymnasium.make``.
+
+    Examples:
+        >>> task = ARM_TASKS["Reacher-v5"]
+        >>> task.n_dofs, task.context_dim, tuple(task.initial_params().shape)
+        (2, 2, (8,))
+    """
+
+    env_id: str
+    n_dofs: int
+    joint_state: Callable[[Tensor], tuple[Tensor, Tensor]]
+    context: Callable[[Tensor], Tensor]
+    context_dim: int
+    kp: float
+    kd: float
+    initial_goal: tuple[float, ...]
+    n_basis: int = 3
+    tau_fraction: float = 0.5
+    wrap_angles: bool = False
+    distance: Callable[[Tensor], Tensor] | None = None
+    moving_target: int | None = None
+    make_kwargs: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if len(self.initial_goal) != self.n_dofs:
+            raise ValueError(f"initial_goal must have n_dofs={self.n_dofs} entries, got {len(self.initial_goal)}")
+        if not (self.kp > 0 and self.kd >= 0 and 0 < self.tau_fraction):
+            raise ValueError(f"need kp > 0, kd >= 0, tau_fraction > 0; got {self.kp}, {self.kd}, {self.tau_fraction}")
+
+    @property
+    def param_dim(self) -> int:
+        return self.n_dofs * (self.n_basis + 1)
+
+    def initial_params(self) -> Tensor:
+        """The initial DMP (§4.2): no forcing term, the goal :attr:`initial_goal`."""
+        weights = torch.zeros(self.n_dofs * self.n_basis, dtype=torch.float64)
+        return torch.cat([weights, torch.tensor(self.initial_goal, dtype=torch.float64)])
+
+
+def _reacher_joints(obs: Tensor) -> tuple[Tensor, Tensor]:
+    # obs = [cos q (2), sin q (2), target (2), qd (2), fingertip - target (3)]
+    return torch.atan2(obs[..., 2:4], obs[..., 0:2]), obs[..., 6:8]
+
+
+def _reacher_context(obs: Tensor) -> Tensor:
+    # The target's angle is taken within +-pi of the first joint's angle, not in (-pi, pi]:
+    # a target that moves across the -x axis would otherwise jump by 2 pi in the context,
+    # and a replanned goal with it, sending the arm the long way round.
+    target = obs[..., 4:6]
+    q1 = torch.atan2(obs[..., 2], obs[..., 0])
+    angle = torch.atan2(target[..., 1], target[..., 0])
+    angle = q1 + torch.remainder(angle - q1 + math.pi, 2 * math.pi) - math.pi
+    return torch.stack([angle, target.norm(dim=-1)], -1)
+
+
+def _reacher_distance(obs: Tensor) -> Tensor:
+    return obs[..., 8:10].norm(dim=-1)
+
+
+def _pusher_joints(obs: Tensor) -> tuple[Tensor, Tensor]:
+    # obs = [qpos (7), qvel (7), tips_arm (3), object (3), goal (3)]
+    return obs[..., 0:7], obs[..., 7:14]
+
+
+def _pusher_context(obs: Tensor) -> Tensor:
+    return obs[..., 17:19]
+
+
+def _pusher_distance(obs: Tensor) -> Tensor:
+    return (obs[..., 17:19] - obs[..., 20:22]).norm(dim=-1)
+
+
+ARM_TASKS: dict[str, ArmTask] = {
+    # Gains: the reacher's joints follow a step of 1 rad within 0.2 s at kp 2, kd 0.1 without
+    # overshoot (torques within the +-1 of the action space most of the time); higher gains
+    # track no better and pay the control cost (sum of u^2 per step).
+    "Reacher-v5": ArmTask(
+        "Reacher-v5",
+        2,
+        _reacher_joints,
+        _reacher_context,
+        2,
+        kp=2.0,
+        kd=0.1,
+        initial_goal=(0.0, 0.0),
+        wrap_angles=True,
+        distance=_reacher_distance,
+        moving_target=2,
+    ),
+    "Pusher-v5": ArmTask(
+        "Pusher-v5",
+        7,
+        _pusher_joints,
+        _pusher_context,
+        2,
+        kp=4.0,
+        kd=0.5,
+        initial_goal=(0.0,) * 7,
+        distance=_pusher_distance,
+    ),
+}
+
+
+def arm_task(env_id: str) -> ArmTask:
+    """The built-in :class:`ArmTask` of ``env_id``; a clear error for an unknown id."""
+    if env_id not in ARM_TASKS:
+        raise ValueError(f"env_id must be one of {sorted(ARM_TASKS)} (or pass your own ArmTask), got {env_id!r}")
+    return ARM_TASKS[env_id]
+
+
+class MovingTarget(gym.Wrapper):
+    """The target moves once per episode: a perturbation in the thesis's sense.
+
+    At a control step drawn uniformly from ``move_steps`` the target, a pair of slide
+    joints at ``qpos[index], qpos[index + 1]`` of the MuJoCo model, is turned about the
+    arm's base by an angle of size uniform in ``angle_range`` and random sign; the step's
+    reward and observation already see the new target. The draws come from the wrapper's
+    own generator, seeded by ``reset(seed=...)`` as gymnasium seeds the env, so an episode
+    is reproducible and the target's first position is the unwrapped env's own draw.
+
+    Args:
+        env: a MuJoCo gymnasium env whose target sits on slide joints.
+        index: qpos index of the target's ``x`` joint.
+        move_steps: ``(first, last)`` control step at which the target may move.
+        angle_range: ``(low, high)`` size of the turn in radians.
+
+    Examples:
+        >>> env = MovingTarget(gym.make("Reacher-v5"), index=2)
+        >>> obs, info = env.reset(seed=0)
+        >>> start = obs[4:6].copy()
+        >>> for _ in range(50):
+        ...     obs, *_ = env.step(np.zeros(2))
+        >>> bool(np.isclose(np.linalg.norm(obs[4:6]), np.linalg.norm(start)) and not np.allclose(obs[4:6], start))
+        True
+    """
+
+    def __init__(
+        self,
+        env: gym.Env,
+        index: int,
+        move_steps: tuple[int, int] = (10, 30),
+        angle_range: tuple[float, float] = (0.5, 1.5),
+    ) -> None:
+        super().__init__(env)
+        if not 0 <= move_steps[0] <= move_steps[1]:
+            raise ValueError(f"move_steps must be (first, last) with 0 <= first <= last, got {move_steps}")
+        if not 0 <= angle_range[0] <= angle_range[1]:
+            raise ValueError(f"angle_range must be (low, high) with 0 <= low <= high, got {angle_range}")
+        self.index, self.move_steps, self.angle_range = int(index), move_steps, angle_range
+        self._rng = np.random.default_rng()
+        self._t, self._move_at, self._angle = 0, -1, 0.0
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        obs, info = self.env.reset(seed=seed, options=options)
+        if seed is not None:  # gymnasium's rule: a seed restarts every random stream of the env
+            self._rng = np.random.default_rng([seed, 0x6D6F7665])
+        self._t = 0
+        self._move_at = int(self._rng.integers(self.move_steps[0], self.move_steps[1] + 1))
+        size = self._rng.uniform(*self.angle_range)
+        self._angle = float(size if self._rng.random() < 0.5 else -size)
+        return obs, info | {"move_step": self._move_at}
+
+    def step(self, action):
+        if self._t == self._move_at:
+            base = self.env.unwrapped
+            qpos, qvel = base.data.qpos, base.data.qvel
+            i = self.index
+            c, s = math.cos(self._angle), math.sin(self._angle)
+            x, y = qpos[i], qpos[i + 1]
+            qpos[i], qpos[i + 1] = c * x - s * y, s * x + c * y
+            qvel[i : i + 2] = 0.0
+            mujoco.mj_forward(base.model, base.data)
+        self._t += 1
+        return self.env.step(action)

@@ -1,0 +1,199 @@
+import math
+
+import pytest
+
+gym = pytest.importorskip("gymnasium")
+pytest.importorskip("mujoco")
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+from tensordict import TensorDict  # noqa: E402
+from torchrl.envs.utils import check_env_specs  # noqa: E402
+
+from envs.gym_replanning import GymReplanningEnv  # noqa: E402
+from envs.gym_tasks import ARM_TASKS, MovingTarget  # noqa: E402
+from replan_torch import ReplanningPolicy  # noqa: E402
+from replan_torch.dmp import DMP  # noqa: E402
+from trainers.cli import parse_args  # noqa: E402
+from trainers.configs import TrialConfig  # noqa: E402
+from trainers.more import run_trial  # noqa: E402
+
+
+@pytest.mark.parametrize(
+    "task,variant,n_plans", [("Reacher-v5", "static", 1), ("Reacher-v5", "perturbed", 4), ("Pusher-v5", "static", 3)]
+)
+def test_specs(task, variant, n_plans):
+    env = GymReplanningEnv(task, n_envs=3, n_plans=n_plans, variant=variant, seed=0)
+    check_env_specs(env)
+    assert env.param_dim == ARM_TASKS[task].n_dofs * 4 and env.times[-1] == env.n_steps
+
+
+def _random_actions(env, n_plans, scale, generator):
+    theta0 = env.config.initial_params().float()
+    return [theta0 + scale * torch.randn(env.n_envs, env.param_dim, generator=generator) for _ in range(n_plans)]
+
+
+def _run(env, actions):
+    env.record = True
+    td = env.reset()
+    rewards = []
+    for a in actions:
+        td["action"] = a
+        td = env.step(td)
+        rewards.append(td["next", "reward"])
+        td = td["next"]
+    return torch.cat(rewards, -1), td
+
+
+@pytest.mark.parametrize("mode", ["replace", "add"])
+def test_desired_trajectory_is_the_chained_dmp_and_continuous_at_replans(mode):
+    """The segments are one DMP replanned in place: the desired trajectory is what chained
+    ``DMP.segment`` calls give from the measured start, and at each replanning step the
+    position and velocity move by no more than one integration step allows."""
+    env = GymReplanningEnv("Reacher-v5", n_envs=4, n_plans=5, replan_mode=mode, seed=3)
+    g = torch.Generator().manual_seed(0)
+    # Very different parameters per segment: a restart or a jump would show.
+    actions = _random_actions(env, 5, 1.0, g)
+    if mode == "add":
+        actions = [actions[0]] + [a - env.config.initial_params().float() for a in actions[1:]]
+    _run(env, actions)
+    traj = env.trajectory
+    q_des = torch.cat([s["q_des"] for s in traj], 1)
+    qd_des = torch.cat([s["qd_des"] for s in traj], 1)
+    assert q_des.shape == (4, env.n_steps, 2)
+    # Reference: this library's DMP, chained by hand, from the measured start.
+    dmp = DMP(2, 3, env.dt, tau=env.dmp.tau, basis_times=torch.linspace(0, env.n_steps * env.dt, 3).double())
+    state, theta, ref, acc = dmp.reset(traj[0]["q"][:, 0]), None, [], []
+    for k, a in enumerate(actions):
+        theta = a.double() if mode == "replace" or k == 0 else theta + a.double()
+        w, goal = dmp.split_params(theta)
+        seg = dmp.segment(state, goal, w, env.times[k + 1] - env.times[k])
+        ref.append(seg.x)
+        acc.append(seg.xdd)
+        state = seg.final
+    torch.testing.assert_close(q_des, torch.cat(ref, 1), atol=1e-9, rtol=0)
+    max_acc = torch.cat(acc, 1).abs().amax((1, 2))
+    for t in env.times[1:-1]:
+        jump_x = (q_des[:, t] - q_des[:, t - 1]).abs().amax(-1)
+        jump_v = (qd_des[:, t] - qd_des[:, t - 1]).abs().amax(-1)
+        assert bool((jump_x <= env.dt * qd_des.abs().amax((1, 2)) + 1e-9).all()), t
+        assert bool((jump_v <= env.dt * max_acc + 1e-9).all()), t
+    # The goals changed a lot, so a restart at x0 with zero velocity would have been visible.
+    assert float(qd_des[:, env.times[1] - 1].abs().max()) > 0.1
+
+
+def test_pd_tracks_a_smooth_plan():
+    env = GymReplanningEnv("Reacher-v5", n_envs=3, n_plans=2, seed=1)
+    goal = torch.tensor([1.0, -0.8])
+    theta = torch.cat([torch.zeros(6), goal]).expand(3, 8)
+    _run(env, [theta, theta])
+    q = torch.cat([s["q"] for s in env.trajectory], 1)
+    q_des = torch.cat([s["q_des"] for s in env.trajectory], 1)
+    # q[t] is measured before control step t, q_des[t] is its set point: compare one step on.
+    err = (q[:, 1:] - q_des[:, :-1]).abs()
+    assert float(err.mean()) < 0.05 and float(err[:, -10:].max()) < 0.02
+    torch.testing.assert_close(q[:, -1], goal.double().expand(3, 2), atol=0.02, rtol=0)
+
+
+def test_segment_rewards_sum_to_the_plain_env_return():
+    """Replay the wrapper's torques on plain gymnasium envs seeded as the vector env seeds its
+    sub-envs: the episode return is the sum of the segment rewards, the target moves the same."""
+    env = GymReplanningEnv("Reacher-v5", n_envs=3, n_plans=4, variant="perturbed", seed=11)
+    rewards, last = _run(env, _random_actions(env, 4, 0.5, torch.Generator().manual_seed(2)))
+    u = torch.cat([s["u"] for s in env.trajectory], 1).numpy()
+    for i in range(3):
+        plain = MovingTarget(gym.make("Reacher-v5"), index=2)
+        obs, _ = plain.reset(seed=11 + i)
+        total = 0.0
+        for t in range(env.n_steps):
+            obs, r, terminated, truncated, _ = plain.step(u[i, t].astype(np.float32))
+            total += r
+        assert truncated and not terminated
+        assert math.isclose(float(rewards[i].sum()), total, rel_tol=1e-5, abs_tol=1e-4)
+        np.testing.assert_allclose(last["observation"][i].numpy(), obs, atol=1e-5)
+
+
+def test_same_seed_same_episodes_and_seeds_differ():
+    def run(seed):
+        env = GymReplanningEnv("Reacher-v5", n_envs=4, n_plans=3, variant="perturbed", seed=seed)
+        policy = ReplanningPolicy(2, 8, 3, init_mean=env.config.initial_params(), init_std=0.3)
+        policy.generator = torch.Generator().manual_seed(5)
+        return env.rollout(3, policy, break_when_any_done=False)
+
+    a, b, c = run(7), run(7), run(8)
+    assert torch.equal(a["context"], b["context"]) and torch.equal(a["next", "reward"], b["next", "reward"])
+    assert not torch.equal(a["context"], c["context"])
+    # The target moved once: the context of the last plan differs from the first.
+    assert bool((a["context"][:, -1] - a["context"][:, 0]).abs().amax(-1).gt(0.1).all())
+
+
+def test_moving_target_moves_once_about_the_base():
+    env = MovingTarget(gym.make("Reacher-v5"), index=2, move_steps=(5, 5), angle_range=(1.0, 1.0))
+    obs, info = env.reset(seed=0)
+    targets = [obs[4:6].copy()]
+    for _ in range(10):
+        obs, *_ = env.step(np.zeros(2, dtype=np.float32))
+        targets.append(obs[4:6].copy())
+    moved = [i for i in range(1, 11) if not np.allclose(targets[i], targets[i - 1])]
+    assert info["move_step"] == 5 and moved == [6]  # the observation after step index 5
+    a, b = targets[0], targets[-1]
+    assert math.isclose(np.linalg.norm(a), np.linalg.norm(b), rel_tol=1e-9)
+    assert math.isclose(abs(math.atan2(a[0] * b[1] - a[1] * b[0], a @ b)), 1.0, rel_tol=1e-9)
+
+
+def test_reacher_context_follows_the_arm_across_the_back():
+    """The target's angle is taken within pi of the first joint: no 2 pi jump behind the base."""
+    obs = torch.zeros(2, 11, dtype=torch.float64)
+    q1 = torch.tensor([3.0, -3.0], dtype=torch.float64)
+    obs[:, 0], obs[:, 2] = q1.cos(), q1.sin()
+    angle = torch.tensor([-3.0, 3.0], dtype=torch.float64)  # just across the -x axis from the arm
+    obs[:, 4], obs[:, 5] = 0.1 * angle.cos(), 0.1 * angle.sin()
+    ctx = ARM_TASKS["Reacher-v5"].context(obs)
+    torch.testing.assert_close(ctx[:, 0], torch.tensor([2 * math.pi - 3.0, 3.0 - 2 * math.pi], dtype=torch.float64))
+    torch.testing.assert_close(ctx[:, 1], torch.full((2,), 0.1, dtype=torch.float64))
+
+
+def test_bad_arguments_are_named():
+    with pytest.raises(ValueError, match="env_id must be one of"):
+        GymReplanningEnv("Nope-v0", n_envs=2)
+    with pytest.raises(ValueError, match="moving target"):
+        GymReplanningEnv("Pusher-v5", n_envs=2, variant="perturbed")
+    with pytest.raises(ValueError, match="n_steps must be <= the env's max_episode_steps=50"):
+        GymReplanningEnv("Reacher-v5", n_envs=2, n_steps=60)
+    env = GymReplanningEnv("Reacher-v5", n_envs=2, n_plans=2, seed=0)
+    td = env.reset()
+    with pytest.raises(ValueError, match=r"action must have shape \(2, 8\)"):
+        env.step(td.set("action", torch.zeros(2, 7)))
+    with pytest.raises(ValueError, match="partial '_reset' mask"):
+        env.reset(TensorDict(_reset=torch.tensor([[True], [False]]), batch_size=[2]))
+    with pytest.raises(ValueError, match="variant must be one of"):
+        TrialConfig(task="gym", variant="partial")
+
+
+def test_command_line_selects_the_gym_task():
+    args = parse_args(["--task", "gym", "--env-id", "Reacher-v5", "--variant", "perturbed"])
+    assert (args.task, args.env_id, args.variant) == ("gym", "Reacher-v5", "perturbed")
+    with pytest.raises(SystemExit):
+        parse_args(["--task", "gym", "--env-id", "Walker-v9"])
+
+
+def test_more_improves_reacher_within_a_short_budget(tmp_path):
+    cfg = TrialConfig(
+        name="reacher",
+        task="gym",
+        env_id="Reacher-v5",
+        variant="static",
+        n_plans=1,
+        n_iterations=20,
+        n_samples=30,
+        buffer_size=300,
+        init_std=0.5,
+        n_eval=30,
+    )
+    result = run_trial(cfg, tmp_path, progress=False)
+    returns, dist = result["history"]["mean_return"], result["history"]["final_distance"]
+    # Initial policy: the arm stays straight, about -13 per episode, the target 0.2 away on
+    # average; the standard error of an iteration's mean return is about 0.4.
+    assert sum(returns[-5:]) / 5 > returns[0] + 3.0, returns
+    assert sum(dist[-5:]) / 5 < 0.7 * dist[0], dist
+    assert result["eval_return"] > returns[0] + 3.0
