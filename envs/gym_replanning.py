@@ -165,9 +165,21 @@ class GymReplanningEnv(EnvBase):
         super().close(raise_if_closed=raise_if_closed)
 
     # --- TorchRL interface ----------------------------------------------------------------
-    def _observe(self, obs: np.ndarray) -> dict[str, Tensor]:
-        obs64 = torch.as_tensor(obs, dtype=torch.float64).reshape(self.n_envs, self.obs_dim)
-        context = self.task.context(obs64)
+    def _joints(self, obs64: Tensor, fresh: bool = False) -> tuple[Tensor, Tensor]:
+        """Joint angles as the DMP sees them, continuous over the episode, and velocities.
+
+        Angles read back with ``atan2`` (``task.wrap_angles``) jump by ``2 pi`` where an
+        unlimited joint passes ``pi``; the DMP plans in unwrapped angles, so each reading is
+        taken as the angle nearest to the previous one.
+        """
+        q, qd = self.task.joint_state(obs64)
+        if self.task.wrap_angles and not fresh:
+            q = self._q + torch.remainder(q - self._q + math.pi, 2 * math.pi) - math.pi
+        self._q = q
+        return q, qd
+
+    def _observe(self, obs64: Tensor) -> dict[str, Tensor]:
+        context = self.task.context(obs64, self._q)
         if context.shape != (self.n_envs, self.context_dim):
             raise ValueError(
                 f"task.context must map obs [{self.n_envs}, {self.obs_dim}] to [{self.n_envs}, {self.context_dim}], "
@@ -181,6 +193,9 @@ class GymReplanningEnv(EnvBase):
             "final_distance": dist.reshape(self.n_envs, 1).to(self.sim_dtype),
         }
 
+    def _as_tensor(self, obs: np.ndarray) -> Tensor:
+        return torch.as_tensor(obs, dtype=torch.float64).reshape(self.n_envs, self.obs_dim)
+
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDict:
         mask = None if tensordict is None else tensordict.get("_reset", None)
         if mask is not None and not bool(mask.all()):
@@ -188,8 +203,9 @@ class GymReplanningEnv(EnvBase):
             raise ValueError("GymReplanningEnv resets all its episodes together; got a partial '_reset' mask")
         obs, _ = self.vec.reset(seed=self._next_seed)
         self._next_seed = None  # the next reset continues the seeded streams
-        out = self._observe(obs)
-        q, _ = self.task.joint_state(self._obs64)
+        obs64 = self._as_tensor(obs)
+        q, _ = self._joints(obs64, fresh=True)
+        out = self._observe(obs64)
         self.state = self.dmp.reset(q)
         self.theta = torch.zeros(self.n_envs, self.param_dim, dtype=torch.float64)
         self.alive = torch.ones(self.n_envs, dtype=torch.bool)
@@ -228,11 +244,8 @@ class GymReplanningEnv(EnvBase):
         record = [] if self.record else None
         obs = self._obs64
         for t in range(end - start):
-            q, qd = self.task.joint_state(obs)
-            err = traj.x[:, t] - q
-            if self.task.wrap_angles:
-                err = torch.remainder(err + math.pi, 2 * math.pi) - math.pi
-            u = self.task.kp * err + self.task.kd * (traj.xd[:, t] - qd)
+            q, qd = self._joints(obs)
+            u = self.task.kp * (traj.x[:, t] - q) + self.task.kd * (traj.xd[:, t] - qd)
             u = torch.minimum(torch.maximum(u, self.u_low), self.u_high)
             obs_np, r, terminated, truncated, _ = self.vec.step(u.numpy().astype(self.vec.single_action_space.dtype))
             # An episode that ended inside the env counts no more rewards (its sub-env resets
@@ -241,14 +254,15 @@ class GymReplanningEnv(EnvBase):
             reward += torch.where(self.alive, r, 0.0)
             steps += self.alive.long()
             self.alive &= ~torch.as_tensor(terminated | truncated)
-            obs = torch.as_tensor(obs_np, dtype=torch.float64).reshape(self.n_envs, self.obs_dim)
+            obs = self._as_tensor(obs_np)
             if record is not None:
                 record.append((traj.x[:, t], traj.xd[:, t], q, u, r))
         if record is not None:
             xs, xds, qs, us, rs = (torch.stack(z, 1) for z in zip(*record, strict=True))
             self.trajectory.append(TensorDict(q_des=xs, qd_des=xds, q=qs, u=us, reward=rs, batch_size=[self.n_envs]))
         self.plan_step += 1
-        out = self._observe(obs_np)
+        self._joints(obs)
+        out = self._observe(obs)
         done = torch.full((self.n_envs, 1), self.plan_step >= self.n_plans, dtype=torch.bool)
         return TensorDict(
             **out,

@@ -11,7 +11,7 @@ target drawn uniformly in a disc of radius 0.2 around the base. Context: the tar
 polar coordinates ``(angle, radius)`` around the base (the target's position, in the
 coordinates in which the goal joint angles are nearly linear: a linear policy on ``(x, y)``
 cannot produce the first joint's angle, ``atan2(y, x)``, over the whole disc), the angle
-taken within ``+-pi`` of the first joint's angle.
+taken within ``+-pi`` of the first joint's (unwrapped) angle.
 
 ``Pusher-v5``: 7 torque-controlled joints, 100 steps of 0.05 s; the arm must push a
 cylinder, drawn in a box, to a fixed goal. Context: the cylinder's ``(x, y)``.
@@ -43,14 +43,17 @@ class ArmTask:
         n_dofs: number of controlled joints (the action's length).
         joint_state: ``obs [N, obs_dim] -> (q [N, n_dofs], qd [N, n_dofs])``, joint angles
             (rad) and velocities (rad/s) read from the observation.
-        context: ``obs [N, obs_dim] -> c [N, context_dim]``, the context of a planning step.
+        context: ``(obs [N, obs_dim], q [N, n_dofs]) -> c [N, context_dim]``, the context of a
+            planning step; ``q`` are the joint angles as the DMP sees them (continuous over
+            the episode, see ``wrap_angles``).
         context_dim: length of the context.
         kp, kd: PD gains, ``u = kp (q_des - q) + kd (qd_des - qd)``, clipped to the action space.
         initial_goal: the initial plan's goal joint angles (its forcing weights are zero).
         n_basis: basis functions per joint of the DMP.
         tau_fraction: the DMP's time constant as a fraction of the episode's duration.
-        wrap_angles: take the position error modulo ``2 pi`` (joints without limits whose
-            angle is read back with ``atan2``).
+        wrap_angles: the joint angles are read back modulo ``2 pi`` (``atan2`` of an
+            unlimited joint): the wrapper unwraps them step by step, so that the DMP and the
+            PD law work in continuous angles.
         distance: ``obs -> [N]``, the task's distance to success, reported at the end of
             an episode as ``final_distance`` (``None``: not reported).
         moving_target: the qpos index of the target's ``x`` slide joint (``y`` follows) for
@@ -66,7 +69,7 @@ class ArmTask:
     env_id: str
     n_dofs: int
     joint_state: Callable[[Tensor], tuple[Tensor, Tensor]]
-    context: Callable[[Tensor], Tensor]
+    context: Callable[[Tensor, Tensor], Tensor]
     context_dim: int
     kp: float
     kd: float
@@ -99,12 +102,13 @@ def _reacher_joints(obs: Tensor) -> tuple[Tensor, Tensor]:
     return torch.atan2(obs[..., 2:4], obs[..., 0:2]), obs[..., 6:8]
 
 
-def _reacher_context(obs: Tensor) -> Tensor:
-    # The target's angle is taken within +-pi of the first joint's angle, not in (-pi, pi]:
-    # a target that moves across the -x axis would otherwise jump by 2 pi in the context,
-    # and a replanned goal with it, sending the arm the long way round.
+def _reacher_context(obs: Tensor, q: Tensor) -> Tensor:
+    # The target's angle is taken within +-pi of the first joint's (unwrapped) angle, not in
+    # (-pi, pi]: a target that moves across the -x axis, or an arm that has turned past it,
+    # would otherwise jump by 2 pi in the context, and a replanned goal with it, sending the
+    # arm the long way round.
     target = obs[..., 4:6]
-    q1 = torch.atan2(obs[..., 2], obs[..., 0])
+    q1 = q[..., 0]
     angle = torch.atan2(target[..., 1], target[..., 0])
     angle = q1 + torch.remainder(angle - q1 + math.pi, 2 * math.pi) - math.pi
     return torch.stack([angle, target.norm(dim=-1)], -1)
@@ -119,7 +123,7 @@ def _pusher_joints(obs: Tensor) -> tuple[Tensor, Tensor]:
     return obs[..., 0:7], obs[..., 7:14]
 
 
-def _pusher_context(obs: Tensor) -> Tensor:
+def _pusher_context(obs: Tensor, q: Tensor) -> Tensor:
     return obs[..., 17:19]
 
 

@@ -148,8 +148,11 @@ def test_reacher_context_follows_the_arm_across_the_back():
     obs[:, 0], obs[:, 2] = q1.cos(), q1.sin()
     angle = torch.tensor([-3.0, 3.0], dtype=torch.float64)  # just across the -x axis from the arm
     obs[:, 4], obs[:, 5] = 0.1 * angle.cos(), 0.1 * angle.sin()
-    ctx = ARM_TASKS["Reacher-v5"].context(obs)
+    ctx = ARM_TASKS["Reacher-v5"].context(obs, torch.stack([q1, torch.zeros(2, dtype=torch.float64)], -1))
     torch.testing.assert_close(ctx[:, 0], torch.tensor([2 * math.pi - 3.0, 3.0 - 2 * math.pi], dtype=torch.float64))
+    # An arm turned once round (q1 = 3 + 2 pi) sees the target a full turn on too.
+    ctx = ARM_TASKS["Reacher-v5"].context(obs, torch.stack([q1 + 2 * math.pi, torch.zeros(2).double()], -1))
+    torch.testing.assert_close(ctx[:, 0], torch.tensor([4 * math.pi - 3.0, 3.0], dtype=torch.float64))
     torch.testing.assert_close(ctx[:, 1], torch.full((2,), 0.1, dtype=torch.float64))
 
 
