@@ -200,3 +200,30 @@ def test_more_improves_reacher_within_a_short_budget(tmp_path):
     assert sum(returns[-5:]) / 5 > returns[0] + 3.0, returns
     assert sum(dist[-5:]) / 5 < 0.7 * dist[0], dist
     assert result["eval_return"] > returns[0] + 3.0
+
+
+def test_gymnasium_page_from_a_tiny_run(tmp_path, monkeypatch):
+    """The page builds from a tiny run of the gym experiment (numbers meaningless) and names its files."""
+    import dataclasses
+
+    from trainers import report, report_gym
+    from trainers.configs import experiments
+    from trainers.more import run_experiment
+
+    monkeypatch.setattr(report_gym, "IK_EPISODES", 8)
+    monkeypatch.setattr(report_gym, "SPEED_STEPS", 100)
+    monkeypatch.setattr(report_gym, "SPEED_BATCHES", 1)
+    configs = [
+        dataclasses.replace(c, n_iterations=2, n_samples=6, buffer_size=24, n_eval=6)
+        for c in experiments()["gym"].configs
+    ]
+    run = tmp_path / "run"
+    run_experiment(configs, n_trials=2, out=run, workers=1, command="python trainers/more.py --experiment gym")
+    report.main([str(run), "--out-dir", str(tmp_path / "docs")])
+    text = (tmp_path / "docs" / "gymnasium.md").read_text()
+    assert "    python trainers/more.py --experiment gym" in text
+    assert "| non-stationary, 4 replans (add) | perturbed | 5 |" in text
+    assert "| perturbed | 5 |" in text and "inverse kinematics" in text  # the reference rows
+    assert "`GymReplanningEnv`, 5 planning steps" in text and "plain `SyncVectorEnv`" in text
+    assert (tmp_path / "docs" / "gymnasium_curves.png").stat().st_size > 10_000
+    assert not list((tmp_path / "docs").glob(".staging-*"))

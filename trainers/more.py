@@ -368,8 +368,10 @@ def plot_learning_curves(summary: dict, path: Path) -> None:
             color, style = _curve_style(s["config"])
             ax.plot(x, m, style, color=color, label=name.split("/", 1)[-1], lw=1.2)
             ax.fill_between(x, m - sd, m + sd, color=color, alpha=0.12)
+        first = next(s["config"] for s in summary["configs"].values() if s["config"]["variant"] == variant)
+        task = "hole reaching" if first.get("task") != "gym" else first["env_id"]
         ax.set_title(
-            f"hole reaching, {variant}" if variant in ("static", "perturbed", "partial") else variant.replace("_", " ")
+            f"{task}, {variant}" if variant in ("static", "perturbed", "partial") else variant.replace("_", " ")
         )
         ax.set_xlabel("iteration")
         ax.set_ylabel("mean return of the iteration's samples")

@@ -282,15 +282,18 @@ def main(argv=None) -> None:
         raise SystemExit(f"trainers/report.py: error: {path} does not exist: run trainers/more.py --out {args.run}")
     summary = json.loads(path.read_text())
     task = next(iter(summary["configs"].values()))["config"].get("task", "hole_reaching")
-    if task in ("table_tennis", "ball_catching"):
+    if task in ("table_tennis", "ball_catching", "gym"):
         try:
             if task == "table_tennis":
                 from trainers import report_table_tennis as module
+            elif task == "gym":
+                from trainers import report_gym as module
             else:
                 from trainers import report_ball_catching as module
-        except ImportError as err:  # mujoco missing: name the extra
+        except ImportError as err:  # mujoco (or gymnasium) missing: name the extra
+            extra = "gym" if task == "gym" else "robots"
             raise SystemExit(
-                f"trainers/report.py: error: a {task} page needs the robots extra (pip install -e '.[robots]'): {err}"
+                f"trainers/report.py: error: a {task} page needs the {extra} extra (pip install -e '.[{extra}]'): {err}"
             ) from None
         make, lacking = module.page, module.requirements(args.run, summary)
     else:
@@ -304,11 +307,12 @@ def main(argv=None) -> None:
     stage = Path(tempfile.mkdtemp(prefix=".staging-", dir=args.out_dir))
     try:
         text = make(args.run, summary, command, args.note, stage)
-        (stage / f"{task}.md").write_text(text)
-        publish(stage, args.out_dir, task)
+        page_name = "gymnasium" if task == "gym" else task
+        (stage / f"{page_name}.md").write_text(text)
+        publish(stage, args.out_dir, page_name)
     finally:
         shutil.rmtree(stage, ignore_errors=True)
-    print(f"wrote {args.out_dir / f'{task}.md'}")
+    print(f"wrote {args.out_dir / f'{page_name}.md'}")
 
 
 if __name__ == "__main__":
