@@ -227,3 +227,15 @@ def test_gymnasium_page_from_a_tiny_run(tmp_path, monkeypatch):
     assert "`GymReplanningEnv`, 5 planning steps" in text and "plain `SyncVectorEnv`" in text
     assert (tmp_path / "docs" / "gymnasium_curves.png").stat().st_size > 10_000
     assert not list((tmp_path / "docs").glob(".staging-*"))
+
+
+def test_readme_gym_example_runs():
+    import re
+    from pathlib import Path
+
+    text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    section = text[text.index("## Gymnasium") :]
+    code = re.search(r"```python\n(.*?)```", section, re.S).group(1)
+    scope: dict = {}
+    exec(compile(code, "README.md#gymnasium", "exec"), scope)
+    assert bool(scope["info"]["solved"]) and scope["batch"].shape == (20, 5)

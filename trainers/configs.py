@@ -228,14 +228,14 @@ def _ball_catching(**common) -> list[TrialConfig]:
 
 def _gym(env_id: str, replans: int, **common) -> list[TrialConfig]:
     """A gymnasium arm (``envs/gym_replanning.py``): on the moving target, no replanning against
-    stationary and non-stationary replanning (by replacement, and non-stationary by addition);
-    the static target without replanning as the reference of a target that stays put."""
+    stationary replanning (by replacement) and non-stationary replanning (by addition, which
+    starts from the non-replanning behaviour); the static target without replanning as the
+    reference of a target that stays put."""
     base = TrialConfig(task="gym", env_id=env_id, variant="perturbed", init_std=0.5, **common)
     r = replans
     return [
         replace(base, name="perturbed/no-replanning", n_plans=1),
         replace(base, name=f"perturbed/stationary-r{r}", n_plans=r + 1, stationary=True),
-        replace(base, name=f"perturbed/nonstationary-r{r}", n_plans=r + 1),
         replace(base, name=f"perturbed/nonstationary-r{r}-add", n_plans=r + 1, replan_mode="add"),
         replace(base, name="static/no-replanning", variant="static", n_plans=1),
     ]
@@ -277,11 +277,11 @@ def experiments() -> dict[str, Experiment]:
             "against 41 iterations from scratch there; 40 samples per iteration, 5 trials",
         ),
         "gym": Experiment(
-            _gym("Reacher-v5", 4, n_iterations=200, n_samples=50, buffer_size=500, n_eval=500),
+            _gym("Reacher-v5", 4, n_iterations=200, n_samples=50, buffer_size=500, n_eval=200),
             n_trials=3,
             description="gymnasium's Reacher-v5 through the replanning wrapper, the target moving once: no "
-            "replanning vs stationary and non-stationary with 4 replans (replacement; non-stationary also by "
-            "addition), and the static target; 3 trials x 200 iterations x 50 episodes (last 500 kept)",
+            "replanning vs stationary (replacement) and non-stationary (addition) with 4 replans, and the static "
+            "target; 3 trials x 200 iterations x 50 episodes (last 500 kept)",
         ),
         "table_tennis_thesis": Experiment(
             _table_tennis(2, n_iterations=1000, n_samples=100, buffer_size=500, n_eval=1000),
