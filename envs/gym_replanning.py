@@ -56,6 +56,8 @@ class GymReplanningEnv(EnvBase):
             (:class:`~envs.gym_tasks.MovingTarget`; tasks with a ``moving_target`` only).
         replan_mode: ``"replace"`` (``theta_k = action``) or ``"add"`` (``theta_k = theta_{k-1} + action``).
         n_steps: control steps per episode (default: the env's ``max_episode_steps``).
+        plan_steps: the control steps at which the policy plans, ``[0, s_2, .., s_rho]``
+            increasing (default: ``n_plans`` steps spaced uniformly).
         seed: seed of the first reset; later resets continue the sub-envs' random streams
             unless :meth:`set_seed` is called again (gymnasium's seeding rule).
         env_fn: ``() -> gymnasium.Env`` for one sub-env (default: ``gymnasium.make(task.env_id)``,
@@ -80,6 +82,7 @@ class GymReplanningEnv(EnvBase):
         variant: str = "static",
         replan_mode: str = "replace",
         n_steps: int | None = None,
+        plan_steps: list[int] | None = None,
         seed: int | None = None,
         env_fn: Callable[[], gym.Env] | None = None,
         vectorize: Callable[[list], gym.vector.VectorEnv] | None = None,
@@ -121,6 +124,9 @@ class GymReplanningEnv(EnvBase):
             raise ValueError(f"n_plans must lie in [1, n_steps={n_steps}], got {n_plans}")
         self.n_steps = n_steps
         duration = n_steps * self.dt
+        # The basis centres are spread over the episode, as in hole reaching; with tau half the
+        # episode the phase has decayed to 2 % by mid-episode, so the later ones act weakly and
+        # a plan is mostly its goal.
         self.dmp = DMP(
             task.n_dofs,
             task.n_basis,
@@ -128,7 +134,19 @@ class GymReplanningEnv(EnvBase):
             tau=task.tau_fraction * duration,
             basis_times=torch.linspace(0.0, duration, task.n_basis, dtype=torch.float64),
         )
-        self.times = plan_times(n_plans, n_steps)
+        if plan_steps is None:
+            self.times = plan_times(n_plans, n_steps)
+        else:
+            steps = [int(t) for t in plan_steps]
+            if (
+                len(steps) != n_plans
+                or steps[0] != 0
+                or any(b <= a for a, b in zip(steps[:-1], steps[1:], strict=True))
+            ):
+                raise ValueError(f"plan_steps must be {n_plans} increasing control steps from 0, got {plan_steps}")
+            if steps[-1] >= n_steps:
+                raise ValueError(f"plan_steps must lie in [0, n_steps={n_steps}), got {plan_steps}")
+            self.times = steps + [n_steps]
         self.context_dim, self.param_dim = task.context_dim, task.param_dim
         self.record = False
         self.trajectory: list[TensorDict] = []

@@ -82,17 +82,20 @@ def test_desired_trajectory_is_the_chained_dmp_and_continuous_at_replans(mode):
     assert float(qd_des[:, env.times[1] - 1].abs().max()) > 0.1
 
 
-def test_pd_tracks_a_smooth_plan():
-    env = GymReplanningEnv("Reacher-v5", n_envs=3, n_plans=2, seed=1)
-    goal = torch.tensor([1.0, -0.8])
-    theta = torch.cat([torch.zeros(6), goal]).expand(3, 8)
+@pytest.mark.parametrize(
+    "task,goal", [("Reacher-v5", [1.0, -0.8]), ("Pusher-v5", [0.5, 0.3, -0.5, -1.0, 0.5, -0.5, 0.5])]
+)
+def test_pd_tracks_a_smooth_plan(task, goal):
+    env = GymReplanningEnv(task, n_envs=3, n_plans=2, seed=1)
+    goal = torch.tensor(goal)
+    theta = torch.cat([torch.zeros(env.param_dim - goal.numel()), goal]).expand(3, env.param_dim)
     _run(env, [theta, theta])
     q = torch.cat([s["q"] for s in env.trajectory], 1)
     q_des = torch.cat([s["q_des"] for s in env.trajectory], 1)
     # q[t] is measured before control step t, q_des[t] is its set point: compare one step on.
     err = (q[:, 1:] - q_des[:, :-1]).abs()
     assert float(err.mean()) < 0.05 and float(err[:, -10:].max()) < 0.02
-    torch.testing.assert_close(q[:, -1], goal.double().expand(3, 2), atol=0.02, rtol=0)
+    torch.testing.assert_close(q[:, -1], goal.double().expand_as(q[:, -1]), atol=0.02, rtol=0)
 
 
 def test_segment_rewards_sum_to_the_plain_env_return():
@@ -161,6 +164,9 @@ def test_bad_arguments_are_named():
         GymReplanningEnv("Nope-v0", n_envs=2)
     with pytest.raises(ValueError, match="moving target"):
         GymReplanningEnv("Pusher-v5", n_envs=2, variant="perturbed")
+    with pytest.raises(ValueError, match="plan_steps must be 3 increasing control steps from 0"):
+        GymReplanningEnv("Reacher-v5", n_envs=2, n_plans=3, plan_steps=[0, 20, 20])
+    assert GymReplanningEnv("Reacher-v5", n_envs=2, n_plans=3, plan_steps=[0, 12, 30]).times == [0, 12, 30, 50]
     with pytest.raises(ValueError, match="n_steps must be <= the env's max_episode_steps=50"):
         GymReplanningEnv("Reacher-v5", n_envs=2, n_steps=60)
     env = GymReplanningEnv("Reacher-v5", n_envs=2, n_plans=2, seed=0)
