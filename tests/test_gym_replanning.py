@@ -15,7 +15,7 @@ from envs.gym_tasks import ARM_TASKS, MovingTarget  # noqa: E402
 from replan_torch import ReplanningPolicy  # noqa: E402
 from replan_torch.dmp import DMP  # noqa: E402
 from trainers.cli import parse_args  # noqa: E402
-from trainers.configs import TrialConfig  # noqa: E402
+from trainers.configs import TrialConfig, experiments  # noqa: E402
 from trainers.more import run_trial  # noqa: E402
 
 
@@ -184,6 +184,10 @@ def test_command_line_selects_the_gym_task():
     assert (args.task, args.env_id, args.variant) == ("gym", "Reacher-v5", "perturbed")
     with pytest.raises(SystemExit):
         parse_args(["--task", "gym", "--env-id", "Walker-v9"])
+    with pytest.raises(ValueError, match=r"oracle exists for hole_reaching only.*--experiment gym"):
+        TrialConfig(task="gym", oracle=True)
+    names = [c.name for c in experiments()["gym"].configs]
+    assert "perturbed/no-replanning" in names and "perturbed/stationary-r4" in names
 
 
 def test_more_improves_reacher_within_a_short_budget(tmp_path):

@@ -158,7 +158,8 @@ class TrialConfig:
         if self.task not in ("hole_reaching", "gym") and self.variant != self.task:
             raise ValueError(f"variant must be {self.task!r} for task {self.task!r}, got {self.variant!r}")
         if self.oracle and self.task != "hole_reaching":
-            raise ValueError(f"oracle exists for hole_reaching only, got task {self.task!r}")
+            hint = " (for a gymnasium arm: --experiment gym)" if self.task == "gym" else ""
+            raise ValueError(f"oracle exists for hole_reaching only, got task {self.task!r}{hint}")
         if self.late_start and (self.task != "table_tennis" or self.n_plans != 1):
             raise ValueError("late_start is a table_tennis option with n_plans 1")
         if self.replan_mode == "add" and self.stationary and self.n_plans > 1:
