@@ -44,6 +44,16 @@ from replan_torch.dmp import DMP
 VARIANTS = ("static", "perturbed")
 
 
+def sub_env_seeds(seed: int, n_envs: int) -> list[int]:
+    """Independent seeds of ``n_envs`` sub-envs from one seed.
+
+    A gymnasium vector env given an int seeds sub-env ``i`` with ``seed + i``: batches seeded
+    ``s`` and ``s + 1`` (consecutive iterations of a trainer) would share all but one episode,
+    and a trial's training seeds could run into the evaluation's. ``SeedSequence`` spreads them.
+    """
+    return [int(x) for x in np.random.SeedSequence(int(seed)).generate_state(n_envs)]
+
+
 class GymReplanningEnv(EnvBase):
     """A replanning DMP with PD tracking on a batch of gymnasium envs; one step per segment.
 
@@ -59,7 +69,8 @@ class GymReplanningEnv(EnvBase):
         plan_steps: the control steps at which the policy plans, ``[0, s_2, .., s_rho]``
             increasing (default: ``n_plans`` steps spaced uniformly).
         seed: seed of the first reset; later resets continue the sub-envs' random streams
-            unless :meth:`set_seed` is called again (gymnasium's seeding rule).
+            unless :meth:`set_seed` is called again (gymnasium's seeding rule). Sub-env ``i``
+            is seeded with ``sub_env_seeds(seed, n_envs)[i]``.
         env_fn: ``() -> gymnasium.Env`` for one sub-env (default: ``gymnasium.make(task.env_id)``,
             wrapped in :class:`MovingTarget` for the perturbed variant).
         vectorize: ``(list of env_fn) -> gymnasium.vector.VectorEnv`` (default ``SyncVectorEnv``).
@@ -219,7 +230,8 @@ class GymReplanningEnv(EnvBase):
         if mask is not None and not bool(mask.all()):
             # The episodes share the vector env's steps, so they start together.
             raise ValueError("GymReplanningEnv resets all its episodes together; got a partial '_reset' mask")
-        obs, _ = self.vec.reset(seed=self._next_seed)
+        seeds = None if self._next_seed is None else sub_env_seeds(self._next_seed, self.n_envs)
+        obs, _ = self.vec.reset(seed=seeds)
         self._next_seed = None  # the next reset continues the seeded streams
         obs64 = self._as_tensor(obs)
         q, _ = self._joints(obs64, fresh=True)

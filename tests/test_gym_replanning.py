@@ -10,7 +10,7 @@ import torch  # noqa: E402
 from tensordict import TensorDict  # noqa: E402
 from torchrl.envs.utils import check_env_specs  # noqa: E402
 
-from envs.gym_replanning import GymReplanningEnv  # noqa: E402
+from envs.gym_replanning import GymReplanningEnv, sub_env_seeds  # noqa: E402
 from envs.gym_tasks import ARM_TASKS, MovingTarget  # noqa: E402
 from replan_torch import ReplanningPolicy  # noqa: E402
 from replan_torch.dmp import DMP  # noqa: E402
@@ -99,14 +99,14 @@ def test_pd_tracks_a_smooth_plan(task, goal):
 
 
 def test_segment_rewards_sum_to_the_plain_env_return():
-    """Replay the wrapper's torques on plain gymnasium envs seeded as the vector env seeds its
+    """Replay the wrapper's torques on plain gymnasium envs seeded as the wrapper seeds its
     sub-envs: the episode return is the sum of the segment rewards, the target moves the same."""
     env = GymReplanningEnv("Reacher-v5", n_envs=3, n_plans=4, variant="perturbed", seed=11)
     rewards, last = _run(env, _random_actions(env, 4, 0.5, torch.Generator().manual_seed(2)))
     u = torch.cat([s["u"] for s in env.trajectory], 1).numpy()
-    for i in range(3):
+    for i, seed in enumerate(sub_env_seeds(11, 3)):
         plain = MovingTarget(gym.make("Reacher-v5"), index=2)
-        obs, _ = plain.reset(seed=11 + i)
+        obs, _ = plain.reset(seed=seed)
         total = 0.0
         for t in range(env.n_steps):
             obs, r, terminated, truncated, _ = plain.step(u[i, t].astype(np.float32))
@@ -125,7 +125,9 @@ def test_same_seed_same_episodes_and_seeds_differ():
 
     a, b, c = run(7), run(7), run(8)
     assert torch.equal(a["context"], b["context"]) and torch.equal(a["next", "reward"], b["next", "reward"])
-    assert not torch.equal(a["context"], c["context"])
+    # Consecutive seeds share no episode (gymnasium's own int seeding would share all but one).
+    first_a, first_c = a["context"][:, 0], c["context"][:, 0]
+    assert not bool((first_a[:, None] - first_c[None]).abs().amax(-1).lt(1e-6).any())
     # The target moved once: the context of the last plan differs from the first.
     assert bool((a["context"][:, -1] - a["context"][:, 0]).abs().amax(-1).gt(0.1).all())
 
