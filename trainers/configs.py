@@ -278,11 +278,11 @@ def experiments() -> dict[str, Experiment]:
             "against 41 iterations from scratch there; 40 samples per iteration, 5 trials",
         ),
         "gym": Experiment(
-            _gym("Reacher-v5", 4, n_iterations=150, n_samples=50, buffer_size=500, n_eval=200),
+            _gym("Reacher-v5", 4, n_iterations=100, n_samples=50, buffer_size=500, n_eval=200),
             n_trials=3,
             description="gymnasium's Reacher-v5 through the replanning wrapper, the target moving once: no "
             "replanning vs stationary (replacement) and non-stationary (addition) with 4 replans, and the static "
-            "target; 3 trials x 150 iterations x 50 episodes (last 500 kept)",
+            "target; 3 trials x 100 iterations x 50 episodes (last 500 kept)",
         ),
         "table_tennis_thesis": Experiment(
             _table_tennis(2, n_iterations=1000, n_samples=100, buffer_size=500, n_eval=1000),

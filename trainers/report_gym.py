@@ -97,6 +97,14 @@ def reacher_links() -> tuple[float, float]:
     return lengths
 
 
+def reacher_reward_weights() -> tuple[float, float]:
+    """Reacher-v5's weights of the distance and of the control cost, read from the env."""
+    env = gym.make("Reacher-v5")
+    weights = float(env.unwrapped._reward_dist_weight), float(env.unwrapped._reward_control_weight)
+    env.close()
+    return weights
+
+
 def reacher_ik_return(variant: str, n_plans: int, n_envs: int, seed: int) -> dict[str, float]:
     """Mean return and final distance of the policy whose goal is the exact elbow-up inverse
     kinematics of the context (no forcing term), over ``n_envs`` episodes."""
@@ -211,11 +219,12 @@ def page(run: Path, summary: dict, command: str, note: str, docs: Path) -> str:
             for k in plans:
                 r = reacher_ik_return(variant, k, n, seed)
                 lines.append(f"| {variant} | {k} | {r['return']:.2f} ± {r['stderr']:.2f} | {r['final_distance']:.4f} |")
+        w_dist, w_ctrl = reacher_reward_weights()
         lines += [
             "",
-            "Reaching the moved target costs torque, and Reacher-v5's reward charges `sum(u^2)` per step at "
-            "weight 1 against the distance at weight 1: the table shows how much of the distance replanning "
-            "removes and what it costs in return.",
+            f"Reaching the moved target costs torque, and Reacher-v5's reward charges `sum(u^2)` per step at "
+            f"weight {w_ctrl:g} against the fingertip's distance at weight {w_dist:g}: the table shows how much of "
+            "the distance replanning removes and what that costs in return.",
             "",
         ]
     lines += [
