@@ -48,42 +48,43 @@ def requirements(run: Path, summary: dict) -> list[str]:
 
 # --- speed ------------------------------------------------------------------------------
 def plain_step_rate(env_id: str, n_steps: int, n_envs: int = 50) -> dict[str, float]:
-    """Control steps per second of the plain env with random actions: one ``gymnasium.make``
-    env, and a ``SyncVectorEnv`` of ``n_envs`` (steps of all sub-envs counted)."""
+    """Control steps per CPU second of the plain env with random actions: one ``gymnasium.make``
+    env, and a ``SyncVectorEnv`` of ``n_envs`` (steps of all sub-envs counted). CPU time of this
+    process, not wall time, so that other work on a shared machine does not enter."""
     env = gym.make(env_id)
     env.reset(seed=0)
     env.action_space.seed(0)
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     for _ in range(n_steps):
         _, _, terminated, truncated, _ = env.step(env.action_space.sample())
         if terminated or truncated:
             env.reset()
-    single = n_steps / (time.perf_counter() - t0)
+    single = n_steps / (time.process_time() - t0)
     env.close()
     vec = gym.vector.SyncVectorEnv([lambda: gym.make(env_id)] * n_envs)
     vec.reset(seed=0)
     vec.action_space.seed(0)
     rounds = max(1, n_steps // n_envs)
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     for _ in range(rounds):
         vec.step(vec.action_space.sample())
-    vector = rounds * n_envs / (time.perf_counter() - t0)
+    vector = rounds * n_envs / (time.process_time() - t0)
     vec.close()
     return {"single": single, "vector": vector}
 
 
 def wrapper_rate(env_id: str, n_plans: int, n_batches: int, n_envs: int = 50) -> dict[str, float]:
-    """Episodes (and control steps) per second of :class:`GymReplanningEnv` with a sampling policy."""
+    """Episodes (and control steps) per CPU second of :class:`GymReplanningEnv` with a sampling policy."""
     env = GymReplanningEnv(env_id, n_envs=n_envs, n_plans=n_plans, variant="static", seed=0)
     policy = ReplanningPolicy(env.context_dim, env.param_dim, n_plans, init_mean=env.config.initial_params())
     policy.generator = torch.Generator().manual_seed(0)
     env.rollout(n_plans, policy, break_when_any_done=False)  # warm up
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     for _ in range(n_batches):
         env.rollout(n_plans, policy, break_when_any_done=False)
-    wall = time.perf_counter() - t0
+    cpu = time.process_time() - t0
     env.close()
-    episodes = n_batches * n_envs / wall
+    episodes = n_batches * n_envs / cpu
     return {"episodes": episodes, "steps": episodes * env.n_steps}
 
 
@@ -182,7 +183,7 @@ def page(run: Path, summary: dict, command: str, note: str, docs: Path) -> str:
         dist = s["eval"].get("final_distance")
         lines.append(
             f"| {_label(s)} | {s['config']['variant']} | {s['config']['n_plans']} | {fmt(s['final_return'], 2)} | "
-            f"{fmt(s['eval_return'], 2)} | {fmt(dist, 3) if dist else 'n/a'} | "
+            f"{fmt(s['eval_return'], 2)} | {fmt(dist, 4) if dist else 'n/a'} | "
             f"{s['trial_wall_seconds']['mean']:.0f} |"
         )
     lines.append("")
@@ -215,18 +216,30 @@ def page(run: Path, summary: dict, command: str, note: str, docs: Path) -> str:
             "| variant | planning steps | return (± s.e.) | final distance (m) |",
             "|---|---|---|---|",
         ]
+        ik = {}
         for variant in ("static", "perturbed"):
             for k in plans:
-                r = reacher_ik_return(variant, k, n, seed)
+                r = ik[variant, k] = reacher_ik_return(variant, k, n, seed)
                 lines.append(f"| {variant} | {k} | {r['return']:.2f} ± {r['stderr']:.2f} | {r['final_distance']:.4f} |")
         w_dist, w_ctrl = reacher_reward_weights()
+        once, most = ik["perturbed", 1], ik["perturbed", max(plans)]
+        pays = "pays" if most["return"] > once["return"] else "does not pay"
         lines += [
             "",
             f"Reaching the moved target costs torque, and Reacher-v5's reward charges `sum(u^2)` per step at "
-            f"weight {w_ctrl:g} against the fingertip's distance at weight {w_dist:g}: the table shows how much of "
-            "the distance replanning removes and what that costs in return.",
+            f"weight {w_ctrl:g} against the fingertip's distance at weight {w_dist:g}. With exact inverse "
+            f"kinematics, replanning {max(plans) - 1} times cuts the final distance on the moving target from "
+            f"{once['final_distance']:.4f} m to {most['final_distance']:.4f} m and changes the return from "
+            f"{once['return']:.2f} to {most['return']:.2f}: under this reward, chasing the target at this DMP's "
+            f"speed {pays}.",
             "",
         ]
+    lines += [
+        f"`Pusher-v5` is the second built-in arm ({arm_task('Pusher-v5').n_dofs} torque-controlled joints, its "
+        "tracking tested in `tests/test_gym_replanning.py`); it has no moving-target variant and is not learned "
+        "on this page.",
+        "",
+    ]
     lines += [
         "## Learning curves",
         "",
@@ -235,14 +248,22 @@ def page(run: Path, summary: dict, command: str, note: str, docs: Path) -> str:
         "![learning curves](gymnasium_curves.png)",
         "",
     ]
-    plain = plain_step_rate(env_id, SPEED_STEPS)
-    rates = {k: wrapper_rate(env_id, k, SPEED_BATCHES) for k in sorted({s["config"]["n_plans"] for s in cfgs.values()})}
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # as trainers/more.py trains
+    try:
+        plain = plain_step_rate(env_id, SPEED_STEPS)
+        rates = {
+            k: wrapper_rate(env_id, k, SPEED_BATCHES) for k in sorted({s["config"]["n_plans"] for s in cfgs.values()})
+        }
+    finally:
+        torch.set_num_threads(threads)
     lines += [
         "## Speed",
         "",
-        "Measured when this page was made, on the same (shared) 2 cores; `SyncVectorEnv` of 50 sub-envs.",
+        "Measured when this page was made, in CPU seconds of the measuring process (the machine is shared, "
+        "so wall time would count other work); `SyncVectorEnv` of 50 sub-envs, torch on one thread as in training.",
         "",
-        "| what | control steps / s | episodes / s |",
+        "| what | control steps / CPU s | episodes / CPU s |",
         "|---|---|---|",
         f"| plain `gymnasium.make({env_id!r})`, random actions, one env | {plain['single']:.0f} | "
         f"{plain['single'] / n_steps:.0f} |",
@@ -250,7 +271,8 @@ def page(run: Path, summary: dict, command: str, note: str, docs: Path) -> str:
     ]
     for k, r in rates.items():
         lines.append(
-            f"| `GymReplanningEnv`, {k} planning steps, DMP + PD + policy | {r['steps']:.0f} | {r['episodes']:.0f} |"
+            f"| `GymReplanningEnv`, {k} planning step{'s' if k > 1 else ''}, DMP + PD + policy | {r['steps']:.0f} | "
+            f"{r['episodes']:.0f} |"
         )
     lines += [
         "",
