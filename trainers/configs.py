@@ -15,7 +15,8 @@ import math
 from dataclasses import dataclass, field, fields, replace
 
 TT_SHORT_ITERATIONS = 200
-TASKS = ("hole_reaching", "table_tennis", "ball_catching")
+TASKS = ("hole_reaching", "table_tennis", "ball_catching", "gym")
+GYM_VARIANTS = ("static", "perturbed")  # envs.gym_replanning.VARIANTS, spelled out: no gymnasium needed here
 HOLE_VARIANTS = ("static", "perturbed", "partial")
 
 
@@ -80,10 +81,15 @@ class TrialConfig:
     """
 
     name: str = _option("nonstationary-r4", "label of the configuration", _text)
-    task: str = _option("hole_reaching", "hole_reaching, table_tennis or ball_catching", _choice(*TASKS))
+    task: str = _option(
+        "hole_reaching",
+        "hole_reaching, table_tennis, ball_catching or gym (a gymnasium arm, --env-id)",
+        _choice(*TASKS),
+    )
     variant: str = _option(
         "perturbed",
-        "hole reaching variant: static, perturbed or partial (the MuJoCo tasks: their task name)",
+        "hole reaching variant: static, perturbed or partial (gym: static or perturbed, the target moving once; "
+        "the MuJoCo tasks: their task name)",
         _choice(*HOLE_VARIANTS, "table_tennis", "ball_catching"),
     )
     n_plans: int = _option(5, "planning steps rho (1 = no replanning; 5 = 4 replans)", _integer(1))
@@ -133,6 +139,11 @@ class TrialConfig:
         "brakes for the box), goal (the DMP goal clamped), safe (the safe DMP), none",
         _choice("auto", "box", "brake", "goal", "safe", "none"),  # envs.*.BOUNDS, spelled out (no MuJoCo needed)
     )
+    env_id: str = _option(
+        "Reacher-v5",
+        "task gym: the gymnasium arm (a built-in ArmTask of envs.gym_tasks)",
+        _choice("Reacher-v5", "Pusher-v5"),  # envs.gym_tasks.ARM_TASKS, spelled out: no gymnasium needed here
+    )
     init_from: str = _option(
         "",
         "configuration whose trained K, b (same seed) start this one; Sigma = init_std^2 I",
@@ -150,14 +161,17 @@ class TrialConfig:
                 raise ValueError(f"{f.name} must be {expected}, got {value!r}")
         if self.task == "hole_reaching" and self.variant not in HOLE_VARIANTS:
             raise ValueError(f"variant must be one of {HOLE_VARIANTS} for hole_reaching, got {self.variant!r}")
-        if self.task != "hole_reaching" and self.variant != self.task:
+        if self.task == "gym" and self.variant not in GYM_VARIANTS:
+            raise ValueError(f"variant must be one of {GYM_VARIANTS} for gym, got {self.variant!r}")
+        if self.task not in ("hole_reaching", "gym") and self.variant != self.task:
             raise ValueError(f"variant must be {self.task!r} for task {self.task!r}, got {self.variant!r}")
         if self.oracle and self.task != "hole_reaching":
-            raise ValueError(f"oracle exists for hole_reaching only, got task {self.task!r}")
+            hint = " (for a gymnasium arm: --experiment gym)" if self.task == "gym" else ""
+            raise ValueError(f"oracle exists for hole_reaching only, got task {self.task!r}{hint}")
         if self.late_start and (self.task != "table_tennis" or self.n_plans != 1):
             raise ValueError("late_start is a table_tennis option with n_plans 1")
-        if self.bound != "auto" and self.task == "table_tennis":
-            raise ValueError("bound is a ball_catching and hole_reaching option, got task 'table_tennis'")
+        if self.bound != "auto" and self.task not in ("ball_catching", "hole_reaching"):
+            raise ValueError(f"bound is a ball_catching and hole_reaching option, got task {self.task!r}")
         if self.bound == "brake" and self.task != "ball_catching":
             raise ValueError(f"bound 'brake' is a ball_catching option, got task {self.task!r}")
         if self.replan_mode == "add" and self.stationary and self.n_plans > 1:
@@ -241,6 +255,21 @@ def _safe_replanning(**common) -> list[TrialConfig]:
     return catch + [replace(reach, name=f"safe_replanning/reach-{b}", bound=b) for b in ("box", "goal", "safe", "none")]
 
 
+def _gym(env_id: str, replans: int, **common) -> list[TrialConfig]:
+    """A gymnasium arm (``envs/gym_replanning.py``): on the moving target, no replanning against
+    stationary replanning (by replacement) and non-stationary replanning (by addition, which
+    starts from the non-replanning behaviour); the static target without replanning as the
+    reference of a target that stays put."""
+    base = TrialConfig(task="gym", env_id=env_id, variant="perturbed", init_std=0.5, **common)
+    r = replans
+    return [
+        replace(base, name="perturbed/no-replanning", n_plans=1),
+        replace(base, name=f"perturbed/stationary-r{r}", n_plans=r + 1, stationary=True),
+        replace(base, name=f"perturbed/nonstationary-r{r}-add", n_plans=r + 1, replan_mode="add"),
+        replace(base, name="static/no-replanning", variant="static", n_plans=1),
+    ]
+
+
 @dataclass
 class Experiment:
     configs: list[TrialConfig]
@@ -284,6 +313,13 @@ def experiments() -> dict[str, Experiment]:
             "ball_catching/pretrain-r2 (106 iterations x 40 samples, 2 replans by addition); perturbed hole "
             "reaching (1000 iterations x 50 samples, 4 replans) with a band around the first plan cut, the goal "
             "clamped to it, the safe DMP in it, and no bound",
+        ),
+        "gym": Experiment(
+            _gym("Reacher-v5", 4, n_iterations=100, n_samples=50, buffer_size=500, n_eval=200),
+            n_trials=3,
+            description="gymnasium's Reacher-v5 through the replanning wrapper, the target moving once: no "
+            "replanning vs stationary (replacement) and non-stationary (addition) with 4 replans, and the static "
+            "target; 3 trials x 100 iterations x 50 episodes (last 500 kept)",
         ),
         "table_tennis_thesis": Experiment(
             _table_tennis(2, n_iterations=1000, n_samples=100, buffer_size=500, n_eval=1000),

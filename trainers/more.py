@@ -81,8 +81,14 @@ def make_env(cfg: TrialConfig, n_envs: int, seed: int):
             nthread=threads,
             bound="box" if cfg.bound == "auto" else cfg.bound,
         )
+    if cfg.task == "gym":
+        from envs.gym_replanning import GymReplanningEnv
+
+        return GymReplanningEnv(
+            cfg.env_id, n_envs, cfg.n_plans, variant=cfg.variant, replan_mode=cfg.replan_mode, seed=seed
+        )
     if cfg.task != "hole_reaching":
-        raise ValueError(f"task must be 'hole_reaching', 'table_tennis' or 'ball_catching', got {cfg.task!r}")
+        raise ValueError(f"task must be 'hole_reaching', 'table_tennis', 'ball_catching' or 'gym', got {cfg.task!r}")
     return HoleReachingEnv(
         n_envs=n_envs,
         n_plans=cfg.n_plans,
@@ -129,6 +135,7 @@ def outcomes(batch) -> dict[str, float]:
         for key in ("limit_hit", "band_reached", "accel_peak", "accel_jump", "jerk_rms", "contact_steps"):
             out["limit_rate" if key == "limit_hit" else key] = float(last[key].mean())
         out["accel_jump_max"] = float(last["accel_jump"].max())
+    if "final_distance" in keys:  # gym arms (the task's distance to success), hole reaching with a bound
         out["final_distance"] = float(last["final_distance"].mean())
     if "unstable" in keys:
         out["unstable_rate"] = float(last["unstable"].mean())
@@ -376,8 +383,10 @@ def plot_learning_curves(summary: dict, path: Path) -> None:
             color, style = _curve_style(s["config"])
             ax.plot(x, m, style, color=color, label=name.split("/", 1)[-1], lw=1.2)
             ax.fill_between(x, m - sd, m + sd, color=color, alpha=0.12)
+        first = next(s["config"] for s in summary["configs"].values() if s["config"]["variant"] == variant)
+        task = "hole reaching" if first.get("task") != "gym" else first["env_id"]
         ax.set_title(
-            f"hole reaching, {variant}" if variant in ("static", "perturbed", "partial") else variant.replace("_", " ")
+            f"{task}, {variant}" if variant in ("static", "perturbed", "partial") else variant.replace("_", " ")
         )
         ax.set_xlabel("iteration")
         ax.set_ylabel("mean return of the iteration's samples")
