@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-from scipy.optimize import minimize
+from scipy.optimize import brentq, minimize
 from threadpoolctl import ThreadpoolController
 from torch import Tensor
 
@@ -136,11 +136,53 @@ class WhitenedDual:
         ok = ok and kl <= self.epsilon * (1.0 + kl_tol) and ent >= self.beta - entropy_tol
         return DualSolution(eta, omega, kl, ent, ok, str(res.message))
 
+    def mean_policy(self, eta: float) -> tuple[Tensor, Tensor]:
+        """New mean in whitened coordinates, ``K_u [nb, d, d_z]`` and ``b_u [nb, d]``."""
+        d = torch.as_tensor(self._d(eta)).reshape(self.a0.shape)
+        gain = torch.einsum("bij,bj,bjk->bik", self.vecs, 1.0 / d, self.a_lin)
+        bias = torch.einsum("bij,bj,bj->bi", self.vecs, 1.0 / d, self.a0)
+        return gain, bias
+
+    # --- separate bounds for the mean and the covariance ----------------------------------
+    def mean_kl(self, eta: float) -> float:
+        """Mean part of the expected KL, ``E_z[1/2 |mu_u(z)|^2]``, of the update with ``eta``."""
+        return 0.5 * float(np.sum(self.q / self._d(eta) ** 2))
+
+    def solve_mean(self, epsilon_mean: float) -> DualSolution:
+        """The mean problem of the split update: maximise the model's expected value over the
+        new mean with the covariance held at the old one, subject to
+        ``E_z[1/2 |mu_u(z)|^2] <= epsilon_mean``.
+
+        Its solution is ``mu_u(z) = (eta I - 2 Ruu)^-1 (Ruz z + ru)``, the same form as the
+        joint update's mean, with ``eta`` the root of ``mean_kl(eta) = epsilon_mean`` (the
+        mean part is decreasing in ``eta``), or ``eta = 0`` (the model's maximiser) when
+        that already lies inside the bound. ``omega`` is 0 (no entropy term).
+        """
+        if self.mean_kl(0.0) <= epsilon_mean:
+            eta = 0.0
+        else:
+            # mean_kl(eta) <= sum(q) / (2 eta^2) since d >= eta: the root lies below hi.
+            hi = math.sqrt(float(np.sum(self.q)) / (2.0 * epsilon_mean)) * (1.0 + 1e-9) + 1e-300
+            eta = brentq(lambda e: self.mean_kl(e) - epsilon_mean, 0.0, hi, xtol=1e-300, rtol=1e-14, maxiter=500)
+        kl = self.mean_kl(eta)
+        ok = bool(np.isfinite(kl)) and kl <= epsilon_mean * (1.0 + 1e-4)
+        return DualSolution(float(eta), 0.0, kl, float("nan"), ok, "mean problem solved by root finding")
+
+    def covariance_part(self, epsilon_cov: float, beta: float) -> WhitenedDual:
+        """The covariance problem of the split update as a dual of the same form: the mean is
+        held at the old one (``q = 0``), so ``kl`` is the covariance part
+        ``1/2 (tr Sigma_u - d - ln|Sigma_u|)`` and the entropy bound ``beta`` applies."""
+        part = object.__new__(WhitenedDual)
+        part.vecs, part.lam, part.n = self.vecs, self.lam, self.n
+        part.a_lin, part.a0 = torch.zeros_like(self.a_lin), torch.zeros_like(self.a0)
+        part.q = np.zeros_like(self.q)
+        part.epsilon, part.beta = float(epsilon_cov), float(beta)
+        return part
+
     def policy(self, eta: float, omega: float) -> tuple[Tensor, Tensor, Tensor]:
         """New policy in whitened coordinates: ``K_u [nb, d, d_z]``, ``b_u [nb, d]`` and
         the Cholesky factor of ``Sigma_u [nb, d, d]``."""
         d = torch.as_tensor(self._d(eta)).reshape(self.a0.shape)
-        gain = torch.einsum("bij,bj,bjk->bik", self.vecs, 1.0 / d, self.a_lin)
-        bias = torch.einsum("bij,bj,bj->bi", self.vecs, 1.0 / d, self.a0)
+        gain, bias = self.mean_policy(eta)
         cov = torch.einsum("bij,bj,bkj->bik", self.vecs, (eta + omega) / d, self.vecs)
         return gain, bias, torch.linalg.cholesky(0.5 * (cov + cov.transpose(-1, -2)))

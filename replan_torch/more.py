@@ -12,13 +12,14 @@ import math
 from dataclasses import dataclass
 
 import torch
+from scipy.optimize import brentq
 from tensordict import TensorDict, TensorDictBase
 from torch import Tensor
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 
 from replan_torch.dual import WhitenedDual
 from replan_torch.policy import ReplanningPolicy
-from replan_torch.reward_model import QuadraticRewardModel
+from replan_torch.reward_model import QuadraticRewardModel, _solve_psd
 
 
 class MORE:
@@ -39,6 +40,60 @@ class MORE:
         buffer_size: number of most recent episodes reused for the model fit.
         max_eigenvalue: the model's quadratic term is projected to eigenvalues at most
             this (negative) value, so the update is a proper Gaussian.
+        epsilon_mean, epsilon_cov: separate KL bounds for the mean part and the covariance
+            part of the update (give both or neither; with them ``epsilon`` is unused).
+            See "Options" below.
+        entropy_control: ``"schedule"`` (the thesis's ``beta = gamma (H - h0) + h0``) or
+            ``"path"`` (an evolution path of the mean's steps sets ``beta``; ``gamma`` and
+            ``h0`` are then unused).
+        path_rate, path_damping: the path's cumulation rate ``c`` in ``(0, 1]`` and damping
+            ``> 0``; ``None``: ``c = 4 / (m + 4)`` and ``1 + c``, ``m`` the number of policy
+            dimensions the bounds count.
+        return_transform: ``"standardise"`` (mean 0, std 1), ``"rank"`` (standardised ranks,
+            ties averaged) or ``"robust"`` (median 0, MAD-based scale 1, the bad tail clipped
+            at ``-3``) before the model fit.
+        model_structure: ``"full"`` quadratic, ``"diagonal"`` (no ``theta_i theta_j`` cross
+            terms) or ``"auto"`` (diagonal until the buffer holds ``1.5 x`` the full
+            model's number of features, full from then on).
+        model_prior: weight ``lambda >= 0`` of a prior that pulls the fit towards the previous
+            update's model (re-expressed in the new coordinates); 0 = the thesis's ridge
+            towards 0.
+
+    Options (Hüttenrauch & Neumann, "Robust Black-Box Optimization for Stochastic Search
+    and Episodic Reinforcement Learning", JMLR 25, 2024, "CAS-MORE"). The paper could not be
+    read while writing this; the equations are derived here and are meant to follow its
+    ideas, not its numbered equations:
+
+    * Split bounds. ``KL(N(mu, S) || N(mu0, S0))`` is the sum of a mean part
+      ``1/2 (mu - mu0)' S0^-1 (mu - mu0)`` and a covariance part
+      ``1/2 (tr(S0^-1 S) - d - ln|S| / |S0|)``, and under a quadratic model the expected
+      return ``mu' R mu + r' mu + tr(R S)`` separates the same way. Bounding the two parts
+      separately (``<= epsilon_mean``, ``<= epsilon_cov``, both in expectation over the
+      contexts) therefore splits the problem exactly into two problems, solved one after
+      the other from the same model: the mean (``K, b``) with the covariance held, by a 1-D
+      root search on its multiplier, and the covariance with the mean held and the entropy
+      bound, by the same 2-D dual with the mean term removed.
+    * Evolution path. After every update the shift of the mean at the average context,
+      in the coordinates whitened by the symmetric square root of the old covariance and
+      divided by its largest possible length ``sqrt(2 epsilon_mean)`` (``epsilon`` without
+      split bounds), is cumulated as in CMA-ES's step-size adaptation,
+      ``p <- (1 - c) p + sqrt(c (2 - c)) delta``. The next entropy bound is
+      ``beta = H(pi) + m (c / damping) (|p| / E|N(0, I_m)| m^-1/2 - 1)``: above the current
+      entropy when the steps keep one direction at full length (a slope), below it when
+      they are short or cancel (near an optimum). The increase is capped at the isotropic
+      growth that uses half the covariance KL budget, so the bounds stay feasible.
+    * Robust fit. Rank or median/MAD normalisation of the returns (the update is then
+      invariant to any increasing, or any increasing affine, transform of the returns);
+      the least squares pulled towards the previous model (the paper uses a recursive
+      least squares estimate; this is its batch, one-step-memory analogue); the model's
+      complexity grown from diagonal to full as the buffer fills.
+
+    The paper's algorithm is non-contextual. Here every part carries over unchanged in
+    form: the KL parts are expectations over the buffer's contexts (``K`` moves with the
+    mean), a non-stationary policy sums them over its planning steps and a stationary
+    one pools its steps' contexts, as for the joint bound; the path follows the stacked
+    mean (all blocks) at the average context, so context-dependent changes of ``K`` do not
+    feed it.
 
     Examples:
         >>> policy = ReplanningPolicy(context_dim=0, param_dim=2, init_mean=torch.ones(2))
@@ -78,6 +133,14 @@ class MORE:
         h0: float = -75.0,
         buffer_size: int = 1000,
         max_eigenvalue: float = -1e-8,
+        epsilon_mean: float | None = None,
+        epsilon_cov: float | None = None,
+        entropy_control: str = "schedule",
+        path_rate: float | None = None,
+        path_damping: float | None = None,
+        return_transform: str = "standardise",
+        model_structure: str = "full",
+        model_prior: float = 0.0,
     ) -> None:
         g = policy.module
         if model is None:
@@ -106,7 +169,37 @@ class MORE:
         self.epsilon, self.gamma, self.h0 = float(epsilon), float(gamma), float(h0)
         self.buffer_size = int(buffer_size)
         self.max_eigenvalue = float(max_eigenvalue)
+        if (epsilon_mean is None) != (epsilon_cov is None):
+            raise ValueError(f"give both epsilon_mean and epsilon_cov or neither, got {epsilon_mean} and {epsilon_cov}")
+        for name, value in (("epsilon_mean", epsilon_mean), ("epsilon_cov", epsilon_cov)):
+            if value is not None and not (math.isfinite(float(value)) and value > 0):
+                raise ValueError(f"{name} must be a finite number > 0, got {value}")
+        choices = {
+            "entropy_control": (entropy_control, ("schedule", "path")),
+            "return_transform": (return_transform, ("standardise", "rank", "robust")),
+            "model_structure": (model_structure, ("full", "diagonal", "auto")),
+        }
+        for name, (value, allowed) in choices.items():
+            if value not in allowed:
+                raise ValueError(f"{name} must be one of {allowed}, got {value!r}")
+        m = g.n_blocks * g.param_dim
+        path_rate = 4.0 / (m + 4.0) if path_rate is None else path_rate
+        path_damping = 1.0 + path_rate if path_damping is None else path_damping
+        if not (math.isfinite(float(path_rate)) and 0 < path_rate <= 1):
+            raise ValueError(f"path_rate must lie in (0, 1], got {path_rate}")
+        if not (math.isfinite(float(path_damping)) and path_damping > 0):
+            raise ValueError(f"path_damping must be a finite number > 0, got {path_damping}")
+        if not (math.isfinite(float(model_prior)) and model_prior >= 0):
+            raise ValueError(f"model_prior must be a finite number >= 0, got {model_prior}")
+        self.split = epsilon_mean is not None
+        self.epsilon_mean = None if epsilon_mean is None else float(epsilon_mean)
+        self.epsilon_cov = None if epsilon_cov is None else float(epsilon_cov)
+        self.entropy_control, self.return_transform = entropy_control, return_transform
+        self.model_structure, self.model_prior = model_structure, float(model_prior)
+        self.path_rate, self.path_damping = float(path_rate), float(path_damping)
         self.buffer = ReplayBuffer(storage=LazyTensorStorage(self.buffer_size))
+        self._path = torch.zeros(m, dtype=torch.float64)
+        self._prior: dict | None = None  # the last fit and the coordinates it was made in
         self.tensor_keys = self._AcceptedKeys()
         self._warm = (1.0, 0.0)
         self.n_updates = 0
@@ -211,10 +304,25 @@ class MORE:
             c_std = context.std(pool).reshape(g.n_blocks, g.context_dim)
         c_std = torch.where(c_std > 1e-12, c_std, torch.ones_like(c_std))
         z = (context - c_mean[idx]) / c_std[idx]
-        r_std = returns.std() if returns.numel() > 1 else returns.new_tensor(1.0)
-        y = (returns - returns.mean()) / (r_std if r_std > 0 else 1.0)
+        y, r_loc, r_scale = self._normalise_returns(returns)
 
-        r2 = self.model.fit(u, z, y, max_eigenvalue=self.max_eigenvalue)
+        if self.model_structure == "full" and self.model_prior == 0:
+            r2 = self.model.fit(u, z, y, max_eigenvalue=self.max_eigenvalue)
+        else:
+            free = None
+            if self.model_structure == "diagonal" or (
+                self.model_structure == "auto" and y.shape[0] < 1.5 * self.model.n_features
+            ):
+                free = self.model.feature_mask("diagonal")
+            prior = self._prior_coefficients(theta, context, u, z, r_loc, r_scale)
+            r2 = self.model.fit(
+                u, z, y, max_eigenvalue=self.max_eigenvalue, prior=prior, prior_weight=self.model_prior, free=free
+            )
+        if self.model_prior > 0:
+            self._prior = dict(
+                coef=self.model.coefficients(), gain=gain, bias=bias, tril=tril, c_mean=c_mean, c_std=c_std,
+                r_loc=r_loc, r_scale=r_scale,
+            )  # fmt: skip
         M = self.model.matrices()
 
         z_mean = z.mean(pool).reshape(g.n_blocks, g.context_dim)
@@ -222,8 +330,18 @@ class MORE:
         z_second = zz.mean(pool).reshape(g.n_blocks, g.context_dim, g.context_dim)
         log_det_l = torch.diagonal(tril, dim1=-2, dim2=-1).log().sum()
         h_old = float(g.entropy())
-        beta = self.gamma * (h_old - self.h0) + self.h0
-        dual = WhitenedDual(M.Rtt, M.Rtc, M.rt, z_mean, z_second, self.epsilon, beta - float(log_det_l))
+        if self.entropy_control == "path":
+            beta = self._path_entropy_bound(h_old)
+        else:
+            beta = self.gamma * (h_old - self.h0) + self.h0
+        eps = self.epsilon_cov if self.split else self.epsilon
+        dual = WhitenedDual(M.Rtt, M.Rtc, M.rt, z_mean, z_second, eps, beta - float(log_det_l))
+        if self.split:
+            # Mean and covariance parts of the KL bounded separately: two problems (see the
+            # class docstring), the mean first, then the covariance with the entropy bound.
+            mean_dual = dual
+            sol_mean = mean_dual.solve_mean(self.epsilon_mean)
+            dual = mean_dual.covariance_part(self.epsilon_cov, beta - float(log_det_l))
 
         sol = dual.solve(self._warm)
         for start in ((1.0, 0.0), (1.0, 1.0), (100.0, 0.0), (1e-2, 0.0)):
@@ -231,9 +349,20 @@ class MORE:
                 break
             sol = dual.solve(start)
         message = sol.message
-        solved = sol.success
+        solved = sol.success and (not self.split or sol_mean.success)
+        extra = {}
+        if self.split:
+            extra = dict(
+                eta_mean=torch.tensor(sol_mean.eta, dtype=torch.float64),
+                kl_mean=torch.tensor(sol_mean.kl if solved else 0.0, dtype=torch.float64),
+                kl_cov=torch.tensor(sol.kl if solved else 0.0, dtype=torch.float64),
+            )
+            if not sol_mean.success:
+                message = "mean problem not solved"
         if solved:
             gain_u, bias_u, tril_u = dual.policy(sol.eta, sol.omega)
+            if self.split:
+                gain_u, bias_u = mean_dual.mean_policy(sol_mean.eta)
             new_gain = gain + tril @ gain_u / c_std.unsqueeze(-2)
             new_bias = bias + (
                 tril @ (bias_u - (gain_u @ (c_mean / c_std).unsqueeze(-1)).squeeze(-1)).unsqueeze(-1)
@@ -249,6 +378,9 @@ class MORE:
                 g.scale_tril.copy_(new_tril)
                 self._warm = (sol.eta, sol.omega)
                 self.n_updates += 1
+                if self.entropy_control == "path":
+                    step_u = (gain_u @ z_mean.unsqueeze(-1)).squeeze(-1) + bias_u
+                    self._cumulate_path(tril, step_u)
             else:
                 solved, message = False, "new policy not finite or not positive definite; kept the old one"
         else:
@@ -256,24 +388,97 @@ class MORE:
         return TensorDict(
             eta=torch.tensor(sol.eta, dtype=torch.float64),
             omega=torch.tensor(sol.omega, dtype=torch.float64),
-            kl=torch.tensor(sol.kl if solved else 0.0, dtype=torch.float64),
+            kl=torch.tensor((sol.kl + (sol_mean.kl if self.split else 0.0)) if solved else 0.0, dtype=torch.float64),
             entropy=g.entropy().detach().clone(),
             beta=torch.tensor(beta, dtype=torch.float64),
             r2=r2.detach().clone(),
             solved=torch.tensor(solved),
             message=message,
+            **extra,
         )
+
+    # --- options -------------------------------------------------------------------------
+    def _normalise_returns(self, returns: Tensor) -> tuple[Tensor, float, float]:
+        """Returns -> fit targets ``y``, with the affine ``(loc, scale)`` used (rank: ``(0, 1)``)."""
+        if self.return_transform == "rank":
+            # Average ranks of tied returns, standardised: invariant to any increasing map.
+            values, inverse, counts = torch.unique(returns, sorted=True, return_inverse=True, return_counts=True)
+            first = torch.cumsum(counts, 0) - counts
+            ranks = (first + 0.5 * (counts - 1)).to(torch.float64)[inverse]
+            r_std = ranks.std() if ranks.numel() > 1 else ranks.new_tensor(1.0)
+            return (ranks - ranks.mean()) / (r_std if r_std > 0 else 1.0), 0.0, 1.0
+        if self.return_transform == "robust":
+            loc = returns.median()
+            scale = 1.4826 * (returns - loc).abs().median()
+            if not scale > 0:  # more than half the returns tie: fall back to the std
+                scale = returns.std() if returns.numel() > 1 else returns.new_tensor(1.0)
+            scale = scale if scale > 0 else returns.new_tensor(1.0)
+            # A minimised objective's bad tail is the long one (old, far-off samples in the
+            # buffer reach orders of magnitude below the median); clipped, it cannot bend the
+            # quadratic fit. The good side is bounded by the optimum and is kept.
+            return ((returns - loc) / scale).clamp_min(-3.0), float(loc), float(scale)
+        r_mean = returns.mean()
+        r_std = returns.std() if returns.numel() > 1 else returns.new_tensor(1.0)
+        scale = r_std if r_std > 0 else returns.new_tensor(1.0)
+        return (returns - r_mean) / scale, float(r_mean), float(scale)
+
+    def _prior_coefficients(self, theta, context, u, z, r_loc, r_scale) -> Tensor | None:
+        """The previous fit as coefficients of the current features: the previous model,
+        evaluated on the buffer in the coordinates it was fitted in and mapped to the current
+        return units, fitted exactly (a quadratic in the old coordinates is a quadratic in
+        the new ones, which are an affine map of them)."""
+        prev = self._prior
+        if prev is None or self.model_prior == 0:
+            return None
+        g = self.policy.module
+        idx = g.block_index(torch.arange(g.n_plans))
+        mean = torch.einsum("kij,nkj->nki", prev["gain"][idx], context) + prev["bias"][idx]
+        u_prev = torch.linalg.solve_triangular(prev["tril"][idx], (theta - mean).unsqueeze(-1), upper=False)
+        z_prev = (context - prev["c_mean"][idx]) / prev["c_std"][idx]
+        a_prev = torch.cat([torch.ones(theta.shape[0], 1, dtype=torch.float64),
+                            self.model.features(u_prev.squeeze(-1), z_prev)], 1)  # fmt: skip
+        y_prev = (prev["r_loc"] + prev["r_scale"] * (a_prev @ prev["coef"]) - r_loc) / r_scale
+        a = torch.cat([torch.ones(theta.shape[0], 1, dtype=torch.float64), self.model.features(u, z)], 1)
+        gram = a.T @ a / a.shape[0] + self.model.ridge * torch.eye(a.shape[1], dtype=torch.float64)
+        return _solve_psd(gram, a.T @ y_prev / a.shape[0])
+
+    def _path_entropy_bound(self, h_old: float) -> float:
+        """``beta`` from the evolution path, capped so the covariance bound stays feasible."""
+        m = self._path.numel()
+        expected = math.sqrt(2.0) * math.exp(math.lgamma((m + 1) / 2) - math.lgamma(m / 2)) / math.sqrt(m)
+        change = m * self.path_rate / self.path_damping * (float(self._path.norm()) / expected - 1.0)
+        # Largest isotropic growth S -> s S whose covariance KL, m/2 (s - 1 - ln s), is half
+        # the covariance budget (the mean and the anisotropic shrinking keep the rest).
+        budget = 0.5 * (self.epsilon_cov if self.split else self.epsilon)
+        x = brentq(lambda v: math.expm1(v) - v - 2.0 * budget / m, 0.0, 50.0, xtol=1e-12)
+        return h_old + min(change, 0.5 * m * x)
+
+    def _cumulate_path(self, tril: Tensor, step_u: Tensor) -> None:
+        """Add the mean's step (whitened by the old policy's Cholesky factor ``tril``) to the path."""
+        # Re-express the step with the symmetric root S^-1/2 of the old covariance: its frame
+        # does not turn with the Cholesky factor's arbitrary rotation from one update to the next.
+        cov = tril @ tril.transpose(-1, -2)
+        lam, vecs = torch.linalg.eigh(cov)
+        root_inv = vecs @ torch.diag_embed(lam.rsqrt()) @ vecs.transpose(-1, -2)
+        step = (root_inv @ tril @ step_u.unsqueeze(-1)).reshape(-1)
+        step = step / math.sqrt(2.0 * (self.epsilon_mean if self.split else self.epsilon))
+        c = self.path_rate
+        self._path = (1.0 - c) * self._path + math.sqrt(c * (2.0 - c)) * step
 
     # --- checkpointing ---------------------------------------------------------------------
     def state_dict(self) -> dict:
-        """Everything needed to resume: the buffer, the warm start and the model."""
+        """Everything needed to resume: the buffer, the warm start, the model, the evolution
+        path and the previous fit (the prior)."""
         return {
             "buffer": self.buffer.state_dict(),
             "warm": self._warm,
             "n_updates": self.n_updates,
             "model": self.model.state_dict(),
             "hyper": (self.epsilon, self.gamma, self.h0, self.buffer_size),
-        }
+            "path": self._path.clone(),
+            "prior": None if self._prior is None else {k: v.clone() if torch.is_tensor(v) else v
+                                                       for k, v in self._prior.items()},
+        }  # fmt: skip
 
     def load_state_dict(self, state: dict) -> None:
         if tuple(state["hyper"])[3] != self.buffer_size:
@@ -282,3 +487,12 @@ class MORE:
         self._warm = tuple(state["warm"])
         self.n_updates = int(state["n_updates"])
         self.model.load_state_dict(state["model"])
+        # Checkpoints from before the options carry neither: a fresh path and no prior.
+        path = state.get("path")
+        if path is not None and path.shape != self._path.shape:
+            raise ValueError(
+                f"checkpoint has an evolution path of shape {tuple(path.shape)}, "
+                f"this MORE needs {tuple(self._path.shape)}"
+            )
+        self._path = torch.zeros_like(self._path) if path is None else path.clone().to(torch.float64)
+        self._prior = state.get("prior")

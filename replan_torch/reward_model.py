@@ -111,13 +111,28 @@ class QuadraticRewardModel(nn.Module):
         """Predicted return ``[*N]``."""
         return self.linear(self.features(theta, context)).squeeze(-1)
 
-    def fit(self, theta: Tensor, context: Tensor, returns: Tensor, max_eigenvalue: float | None = None) -> Tensor:
+    def fit(
+        self,
+        theta: Tensor,
+        context: Tensor,
+        returns: Tensor,
+        max_eigenvalue: float | None = None,
+        prior: Tensor | None = None,
+        prior_weight: float = 0.0,
+        free: Tensor | None = None,
+    ) -> Tensor:
         """Ridge-fit the coefficients; returns the coefficient of determination R^2.
 
         With ``max_eigenvalue`` (< 0) the fitted ``Rtt`` of every block is projected to
         eigenvalues at most that value (negative definite, so that the MORE update is a
         proper Gaussian) and the other coefficients are refitted with it held fixed, from
         the same Gram matrix.
+
+        With ``prior`` (coefficients ``[n_features]``, the bias first) and ``prior_weight``
+        ``> 0`` the penalty pulls the coefficients towards ``prior`` instead of towards 0:
+        minimise ``|y - A w|^2 / n + prior_weight |w - prior|^2`` (the bias unpenalised).
+        With ``free`` (a boolean mask ``[n_features]``, e.g. :meth:`feature_mask`) the other
+        coefficients are held at 0: a model of lower complexity on the same features.
         """
         phi = self.features(theta, context)
         y = returns.to(torch.float64).reshape(-1)
@@ -134,7 +149,20 @@ class QuadraticRewardModel(nn.Module):
         rhs = a.T @ y / n
         penalty = torch.full((a.shape[1],), self.ridge, dtype=torch.float64)
         penalty[0] = 0.0  # the bias is not penalised
-        coef = _solve_psd(gram + torch.diag(penalty), rhs)
+        if prior is not None and prior_weight > 0:
+            if prior.shape != (a.shape[1],):
+                raise ValueError(f"prior must have shape [{a.shape[1]}] (n_features), got {tuple(prior.shape)}")
+            penalty[1:] += prior_weight
+            rhs = rhs + penalty * prior.to(torch.float64)  # penalty[0] = 0: the bias is free
+        if free is None:
+            coef = _solve_psd(gram + torch.diag(penalty), rhs)
+        else:
+            if free.shape != (a.shape[1],) or free.dtype != torch.bool:
+                raise ValueError(
+                    f"free must be a boolean mask of shape [{a.shape[1]}], got {free.dtype} {tuple(free.shape)}"
+                )
+            coef = torch.zeros_like(rhs)
+            coef[free] = _solve_psd(gram[free][:, free] + torch.diag(penalty[free]), rhs[free])
         if max_eigenvalue is not None:
             self._set(coef)
             lam, vecs = torch.linalg.eigh(self.matrices().Rtt)
@@ -142,13 +170,34 @@ class QuadraticRewardModel(nn.Module):
             tt = torch.cat([torch.zeros(1, dtype=torch.bool), self._tt_mask.repeat(self.n_blocks)])
             coef = torch.zeros_like(coef)
             coef[tt] = self._vech_coefficients(Rtt)
-            free = ~tt
-            sub = gram[free][:, free] + torch.diag(penalty[free])
-            coef[free] = _solve_psd(sub, rhs[free] - gram[free][:, tt] @ coef[tt])
+            rest = ~tt if free is None else ~tt & free
+            sub = gram[rest][:, rest] + torch.diag(penalty[rest])
+            coef[rest] = _solve_psd(sub, rhs[rest] - gram[rest][:, tt] @ coef[tt])
         self._set(coef)
         resid = y - a @ coef
         ss_tot = (y - y.mean()).pow(2).sum().clamp_min(1e-300)
         return 1.0 - resid.pow(2).sum() / ss_tot
+
+    def coefficients(self) -> Tensor:
+        """All coefficients ``[n_features]``, the bias first (the layout of ``fit``'s ``prior``)."""
+        return torch.cat([self.linear.bias.detach(), self.linear.weight.detach()[0]]).clone()
+
+    def feature_mask(self, structure: str = "full") -> Tensor:
+        """Boolean mask ``[n_features]`` of the coefficients a model of ``structure`` fits.
+
+        ``"full"``: every feature. ``"diagonal"``: no products ``theta_i theta_j`` with
+        ``i != j`` (the squares, the linear terms and everything with the context stay), so
+        ``Rtt`` is diagonal: ``2 d_theta`` instead of ``d_theta (d_theta + 3) / 2``
+        parameter terms per block, for when there are too few samples for the full model.
+        """
+        if structure == "full":
+            return torch.ones(self.n_features, dtype=torch.bool)
+        if structure != "diagonal":
+            raise ValueError(f"structure must be 'full' or 'diagonal', got {structure!r}")
+        dt, d = self.param_dim, self.param_dim + self.context_dim
+        off = (self._rows < dt) & (self._cols < dt) & (self._rows != self._cols)
+        block = torch.cat([torch.zeros(d, dtype=torch.bool), off])
+        return torch.cat([torch.ones(1, dtype=torch.bool), ~block.repeat(self.n_blocks)])
 
     def _set(self, coef: Tensor) -> None:
         with torch.no_grad():

@@ -1,0 +1,294 @@
+"""MORE's options (Hüttenrauch & Neumann 2024): split KL bounds, the evolution path, the robust fit."""
+
+import math
+
+import pytest
+import torch
+from conftest import quadratic_batch
+
+from replan_torch import MORE, QuadraticRewardModel, ReplanningPolicy
+from replan_torch.blackbox import MOREOptimizer
+
+F64 = torch.float64
+
+
+def _problem(dt, dc, rho, shared=False, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    nb = 1 if shared else rho
+    A = torch.randn(nb, dt, dc, generator=g, dtype=F64).expand(rho, dt, dc)
+    a0 = torch.randn(nb, dt, generator=g, dtype=F64).expand(rho, dt)
+    rot = torch.linalg.qr(torch.randn(dt, dt, generator=g, dtype=F64))[0]
+    return A, a0, rot @ torch.diag(torch.logspace(-1, 1, dt, dtype=F64)) @ rot.T
+
+
+def _blocks(policy):
+    return policy.gain.clone(), policy.bias.clone(), policy.covariance.clone()
+
+
+def kl_parts(old, new, context):
+    """Mean and covariance parts of ``E_c KL(new || old)``, from scratch in raw coordinates,
+    summed over blocks; ``context[:, j]`` belongs to block ``j``."""
+    mean_part = cov_part = 0.0
+    for j in range(old[0].shape[0]):
+        c = context[:, j]
+        diff = c @ (new[0][j] - old[0][j]).T + new[1][j] - old[1][j]
+        prec = torch.linalg.inv(old[2][j])
+        mean_part += float(0.5 * torch.einsum("ni,ij,nj->n", diff, prec, diff).mean())
+        d = old[2][j].shape[0]
+        cov_part += float(0.5 * (torch.trace(prec @ new[2][j]) - d + torch.logdet(old[2][j]) - torch.logdet(new[2][j])))
+    return mean_part, cov_part
+
+
+@pytest.mark.parametrize("stationary", [False, True])
+def test_split_bounds_hold_separately_and_converge(stationary):
+    dt, dc, rho, eps_m, eps_c = 3, 2, 2, 0.1, 0.03
+    A, a0, Q = _problem(dt, dc, rho, shared=stationary)
+    policy = ReplanningPolicy(dc, dt, rho, stationary=stationary, init_mean=torch.zeros(dt), init_std=1.0)
+    more = MORE(policy, epsilon_mean=eps_m, epsilon_cov=eps_c, gamma=0.95, buffer_size=300)
+    active_mean = active_cov = 0
+    for _ in range(80):
+        old = _blocks(policy)
+        info = more.step(quadratic_batch(policy, A, a0, Q, 60))
+        assert bool(info["solved"]), info["message"]
+        context = more.buffer[:]["context"]
+        if stationary:  # the shared block sees every planning step's contexts
+            context = context.reshape(-1, 1, dc)
+        mean_part, cov_part = kl_parts(old, _blocks(policy), context)
+        assert mean_part == pytest.approx(float(info["kl_mean"]), rel=1e-6, abs=1e-10)
+        assert cov_part == pytest.approx(float(info["kl_cov"]), rel=1e-5, abs=1e-10)
+        assert mean_part <= eps_m * (1 + 1e-4) and cov_part <= eps_c * (1 + 1e-4)
+        active_mean += float(info["eta_mean"]) > 0 and mean_part == pytest.approx(eps_m, rel=1e-4)
+        active_cov += float(info["eta"]) > 1e-6 and cov_part == pytest.approx(eps_c, rel=1e-3)
+    # Both bounds bind early on (at their own levels, which one joint bound could not do).
+    assert active_mean >= 5 and active_cov >= 5
+    torch.testing.assert_close(policy.gain, A[: policy.gain.shape[0]], atol=2e-3, rtol=0)
+    torch.testing.assert_close(policy.bias, a0[: policy.bias.shape[0]], atol=2e-3, rtol=0)
+
+
+def _linear_batch(policy, slope, n):
+    td = policy(quadratic_batch(policy, *_problem(slope.numel(), 0, 1), n))
+    td["next", "reward"] = (td["action"] @ slope).unsqueeze(-1)
+    return td
+
+
+def test_evolution_path_raises_the_entropy_bound_on_a_slope_and_lowers_it_at_an_optimum():
+    dt = 4
+    slope = torch.tensor([1.0, -2.0, 0.5, 1.0], dtype=F64)
+    policy = ReplanningPolicy(0, dt, init_mean=torch.zeros(dt), init_std=0.1)
+    more = MORE(policy, epsilon=0.2, entropy_control="path", buffer_size=100)
+    h_start = float(policy.entropy())
+    margins = []
+    for _ in range(30):
+        h_old = float(policy.entropy())
+        info = more.step(_linear_batch(policy, slope, 40))
+        margins.append(float(info["beta"]) - h_old)
+        assert float(info["entropy"]) >= float(info["beta"]) - 1e-6
+    # An empty path counts as steps shorter than random ones (as CMA-ES's p_sigma = 0 does):
+    # beta = H - m c / damping, with c = 4 / (m + 4) = 1/2 and damping 1 + c.
+    assert margins[0] == pytest.approx(-dt * 0.5 / 1.5, abs=1e-12)
+    assert min(margins[5:]) > 0.05
+    assert float(policy.entropy()) > h_start + 3.0  # sigma grew by more than e^(3/4)
+    # The thesis's schedule lets the entropy fall on the same slope.
+    ref = ReplanningPolicy(0, dt, init_mean=torch.zeros(dt), init_std=0.1)
+    ref_more = MORE(ref, epsilon=0.2, gamma=0.99, buffer_size=100)
+    for _ in range(30):
+        ref_more.step(_linear_batch(ref, slope, 40))
+    assert float(ref.entropy()) < h_start
+
+    # At the optimum of a quadratic the steps are short and cancel: the bound falls below H.
+    A, a0, Q = _problem(dt, 0, 1)
+    opt = ReplanningPolicy(0, dt, init_mean=a0[0], init_std=1.0)
+    opt_more = MORE(opt, epsilon=0.2, entropy_control="path", buffer_size=100)
+    margins = []
+    for _ in range(25):
+        h_old = float(opt.entropy())
+        info = opt_more.step(quadratic_batch(opt, A, a0, Q, 40))
+        margins.append(float(info["beta"]) - h_old)
+    assert max(margins[3:]) < -0.1
+    assert float(opt.entropy()) < float(policy.entropy()) - 10.0
+
+
+def test_evolution_path_covers_the_stacked_non_stationary_policy():
+    dt, dc, rho = 2, 1, 3
+    A, a0, Q = _problem(dt, dc, rho)
+    policy = ReplanningPolicy(dc, dt, rho, init_mean=torch.zeros(dt), init_std=1.0)
+    more = MORE(policy, epsilon_mean=0.2, epsilon_cov=0.1, entropy_control="path", buffer_size=200)
+    assert more._path.shape == (rho * dt,)
+    for _ in range(40):
+        info = more.step(quadratic_batch(policy, A, a0, Q, 50))
+        assert bool(info["solved"]), info["message"]
+        assert float(info["entropy"]) >= float(info["beta"]) - 1e-6
+    assert float(more._path.norm()) > 0
+    torch.testing.assert_close(policy.bias, a0, atol=1e-2, rtol=0)
+
+
+def _run(transform, returns_map, return_transform, n_iter=6, **options):
+    A, a0, Q = _problem(3, 1, 2)
+    policy = ReplanningPolicy(1, 3, 2, init_mean=torch.zeros(3), init_std=1.0)
+    policy.generator = torch.Generator().manual_seed(5)
+    more = MORE(policy, epsilon=0.5, buffer_size=200, return_transform=return_transform, **options)
+    gen = torch.Generator().manual_seed(9)
+    for _ in range(n_iter):
+        batch = quadratic_batch(policy, A, a0, Q, 60, generator=gen)
+        returns = batch["next", "reward"].sum((1, 2))
+        batch["next", "reward"] = torch.zeros_like(batch["next", "reward"])
+        batch["next", "reward"][:, 0, 0] = returns_map(returns)
+        more.step(batch)
+    return _blocks(policy)
+
+
+def _same(a, b):
+    return all(torch.allclose(x, y, rtol=1e-6, atol=1e-9) for x, y in zip(a, b, strict=True))
+
+
+def test_rank_transform_is_invariant_to_increasing_maps_and_robust_to_affine_ones():
+    identity = _run(None, lambda r: r, "rank")
+    assert _same(identity, _run(None, lambda r: torch.exp(r / 5.0) - 3.0, "rank"))
+    assert _same(identity, _run(None, lambda r: -((-r) ** 0.25), "rank"))
+    # The thesis's standardisation and the median/MAD one see the change of shape...
+    assert not _same(_run(None, lambda r: r, "standardise"), _run(None, lambda r: torch.exp(r / 5.0), "standardise"))
+    robust = _run(None, lambda r: r, "robust")
+    assert not _same(robust, _run(None, lambda r: torch.exp(r / 5.0), "robust"))
+    # ...but the robust one is invariant to increasing affine maps, as the thesis's is.
+    assert _same(robust, _run(None, lambda r: 4.0 * r - 11.0, "robust"))
+    assert not _same(robust, _run(None, lambda r: r, "standardise"))
+
+
+def test_robust_transform_clips_the_bad_tail():
+    more = MORE(ReplanningPolicy(0, 2), return_transform="robust")
+    returns = torch.cat([torch.linspace(-1.0, 1.0, 21, dtype=F64), torch.tensor([-1e6], dtype=F64)])
+    y, loc, scale = more._normalise_returns(returns)
+    assert float(y.min()) == -3.0 and float(y.max()) > 1.0
+    assert loc == pytest.approx(-0.1, abs=1e-12)  # the lower median of the 22 values (torch.median)
+
+
+def test_model_structure_grows_from_diagonal_to_full():
+    dt = 4
+    _, a0, Q = _problem(dt, 0, 1)
+    A = torch.zeros(1, dt, 0, dtype=F64)
+    policy = ReplanningPolicy(0, dt, init_mean=torch.zeros(dt), init_std=1.0)
+    n_full = QuadraticRewardModel(0, dt).n_features  # 15
+    more = MORE(policy, epsilon=0.3, buffer_size=40, model_structure="auto")
+    off = ~torch.eye(dt, dtype=torch.bool)
+    more.step(quadratic_batch(policy, A, a0, Q, 12))  # 12 < 1.5 x 15: diagonal
+    assert torch.count_nonzero(more.model.matrices().Rtt[0][off]) == 0
+    more.step(quadratic_batch(policy, A, a0, Q, 12))  # 24 >= 22.5: full
+    assert n_full == 15 and torch.count_nonzero(more.model.matrices().Rtt[0][off]) == dt * (dt - 1)
+    diag = MORE(ReplanningPolicy(0, dt, init_mean=torch.zeros(dt)), buffer_size=40, model_structure="diagonal")
+    diag.step(quadratic_batch(diag.policy, A, a0, Q, 40))
+    assert torch.count_nonzero(diag.model.matrices().Rtt[0][off]) == 0
+
+
+def _raw_prediction(more, prior_state, coef, theta, context):
+    """A fitted model's prediction in the env's return units, in the coordinates of ``prior_state``."""
+    g = more.policy.module
+    idx = g.block_index(torch.arange(g.n_plans))
+    mean = torch.einsum("kij,nkj->nki", prior_state["gain"][idx], context) + prior_state["bias"][idx]
+    u = torch.linalg.solve_triangular(prior_state["tril"][idx], (theta - mean).unsqueeze(-1), upper=False)
+    z = (context - prior_state["c_mean"][idx]) / prior_state["c_std"][idx]
+    a = torch.cat([torch.ones(theta.shape[0], 1, dtype=F64), more.model.features(u.squeeze(-1), z)], 1)
+    return prior_state["r_loc"] + prior_state["r_scale"] * (a @ coef)
+
+
+def test_model_prior_is_the_previous_model_in_new_coordinates():
+    dt, dc, rho = 2, 1, 2
+    A, a0, Q = _problem(dt, dc, rho)
+    policy = ReplanningPolicy(dc, dt, rho, init_mean=torch.zeros(dt), init_std=1.0)
+    more = MORE(policy, epsilon=0.5, buffer_size=150, model_prior=1e6)
+    more.step(quadratic_batch(policy, A, a0, Q, 60))
+    first = dict(more._prior)
+    batch = quadratic_batch(policy, A, a0, Q, 60)
+    more.step(batch)
+    second = more._prior
+    theta = torch.randn(30, rho, dt, dtype=F64)
+    context = torch.randn(30, rho, dc, dtype=F64)
+    # With an overwhelming prior weight the new fit is the old model, moved to the new
+    # coordinates (whitening, context and return scales all changed in between).
+    want = _raw_prediction(more, first, first["coef"], theta, context)
+    got = _raw_prediction(more, second, second["coef"], theta, context)
+    assert not torch.equal(first["bias"], second["bias"])
+    torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-4 * float(want.abs().max()))
+    # Without the prior the second fit follows the data and differs.
+    plain = MORE(ReplanningPolicy(dc, dt, rho, init_mean=torch.zeros(dt)), epsilon=0.5, buffer_size=150)
+    assert plain._prior is None and more.model_prior == 1e6
+
+
+def test_options_resume_exactly_from_a_checkpoint(tmp_path):
+    A, a0, Q = _problem(3, 1, 2)
+    options = dict(
+        epsilon_mean=0.3, epsilon_cov=0.1, entropy_control="path", return_transform="robust",
+        model_structure="auto", model_prior=0.05,
+    )  # fmt: skip
+
+    def make():
+        policy = ReplanningPolicy(1, 3, 2, init_mean=torch.zeros(3), init_std=1.0)
+        policy.generator = torch.Generator().manual_seed(3)
+        return policy, MORE(policy, buffer_size=120, **options)
+
+    def steps(policy, more, gen, n):
+        for _ in range(n):
+            more.step(quadratic_batch(policy, A, a0, Q, 30, generator=gen))
+
+    policy, more = make()
+    gen = torch.Generator().manual_seed(4)
+    steps(policy, more, gen, 10)
+    whole = _blocks(policy)
+
+    policy, more = make()
+    gen = torch.Generator().manual_seed(4)
+    steps(policy, more, gen, 5)
+    torch.save(
+        {
+            "policy": policy.state_dict(),
+            "more": more.state_dict(),
+            "rng": (policy.generator.get_state(), gen.get_state()),
+        },
+        tmp_path / "ckpt.pt",
+    )
+    state = torch.load(tmp_path / "ckpt.pt", weights_only=False)
+    policy, more = make()
+    policy.load_state_dict(state["policy"])
+    more.load_state_dict(state["more"])
+    policy.generator.set_state(state["rng"][0])
+    gen.set_state(state["rng"][1])
+    assert float(more._path.norm()) > 0 and more._prior is not None
+    steps(policy, more, gen, 5)
+    for x, y in zip(whole, _blocks(policy), strict=True):
+        assert torch.equal(x, y)
+
+
+def test_bad_options_name_the_argument():
+    policy = ReplanningPolicy(1, 2)
+    with pytest.raises(ValueError, match="give both epsilon_mean and epsilon_cov or neither"):
+        MORE(policy, epsilon_mean=0.1)
+    with pytest.raises(ValueError, match="epsilon_cov must be a finite number > 0"):
+        MORE(policy, epsilon_mean=0.1, epsilon_cov=-1.0)
+    with pytest.raises(ValueError, match=r"entropy_control must be one of \('schedule', 'path'\)"):
+        MORE(policy, entropy_control="csa")
+    with pytest.raises(ValueError, match="return_transform must be one of"):
+        MORE(policy, return_transform="ranks")
+    with pytest.raises(ValueError, match="model_structure must be one of"):
+        MORE(policy, model_structure="sparse")
+    with pytest.raises(ValueError, match=r"path_rate must lie in \(0, 1\]"):
+        MORE(policy, path_rate=0.0)
+    with pytest.raises(ValueError, match="model_prior must be a finite number >= 0"):
+        MORE(policy, model_prior=math.nan)
+    with pytest.raises(ValueError, match="structure must be 'full' or 'diagonal'"):
+        QuadraticRewardModel(1, 2).feature_mask("tri")
+
+
+def test_black_box_optimiser_reaches_1e_8_on_a_rotated_ellipsoid():
+    _, _, Q = _problem(4, 0, 1)
+    opt = MOREOptimizer(torch.full((4,), 2.0, dtype=F64), 1.0, seed=1, epsilon=0.5, entropy_control="path")
+    best = math.inf
+    while best > 1e-8 and opt.n_evaluations < 3000:
+        x = opt.ask()
+        values = torch.einsum("ni,ij,nj->n", x, Q, x)
+        best = min(best, float(values.min()))
+        opt.tell(x, values)
+    assert best <= 1e-8 and opt.n_evaluations < 3000
+    with pytest.raises(RuntimeError, match="needs a preceding ask"):
+        opt.tell(x, values)
+    opt.ask()
+    with pytest.raises(ValueError, match=r"x and values must have shapes \[8, 4\] and \[8\]"):
+        opt.tell(x[:3], values[:3])
