@@ -1,0 +1,358 @@
+"""BBOB F1-F24: MORE (the thesis's and with the 2024 options) vs CMA-ES and lq-CMA-ES.
+
+    python benchmarks/bbob.py --out docs/results        # writes bbob.md, bbob_ecdf.png, bbob_runs.json
+
+Every algorithm starts from the same ``x0 ~ U[-4, 4]^d`` (seeded by the instance) with
+``sigma0 = 2`` and gets the same number of objective evaluations. Noiseless runs record the
+best evaluated precision ``f(x) - f_opt`` (as COCO does); noisy runs (additive Gaussian
+noise on every evaluation) record the noise-free precision of the search distribution's
+mean, the algorithm's recommendation, which costs no evaluation. A run stops at precision
+``1e-8`` or when the budget is spent. Runs are stored in ``bbob_runs.json`` as they finish,
+and a second call with the same options resumes; ``--report-only`` rewrites the page.
+Needs ``pip install cma`` (pycma 4.x: ``cma.bbobbenchmarks``, ``cma.fitness_models``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from replan_torch.blackbox import MOREOptimizer  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+TARGETS = 10.0 ** np.arange(2.0, -8.01, -0.2)  # COCO's 51 precision targets, 1e2 .. 1e-8
+FINAL = 1e-8
+UNIMODAL = range(1, 15)  # BBOB groups 1-3: separable, low/moderate and high conditioning
+
+# The thesis's MORE (SPEC §4: epsilon 0.5, gamma 0.99) with h0 far below any entropy these
+# runs reach: the library default h0 = -75 alone would stop d = 10 short of 1e-8.
+MORE_SETS = {
+    "MORE thesis": dict(epsilon=0.5, gamma=0.99, h0=-300.0),
+    "MORE path": dict(epsilon=0.5, entropy_control="path"),
+    "MORE all options": dict(
+        epsilon_mean=0.5,
+        epsilon_cov=0.1,
+        entropy_control="path",
+        return_transform="robust",
+        model_structure="auto",
+        model_prior=0.1,
+    ),
+}
+ALGORITHMS = [*MORE_SETS, "CMA-ES", "lq-CMA-ES"]
+
+
+def run_more(options: dict, f, x0, sigma0, budget, noise, rng, seed) -> list:
+    opt = MOREOptimizer(torch.as_tensor(x0), sigma0, seed=seed, **options)
+    trace, best = [], math.inf
+    while opt.n_evaluations < budget:
+        x = opt.ask()
+        values = f(x.numpy())
+        if noise > 0:
+            values = values + noise * rng.standard_normal(values.shape)
+        else:
+            best = min(best, float(values.min()))
+        opt.tell(x, torch.as_tensor(values))
+        prec = float(f(opt.mean.numpy()[None])[0]) if noise > 0 else best
+        trace.append((opt.n_evaluations, prec))
+        if prec <= FINAL or not bool(torch.isfinite(opt.covariance).all()):
+            break
+    return trace
+
+
+def run_cma(f, x0, sigma0, budget, noise, rng, seed, lq: bool) -> list:
+    import cma
+    import cma.fitness_models as fm
+
+    es = cma.CMAEvolutionStrategy(
+        x0, sigma0, {"verbose": -9, "seed": seed, "maxfevals": budget, "CMA_injections_threshold_keep_len": 1}
+    )
+    trace, state = [], {"n": 0, "best": math.inf}
+
+    def fitness(x):
+        value = float(f(np.asarray(x)[None])[0])
+        state["n"] += 1
+        if noise > 0:
+            return value + noise * float(rng.standard_normal())
+        state["best"] = min(state["best"], value)
+        if state["best"] <= FINAL and "hit" not in state:
+            state["hit"] = state["n"]
+        return value
+
+    surrogate = fm.SurrogatePopulation(fitness) if lq else None
+    while not es.stop() and state["n"] < budget:
+        X = es.ask()
+        es.tell(X, surrogate(X) if lq else [fitness(x) for x in X])
+        if lq:
+            es.inject([surrogate.model.xopt])
+        if noise > 0:
+            prec = float(f(np.asarray(es.mean)[None])[0])
+        else:
+            prec = state["best"]
+        # An evaluation inside the population may hit the target before the population ends.
+        trace.append((min(state["n"], state.get("hit", state["n"])), prec))
+        if prec <= FINAL:
+            break
+    return trace
+
+
+def one_run(alg, fid, dim, inst, budget, noise) -> dict:
+    import cma.bbobbenchmarks as bb
+
+    fun, fopt = bb.instantiate(fid, iinstance=inst)
+
+    def f(x):
+        return np.asarray(fun(x), dtype=float).reshape(-1) - fopt
+
+    seed = 1000 * fid + 10 * dim + inst
+    x0 = np.random.default_rng(seed).uniform(-4, 4, dim)
+    rng = np.random.default_rng(seed + 7)
+    t0 = time.process_time()
+    if alg in MORE_SETS:
+        trace = run_more(MORE_SETS[alg], f, x0, 2.0, budget, noise, rng, seed)
+    else:
+        trace = run_cma(f, x0, 2.0, budget, noise, rng, seed, lq=alg == "lq-CMA-ES")
+    return dict(alg=alg, fid=fid, dim=dim, inst=inst, noise=noise, budget=budget, trace=trace,
+                cpu_s=time.process_time() - t0)  # fmt: skip
+
+
+def runtime(trace, target) -> float:
+    """Evaluations until the recorded precision first reaches ``target`` (inf: never)."""
+    for n, prec in trace:
+        if prec <= target:
+            return float(n)
+    return math.inf
+
+
+def best_precision(trace) -> float:
+    return min((p for _, p in trace), default=math.inf)
+
+
+# --- the page ---------------------------------------------------------------------------------
+def ecdf(runs, dim, algs) -> dict:
+    """Share of (function, instance, target) pairs reached against evaluations / d."""
+    grid = np.logspace(0, math.log10(max(r["budget"] for r in runs) / dim), 60)
+    out = {}
+    for alg in algs:
+        mine = [r for r in runs if r["alg"] == alg and r["dim"] == dim]
+        if not mine:
+            continue
+        times = np.array([[runtime(r["trace"], t) / dim for t in TARGETS] for r in mine])
+        out[alg] = (grid, [(times <= x).mean() for x in grid])
+    return out
+
+
+def _median(values) -> float:
+    return float(np.median(values))  # inf where more than half the runs failed
+
+
+def _fmt(x: float) -> str:
+    return "∞" if not math.isfinite(x) else f"{x:.0f}"
+
+
+def write_page(runs: list, out: Path, command: str, args) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    clean = [r for r in runs if r["noise"] == 0]
+    noisy = [r for r in runs if r["noise"] > 0]
+    dims_c = sorted({r["dim"] for r in clean})
+    dims_n = sorted({r["dim"] for r in noisy})
+    panels = [("noiseless", d, clean) for d in dims_c] + [("noisy", d, noisy) for d in dims_n]
+    fig, axes = plt.subplots(1, len(panels), figsize=(5 * len(panels), 4), squeeze=False)
+    for ax, (kind, d, rs) in zip(axes[0], panels, strict=True):
+        for alg, (x, y) in ecdf(rs, d, ALGORITHMS).items():
+            ax.step(x, y, where="post", label=alg)
+        ax.set(xscale="log", xlabel="evaluations / d", ylabel="share of (f, instance, target)", ylim=(0, 1))
+        ax.set_title(f"{kind}, d = {d}, F{args.functions[0]}-F{args.functions[-1]}")
+        ax.grid(alpha=0.3)
+    axes[0][0].legend(fontsize=8, loc="upper left")
+    fig.tight_layout()
+    fig.savefig(out / "bbob_ecdf.png", dpi=110)
+    plt.close(fig)
+
+    algs = [a for a in ALGORITHMS if any(r["alg"] == a for r in runs)]
+    more_sets = [a for a in algs if a in MORE_SETS]
+    cpu = {a: sum(r["cpu_s"] for r in runs if r["alg"] == a) for a in algs}
+    lines = [
+        "# BBOB: MORE vs CMA-ES",
+        "",
+        "Generated by `benchmarks/bbob.py` from the run",
+        "",
+        f"    {command}",
+        "",
+        "## Protocol",
+        "",
+        f"- Functions F{args.functions[0]}-F{args.functions[-1]} of pycma's `cma.bbobbenchmarks` (the BBOB "
+        f"noiseless suite), instances {', '.join(map(str, args.instances))}; noiseless in d = "
+        f"{', '.join(map(str, dims_c))}, with additive Gaussian noise of std {args.noise} on every evaluation "
+        f"in d = {', '.join(map(str, dims_n))}.",
+        f"- Budget {args.budget_per_dim} x d evaluations per run; every algorithm starts from the same "
+        "x0 ~ U[-4, 4]^d (seeded per function, dimension and instance) with sigma0 = 2; a run stops at "
+        "precision 1e-8.",
+        "- Noiseless: the best evaluated precision f(x) - f_opt (COCO's measure). Noisy: the noise-free "
+        "precision of the search distribution's mean (the recommendation), after each update.",
+        "- MORE: `replan_torch.blackbox.MOREOptimizer` (a `ReplanningPolicy` with no context and one "
+        "planning step, updated by `replan_torch.MORE`), 4 + floor(3 ln d) samples per update (CMA-ES's "
+        "population size), the last 1.5 x (1 + d (d + 3) / 2) samples kept for the model fit.",
+        *[f"  - {a}: `{MORE_SETS[a]}`" for a in more_sets],
+        "- CMA-ES: pycma `CMAEvolutionStrategy` with its defaults. lq-CMA-ES: the same with "
+        "`cma.fitness_models.SurrogatePopulation` and the model optimum injected, as in pycma's docs.",
+        "- Runtime-to-target ECDF: for the 51 targets 1e2 .. 1e-8 (COCO's), the share of "
+        "(function, instance, target) triples reached within the evaluations on the x axis.",
+        f"- CPU seconds of the whole run: {', '.join(f'{a} {cpu[a]:.0f}' for a in algs)} "
+        f"({platform.processor() or platform.machine()}, torch threads 1).",
+        "",
+        "![ECDF](bbob_ecdf.png)",
+        "",
+    ]
+    for d in dims_c:
+        lines += [
+            f"## Noiseless, d = {d}: evaluations to precision 1e-8",
+            "",
+            "Median over instances (∞: more than half the runs missed 1e-8 within the budget); in "
+            "brackets the number of instances that reached it.",
+            "",
+            "| F | " + " | ".join(algs) + " |",
+            "|---|" + "---|" * len(algs),
+        ]
+        for fid in args.functions:
+            cells = []
+            for a in algs:
+                rs = [r for r in clean if r["alg"] == a and r["dim"] == d and r["fid"] == fid]
+                if not rs:
+                    cells.append("")
+                    continue
+                t = [runtime(r["trace"], FINAL) for r in rs]
+                cells.append(f"{_fmt(_median(t))} ({sum(math.isfinite(x) for x in t)}/{len(t)})")
+            lines.append(f"| F{fid} | " + " | ".join(cells) + " |")
+        lines.append("")
+    # Target 1: unimodal functions, the best MORE option set against CMA-ES.
+    lines += ["## Target: unimodal functions (F1-F14), the best MORE option set <= 1.5 x CMA-ES", ""]
+    verdicts = {}
+    for a in more_sets:
+        met, rows = 0, []
+        for d in dims_c:
+            for fid in [f for f in args.functions if f in UNIMODAL]:
+                t_m = _median(
+                    [runtime(r["trace"], FINAL) for r in clean if (r["alg"], r["dim"], r["fid"]) == (a, d, fid)]
+                )
+                t_c = _median([runtime(r["trace"], FINAL) for r in clean
+                               if (r["alg"], r["dim"], r["fid"]) == ("CMA-ES", d, fid)])  # fmt: skip
+                if math.isfinite(t_m) and math.isfinite(t_c):
+                    ratio, ok = t_m / t_c, t_m <= 1.5 * t_c
+                elif math.isfinite(t_m):
+                    ratio, ok = 0.0, True  # CMA-ES missed 1e-8, MORE did not
+                else:
+                    ratio, ok = math.inf, not math.isfinite(t_c) and False
+                met += ok
+                rows.append((d, fid, t_m, t_c, ratio, ok))
+        verdicts[a] = (met, rows)
+    best = max(more_sets, key=lambda a: verdicts[a][0])
+    met, rows = verdicts[best]
+    lines += [
+        "Met on "
+        + ", ".join(f"{a}: {verdicts[a][0]}/{len(verdicts[a][1])}" for a in more_sets)
+        + f" (function, dimension) pairs. The best set is **{best}**; its misses:",
+        "",
+        "| d | F | MORE evals | CMA-ES evals | ratio |",
+        "|---|---|---|---|---|",
+    ]
+    for d, fid, t_m, t_c, ratio, ok in rows:
+        if not ok:
+            r = "MORE missed 1e-8" if not math.isfinite(t_m) else f"{ratio:.2f}x"
+            lines.append(f"| {d} | F{fid} | {_fmt(t_m)} | {_fmt(t_c)} | {r} |")
+    lines.append("")
+    if noisy:
+        lines += [
+            f"## Noisy (additive N(0, {args.noise}^2)): precision of the mean at the end of the budget",
+            "",
+            "Median over instances of the best noise-free precision of the recommendation during the run; "
+            "bold: below CMA-ES's.",
+            "",
+        ]
+        n_algs = [a for a in algs if any(r["alg"] == a for r in noisy)]
+        for d in dims_n:
+            lines += [f"d = {d}:", "", "| F | " + " | ".join(n_algs) + " |", "|---|" + "---|" * len(n_algs)]
+            wins = {a: 0 for a in n_algs}
+            for fid in args.functions:
+                med = {}
+                for a in n_algs:
+                    rs = [r for r in noisy if (r["alg"], r["dim"], r["fid"]) == (a, d, fid)]
+                    med[a] = _median([best_precision(r["trace"]) for r in rs]) if rs else math.nan
+                cells = []
+                for a in n_algs:
+                    better = a != "CMA-ES" and med[a] < med.get("CMA-ES", math.nan)
+                    wins[a] += better
+                    cells.append(f"**{med[a]:.2g}**" if better else f"{med[a]:.2g}")
+                lines.append(f"| F{fid} | " + " | ".join(cells) + " |")
+            lines += [
+                "",
+                "Functions where the median precision is below CMA-ES's: "
+                + ", ".join(f"{a} {wins[a]}/{len(args.functions)}" for a in n_algs if a != "CMA-ES"),
+                "",
+            ]
+            areas = {a: float(np.mean(y)) for a, (_, y) in ecdf(noisy, d, n_algs).items()}
+            lines += [
+                "Area under the noisy ECDF (mean share reached over the log-spaced budget grid): "
+                + ", ".join(f"{a} {v:.3f}" for a, v in areas.items()),
+                "",
+            ]
+    (out / "bbob.md").write_text("\n".join(lines) + "\n")
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--dims", type=int, nargs="+", default=[5, 10], help="noiseless dimensions")
+    p.add_argument("--noisy-dims", type=int, nargs="*", default=[5], help="dimensions of the noisy runs")
+    p.add_argument("--functions", type=int, nargs="+", default=list(range(1, 25)))
+    p.add_argument("--instances", type=int, nargs="+", default=[1, 2, 3])
+    p.add_argument("--budget-per-dim", type=int, default=400)
+    p.add_argument("--noise", type=float, default=0.1, help="std of the additive Gaussian noise")
+    p.add_argument("--algorithms", nargs="+", default=ALGORITHMS, choices=ALGORITHMS)
+    p.add_argument("--noisy-algorithms", nargs="+", default=[*MORE_SETS, "CMA-ES"], choices=ALGORITHMS)
+    p.add_argument("--out", type=Path, default=ROOT / "docs" / "results")
+    p.add_argument("--report-only", action="store_true", help="rewrite the page from bbob_runs.json")
+    args = p.parse_args(argv)
+    torch.set_num_threads(1)
+    logging.getLogger("torchrl").setLevel(logging.WARNING)
+    args.out.mkdir(parents=True, exist_ok=True)
+    store = args.out / "bbob_runs.json"
+    runs = json.loads(store.read_text()) if store.exists() else []
+    done = {(r["alg"], r["fid"], r["dim"], r["inst"], r["noise"], r["budget"]) for r in runs}
+    jobs = [
+        (a, f, d, i, 0.0) for d in args.dims for f in args.functions for i in args.instances for a in args.algorithms
+    ]
+    jobs += [(a, f, d, i, args.noise) for d in args.noisy_dims for f in args.functions for i in args.instances
+             for a in args.noisy_algorithms]  # fmt: skip
+    if not args.report_only:
+        for k, (alg, fid, dim, inst, noise) in enumerate(jobs):
+            budget = args.budget_per_dim * dim
+            if (alg, fid, dim, inst, noise, budget) in done:
+                continue
+            run = one_run(alg, fid, dim, inst, budget, noise)
+            runs.append(run)
+            store.write_text(json.dumps(runs))
+            print(f"[{k + 1}/{len(jobs)}] {alg} F{fid} d={dim} i={inst} noise={noise}: "
+                  f"{best_precision(run['trace']):.2e} after {run['trace'][-1][0]} evals, {run['cpu_s']:.1f} s",
+                  flush=True)  # fmt: skip
+    wanted = {(a, f, d, i, n, args.budget_per_dim * d) for a, f, d, i, n in jobs}
+    runs = [r for r in runs if (r["alg"], r["fid"], r["dim"], r["inst"], r["noise"], r["budget"]) in wanted]
+    command = "python benchmarks/bbob.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    write_page(runs, args.out, command.strip(), args)
+
+
+if __name__ == "__main__":
+    main()
