@@ -209,7 +209,9 @@ def write_page(runs: list, out: Path, command: str, args) -> None:
         "population size), the last 1.5 x (1 + d (d + 3) / 2) samples kept for the model fit.",
         *[f"  - {a}: `{MORE_SETS[a]}`" for a in more_sets],
         "- CMA-ES: pycma `CMAEvolutionStrategy` with its defaults. lq-CMA-ES: the same with "
-        "`cma.fitness_models.SurrogatePopulation` and the model optimum injected, as in pycma's docs.",
+        "`cma.fitness_models.SurrogatePopulation` and the model optimum injected, as in pycma's docs; "
+        f"run in d = {', '.join(map(str, args.lq_dims))} only (its pure-Python model costs ~10 ms per "
+        "evaluation in d = 10).",
         "- Runtime-to-target ECDF: for the 51 targets 1e2 .. 1e-8 (COCO's), the share of "
         "(function, instance, target) triples reached within the evaluations on the x axis.",
         f"- CPU seconds of the whole run: {', '.join(f'{a} {cpu[a]:.0f}' for a in algs)} "
@@ -319,7 +321,9 @@ def main(argv=None) -> None:
     p.add_argument("--noisy-dims", type=int, nargs="*", default=[5], help="dimensions of the noisy runs")
     p.add_argument("--functions", type=int, nargs="+", default=list(range(1, 25)))
     p.add_argument("--instances", type=int, nargs="+", default=[1, 2, 3])
-    p.add_argument("--budget-per-dim", type=int, default=400)
+    p.add_argument("--budget-per-dim", type=int, default=500)
+    p.add_argument("--lq-dims", type=int, nargs="*", default=[5],
+                   help="dimensions lq-CMA-ES runs in (pure Python, ~10 ms per evaluation in d = 10)")  # fmt: skip
     p.add_argument("--noise", type=float, default=0.1, help="std of the additive Gaussian noise")
     p.add_argument("--algorithms", nargs="+", default=ALGORITHMS, choices=ALGORITHMS)
     p.add_argument("--noisy-algorithms", nargs="+", default=[*MORE_SETS, "CMA-ES"], choices=ALGORITHMS)
@@ -332,9 +336,8 @@ def main(argv=None) -> None:
     store = args.out / "bbob_runs.json"
     runs = json.loads(store.read_text()) if store.exists() else []
     done = {(r["alg"], r["fid"], r["dim"], r["inst"], r["noise"], r["budget"]) for r in runs}
-    jobs = [
-        (a, f, d, i, 0.0) for d in args.dims for f in args.functions for i in args.instances for a in args.algorithms
-    ]
+    jobs = [(a, f, d, i, 0.0) for d in args.dims for f in args.functions for i in args.instances
+            for a in args.algorithms if a != "lq-CMA-ES" or d in args.lq_dims]  # fmt: skip
     jobs += [(a, f, d, i, args.noise) for d in args.noisy_dims for f in args.functions for i in args.instances
              for a in args.noisy_algorithms]  # fmt: skip
     if not args.report_only:
