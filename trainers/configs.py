@@ -103,6 +103,13 @@ class TrialConfig:
     gamma: float = _option(0.999, "entropy schedule factor (SPEC: 0.999 beats 0.99)", _real(0.0, 1.0))
     h0: float = _option(-75.0, "asymptotic entropy of the schedule", _real())
     init_std: float = _option(0.3, "initial exploration standard deviation", _real(0.0))
+    more_options: str = _option(
+        "thesis",
+        "MORE option set (Hüttenrauch & Neumann 2024, see MORE_OPTION_SETS): thesis, path (entropy from an "
+        "evolution path), split-path (also KL bounds epsilon for the mean, epsilon / 5 for the covariance), all "
+        "(also the robust fit)",
+        _choice("thesis", "path", "split-path", "all"),
+    )
     ridge: float = _option(1e-6, "ridge penalty of the reward model fit", _real(0.0, open_low=False))
     n_eval: int = _option(1000, "episodes of the final evaluation of the mean policy", _integer(1), identity=False)
     seed: int = _option(0, "seed of the trial (env, policy noise)", _integer(0))
@@ -154,6 +161,29 @@ class TrialConfig:
     def identity(self) -> dict:
         """The fields that decide a trial's results (what a checkpoint must agree on)."""
         return {f.name: getattr(self, f.name) for f in fields(self) if f.metadata["identity"]}
+
+
+# Keyword arguments of replan_torch.MORE per option set; "thesis" is MORE as the thesis ran it.
+MORE_OPTION_SETS = {
+    "thesis": {},
+    "path": {"entropy_control": "path"},
+    "split-path": {"split": True, "entropy_control": "path"},
+    "all": {
+        "split": True,
+        "entropy_control": "path",
+        "return_transform": "robust",
+        "model_structure": "auto",
+        "model_prior": 0.1,
+    },
+}
+
+
+def more_options(cfg: TrialConfig) -> dict:
+    """The extra ``MORE`` arguments of ``cfg.more_options`` (split bounds scaled from ``cfg.epsilon``)."""
+    options = dict(MORE_OPTION_SETS[cfg.more_options])
+    if options.pop("split", False):
+        options.update(epsilon_mean=cfg.epsilon, epsilon_cov=cfg.epsilon / 5)
+    return options
 
 
 def identity_of(config: dict) -> dict:

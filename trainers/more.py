@@ -41,7 +41,7 @@ from envs.hole_reaching import HoleReachingEnv  # noqa: E402
 from replan_torch import MORE, QuadraticRewardModel, ReplanningPolicy  # noqa: E402
 from trainers.checkpoints import CheckpointError, check_config, load_checkpoint, save_checkpoint, trim_metrics  # noqa: E402
 from trainers.cli import overrides, parse_args  # noqa: E402
-from trainers.configs import TrialConfig, experiments  # noqa: E402
+from trainers.configs import TrialConfig, experiments, more_options  # noqa: E402
 from trainers.workers import RunLocked, init_worker, run_lock  # noqa: E402
 
 METRICS = ("mean_return", "eta", "omega", "kl", "entropy", "beta", "r2")
@@ -148,7 +148,7 @@ def run_trial(cfg: TrialConfig, out_dir: Path, progress: bool = True, stop_after
     )
     policy.generator = torch.Generator()
     model = QuadraticRewardModel(env.context_dim, env.param_dim, cfg.n_plans, cfg.stationary, ridge=cfg.ridge)
-    more = MORE(policy, model, cfg.epsilon, cfg.gamma, cfg.h0, cfg.buffer_size)
+    more = MORE(policy, model, cfg.epsilon, cfg.gamma, cfg.h0, cfg.buffer_size, **more_options(cfg))
     history = {k: [] for k in METRICS}
     start, wall = 0, 0.0
 
