@@ -176,7 +176,8 @@ def write_page(runs: list, out: Path, command: str, args) -> None:
         for alg, (x, y) in ecdf(rs, d, ALGORITHMS).items():
             ax.step(x, y, where="post", label=alg)
         ax.set(xscale="log", xlabel="evaluations / d", ylabel="share of (f, instance, target)", ylim=(0, 1))
-        ax.set_title(f"{kind}, d = {d}, F{args.functions[0]}-F{args.functions[-1]}")
+        fids = sorted({r["fid"] for r in rs if r["dim"] == d})
+        ax.set_title(f"{kind}, d = {d}, F{fids[0]}-F{fids[-1]}")
         ax.grid(alpha=0.3)
     axes[0][0].legend(fontsize=8, loc="upper left")
     fig.tight_layout()
@@ -195,10 +196,12 @@ def write_page(runs: list, out: Path, command: str, args) -> None:
         "",
         "## Protocol",
         "",
-        f"- Functions F{args.functions[0]}-F{args.functions[-1]} of pycma's `cma.bbobbenchmarks` (the BBOB "
-        f"noiseless suite), instances {', '.join(map(str, args.instances))}; noiseless in d = "
-        f"{', '.join(map(str, dims_c))}, with additive Gaussian noise of std {args.noise} on every evaluation "
-        f"in d = {', '.join(map(str, dims_n))}.",
+        f"- Functions of pycma's `cma.bbobbenchmarks` (the BBOB noiseless suite), instances "
+        f"{', '.join(map(str, args.instances))}. Noiseless: F1-F24 in d = {', '.join(map(str, args.multimodal_dims))}, "
+        f"the unimodal F1-F14 in d = {', '.join(str(d) for d in dims_c if d not in args.multimodal_dims)} "
+        "(the multimodal ones there did not fit the time this run had). With additive Gaussian noise of std "
+        f"{args.noise} on every evaluation: F{args.noisy_functions[0]}-F{args.noisy_functions[-1]} in d = "
+        f"{', '.join(map(str, dims_n))}.",
         f"- Budget {args.budget_per_dim} x d evaluations per run; every algorithm starts from the same "
         "x0 ~ U[-4, 4]^d (seeded per function, dimension and instance) with sigma0 = 2; a run stops at "
         "precision 1e-8.",
@@ -230,7 +233,7 @@ def write_page(runs: list, out: Path, command: str, args) -> None:
             "| F | " + " | ".join(algs) + " |",
             "|---|" + "---|" * len(algs),
         ]
-        for fid in args.functions:
+        for fid in sorted({r["fid"] for r in clean if r["dim"] == d}):
             cells = []
             for a in algs:
                 rs = [r for r in clean if r["alg"] == a and r["dim"] == d and r["fid"] == fid]
@@ -247,7 +250,7 @@ def write_page(runs: list, out: Path, command: str, args) -> None:
     for a in more_sets:
         met, rows = 0, []
         for d in dims_c:
-            for fid in [f for f in args.functions if f in UNIMODAL]:
+            for fid in sorted({r["fid"] for r in clean if r["dim"] == d and r["fid"] in UNIMODAL}):
                 t_m = _median(
                     [runtime(r["trace"], FINAL) for r in clean if (r["alg"], r["dim"], r["fid"]) == (a, d, fid)]
                 )
@@ -289,7 +292,7 @@ def write_page(runs: list, out: Path, command: str, args) -> None:
         for d in dims_n:
             lines += [f"d = {d}:", "", "| F | " + " | ".join(n_algs) + " |", "|---|" + "---|" * len(n_algs)]
             wins = {a: 0 for a in n_algs}
-            for fid in args.functions:
+            for fid in args.noisy_functions:
                 med = {}
                 for a in n_algs:
                     rs = [r for r in noisy if (r["alg"], r["dim"], r["fid"]) == (a, d, fid)]
@@ -303,7 +306,7 @@ def write_page(runs: list, out: Path, command: str, args) -> None:
             lines += [
                 "",
                 "Functions where the median precision is below CMA-ES's: "
-                + ", ".join(f"{a} {wins[a]}/{len(args.functions)}" for a in n_algs if a != "CMA-ES"),
+                + ", ".join(f"{a} {wins[a]}/{len(args.noisy_functions)}" for a in n_algs if a != "CMA-ES"),
                 "",
             ]
             areas = {a: float(np.mean(y)) for a, (_, y) in ecdf(noisy, d, n_algs).items()}
@@ -320,6 +323,9 @@ def main(argv=None) -> None:
     p.add_argument("--dims", type=int, nargs="+", default=[5, 10], help="noiseless dimensions")
     p.add_argument("--noisy-dims", type=int, nargs="*", default=[5], help="dimensions of the noisy runs")
     p.add_argument("--functions", type=int, nargs="+", default=list(range(1, 25)))
+    p.add_argument("--multimodal-dims", type=int, nargs="*", default=[5],
+                   help="noiseless dimensions that also run F15-F24 (the others: F1-F14 only)")  # fmt: skip
+    p.add_argument("--noisy-functions", type=int, nargs="+", default=list(range(1, 15)))
     p.add_argument("--instances", type=int, nargs="+", default=[1, 2, 3])
     p.add_argument("--budget-per-dim", type=int, default=500)
     p.add_argument("--lq-dims", type=int, nargs="*", default=[5],
@@ -337,9 +343,10 @@ def main(argv=None) -> None:
     runs = json.loads(store.read_text()) if store.exists() else []
     done = {(r["alg"], r["fid"], r["dim"], r["inst"], r["noise"], r["budget"]) for r in runs}
     jobs = [(a, f, d, i, 0.0) for d in args.dims for f in args.functions for i in args.instances
-            for a in args.algorithms if a != "lq-CMA-ES" or d in args.lq_dims]  # fmt: skip
-    jobs += [(a, f, d, i, args.noise) for d in args.noisy_dims for f in args.functions for i in args.instances
-             for a in args.noisy_algorithms]  # fmt: skip
+            for a in args.algorithms if (a != "lq-CMA-ES" or d in args.lq_dims)
+            and (f in UNIMODAL or d in args.multimodal_dims)]  # fmt: skip
+    jobs += [(a, f, d, i, args.noise) for d in args.noisy_dims for f in args.noisy_functions
+             for i in args.instances for a in args.noisy_algorithms]  # fmt: skip
     if not args.report_only:
         for k, (alg, fid, dim, inst, noise) in enumerate(jobs):
             budget = args.budget_per_dim * dim
