@@ -205,6 +205,8 @@ def write_page(runs: list, out: Path, command: str, args) -> None:
         f"- Budget {args.budget_per_dim} x d evaluations per run; every algorithm starts from the same "
         "x0 ~ U[-4, 4]^d (seeded per function, dimension and instance) with sigma0 = 2; a run stops at "
         "precision 1e-8.",
+        f"- {', '.join(args.restricted) or 'No algorithm'} ran only noiseless on F1-F14 in d = {args.dims[0]} "
+        "(the time this run had).",
         "- Noiseless: the best evaluated precision f(x) - f_opt (COCO's measure). Noisy: the noise-free "
         "precision of the search distribution's mean (the recommendation), after each update.",
         "- MORE: `replan_torch.blackbox.MOREOptimizer` (a `ReplanningPolicy` with no context and one "
@@ -325,6 +327,8 @@ def main(argv=None) -> None:
     p.add_argument("--functions", type=int, nargs="+", default=list(range(1, 25)))
     p.add_argument("--multimodal-dims", type=int, nargs="*", default=[5],
                    help="noiseless dimensions that also run F15-F24 (the others: F1-F14 only)")  # fmt: skip
+    p.add_argument("--restricted", nargs="*", default=["MORE all options"], choices=ALGORITHMS,
+                   help="algorithms run only noiseless on F1-F14 in the first of --dims (time)")  # fmt: skip
     p.add_argument("--noisy-functions", type=int, nargs="+", default=list(range(1, 15)))
     p.add_argument("--instances", type=int, nargs="+", default=[1, 2, 3])
     p.add_argument("--budget-per-dim", type=int, default=500)
@@ -344,9 +348,10 @@ def main(argv=None) -> None:
     done = {(r["alg"], r["fid"], r["dim"], r["inst"], r["noise"], r["budget"]) for r in runs}
     jobs = [(a, f, d, i, 0.0) for d in args.dims for f in args.functions for i in args.instances
             for a in args.algorithms if (a != "lq-CMA-ES" or d in args.lq_dims)
-            and (f in UNIMODAL or d in args.multimodal_dims)]  # fmt: skip
+            and (f in UNIMODAL or d in args.multimodal_dims)
+            and (a not in args.restricted or (d == args.dims[0] and f in UNIMODAL))]  # fmt: skip
     jobs += [(a, f, d, i, args.noise) for d in args.noisy_dims for f in args.noisy_functions
-             for i in args.instances for a in args.noisy_algorithms]  # fmt: skip
+             for i in args.instances for a in args.noisy_algorithms if a not in args.restricted]  # fmt: skip
     if not args.report_only:
         for k, (alg, fid, dim, inst, noise) in enumerate(jobs):
             budget = args.budget_per_dim * dim
