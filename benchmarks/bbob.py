@@ -33,7 +33,18 @@ from replan_torch.blackbox import MOREOptimizer  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 TARGETS = 10.0 ** np.arange(2.0, -8.01, -0.2)  # COCO's 51 precision targets, 1e2 .. 1e-8
 FINAL = 1e-8
-UNIMODAL = range(1, 15)  # BBOB groups 1-3: separable, low/moderate and high conditioning
+GROUPS_1_3 = range(1, 15)  # BBOB groups 1-3: separable, low/moderate and high conditioning
+UNIMODAL = (1, 2, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14)  # groups 1-3 without the Rastrigins F3, F4
+# What a miss on these functions most likely comes from (reasoned from the functions'
+# definitions, not tested separately here).
+WHY = {
+    6: "F6 (attractive sector) is 100 times steeper on one side of the optimum in every coordinate: a "
+    "quadratic model, symmetric by construction, puts its optimum on the wrong side, and the mean overshoots.",
+    7: "F7 (step ellipsoid) is piecewise constant: a least squares quadratic sees plateaus, and ranks tie.",
+    12: "F12 (bent cigar) has a condition number of 1e6: the full-quadratic fit needs many samples per "
+    "update in the whitened frame before it resolves the thin direction.",
+    13: "F13 (sharp ridge) is not differentiable along the ridge: the quadratic model fits the cone poorly.",
+}
 
 # The thesis's MORE (SPEC §4: epsilon 0.5, gamma 0.99) with h0 far below any entropy these
 # runs reach: the library default h0 = -75 alone would stop d = 10 short of 1e-8.
@@ -198,13 +209,13 @@ def write_page(runs: list, out: Path, command: str, args) -> None:
         "",
         f"- Functions of pycma's `cma.bbobbenchmarks` (the BBOB noiseless suite), instances "
         f"{', '.join(map(str, args.instances))}. Noiseless: F1-F24 in d = {', '.join(map(str, args.multimodal_dims))}, "
-        f"the unimodal F1-F14 in d = {', '.join(str(d) for d in dims_c if d not in args.multimodal_dims)} "
-        "(the multimodal ones there did not fit the time this run had). With additive Gaussian noise of std "
+        f"F1-F14 (BBOB groups 1-3) in d = {', '.join(str(d) for d in dims_c if d not in args.multimodal_dims)} "
+        "(F15-F24 there did not fit the time this run had). With additive Gaussian noise of std "
         f"{args.noise} on every evaluation: F{args.noisy_functions[0]}-F{args.noisy_functions[-1]} in d = "
         f"{', '.join(map(str, dims_n))}.",
         f"- Budget {args.budget_per_dim} x d evaluations per run; every algorithm starts from the same "
         "x0 ~ U[-4, 4]^d (seeded per function, dimension and instance) with sigma0 = 2; a run stops at "
-        "precision 1e-8.",
+        "precision 1e-8. MORE's runtime counts its whole last population; CMA-ES's the evaluation that hit.",
         f"- {', '.join(args.restricted) or 'No algorithm'} ran only noiseless on F1-F14 in d = {args.dims[0]} "
         "(the time this run had).",
         "- Noiseless: the best evaluated precision f(x) - f_opt (COCO's measure). Noisy: the noise-free "
@@ -247,7 +258,15 @@ def write_page(runs: list, out: Path, command: str, args) -> None:
             lines.append(f"| F{fid} | " + " | ".join(cells) + " |")
         lines.append("")
     # Target 1: unimodal functions, the best MORE option set against CMA-ES.
-    lines += ["## Target: unimodal functions (F1-F14), the best MORE option set <= 1.5 x CMA-ES", ""]
+    lines += [
+        "## Target: unimodal functions, the best MORE option set <= 1.5 x CMA-ES",
+        "",
+        "Unimodal: F1, F2, F5-F14 (BBOB groups 1-3 without the Rastrigin functions F3, F4). Per (function, "
+        "dimension) pair the median evaluations to 1e-8 of the MORE set must be at most 1.5 times CMA-ES's; a "
+        "pair where only MORE reaches 1e-8 counts as met, one where only CMA-ES does as missed, one where "
+        "neither does as missed.",
+        "",
+    ]
     verdicts = {}
     for a in more_sets:
         met, rows = 0, []
@@ -263,7 +282,7 @@ def write_page(runs: list, out: Path, command: str, args) -> None:
                 elif math.isfinite(t_m):
                     ratio, ok = 0.0, True  # CMA-ES missed 1e-8, MORE did not
                 else:
-                    ratio, ok = math.inf, not math.isfinite(t_c) and False
+                    ratio, ok = math.inf, False
                 met += ok
                 rows.append((d, fid, t_m, t_c, ratio, ok))
         verdicts[a] = (met, rows)
@@ -277,11 +296,17 @@ def write_page(runs: list, out: Path, command: str, args) -> None:
         "| d | F | MORE evals | CMA-ES evals | ratio |",
         "|---|---|---|---|---|",
     ]
+    missed = set()
     for d, fid, t_m, t_c, ratio, ok in rows:
         if not ok:
+            missed.add(fid)
             r = "MORE missed 1e-8" if not math.isfinite(t_m) else f"{ratio:.2f}x"
             lines.append(f"| {d} | F{fid} | {_fmt(t_m)} | {_fmt(t_c)} | {r} |")
-    lines.append("")
+    met_rows = [(d, fid, ratio) for d, fid, _, _, ratio, ok in rows if ok and ratio > 0]
+    if met_rows:
+        lines += ["", "Ratios where met (MORE / CMA-ES): "
+                  + ", ".join(f"F{fid} d={d} {ratio:.2f}" for d, fid, ratio in met_rows) + "."]  # fmt: skip
+    lines += ["", *[f"- {WHY[f]}" for f in sorted(missed) if f in WHY], ""]
     if noisy:
         lines += [
             f"## Noisy (additive N(0, {args.noise}^2)): precision of the mean at the end of the budget",
@@ -348,8 +373,8 @@ def main(argv=None) -> None:
     done = {(r["alg"], r["fid"], r["dim"], r["inst"], r["noise"], r["budget"]) for r in runs}
     jobs = [(a, f, d, i, 0.0) for d in args.dims for f in args.functions for i in args.instances
             for a in args.algorithms if (a != "lq-CMA-ES" or d in args.lq_dims)
-            and (f in UNIMODAL or d in args.multimodal_dims)
-            and (a not in args.restricted or (d == args.dims[0] and f in UNIMODAL))]  # fmt: skip
+            and (f in GROUPS_1_3 or d in args.multimodal_dims)
+            and (a not in args.restricted or (d == args.dims[0] and f in GROUPS_1_3))]  # fmt: skip
     jobs += [(a, f, d, i, args.noise) for d in args.noisy_dims for f in args.noisy_functions
              for i in args.instances for a in args.noisy_algorithms if a not in args.restricted]  # fmt: skip
     if not args.report_only:
