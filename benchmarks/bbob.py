@@ -33,8 +33,8 @@ from replan_torch.blackbox import MOREOptimizer  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 TARGETS = 10.0 ** np.arange(2.0, -8.01, -0.2)  # COCO's 51 precision targets, 1e2 .. 1e-8
 FINAL = 1e-8
-GROUPS_1_3 = range(1, 15)  # BBOB groups 1-3: separable, low/moderate and high conditioning
-UNIMODAL = (1, 2, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14)  # groups 1-3 without the Rastrigins F3, F4
+# BBOB groups 1-3 (separable, low/moderate and high conditioning) without the Rastrigins F3, F4
+UNIMODAL = (1, 2, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14)
 # What a miss on these functions most likely comes from (reasoned from the functions'
 # definitions, not tested separately here).
 WHY = {
@@ -167,6 +167,10 @@ def _median(values) -> float:
     return float(np.median(values))  # inf where more than half the runs failed
 
 
+def _fids(fids) -> str:
+    return ", ".join(f"F{f}" for f in fids)
+
+
 def _fmt(x: float) -> str:
     return "∞" if not math.isfinite(x) else f"{x:.0f}"
 
@@ -208,15 +212,16 @@ def write_page(runs: list, out: Path, command: str, args) -> None:
         "## Protocol",
         "",
         f"- Functions of pycma's `cma.bbobbenchmarks` (the BBOB noiseless suite), instances "
-        f"{', '.join(map(str, args.instances))}. Noiseless: F1-F24 in d = {', '.join(map(str, args.multimodal_dims))}, "
-        f"F1-F14 (BBOB groups 1-3) in d = {', '.join(str(d) for d in dims_c if d not in args.multimodal_dims)} "
-        "(F15-F24 there did not fit the time this run had). With additive Gaussian noise of std "
-        f"{args.noise} on every evaluation: F{args.noisy_functions[0]}-F{args.noisy_functions[-1]} in d = "
-        f"{', '.join(map(str, dims_n))}.",
+        f"{', '.join(map(str, args.instances))}. Noiseless: {_fids(args.functions)} in d = "
+        f"{', '.join(map(str, args.multimodal_dims))}; the unimodal {_fids(UNIMODAL)} in d = "
+        f"{', '.join(str(d) for d in dims_c if d not in args.multimodal_dims)}. With additive Gaussian noise of "
+        f"std {args.noise} on every evaluation: {_fids(args.noisy_functions)} in d = {', '.join(map(str, dims_n))}. "
+        "The rest of F1-F24 did not fit the time this run had (about 20 minutes of a shared 2-core machine).",
         f"- Budget {args.budget_per_dim} x d evaluations per run; every algorithm starts from the same "
         "x0 ~ U[-4, 4]^d (seeded per function, dimension and instance) with sigma0 = 2; a run stops at "
         "precision 1e-8. MORE's runtime counts its whole last population; CMA-ES's the evaluation that hit.",
-        f"- {', '.join(args.restricted) or 'No algorithm'} ran only noiseless on F1-F14 in d = {args.dims[0]} "
+        f"- {', '.join(args.restricted) or 'No algorithm'} ran only noiseless on the unimodal functions in d = "
+        f"{args.dims[0]} "
         "(the time this run had).",
         "- Noiseless: the best evaluated precision f(x) - f_opt (COCO's measure). Noisy: the noise-free "
         "precision of the search distribution's mean (the recommendation), after each update.",
@@ -351,10 +356,10 @@ def main(argv=None) -> None:
     p.add_argument("--noisy-dims", type=int, nargs="*", default=[5], help="dimensions of the noisy runs")
     p.add_argument("--functions", type=int, nargs="+", default=list(range(1, 25)))
     p.add_argument("--multimodal-dims", type=int, nargs="*", default=[5],
-                   help="noiseless dimensions that also run F15-F24 (the others: F1-F14 only)")  # fmt: skip
+                   help="noiseless dimensions that run all --functions (the others: the unimodal ones)")  # fmt: skip
     p.add_argument("--restricted", nargs="*", default=["MORE all options"], choices=ALGORITHMS,
-                   help="algorithms run only noiseless on F1-F14 in the first of --dims (time)")  # fmt: skip
-    p.add_argument("--noisy-functions", type=int, nargs="+", default=list(range(1, 15)))
+                   help="algorithms run only noiseless on the unimodal functions in the first of --dims (time)")  # fmt: skip
+    p.add_argument("--noisy-functions", type=int, nargs="+", default=list(UNIMODAL))
     p.add_argument("--instances", type=int, nargs="+", default=[1, 2, 3])
     p.add_argument("--budget-per-dim", type=int, default=500)
     p.add_argument("--lq-dims", type=int, nargs="*", default=[5],
@@ -373,8 +378,8 @@ def main(argv=None) -> None:
     done = {(r["alg"], r["fid"], r["dim"], r["inst"], r["noise"], r["budget"]) for r in runs}
     jobs = [(a, f, d, i, 0.0) for d in args.dims for f in args.functions for i in args.instances
             for a in args.algorithms if (a != "lq-CMA-ES" or d in args.lq_dims)
-            and (f in GROUPS_1_3 or d in args.multimodal_dims)
-            and (a not in args.restricted or (d == args.dims[0] and f in GROUPS_1_3))]  # fmt: skip
+            and (f in UNIMODAL or d in args.multimodal_dims)
+            and (a not in args.restricted or (d == args.dims[0] and f in UNIMODAL))]  # fmt: skip
     jobs += [(a, f, d, i, args.noise) for d in args.noisy_dims for f in args.noisy_functions
              for i in args.instances for a in args.noisy_algorithms if a not in args.restricted]  # fmt: skip
     if not args.report_only:
