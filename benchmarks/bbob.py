@@ -358,7 +358,7 @@ def main(argv=None) -> None:
     p.add_argument("--multimodal-dims", type=int, nargs="*", default=[5],
                    help="noiseless dimensions that run all --functions (the others: the unimodal ones)")  # fmt: skip
     p.add_argument("--restricted", nargs="*", default=["MORE all options"], choices=ALGORITHMS,
-                   help="algorithms run only noiseless on the unimodal functions in the first of --dims (time)")  # fmt: skip
+                   help="algorithms run only noiseless, unimodal, in the first of --dims (time)")  # fmt: skip
     p.add_argument("--noisy-functions", type=int, nargs="+", default=list(UNIMODAL))
     p.add_argument("--instances", type=int, nargs="+", default=[1, 2, 3])
     p.add_argument("--budget-per-dim", type=int, default=500)
