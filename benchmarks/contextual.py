@@ -43,7 +43,7 @@ SETS = {
         model_prior=0.1,
     ),
 }
-TARGETS = {"quadratic": 1e-6, "rastrigin": 1e-3}
+TARGETS = {"quadratic": 1e-6, "rastrigin": 0.1}  # Rastrigin: below 0.1, the global basin
 
 
 class Task:
