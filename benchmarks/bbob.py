@@ -38,6 +38,9 @@ UNIMODAL = (1, 2, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14)
 # What a miss on these functions most likely comes from (reasoned from the functions'
 # definitions, not tested separately here).
 WHY = {
+    5: "F5 (linear slope) is solved once the mean reaches the boundary: each MORE update moves the mean by at "
+    "most sqrt(2 epsilon) standard deviations and the path raises the entropy only gradually (capped at half "
+    "the covariance KL budget per update), while CMA-ES's step size grows geometrically.",
     6: "F6 (attractive sector) is 100 times steeper on one side of the optimum in every coordinate: a "
     "quadratic model, symmetric by construction, puts its optimum on the wrong side, and the mean overshoots.",
     7: "F7 (step ellipsoid) is piecewise constant: a least squares quadratic sees plateaus, and ranks tie.",
@@ -133,8 +136,19 @@ def one_run(alg, fid, dim, inst, budget, noise) -> dict:
         trace = run_more(MORE_SETS[alg], f, x0, 2.0, budget, noise, rng, seed)
     else:
         trace = run_cma(f, x0, 2.0, budget, noise, rng, seed, lq=alg == "lq-CMA-ES")
-    return dict(alg=alg, fid=fid, dim=dim, inst=inst, noise=noise, budget=budget, trace=trace,
+    return dict(alg=alg, fid=fid, dim=dim, inst=inst, noise=noise, budget=budget, trace=compact(trace),
                 cpu_s=time.process_time() - t0)  # fmt: skip
+
+
+def compact(trace) -> list:
+    """The points of a trace where the best precision so far improved (and the last one): all
+    that the runtimes and the best precision need."""
+    out, best = [], math.inf
+    for k, (n, prec) in enumerate(trace):
+        if prec < best or k == len(trace) - 1:
+            out.append((n, prec))
+            best = min(best, prec)
+    return out
 
 
 def runtime(trace, target) -> float:
@@ -152,10 +166,11 @@ def best_precision(trace) -> float:
 # --- the page ---------------------------------------------------------------------------------
 def ecdf(runs, dim, algs) -> dict:
     """Share of (function, instance, target) pairs reached against evaluations / d."""
-    grid = np.logspace(0, math.log10(max(r["budget"] for r in runs) / dim), 60)
+    here = [r for r in runs if r["dim"] == dim]
+    grid = np.logspace(0, math.log10(max(r["budget"] for r in here) / dim), 60)
     out = {}
     for alg in algs:
-        mine = [r for r in runs if r["alg"] == alg and r["dim"] == dim]
+        mine = [r for r in here if r["alg"] == alg]
         if not mine:
             continue
         times = np.array([[runtime(r["trace"], t) / dim for t in TARGETS] for r in mine])
@@ -185,16 +200,23 @@ def write_page(runs: list, out: Path, command: str, args) -> None:
     noisy = [r for r in runs if r["noise"] > 0]
     dims_c = sorted({r["dim"] for r in clean})
     dims_n = sorted({r["dim"] for r in noisy})
-    panels = [("noiseless", d, clean) for d in dims_c] + [("noisy", d, noisy) for d in dims_n]
-    fig, axes = plt.subplots(1, len(panels), figsize=(5 * len(panels), 4), squeeze=False)
+    # A panel shows the algorithms that ran all of its functions, so that every curve counts the
+    # same (function, instance, target) triples; d = 5 gets a unimodal panel with every set.
+    panels = [("noiseless", d, clean) for d in dims_c]
+    if dims_c:
+        panels.insert(1, ("noiseless, unimodal", dims_c[0], [r for r in clean if r["fid"] in UNIMODAL]))
+    panels += [("noisy", d, noisy) for d in dims_n]
+    colours = {a: f"C{k}" for k, a in enumerate(ALGORITHMS)}
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.6 * len(panels), 4), squeeze=False)
     for ax, (kind, d, rs) in zip(axes[0], panels, strict=True):
-        for alg, (x, y) in ecdf(rs, d, ALGORITHMS).items():
-            ax.step(x, y, where="post", label=alg)
-        ax.set(xscale="log", xlabel="evaluations / d", ylabel="share of (f, instance, target)", ylim=(0, 1))
         fids = sorted({r["fid"] for r in rs if r["dim"] == d})
-        ax.set_title(f"{kind}, d = {d}, F{fids[0]}-F{fids[-1]}")
+        complete = [a for a in ALGORITHMS if {r["fid"] for r in rs if (r["alg"], r["dim"]) == (a, d)} == set(fids)]
+        for alg, (x, y) in ecdf(rs, d, complete).items():
+            ax.step(x, y, where="post", label=alg, color=colours[alg])
+        ax.set(xscale="log", xlabel="evaluations / d", ylabel="share of (f, instance, target)", ylim=(0, 1))
+        ax.set_title(f"{kind}, d = {d}, {len(fids)} functions", fontsize=10)
         ax.grid(alpha=0.3)
-    axes[0][0].legend(fontsize=8, loc="upper left")
+        ax.legend(fontsize=7, loc="upper left")
     fig.tight_layout()
     fig.savefig(out / "bbob_ecdf.png", dpi=110)
     plt.close(fig)
@@ -277,9 +299,10 @@ def write_page(runs: list, out: Path, command: str, args) -> None:
         met, rows = 0, []
         for d in dims_c:
             for fid in sorted({r["fid"] for r in clean if r["dim"] == d and r["fid"] in UNIMODAL}):
-                t_m = _median(
-                    [runtime(r["trace"], FINAL) for r in clean if (r["alg"], r["dim"], r["fid"]) == (a, d, fid)]
-                )
+                mine = [runtime(r["trace"], FINAL) for r in clean if (r["alg"], r["dim"], r["fid"]) == (a, d, fid)]
+                if not mine:  # a restricted set did not run this pair
+                    continue
+                t_m = _median(mine)
                 t_c = _median([runtime(r["trace"], FINAL) for r in clean
                                if (r["alg"], r["dim"], r["fid"]) == ("CMA-ES", d, fid)])  # fmt: skip
                 if math.isfinite(t_m) and math.isfinite(t_c):
@@ -291,12 +314,15 @@ def write_page(runs: list, out: Path, command: str, args) -> None:
                 met += ok
                 rows.append((d, fid, t_m, t_c, ratio, ok))
         verdicts[a] = (met, rows)
-    best = max(more_sets, key=lambda a: verdicts[a][0])
+    # Only a set that ran every pair can be the best; a restricted one is reported beside it.
+    full = [a for a in more_sets if len(verdicts[a][1]) == max(len(v[1]) for v in verdicts.values())]
+    best = max(full, key=lambda a: verdicts[a][0])
     met, rows = verdicts[best]
     lines += [
         "Met on "
         + ", ".join(f"{a}: {verdicts[a][0]}/{len(verdicts[a][1])}" for a in more_sets)
-        + f" (function, dimension) pairs. The best set is **{best}**; its misses:",
+        + f" (function, dimension) pairs. The best set that ran every pair is **{best}**: the target is "
+        + ("met on all of them." if met == len(rows) else f"missed on {len(rows) - met} of {len(rows)}:"),
         "",
         "| d | F | MORE evals | CMA-ES evals | ratio |",
         "|---|---|---|---|---|",
@@ -311,6 +337,10 @@ def write_page(runs: list, out: Path, command: str, args) -> None:
     if met_rows:
         lines += ["", "Ratios where met (MORE / CMA-ES): "
                   + ", ".join(f"F{fid} d={d} {ratio:.2f}" for d, fid, ratio in met_rows) + "."]  # fmt: skip
+    only = [(d, fid) for d, fid, _, _, ratio, ok in rows if ok and ratio == 0]
+    if only:
+        lines += ["", "Only MORE reached 1e-8 (CMA-ES did not within the budget): "
+                  + ", ".join(f"F{fid} d={d}" for d, fid in only) + "."]  # fmt: skip
     lines += ["", *[f"- {WHY[f]}" for f in sorted(missed) if f in WHY], ""]
     if noisy:
         lines += [
@@ -375,6 +405,7 @@ def main(argv=None) -> None:
     args.out.mkdir(parents=True, exist_ok=True)
     store = args.out / "bbob_runs.json"
     runs = json.loads(store.read_text()) if store.exists() else []
+    runs = [dict(r, trace=compact(r["trace"])) for r in runs]
     done = {(r["alg"], r["fid"], r["dim"], r["inst"], r["noise"], r["budget"]) for r in runs}
     jobs = [(a, f, d, i, 0.0) for d in args.dims for f in args.functions for i in args.instances
             for a in args.algorithms if (a != "lq-CMA-ES" or d in args.lq_dims)
@@ -395,7 +426,9 @@ def main(argv=None) -> None:
                   flush=True)  # fmt: skip
     wanted = {(a, f, d, i, n, args.budget_per_dim * d) for a, f, d, i, n in jobs}
     runs = [r for r in runs if (r["alg"], r["fid"], r["dim"], r["inst"], r["noise"], r["budget"]) in wanted]
-    command = "python benchmarks/bbob.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    store.write_text(json.dumps(runs))  # only the runs of this command, compacted
+    words = [w for w in (argv if argv is not None else sys.argv[1:]) if w != "--report-only"]
+    command = "python benchmarks/bbob.py " + " ".join(words)
     write_page(runs, args.out, command.strip(), args)
 
 
