@@ -36,7 +36,7 @@ class MOREOptimizer:
         >>> opt = MOREOptimizer(torch.ones(3), sigma0=1.0, seed=0, epsilon=0.5, gamma=0.99)
         >>> for _ in range(60):
         ...     x = opt.ask()
-        ...     opt.tell(x, (x**2).sum(-1))
+        ...     info = opt.tell(x, (x**2).sum(-1))
         >>> bool((opt.mean**2).sum() < 1e-3)
         True
     """
