@@ -19,8 +19,13 @@ def _modules():
                 yield info.name
 
 
-@pytest.mark.parametrize("name", sorted(_modules()))
+# Imported when the tests are collected: some packages set process-wide variables on import
+# (gymnasium: PYGAME_HIDE_SUPPORT_PROMPT), which the isolation fixture would blame on a test.
+MODULES = {name: importlib.import_module(name) for name in sorted(_modules())}
+
+
+@pytest.mark.parametrize("name", list(MODULES))
 def test_docstring_examples(name):
-    module = importlib.import_module(name)
+    module = MODULES[name]
     result = doctest.testmod(module, optionflags=doctest.ELLIPSIS | doctest.NORMALIZE_WHITESPACE, verbose=False)
     assert result.failed == 0, f"{result.failed} of {result.attempted} docstring examples of {name} failed"

@@ -1,0 +1,436 @@
+"""BBOB F1-F24: MORE (the thesis's and with the 2024 options) vs CMA-ES and lq-CMA-ES.
+
+    python benchmarks/bbob.py --out docs/results        # writes bbob.md, bbob_ecdf.png, bbob_runs.json
+
+Every algorithm starts from the same ``x0 ~ U[-4, 4]^d`` (seeded by the instance) with
+``sigma0 = 2`` and gets the same number of objective evaluations. Noiseless runs record the
+best evaluated precision ``f(x) - f_opt`` (as COCO does); noisy runs (additive Gaussian
+noise on every evaluation) record the noise-free precision of the search distribution's
+mean, the algorithm's recommendation, which costs no evaluation. A run stops at precision
+``1e-8`` or when the budget is spent. Runs are stored in ``bbob_runs.json`` as they finish,
+and a second call with the same options resumes; ``--report-only`` rewrites the page.
+Needs ``pip install cma`` (pycma 4.x: ``cma.bbobbenchmarks``, ``cma.fitness_models``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from replan_torch.blackbox import MOREOptimizer  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+TARGETS = 10.0 ** np.arange(2.0, -8.01, -0.2)  # COCO's 51 precision targets, 1e2 .. 1e-8
+FINAL = 1e-8
+# BBOB groups 1-3 (separable, low/moderate and high conditioning) without the Rastrigins F3, F4
+UNIMODAL = (1, 2, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14)
+# What a miss on these functions most likely comes from (reasoned from the functions'
+# definitions, not tested separately here).
+WHY = {
+    5: "F5 (linear slope) is solved once the mean reaches the boundary: each MORE update moves the mean by at "
+    "most sqrt(2 epsilon) standard deviations and the path raises the entropy only gradually (capped at half "
+    "the covariance KL budget per update), while CMA-ES's step size grows geometrically.",
+    6: "F6 (attractive sector) is 100 times steeper on one side of the optimum in every coordinate: a "
+    "quadratic model, symmetric by construction, puts its optimum on the wrong side, and the mean overshoots.",
+    7: "F7 (step ellipsoid) is piecewise constant: a least squares quadratic sees plateaus, and ranks tie.",
+    12: "F12 (bent cigar) has a condition number of 1e6: the full-quadratic fit needs many samples per "
+    "update in the whitened frame before it resolves the thin direction.",
+    13: "F13 (sharp ridge) is not differentiable along the ridge: the quadratic model fits the cone poorly.",
+}
+
+# The thesis's MORE (SPEC §4: epsilon 0.5, gamma 0.99) with h0 far below any entropy these
+# runs reach: the library default h0 = -75 alone would stop d = 10 short of 1e-8.
+MORE_SETS = {
+    "MORE thesis": dict(epsilon=0.5, gamma=0.99, h0=-300.0),
+    "MORE path": dict(epsilon=0.5, entropy_control="path"),
+    "MORE all options": dict(
+        epsilon_mean=0.5,
+        epsilon_cov=0.1,
+        entropy_control="path",
+        return_transform="robust",
+        model_structure="auto",
+        model_prior=0.1,
+    ),
+}
+ALGORITHMS = [*MORE_SETS, "CMA-ES", "lq-CMA-ES"]
+
+
+def run_more(options: dict, f, x0, sigma0, budget, noise, rng, seed) -> list:
+    opt = MOREOptimizer(torch.as_tensor(x0), sigma0, seed=seed, **options)
+    trace, best = [], math.inf
+    while opt.n_evaluations < budget:
+        x = opt.ask()
+        values = f(x.numpy())
+        if noise > 0:
+            values = values + noise * rng.standard_normal(values.shape)
+        else:
+            best = min(best, float(values.min()))
+        opt.tell(x, torch.as_tensor(values))
+        prec = float(f(opt.mean.numpy()[None])[0]) if noise > 0 else best
+        trace.append((opt.n_evaluations, prec))
+        if prec <= FINAL or not bool(torch.isfinite(opt.covariance).all()):
+            break
+    return trace
+
+
+def run_cma(f, x0, sigma0, budget, noise, rng, seed, lq: bool) -> list:
+    import cma
+    import cma.fitness_models as fm
+
+    es = cma.CMAEvolutionStrategy(
+        x0, sigma0, {"verbose": -9, "seed": seed, "maxfevals": budget, "CMA_injections_threshold_keep_len": 1}
+    )
+    trace, state = [], {"n": 0, "best": math.inf}
+
+    def fitness(x):
+        value = float(f(np.asarray(x)[None])[0])
+        state["n"] += 1
+        if noise > 0:
+            return value + noise * float(rng.standard_normal())
+        state["best"] = min(state["best"], value)
+        if state["best"] <= FINAL and "hit" not in state:
+            state["hit"] = state["n"]
+        return value
+
+    surrogate = fm.SurrogatePopulation(fitness) if lq else None
+    while not es.stop() and state["n"] < budget:
+        X = es.ask()
+        es.tell(X, surrogate(X) if lq else [fitness(x) for x in X])
+        if lq:
+            es.inject([surrogate.model.xopt])
+        if noise > 0:
+            prec = float(f(np.asarray(es.mean)[None])[0])
+        else:
+            prec = state["best"]
+        # An evaluation inside the population may hit the target before the population ends.
+        trace.append((min(state["n"], state.get("hit", state["n"])), prec))
+        if prec <= FINAL:
+            break
+    return trace
+
+
+def one_run(alg, fid, dim, inst, budget, noise) -> dict:
+    import cma.bbobbenchmarks as bb
+
+    fun, fopt = bb.instantiate(fid, iinstance=inst)
+
+    def f(x):
+        return np.asarray(fun(x), dtype=float).reshape(-1) - fopt
+
+    seed = 1000 * fid + 10 * dim + inst
+    x0 = np.random.default_rng(seed).uniform(-4, 4, dim)
+    rng = np.random.default_rng(seed + 7)
+    t0 = time.process_time()
+    if alg in MORE_SETS:
+        trace = run_more(MORE_SETS[alg], f, x0, 2.0, budget, noise, rng, seed)
+    else:
+        trace = run_cma(f, x0, 2.0, budget, noise, rng, seed, lq=alg == "lq-CMA-ES")
+    return dict(alg=alg, fid=fid, dim=dim, inst=inst, noise=noise, budget=budget, trace=compact(trace),
+                cpu_s=time.process_time() - t0)  # fmt: skip
+
+
+def compact(trace) -> list:
+    """The points of a trace where the best precision so far improved (and the last one): all
+    that the runtimes and the best precision need."""
+    out, best = [], math.inf
+    for k, (n, prec) in enumerate(trace):
+        if prec < best or k == len(trace) - 1:
+            out.append((n, prec))
+            best = min(best, prec)
+    return out
+
+
+def runtime(trace, target) -> float:
+    """Evaluations until the recorded precision first reaches ``target`` (inf: never)."""
+    for n, prec in trace:
+        if prec <= target:
+            return float(n)
+    return math.inf
+
+
+def best_precision(trace) -> float:
+    return min((p for _, p in trace), default=math.inf)
+
+
+# --- the page ---------------------------------------------------------------------------------
+def ecdf(runs, dim, algs) -> dict:
+    """Share of (function, instance, target) pairs reached against evaluations / d."""
+    here = [r for r in runs if r["dim"] == dim]
+    grid = np.logspace(0, math.log10(max(r["budget"] for r in here) / dim), 60)
+    out = {}
+    for alg in algs:
+        mine = [r for r in here if r["alg"] == alg]
+        if not mine:
+            continue
+        times = np.array([[runtime(r["trace"], t) / dim for t in TARGETS] for r in mine])
+        out[alg] = (grid, [(times <= x).mean() for x in grid])
+    return out
+
+
+def _median(values) -> float:
+    return float(np.median(values))  # inf where more than half the runs failed
+
+
+def _fids(fids) -> str:
+    return ", ".join(f"F{f}" for f in fids)
+
+
+def _fmt(x: float) -> str:
+    return "∞" if not math.isfinite(x) else f"{x:.0f}"
+
+
+def write_page(runs: list, out: Path, command: str, args) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    clean = [r for r in runs if r["noise"] == 0]
+    noisy = [r for r in runs if r["noise"] > 0]
+    dims_c = sorted({r["dim"] for r in clean})
+    dims_n = sorted({r["dim"] for r in noisy})
+    # A panel shows the algorithms that ran all of its functions, so that every curve counts the
+    # same (function, instance, target) triples; d = 5 gets a unimodal panel with every set.
+    panels = [("noiseless", d, clean) for d in dims_c]
+    if dims_c:
+        panels.insert(1, ("noiseless, unimodal", dims_c[0], [r for r in clean if r["fid"] in UNIMODAL]))
+    panels += [("noisy", d, noisy) for d in dims_n]
+    colours = {a: f"C{k}" for k, a in enumerate(ALGORITHMS)}
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.6 * len(panels), 4), squeeze=False)
+    for ax, (kind, d, rs) in zip(axes[0], panels, strict=True):
+        fids = sorted({r["fid"] for r in rs if r["dim"] == d})
+        complete = [a for a in ALGORITHMS if {r["fid"] for r in rs if (r["alg"], r["dim"]) == (a, d)} == set(fids)]
+        for alg, (x, y) in ecdf(rs, d, complete).items():
+            ax.step(x, y, where="post", label=alg, color=colours[alg])
+        ax.set(xscale="log", xlabel="evaluations / d", ylabel="share of (f, instance, target)", ylim=(0, 1))
+        ax.set_title(f"{kind}, d = {d}, {len(fids)} functions", fontsize=10)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, loc="upper left")
+    fig.tight_layout()
+    fig.savefig(out / "bbob_ecdf.png", dpi=110)
+    plt.close(fig)
+
+    algs = [a for a in ALGORITHMS if any(r["alg"] == a for r in runs)]
+    more_sets = [a for a in algs if a in MORE_SETS]
+    cpu = {a: sum(r["cpu_s"] for r in runs if r["alg"] == a) for a in algs}
+    lines = [
+        "# BBOB: MORE vs CMA-ES",
+        "",
+        "Generated by `benchmarks/bbob.py` from the run",
+        "",
+        f"    {command}",
+        "",
+        "## Protocol",
+        "",
+        f"- Functions of pycma's `cma.bbobbenchmarks` (the BBOB noiseless suite), instances "
+        f"{', '.join(map(str, args.instances))}. Noiseless: {_fids(args.functions)} in d = "
+        f"{', '.join(map(str, args.multimodal_dims))}; the unimodal {_fids(UNIMODAL)} in d = "
+        f"{', '.join(str(d) for d in dims_c if d not in args.multimodal_dims)}. With additive Gaussian noise of "
+        f"std {args.noise} on every evaluation: {_fids(args.noisy_functions)} in d = {', '.join(map(str, dims_n))}. "
+        "The rest of F1-F24 did not fit the time this run had (about 20 minutes of a shared 2-core machine).",
+        f"- Budget {args.budget_per_dim} x d evaluations per run; every algorithm starts from the same "
+        "x0 ~ U[-4, 4]^d (seeded per function, dimension and instance) with sigma0 = 2; a run stops at "
+        "precision 1e-8. MORE's runtime counts its whole last population; CMA-ES's the evaluation that hit.",
+        f"- {', '.join(args.restricted) or 'No algorithm'} ran only noiseless on the unimodal functions in d = "
+        f"{args.dims[0]} "
+        "(the time this run had).",
+        "- Noiseless: the best evaluated precision f(x) - f_opt (COCO's measure). Noisy: the noise-free "
+        "precision of the search distribution's mean (the recommendation), after each update.",
+        "- MORE: `replan_torch.blackbox.MOREOptimizer` (a `ReplanningPolicy` with no context and one "
+        "planning step, updated by `replan_torch.MORE`), 4 + floor(3 ln d) samples per update (CMA-ES's "
+        "population size), the last 1.5 x (1 + d (d + 3) / 2) samples kept for the model fit.",
+        *[f"  - {a}: `{MORE_SETS[a]}`" for a in more_sets],
+        "- CMA-ES: pycma `CMAEvolutionStrategy` with its defaults. lq-CMA-ES: the same with "
+        "`cma.fitness_models.SurrogatePopulation` and the model optimum injected, as in pycma's docs; "
+        f"run in d = {', '.join(map(str, args.lq_dims))} only (its pure-Python model costs ~10 ms per "
+        "evaluation in d = 10).",
+        "- Runtime-to-target ECDF: for the 51 targets 1e2 .. 1e-8 (COCO's), the share of "
+        "(function, instance, target) triples reached within the evaluations on the x axis.",
+        f"- CPU seconds of the whole run: {', '.join(f'{a} {cpu[a]:.0f}' for a in algs)} "
+        f"({platform.processor() or platform.machine()}, torch threads 1).",
+        "",
+        "![ECDF](bbob_ecdf.png)",
+        "",
+    ]
+    for d in dims_c:
+        lines += [
+            f"## Noiseless, d = {d}: evaluations to precision 1e-8",
+            "",
+            "Median over instances (∞: more than half the runs missed 1e-8 within the budget); in "
+            "brackets the number of instances that reached it.",
+            "",
+            "| F | " + " | ".join(algs) + " |",
+            "|---|" + "---|" * len(algs),
+        ]
+        for fid in sorted({r["fid"] for r in clean if r["dim"] == d}):
+            cells = []
+            for a in algs:
+                rs = [r for r in clean if r["alg"] == a and r["dim"] == d and r["fid"] == fid]
+                if not rs:
+                    cells.append("")
+                    continue
+                t = [runtime(r["trace"], FINAL) for r in rs]
+                cells.append(f"{_fmt(_median(t))} ({sum(math.isfinite(x) for x in t)}/{len(t)})")
+            lines.append(f"| F{fid} | " + " | ".join(cells) + " |")
+        lines.append("")
+    # Target 1: unimodal functions, the best MORE option set against CMA-ES.
+    lines += [
+        "## Target: unimodal functions, the best MORE option set <= 1.5 x CMA-ES",
+        "",
+        "Unimodal: F1, F2, F5-F14 (BBOB groups 1-3 without the Rastrigin functions F3, F4). Per (function, "
+        "dimension) pair the median evaluations to 1e-8 of the MORE set must be at most 1.5 times CMA-ES's; a "
+        "pair where only MORE reaches 1e-8 counts as met, one where only CMA-ES does as missed, one where "
+        "neither does as missed.",
+        "",
+    ]
+    verdicts = {}
+    for a in more_sets:
+        met, rows = 0, []
+        for d in dims_c:
+            for fid in sorted({r["fid"] for r in clean if r["dim"] == d and r["fid"] in UNIMODAL}):
+                mine = [runtime(r["trace"], FINAL) for r in clean if (r["alg"], r["dim"], r["fid"]) == (a, d, fid)]
+                if not mine:  # a restricted set did not run this pair
+                    continue
+                t_m = _median(mine)
+                t_c = _median([runtime(r["trace"], FINAL) for r in clean
+                               if (r["alg"], r["dim"], r["fid"]) == ("CMA-ES", d, fid)])  # fmt: skip
+                if math.isfinite(t_m) and math.isfinite(t_c):
+                    ratio, ok = t_m / t_c, t_m <= 1.5 * t_c
+                elif math.isfinite(t_m):
+                    ratio, ok = 0.0, True  # CMA-ES missed 1e-8, MORE did not
+                else:
+                    ratio, ok = math.inf, False
+                met += ok
+                rows.append((d, fid, t_m, t_c, ratio, ok))
+        verdicts[a] = (met, rows)
+    # Only a set that ran every pair can be the best; a restricted one is reported beside it.
+    full = [a for a in more_sets if len(verdicts[a][1]) == max(len(v[1]) for v in verdicts.values())]
+    best = max(full, key=lambda a: verdicts[a][0])
+    met, rows = verdicts[best]
+    lines += [
+        "Met on "
+        + ", ".join(f"{a}: {verdicts[a][0]}/{len(verdicts[a][1])}" for a in more_sets)
+        + f" (function, dimension) pairs. The best set that ran every pair is **{best}**: the target is "
+        + ("met on all of them." if met == len(rows) else f"missed on {len(rows) - met} of {len(rows)}:"),
+        "",
+        "| d | F | MORE evals | CMA-ES evals | ratio |",
+        "|---|---|---|---|---|",
+    ]
+    missed = set()
+    for d, fid, t_m, t_c, ratio, ok in rows:
+        if not ok:
+            missed.add(fid)
+            r = "MORE missed 1e-8" if not math.isfinite(t_m) else f"{ratio:.2f}x"
+            lines.append(f"| {d} | F{fid} | {_fmt(t_m)} | {_fmt(t_c)} | {r} |")
+    met_rows = [(d, fid, ratio) for d, fid, _, _, ratio, ok in rows if ok and ratio > 0]
+    if met_rows:
+        lines += ["", "Ratios where met (MORE / CMA-ES): "
+                  + ", ".join(f"F{fid} d={d} {ratio:.2f}" for d, fid, ratio in met_rows) + "."]  # fmt: skip
+    only = [(d, fid) for d, fid, _, _, ratio, ok in rows if ok and ratio == 0]
+    if only:
+        lines += ["", "Only MORE reached 1e-8 (CMA-ES did not within the budget): "
+                  + ", ".join(f"F{fid} d={d}" for d, fid in only) + "."]  # fmt: skip
+    lines += ["", *[f"- {WHY[f]}" for f in sorted(missed) if f in WHY], ""]
+    if noisy:
+        lines += [
+            f"## Noisy (additive N(0, {args.noise}^2)): precision of the mean at the end of the budget",
+            "",
+            "Median over instances of the best noise-free precision of the recommendation during the run; "
+            "bold: below CMA-ES's.",
+            "",
+        ]
+        n_algs = [a for a in algs if any(r["alg"] == a for r in noisy)]
+        for d in dims_n:
+            lines += [f"d = {d}:", "", "| F | " + " | ".join(n_algs) + " |", "|---|" + "---|" * len(n_algs)]
+            wins = {a: 0 for a in n_algs}
+            for fid in args.noisy_functions:
+                med = {}
+                for a in n_algs:
+                    rs = [r for r in noisy if (r["alg"], r["dim"], r["fid"]) == (a, d, fid)]
+                    med[a] = _median([best_precision(r["trace"]) for r in rs]) if rs else math.nan
+                cells = []
+                for a in n_algs:
+                    better = a != "CMA-ES" and med[a] < med.get("CMA-ES", math.nan)
+                    wins[a] += better
+                    cells.append(f"**{med[a]:.2g}**" if better else f"{med[a]:.2g}")
+                lines.append(f"| F{fid} | " + " | ".join(cells) + " |")
+            lines += [
+                "",
+                "Functions where the median precision is below CMA-ES's: "
+                + ", ".join(f"{a} {wins[a]}/{len(args.noisy_functions)}" for a in n_algs if a != "CMA-ES"),
+                "",
+            ]
+            areas = {a: float(np.mean(y)) for a, (_, y) in ecdf(noisy, d, n_algs).items()}
+            lines += [
+                "Area under the noisy ECDF (mean share reached over the log-spaced budget grid): "
+                + ", ".join(f"{a} {v:.3f}" for a, v in areas.items()),
+                "",
+            ]
+    (out / "bbob.md").write_text("\n".join(lines) + "\n")
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--dims", type=int, nargs="+", default=[5, 10], help="noiseless dimensions")
+    p.add_argument("--noisy-dims", type=int, nargs="*", default=[5], help="dimensions of the noisy runs")
+    p.add_argument("--functions", type=int, nargs="+", default=list(range(1, 25)))
+    p.add_argument("--multimodal-dims", type=int, nargs="*", default=[5],
+                   help="noiseless dimensions that run all --functions (the others: the unimodal ones)")  # fmt: skip
+    p.add_argument("--restricted", nargs="*", default=["MORE all options"], choices=ALGORITHMS,
+                   help="algorithms run only noiseless, unimodal, in the first of --dims (time)")  # fmt: skip
+    p.add_argument("--noisy-functions", type=int, nargs="+", default=list(UNIMODAL))
+    p.add_argument("--instances", type=int, nargs="+", default=[1, 2, 3])
+    p.add_argument("--budget-per-dim", type=int, default=500)
+    p.add_argument("--lq-dims", type=int, nargs="*", default=[5],
+                   help="dimensions lq-CMA-ES runs in (pure Python, ~10 ms per evaluation in d = 10)")  # fmt: skip
+    p.add_argument("--noise", type=float, default=0.1, help="std of the additive Gaussian noise")
+    p.add_argument("--algorithms", nargs="+", default=ALGORITHMS, choices=ALGORITHMS)
+    p.add_argument("--noisy-algorithms", nargs="+", default=[*MORE_SETS, "CMA-ES"], choices=ALGORITHMS)
+    p.add_argument("--out", type=Path, default=ROOT / "docs" / "results")
+    p.add_argument("--report-only", action="store_true", help="rewrite the page from bbob_runs.json")
+    args = p.parse_args(argv)
+    torch.set_num_threads(1)
+    logging.getLogger("torchrl").setLevel(logging.WARNING)
+    args.out.mkdir(parents=True, exist_ok=True)
+    store = args.out / "bbob_runs.json"
+    runs = json.loads(store.read_text()) if store.exists() else []
+    runs = [dict(r, trace=compact(r["trace"])) for r in runs]
+    done = {(r["alg"], r["fid"], r["dim"], r["inst"], r["noise"], r["budget"]) for r in runs}
+    jobs = [(a, f, d, i, 0.0) for d in args.dims for f in args.functions for i in args.instances
+            for a in args.algorithms if (a != "lq-CMA-ES" or d in args.lq_dims)
+            and (f in UNIMODAL or d in args.multimodal_dims)
+            and (a not in args.restricted or (d == args.dims[0] and f in UNIMODAL))]  # fmt: skip
+    jobs += [(a, f, d, i, args.noise) for d in args.noisy_dims for f in args.noisy_functions
+             for i in args.instances for a in args.noisy_algorithms if a not in args.restricted]  # fmt: skip
+    if not args.report_only:
+        for k, (alg, fid, dim, inst, noise) in enumerate(jobs):
+            budget = args.budget_per_dim * dim
+            if (alg, fid, dim, inst, noise, budget) in done:
+                continue
+            run = one_run(alg, fid, dim, inst, budget, noise)
+            runs.append(run)
+            store.write_text(json.dumps(runs))
+            print(f"[{k + 1}/{len(jobs)}] {alg} F{fid} d={dim} i={inst} noise={noise}: "
+                  f"{best_precision(run['trace']):.2e} after {run['trace'][-1][0]} evals, {run['cpu_s']:.1f} s",
+                  flush=True)  # fmt: skip
+    wanted = {(a, f, d, i, n, args.budget_per_dim * d) for a, f, d, i, n in jobs}
+    runs = [r for r in runs if (r["alg"], r["fid"], r["dim"], r["inst"], r["noise"], r["budget"]) in wanted]
+    store.write_text(json.dumps(runs))  # only the runs of this command, compacted
+    words = [w for w in (argv if argv is not None else sys.argv[1:]) if w != "--report-only"]
+    command = "python benchmarks/bbob.py " + " ".join(words)
+    write_page(runs, args.out, command.strip(), args)
+
+
+if __name__ == "__main__":
+    main()
