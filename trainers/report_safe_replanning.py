@@ -206,6 +206,9 @@ def page(run: Path, summary: dict, command: str, note: str, docs: Path) -> str:
     cut = "met" if ratio >= 5 else f"missed (by a factor {5 / ratio:.1f})"
     brake = cfgs["brake"]["eval"]
     bt, bz = compare(safe["torque_jump"], brake["torque_jump"])
+    goal, none = cfgs["goal"]["eval"], cfgs["none"]["eval"]
+    gt, gz = compare(goal["catch_rate"], box["catch_rate"])
+    spikes = box["torque_jump"]["mean"] / none["torque_jump"]["mean"]
     lines += [
         "",
         "Verdicts:",
@@ -215,6 +218,19 @@ def page(run: Path, summary: dict, command: str, note: str, docs: Path) -> str:
         f"episode ({box['torque_jump']['mean']:.3f} vs {safe['torque_jump']['mean']:.3f}), {worst:.1f}x in the "
         f"worst episode; the target is {cut}.",
         f"- What the braking rate limit alone does (same box, no safe DMP): torque jump safe DMP vs braking box {bt}.",
+        f"- Thesis §6, the box's cut makes torque spikes: its torque jump is {spikes:.1f}x the unbounded DMP's "
+        f"({box['torque_jump']['mean']:.3f} vs {none['torque_jump']['mean']:.3f}).",
+        f"- Thesis §6, clamping the goal reduces the replanning policy's influence: catch rate clamped goal vs "
+        f"box {gt} ({'lower' if gz < -2 else 'not clearly lower'}); its torque jumps are the smallest "
+        f"({goal['torque_jump']['mean']:.3f}).",
+        f"- Where the safe DMP's jumps come from: its command stays inside the box (limit "
+        f"{safe['limit_rate']['mean']:.2f}), yet the simulated joints reach the box in "
+        f"{safe['box_reached']['mean']:.0%} of the episodes (likely the servo's lag behind a command that "
+        "creeps up to the edge, so that the joint stops engage; not separated by an experiment here), against "
+        "the unbounded DMP's "
+        f"{none['torque_jump']['mean']:.3f} without stops; the unbounded DMP catches as often "
+        f"({compare(none['catch_rate'], box['catch_rate'])[0]} against the box) with joints "
+        f"{math.degrees(none['max_excursion']['mean']):.0f}° from the start.",
         "",
         f"The same throws under every bound: the first trial's mean policy of each bound on {PLOT_THROWS} throws, "
         f"joint {joint + 1} (the one the bounds move furthest): commanded (dashed) and simulated (solid) angle "
@@ -316,11 +332,14 @@ def reach_section(run: Path, summary: dict, docs: Path | None = None) -> list[st
     text, z = compare(safe["eval_return"], box["eval_return"], 2)
     ratio = box["eval"]["accel_jump"]["mean"] / safe["eval"]["accel_jump"]["mean"]
     free, zf = compare(safe["eval_return"], cfgs["none"]["eval_return"], 2)
+    left = cfgs["none"]["eval"]["band_reached"]["mean"]
     lines += [
         "",
         f"- The safe DMP against the band cut: mean-policy return {text} (within 2 s.e.: "
         f"{'yes' if abs(z) <= 2 else 'no'}); its largest acceleration jump {ratio:.1f}x smaller.",
-        f"- What staying near the first plan costs: safe DMP vs unbounded, return {free}",
+        f"- What staying near the first plan costs: safe DMP vs unbounded, return {free}; the unbounded "
+        f"policy leaves a {hc.band} rad band around its first plan in {left:.0%} of the episodes, so every "
+        "bound of this width takes away adaptation the task needs.",
         "",
     ]
     if docs is not None:
