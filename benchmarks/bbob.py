@@ -28,6 +28,8 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from _more_sets import ALL_OPTIONS, PATH, THESIS  # noqa: E402
+
 from replan_torch.blackbox import MOREOptimizer  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -49,20 +51,7 @@ WHY = {
     13: "F13 (sharp ridge) is not differentiable along the ridge: the quadratic model fits the cone poorly.",
 }
 
-# The thesis's MORE (SPEC §4: epsilon 0.5, gamma 0.99) with h0 far below any entropy these
-# runs reach: the library default h0 = -75 alone would stop d = 10 short of 1e-8.
-MORE_SETS = {
-    "MORE thesis": dict(epsilon=0.5, gamma=0.99, h0=-300.0),
-    "MORE path": dict(epsilon=0.5, entropy_control="path"),
-    "MORE all options": dict(
-        epsilon_mean=0.5,
-        epsilon_cov=0.1,
-        entropy_control="path",
-        return_transform="robust",
-        model_structure="auto",
-        model_prior=0.1,
-    ),
-}
+MORE_SETS = {"MORE thesis": THESIS, "MORE path": PATH, "MORE all options": ALL_OPTIONS}
 ALGORITHMS = [*MORE_SETS, "CMA-ES", "lq-CMA-ES"]
 
 

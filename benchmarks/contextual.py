@@ -26,22 +26,17 @@ from torch import Tensor
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from _more_sets import ALL_OPTIONS, PATH, THESIS  # noqa: E402
+
 from replan_torch import MORE, ReplanningPolicy  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 F64 = torch.float64
 SETS = {
-    "thesis": dict(epsilon=0.5, gamma=0.99, h0=-300.0),
+    "thesis": THESIS,
     "split": dict(epsilon_mean=0.5, epsilon_cov=0.1, gamma=0.99, h0=-300.0),
-    "path": dict(epsilon=0.5, entropy_control="path"),
-    "all options": dict(
-        epsilon_mean=0.5,
-        epsilon_cov=0.1,
-        entropy_control="path",
-        return_transform="robust",
-        model_structure="auto",
-        model_prior=0.1,
-    ),
+    "path": PATH,
+    "all options": ALL_OPTIONS,
 }
 TARGETS = {"quadratic": 1e-6, "rastrigin": 0.1}  # Rastrigin: below 0.1, the global basin
 
