@@ -79,3 +79,31 @@ def test_main_runs_a_tiny_experiment(tmp_path, capsys):
     main(["--only", "oracle", "--trials", "1", "--n-iterations", "3", "--workers", "1", "--out", str(tmp_path)])
     printed = capsys.readouterr().out
     assert "| perturbed/oracle | 1 |" in printed
+
+
+def _tiny(name, logger):
+    return TrialConfig(name=name, n_plans=2, n_iterations=3, n_samples=10, buffer_size=30, n_eval=10, logger=logger)
+
+
+def test_metrics_also_go_to_tensorboard(tmp_path):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    out = run_trial(_tiny("tb", "tensorboard"), tmp_path, progress=False)
+    events = list((tmp_path / "tensorboard").rglob("events.out.tfevents.*"))
+    assert events, "no TensorBoard event file"
+    acc = EventAccumulator(str(events[0].parent))
+    acc.Reload()
+    logged = [e.value for e in acc.Scalars("mean_return")]
+    assert logged == pytest.approx(out["history"]["mean_return"], rel=1e-6)
+    assert (tmp_path / "metrics" / "scalars" / "mean_return.csv").exists()  # the CSV files as always
+
+
+def test_metrics_also_go_to_wandb_offline(tmp_path, monkeypatch):
+    pytest.importorskip("wandb")
+    monkeypatch.setenv("WANDB_MODE", "offline")
+    monkeypatch.setenv("WANDB_SILENT", "true")
+    monkeypatch.setenv("WANDB_DIR", str(tmp_path))
+    monkeypatch.setenv("WANDB_SERVICE", "")  # wandb sets it for its service: removed again after the test
+    run_trial(_tiny("wb", "wandb"), tmp_path, progress=False)
+    runs = list(tmp_path.rglob("offline-run-*"))
+    assert runs and any(p.suffix == ".wandb" for r in runs for p in r.iterdir())

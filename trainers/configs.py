@@ -121,6 +121,13 @@ class TrialConfig:
     seed: int = _option(0, "seed of the trial (env, policy noise)", _integer(0))
     checkpoint_every: int = _option(50, "iterations between checkpoints", _integer(1), identity=False)
     sim_threads: int = _option(0, "MuJoCo threads per trial (0: cores / workers)", _integer(0), identity=False)
+    logger: str = _option(
+        "csv",
+        "where the metrics go besides the trial's CSV files: csv (nowhere else), tensorboard (the tensorboard "
+        "extra) or wandb (the wandb extra; WANDB_MODE=offline logs without an account)",
+        _choice("csv", "tensorboard", "wandb"),
+        identity=False,
+    )
     domain: str = _option(
         "pretrain",
         "ball catching domain: pretrain, deploy, or one part of the shift (deploy-thrower, -camera, -lag, "

@@ -156,6 +156,36 @@ def evaluate(policy: ReplanningPolicy, cfg: TrialConfig) -> dict[str, float]:
     return {"return": float(td["next", "reward"].sum((1, 2)).mean()), **outcomes(td)}
 
 
+def metric_loggers(cfg: TrialConfig, out_dir: Path) -> list:
+    """TorchRL loggers of a trial: the CSV files (always: resume trims them, the pages read
+    the checkpoints) and ``cfg.logger``'s TensorBoard or Weights & Biases run beside them."""
+    loggers = [CSVLogger(exp_name="metrics", log_dir=str(out_dir))]
+    name = f"{cfg.name}/seed{cfg.seed}"
+    try:
+        if cfg.logger == "tensorboard":
+            from torchrl.record.loggers import TensorboardLogger
+
+            loggers.append(TensorboardLogger(exp_name="tensorboard", log_dir=str(out_dir)))
+        elif cfg.logger == "wandb":
+            from torchrl.record.loggers import WandbLogger
+
+            loggers.append(
+                WandbLogger(
+                    exp_name=name.replace("/", "-"),
+                    save_dir=str(out_dir),
+                    project="replan-torch",
+                    config=dataclasses.asdict(cfg),
+                    log_env_packages=False,
+                )
+            )
+    except ImportError as err:  # the package behind the logger is an extra
+        raise SystemExit(
+            f"trainers/more.py: error: --logger {cfg.logger} needs the {cfg.logger} extra "
+            f"(pip install -e '.[{cfg.logger}]'): {err}"
+        ) from None
+    return loggers
+
+
 def run_trial(cfg: TrialConfig, out_dir: Path, progress: bool = True, stop_after: int | None = None) -> dict:
     """Run (or resume) one trial; returns its per-iteration history and final numbers.
 
@@ -201,7 +231,7 @@ def run_trial(cfg: TrialConfig, out_dir: Path, progress: bool = True, stop_after
         reset_at_each_iter=True,
         auto_register_policy_transforms=False,
     )
-    logger = CSVLogger(exp_name="metrics", log_dir=str(out_dir))
+    loggers = metric_loggers(cfg, out_dir)
     batches = iter(collector)
     end = cfg.n_iterations if stop_after is None else min(cfg.n_iterations, start + stop_after)
     bar = tqdm(range(start, end), desc=cfg.name, disable=not progress, leave=False, initial=start, total=end)
@@ -214,7 +244,8 @@ def run_trial(cfg: TrialConfig, out_dir: Path, progress: bool = True, stop_after
         values = {k: float(info[k]) for k in METRICS} | outcomes(batch)
         for k, value in values.items():
             history.setdefault(k, []).append(value)
-            logger.log_scalar(k, value, step=it)
+            for logger in loggers:
+                logger.log_scalar(k, value, step=it)
         if not bool(info["solved"]):
             tqdm.write(f"{cfg.name} seed {cfg.seed} iteration {it}: {info['message']}")
         bar.set_postfix(ret=f"{history['mean_return'][-1]:.2f}", H=f"{history['entropy'][-1]:.1f}")
@@ -229,6 +260,12 @@ def run_trial(cfg: TrialConfig, out_dir: Path, progress: bool = True, stop_after
             }
             save_checkpoint(state, out_dir)
     collector.shutdown()
+    for logger in loggers[1:]:  # TensorBoard and W&B write in the background: finish them
+        run = getattr(logger, "experiment", None)
+        for close in ("finish", "close"):
+            if hasattr(run, close):
+                getattr(run, close)()
+                break
     wall += time.perf_counter() - t0
     done = len(history["mean_return"]) == cfg.n_iterations
     evaluation = evaluate(policy, cfg) if done else {"return": float("nan")}
