@@ -44,6 +44,11 @@ def page_target(page: Path) -> float:
     return float(re.match(r"(-?[\d.]+)", cell).group(1))
 
 
+def entropy_at(results: list[dict], iteration: int) -> float:
+    """The policy entropy after ``iteration`` iterations, mean over trials."""
+    return float(np.mean([r["history"]["entropy"][iteration - 1] for r in results]))
+
+
 def iterations_to(curve: list[float], target: float, window: int = 10) -> float:
     c = np.asarray(curve)
     for i in range(len(c)):
@@ -92,8 +97,9 @@ def main(argv=None) -> None:
         *[f"- {name}: `{opts}`" for name, opts in MORE_OPTION_SETS.items() if name in rows],
         "",
         "| option set | iterations run | iterations to the target, per trial | median | final return (last 10 "
-        "iterations), mean ± s.e. | return at iteration 500, mean ± s.e. | s / trial |",
-        "|---|---|---|---|---|---|---|",
+        "iterations), mean ± s.e. | return at iteration 500, mean ± s.e. | policy entropy at iteration 100 / "
+        "500 | wall s / trial (with whatever else ran on the machine) |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for name, (n_iter, results) in rows.items():
         its = [iterations_to(r["history"]["mean_return"], target) for r in results]
@@ -104,6 +110,7 @@ def main(argv=None) -> None:
             f"| {name} | {n_iter} | {', '.join('never' if not math.isfinite(i) else f'{i:.0f}' for i in its)} | "
             f"{'never' if not math.isfinite(np.median(its)) else f'{np.median(its):.0f}'} | "
             f"{final.mean():.2f} ± {se(final):.2f} | {at500.mean():.2f} ± {se(at500):.2f} | "
+            f"{entropy_at(results, 100):.0f} / {entropy_at(results, 500):.0f} | "
             f"{np.mean([r['wall'] for r in results]):.0f} |"
         )
     limit = experiments()["thesis"].configs[0].n_iterations // 2
@@ -122,6 +129,16 @@ def main(argv=None) -> None:
             else f"missed: the median trial does not reach {target} within {limit} iterations"
         )
         lines.append(f"- {name}: {verdict}")
+    if "thesis" in rows:  # what the entropy did: the evolution path's sets against the schedule
+        ref = entropy_at(rows["thesis"][1], 100)
+        for name, (_, results) in rows.items():
+            if name != "thesis" and entropy_at(results, 100) < ref - 20:
+                lines.append(
+                    f"- {name}: its policy entropy at iteration 100 is {entropy_at(results, 100):.0f} against the "
+                    f"thesis schedule's {ref:.0f} (500: {entropy_at(results, 500):.0f} vs "
+                    f"{entropy_at(rows['thesis'][1], 500):.0f}): the evolution path shrinks the search distribution "
+                    "long before the return is reached, and the return stalls (premature convergence)."
+                )
     (args.out / "hole_reaching_options.md").write_text("\n".join(lines) + "\n")
 
 
