@@ -16,6 +16,7 @@ The parameter vector of one planning step is ``theta = [w (n_dofs x n_basis) row
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import NamedTuple
 
 import torch
@@ -138,13 +139,29 @@ class DMP:
         traj = self.segment(state, goal, weights, 1)
         return traj.final, traj.xdd[..., -1, :]
 
-    def segment(self, state: DMPState, goal: Tensor, weights: Tensor, n_steps: int) -> DMPTrajectory:
-        """Integrate ``n_steps`` with fixed goal and weights (one planning segment)."""
+    def check_plan(self, goal: Tensor, weights: Tensor) -> None:
+        """Raise a ``ValueError`` naming the shapes unless ``goal [*, n_dofs]`` and ``weights
+        [*, n_dofs, n_basis]`` are a plan of this DMP."""
         if goal.shape[-1] != self.n_dofs or weights.shape[-2:] != (self.n_dofs, self.n_basis):
             raise ValueError(
                 f"goal must end in ({self.n_dofs},) and weights in ({self.n_dofs}, {self.n_basis}), "
                 f"got {tuple(goal.shape)} and {tuple(weights.shape)}"
             )
+
+    def segment(
+        self,
+        state: DMPState,
+        goal: Tensor,
+        weights: Tensor,
+        n_steps: int,
+        coupling: Callable[[int, Tensor], Tensor] | None = None,
+    ) -> DMPTrajectory:
+        """Integrate ``n_steps`` with fixed goal and weights (one planning segment).
+
+        ``coupling(t, x)``: a coupling term added to ``tau dv/dt`` at step ``t`` of the segment,
+        from the position ``x`` at that step's start (e.g. :class:`~replan_torch.SafeDMP`'s pull
+        towards its band)."""
+        self.check_plan(goal, weights)
         # Everything that does not depend on (x, v) is computed for the whole segment at once.
         s = self.phases(state.s, n_steps)
         forcing = torch.einsum("...tb,...db->...td", self.forcing_basis(s), weights)
@@ -154,6 +171,8 @@ class DMP:
         cur_x, cur_v = state.x, state.v
         for t in range(n_steps):
             acc = drive[..., t, :] - self.spring * cur_x - self.damping * cur_v  # tau dv/dt
+            if coupling is not None:
+                acc = acc + coupling(t, cur_x)
             cur_v = cur_v + h * acc
             cur_x = cur_x + h * cur_v
             x.append(cur_x)

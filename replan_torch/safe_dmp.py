@@ -171,11 +171,7 @@ class SafeDMP(DMP):
         fixes the plan whose unreplanned trajectory is the band's centre."""
         if not isinstance(state, SafeDMPState):
             raise TypeError(f"state must be a SafeDMPState (from SafeDMP.reset), got {type(state).__name__}")
-        if goal.shape[-1] != self.n_dofs or weights.shape[-2:] != (self.n_dofs, self.n_basis):
-            raise ValueError(
-                f"goal must end in ({self.n_dofs},) and weights in ({self.n_dofs}, {self.n_basis}), "
-                f"got {tuple(goal.shape)} and {tuple(weights.shape)}"
-            )
+        self.check_plan(goal, weights)
         goal, weights = goal.expand_as(state.x), weights.expand_as(state.ref_weights)
         fresh = torch.isnan(state.ref_goal)
         ref_goal = torch.where(fresh, goal, state.ref_goal)
@@ -189,29 +185,20 @@ class SafeDMP(DMP):
             c = state.c.unsqueeze(-2).expand(*state.c.shape[:-1], n_steps, self.n_dofs)
             cd = cdd = torch.zeros_like(c)
             c_end, cv_end = state.c, state.cv
-        # The inner DMP with the attracting term (thesis §6), semi-implicit Euler as DMP.segment.
-        s = self.phases(state.s, n_steps)
-        forcing = torch.einsum("...tb,...db->...td", self.forcing_basis(s), weights)
-        drive = self.spring * (goal.unsqueeze(-2) - (goal - state.x0).unsqueeze(-2) * s.unsqueeze(-1) + forcing)
+        # The inner DMP with the attracting term (thesis §6) as its coupling term.
         delta = self.delta.to(state.z)
         pull = self.attraction * self.spring
-        h = self.dt / self.tau
         c_before = torch.cat([state.c.unsqueeze(-2), c[..., :-1, :]], -2)  # the centre at each step's start
-        z, zv = state.z, state.zv
-        zs, zvs, zas = [], [], []
-        for t in range(n_steps):
-            acc = drive[..., t, :] - self.spring * z - self.damping * zv  # tau dv/dt, as DMP.segment
-            if pull:
-                e = z - c_before[..., t, :]
-                acc = acc - pull * (e - e.clamp(-delta, delta))
-            zv = zv + h * acc
-            z = z + h * zv
-            zs.append(z)
-            zvs.append(zv)
-            zas.append(acc)
-        zx = torch.stack(zs, -2)
-        zd = torch.stack(zvs, -2) / self.tau
-        zdd = torch.stack(zas, -2) / self.tau**2
+
+        def attract(t: int, z: Tensor) -> Tensor:
+            e = z - c_before[..., t, :]
+            return -(pull * (e - e.clamp(-delta, delta)))
+
+        inner = super().segment(
+            DMPState(state.z, state.zv, state.s, state.x0), goal, weights, n_steps, attract if pull else None
+        )
+        zx, zd, zdd = inner.x, inner.xd, inner.xdd
+        z, zv = inner.final.x, inner.final.v
         e = zx - c
         if self.cut:  # clip, and follow the band's edge where clipped
             outside = e.abs() > delta
