@@ -200,10 +200,21 @@ class CatchPrepared:
     trigger_x: float  # the plane whose crossing by the filtered ball starts the movement
 
 
-def make_dmp(cfg: CatchingConfig) -> DMP:
-    return DMP(
-        N_JOINTS, cfg.n_basis, cfg.control_dt, cfg.pre_catch + cfg.end_after_catch, cfg.dmp_alpha_s, cfg.dmp_damping
+def make_dmp(cfg: CatchingConfig, safe_range: tuple[Tensor, Tensor] | None = None) -> DMP:
+    """The arm's DMP; with ``safe_range = (low, high)`` the :class:`~replan_torch.SafeDMP` that
+    keeps its output in that range (same basis, so the imitated weights serve both)."""
+    args = (
+        N_JOINTS,
+        cfg.n_basis,
+        cfg.control_dt,
+        cfg.pre_catch + cfg.end_after_catch,
+        cfg.dmp_alpha_s,
+        cfg.dmp_damping,
     )
+    if safe_range is None:
+        return DMP(*args)
+    low, high = safe_range
+    return SafeDMP(*args, low=low, high=high, margin=cfg.safe_margin, attraction=cfg.safe_attraction)
 
 
 @functools.lru_cache(maxsize=4)
@@ -346,13 +357,7 @@ class BallCatchingEnv(BallTaskEnv):
         box = (task.start_q - cfg.joint_range, task.start_q + cfg.joint_range)
         self.box = box
         limits = box if bound in ("box", "brake", "safe") else None
-        dmp = task.dmp
-        if bound == "safe":
-            d = task.dmp
-            dmp = SafeDMP(
-                d.n_dofs, d.n_basis, d.dt, d.tau, d.alpha_s, d.damping, basis_times=None,
-                low=box[0], high=box[1], margin=cfg.safe_margin, attraction=cfg.safe_attraction,
-            )  # fmt: skip
+        dmp = make_dmp(cfg, box) if bound == "safe" else task.dmp
         # The box is also where the joints stop: cutting the setpoints alone lets a joint that
         # arrives at speed overshoot (by up to 3.7 degrees), since the servo lags its setpoint.
         stops = wam
