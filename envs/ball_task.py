@@ -77,6 +77,12 @@ class BallTaskEnv(EnvBase):
             faster than the joint can stop before it), so that they do not cut the command.
         goal_bounds: ``(low, high)`` to which the DMP goal is clamped after every plan (the
             thesis's "clamping the goal position", §6); clamped episodes count as ``limited``.
+        measurement_window: ``W > 0`` adds the raw camera measurements to the observation,
+            beside the filtered ``context``: ``"measurements"`` ``[W, 3]`` (the last ``W``
+            frames up to the planning step, oldest first), ``"measurement_times"`` ``[W]``
+            (seconds since the launch) and ``"measurement_mask"`` ``[W]`` (``False`` on the
+            padding before the first detection, where measurements and times are 0). For
+            learned context encoders (:mod:`replan_torch.encoders`).
     """
 
     def __init__(
@@ -110,6 +116,7 @@ class BallTaskEnv(EnvBase):
         enforce_rate_limits: bool = True,
         goal_bounds: tuple[Tensor, Tensor] | None = None,
         brake_at_limits: bool = False,
+        measurement_window: int = 0,
     ) -> None:
         if replan_mode not in ("replace", "add"):
             raise ValueError(f"replan_mode must be 'replace' or 'add', got {replan_mode!r}")
@@ -128,6 +135,9 @@ class BallTaskEnv(EnvBase):
         if self.brake_at_limits and not self.enforce_rate_limits:
             raise ValueError("brake_at_limits needs enforce_rate_limits")
         self.control_dt = control_dt
+        if not isinstance(measurement_window, int) or isinstance(measurement_window, bool) or measurement_window < 0:
+            raise ValueError(f"measurement_window must be an int >= 0, got {measurement_window!r}")
+        self.window = int(measurement_window)
         self.detection_frames = round(detection_delay / camera_dt)
         self._schedule(event_time, pre_event, last_replan_lead, end_after, control_dt, camera_dt, timestep)
         self.ball_sim = BatchedMuJoCo(
@@ -170,10 +180,56 @@ class BallTaskEnv(EnvBase):
             context=Unbounded(shape=(*b, self.context_dim), dtype=torch.float32),
             plan_step=Bounded(low=0, high=self.n_plans - 1, shape=(*b, 1), dtype=torch.int64),
             **info,
+            **self._window_specs(),
             shape=b,
         )
         self.action_spec = Unbounded(shape=(*b, self.param_dim), dtype=torch.float32)
         self.reward_spec = Unbounded(shape=(*b, 1), dtype=torch.float32)
+
+    def _window_specs(self) -> dict:
+        if not self.window:
+            return {}
+        b, w = self.batch_size, self.window
+        return {
+            "measurements": Unbounded(shape=(*b, w, 3), dtype=torch.float32),
+            "measurement_times": Unbounded(shape=(*b, w), dtype=torch.float32),
+            "measurement_mask": Bounded(low=0, high=1, shape=(*b, w), dtype=torch.bool),
+        }
+
+    def _window_init(self, z: Tensor, start: Tensor) -> None:
+        """The window at the movement's start from the measurements ``z [n, F, 3]`` of frames
+        ``detection_frames ..`` and each episode's start frame ``start [n]`` (from the launch)."""
+        if not self.window:
+            return
+        k = start - self.detection_frames  # index of the start frame in z
+        w = self.window + self.window_lag  # kept; the newest window_lag frames are not yet seen
+        idx = k[:, None] - w + 1 + torch.arange(w)  # oldest first
+        valid = idx >= 0
+        rows = torch.arange(z.shape[0])[:, None]
+        meas = z[rows, idx.clamp_min(0)]
+        times = (idx + self.detection_frames).double() * self.camera_dt
+        self.meas_window = torch.where(valid[..., None], meas, 0.0)
+        self.meas_times = torch.where(valid, times, 0.0)
+        self.meas_mask = valid
+
+    def _window_push(self, z: Tensor, times: Tensor) -> None:
+        """Append frames ``z [n, F, 3]`` taken at ``times [n, F]`` and keep the last ``W``."""
+        if not self.window:
+            return
+        w = self.window + self.window_lag
+        self.meas_window = torch.cat([self.meas_window, z], 1)[:, -w:]
+        self.meas_times = torch.cat([self.meas_times, times], 1)[:, -w:]
+        self.meas_mask = torch.cat([self.meas_mask, torch.ones(times.shape, dtype=torch.bool)], 1)[:, -w:]
+
+    def _window_out(self) -> dict[str, Tensor]:
+        if not self.window:
+            return {}
+        seen = slice(0, self.window)  # without the window_lag newest frames
+        return {
+            "measurements": self.meas_window[:, seen].float(),
+            "measurement_times": self.meas_times[:, seen].float(),
+            "measurement_mask": self.meas_mask[:, seen].clone(),
+        }
 
     def _set_seed(self, seed: int | None) -> None:
         self.rng.manual_seed(0 if seed is None else int(seed))
@@ -229,6 +285,7 @@ class BallTaskEnv(EnvBase):
         ``launch_check_steps`` physics steps) make a valid episode; the others are drawn anew."""
         return np.ones(states.shape[0], dtype=bool)
 
+    window_lag = 0  # camera frames between a measurement and its arrival in the window
     launch_check_steps = 0  # physics steps of the ball's flight that _launch_ok looks at
     max_redraws = 20
     # The movement's start: None, at the schedule's fixed time; or ``(axis, plane, sign)``: at
@@ -244,13 +301,14 @@ class BallTaskEnv(EnvBase):
         """The latest control step of the movement's start, from the launch."""
         return self.stroke_start + (self.trigger_window * self.frame if self.trigger else 0)
 
-    def _fly(self) -> tuple[Segment, Tensor]:
+    def _fly(self, nstep: int | None = None) -> tuple[Segment, Tensor]:
         """Launch every episode's ball and fly it (ball alone) to the latest possible start of
         the movement; launches the task rejects (:meth:`_launch_ok`) are drawn again. Returns
-        that flight (``latest_start`` control steps, whatever ``_launch_ok`` looked at) and the
-        number of redraws per episode."""
+        that flight (``latest_start`` control steps, whatever ``_launch_ok`` looked at; or
+        ``nstep`` physics steps, for flights beyond the start) and the number of redraws per
+        episode."""
         n = self.n_envs
-        stroke_steps = self.latest_start * self.substeps
+        stroke_steps = self.latest_start * self.substeps if nstep is None else int(nstep)
         steps = max(stroke_steps, self.launch_check_steps)
         qp, qv = self.ball_sim.qpos, self.ball_sim.qvel
         pos, vel, spin, self.meas_std = self._launch(n)
@@ -306,6 +364,7 @@ class BallTaskEnv(EnvBase):
             crossed &= frame >= max(first, self.detection_frames + 2)
             start = torch.where(crossed.any(1), frame[crossed.float().argmax(1)], frame[-1])
         self.start_frame = start
+        self._window_init(z, start)
         rows = torch.arange(n)
         k = start - self.detection_frames
         self.mean, self.cov = means[rows, k], covs[rows, k]
@@ -339,6 +398,7 @@ class BallTaskEnv(EnvBase):
             done=torch.zeros(n, 1, dtype=torch.bool),
             terminated=torch.zeros(n, 1, dtype=torch.bool),
             **{k: zeros.clone() for k in self.info_keys},
+            **self._window_out(),
             batch_size=self.batch_size,
         )
 
@@ -402,7 +462,12 @@ class BallTaskEnv(EnvBase):
             info["rate_limited"] = (self.rate_limited_steps / steps).float()[:, None]
         else:
             every = self.frame * self.substeps
-            self._track(self._measure(ball[:, every - 1 :: every]))
+            z = self._measure(ball[:, every - 1 :: every])
+            self._track(z)
+            if self.window:  # frames of this segment, in seconds since the launch
+                offset = self.plan_times[k] - self.stroke_start + self.frame * (1 + torch.arange(z.shape[1]))
+                times = (self.start_frame[:, None] * self.frame + offset) * self.control_dt
+                self._window_push(z, times.double())
         flag = torch.full((n, 1), done, dtype=torch.bool)
         return TensorDict(
             context=self._context(),
@@ -411,6 +476,7 @@ class BallTaskEnv(EnvBase):
             done=flag,
             terminated=flag.clone(),
             **info,
+            **self._window_out(),
             batch_size=self.batch_size,
         )
 

@@ -158,6 +158,14 @@ class TrialConfig:
         "task gym: the gymnasium arm (a built-in ArmTask of envs.gym_tasks)",
         _choice("Reacher-v5", "Pusher-v5"),  # envs.gym_tasks.ARM_TASKS, spelled out: no gymnasium needed here
     )
+    features: str = _option(
+        "default",
+        "context encoder in front of the policy (trainers/features.py): default (the env's hand-made context), "
+        "table tennis: last (the raw last camera measurement) or predictor (the learned ball predictor)",
+        _choice("default", "last", "predictor"),
+    )
+    predictor_flights: int = _option(6000, "table tennis predictor: simulated training flights", _integer(10))
+    predictor_steps: int = _option(3000, "table tennis predictor: training steps", _integer(1))
     init_from: str = _option(
         "",
         "configuration whose trained K, b (same seed) start this one; Sigma = init_std^2 I",
@@ -188,6 +196,8 @@ class TrialConfig:
             raise ValueError(f"bound is a ball_catching and hole_reaching option, got task {self.task!r}")
         if self.bound == "brake" and self.task != "ball_catching":
             raise ValueError(f"bound 'brake' is a ball_catching option, got task {self.task!r}")
+        if self.features in ("last", "predictor") and self.task != "table_tennis":
+            raise ValueError(f"features {self.features!r} is a table_tennis option, got task {self.task!r}")
         if self.replan_mode == "add" and self.stationary and self.n_plans > 1:
             raise ValueError("replan_mode 'add' needs stationary false (its later blocks hold increments)")
 
@@ -307,6 +317,27 @@ def _gym(env_id: str, replans: int, **common) -> list[TrialConfig]:
     ]
 
 
+def _neural_context_tt(**common) -> list[TrialConfig]:
+    """Issue 11, thesis §3.1: table tennis with the EKF's context, the learned ball predictor
+    and the raw last measurement, each with a stationary and a non-stationary policy (2
+    replans), and no replanning. Without the trace (it hurts, docs/results/table_tennis.md)."""
+    base = TrialConfig(task="table_tennis", variant="table_tennis", init_std=0.1, trace="off", **common)
+    configs = [replace(base, name="neural_context/tt-no-replanning", n_plans=1)]
+    for features, label in (("default", "ekf"), ("predictor", "predictor"), ("last", "last")):
+        for stationary in (True, False):
+            kind = "stationary" if stationary else "nonstationary"
+            configs.append(
+                replace(
+                    base,
+                    name=f"neural_context/tt-{label}-{kind}-r2",
+                    n_plans=3,
+                    stationary=stationary,
+                    features=features,
+                )
+            )
+    return configs
+
+
 @dataclass
 class Experiment:
     configs: list[TrialConfig]
@@ -357,6 +388,13 @@ def experiments() -> dict[str, Experiment]:
             description="gymnasium's Reacher-v5 through the replanning wrapper, the target moving once: no "
             "replanning vs stationary (replacement) and non-stationary (addition) with 4 replans, and the static "
             "target; 3 trials x 100 iterations x 50 episodes (last 500 kept)",
+        ),
+        "neural_context": Experiment(
+            _neural_context_tt(n_iterations=40, n_samples=100, buffer_size=500, n_eval=500),
+            n_trials=5,
+            description="issue 11: learned context features; table tennis (40 iterations x 100 samples, last "
+            "500 kept): the EKF context, the learned ball predictor and the raw last measurement, stationary and "
+            "non-stationary with 2 replans, and no replanning; 5 trials",
         ),
         "table_tennis_thesis": Experiment(
             _table_tennis(2, n_iterations=1000, n_samples=100, buffer_size=500, n_eval=1000),

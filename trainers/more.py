@@ -30,7 +30,9 @@ import time
 from pathlib import Path
 
 import torch
+from tensordict.nn import TensorDictSequential
 from torchrl.collectors import Collector
+from torchrl.envs import ExcludeTransform, TransformedEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.record.loggers import CSVLogger
 from tqdm.auto import tqdm
@@ -42,6 +44,7 @@ from replan_torch import MORE, QuadraticRewardModel, ReplanningPolicy  # noqa: E
 from trainers.checkpoints import CheckpointError, check_config, load_checkpoint, save_checkpoint, trim_metrics  # noqa: E402
 from trainers.cli import overrides, parse_args  # noqa: E402
 from trainers.configs import TrialConfig, experiments, more_options  # noqa: E402
+from trainers.features import make_encoder, measurement_window, prepare  # noqa: E402
 from trainers.workers import RunLocked, init_worker, run_lock  # noqa: E402
 
 METRICS = ("mean_return", "eta", "omega", "kl", "entropy", "beta", "r2")
@@ -53,8 +56,17 @@ def iteration_seed(seed: int, iteration: int) -> int:
 
 
 def make_env(cfg: TrialConfig, n_envs: int, seed: int):
-    """The configuration's env; the MuJoCo tasks are imported only when asked for, so that
-    hole reaching needs no ``robots`` extra."""
+    """The configuration's env; with a context encoder (``cfg.features``) without the env's own
+    ``context``, which the encoder writes instead."""
+    env = _make_env(cfg, n_envs, seed)
+    if cfg.features == "default":
+        return env
+    return TransformedEnv(env, ExcludeTransform("context"))
+
+
+def _make_env(cfg: TrialConfig, n_envs: int, seed: int):
+    """The task's env; the MuJoCo tasks are imported only when asked for, so that hole
+    reaching needs no ``robots`` extra."""
     threads = cfg.sim_threads or None
     if cfg.task == "table_tennis":
         from envs.table_tennis import TableTennisEnv
@@ -68,6 +80,7 @@ def make_env(cfg: TrialConfig, n_envs: int, seed: int):
             seed=seed,
             nthread=threads,
             late_start=cfg.late_start,
+            measurement_window=measurement_window(cfg),
         )
     if cfg.task == "ball_catching":
         from envs.ball_catching import BallCatchingEnv
@@ -147,8 +160,9 @@ def outcomes(batch) -> dict[str, float]:
 
 
 @torch.no_grad()
-def evaluate(policy: ReplanningPolicy, cfg: TrialConfig) -> dict[str, float]:
-    """Mean return (and the task's outcomes) of the policy's mean on ``n_eval`` fixed episodes."""
+def evaluate(policy, cfg: TrialConfig) -> dict[str, float]:
+    """Mean return (and the task's outcomes) of the policy's mean on ``n_eval`` fixed episodes
+    (``policy``: a :class:`ReplanningPolicy`, or one behind its context encoder)."""
     env = make_env(cfg, cfg.n_eval, EVAL_SEED)
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         td = env.rollout(cfg.n_plans, policy, break_when_any_done=False)
@@ -196,11 +210,18 @@ def run_trial(cfg: TrialConfig, out_dir: Path, progress: bool = True, stop_after
     torch.set_num_threads(1)  # small dense algebra: one thread is fastest, and trials run side by side
     env = make_env(cfg, cfg.n_samples, cfg.seed)
     theta0 = env.config.initial_params()
+    depth = len(Path(cfg.name).parts)  # out_dir is <run folder>/<name>/seed<seed>
+    root = out_dir.parents[depth] if len(out_dir.parents) > depth else out_dir
+    encoder, encoded_dim = make_encoder(cfg, root)
+    context_dim = env.context_dim if encoder is None else encoded_dim
     policy = ReplanningPolicy(
-        env.context_dim, env.param_dim, cfg.n_plans, cfg.stationary, theta0, cfg.init_std, cfg.replan_mode
+        context_dim, env.param_dim, cfg.n_plans, cfg.stationary, theta0, cfg.init_std, cfg.replan_mode
     )
     policy.generator = torch.Generator()
-    model = QuadraticRewardModel(env.context_dim, env.param_dim, cfg.n_plans, cfg.stationary, ridge=cfg.ridge)
+    # The encoder writes "context" before the policy reads it, so the batch (and MORE's model)
+    # carries the features the policy used.
+    actor = policy if encoder is None else TensorDictSequential(encoder, policy)
+    model = QuadraticRewardModel(context_dim, env.param_dim, cfg.n_plans, cfg.stationary, ridge=cfg.ridge)
     more = MORE(policy, model, cfg.epsilon, cfg.gamma, cfg.h0, cfg.buffer_size, **more_options(cfg))
     history = {k: [] for k in METRICS}
     start, wall = 0, 0.0
@@ -225,7 +246,7 @@ def run_trial(cfg: TrialConfig, out_dir: Path, progress: bool = True, stop_after
 
     collector = Collector(
         env,
-        policy,
+        actor,
         frames_per_batch=cfg.n_samples * cfg.n_plans,  # one complete episode per env
         total_frames=-1,
         reset_at_each_iter=True,
@@ -268,7 +289,7 @@ def run_trial(cfg: TrialConfig, out_dir: Path, progress: bool = True, stop_after
                 break
     wall += time.perf_counter() - t0
     done = len(history["mean_return"]) == cfg.n_iterations
-    evaluation = evaluate(policy, cfg) if done else {"return": float("nan")}
+    evaluation = evaluate(actor, cfg) if done else {"return": float("nan")}
     return {
         "config": dataclasses.asdict(cfg),
         "history": history,
@@ -309,6 +330,8 @@ def run_experiment(
             jobs.append((tcfg, out / cfg.name / f"seed{tcfg.seed}", workers == 1))
     with run_lock(out):
         t0 = time.perf_counter()
+        for cfg in configs:  # what the encoders need, once per run folder, before the workers start
+            prepare(cfg, out, tqdm.write)
         results = []
         # Transferred configurations start from others' checkpoints: those run in a second stage.
         for stage in ([j for j in jobs if not j[0].init_from], [j for j in jobs if j[0].init_from]):

@@ -323,6 +323,10 @@ class BallCatchingEnv(BallTaskEnv):
             it at the acceleration limits, so it never cuts), ``"goal"`` (the DMP goal clamped
             to the box), ``"safe"`` (:class:`~replan_torch.SafeDMP` on the box's range, braking
             as ``"brake"``) or ``"none"``.
+        measurement_window: ``W > 0`` adds the raw camera window ``"measurements"``,
+            ``"measurement_times"``, ``"measurement_mask"`` to the observation
+            (:class:`~envs.ball_task.BallTaskEnv`); it lags by the domain's ``camera_lag``
+            as the context does.
 
     Keys: ``"context"`` [3] (filtered ball position), ``"plan_step"`` [1], ``"action"``
     [7], ``("next", "reward")`` [1] and the outcomes ``"caught"``, ``"min_distance"``,
@@ -344,6 +348,7 @@ class BallCatchingEnv(BallTaskEnv):
         seed: int | None = None,
         nthread: int | None = None,
         bound: str = "box",
+        measurement_window: int = 0,
     ) -> None:
         if bound not in BOUNDS:
             raise ValueError(f"bound must be one of {BOUNDS}, got {bound!r}")
@@ -367,6 +372,7 @@ class BallCatchingEnv(BallTaskEnv):
             stops = replace(wam, lower=tuple(low.tolist()), upper=tuple(high.tolist()))
         xml = {part: ball_catching_mjcf(cfg.scene, stops, part) for part in ("full", "ball")}
         self.throws = read_throws() if self.domain.throws == "dataset" else None
+        self.window_lag = self.domain.camera_lag  # the raw window lags as the filtered context does
         super().__init__(
             n_envs,
             n_plans,
@@ -395,6 +401,7 @@ class BallCatchingEnv(BallTaskEnv):
             filter_meas_std=self.domain.filter_meas_std,
             goal_bounds=box if bound == "goal" else None,
             brake_at_limits=bound in ("brake", "safe"),
+            measurement_window=measurement_window,
         )
         self.torque_limit = torch.tensor(wam.torque_limit, dtype=torch.float64)
         # Thesis §5.4: the movement starts when the filtered ball crosses a plane (where the

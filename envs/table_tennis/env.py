@@ -177,6 +177,9 @@ class TableTennisEnv(BallTaskEnv):
         late_start: plan once, at the last replanning time (``last_replan_lead`` before the
             nominal hit), and play the stroke in the time left (the *late single plan*
             baseline: the best information, the least time); needs ``n_plans = 1``.
+        measurement_window: ``W > 0`` adds the raw camera window ``"measurements"`` ``[W, 3]``,
+            ``"measurement_times"`` ``[W]`` and ``"measurement_mask"`` ``[W]`` to the observation
+            (:class:`~envs.ball_task.BallTaskEnv`), for learned context encoders.
         replan_mode: ``"replace"`` (``g_k = action``) or ``"add"`` (``g_k = g_{k-1} + action``).
         config: the task's constants.
         seed: seed of the env's own random generator (cannon, camera).
@@ -201,6 +204,7 @@ class TableTennisEnv(BallTaskEnv):
         seed: int | None = None,
         nthread: int | None = None,
         late_start: bool = False,
+        measurement_window: int = 0,
     ) -> None:
         self.config = cfg = config or TableTennisConfig()
         self.task = task = prepare(cfg)
@@ -234,6 +238,7 @@ class TableTennisEnv(BallTaskEnv):
             nthread=nthread,
             filter_meas_std=cfg.filter_meas_std,
             detection_delay=cfg.detection_delay,
+            measurement_window=measurement_window,
         )
         self.flight_sim = BatchedMuJoCo(mujoco.MjModel.from_xml_string(task.xml["flight"]), nthread)
         # Launches are checked until well after the nominal ball has passed the net.
