@@ -33,6 +33,8 @@ import torch
 from tensordict import TensorDict
 from torch import Tensor, nn
 
+from replan_torch.ball_filter import BallEKF, ballistic_step
+
 from .env import TableTennisConfig, TableTennisEnv
 
 TARGETS = ("y", "z", "vx", "vy", "vz", "t")  # the ball at x = hit_x; t in seconds since the launch
@@ -74,7 +76,9 @@ def flight_windows(
     step of a 3-step schedule.
 
     Returns a TensorDict ``[n_windows]``: ``measurements [W, 3]``, ``measurement_times [W]``,
-    ``measurement_mask [W]``, ``target [6]`` (:data:`TARGETS`), ``flight`` (its index).
+    ``measurement_mask [W]``, ``target [6]`` (:data:`TARGETS`), ``flight`` (its index),
+    ``time`` (the window's end, s since the launch) and ``filtered [6]``: the env's EKF estimate
+    ``(p, v)`` there, filtered from the first detection as the env filters (its context).
     """
     cfg = config or TableTennisConfig()
     env = TableTennisEnv(n_flights, 3, trace_context=False, config=cfg, seed=seed, nthread=nthread)
@@ -98,15 +102,40 @@ def flight_windows(
     t = (idx.double() * cfg.camera_dt).expand(n_flights, -1, -1)
     keep = ok & ~torch.as_tensor(seg.unstable)
     n_ends = ends.numel()
+    # The env's filter over the same measurements (its assumed noise, prior and delay).
+    assumed = torch.full((n_flights,), cfg.filter_meas_std, dtype=torch.float64)
+    env.ekf = BallEKF(env.ball_model, cfg.camera_dt, assumed, cfg.filter_accel_std, cfg.filter_bounce_std)
+    seen = z[:, env.detection_frames : int(ends.max()) + 1]
+    prior, prior_std = env._prior_velocity()
+    mean, cov = env.ekf.init(seen[:, 0], prior, velocity_std=prior_std)
+    means, _ = env._filter(mean, cov, seen[:, 1:])
+    filtered = torch.stack([mean, *means], 1)[:, ends - env.detection_frames]  # [n, E, 6]
     out = TensorDict(
         measurements=torch.where(mask[..., None], meas, 0.0).float(),
         measurement_times=torch.where(mask, t, 0.0).float(),
         measurement_mask=mask.clone(),
         target=target[:, None].expand(-1, n_ends, -1).float(),
         flight=torch.arange(n_flights)[:, None].expand(-1, n_ends).clone(),
+        time=(ends.double() * cfg.camera_dt).float().expand(n_flights, -1).clone(),
+        filtered=filtered.float(),
         batch_size=[n_flights, n_ends],
     )
     return out[keep].reshape(-1)
+
+
+@torch.no_grad()
+def extrapolate(state: Tensor, time: Tensor, plane_x: float, model, dt: float = 0.001, horizon: float = 1.0):
+    """The hand-made predictor: the EKF's estimate ``state [n, 6]`` at ``time [n]`` carried by
+    its own ball model (drag, bounce; :func:`~replan_torch.ball_filter.ballistic_step`) to the
+    plane ``x = plane_x``; ``[n, 6]`` as :data:`TARGETS` (NaN where it does not get there)."""
+    s = state.double()
+    path, t = [s], [time.double()]
+    for _ in range(round(horizon / dt)):
+        s = ballistic_step(s, dt, model)
+        path.append(s)
+        t.append(t[-1] + dt)
+    out, ok = crossing(torch.stack(t, 1), torch.stack(path, 1), plane_x)
+    return torch.where(ok[:, None], out, float("nan"))
 
 
 class BallPredictor(nn.Module):

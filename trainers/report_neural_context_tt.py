@@ -1,0 +1,213 @@
+"""The table tennis section of ``docs/results/neural_context.md`` (issue 11, thesis §3.1).
+
+Configurations ``neural_context/tt-*`` of ``--experiment neural_context``: the EKF's context,
+the learned ball predictor and the raw last measurement, each with a stationary and a
+non-stationary policy (2 replans), and no replanning. Every number comes from the run's
+``summary.json`` and its trained predictor (``predictor-*.pt`` in the run folder), which is
+also evaluated here on new simulated flights against the EKF's estimate carried to the
+hitting plane by the filter's ball model.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+from torch import Tensor
+
+from trainers.report_common import compare, fmt
+
+PREFIX = "neural_context/tt-"
+CONTEXTS = {"ekf": "EKF estimate (p, v)", "predictor": "learned predictor", "last": "raw last measurement"}
+TARGET_Z = 2.0  # "within 2 s.e."
+
+
+def configs(summary: dict) -> dict:
+    return {name: s for name, s in summary["configs"].items() if name.startswith(PREFIX)}
+
+
+def requirements(run: Path, summary: dict) -> list[str]:
+    names = {n[len(PREFIX) :] for n in configs(summary)}
+    need = ["no-replanning", "ekf-nonstationary-r2", "predictor-stationary-r2"]
+    lacking = [f"configuration {PREFIX}{n}" for n in need if n not in names]
+    if "predictor-stationary-r2" in names and not list(run.glob("predictor-*.pt")):
+        lacking.append(f"the trained predictor (predictor-*.pt) in {run}")
+    return lacking
+
+
+def plot_curves(summary: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.2))
+    colors = {"ekf": "tab:blue", "predictor": "tab:red", "last": "tab:green"}
+    for name, s in configs(summary).items():
+        short = name[len(PREFIX) :]
+        context = short.split("-")[0]
+        color = colors.get(context, "black")
+        style = "--" if "-stationary" in short else "-"
+        for ax, (m, sd) in zip(
+            axes,
+            [
+                (s["curve_mean"], s["curve_std"]),
+                (s["curves"]["return_rate"]["mean"], s["curves"]["return_rate"]["std"]),
+            ],
+            strict=True,
+        ):
+            m, sd = torch.tensor(m), torch.tensor(sd)
+            x = torch.arange(1, m.numel() + 1)
+            ax.plot(x, m, style, color=color, label=short, lw=1.2)
+            ax.fill_between(x, m - sd, m + sd, color=color, alpha=0.08)
+    axes[0].set_title("table tennis: mean return of the iteration's samples", fontsize=10)
+    axes[1].set_title("table tennis: return rate of the iteration's samples", fontsize=10)
+    for ax in axes:
+        ax.set_xlabel("iteration")
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("mean ± std over trials")
+    axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+@torch.no_grad()
+def predictor_errors(run: Path, n_flights: int = 400) -> tuple[dict, list[tuple[int, Tensor, Tensor]]]:
+    """The run's predictor (its training info) and its RMS errors per planning step on new
+    flights, beside those of the EKF's estimate carried to the plane."""
+    from envs.table_tennis import TableTennisConfig, prepare
+    from envs.table_tennis.predictor import BallPredictor, extrapolate, flight_windows
+
+    path = sorted(run.glob("predictor-*.pt"))[0]
+    state = torch.load(path, weights_only=True)
+    window = int(state["state"]["net.0.weight"].shape[1] // 5)
+    net = BallPredictor(window)
+    net.load_state_dict(state["state"])
+    net.eval()
+    cfg = TableTennisConfig()
+    test = flight_windows(n_flights, window=window, seed=2024, every_frame=False)
+    learned = net(test["measurements"], test["measurement_times"], test["measurement_mask"])
+    physics = extrapolate(test["filtered"], test["time"], cfg.hit_x, prepare(cfg).ball_model).float()
+    step = torch.arange(test.shape[0]) % 3
+    rows = []
+    for k in range(3):
+        sel = step == k
+        rows.append(
+            (
+                k,
+                (learned[sel] - test["target"][sel]).pow(2).mean(0).sqrt(),
+                (physics[sel] - test["target"][sel]).pow(2).nanmean(0).sqrt(),
+            )
+        )
+    return state["info"] | {"file": path.name}, rows
+
+
+def section(run: Path, summary: dict, docs: Path) -> list[str]:
+    """The section's markdown lines; writes ``neural_context_tt_curves.png`` into ``docs``."""
+    cs = configs(summary)
+    if not cs:
+        return []
+    plot_curves(summary, docs / "neural_context_tt_curves.png")
+    any_cfg = next(iter(cs.values()))["config"]
+    n_trials = len(next(iter(cs.values()))["seeds"])
+    lines = [
+        "## Table tennis: a learned ball predictor for a stationary policy (thesis §3.1)",
+        "",
+        f"Protocol: {n_trials} trials x {any_cfg['n_iterations']} iterations x {any_cfg['n_samples']} new episodes "
+        f"per iteration (the last {any_cfg['buffer_size']} kept), epsilon {any_cfg['epsilon']}, gamma "
+        f"{any_cfg['gamma']}, initial std {any_cfg['init_std']} rad on the DMP goal; the table tennis page's task "
+        "(`envs/table_tennis/`), replanning twice, no covariance trace in any context. Contexts: the EKF's "
+        "estimate `(p, v)` of the ball now (the env's); the learned predictor's estimate of the ball where it "
+        "reaches the hitting plane (`y, z`, velocity, arrival time; standardised), from the raw window of the "
+        "last 32 camera frames (`envs/table_tennis/predictor.py`, trained once per run before the trials and "
+        "kept fixed); the raw last camera measurement (3 numbers). The stationary policy shares one "
+        "sub-policy over the 3 planning steps (a third of the parameters).",
+        "",
+        f"Mean-policy numbers on the same {any_cfg['n_eval']} evaluation balls for every trial; mean ± standard "
+        "error over trials; final return: the sampled episodes of the last 10 iterations.",
+        "",
+        "| configuration | context | policy | parameters | final return | mean-policy return | hit rate | "
+        "return rate | landing error (m) | s / trial |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for name, s in cs.items():
+        c, short = s["config"], name[len(PREFIX) :]
+        context = "EKF estimate" if short == "no-replanning" else CONTEXTS[short.split("-")[0]]
+        dim = {"ekf": 6, "predictor": 6, "last": 3}.get(short.split("-")[0], 6)
+        blocks = 1 if (c["stationary"] or c["n_plans"] == 1) else c["n_plans"]
+        params = blocks * 7 * (dim + 1)
+        kind = "no replanning" if c["n_plans"] == 1 else ("stationary" if c["stationary"] else "non-stationary")
+        e = s["eval"]
+        lines.append(
+            f"| {short} | {context} | {kind} | {params} | {fmt(s['final_return'])} | {fmt(s['eval_return'])} | "
+            f"{fmt(e['hit_rate'])} | {fmt(e['return_rate'])} | {fmt(e['landing_error'])} | "
+            f"{s['trial_wall_seconds']['mean']:.0f} |"
+        )
+    lines += ["", "![learning curves](neural_context_tt_curves.png)", ""]
+
+    def get(short):
+        return cs.get(PREFIX + short)
+
+    def rate(s):
+        return s["eval"]["return_rate"]
+
+    target, ref = get("predictor-stationary-r2"), get("ekf-nonstationary-r2")
+    text, z = compare(rate(target), rate(ref))
+    behind = rate(ref)["mean"] - rate(target)["mean"]
+    verdict = (
+        "**met**"
+        if behind <= 0 or z >= -TARGET_Z
+        else f"**missed**: {behind:.3f} below, {-z:.1f} s.e. where 2 were allowed"
+    )
+    lines += [
+        "The target and the thesis's claim, checked (mean-policy return rates; 2 s.e.):",
+        "",
+        f"- the stationary policy on the learned predictor within 2 s.e. of the non-stationary policy on the EKF "
+        f"context: {verdict} ({text}).",
+    ]
+    pairs = [
+        ("ekf-stationary-r2", "ekf-nonstationary-r2", "on the EKF context, stationary against non-stationary"),
+        ("predictor-stationary-r2", "ekf-stationary-r2", "stationary, the predictor against the EKF context"),
+        ("predictor-nonstationary-r2", "ekf-nonstationary-r2", "non-stationary, the predictor against the EKF"),
+        (
+            "predictor-stationary-r2",
+            "predictor-nonstationary-r2",
+            "on the predictor, stationary against non-stationary",
+        ),
+        (
+            "last-stationary-r2",
+            "last-nonstationary-r2",
+            "on the raw last measurement, stationary against non-stationary",
+        ),
+        ("ekf-nonstationary-r2", "no-replanning", "replanning on the EKF context against no replanning"),
+    ]
+    for a, b, what in pairs:
+        if get(a) and get(b):
+            t, zz = compare(rate(get(a)), rate(get(b)))
+            word = "better" if zz > TARGET_Z else ("worse" if zz < -TARGET_Z else "no difference measurable here")
+            lines.append(f"- {what}: {word} ({t}).")
+    lines.append("")
+    info, rows = predictor_errors(run)
+    lines += [
+        f"The predictor (`{info['file']}`): trained in {info['wall_s']:.0f} s on this 2-core machine (target: under "
+        f"5 minutes: {'met' if info['wall_s'] < 300 else 'missed'}) on {info['n_train']} windows of simulated "
+        "flights, held out a fifth of the flights. Its RMS error at the policy's three planning steps on 400 new "
+        "flights, against the hand-made predictor, the EKF's estimate carried to the plane by the filter's own ball "
+        "model (`envs.table_tennis.predictor.extrapolate`):",
+        "",
+        "| planning step | y learned / EKF (m) | z learned / EKF (m) | vz learned / EKF (m/s) | "
+        "arrival time learned / EKF (ms) |",
+        "|---|---|---|---|---|",
+    ]
+    for k, e_net, e_ekf in rows:
+        lines.append(
+            f"| {k} | {e_net[0]:.3f} / {e_ekf[0]:.3f} | {e_net[1]:.3f} / {e_ekf[1]:.3f} | "
+            f"{e_net[4]:.3f} / {e_ekf[4]:.3f} | {1e3 * e_net[5]:.1f} / {1e3 * e_ekf[5]:.1f} |"
+        )
+    lines += [
+        "",
+        "The notebook `notebooks/learned_ball_predictor.ipynb` walks through the same steps with small settings.",
+        "",
+    ]
+    return lines
