@@ -17,6 +17,16 @@ Variants:
 With ``oracle=True`` the context is the true *final* hole position, noise-free, from
 the first step: an upper bound for policies that must discover it.
 
+Raw observations beside the context, for context encoders (:mod:`replan_torch.encoders`):
+``hole_measured`` [1], the hole's x position as measured at the planning step (exact in
+``static`` and ``perturbed``, with uniform noise of the ``partial`` level in ``partial``,
+the final position with ``oracle``), whose radial-basis features are the default context;
+and with ``scan=n`` a noisy 1-D depth scan of the ground, ``scan`` [n]: the ground's depth
+(0 on the ground, ``hole_depth`` in the hole) at ``n`` fixed points spanning every position
+the hole can take, plus Gaussian noise of ``scan_noise``; it shows the hole where it is at
+the planning step (after the perturbation, the moved hole). Their noise comes from a
+generator of its own, so that the context and the rewards are the same with or without them.
+
 The constants (:class:`HoleReachingConfig`) are the setting SPEC §6.1 measured to work:
 the reward is ``-100 d^2`` for the end-effector's distance ``d`` to the bottom centre at
 step 190 of 200 (shortly before the end, so that the arm has to be there and settled),
@@ -39,6 +49,7 @@ from torchrl.envs import EnvBase
 
 from replan_torch.checks import positive_int
 from replan_torch.dmp import DMP
+from replan_torch.encoders import radial_basis
 from replan_torch.safe_dmp import SafeDMP
 
 VARIANTS = ("static", "perturbed", "partial")
@@ -83,6 +94,8 @@ class HoleReachingConfig:
     band: float = 0.3  # rad: the half-width of the bounds around the first plan (thesis §6)
     safe_margin: float = 0.5  # the safe DMP's soft margin, a share of the band
     safe_attraction: float = 1.0
+    scan_range: tuple[float, float] = (1.0, 2.5)  # covers every hole edge: centres 1.3..2.2, +- width / 2
+    scan_noise: float = 0.1  # m: standard deviation of the depth scan's Gaussian noise
 
     def make_dmp(self, bound: str = "none") -> DMP:
         """The DMP of the arm: basis centres evenly in time over the movement (t = 0, 1, 2 s);
@@ -137,8 +150,10 @@ class HoleReachingEnv(EnvBase):
             (``limit_hit``), whether the joints reached the band (``band_reached``), the largest
             joint acceleration and its largest change in one step (``accel_peak``,
             ``accel_jump``), the RMS jerk, the steps in contact and the final distance.
+        scan: 0 (none) or the number of points of the depth scan ``"scan"`` (see the module).
 
     Keys: ``"context"`` [3] (radial-basis features of the hole's x position),
+    ``"hole_measured"`` [1], ``"scan"`` [scan] (with ``scan > 0``),
     ``"plan_step"`` [1], ``"action"`` [12], ``("next", "reward")`` [1].
     """
 
@@ -153,7 +168,10 @@ class HoleReachingEnv(EnvBase):
         seed: int | None = None,
         dtype: torch.dtype = torch.float32,
         bound: str | None = None,
+        scan: int = 0,
     ) -> None:
+        if isinstance(scan, bool) or not isinstance(scan, int) or scan < 0 or scan == 1:
+            raise ValueError(f"scan must be 0 (no scan) or an integer number of points >= 2, got {scan!r}")
         if bound is not None and bound not in BOUNDS:
             raise ValueError(f"bound must be None or one of {BOUNDS}, got {bound!r}")
         if variant not in VARIANTS:
@@ -176,8 +194,11 @@ class HoleReachingEnv(EnvBase):
         self.param_dim = self.dmp.param_dim
         self.record = False
         self.trajectory: list[TensorDict] = []
+        self.scan_points = scan
+        self.scan_x = torch.linspace(*self.config.scan_range, max(scan, 2), dtype=dtype)[:scan]
         self.rng = torch.Generator()
-        self.rng.manual_seed(0 if seed is None else int(seed))
+        self.obs_rng = torch.Generator()  # the raw observations' noise: the context's stream stays as it was
+        self._set_seed(seed)
         self._make_specs()
         self._alloc()
 
@@ -187,8 +208,11 @@ class HoleReachingEnv(EnvBase):
         self.observation_spec = Composite(
             context=Unbounded(shape=(*b, self.context_dim), dtype=self.sim_dtype),
             plan_step=Bounded(low=0, high=self.n_plans - 1, shape=(*b, 1), dtype=torch.int64),
+            hole_measured=Unbounded(shape=(*b, 1), dtype=self.sim_dtype),
             shape=b,
         )
+        if self.scan_points:
+            self.observation_spec["scan"] = Unbounded(shape=(*b, self.scan_points), dtype=self.sim_dtype)
         if self.bound is not None:
             for key in MOTION_OUTCOMES:
                 self.observation_spec[key] = Unbounded(shape=(*b, 1), dtype=self.sim_dtype)
@@ -211,6 +235,7 @@ class HoleReachingEnv(EnvBase):
 
     def _set_seed(self, seed: int | None) -> None:
         self.rng.manual_seed(0 if seed is None else int(seed))
+        self.obs_rng.manual_seed((0 if seed is None else int(seed)) + 0x5EED)
 
     def _uniform(self, n: int, low: float, high: float) -> Tensor:
         return low + (high - low) * torch.rand(n, generator=self.rng, dtype=self.sim_dtype)
@@ -264,9 +289,9 @@ class HoleReachingEnv(EnvBase):
         return ((py < 0) & ~inside_hole).any(-1)
 
     def features(self, x: Tensor) -> Tensor:
-        """Radial-basis features of hole positions ``x [*] -> [*, 3]``."""
-        c = torch.tensor(self.config.rbf_centres, dtype=x.dtype)
-        return torch.exp(-0.5 * ((x[..., None] - c) / self.config.rbf_width) ** 2)
+        """Radial-basis features of hole positions ``x [*] -> [*, 3]``
+        (:class:`~replan_torch.encoders.RadialBasisEncoder`'s, on ``x [*, 1]``)."""
+        return radial_basis(x, self.config.rbf_centres, self.config.rbf_width)
 
     def _context(self, t: int, idx: Tensor, ee: Tensor) -> Tensor:
         """The context measured at control step ``t`` for the envs ``idx``."""
@@ -280,6 +305,28 @@ class HoleReachingEnv(EnvBase):
             noise = 2 * torch.rand(feats.shape, generator=self.rng, dtype=feats.dtype) - 1
             feats = feats + level * noise
         return feats
+
+    def _observations(self, t: int, idx: Tensor, ee: Tensor) -> dict[str, Tensor]:
+        """The raw observations at control step ``t`` for the envs ``idx`` (see the module)."""
+        cfg = self.config
+        x = self.hole_start[idx] + self.hole_shift[idx] if self.oracle else self.hole_x(t, idx)
+        measured = x
+        if self.variant == "partial" and not self.oracle:
+            entry = torch.stack([x, torch.zeros_like(x)], -1)
+            level = cfg.noise_per_metre * (ee - entry).norm(dim=-1)
+            measured = x + level * (2 * torch.rand(x.shape, generator=self.obs_rng, dtype=x.dtype) - 1)
+        out = {"hole_measured": measured.unsqueeze(-1)}
+        if self.scan_points:
+            inside = (self.scan_x - x[:, None]).abs() < cfg.hole_width / 2
+            noise = torch.randn(inside.shape, generator=self.obs_rng, dtype=x.dtype)
+            out["scan"] = cfg.hole_depth * inside.to(x.dtype) + cfg.scan_noise * noise
+        return out
+
+    def _empty_observations(self) -> dict[str, Tensor]:
+        out = {"hole_measured": torch.zeros(self.n_envs, 1, dtype=self.sim_dtype)}
+        if self.scan_points:
+            out["scan"] = torch.zeros(self.n_envs, self.scan_points, dtype=self.sim_dtype)
+        return out
 
     # --- TorchRL interface -------------------------------------------------------------------
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDict:
@@ -313,8 +360,14 @@ class HoleReachingEnv(EnvBase):
         context = torch.zeros(self.n_envs, self.context_dim, dtype=self.sim_dtype)
         context[idx] = self._context(0, idx, ee)
         self._last_context = context
+        last = getattr(self, "_last_obs", None)
+        obs = self._empty_observations() if mask is None or last is None else {k: v.clone() for k, v in last.items()}
+        for key, value in self._observations(0, idx, ee).items():
+            obs[key][idx] = value
+        self._last_obs = obs
         return TensorDict(
             context=context.clone(),
+            **{key: value.clone() for key, value in obs.items()},
             plan_step=self.plan_step.unsqueeze(-1).clone(),
             done=torch.zeros(self.n_envs, 1, dtype=torch.bool),
             terminated=torch.zeros(self.n_envs, 1, dtype=torch.bool),
@@ -337,18 +390,22 @@ class HoleReachingEnv(EnvBase):
             raise ValueError("action contains non-finite values")
         reward = torch.zeros(self.n_envs, dtype=self.sim_dtype)
         context = self._last_context.clone()
+        obs = {key: value.clone() for key, value in self._last_obs.items()}
         # Normally every env is at the same planning step; after a partial reset they are
         # grouped by step so that each group integrates a segment of its own length.
         for k in torch.unique(self.plan_step).tolist():
             idx = (self.plan_step == k).nonzero().squeeze(-1)
-            reward[idx], next_ctx = self._segment(k, idx, action[idx])
+            reward[idx], next_ctx, next_obs = self._segment(k, idx, action[idx])
             if next_ctx is not None:
                 context[idx] = next_ctx
+                for key, value in next_obs.items():
+                    obs[key][idx] = value
         self.plan_step = self.plan_step + 1
         done = (self.plan_step >= self.n_plans).unsqueeze(-1)
-        self._last_context = context
+        self._last_context, self._last_obs = context, obs
         return TensorDict(
             context=context.clone(),
+            **{key: value.clone() for key, value in obs.items()},
             plan_step=self.plan_step.clamp_max(self.n_plans - 1).unsqueeze(-1),
             reward=reward.unsqueeze(-1),
             done=done,
@@ -357,8 +414,9 @@ class HoleReachingEnv(EnvBase):
             batch_size=self.batch_size,
         )
 
-    def _segment(self, k: int, idx: Tensor, action: Tensor) -> tuple[Tensor, Tensor | None]:
-        """Integrate planning segment ``k`` for the envs ``idx``; returns reward and next context."""
+    def _segment(self, k: int, idx: Tensor, action: Tensor) -> tuple[Tensor, Tensor | None, dict]:
+        """Integrate planning segment ``k`` for the envs ``idx``; returns reward, next context
+        and next raw observations."""
         cfg = self.config
         theta = action if self.replan_mode == "replace" or k == 0 else self.theta[idx] + action
         if k == 0:
@@ -397,10 +455,12 @@ class HoleReachingEnv(EnvBase):
                 self.motion["final_distance"][idx] = (ee - bottom).norm(dim=-1)
         if self.record:
             self.trajectory.append(TensorDict(q=traj.x, qdd=traj.xdd, hole_x=hole, batch_size=[idx.numel()]))
-        next_ctx = None
+        next_ctx, next_obs = None, {}
         if k + 1 < self.n_plans:
-            next_ctx = self._context(end, idx, joints[:, -1, -1, :])
-        return reward, next_ctx
+            ee = joints[:, -1, -1, :]
+            next_ctx = self._context(end, idx, ee)
+            next_obs = self._observations(end, idx, ee)
+        return reward, next_ctx, next_obs
 
     def _track_motion(self, idx: Tensor, start: int, end: int, traj) -> None:
         """Update the motion outcomes of the envs ``idx`` with the trajectory of steps ``start..end``."""

@@ -2,6 +2,8 @@
 
 from replan_torch.dmp import DMP, DMPState, DMPTrajectory
 from replan_torch.dual import WhitenedDual
+from replan_torch.encoder_fit import RewardWeightedEncoderFit
+from replan_torch.encoders import ContextEncoder, LearnedEncoder, RadialBasisEncoder, RandomFourierEncoder
 from replan_torch.more import MORE
 from replan_torch.policy import ReplanningGaussian, ReplanningPolicy
 from replan_torch.reward_model import QuadraticRewardModel, RewardMatrices
@@ -11,8 +13,13 @@ __all__ = [
     "DMP",
     "DMPState",
     "DMPTrajectory",
+    "ContextEncoder",
+    "LearnedEncoder",
     "MORE",
     "QuadraticRewardModel",
+    "RadialBasisEncoder",
+    "RandomFourierEncoder",
+    "RewardWeightedEncoderFit",
     "ReplanningGaussian",
     "ReplanningPolicy",
     "RewardMatrices",

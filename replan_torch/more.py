@@ -58,6 +58,18 @@ class MORE:
         model_prior: weight ``lambda >= 0`` of a prior that pulls the fit towards the previous
             update's model (re-expressed in the new coordinates); 0 = the thesis's ridge
             towards 0.
+        encoder: the :class:`~replan_torch.encoders.ContextEncoder` in front of the policy, or
+            ``None`` (the batch's contexts are the features). See "Encoders" below.
+
+    Encoders. The model must be fitted on the features the policy used, and a learned
+    encoder changes them. With ``encoder=`` the buffer stores each episode's raw
+    observations (the encoder's ``in_keys``) beside its contexts, and :meth:`step`
+    re-encodes the whole buffer whenever the encoder's parameters have changed since it was
+    last encoded (their hash, :meth:`~replan_torch.encoders.ContextEncoder.fingerprint`),
+    so every fit uses the current features. A batch whose contexts are not the current
+    encoder's output on its raw observations (collected before the encoder changed) is
+    refused with an error: its actions were drawn for other features, so it must be
+    collected again.
 
     Options (Hüttenrauch & Neumann, "Robust Black-Box Optimization for Stochastic Search
     and Episodic Reinforcement Learning", JMLR 25, 2024, "CAS-MORE"). The paper could not be
@@ -141,6 +153,7 @@ class MORE:
         return_transform: str = "standardise",
         model_structure: str = "full",
         model_prior: float = 0.0,
+        encoder=None,
     ) -> None:
         g = policy.module
         if model is None:
@@ -198,6 +211,10 @@ class MORE:
         self.model_structure, self.model_prior = model_structure, float(model_prior)
         self.path_rate, self.path_damping = float(path_rate), float(path_damping)
         self.buffer = ReplayBuffer(storage=LazyTensorStorage(self.buffer_size))
+        if encoder is not None and getattr(encoder, "context_dim", g.context_dim) != g.context_dim:
+            raise ValueError(f"encoder.context_dim = {encoder.context_dim} differs from the policy's {g.context_dim}")
+        self.encoder = encoder
+        self._encoded_with = None if encoder is None else encoder.fingerprint()  # the buffer's features
         self._path = torch.zeros(m, dtype=torch.float64)
         self._prior: dict | None = None  # the last fit and the coordinates it was made in
         self.tensor_keys = self._AcceptedKeys()
@@ -262,12 +279,51 @@ class MORE:
                 f"non-finite returns for samples {bad.nonzero().flatten().tolist()[:10]}: "
                 "an unstable or failed episode must be penalised by the env, not returned as NaN/inf"
             )
-        return TensorDict(
-            context=context.to(torch.float64),
-            action=action.to(torch.float64),
-            returns=returns,
+        episodes = TensorDict(  # detached: an encoder with parameters may have built the contexts
+            context=context.detach().to(torch.float64),
+            action=action.detach().to(torch.float64),
+            returns=returns.detach(),
             batch_size=batch.shape[:1],
         )
+        if self.encoder is not None:
+            episodes["raw"] = self._raw_and_check(batch, episodes["context"])
+        return episodes
+
+    # --- encoders ------------------------------------------------------------------------
+    def _encode(self, raw: TensorDictBase) -> Tensor:
+        """The current encoder's contexts of stored raw observations ``[N, n_plans, ...]``."""
+        with torch.no_grad():
+            return self.encoder.encode(*(raw.get(key) for key in self.encoder.in_keys)).to(torch.float64)
+
+    def _raw_and_check(self, batch: TensorDictBase, context: Tensor) -> TensorDict:
+        missing = [key for key in self.encoder.in_keys if batch.get(key, None) is None]
+        if missing:
+            raise KeyError(f"the batch lacks the encoder's raw observation keys {missing}; MORE stores them")
+        raw = TensorDict({key: batch.get(key) for key in self.encoder.in_keys}, batch_size=batch.shape[:2])
+        self._refresh()
+        fresh = self._encode(raw)
+        # float32 encoders give slightly different roundings on other batch shapes
+        if not torch.allclose(fresh, context, rtol=1e-4, atol=1e-5):
+            worst = float((fresh - context).abs().max())
+            raise ValueError(
+                "the batch's contexts are not the encoder's output on its raw observations (largest difference "
+                f"{worst:.3g}): it was collected before the encoder changed, or the policy reads another encoder; "
+                "collect it again with the current encoder"
+            )
+        return raw
+
+    def _refresh(self) -> None:
+        """Re-encode the buffer if the encoder changed since it was encoded."""
+        fp = self.encoder.fingerprint()
+        if fp == self._encoded_with:
+            return
+        storage, n = self.buffer.storage, len(self.buffer)
+        if n:
+            idx = torch.arange(n)
+            data = storage.get(idx)
+            data["context"] = self._encode(data["raw"])
+            storage.set(idx, data)
+        self._encoded_with = fp
 
     # --- the update --------------------------------------------------------------------
     def step(self, batch: TensorDictBase) -> TensorDict:
@@ -279,7 +335,7 @@ class MORE:
         was kept, see ``message``).
         """
         episodes = self.episodes(batch)
-        self.buffer.extend(episodes)
+        self.buffer.extend(episodes)  # with an encoder, episodes() has brought the buffer's features up to date
         data = self.buffer[:]
         info = self.update(data["context"], data["action"], data["returns"])
         info["mean_return"] = episodes["returns"].mean()
@@ -476,6 +532,7 @@ class MORE:
             "model": self.model.state_dict(),
             "hyper": (self.epsilon, self.gamma, self.h0, self.buffer_size),
             "path": self._path.clone(),
+            "encoded_with": self._encoded_with,
             "prior": None if self._prior is None else {k: v.clone() if torch.is_tensor(v) else v
                                                        for k, v in self._prior.items()},
         }  # fmt: skip
@@ -496,3 +553,5 @@ class MORE:
             )
         self._path = torch.zeros_like(self._path) if path is None else path.clone().to(torch.float64)
         self._prior = state.get("prior")
+        if self.encoder is not None:
+            self._encoded_with = state.get("encoded_with")

@@ -18,6 +18,7 @@ TT_SHORT_ITERATIONS = 200
 TASKS = ("hole_reaching", "table_tennis", "ball_catching", "gym")
 GYM_VARIANTS = ("static", "perturbed")  # envs.gym_replanning.VARIANTS, spelled out: no gymnasium needed here
 HOLE_VARIANTS = ("static", "perturbed", "partial")
+FEATURES = ("default", "rbf", "fourier", "learned", "learned-mlp")  # trainers.features.make_encoder
 
 
 # Each field's check returns None for a valid value, else what a valid value is; the same
@@ -163,6 +164,16 @@ class TrialConfig:
         "configuration whose trained K, b (same seed) start this one; Sigma = init_std^2 I",
         _text,
     )
+    features: str = _option(
+        "default",
+        "where the context comes from (trainers/features.py): default (the env's own), rbf (radial-basis "
+        "features of the measured hole), fourier (random Fourier features of the depth scan), learned (an MLP "
+        "on the depth scan, learned between MORE updates); hole reaching only",
+        _choice(*FEATURES),
+    )
+    scan_points: int = _option(48, "points of the hole reaching depth scan (features fourier, learned)", _integer(2))
+    feature_dim: int = _option(3, "context size of the fourier and learned features", _integer(1))
+    encoder_every: int = _option(20, "iterations between the learned encoder's fits", _integer(1))
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -190,6 +201,10 @@ class TrialConfig:
             raise ValueError(f"bound 'brake' is a ball_catching option, got task {self.task!r}")
         if self.replan_mode == "add" and self.stationary and self.n_plans > 1:
             raise ValueError("replan_mode 'add' needs stationary false (its later blocks hold increments)")
+        if self.features != "default" and self.task != "hole_reaching":
+            raise ValueError(f"features {self.features!r} exist for hole_reaching only, got task {self.task!r}")
+        if self.features != "default" and self.oracle:
+            raise ValueError("oracle gives the context itself: use features 'default' with it")
 
     def identity(self) -> dict:
         """The fields that decide a trial's results (what a checkpoint must agree on)."""
@@ -307,6 +322,28 @@ def _gym(env_id: str, replans: int, **common) -> list[TrialConfig]:
     ]
 
 
+def _neural_context(**common) -> list[TrialConfig]:
+    """Issue 11, hole reaching: where the context of perturbed hole reaching (4 replans,
+    non-stationary) comes from. No replanning and the oracle bound it; between them the
+    hand-made radial-basis features of the measured hole, random Fourier features of a
+    48-point depth scan, and a keypoint encoder of the scan learned between MORE updates,
+    with the same encoder left at its random initialisation as the control."""
+    base = TrialConfig(variant="perturbed", **common)
+    r4 = replace(base, n_plans=5)
+    return [
+        replace(base, name="neural_context/hole-no-replanning", n_plans=1),
+        replace(r4, name="neural_context/hole-rbf", features="rbf"),
+        replace(r4, name="neural_context/hole-fourier", features="fourier"),
+        replace(r4, name="neural_context/hole-learned", features="learned"),
+        # encoder_every past the budget: the learned encoder's architecture, never fitted
+        replace(r4, name="neural_context/hole-learned-unfitted", features="learned", encoder_every=10**9),
+        replace(base, name="neural_context/hole-oracle", n_plans=1, oracle=True),
+    ]
+
+
+NEURAL_CONTEXT_ITERATIONS = 500  # half the thesis's 1000: the six configurations fit the 2-core machine's budget
+
+
 @dataclass
 class Experiment:
     configs: list[TrialConfig]
@@ -357,6 +394,14 @@ def experiments() -> dict[str, Experiment]:
             description="gymnasium's Reacher-v5 through the replanning wrapper, the target moving once: no "
             "replanning vs stationary (replacement) and non-stationary (addition) with 4 replans, and the static "
             "target; 3 trials x 100 iterations x 50 episodes (last 500 kept)",
+        ),
+        "neural_context": Experiment(
+            _neural_context(n_iterations=NEURAL_CONTEXT_ITERATIONS, n_eval=1000),
+            n_trials=5,
+            description="issue 11: perturbed hole reaching (4 replans, non-stationary) with the context from the "
+            "hand-made radial-basis features, random Fourier features of a depth scan, a learned keypoint encoder "
+            f"of the scan and the same encoder unfitted, against no replanning and the oracle; 5 trials x "
+            f"{NEURAL_CONTEXT_ITERATIONS} iterations x 50 samples (last 1000 kept)",
         ),
         "table_tennis_thesis": Experiment(
             _table_tennis(2, n_iterations=1000, n_samples=100, buffer_size=500, n_eval=1000),

@@ -42,6 +42,7 @@ from replan_torch import MORE, QuadraticRewardModel, ReplanningPolicy  # noqa: E
 from trainers.checkpoints import CheckpointError, check_config, load_checkpoint, save_checkpoint, trim_metrics  # noqa: E402
 from trainers.cli import overrides, parse_args  # noqa: E402
 from trainers.configs import TrialConfig, experiments, more_options  # noqa: E402
+from trainers.features import actor, env_options, fit_due, make_encoder, make_encoder_fit  # noqa: E402
 from trainers.workers import RunLocked, init_worker, run_lock  # noqa: E402
 
 METRICS = ("mean_return", "eta", "omega", "kl", "entropy", "beta", "r2")
@@ -97,6 +98,7 @@ def make_env(cfg: TrialConfig, n_envs: int, seed: int):
         oracle=cfg.oracle,
         seed=seed,
         bound=None if cfg.bound == "auto" else cfg.bound,
+        **env_options(cfg),
     )
 
 
@@ -147,8 +149,9 @@ def outcomes(batch) -> dict[str, float]:
 
 
 @torch.no_grad()
-def evaluate(policy: ReplanningPolicy, cfg: TrialConfig) -> dict[str, float]:
-    """Mean return (and the task's outcomes) of the policy's mean on ``n_eval`` fixed episodes."""
+def evaluate(policy, cfg: TrialConfig) -> dict[str, float]:
+    """Mean return (and the task's outcomes) of the policy's mean on ``n_eval`` fixed episodes;
+    ``policy``: the :class:`ReplanningPolicy`, or the encoder and policy in sequence."""
     env = make_env(cfg, cfg.n_eval, EVAL_SEED)
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         td = env.rollout(cfg.n_plans, policy, break_when_any_done=False)
@@ -196,12 +199,15 @@ def run_trial(cfg: TrialConfig, out_dir: Path, progress: bool = True, stop_after
     torch.set_num_threads(1)  # small dense algebra: one thread is fastest, and trials run side by side
     env = make_env(cfg, cfg.n_samples, cfg.seed)
     theta0 = env.config.initial_params()
+    encoder = make_encoder(cfg, env)  # None: the env's context is the policy's
+    context_dim = env.context_dim if encoder is None else encoder.context_dim
     policy = ReplanningPolicy(
-        env.context_dim, env.param_dim, cfg.n_plans, cfg.stationary, theta0, cfg.init_std, cfg.replan_mode
+        context_dim, env.param_dim, cfg.n_plans, cfg.stationary, theta0, cfg.init_std, cfg.replan_mode
     )
     policy.generator = torch.Generator()
-    model = QuadraticRewardModel(env.context_dim, env.param_dim, cfg.n_plans, cfg.stationary, ridge=cfg.ridge)
-    more = MORE(policy, model, cfg.epsilon, cfg.gamma, cfg.h0, cfg.buffer_size, **more_options(cfg))
+    model = QuadraticRewardModel(context_dim, env.param_dim, cfg.n_plans, cfg.stationary, ridge=cfg.ridge)
+    more = MORE(policy, model, cfg.epsilon, cfg.gamma, cfg.h0, cfg.buffer_size, **more_options(cfg), encoder=encoder)
+    encoder_fit = make_encoder_fit(cfg, more)
     history = {k: [] for k in METRICS}
     start, wall = 0, 0.0
 
@@ -219,13 +225,15 @@ def run_trial(cfg: TrialConfig, out_dir: Path, progress: bool = True, stop_after
     if ckpt is not None:
         check_config(ckpt, dataclasses.asdict(cfg), out_dir / "checkpoint.pt")
         policy.load_state_dict(ckpt["policy"])
+        if encoder is not None:
+            encoder.load_state_dict(ckpt["encoder"])
         more.load_state_dict(ckpt["more"])
         history, start, wall = ckpt["history"], ckpt["iteration"], ckpt["wall"]
     trim_metrics(out_dir, start)  # rows written after that checkpoint are written again
 
     collector = Collector(
         env,
-        policy,
+        actor(encoder, policy),
         frames_per_batch=cfg.n_samples * cfg.n_plans,  # one complete episode per env
         total_frames=-1,
         reset_at_each_iter=True,
@@ -242,6 +250,10 @@ def run_trial(cfg: TrialConfig, out_dir: Path, progress: bool = True, stop_after
         batch = next(batches)  # [n_samples, n_plans]: context, plan_step, action, ("next", "reward")
         info = more.step(batch)
         values = {k: float(info[k]) for k in METRICS} | outcomes(batch)
+        if cfg.features.startswith("learned"):  # the fit comes after the update: MORE re-encodes at the next step
+            fitted = encoder_fit() if fit_due(cfg, it) else None  # 0, 0: no fit this iteration
+            values["encoder_accepted"] = 0.0 if fitted is None else float(fitted["accepted"])
+            values["encoder_kl"] = 0.0 if fitted is None else float(fitted["kl"])
         for k, value in values.items():
             history.setdefault(k, []).append(value)
             for logger in loggers:
@@ -253,6 +265,7 @@ def run_trial(cfg: TrialConfig, out_dir: Path, progress: bool = True, stop_after
             state = {
                 "config": dataclasses.asdict(cfg),
                 "policy": policy.state_dict(),
+                "encoder": None if encoder is None else encoder.state_dict(),
                 "more": more.state_dict(),
                 "history": history,
                 "iteration": it + 1,
@@ -268,7 +281,7 @@ def run_trial(cfg: TrialConfig, out_dir: Path, progress: bool = True, stop_after
                 break
     wall += time.perf_counter() - t0
     done = len(history["mean_return"]) == cfg.n_iterations
-    evaluation = evaluate(policy, cfg) if done else {"return": float("nan")}
+    evaluation = evaluate(actor(encoder, policy), cfg) if done else {"return": float("nan")}
     return {
         "config": dataclasses.asdict(cfg),
         "history": history,
