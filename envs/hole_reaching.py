@@ -197,7 +197,9 @@ class HoleReachingEnv(EnvBase):
         self.scan_points = scan
         self.scan_x = torch.linspace(*self.config.scan_range, max(scan, 2), dtype=dtype)[:scan]
         self.rng = torch.Generator()
-        self.obs_rng = torch.Generator()  # the raw observations' noise: the context's stream stays as it was
+        # The raw observations' noise, each from a generator of its own: the context's stream
+        # stays as it was, and the measured hole is the same with or without a scan.
+        self.obs_rng, self.measure_rng = torch.Generator(), torch.Generator()
         self._set_seed(seed)
         self._make_specs()
         self._alloc()
@@ -236,6 +238,7 @@ class HoleReachingEnv(EnvBase):
     def _set_seed(self, seed: int | None) -> None:
         self.rng.manual_seed(0 if seed is None else int(seed))
         self.obs_rng.manual_seed((0 if seed is None else int(seed)) + 0x5EED)
+        self.measure_rng.manual_seed((0 if seed is None else int(seed)) + 0x5EED + 1)
 
     def _uniform(self, n: int, low: float, high: float) -> Tensor:
         return low + (high - low) * torch.rand(n, generator=self.rng, dtype=self.sim_dtype)
@@ -314,7 +317,7 @@ class HoleReachingEnv(EnvBase):
         if self.variant == "partial" and not self.oracle:
             entry = torch.stack([x, torch.zeros_like(x)], -1)
             level = cfg.noise_per_metre * (ee - entry).norm(dim=-1)
-            measured = x + level * (2 * torch.rand(x.shape, generator=self.obs_rng, dtype=x.dtype) - 1)
+            measured = x + level * (2 * torch.rand(x.shape, generator=self.measure_rng, dtype=x.dtype) - 1)
         out = {"hole_measured": measured.unsqueeze(-1)}
         if self.scan_points:
             inside = (self.scan_x - x[:, None]).abs() < cfg.hole_width / 2

@@ -322,7 +322,7 @@ class MORE:
             idx = torch.arange(n)
             data = storage.get(idx)
             data["context"] = self._encode(data["raw"])
-            storage.set(idx, data)
+            storage.set(idx, data, set_cursor=False)  # a rewrite in place: the length and cursor stay
         self._encoded_with = fp
 
     # --- the update --------------------------------------------------------------------
