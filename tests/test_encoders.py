@@ -230,7 +230,7 @@ def test_the_encoder_fit_keeps_the_policy_in_its_trust_region(head):
         with torch.no_grad():
             feats = enc.encode(data["raw", "obs"]).double()
         new_mean = torch.einsum("kij,nkj->nki", g.gain, feats) + g.bias
-        white = (new_mean - old_mean) / g.scale_tril[:, 0, 0]
+        white = (new_mean - old_mean) / g.scale_tril[:, :, 0]  # [N, 2, 1] / [2, 1]
         kl = float(0.5 * white.pow(2).sum(-1).mean(0).sum())
         assert kl <= 0.2 + 1e-6 and kl == pytest.approx(float(info["kl"]), abs=1e-6)
         assert (enc.version != v) == bool(info["accepted"])
