@@ -7,7 +7,8 @@
 Hole reaching runs give ``hole_reaching.md``, table tennis runs ``table_tennis.md``
 (:mod:`trainers.report_table_tennis`), ball catching runs ``ball_catching.md``
 (:mod:`trainers.report_ball_catching`), ``--experiment safe_replanning`` runs
-``safe_replanning.md`` (:mod:`trainers.report_safe_replanning`). Every number on the page comes from the run's
+``safe_replanning.md`` (:mod:`trainers.report_safe_replanning`), ``--experiment neural_context``
+runs ``neural_context.md`` (:mod:`trainers.report_neural_context`). Every number on the page comes from the run's
 ``summary.json``; the episode pictures come from the checkpoints of the first trials.
 The page quotes the command that made the run (recorded in ``summary.json`` by
 ``trainers/more.py``; ``--command`` overrides it).
@@ -285,7 +286,9 @@ def main(argv=None) -> None:
     task = next(iter(summary["configs"].values()))["config"].get("task", "hole_reaching")
     if any(name.startswith("safe_replanning/") for name in summary["configs"]):
         task = "safe_replanning"  # the page is the experiment's, on ball catching and hole reaching
-    if task in ("table_tennis", "ball_catching", "safe_replanning", "gym"):
+    if any(name.startswith("neural_context/") for name in summary["configs"]):
+        task = "neural_context"  # the experiment's page, a section per task
+    if task in ("table_tennis", "ball_catching", "safe_replanning", "gym", "neural_context"):
         try:
             if task == "table_tennis":
                 from trainers import report_table_tennis as module
@@ -293,6 +296,8 @@ def main(argv=None) -> None:
                 from trainers import report_safe_replanning as module
             elif task == "gym":
                 from trainers import report_gym as module
+            elif task == "neural_context":
+                from trainers import report_neural_context as module
             else:
                 from trainers import report_ball_catching as module
         except ImportError as err:  # mujoco (or gymnasium) missing: name the extra

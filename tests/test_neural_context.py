@@ -1,0 +1,83 @@
+"""The trainer with context encoders: features, resume, the experiment and its page."""
+
+import dataclasses
+import re
+
+import pytest
+import torch
+
+from replan_torch import MORE
+from trainers import report
+from trainers.configs import TrialConfig, experiments
+from trainers.more import run_experiment, run_trial
+
+
+def test_resume_with_a_learned_encoder_gives_the_same_result(tmp_path, monkeypatch):
+    cfg = TrialConfig(
+        name="resume",
+        features="learned",
+        n_plans=3,
+        n_iterations=7,
+        n_samples=20,
+        buffer_size=60,
+        checkpoint_every=2,
+        n_eval=50,
+        encoder_every=2,
+    )
+    whole = run_trial(cfg, tmp_path / "whole", progress=False)
+    assert sum(whole["history"]["encoder_accepted"]) >= 1  # the encoder did change
+    real_step, calls = MORE.step, []
+
+    def crashing_step(self, batch):
+        calls.append(1)
+        if len(calls) == 6:
+            raise KeyboardInterrupt
+        return real_step(self, batch)
+
+    monkeypatch.setattr(MORE, "step", crashing_step)
+    with pytest.raises(KeyboardInterrupt):
+        run_trial(cfg, tmp_path / "split", progress=False)
+    monkeypatch.setattr(MORE, "step", real_step)
+    resumed = run_trial(cfg, tmp_path / "split", progress=False)
+    assert resumed["history"] == whole["history"] and resumed["eval_return"] == whole["eval_return"]
+    a, b = (torch.load(tmp_path / d / "checkpoint.pt", weights_only=False) for d in ("whole", "split"))
+    for k in a["encoder"]:
+        assert torch.equal(a["encoder"][k], b["encoder"][k]), k
+
+
+def test_the_rbf_encoder_path_reproduces_the_env_context(tmp_path):
+    base = TrialConfig(n_plans=3, n_iterations=3, n_samples=20, buffer_size=60, n_eval=30)
+    plain = run_trial(dataclasses.replace(base, name="a"), tmp_path / "a", progress=False)
+    encoded = run_trial(dataclasses.replace(base, name="b", features="rbf"), tmp_path / "b", progress=False)
+    assert plain["history"] == encoded["history"] and plain["eval_return"] == encoded["eval_return"]
+
+
+def test_features_are_checked():
+    with pytest.raises(ValueError, match="features"):
+        TrialConfig(features="pixels")
+    with pytest.raises(ValueError, match="hole_reaching only"):
+        TrialConfig(task="table_tennis", variant="table_tennis", features="fourier")
+    with pytest.raises(ValueError, match="oracle"):
+        TrialConfig(oracle=True, features="learned")
+
+
+def test_the_neural_context_page(tmp_path):
+    configs = [
+        dataclasses.replace(c, n_iterations=4, n_samples=16, buffer_size=48, n_eval=16, encoder_every=2)
+        for c in experiments()["neural_context"].configs
+        if c.name.startswith("neural_context/hole-")
+    ]
+    assert len(configs) == 6
+    run = tmp_path / "run"
+    run_experiment(configs, n_trials=2, out=run, workers=1, command="python trainers/more.py --tiny")
+    docs = tmp_path / "docs"
+    report.main([str(run), "--out-dir", str(docs)])
+    text = (docs / "neural_context.md").read_text()
+    assert "    python trainers/more.py --tiny" in text and "## Hole reaching from a depth scan" in text
+    assert re.search(r"mean-policy returns: \*\*-?\d+%\*\* \(95 % bootstrap interval", text)
+    assert ("**met**" in text) != ("missed by" in text)
+    assert set(re.findall(r"!\[[^\]]*\]\(([^)]+)\)", text)) == {"neural_context_curves.png"}
+    assert (docs / "neural_context_curves.png").stat().st_size > 10_000
+    with pytest.raises(SystemExit, match="configuration neural_context/hole-oracle"):
+        run_experiment(configs[:1], n_trials=1, out=tmp_path / "one", workers=1)
+        report.main([str(tmp_path / "one"), "--out-dir", str(docs)])

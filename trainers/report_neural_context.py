@@ -1,0 +1,243 @@
+"""The ``neural_context`` page (issue 11): where a replanning policy's context comes from.
+
+    python trainers/more.py --experiment neural_context --workers 1 --out runs/nc
+    python trainers/report.py runs/nc
+
+The page has a section per task, found from the configurations' names
+(``neural_context/hole-...``: hole reaching); a task without a section of its own gets the
+generic table, so that configurations of another task (table tennis) can be added to the
+experiment and the page grows a section for them. Every number comes from ``summary.json``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+
+from trainers.report_common import compare, fmt, header
+
+PREFIX = "neural_context/"
+HOLE = ("no-replanning", "rbf", "fourier", "learned", "learned-unfitted", "oracle")
+HOLE_LABELS = {
+    "no-replanning": "no replanning",
+    "rbf": "hand-made: radial-basis features of the measured hole",
+    "fourier": "random Fourier features of the depth scan",
+    "learned": "learned keypoint encoder of the scan (fitted between updates)",
+    "learned-unfitted": "the same encoder, never fitted (its random initialisation)",
+    "oracle": "oracle: the final hole position from the start",
+}
+COLOURS = {
+    "no-replanning": "black",
+    "rbf": "tab:blue",
+    "fourier": "tab:orange",
+    "learned": "tab:green",
+    "learned-unfitted": "tab:olive",
+    "oracle": "0.5",
+}
+TARGET = 0.9  # the share of the hand-made context's gap the learned encoder must close
+N_BOOT = 10_000
+
+
+def _tasks(summary: dict) -> dict[str, dict]:
+    """Configurations by task prefix: ``{"hole": {"rbf": s, ...}, ...}``."""
+    out: dict[str, dict] = {}
+    for name, s in summary["configs"].items():
+        if not name.startswith(PREFIX):
+            continue
+        task, _, label = name[len(PREFIX) :].partition("-")
+        out.setdefault(task, {})[label] = s
+    return out
+
+
+def requirements(run: Path, summary: dict) -> list[str]:
+    """Hole reaching needs all six configurations (the gap needs both ends and the hand-made context)."""
+    tasks = _tasks(summary)
+    if not tasks:
+        return [f"configurations named {PREFIX}..."]
+    if "hole" in tasks:
+        return [f"configuration {PREFIX}hole-{k}" for k in HOLE if k not in tasks["hole"]]
+    return []
+
+
+def plot_curves(tasks: dict, path: Path) -> None:
+    """Mean return of each iteration's samples, mean ± std over trials, a panel per task."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(tasks), figsize=(7.5 * len(tasks), 4.2), squeeze=False)
+    for ax, (task, cfgs) in zip(axes[0], tasks.items(), strict=True):
+        for label, s in cfgs.items():
+            m, sd = torch.tensor(s["curve_mean"]), torch.tensor(s["curve_std"])
+            x = torch.arange(1, m.numel() + 1)
+            colour = COLOURS.get(label)
+            ax.plot(x, m, color=colour, label=HOLE_LABELS.get(label, label) if task == "hole" else label, lw=1.2)
+            ax.fill_between(x, m - sd, m + sd, color=colour, alpha=0.12)
+        if task == "hole":
+            lo = min(min(s["curve_mean"][len(s["curve_mean"]) // 10 :]) for s in cfgs.values())
+            ax.set_ylim(max(lo * 1.3, -60.0), 0.5)  # the first iterations (about -90) would hide the end
+        ax.set_title(f"{'perturbed hole reaching' if task == 'hole' else task}: mean return of the samples")
+        ax.set_xlabel("iteration")
+        ax.set_ylabel("mean ± std over trials")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def gap_share(x: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor) -> torch.Tensor:
+    """``(x - lo) / (hi - lo)``: the share of the gap between ``lo`` and ``hi`` that ``x`` closes."""
+    return (x - lo) / (hi - lo)
+
+
+def target_ratio(cfgs: dict, key: str = "eval_return", seed: int = 0) -> tuple[float, float, float]:
+    """The learned encoder's gap over the hand-made context's gap (both from no replanning),
+    ``(learned - none) / (rbf - none)`` of trial means, with a 95 % bootstrap interval (trials
+    resampled with replacement within each configuration)."""
+    g = torch.Generator().manual_seed(seed)
+    vals = {k: torch.tensor(cfgs[k]["trials"][key], dtype=torch.float64) for k in ("no-replanning", "rbf", "learned")}
+
+    def boot(v: torch.Tensor) -> torch.Tensor:
+        return v[torch.randint(v.numel(), (N_BOOT, v.numel()), generator=g)].mean(1)
+
+    none, rbf, learned = (vals[k] for k in ("no-replanning", "rbf", "learned"))
+    point = float(gap_share(learned.mean(), none.mean(), rbf.mean()))
+    ratios = gap_share(boot(learned), boot(none), boot(rbf))
+    lo, hi = torch.quantile(ratios, torch.tensor([0.025, 0.975], dtype=torch.float64)).tolist()
+    return point, lo, hi
+
+
+def _fits(s: dict) -> tuple[float, float, float]:
+    """Fits per trial, accepted fits per trial and the mean KL of an accepted fit (over trials)."""
+    curves = s["curves"]
+    accepted = sum(curves["encoder_accepted"]["mean"])
+    every = s["config"]["encoder_every"]
+    n = len(curves["encoder_accepted"]["mean"]) // every
+    kl = sum(curves["encoder_kl"]["mean"]) / accepted if accepted > 0 else float("nan")
+    return n, accepted, kl
+
+
+def _encoder_size(s: dict) -> int:
+    from trainers.configs import TrialConfig
+    from trainers.features import make_encoder
+
+    return sum(p.numel() for p in make_encoder(TrialConfig(**s["config"])).parameters())
+
+
+def hole_section(cfgs: dict) -> list[str]:
+    from envs.hole_reaching import HoleReachingConfig
+
+    task = HoleReachingConfig()
+    c = cfgs["rbf"]["config"]
+    none, oracle = cfgs["no-replanning"], cfgs["oracle"]
+    lo, hi = none["eval_return"]["mean"], oracle["eval_return"]["mean"]
+    n_trials = none["eval_return"]["n"]
+    lines = [
+        "## Hole reaching from a depth scan",
+        "",
+        f"Perturbed hole reaching (the hole moves once, at a random step), non-stationary policy with "
+        f"{c['n_plans'] - 1} replanning steps, replacement; {n_trials} trials x {c['n_iterations']} iterations x "
+        f"{c['n_samples']} new episodes (the last {c['buffer_size']} kept), epsilon {c['epsilon']}, gamma "
+        f"{c['gamma']}, initial std {c['init_std']}. Every context has {c['feature_dim']} features, so every "
+        "replanning configuration fits the same quadratic model. The scan is the ground's depth at "
+        f"{c['scan_points']} fixed points over x in [{task.scan_range[0]}, {task.scan_range[1]}] m (every position "
+        f"the hole can take) with Gaussian noise of {task.scan_noise} m; it shows the hole where it is at the "
+        "planning step, so after the perturbation the moved hole. The hand-made context reads the measured hole "
+        "position instead (exact in this variant).",
+        "",
+        "- **random Fourier**: `cos(W scan + p)`, `W ~ N(0, bandwidth^-2)` seeded by the trial, the bandwidth the "
+        "median distance between scans.",
+        "- **learned**: a keypoint encoder (`LearnedEncoder.keypoint`: a 1-D convolution scores the scan's "
+        "points, a softmax over them gives a keypoint position, a 1-16-3 tanh MLP gives the features; "
+        f"{_encoder_size(cfgs['learned'])} parameters), fitted every {c['encoder_every']} iterations by "
+        "`RewardWeightedEncoderFit` (reward-weighted regression of the samples' deviations from the policy mean "
+        "on linear heads of the features; the policy "
+        "mean re-expressed on the new features, the change accepted only within a KL of epsilon).",
+        "- **unfitted**: the learned configuration's encoder left at its random initialisation: the control that "
+        "separates what the fitting adds from what the architecture gives.",
+        "",
+        "![learning curves](neural_context_curves.png)",
+        "",
+        f"Final return: mean over the last 10 iterations of the sampled episodes; mean-policy return: the policy's "
+        f"mean (no exploration noise) on the same {c['n_eval']} evaluation episodes for every trial; mean ± "
+        f"standard error over {n_trials} trials. Gap closed: the share of the gap between no replanning and the "
+        "oracle, of mean-policy returns.",
+        "",
+        "| context | final return | mean-policy return | gap closed | s / trial |",
+        "|---|---|---|---|---|",
+    ]
+    for k in HOLE:
+        s = cfgs[k]
+        share = 100.0 * gap_share(torch.tensor(s["eval_return"]["mean"]), torch.tensor(lo), torch.tensor(hi))
+        lines.append(
+            f"| {HOLE_LABELS[k]} | {fmt(s['final_return'], 2)} | {fmt(s['eval_return'], 2)} | {float(share):.0f} % "
+            f"| {s['trial_wall_seconds']['mean']:.0f} |"
+        )
+    point, blo, bhi = target_ratio(cfgs)
+    fpoint, fblo, fbhi = target_ratio(cfgs, "final_return")
+    verdict = "met" if point >= TARGET else f"missed by {100 * (TARGET - point):.0f} percentage points"
+    lines += [
+        "",
+        "### The target",
+        "",
+        f"*The learned encoder closes >= {TARGET:.0%} of the gap that the hand-made context closes between no "
+        "replanning and the oracle*, i.e. `(learned - none) / (hand-made - none) >= 0.9`:",
+        "",
+        f"- mean-policy returns: **{point:.0%}** (95 % bootstrap interval over trials {blo:.0%} to {bhi:.0%}): "
+        f"**{verdict}**.",
+        f"- final returns of the samples: {fpoint:.0%} ({fblo:.0%} to {fbhi:.0%}).",
+        "",
+        "Differences of mean-policy returns (in units of their standard error):",
+        "",
+    ]
+    pairs = [
+        ("learned", "rbf", "learned vs hand-made"),
+        ("learned", "learned-unfitted", "learned vs the same encoder unfitted (what the fitting adds)"),
+        ("learned", "fourier", "learned vs random Fourier features"),
+        ("fourier", "no-replanning", "random Fourier vs no replanning"),
+        ("rbf", "oracle", "hand-made vs oracle"),
+    ]
+    for a, b, text in pairs:
+        lines.append(f"- {text}: {compare(cfgs[a]['eval_return'], cfgs[b]['eval_return'], 2)[0]}")
+    n, accepted, kl = _fits(cfgs["learned"])
+    lines += [
+        "",
+        f"Encoder fits: {n} per trial, of which {accepted:.1f} were accepted on average (mean KL of an accepted "
+        f"change {kl:.3f}; the bound is {c['epsilon']}). A fit is refused when no iterate of the encoder's "
+        "optimisation both fits the good episodes better and lets the policy mean be re-expressed within the "
+        "bound; as the policy's covariance shrinks, the same change of features costs more KL, so the late fits "
+        "are refused and the encoder freezes.",
+        "",
+    ]
+    return lines
+
+
+def generic_section(task: str, cfgs: dict) -> list[str]:
+    """A table for a task without a section of its own."""
+    lines = [f"## {task}", "", "| configuration | final return | mean-policy return | s / trial |", "|---|---|---|---|"]
+    for label, s in cfgs.items():
+        lines.append(
+            f"| {label} | {fmt(s['final_return'], 3)} | {fmt(s['eval_return'], 3)} | "
+            f"{s['trial_wall_seconds']['mean']:.0f} |"
+        )
+    return lines + [""]
+
+
+def page(run: Path, summary: dict, command: str, note: str, docs: Path) -> str:
+    tasks = _tasks(summary)
+    plot_curves(tasks, docs / "neural_context_curves.png")
+    lines = header("Neural context features (issue 11)", run, command, note)
+    lines += [
+        "A context encoder (`replan_torch.encoders`) turns raw observations into the context a replanning "
+        "policy reads; MORE fits its model on the features the policy used and re-encodes its buffer when a "
+        "learned encoder changes. "
+        f"Wall time of the whole run {summary['wall_seconds'] / 60:.1f} min on this 2-core machine, shared with "
+        "other jobs (so the times per trial are longer than the machine alone needs).",
+        "",
+    ]
+    for task, cfgs in tasks.items():
+        lines += hole_section(cfgs) if task == "hole" else generic_section(task, cfgs)
+    return "\n".join(lines)
