@@ -9,33 +9,40 @@ episodes MORE keeps anyway (its buffer, raw observations included):
    the weight ``w_i ∝ exp(R_i / eta)``, the temperature ``eta`` set so that
    ``KL(w || uniform) = epsilon_weights``: the good recent episodes count, the rest hardly.
 2. **Feature learning.** The encoder is trained (Adam, full batch) so that a *linear* head
-   per planning step predicts the good episodes' parameters from the features, in the
-   coordinates whitened by the current policy's covariance (the loss is then the weighted
-   Gaussian negative log-likelihood under ``Sigma_k``, up to constants). The heads are not
-   parameters: for any features the best heads are weighted least-squares solutions, so they
-   are solved in closed form inside the loss and the gradient goes through the solve
-   (variable projection). A second term asks the features to also represent the *current*
-   policy mean linearly (see 3).
-3. **The head becomes ``K, b``, in the trust region.** The policy's new gain and bias are
-   the least-squares fit of the *old* policy mean ``K c_old + b`` on the new features over
-   the buffer's observations: the policy, as a function of the raw observation, moves as
-   little as the new features allow. That move is measured as the expected KL of the
-   stacked policy (``Sigma`` unchanged) over the buffer's observations,
+   per planning step predicts the good episodes' deviations ``theta - mu_old(o)`` from the
+   current policy mean, in the coordinates whitened by the current policy's covariance (the
+   loss is the weighted Gaussian negative log-likelihood under ``Sigma_k``, up to constants).
+   Deviations, not the samples themselves: the samples' means were ``K c_old + b``, so a
+   regression of the samples rewards features that reproduce the old features, whatever the
+   returns say. The heads are not parameters: for any features the best heads are weighted
+   least-squares solutions, solved in closed form inside the loss, and the gradient goes
+   through the solve (variable projection). A second term asks the features to represent
+   the *current* policy mean linearly (see 3).
+3. **The head becomes ``K, b``, in the trust region.** ``head="mean"`` (the default): the
+   policy's new gain and bias are the least-squares fit of the *old* policy mean
+   ``K c_old + b`` on the new features over the buffer's observations, so the policy, as a
+   function of the raw observation, moves as little as the new features allow.
+   ``head="reward"``: that fit plus the reward-weighted head of the deviations (an EM-style
+   step of the mean towards the good episodes). Either move is measured as the expected KL
+   of the stacked policy (``Sigma`` unchanged) over the buffer's observations,
    ``1/2 E sum_k |L_k^-1 (mu_new - mu_old)|^2``, and the change is accepted only if it is at
-   most ``max_kl``. Of the Adam iterates, the one with the best reward-weighted fit among those
-   inside that bound is kept; if none beats the old parameters, nothing changes.
+   most ``max_kl``. With ``head="mean"`` that KL is half the second loss term, so of the
+   Adam iterates the one with the best reward-weighted fit among those inside the bound is
+   kept (the second term's weight doubled at every step outside it); if none beats the old
+   parameters, nothing changes.
 
-Why the trust region needs step 3: MORE's bound ``E KL(pi_new || pi_old) <= epsilon``
-holds between two policies *on the same features*. Swapping the features moves the policy
-outside that bound (the same ``K, b`` on other features is another policy), and taking the
-reward-weighted head itself as ``K, b`` would be an unbounded EM-style jump, large once
-``Sigma`` has shrunk. Re-expressing the old mean on the new features and gating the residual
-keeps every iteration's total move at most ``epsilon + max_kl``; as ``Sigma`` shrinks, the
-same residual costs more KL, so the encoder freezes by itself when the policy converges.
-The reward-weighted term shapes the features while the policy mean does not yet depend on
-the context (early on ``K = 0`` and the re-expression is exact whatever the features).
-After an accepted change MORE re-encodes its buffer (the encoder's version changed), and
-its next model fit and update are exact for the new features.
+What an encoder change does to the trust region: MORE's bound
+``E KL(pi_new || pi_old) <= epsilon`` holds between two policies *on the same features*.
+Swapping the features moves the policy outside that bound (the same ``K, b`` on other
+features is another policy), and taking a reward-weighted head as ``K, b`` is an EM-style
+jump that is large once ``Sigma`` has shrunk. Re-expressing the old mean on the new features
+and gating the residual keeps every iteration's total move at most ``epsilon + max_kl``
+(the KL is measured on the buffer's observations, which stand for the context
+distribution as MORE's own bound does). As ``Sigma`` shrinks, the same change of features
+costs more KL, so the encoder freezes by itself when the policy converges: the fits that
+count are the early ones. After an accepted change MORE re-encodes its buffer (the
+encoder's version changed), and its next model fit and update are exact for the new
+features.
 
 Examples:
     >>> import torch
