@@ -11,6 +11,11 @@ actor a TorchRL collector runs. Encoders here:
 * :class:`LearnedEncoder`: any ``torch.nn.Module`` over one or several raw keys, passed to
   it positionally in ``in_keys`` order (an MLP, a GRU over a measurement window, ...).
 
+An env that writes a ``"context"`` of its own of another size (the collector checks that
+the policy's outputs fit the env's keys): let the encoder write another key
+(``out_key="features"``) and the policy read it (``ReplanningPolicy(...,
+context_key="features")``); ``MORE(..., encoder=encoder)`` reads the encoder's output key.
+
 MORE's model must be fitted on the features the policy uses. Every encoder has a
 :attr:`~ContextEncoder.version` that grows whenever its parameters or buffers change
 (it compares a hash of their values, so an optimiser step, ``load_state_dict`` or a

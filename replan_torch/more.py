@@ -59,7 +59,8 @@ class MORE:
             update's model (re-expressed in the new coordinates); 0 = the thesis's ridge
             towards 0.
         encoder: the :class:`~replan_torch.encoders.ContextEncoder` in front of the policy, or
-            ``None`` (the batch's contexts are the features). See "Encoders" below.
+            ``None`` (the batch's contexts are the features); its output key becomes the
+            ``context`` key. See "Encoders" below.
 
     Encoders. The model must be fitted on the features the policy used, and a learned
     encoder changes them. With ``encoder=`` the buffer stores each episode's raw
@@ -218,6 +219,8 @@ class MORE:
         self._path = torch.zeros(m, dtype=torch.float64)
         self._prior: dict | None = None  # the last fit and the coordinates it was made in
         self.tensor_keys = self._AcceptedKeys()
+        if encoder is not None:  # the features the policy read are the encoder's output
+            self.tensor_keys.context = encoder.out_keys[0]
         self._warm = (1.0, 0.0)
         self.n_updates = 0
 

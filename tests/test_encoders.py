@@ -158,6 +158,26 @@ def test_encoder_and_policy_run_under_a_collector():
     MORE(policy, encoder=enc, buffer_size=50).step(batch)  # a collector batch is what MORE takes
 
 
+def test_an_encoder_of_another_size_writes_its_own_key_under_a_collector():
+    env = HoleReachingEnv(n_envs=8, n_plans=4, seed=0, scan=16)  # the env's own context has 3 features
+    enc = LearnedEncoder.mlp("scan", 16, 5, seed=0, out_key="features")
+    policy = ReplanningPolicy(5, 12, 4, init_mean=env.config.initial_params(), context_key="features")
+    collector = Collector(
+        env,
+        TensorDictSequential(enc, policy),
+        frames_per_batch=8 * 4,
+        total_frames=-1,
+        reset_at_each_iter=True,
+        auto_register_policy_transforms=False,
+    )
+    batch = next(iter(collector))
+    collector.shutdown()
+    assert batch["features"].shape == (8, 4, 5) and batch["context"].shape == (8, 4, 3)
+    more = MORE(policy, encoder=enc, buffer_size=50)
+    more.step(batch)
+    assert more.buffer[:]["context"].shape == (8, 4, 5)
+
+
 def _scan_batch(enc, policy, n=40, rho=2, dim=6, seed=0):
     """Episodes whose best theta is the first raw value: ``R = -sum_k (theta_k - obs_k0)^2``."""
     g = torch.Generator().manual_seed(seed)
