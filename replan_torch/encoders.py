@@ -9,7 +9,9 @@ actor a TorchRL collector runs. Encoders here:
   reaching env's default context is this encoder's output on ``"hole_measured"``).
 * :class:`RandomFourierEncoder`: fixed random Fourier features of a vector, seeded.
 * :class:`LearnedEncoder`: any ``torch.nn.Module`` over one or several raw keys, passed to
-  it positionally in ``in_keys`` order (an MLP, a GRU over a measurement window, ...).
+  it positionally in ``in_keys`` order (an MLP, a GRU over a measurement window, ...);
+  :meth:`LearnedEncoder.mlp` and :meth:`LearnedEncoder.keypoint` (a :class:`SpatialSoftmax`
+  over a 1-D signal such as a depth scan) build two.
 
 An env that writes a ``"context"`` of its own of another size (the collector checks that
 the policy's outputs fit the env's keys): let the encoder write another key
