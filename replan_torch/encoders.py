@@ -84,7 +84,8 @@ class ContextEncoder(TensorDictModule):
         for name, value in self.module.state_dict().items():
             value = value.detach().cpu().contiguous()
             h.update(f"{name}{value.dtype}{tuple(value.shape)}".encode())
-            h.update(value.view(torch.uint8).numpy().tobytes() if value.numel() else b"")
+            # reshape(-1): a 0-dim buffer (BatchNorm's counter, a scalar scale) cannot be viewed as bytes
+            h.update(value.reshape(-1).view(torch.uint8).numpy().tobytes() if value.numel() else b"")
         return h.hexdigest()
 
     @property

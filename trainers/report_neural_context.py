@@ -66,7 +66,11 @@ def requirements(run: Path, summary: dict) -> list[str]:
 
 
 def plot_curves(tasks: dict, path: Path) -> None:
-    """Mean return of each iteration's samples, mean ± std over trials, a panel per task."""
+    """Mean return of each iteration's samples, mean ± std over trials, a panel per task
+    (table tennis has its own figure, :mod:`trainers.report_neural_context_tt`)."""
+    tasks = {k: v for k, v in tasks.items() if k != "tt"}
+    if not tasks:
+        return
     import matplotlib
 
     matplotlib.use("Agg")
