@@ -18,6 +18,9 @@ TT_SHORT_ITERATIONS = 200
 TASKS = ("hole_reaching", "table_tennis", "ball_catching", "gym")
 GYM_VARIANTS = ("static", "perturbed")  # envs.gym_replanning.VARIANTS, spelled out: no gymnasium needed here
 HOLE_VARIANTS = ("static", "perturbed", "partial")
+HOLE_FEATURES = ("rbf", "fourier", "learned", "learned-mlp")
+TABLE_TENNIS_FEATURES = ("last", "predictor")
+FEATURES = ("default", *HOLE_FEATURES, *TABLE_TENNIS_FEATURES)  # trainers.features.make_encoder
 
 
 # Each field's check returns None for a valid value, else what a valid value is; the same
@@ -158,19 +161,24 @@ class TrialConfig:
         "task gym: the gymnasium arm (a built-in ArmTask of envs.gym_tasks)",
         _choice("Reacher-v5", "Pusher-v5"),  # envs.gym_tasks.ARM_TASKS, spelled out: no gymnasium needed here
     )
-    features: str = _option(
-        "default",
-        "context encoder in front of the policy (trainers/features.py): default (the env's hand-made context), "
-        "table tennis: last (the raw last camera measurement) or predictor (the learned ball predictor)",
-        _choice("default", "last", "predictor"),
-    )
-    predictor_flights: int = _option(6000, "table tennis predictor: simulated training flights", _integer(10))
-    predictor_steps: int = _option(3000, "table tennis predictor: training steps", _integer(1))
     init_from: str = _option(
         "",
         "configuration whose trained K, b (same seed) start this one; Sigma = init_std^2 I",
         _text,
     )
+    features: str = _option(
+        "default",
+        "where the context comes from (trainers/features.py): default (the env's own), rbf (radial-basis "
+        "features of the measured hole), fourier (random Fourier features of the depth scan), learned (an MLP "
+        "on the depth scan, learned between MORE updates); table tennis: last (the raw last camera measurement), "
+        "predictor (the learned ball predictor, trained before the trials)",
+        _choice(*FEATURES),
+    )
+    scan_points: int = _option(48, "points of the hole reaching depth scan (features fourier, learned)", _integer(2))
+    feature_dim: int = _option(3, "context size of the fourier and learned features", _integer(1))
+    encoder_every: int = _option(20, "iterations between the learned encoder's fits", _integer(1))
+    predictor_flights: int = _option(6000, "table tennis predictor: simulated training flights", _integer(10))
+    predictor_steps: int = _option(3000, "table tennis predictor: training steps", _integer(1))
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -196,10 +204,14 @@ class TrialConfig:
             raise ValueError(f"bound is a ball_catching and hole_reaching option, got task {self.task!r}")
         if self.bound == "brake" and self.task != "ball_catching":
             raise ValueError(f"bound 'brake' is a ball_catching option, got task {self.task!r}")
-        if self.features in ("last", "predictor") and self.task != "table_tennis":
-            raise ValueError(f"features {self.features!r} is a table_tennis option, got task {self.task!r}")
         if self.replan_mode == "add" and self.stationary and self.n_plans > 1:
             raise ValueError("replan_mode 'add' needs stationary false (its later blocks hold increments)")
+        if self.features in HOLE_FEATURES and self.task != "hole_reaching":
+            raise ValueError(f"features {self.features!r} exist for hole_reaching only, got task {self.task!r}")
+        if self.features in TABLE_TENNIS_FEATURES and self.task != "table_tennis":
+            raise ValueError(f"features {self.features!r} is a table_tennis option, got task {self.task!r}")
+        if self.features != "default" and self.oracle:
+            raise ValueError("oracle gives the context itself: use features 'default' with it")
 
     def identity(self) -> dict:
         """The fields that decide a trial's results (what a checkpoint must agree on)."""
@@ -338,6 +350,29 @@ def _neural_context_tt(**common) -> list[TrialConfig]:
     return configs
 
 
+def _neural_context(**common) -> list[TrialConfig]:
+    """Issue 11, hole reaching: where the context of perturbed hole reaching (4 replans,
+    non-stationary) comes from. No replanning and the oracle bound it; between them the
+    hand-made radial-basis features of the measured hole, random Fourier features of a
+    48-point depth scan, and a keypoint encoder of the scan learned between MORE updates,
+    with the same encoder left at its random initialisation as the control."""
+    base = TrialConfig(variant="perturbed", **common)
+    r4 = replace(base, n_plans=5)
+    return [
+        replace(base, name="neural_context/hole-no-replanning", n_plans=1),
+        replace(r4, name="neural_context/hole-rbf", features="rbf"),
+        replace(r4, name="neural_context/hole-fourier", features="fourier"),
+        replace(r4, name="neural_context/hole-learned", features="learned"),
+        # encoder_every past the budget: the learned encoder's architecture, never fitted
+        replace(r4, name="neural_context/hole-learned-unfitted", features="learned", encoder_every=10**9),
+        replace(base, name="neural_context/hole-oracle", n_plans=1, oracle=True),
+    ]
+
+
+TT_NEURAL_CONTEXT_ITERATIONS = 40  # table tennis: ~3 s an iteration here, 7 configurations x 5 trials
+NEURAL_CONTEXT_ITERATIONS = 500  # half the thesis's 1000: the six configurations fit the 2-core machine's budget
+
+
 @dataclass
 class Experiment:
     configs: list[TrialConfig]
@@ -390,11 +425,16 @@ def experiments() -> dict[str, Experiment]:
             "target; 3 trials x 100 iterations x 50 episodes (last 500 kept)",
         ),
         "neural_context": Experiment(
-            _neural_context_tt(n_iterations=40, n_samples=100, buffer_size=500, n_eval=500),
+            _neural_context(n_iterations=NEURAL_CONTEXT_ITERATIONS, n_eval=1000)
+            + _neural_context_tt(n_iterations=TT_NEURAL_CONTEXT_ITERATIONS, n_samples=100, buffer_size=500, n_eval=500),
             n_trials=5,
-            description="issue 11: learned context features; table tennis (40 iterations x 100 samples, last "
-            "500 kept): the EKF context, the learned ball predictor and the raw last measurement, stationary and "
-            "non-stationary with 2 replans, and no replanning; 5 trials",
+            description="issue 11, 5 trials: perturbed hole reaching (4 replans, non-stationary) with the context "
+            "from the hand-made radial-basis features, random Fourier features of a depth scan, a learned keypoint "
+            f"encoder of the scan and the same encoder unfitted, against no replanning and the oracle "
+            f"({NEURAL_CONTEXT_ITERATIONS} iterations x 50 samples, last 1000 kept); table tennis "
+            f"({TT_NEURAL_CONTEXT_ITERATIONS} iterations x 100 samples, last 500 kept) with the EKF context, the "
+            "learned ball predictor and the raw last measurement, stationary and non-stationary with 2 replans, "
+            "and no replanning",
         ),
         "table_tennis_thesis": Experiment(
             _table_tennis(2, n_iterations=1000, n_samples=100, buffer_size=500, n_eval=1000),
