@@ -36,7 +36,7 @@ from torch import Tensor
 from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from envs.gym_tasks import ArmTask, MovingTarget, arm_task
+from envs.gym_tasks import ArmTask, arm_task
 from envs.hole_reaching import plan_times
 from replan_torch.checks import positive_int
 from replan_torch.dmp import DMP
@@ -168,7 +168,7 @@ class GymReplanningEnv(EnvBase):
     def _default_env_fn(task: ArmTask, variant: str) -> Callable[[], gym.Env]:
         def make() -> gym.Env:
             env = gym.make(task.env_id, **task.make_kwargs)
-            return MovingTarget(env, task.moving_target) if variant == "perturbed" else env
+            return task.moving(env) if variant == "perturbed" else env
 
         return make
 

@@ -14,11 +14,25 @@ cannot produce the first joint's angle, ``atan2(y, x)``, over the whole disc), t
 taken within ``+-pi`` of the first joint's (unwrapped) angle.
 
 ``Pusher-v5``: 7 torque-controlled joints, 100 steps of 0.05 s; the arm must push a
-cylinder, drawn in a box, to a fixed goal. Context: the cylinder's ``(x, y)``.
+cylinder, drawn in a box, to a goal (at its home position in the plain env). Context: the
+cylinder's ``(x, y)`` and the goal's ``(x, y)``, both relative to the goal's home position
+(:data:`PUSHER_GOAL_HOME`). The goal's entries are what a policy needs once the goal can
+move (the return depends on where the cylinder must go); measured from the goal's home they
+are exactly zero while the goal stays there, so on the static goal their regression
+features vanish (the ridge sets their weights to zero) rather than repeat the model's bias.
+A linear policy on these positions is the best a linear-Gaussian policy can do with them:
+any other affine choice of origin or axes gives the same family of policies. The DMP has
+one basis function per joint (14 parameters a plan): MORE's quadratic model has
+``O(d^2)`` features per planning step (189 here, 560 with 3 basis functions), and a few
+hundred episodes a fit must determine them.
 
 :class:`MovingTarget` is the perturbation (thesis §5.1's moving hole, here a moving
 target): once, at a random control step, the target jumps to a new place, as an ordinary
 ``gymnasium.Wrapper`` so that the plain env and the replanning env see the same episodes.
+Reacher's target turns about the arm's base (it stays reachable); Pusher's goal slides
+sideways (along ``x``, :data:`PUSHER_MOVE`): the cylinder starts between the arm's base
+and the goal's home, so a sideways goal still lies ahead of the cylinder and can be
+reached by pushing it, where a goal moved towards the base could not.
 """
 
 from __future__ import annotations
@@ -56,8 +70,11 @@ class ArmTask:
             PD law work in continuous angles.
         distance: ``obs -> [N]``, the task's distance to success, reported at the end of
             an episode as ``final_distance`` (``None``: not reported).
-        moving_target: the qpos index of the target's ``x`` slide joint (``y`` follows) for
-            :class:`MovingTarget`; ``None``: the task has no moving-target variant.
+        moving_target: the qpos index of the target's slide joint for :class:`MovingTarget`
+            (its ``x`` joint, ``y`` at the next index, for a turn); ``None``: the task has no
+            moving-target variant.
+        target_move: keyword arguments of :class:`MovingTarget` besides ``index``: how the
+            target moves (default: its default turn).
         make_kwargs: keyword arguments of ``gymnasium.make``.
 
     Examples:
@@ -79,6 +96,7 @@ class ArmTask:
     wrap_angles: bool = False
     distance: Callable[[Tensor], Tensor] | None = None
     moving_target: int | None = None
+    target_move: dict = field(default_factory=dict)
     make_kwargs: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -90,6 +108,12 @@ class ArmTask:
     @property
     def param_dim(self) -> int:
         return self.n_dofs * (self.n_basis + 1)
+
+    def moving(self, env: gym.Env) -> MovingTarget:
+        """``env`` with the task's moving target (the ``"perturbed"`` variant)."""
+        if self.moving_target is None:
+            raise ValueError(f"{self.env_id} has no moving target (ArmTask.moving_target is None)")
+        return MovingTarget(env, self.moving_target, **self.target_move)
 
     def initial_params(self) -> Tensor:
         """The initial DMP (§4.2): no forcing term, the goal :attr:`initial_goal`."""
@@ -118,13 +142,25 @@ def _reacher_distance(obs: Tensor) -> Tensor:
     return obs[..., 8:10].norm(dim=-1)
 
 
+# Pusher-v5's goal body at rest (pusher_v5.xml; the env's reset puts its slide joints at 0).
+PUSHER_GOAL_HOME = (0.45, -0.05)
+# Pusher-v5's goal: qpos 9 is goal_slidey, 10 goal_slidex (the object's are 7, 8).
+PUSHER_GOAL_X = 10
+# Once per episode, in the middle of the episode's 100 control steps (as Reacher's move
+# lies between 20 % and 60 % of its 50), the goal slides sideways by 0.1 to 0.2 m, about
+# the size of the box the cylinder is drawn in (0.4 x 0.3 m) and more than the goal's
+# radius (0.08 m), so that a push to the old goal misses the new one.
+PUSHER_MOVE = {"move_steps": (20, 60), "shift_range": (0.1, 0.2)}
+
+
 def _pusher_joints(obs: Tensor) -> tuple[Tensor, Tensor]:
     # obs = [qpos (7), qvel (7), tips_arm (3), object (3), goal (3)]
     return obs[..., 0:7], obs[..., 7:14]
 
 
 def _pusher_context(obs: Tensor, q: Tensor) -> Tensor:
-    return obs[..., 17:19]
+    home = obs.new_tensor(PUSHER_GOAL_HOME)
+    return torch.cat([obs[..., 17:19] - home, obs[..., 20:22] - home], -1)
 
 
 def _pusher_distance(obs: Tensor) -> Tensor:
@@ -155,11 +191,14 @@ ARM_TASKS: dict[str, ArmTask] = {
         7,
         _pusher_joints,
         _pusher_context,
-        2,
+        4,
         kp=4.0,
         kd=0.5,
         initial_goal=(0.0,) * 7,
+        n_basis=1,
         distance=_pusher_distance,
+        moving_target=PUSHER_GOAL_X,
+        target_move=PUSHER_MOVE,
     ),
 }
 
@@ -174,18 +213,22 @@ def arm_task(env_id: str) -> ArmTask:
 class MovingTarget(gym.Wrapper):
     """The target moves once per episode: a perturbation in the thesis's sense.
 
-    At a control step drawn uniformly from ``move_steps`` the target, a pair of slide
-    joints at ``qpos[index], qpos[index + 1]`` of the MuJoCo model, is turned about the
-    arm's base by an angle of size uniform in ``angle_range`` and random sign; the step's
-    reward and observation already see the new target. The draws come from the wrapper's
-    own generator, seeded by ``reset(seed=...)`` as gymnasium seeds the env, so an episode
-    is reproducible and the target's first position is the unwrapped env's own draw.
+    At a control step drawn uniformly from ``move_steps`` the target, sitting on slide
+    joints of the MuJoCo model, moves: by default the pair ``qpos[index], qpos[index + 1]``
+    is turned about the arm's base (the joints' origin) by an angle of size uniform in
+    ``angle_range`` and random sign; with ``shift_range`` the single joint ``qpos[index]``
+    slides instead by a distance of size uniform in ``shift_range`` and random sign. The
+    step's reward and observation already see the new target (the env computes both from
+    the MuJoCo state). The draws come from the wrapper's own generator, seeded by
+    ``reset(seed=...)`` as gymnasium seeds the env, so an episode is reproducible and the
+    target's first position is the unwrapped env's own draw.
 
     Args:
         env: a MuJoCo gymnasium env whose target sits on slide joints.
-        index: qpos index of the target's ``x`` joint.
+        index: qpos index of the target's ``x`` joint (the joint that slides, with ``shift_range``).
         move_steps: ``(first, last)`` control step at which the target may move.
         angle_range: ``(low, high)`` size of the turn in radians.
+        shift_range: ``(low, high)`` size of the slide in the joint's units (m); ``None``: turn.
 
     Examples:
         >>> env = MovingTarget(gym.make("Reacher-v5"), index=2)
@@ -203,15 +246,36 @@ class MovingTarget(gym.Wrapper):
         index: int,
         move_steps: tuple[int, int] = (10, 30),
         angle_range: tuple[float, float] = (0.5, 1.5),
+        shift_range: tuple[float, float] | None = None,
     ) -> None:
         super().__init__(env)
         if not 0 <= move_steps[0] <= move_steps[1]:
             raise ValueError(f"move_steps must be (first, last) with 0 <= first <= last, got {move_steps}")
         if not 0 <= angle_range[0] <= angle_range[1]:
             raise ValueError(f"angle_range must be (low, high) with 0 <= low <= high, got {angle_range}")
+        if shift_range is not None and not 0 <= shift_range[0] <= shift_range[1]:
+            raise ValueError(f"shift_range must be (low, high) with 0 <= low <= high, got {shift_range}")
+        nq = env.unwrapped.model.nq
+        if not 0 <= index < nq - (shift_range is None):
+            raise ValueError(f"index must be a qpos index of the target's joint (the model has nq={nq}), got {index}")
         self.index, self.move_steps, self.angle_range = int(index), move_steps, angle_range
+        self.shift_range = shift_range
         self._rng = np.random.default_rng()
-        self._t, self._move_at, self._angle = 0, -1, 0.0
+        self._t, self._move_at, self._size = 0, -1, 0.0
+
+    def describe(self) -> str:
+        """The move in words (for results pages)."""
+        lo, hi = self.move_steps
+        when = f"once per episode, at a control step drawn uniformly from {lo}..{hi}"
+        if self.shift_range is None:
+            a, b = self.angle_range
+            return f"{when}, turned about the base by {a}..{b} rad"
+        a, b = self.shift_range
+        model = self.env.unwrapped.model
+        joint = next(
+            (model.joint(j).name for j in range(model.njnt) if model.jnt_qposadr[j] == self.index), str(self.index)
+        )
+        return f"{when}, slid along its joint `{joint}` by {a}..{b} m, either way"
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         obs, info = self.env.reset(seed=seed, options=options)
@@ -219,8 +283,8 @@ class MovingTarget(gym.Wrapper):
             self._rng = np.random.default_rng([seed, 0x6D6F7665])
         self._t = 0
         self._move_at = int(self._rng.integers(self.move_steps[0], self.move_steps[1] + 1))
-        size = self._rng.uniform(*self.angle_range)
-        self._angle = float(size if self._rng.random() < 0.5 else -size)
+        size = self._rng.uniform(*(self.angle_range if self.shift_range is None else self.shift_range))
+        self._size = float(size if self._rng.random() < 0.5 else -size)
         return obs, info | {"move_step": self._move_at}
 
     def step(self, action):
@@ -228,10 +292,14 @@ class MovingTarget(gym.Wrapper):
             base = self.env.unwrapped
             qpos, qvel = base.data.qpos, base.data.qvel
             i = self.index
-            c, s = math.cos(self._angle), math.sin(self._angle)
-            x, y = qpos[i], qpos[i + 1]
-            qpos[i], qpos[i + 1] = c * x - s * y, s * x + c * y
-            qvel[i : i + 2] = 0.0
+            if self.shift_range is None:
+                c, s = math.cos(self._size), math.sin(self._size)
+                x, y = qpos[i], qpos[i + 1]
+                qpos[i], qpos[i + 1] = c * x - s * y, s * x + c * y
+                qvel[i : i + 2] = 0.0
+            else:
+                qpos[i] += self._size
+                qvel[i] = 0.0
             mujoco.mj_forward(base.model, base.data)
         self._t += 1
         return self.env.step(action)

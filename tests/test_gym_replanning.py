@@ -1,3 +1,4 @@
+import dataclasses
 import math
 
 import pytest
@@ -11,7 +12,7 @@ from tensordict import TensorDict  # noqa: E402
 from torchrl.envs.utils import check_env_specs  # noqa: E402
 
 from envs.gym_replanning import GymReplanningEnv, sub_env_seeds  # noqa: E402
-from envs.gym_tasks import ARM_TASKS, MovingTarget  # noqa: E402
+from envs.gym_tasks import ARM_TASKS, PUSHER_GOAL_HOME, MovingTarget  # noqa: E402
 from replan_torch import ReplanningPolicy  # noqa: E402
 from replan_torch.dmp import DMP  # noqa: E402
 from trainers.cli import parse_args  # noqa: E402
@@ -20,12 +21,19 @@ from trainers.more import run_trial  # noqa: E402
 
 
 @pytest.mark.parametrize(
-    "task,variant,n_plans", [("Reacher-v5", "static", 1), ("Reacher-v5", "perturbed", 4), ("Pusher-v5", "static", 3)]
+    "task,variant,n_plans",
+    [
+        ("Reacher-v5", "static", 1),
+        ("Reacher-v5", "perturbed", 4),
+        ("Pusher-v5", "static", 3),
+        ("Pusher-v5", "perturbed", 5),
+    ],
 )
 def test_specs(task, variant, n_plans):
     env = GymReplanningEnv(task, n_envs=3, n_plans=n_plans, variant=variant, seed=0)
     check_env_specs(env)
-    assert env.param_dim == ARM_TASKS[task].n_dofs * 4 and env.times[-1] == env.n_steps
+    spec = ARM_TASKS[task]
+    assert env.param_dim == spec.n_dofs * (spec.n_basis + 1) and env.times[-1] == env.n_steps
 
 
 def _random_actions(env, n_plans, scale, generator):
@@ -98,14 +106,15 @@ def test_pd_tracks_a_smooth_plan(task, goal):
     torch.testing.assert_close(q[:, -1], goal.double().expand_as(q[:, -1]), atol=0.02, rtol=0)
 
 
-def test_segment_rewards_sum_to_the_plain_env_return():
+@pytest.mark.parametrize("task", ["Reacher-v5", "Pusher-v5"])
+def test_segment_rewards_sum_to_the_plain_env_return(task):
     """Replay the wrapper's torques on plain gymnasium envs seeded as the wrapper seeds its
     sub-envs: the episode return is the sum of the segment rewards, the target moves the same."""
-    env = GymReplanningEnv("Reacher-v5", n_envs=3, n_plans=4, variant="perturbed", seed=11)
+    env = GymReplanningEnv(task, n_envs=3, n_plans=4, variant="perturbed", seed=11)
     rewards, last = _run(env, _random_actions(env, 4, 0.5, torch.Generator().manual_seed(2)))
     u = torch.cat([s["u"] for s in env.trajectory], 1).numpy()
     for i, seed in enumerate(sub_env_seeds(11, 3)):
-        plain = MovingTarget(gym.make("Reacher-v5"), index=2)
+        plain = ARM_TASKS[task].moving(gym.make(task))
         obs, _ = plain.reset(seed=seed)
         total = 0.0
         for t in range(env.n_steps):
@@ -116,10 +125,13 @@ def test_segment_rewards_sum_to_the_plain_env_return():
         np.testing.assert_allclose(last["observation"][i].numpy(), obs, atol=1e-5)
 
 
-def test_same_seed_same_episodes_and_seeds_differ():
+@pytest.mark.parametrize("task,target", [("Reacher-v5", slice(0, 2)), ("Pusher-v5", slice(2, 4))])
+def test_same_seed_same_episodes_and_seeds_differ(task, target):
     def run(seed):
-        env = GymReplanningEnv("Reacher-v5", n_envs=4, n_plans=3, variant="perturbed", seed=seed)
-        policy = ReplanningPolicy(2, 8, 3, init_mean=env.config.initial_params(), init_std=0.3)
+        env = GymReplanningEnv(task, n_envs=4, n_plans=3, variant="perturbed", seed=seed)
+        policy = ReplanningPolicy(
+            env.context_dim, env.param_dim, 3, init_mean=env.config.initial_params(), init_std=0.3
+        )
         policy.generator = torch.Generator().manual_seed(5)
         return env.rollout(3, policy, break_when_any_done=False)
 
@@ -128,8 +140,10 @@ def test_same_seed_same_episodes_and_seeds_differ():
     # Consecutive seeds share no episode (gymnasium's own int seeding would share all but one).
     first_a, first_c = a["context"][:, 0], c["context"][:, 0]
     assert not bool((first_a[:, None] - first_c[None]).abs().amax(-1).lt(1e-6).any())
-    # The target moved once: the context of the last plan differs from the first.
-    assert bool((a["context"][:, -1] - a["context"][:, 0]).abs().amax(-1).gt(0.1).all())
+    # The target moved once (Reacher: by at least 0.5 rad; Pusher: by at least 0.1 m): the
+    # target's part of the context of the last plan differs from the first.
+    moved = (a["next", "context"][:, -1, target] - a["context"][:, 0, target]).abs().amax(-1)
+    assert bool(moved.gt(0.09).all()), moved
 
 
 def test_moving_target_moves_once_about_the_base():
@@ -144,6 +158,36 @@ def test_moving_target_moves_once_about_the_base():
     a, b = targets[0], targets[-1]
     assert math.isclose(np.linalg.norm(a), np.linalg.norm(b), rel_tol=1e-9)
     assert math.isclose(abs(math.atan2(a[0] * b[1] - a[1] * b[0], a @ b)), 1.0, rel_tol=1e-9)
+
+
+def test_pusher_goal_moves_once_sideways_and_the_reward_follows_it():
+    """The goal slides once, at the drawn step, along x by the drawn distance; the
+    observation and the env's own reward distance (object to goal) use the moved goal."""
+    task = ARM_TASKS["Pusher-v5"]
+    model = gym.make("Pusher-v5").unwrapped.model
+    assert model.jnt_qposadr[model.joint("goal_slidex").id] == task.moving_target
+    np.testing.assert_allclose(model.body("goal").pos[:2], PUSHER_GOAL_HOME)
+    env = task.moving(gym.make("Pusher-v5"))
+    g = np.random.default_rng(0)
+    for seed in range(3):
+        obs, info = env.reset(seed=seed)
+        home = obs[20:23].copy()
+        goals, dists = [home], []
+        for _ in range(100):
+            obs, r, terminated, truncated, step_info = env.step(g.uniform(-2, 2, 7).astype(np.float32))
+            goals.append(obs[20:23].copy())
+            dists.append((step_info["reward_dist"], -np.linalg.norm(obs[17:20] - obs[20:23])))
+        moved = [t for t in range(1, 101) if not np.allclose(goals[t], goals[t - 1])]
+        assert moved == [info["move_step"] + 1] and 20 <= info["move_step"] <= 60  # once, at the drawn step
+        shift = goals[-1] - home
+        assert shift[1] == 0 and shift[2] == 0 and 0.1 <= abs(shift[0]) <= 0.2  # sideways, by the drawn size
+        np.testing.assert_allclose(*np.array(dists).T, rtol=1e-12)  # the reward's goal is the observed one
+        # The context reads the moved goal, relative to its home position.
+        ctx = task.context(torch.as_tensor(obs)[None], None)[0]
+        np.testing.assert_allclose(ctx[2:].numpy(), shift[:2], atol=1e-12)
+    # Without the move, the goal's context is exactly zero (its features vanish on the static goal).
+    obs, _ = gym.make("Pusher-v5").reset(seed=0)
+    assert task.context(torch.as_tensor(obs)[None], None)[0, 2:].abs().max() == 0
 
 
 def test_reacher_context_follows_the_arm_across_the_back():
@@ -165,7 +209,11 @@ def test_bad_arguments_are_named():
     with pytest.raises(ValueError, match="env_id must be one of"):
         GymReplanningEnv("Nope-v0", n_envs=2)
     with pytest.raises(ValueError, match="moving target"):
-        GymReplanningEnv("Pusher-v5", n_envs=2, variant="perturbed")
+        GymReplanningEnv(dataclasses.replace(ARM_TASKS["Pusher-v5"], moving_target=None), n_envs=2, variant="perturbed")
+    with pytest.raises(ValueError, match="shift_range must be"):
+        MovingTarget(gym.make("Pusher-v5"), 10, shift_range=(0.2, 0.1))
+    with pytest.raises(ValueError, match="index must be a qpos index"):
+        MovingTarget(gym.make("Pusher-v5"), 11, shift_range=(0.1, 0.2))
     with pytest.raises(ValueError, match="plan_steps must be 3 increasing control steps from 0"):
         GymReplanningEnv("Reacher-v5", n_envs=2, n_plans=3, plan_steps=[0, 20, 20])
     assert GymReplanningEnv("Reacher-v5", n_envs=2, n_plans=3, plan_steps=[0, 12, 30]).times == [0, 12, 30, 50]
