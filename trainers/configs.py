@@ -15,6 +15,9 @@ import math
 from dataclasses import dataclass, field, fields, replace
 
 TT_SHORT_ITERATIONS = 200
+# Pusher's budget on a 2-core machine (gym_pusher); 100 control steps an episode, twice
+# Reacher's, with a 7-DoF arm.
+PUSHER_TRIALS, PUSHER_ITERATIONS = 3, 180
 TASKS = ("hole_reaching", "table_tennis", "ball_catching", "gym")
 GYM_VARIANTS = ("static", "perturbed")  # envs.gym_replanning.VARIANTS, spelled out: no gymnasium needed here
 HOLE_VARIANTS = ("static", "perturbed", "partial")
@@ -388,6 +391,14 @@ def experiments() -> dict[str, Experiment]:
             description="gymnasium's Reacher-v5 through the replanning wrapper, the target moving once: no "
             "replanning vs stationary (replacement) and non-stationary (addition) with 4 replans, and the static "
             "target; 3 trials x 100 iterations x 50 episodes (last 500 kept)",
+        ),
+        "gym_pusher": Experiment(
+            _gym("Pusher-v5", 4, n_iterations=PUSHER_ITERATIONS, n_samples=50, buffer_size=1000, n_eval=200),
+            n_trials=PUSHER_TRIALS,
+            description="gymnasium's Pusher-v5 through the replanning wrapper, the goal sliding sideways once: no "
+            "replanning vs stationary (replacement) and non-stationary (addition) with 4 replans, and the static "
+            f"goal; {PUSHER_TRIALS} trials x {PUSHER_ITERATIONS} iterations x 50 episodes (last 1000 kept: the "
+            "non-stationary model has 946 features)",
         ),
         "neural_context": Experiment(
             _neural_context_tt(n_iterations=40, n_samples=100, buffer_size=500, n_eval=500),
