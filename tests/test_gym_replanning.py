@@ -262,8 +262,9 @@ def test_more_improves_reacher_within_a_short_budget(tmp_path):
     assert result["eval_return"] > returns[0] + 3.0
 
 
-def test_gymnasium_page_from_a_tiny_run(tmp_path, monkeypatch):
-    """The page builds from a tiny run of the gym experiment (numbers meaningless) and names its files."""
+def test_gymnasium_page_from_tiny_runs(tmp_path, monkeypatch):
+    """The page builds from tiny runs of the gym and gym_pusher experiments (numbers
+    meaningless), a section each, and names its files; two runs of one env are refused."""
     import dataclasses
 
     from trainers import report, report_gym
@@ -273,20 +274,35 @@ def test_gymnasium_page_from_a_tiny_run(tmp_path, monkeypatch):
     monkeypatch.setattr(report_gym, "IK_EPISODES", 8)
     monkeypatch.setattr(report_gym, "SPEED_STEPS", 100)
     monkeypatch.setattr(report_gym, "SPEED_BATCHES", 1)
-    configs = [
-        dataclasses.replace(c, n_iterations=2, n_samples=6, buffer_size=24, n_eval=6)
-        for c in experiments()["gym"].configs
-    ]
-    run = tmp_path / "run"
-    run_experiment(configs, n_trials=2, out=run, workers=1, command="python trainers/more.py --experiment gym")
-    report.main([str(run), "--out-dir", str(tmp_path / "docs")])
-    text = (tmp_path / "docs" / "gymnasium.md").read_text()
-    assert "    python trainers/more.py --experiment gym" in text
-    assert "| non-stationary, 4 replans (add) | perturbed | 5 |" in text
-    assert "| perturbed | 5 |" in text and "inverse kinematics" in text  # the reference rows
-    assert "`GymReplanningEnv`, 5 planning steps" in text and "plain `SyncVectorEnv`" in text
-    assert (tmp_path / "docs" / "gymnasium_curves.png").stat().st_size > 10_000
-    assert not list((tmp_path / "docs").glob(".staging-*"))
+    runs = []
+    for name in ("gym", "gym_pusher"):
+        configs = [
+            dataclasses.replace(c, n_iterations=2, n_samples=6, buffer_size=24, n_eval=6)
+            for c in experiments()[name].configs
+        ]
+        runs.append(tmp_path / name)
+        run_experiment(
+            configs, n_trials=2, out=runs[-1], workers=1, command=f"python trainers/more.py --experiment {name}"
+        )
+    docs = tmp_path / "docs"
+    report.main([str(r) for r in runs] + ["--out-dir", str(docs)])
+    text = (docs / "gymnasium.md").read_text()
+    assert text.startswith("# Gymnasium: replanning DMPs learned by MORE on Reacher-v5 and Pusher-v5")
+    for line in ("--experiment gym\n", "--experiment gym_pusher\n", f"trainers/report.py {runs[0]} {runs[1]}\n"):
+        assert line in text, line
+    reacher, pusher = text.split("\n## Reacher-v5\n")[1].split("\n## Pusher-v5\n")
+    for part, env_id in ((reacher, "reacher"), (pusher, "pusher")):
+        assert "| non-stationary, 4 replans (add) | perturbed | 5 |" in part
+        assert "`GymReplanningEnv`, 5 planning steps" in part and "plain `SyncVectorEnv`" in part
+        assert f"![learning curves](gymnasium_{env_id}_curves.png)" in part
+        assert (docs / f"gymnasium_{env_id}_curves.png").stat().st_size > 10_000
+        assert "The moving " in part and "wins back" in part
+    assert "| perturbed | 5 |" in reacher and "inverse kinematics" in reacher  # the reference rows
+    assert "inverse kinematics" not in pusher and "slid along its joint `goal_slidex`" in pusher
+    assert "### A reference: the arm held still" in pusher and "| perturbed | -" in pusher
+    assert not list(docs.glob(".staging-*"))
+    with pytest.raises(SystemExit, match="one run per env_id"):
+        report.main([str(runs[1]), str(runs[1]), "--out-dir", str(docs)])
 
 
 def test_readme_gym_example_runs():

@@ -7,7 +7,9 @@
 Hole reaching runs give ``hole_reaching.md``, table tennis runs ``table_tennis.md``
 (:mod:`trainers.report_table_tennis`), ball catching runs ``ball_catching.md``
 (:mod:`trainers.report_ball_catching`), ``--experiment safe_replanning`` runs
-``safe_replanning.md`` (:mod:`trainers.report_safe_replanning`). Every number on the page comes from the run's
+``safe_replanning.md`` (:mod:`trainers.report_safe_replanning`), gymnasium runs ``gymnasium.md``
+(:mod:`trainers.report_gym`; one run per gymnasium env, ``python trainers/report.py runs/gym
+runs/gym_pusher``, a section each). Every number on the page comes from the run's
 ``summary.json``; the episode pictures come from the checkpoints of the first trials.
 The page quotes the command that made the run (recorded in ``summary.json`` by
 ``trainers/more.py``; ``--command`` overrides it).
@@ -269,7 +271,12 @@ def publish(stage: Path, out_dir: Path, prefix: str) -> list[Path]:
 
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(prog="trainers/report.py", description=__doc__.split("\n\n")[0])
-    p.add_argument("run", type=Path, help="output folder of trainers/more.py (with summary.json)")
+    p.add_argument(
+        "run",
+        type=Path,
+        nargs="+",
+        help="output folder of trainers/more.py (with summary.json); the gymnasium page takes one run per env_id",
+    )
     p.add_argument(
         "--command", default=None, help="the command that produced the run (default: the one in summary.json)"
     )
@@ -278,13 +285,26 @@ def main(argv=None) -> None:
         "--out-dir", type=Path, default=DOCS, help="where the page goes (default: docs/results/ of this checkout)"
     )
     args = p.parse_args(argv)
-    path = args.run / "summary.json"
-    if not path.exists():
-        raise SystemExit(f"trainers/report.py: error: {path} does not exist: run trainers/more.py --out {args.run}")
-    summary = json.loads(path.read_text())
-    task = next(iter(summary["configs"].values()))["config"].get("task", "hole_reaching")
-    if any(name.startswith("safe_replanning/") for name in summary["configs"]):
-        task = "safe_replanning"  # the page is the experiment's, on ball catching and hole reaching
+    summaries = []
+    for run in args.run:
+        path = run / "summary.json"
+        if not path.exists():
+            raise SystemExit(f"trainers/report.py: error: {path} does not exist: run trainers/more.py --out {run}")
+        summaries.append(json.loads(path.read_text()))
+    tasks = []
+    for summary in summaries:
+        task = next(iter(summary["configs"].values()))["config"].get("task", "hole_reaching")
+        if any(name.startswith("safe_replanning/") for name in summary["configs"]):
+            task = "safe_replanning"  # the page is the experiment's, on ball catching and hole reaching
+        tasks.append(task)
+    task = tasks[0]
+    if len(args.run) > 1 and set(tasks) != {"gym"}:
+        raise SystemExit(
+            "trainers/report.py: error: several runs make one page only for gym runs (one per env_id), got tasks "
+            + ", ".join(tasks)
+        )
+    if len(args.run) > 1 and args.command is not None:
+        raise SystemExit("trainers/report.py: error: --command names the command of a single run")
     if task in ("table_tennis", "ball_catching", "safe_replanning", "gym"):
         try:
             if task == "table_tennis":
@@ -300,18 +320,25 @@ def main(argv=None) -> None:
             raise SystemExit(
                 f"trainers/report.py: error: a {task} page needs the {extra} extra (pip install -e '.[{extra}]'): {err}"
             ) from None
-        make, lacking = module.page, module.requirements(args.run, summary)
+        if task == "gym":
+            make, lacking = module.page, module.requirements(args.run, summaries)
+        else:
+            make, lacking = module.page, module.requirements(args.run[0], summaries[0])
     else:
-        make, lacking = hole_reaching_page, requirements(args.run, summary)
+        make, lacking = hole_reaching_page, requirements(args.run[0], summaries[0])
     if lacking:
+        runs = " ".join(str(r) for r in args.run)
         raise SystemExit(
-            f"trainers/report.py: error: {args.run} cannot make the {task} page; it lacks: " + "; ".join(lacking)
+            f"trainers/report.py: error: {runs} cannot make the {task} page; it lacks: " + "; ".join(lacking)
         )
-    command = args.command or summary.get("command") or "(command not recorded in summary.json)"
+    commands = [args.command or s.get("command") or "(command not recorded in summary.json)" for s in summaries]
     args.out_dir.mkdir(parents=True, exist_ok=True)
     stage = Path(tempfile.mkdtemp(prefix=".staging-", dir=args.out_dir))
     try:
-        text = make(args.run, summary, command, args.note, stage)
+        if task == "gym":
+            text = make(args.run, summaries, commands, args.note, stage)
+        else:
+            text = make(args.run[0], summaries[0], commands[0], args.note, stage)
         page_name = "gymnasium" if task == "gym" else task
         (stage / f"{page_name}.md").write_text(text)
         publish(stage, args.out_dir, page_name)

@@ -1,13 +1,15 @@
-"""The gymnasium results page (``docs/results/gymnasium.md``) from a ``--task gym`` run.
+"""The gymnasium results page (``docs/results/gymnasium.md``) from ``--task gym`` runs, one per env.
 
-    python trainers/more.py --experiment gym --out runs/gym
-    python trainers/report.py runs/gym
+    python trainers/more.py --experiment gym --workers 1 --out runs/gym
+    python trainers/more.py --experiment gym_pusher --workers 1 --out runs/gym_pusher
+    python trainers/report.py runs/gym runs/gym_pusher
 
-Besides the run's numbers (from ``summary.json``) the page measures, when it is made:
-the step rate of the plain gymnasium env against the episodes per second of the
-replanning wrapper, and, for ``Reacher-v5``, a hand-made reference policy whose goal is the
-exact inverse kinematics of the target it sees, with and without replanning (what chasing
-the moved target is worth under the env's own reward).
+Each run (one ``env_id``) gives a section of the page. Besides the run's numbers (from
+``summary.json``) a section measures, when it is made: the step rate of the plain
+gymnasium env against the episodes per second of the replanning wrapper, and, for
+``Reacher-v5``, a hand-made reference policy whose goal is the exact inverse kinematics of
+the target it sees, with and without replanning (what chasing the moved target is worth
+under the env's own reward).
 """
 
 from __future__ import annotations
@@ -21,10 +23,10 @@ import numpy as np
 import torch
 
 from envs.gym_replanning import GymReplanningEnv
-from envs.gym_tasks import MovingTarget, arm_task
+from envs.gym_tasks import arm_task
 from replan_torch import ReplanningPolicy
 from trainers.more import plot_learning_curves
-from trainers.report_common import compare, fmt, header
+from trainers.report_common import compare, fmt
 
 IK_EPISODES = 500  # episodes of the inverse-kinematics reference per row
 IK_SEED = 1_000_003
@@ -32,8 +34,35 @@ SPEED_STEPS = 3000  # control steps of the plain env's timing
 SPEED_BATCHES = 6  # batches of 50 episodes of the wrapper's timing
 
 
-def requirements(run: Path, summary: dict) -> list[str]:
-    """What the page needs that the run lacks: a no-replanning configuration and complete trials."""
+# What each built-in arm's section calls its target, its context and its distance.
+WORDS = {
+    "Reacher-v5": {
+        "target": "target",
+        "context": "the target in polar coordinates about the base",
+        "distance": "fingertip to target",
+    },
+    "Pusher-v5": {
+        "target": "goal",
+        "context": "the cylinder's and the goal's (x, y), both relative to the goal's home position",
+        "distance": "cylinder to goal in the table's plane",
+    },
+}
+
+
+def requirements(runs: list[Path], summaries: list[dict]) -> list[str]:
+    """What the page needs that the runs lack: per run a single env_id, a no-replanning
+    configuration and complete trials; one run per env_id."""
+    lacking = []
+    for run, summary in zip(runs, summaries, strict=True):
+        lacking += [f"{run}: {x}" if len(runs) > 1 else x for x in run_requirements(summary)]
+    ids = [next(iter(s["configs"].values()))["config"]["env_id"] for s in summaries]
+    if len(set(ids)) != len(ids):
+        lacking.append(f"one run per env_id (got {', '.join(ids)})")
+    return lacking
+
+
+def run_requirements(summary: dict) -> list[str]:
+    """What a section needs that its run lacks."""
     lacking = []
     cfgs = summary["configs"]
     if not any(s["config"]["n_plans"] == 1 for s in cfgs.values()):
@@ -129,12 +158,27 @@ def reacher_ik_return(variant: str, n_plans: int, n_envs: int, seed: int) -> dic
     return out
 
 
-def move_protocol() -> str:
-    wrapper = MovingTarget(gym.make("Reacher-v5"), index=2)
-    lo, hi = wrapper.move_steps
-    a, b = wrapper.angle_range
+def still_arm_return(env_id: str, variant: str, n_envs: int, seed: int) -> dict[str, float]:
+    """Mean return and final distance of the initial plan (the DMP's goal the arm's start,
+    no forcing term: the arm held where it starts) over ``n_envs`` episodes."""
+    env = GymReplanningEnv(env_id, n_envs=n_envs, n_plans=1, variant=variant, seed=seed)
+    td = env.reset()
+    theta = env.config.initial_params().float().expand(n_envs, -1)
+    td = env.step(td.set("action", theta))
+    total = td["next", "reward"].squeeze(-1).double()
+    out = {"return": float(total.mean()), "stderr": float(total.std() / n_envs**0.5)}
+    dist = td["next", "final_distance"].squeeze(-1).double()
+    out |= {"final_distance": float(dist.mean()), "distance_stderr": float(dist.std() / n_envs**0.5)}
+    env.close()
+    return out
+
+
+def move_protocol(env_id: str) -> str:
+    """How the task's target moves, in words (from its :class:`MovingTarget`)."""
+    wrapper = arm_task(env_id).moving(gym.make(env_id))
+    text = wrapper.describe()
     wrapper.close()
-    return f"once per episode, at a control step drawn uniformly from {lo}..{hi}, turned about the base by {a}..{b} rad"
+    return text
 
 
 # --- the page ---------------------------------------------------------------------------
@@ -146,34 +190,118 @@ def _label(s: dict) -> str:
     return f"{kind}, {c['n_plans'] - 1} replans ({c['replan_mode']})"
 
 
-def page(run: Path, summary: dict, command: str, note: str, docs: Path) -> str:
+def still_arm_section(cfgs: dict, env_id: str, n_eval: int) -> list[str]:
+    """Pusher's reference: the arm held still never touches the cylinder, so its final
+    distance is where the cylinder started; a learned policy pushes only where it ends nearer."""
+    from trainers.more import EVAL_SEED
+
+    lines = [
+        "### A reference: the arm held still",
+        "",
+        f"The initial plan (goal = the arm's start, no forcing term), not learned, on the {n_eval} evaluation "
+        "episodes of the mean policies: the arm stays clear of the cylinder, so its final distance is the "
+        "cylinder's starting distance to the (moved) goal. Computed by this page's script when it is made.",
+        "",
+        "| variant | return (± s.e.) | final distance (m) | best learned final distance (m) |",
+        "|---|---|---|---|",
+    ]
+    verdicts = []
+    for variant in ("static", "perturbed"):
+        group = [s for s in cfgs.values() if s["config"]["variant"] == variant]
+        if not group:
+            continue
+        r = still_arm_return(env_id, variant, n_eval, EVAL_SEED)
+        best = min(group, key=lambda s: s["eval"]["final_distance"]["mean"])
+        lines.append(
+            f"| {variant} | {r['return']:.2f} ± {r['stderr']:.2f} | {r['final_distance']:.4f} | "
+            f"{fmt(best['eval']['final_distance'], 4)} ({_label(best)}) |"
+        )
+        d = best["eval"]["final_distance"]
+        start = {"mean": r["final_distance"], "stderr": r["distance_stderr"]}
+        text, z = compare(d, start, 3)
+        pushed = (
+            "nearer the goal than" if z < -2 else "farther from the goal than" if z > 2 else "as far from the goal as"
+        )
+        verdicts.append(
+            f"- {variant}: the best learned policy leaves the cylinder {pushed} where it started ({text}); its "
+            f"return against the still arm's: {best['eval_return']['mean']:.2f} vs {r['return']:.2f}."
+        )
+    return lines + ["", *verdicts, ""]
+
+
+def perturbation_cost(cfgs: dict, target: str) -> str | None:
+    """What the move costs without replanning (static against perturbed, both without
+    replanning) and how much of it the best replanning configuration wins back."""
+    none = {s["config"]["variant"]: s for s in cfgs.values() if s["config"]["n_plans"] == 1}
+    replanning = [s for s in cfgs.values() if s["config"]["variant"] == "perturbed" and s["config"]["n_plans"] > 1]
+    if not ("static" in none and "perturbed" in none and replanning):
+        return None
+    static, moved = none["static"]["eval_return"], none["perturbed"]["eval_return"]
+    best = max(replanning, key=lambda s: s["eval_return"]["mean"])
+    cost = static["mean"] - moved["mean"]
+    won = best["eval_return"]["mean"] - moved["mean"]
+    share = f"{100 * won / cost:.0f} %" if cost > 0 else "n/a"
+    return (
+        f"The moving {target} costs the policy without replanning {cost:.2f} of mean-policy return (static "
+        f"{static['mean']:.2f}, perturbed {moved['mean']:.2f}); the best replanning configuration ({_label(best)}) "
+        f"wins back {won:+.2f}, {share} of it."
+    )
+
+
+def curves_name(env_id: str) -> str:
+    """The section's picture: ``gymnasium_reacher_curves.png`` for ``Reacher-v5``."""
+    return f"gymnasium_{env_id.split('-')[0].lower()}_curves.png"
+
+
+def page(runs: list[Path], summaries: list[dict], commands: list[str], note: str, docs: Path) -> str:
+    """The page: the commands of every run and the report, then a section per run."""
+    ids = [next(iter(s["configs"].values()))["config"]["env_id"] for s in summaries]
+    lines = [
+        f"# Gymnasium: replanning DMPs learned by MORE on {' and '.join(ids)}",
+        "",
+        f"Generated by `trainers/report.py` from the run{'s' if len(runs) > 1 else ''}",
+        "",
+        *(f"    {c}" for c in commands),
+        f"    python trainers/report.py {' '.join(str(r) for r in runs)}",
+        "",
+        note.strip(),
+        "",
+    ]
+    for summary in summaries:
+        lines += section(summary, docs)
+    return "\n".join(lines)
+
+
+def section(summary: dict, docs: Path) -> list[str]:
+    """The section of one run (one env): protocol, final returns, references, curves, speed."""
     cfgs = summary["configs"]
     first = next(iter(cfgs.values()))["config"]
     env_id = first["env_id"]
     task = arm_task(env_id)
-    plot_learning_curves(summary, docs / "gymnasium_curves.png")
+    words = WORDS[env_id]
+    plot_learning_curves(summary, docs / curves_name(env_id))
     probe = GymReplanningEnv(env_id, n_envs=1, n_plans=1, seed=0)
     n_steps, dt = probe.n_steps, probe.dt
     probe.close()
     trials = next(iter(cfgs.values()))["final_return"]["n"]
-    lines = header(f"Gymnasium: replanning DMPs learned by MORE on {env_id}", run, command, note)
+    lines = [f"## {env_id}", ""]
     lines += [
         f"`envs/gym_replanning.py` runs a DMP ({task.n_basis} basis functions and a goal per joint, "
         f"{task.param_dim} parameters a plan) tracked by a PD law (kp {task.kp}, kd {task.kd}, torques clipped "
         f"to the action space) on `gymnasium.make({env_id!r})`, {n_steps} control steps of {dt:g} s; the reward of "
         "a planning segment is the sum of the env's step rewards, so an episode's return is the env's own "
-        f"return. Context: the target in polar coordinates about the base. `perturbed`: the target moves "
-        f"{move_protocol()} (`envs.gym_tasks.MovingTarget`). Protocol: {trials} trials x {first['n_iterations']} "
+        f"return. Context: {words['context']}. `perturbed`: the {words['target']} moves "
+        f"{move_protocol(env_id)} (`envs.gym_tasks.MovingTarget`). Protocol: {trials} trials x {first['n_iterations']} "
         f"iterations x {first['n_samples']} episodes, the last {first['buffer_size']} kept; epsilon "
         f"{first['epsilon']}, gamma {first['gamma']}, h0 {first['h0']}, initial std {first['init_std']}; "
         f"evaluation of each trial's mean policy on {first['n_eval']} fixed episodes. Wall time "
         f"{summary['wall_seconds'] / 60:.1f} min on this 2-core machine.",
         "",
-        "## Final returns",
+        "### Final returns",
         "",
         "Mean ± standard error over trials. *Final*: mean sampled return of the last 10 iterations; "
         "*mean policy*: the mean of the trained policy on the evaluation episodes; *final distance*: "
-        "fingertip to target at the last control step of the mean policy's episodes.",
+        f"{words['distance']} at the last control step of the mean policy's episodes.",
         "",
         "| configuration | variant | planning steps | final return | mean-policy return | final distance (m) | "
         "s / trial |",
@@ -203,11 +331,14 @@ def page(run: Path, summary: dict, command: str, note: str, docs: Path) -> str:
                 f"- {variant}, {_label(s)}: mean-policy return {text}: {word} no replanning; final distance {d_text}."
             )
     lines += ["Against no replanning (difference in standard errors of the two means):", "", *verdicts, ""]
+    cost = perturbation_cost(cfgs, words["target"])
+    if cost:
+        lines += [cost, ""]
     if env_id == "Reacher-v5":
         seed, n = IK_SEED, IK_EPISODES
         plans = sorted({s["config"]["n_plans"] for s in cfgs.values()} | {1})
         lines += [
-            "## What replanning is worth here: an inverse-kinematics reference",
+            "### What replanning is worth here: an inverse-kinematics reference",
             "",
             f"A hand-made policy, not learned: each plan's goal is the exact inverse kinematics (elbow up, "
             f"link lengths read from the MuJoCo model) of the target the context shows, no forcing term; "
@@ -234,18 +365,14 @@ def page(run: Path, summary: dict, command: str, note: str, docs: Path) -> str:
             f"speed {pays}.",
             "",
         ]
+    if env_id == "Pusher-v5":
+        lines += still_arm_section(cfgs, env_id, first["n_eval"])
     lines += [
-        f"`Pusher-v5` is the second built-in arm ({arm_task('Pusher-v5').n_dofs} torque-controlled joints, its "
-        "tracking tested in `tests/test_gym_replanning.py`); it has no moving-target variant and is not learned "
-        "on this page.",
-        "",
-    ]
-    lines += [
-        "## Learning curves",
+        "### Learning curves",
         "",
         "Mean ± std over trials of each iteration's mean sampled return.",
         "",
-        "![learning curves](gymnasium_curves.png)",
+        f"![learning curves]({curves_name(env_id)})",
         "",
     ]
     threads = torch.get_num_threads()
@@ -258,7 +385,7 @@ def page(run: Path, summary: dict, command: str, note: str, docs: Path) -> str:
     finally:
         torch.set_num_threads(threads)
     lines += [
-        "## Speed",
+        "### Speed",
         "",
         "Measured when this page was made, in CPU seconds of the measuring process (the machine is shared, "
         "so wall time would count other work); `SyncVectorEnv` of 50 sub-envs, torch on one thread as in training.",
@@ -280,4 +407,4 @@ def page(run: Path, summary: dict, command: str, note: str, docs: Path) -> str:
         f"{max(r['steps'] for r in rates.values()) / plain['vector']:.2f}x the plain vector env's step rate.",
         "",
     ]
-    return "\n".join(lines)
+    return lines
