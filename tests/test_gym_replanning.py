@@ -296,7 +296,7 @@ def test_gymnasium_page_from_tiny_runs(tmp_path, monkeypatch):
         assert "`GymReplanningEnv`, 5 planning steps" in part and "plain `SyncVectorEnv`" in part
         assert f"![learning curves](gymnasium_{env_id}_curves.png)" in part
         assert (docs / f"gymnasium_{env_id}_curves.png").stat().st_size > 10_000
-        assert "The moving " in part and "wins back" in part
+        assert "The moving " in part and "of mean-policy return (static" in part and "Rise of the mean" in part
     assert "| perturbed | 5 |" in reacher and "inverse kinematics" in reacher  # the reference rows
     assert "inverse kinematics" not in pusher and "slid along its joint `goal_slidex`" in pusher
     assert "### A reference: the arm held still" in pusher and "| perturbed | -" in pusher

@@ -240,12 +240,31 @@ def perturbation_cost(cfgs: dict, target: str) -> str | None:
     best = max(replanning, key=lambda s: s["eval_return"]["mean"])
     cost = static["mean"] - moved["mean"]
     won = best["eval_return"]["mean"] - moved["mean"]
-    share = f"{100 * won / cost:.0f} %" if cost > 0 else "n/a"
+    verdict = (
+        f"wins back {won:+.2f}, {100 * won / cost:.0f} % of it"
+        if won > 0 and cost > 0
+        else f"wins none of it back ({won:+.2f})"
+    )
     return (
         f"The moving {target} costs the policy without replanning {cost:.2f} of mean-policy return (static "
         f"{static['mean']:.2f}, perturbed {moved['mean']:.2f}); the best replanning configuration ({_label(best)}) "
-        f"wins back {won:+.2f}, {share} of it."
+        f"{verdict}."
     )
+
+
+def late_gains(cfgs: dict) -> str:
+    """How much each configuration's mean sampled return still rose over the last fifth of
+    its iterations (means of the first and last quarter of that stretch): whether the budget
+    let it converge."""
+    parts = []
+    for s in cfgs.values():
+        curve = s["curve_mean"]
+        tail = curve[len(curve) - max(5, len(curve) // 5) :]
+        k = max(1, len(tail) // 4)
+        gain = sum(tail[-k:]) / k - sum(tail[:k]) / k
+        parts.append(f"{s['config']['variant']}, {_label(s)} {gain:+.2f}")
+    n = max(5, len(next(iter(cfgs.values()))["curve_mean"]) // 5)
+    return f"Rise of the mean sampled return over the last {n} iterations: " + "; ".join(parts) + "."
 
 
 def curves_name(env_id: str) -> str:
@@ -286,7 +305,8 @@ def section(summary: dict, docs: Path) -> list[str]:
     trials = next(iter(cfgs.values()))["final_return"]["n"]
     lines = [f"## {env_id}", ""]
     lines += [
-        f"`envs/gym_replanning.py` runs a DMP ({task.n_basis} basis functions and a goal per joint, "
+        f"`envs/gym_replanning.py` runs a DMP ({task.n_basis} basis function{'s' if task.n_basis > 1 else ''} and a "
+        f"goal per joint, "
         f"{task.param_dim} parameters a plan) tracked by a PD law (kp {task.kp}, kd {task.kd}, torques clipped "
         f"to the action space) on `gymnasium.make({env_id!r})`, {n_steps} control steps of {dt:g} s; the reward of "
         "a planning segment is the sum of the env's step rewards, so an episode's return is the env's own "
@@ -373,6 +393,8 @@ def section(summary: dict, docs: Path) -> list[str]:
         "Mean ± std over trials of each iteration's mean sampled return.",
         "",
         f"![learning curves]({curves_name(env_id)})",
+        "",
+        late_gains(cfgs),
         "",
     ]
     threads = torch.get_num_threads()
