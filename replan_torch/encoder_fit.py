@@ -39,10 +39,9 @@ jump that is large once ``Sigma`` has shrunk. Re-expressing the old mean on the 
 and gating the residual keeps every iteration's total move at most ``epsilon + max_kl``
 (the KL is measured on the buffer's observations, which stand for the context
 distribution as MORE's own bound does). As ``Sigma`` shrinks, the same change of features
-costs more KL, so the encoder freezes by itself when the policy converges: the fits that
-count are the early ones. After an accepted change MORE re-encodes its buffer (the
-encoder's version changed), and its next model fit and update are exact for the new
-features.
+costs more KL, so the later changes are smaller ones (or refused). After an accepted
+change MORE re-encodes its buffer (the encoder's version changed), and its next model fit
+and update are exact for the new features.
 
 Examples:
     >>> import torch

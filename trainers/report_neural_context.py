@@ -110,14 +110,22 @@ def target_ratio(cfgs: dict, key: str = "eval_return", seed: int = 0) -> tuple[f
     return point, lo, hi
 
 
-def _fits(s: dict) -> tuple[float, float, float]:
-    """Fits per trial, accepted fits per trial and the mean KL of an accepted fit (over trials)."""
+def _fits(s: dict) -> dict[str, float]:
+    """Fits per trial, accepted fits per trial (all, first half, second half of the iterations)
+    and the mean KL of an accepted change (over trials)."""
     curves = s["curves"]
-    accepted = sum(curves["encoder_accepted"]["mean"])
-    every = s["config"]["encoder_every"]
-    n = len(curves["encoder_accepted"]["mean"]) // every
-    kl = sum(curves["encoder_kl"]["mean"]) / accepted if accepted > 0 else float("nan")
-    return n, accepted, kl
+    accepted = torch.tensor(curves["encoder_accepted"]["mean"])
+    kl = torch.tensor(curves["encoder_kl"]["mean"])
+    half = accepted.numel() // 2
+    total = float(accepted.sum())
+    return {
+        "fits": accepted.numel() // s["config"]["encoder_every"],
+        "accepted": total,
+        "first": float(accepted[:half].sum()),
+        "second": float(accepted[half:].sum()),
+        "kl": float(kl.sum()) / total if total > 0 else float("nan"),
+        "kl_last": float(kl[half:].sum() / accepted[half:].sum()) if float(accepted[half:].sum()) > 0 else float("nan"),
+    }
 
 
 def _encoder_size(s: dict) -> int:
@@ -202,14 +210,14 @@ def hole_section(cfgs: dict) -> list[str]:
     ]
     for a, b, text in pairs:
         lines.append(f"- {text}: {compare(cfgs[a]['eval_return'], cfgs[b]['eval_return'], 2)[0]}")
-    n, accepted, kl = _fits(cfgs["learned"])
+    f = _fits(cfgs["learned"])
     lines += [
         "",
-        f"Encoder fits: {n} per trial, of which {accepted:.1f} were accepted on average (mean KL of an accepted "
-        f"change {kl:.3f}; the bound is {c['epsilon']}). A fit is refused when no iterate of the encoder's "
-        "optimisation both fits the good episodes better and lets the policy mean be re-expressed within the "
-        "bound; as the policy's covariance shrinks, the same change of features costs more KL, so the late fits "
-        "are refused and the encoder freezes.",
+        f"Encoder fits: {f['fits']} per trial; accepted {f['accepted']:.1f} per trial on average "
+        f"({f['first']:.1f} in the first half of the iterations, {f['second']:.1f} in the second). The mean KL of "
+        f"an accepted change was {f['kl']:.3f} ({f['kl_last']:.3f} in the second half); the bound is "
+        f"{c['epsilon']}. A fit is refused when no iterate of the encoder's optimisation both fits the good "
+        "episodes better and lets the policy mean be re-expressed on the new features within the bound.",
         "",
     ]
     return lines
