@@ -93,17 +93,19 @@ def gap_share(x: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor) -> torch.Tens
     return (x - lo) / (hi - lo)
 
 
-def target_ratio(cfgs: dict, key: str = "eval_return", seed: int = 0) -> tuple[float, float, float]:
-    """The learned encoder's gap over the hand-made context's gap (both from no replanning),
+def target_ratio(
+    cfgs: dict, key: str = "eval_return", seed: int = 0, which: str = "learned"
+) -> tuple[float, float, float]:
+    """The ``which`` encoder's gap over the hand-made context's gap (both from no replanning),
     ``(learned - none) / (rbf - none)`` of trial means, with a 95 % bootstrap interval (trials
     resampled with replacement within each configuration)."""
     g = torch.Generator().manual_seed(seed)
-    vals = {k: torch.tensor(cfgs[k]["trials"][key], dtype=torch.float64) for k in ("no-replanning", "rbf", "learned")}
+    vals = {k: torch.tensor(cfgs[k]["trials"][key], dtype=torch.float64) for k in ("no-replanning", "rbf", which)}
 
     def boot(v: torch.Tensor) -> torch.Tensor:
         return v[torch.randint(v.numel(), (N_BOOT, v.numel()), generator=g)].mean(1)
 
-    none, rbf, learned = (vals[k] for k in ("no-replanning", "rbf", "learned"))
+    none, rbf, learned = (vals[k] for k in ("no-replanning", "rbf", which))
     point = float(gap_share(learned.mean(), none.mean(), rbf.mean()))
     ratios = gap_share(boot(learned), boot(none), boot(rbf))
     lo, hi = torch.quantile(ratios, torch.tensor([0.025, 0.975], dtype=torch.float64)).tolist()
@@ -197,6 +199,30 @@ def hole_section(cfgs: dict) -> list[str]:
         f"- mean-policy returns: **{point:.0%}** (95 % bootstrap interval over trials {blo:.0%} to {bhi:.0%}): "
         f"**{verdict}**.",
         f"- final returns of the samples: {fpoint:.0%} ({fblo:.0%} to {fbhi:.0%}).",
+        "",
+    ]
+    upoint, ublo, ubhi = target_ratio(cfgs, which="learned-unfitted")
+    fourier_share = target_ratio(cfgs, which="fourier")[0]
+    _, z_fit = compare(cfgs["learned"]["eval_return"], cfgs["learned-unfitted"]["eval_return"], 2)
+    effect = (
+        "is not distinguishable from zero in this run (|difference| < 2 standard errors)"
+        if abs(z_fit) < 2
+        else f"is {'positive' if z_fit > 0 else 'negative'} ({z_fit:+.1f} standard errors)"
+    )
+    control = (
+        f"the same encoder left at its random initialisation closes {upoint:.0%} of the hand-made gap "
+        f"({ublo:.0%} to {ubhi:.0%}), and the effect of the fitting between MORE updates {effect}."
+    )
+    if upoint >= TARGET and z_fit < 2:
+        control = (
+            f"What meets it is the encoder's architecture, not its fitting: {control} A spatial softmax over a "
+            "scan in which the hole is the one deep region gives a keypoint that moves with the hole's position "
+            "already at its random initialisation, and MORE learns on those features as on hand-made ones."
+        )
+    else:
+        control = control[0].upper() + control[1:]
+    lines += [
+        f"{control} Random Fourier features of the same scan close {fourier_share:.0%} of the hand-made gap.",
         "",
         "Differences of mean-policy returns (in units of their standard error):",
         "",
