@@ -167,8 +167,9 @@ class TrialConfig:
     features: str = _option(
         "default",
         "where the context comes from (trainers/features.py): default (the env's own), rbf (radial-basis "
-        "features of the measured hole), fourier (random Fourier features of the depth scan), learned (an MLP "
-        "on the depth scan, learned between MORE updates); hole reaching only",
+        "features of the measured hole), fourier (random Fourier features of the depth scan), learned (a keypoint "
+        "encoder of the depth scan, fitted between MORE updates), learned-mlp (an MLP on the scan, fitted the "
+        "same way); hole reaching only",
         _choice(*FEATURES),
     )
     scan_points: int = _option(48, "points of the hole reaching depth scan (features fourier, learned)", _integer(2))

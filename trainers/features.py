@@ -7,9 +7,13 @@
 * ``fourier``: :class:`~replan_torch.RandomFourierEncoder` of the depth scan ``"scan"``,
   ``feature_dim`` features seeded by the trial's seed, the bandwidth the median distance
   between scans of 256 reset episodes (a fixed seed, not the trial's).
-* ``learned``: an MLP ``scan -> 32 tanh -> feature_dim tanh``
-  (:meth:`~replan_torch.LearnedEncoder.mlp`, initialised from the trial's seed), fitted every
-  ``encoder_every`` iterations by :class:`~replan_torch.RewardWeightedEncoderFit`.
+* ``learned``: a keypoint encoder of the scan (:meth:`~replan_torch.LearnedEncoder.keypoint`:
+  a 1-D convolution, a spatial softmax, a small tanh MLP; initialised from the trial's seed),
+  fitted every ``encoder_every`` iterations by :class:`~replan_torch.RewardWeightedEncoderFit`.
+* ``learned-mlp``: an MLP ``scan -> 32 tanh -> feature_dim tanh``
+  (:meth:`~replan_torch.LearnedEncoder.mlp`), fitted the same way. In development runs its
+  features hardly told the hole's position (it has ~1.7k parameters for a weighted regression
+  of noisy samples); it is kept to compare against, not in the experiment.
 
 Examples:
     >>> from trainers.configs import TrialConfig
@@ -54,7 +58,7 @@ def make_encoder(cfg: TrialConfig, env=None) -> ContextEncoder | None:
         return LearnedEncoder.keypoint("scan", positions, cfg.feature_dim, seed=cfg.seed)
     if cfg.features == "learned-mlp":
         return LearnedEncoder.mlp("scan", cfg.scan_points, cfg.feature_dim, hidden=(32,), seed=cfg.seed)
-    raise ValueError(f"features must be one of default, rbf, fourier, learned; got {cfg.features!r}")
+    raise ValueError(f"features must be one of default, rbf, fourier, learned, learned-mlp; got {cfg.features!r}")
 
 
 def scan_bandwidth(cfg: TrialConfig) -> float:
