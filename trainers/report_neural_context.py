@@ -102,31 +102,41 @@ def gap_share(x: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor) -> torch.Tens
     return (x - lo) / (hi - lo)
 
 
-def target_ratio(cfgs: dict, key: str = "eval_return", seed: int = 0) -> tuple[float, float, float]:
-    """The learned encoder's gap over the hand-made context's gap (both from no replanning),
+def target_ratio(
+    cfgs: dict, key: str = "eval_return", seed: int = 0, which: str = "learned"
+) -> tuple[float, float, float]:
+    """The ``which`` encoder's gap over the hand-made context's gap (both from no replanning),
     ``(learned - none) / (rbf - none)`` of trial means, with a 95 % bootstrap interval (trials
     resampled with replacement within each configuration)."""
     g = torch.Generator().manual_seed(seed)
-    vals = {k: torch.tensor(cfgs[k]["trials"][key], dtype=torch.float64) for k in ("no-replanning", "rbf", "learned")}
+    vals = {k: torch.tensor(cfgs[k]["trials"][key], dtype=torch.float64) for k in ("no-replanning", "rbf", which)}
 
     def boot(v: torch.Tensor) -> torch.Tensor:
         return v[torch.randint(v.numel(), (N_BOOT, v.numel()), generator=g)].mean(1)
 
-    none, rbf, learned = (vals[k] for k in ("no-replanning", "rbf", "learned"))
+    none, rbf, learned = (vals[k] for k in ("no-replanning", "rbf", which))
     point = float(gap_share(learned.mean(), none.mean(), rbf.mean()))
     ratios = gap_share(boot(learned), boot(none), boot(rbf))
     lo, hi = torch.quantile(ratios, torch.tensor([0.025, 0.975], dtype=torch.float64)).tolist()
     return point, lo, hi
 
 
-def _fits(s: dict) -> tuple[float, float, float]:
-    """Fits per trial, accepted fits per trial and the mean KL of an accepted fit (over trials)."""
+def _fits(s: dict) -> dict[str, float]:
+    """Fits per trial, accepted fits per trial (all, first half, second half of the iterations)
+    and the mean KL of an accepted change (over trials)."""
     curves = s["curves"]
-    accepted = sum(curves["encoder_accepted"]["mean"])
-    every = s["config"]["encoder_every"]
-    n = len(curves["encoder_accepted"]["mean"]) // every
-    kl = sum(curves["encoder_kl"]["mean"]) / accepted if accepted > 0 else float("nan")
-    return n, accepted, kl
+    accepted = torch.tensor(curves["encoder_accepted"]["mean"])
+    kl = torch.tensor(curves["encoder_kl"]["mean"])
+    half = accepted.numel() // 2
+    total = float(accepted.sum())
+    return {
+        "fits": accepted.numel() // s["config"]["encoder_every"],
+        "accepted": total,
+        "first": float(accepted[:half].sum()),
+        "second": float(accepted[half:].sum()),
+        "kl": float(kl.sum()) / total if total > 0 else float("nan"),
+        "kl_last": float(kl[half:].sum() / accepted[half:].sum()) if float(accepted[half:].sum()) > 0 else float("nan"),
+    }
 
 
 def _encoder_size(s: dict) -> int:
@@ -199,6 +209,30 @@ def hole_section(cfgs: dict) -> list[str]:
         f"**{verdict}**.",
         f"- final returns of the samples: {fpoint:.0%} ({fblo:.0%} to {fbhi:.0%}).",
         "",
+    ]
+    upoint, ublo, ubhi = target_ratio(cfgs, which="learned-unfitted")
+    fourier_share = target_ratio(cfgs, which="fourier")[0]
+    _, z_fit = compare(cfgs["learned"]["eval_return"], cfgs["learned-unfitted"]["eval_return"], 2)
+    effect = (
+        "is not distinguishable from zero in this run (|difference| < 2 standard errors)"
+        if abs(z_fit) < 2
+        else f"is {'positive' if z_fit > 0 else 'negative'} ({z_fit:+.1f} standard errors)"
+    )
+    control = (
+        f"the same encoder left at its random initialisation closes {upoint:.0%} of the hand-made gap "
+        f"({ublo:.0%} to {ubhi:.0%}), and the effect of the fitting between MORE updates {effect}."
+    )
+    if upoint >= TARGET and z_fit < 2:
+        control = (
+            f"What meets it is the encoder's architecture, not its fitting: {control} A spatial softmax over a "
+            "scan in which the hole is the one deep region gives a keypoint that moves with the hole's position "
+            "already at its random initialisation, and MORE learns on those features as on hand-made ones."
+        )
+    else:
+        control = control[0].upper() + control[1:]
+    lines += [
+        f"{control} Random Fourier features of the same scan close {fourier_share:.0%} of the hand-made gap.",
+        "",
         "Differences of mean-policy returns (in units of their standard error):",
         "",
     ]
@@ -211,14 +245,14 @@ def hole_section(cfgs: dict) -> list[str]:
     ]
     for a, b, text in pairs:
         lines.append(f"- {text}: {compare(cfgs[a]['eval_return'], cfgs[b]['eval_return'], 2)[0]}")
-    n, accepted, kl = _fits(cfgs["learned"])
+    f = _fits(cfgs["learned"])
     lines += [
         "",
-        f"Encoder fits: {n} per trial, of which {accepted:.1f} were accepted on average (mean KL of an accepted "
-        f"change {kl:.3f}; the bound is {c['epsilon']}). A fit is refused when no iterate of the encoder's "
-        "optimisation both fits the good episodes better and lets the policy mean be re-expressed within the "
-        "bound; as the policy's covariance shrinks, the same change of features costs more KL, so the late fits "
-        "are refused and the encoder freezes.",
+        f"Encoder fits: {f['fits']} per trial; accepted {f['accepted']:.1f} per trial on average "
+        f"({f['first']:.1f} in the first half of the iterations, {f['second']:.1f} in the second). The mean KL of "
+        f"an accepted change was {f['kl']:.3f} ({f['kl_last']:.3f} in the second half); the bound is "
+        f"{c['epsilon']}. A fit is refused when no iterate of the encoder's optimisation both fits the good "
+        "episodes better and lets the policy mean be re-expressed on the new features within the bound.",
         "",
     ]
     return lines
