@@ -238,8 +238,11 @@ def run_trial(cfg: TrialConfig, out_dir: Path, progress: bool = True, stop_after
     if ckpt is not None:
         check_config(ckpt, dataclasses.asdict(cfg), out_dir / "checkpoint.pt")
         policy.load_state_dict(ckpt["policy"])
-        if encoder is not None:
+        if encoder is not None and ckpt.get("encoder") is not None:
             encoder.load_state_dict(ckpt["encoder"])
+        elif encoder is not None and cfg.features.startswith("learned"):
+            # A fitted encoder's state lives only in the checkpoint; fixed ones are rebuilt as they were.
+            raise CheckpointError(f"{out_dir / 'checkpoint.pt'} holds no state of the fitted encoder {cfg.features!r}")
         more.load_state_dict(ckpt["more"])
         history, start, wall = ckpt["history"], ckpt["iteration"], ckpt["wall"]
     trim_metrics(out_dir, start)  # rows written after that checkpoint are written again
