@@ -24,6 +24,8 @@ from scipy.optimize import brentq, minimize
 from threadpoolctl import ThreadpoolController
 from torch import Tensor
 
+from replan_torch.dual_newton import newton_dual
+
 _LOG_2PI = math.log(2.0 * math.pi)
 # L-BFGS-B calls BLAS on vectors of length 2: with several BLAS threads (and other
 # processes busy) each call can cost a millisecond of thread hand-offs.
@@ -112,14 +114,29 @@ class WhitenedDual:
 
     # --- solving ------------------------------------------------------------------------
     def solve(
-        self, x0: tuple[float, float] = (1.0, 0.0), kl_tol: float = 1e-4, entropy_tol: float = 1e-6
+        self,
+        x0: tuple[float, float] = (1.0, 0.0),
+        kl_tol: float = 1e-4,
+        entropy_tol: float = 1e-6,
+        method: str = "newton",
     ) -> DualSolution:
-        """Minimise the dual with L-BFGS-B from ``x0``, then check the bounds.
+        """Minimise the dual from ``x0``, then check the bounds.
+
+        ``method="newton"``: damped Newton with the analytic Hessian
+        (:mod:`replan_torch.dual_newton`), falling back to L-BFGS-B if it does not converge
+        or breaks a bound; ``"lbfgsb"``: SciPy's L-BFGS-B only (the original solve; both
+        reach the same optimum to about 1e-9 relative, tests/test_dual_newton.py).
 
         ``success`` is False when the optimiser failed or the solution breaks a bound
         by more than the tolerances (``kl_tol`` relative to ``epsilon``, ``entropy_tol``
         in nats).
         """
+        if method not in ("newton", "lbfgsb"):
+            raise ValueError(f"method must be 'newton' or 'lbfgsb', got {method!r}")
+        if method == "newton":
+            sol = WhitenedDual.solve_many([self], [x0], kl_tol, entropy_tol)[0]
+            if sol.success:
+                return sol
         x0 = np.array([max(float(x0[0]), 1e-6), max(float(x0[1]), 0.0)])
         with _BLAS.limit(limits=1, user_api="blas"):
             res = minimize(
@@ -132,9 +149,33 @@ class WhitenedDual:
             )
         eta, omega = float(res.x[0]), float(res.x[1])
         kl, ent = self.kl(eta, omega), self.entropy(eta, omega)
+        return DualSolution(eta, omega, kl, ent, self._ok(eta, omega, kl, ent, kl_tol, entropy_tol), str(res.message))
+
+    def _ok(self, eta, omega, kl, ent, kl_tol, entropy_tol) -> bool:
         ok = bool(np.isfinite([eta, omega, kl, ent]).all())
-        ok = ok and kl <= self.epsilon * (1.0 + kl_tol) and ent >= self.beta - entropy_tol
-        return DualSolution(eta, omega, kl, ent, ok, str(res.message))
+        return ok and kl <= self.epsilon * (1.0 + kl_tol) and ent >= self.beta - entropy_tol
+
+    @staticmethod
+    def solve_many(
+        duals: list[WhitenedDual], starts: list[tuple[float, float]], kl_tol: float = 1e-4, entropy_tol: float = 1e-6
+    ) -> list[DualSolution]:
+        """Newton solves of several duals of one size at once (e.g. one per trial), vectorised.
+
+        A dual that Newton does not solve comes back with ``success=False``; its
+        :meth:`solve` falls back to L-BFGS-B.
+        """
+        if len({d.n for d in duals}) != 1:
+            raise ValueError(f"duals must all have the same size, got {sorted({d.n for d in duals})}")
+        lam, q = np.stack([d.lam for d in duals]), np.stack([d.q for d in duals])
+        eps, beta = np.array([d.epsilon for d in duals]), np.array([d.beta for d in duals])
+        with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+            eta, omega, kl, ent, done = newton_dual(lam, q, eps, beta, np.array(starts, dtype=np.float64))
+        out = []
+        for i, d in enumerate(duals):
+            e, o, k, h = float(eta[i]), float(omega[i]), float(kl[i]), float(ent[i])
+            ok = bool(done[i]) and d._ok(e, o, k, h, kl_tol, entropy_tol)
+            out.append(DualSolution(e, o, k, h, ok, "Newton converged" if ok else "Newton did not converge"))
+        return out
 
     def mean_policy(self, eta: float) -> tuple[Tensor, Tensor]:
         """New mean in whitened coordinates, ``K_u [nb, d, d_z]`` and ``b_u [nb, d]``."""

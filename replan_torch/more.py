@@ -18,6 +18,7 @@ from torch import Tensor
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 
 from replan_torch.dual import WhitenedDual
+from replan_torch.incremental_fit import Coordinates, IncrementalFit
 from replan_torch.policy import ReplanningPolicy
 from replan_torch.reward_model import QuadraticRewardModel, _solve_psd
 
@@ -58,6 +59,15 @@ class MORE:
         model_prior: weight ``lambda >= 0`` of a prior that pulls the fit towards the previous
             update's model (re-expressed in the new coordinates); 0 = the thesis's ridge
             towards 0.
+        fit: ``"incremental"`` (:meth:`step` keeps the fit's Gram matrix over the buffer and
+            changes it by the episodes that enter and leave, :mod:`replan_torch.incremental_fit`;
+            the same fit up to rounding) or ``"full"`` (rebuild it every update). The
+            incremental route serves the ``"full"`` model structure without a prior; with
+            ``model_structure`` ``"diagonal"``/``"auto"`` or ``model_prior > 0``, and in
+            :meth:`update` called directly, the fit is the full refit.
+        refit_every: the incremental Gram matrix is rebuilt from scratch every this many
+            updates (bounds the accumulated rounding and the anchor's distance from the
+            current coordinates).
 
     Options (Hüttenrauch & Neumann, "Robust Black-Box Optimization for Stochastic Search
     and Episodic Reinforcement Learning", JMLR 25, 2024, "CAS-MORE"). The paper could not be
@@ -141,6 +151,8 @@ class MORE:
         return_transform: str = "standardise",
         model_structure: str = "full",
         model_prior: float = 0.0,
+        fit: str = "incremental",
+        refit_every: int = 10,
     ) -> None:
         g = policy.module
         if model is None:
@@ -178,6 +190,7 @@ class MORE:
             "entropy_control": (entropy_control, ("schedule", "path")),
             "return_transform": (return_transform, ("standardise", "rank", "robust")),
             "model_structure": (model_structure, ("full", "diagonal", "auto")),
+            "fit": (fit, ("incremental", "full")),
         }
         for name, (value, allowed) in choices.items():
             if value not in allowed:
@@ -191,6 +204,8 @@ class MORE:
             raise ValueError(f"path_damping must be a finite number > 0, got {path_damping}")
         if not (math.isfinite(float(model_prior)) and model_prior >= 0):
             raise ValueError(f"model_prior must be a finite number >= 0, got {model_prior}")
+        if isinstance(refit_every, bool) or int(refit_every) != refit_every or refit_every < 1:
+            raise ValueError(f"refit_every must be an integer >= 1, got {refit_every}")
         self.split = epsilon_mean is not None
         self.epsilon_mean = None if epsilon_mean is None else float(epsilon_mean)
         self.epsilon_cov = None if epsilon_cov is None else float(epsilon_cov)
@@ -203,6 +218,9 @@ class MORE:
         self.tensor_keys = self._AcceptedKeys()
         self._warm = (1.0, 0.0)
         self.n_updates = 0
+        self.fit = fit
+        incremental = fit == "incremental" and model_structure == "full" and self.model_prior == 0
+        self._incremental = IncrementalFit(model, self.buffer_size, int(refit_every)) if incremental else None
 
     def set_keys(self, **kwargs) -> MORE:
         """Rename the batch keys, e.g. ``more.set_keys(reward=("next", "task_reward"))``."""
@@ -279,36 +297,45 @@ class MORE:
         was kept, see ``message``).
         """
         episodes = self.episodes(batch)
-        self.buffer.extend(episodes)
-        data = self.buffer[:]
-        info = self.update(data["context"], data["action"], data["returns"])
+        filled = len(self.buffer)
+        slots = self.buffer.extend(episodes)
+        if self._incremental is not None:
+            self._incremental.push(slots, episodes["action"], episodes["context"], filled)
+        data = self.buffer[:]  # in slot order, as the incremental fit's cache
+        info = self.update(data["context"], data["action"], data["returns"], _buffer=True)
         info["mean_return"] = episodes["returns"].mean()
         info["n_buffer"] = torch.tensor(len(self.buffer))
         return info
 
     @torch.no_grad()
-    def update(self, context: Tensor, theta: Tensor, returns: Tensor) -> TensorDict:
-        """One MORE update from episodes ``context [N, rho, dc]``, ``theta [N, rho, dt]``, ``returns [N]``."""
+    def update(self, context: Tensor, theta: Tensor, returns: Tensor, _buffer: bool = False) -> TensorDict:
+        """One MORE update from episodes ``context [N, rho, dc]``, ``theta [N, rho, dt]``, ``returns [N]``.
+
+        (``_buffer``: the episodes are the replay buffer's, in slot order; :meth:`step` only.)
+        """
         g = self.policy.module
         idx = g.block_index(torch.arange(g.n_plans))
         gain, bias, tril = g.gain.clone(), g.bias.clone(), g.scale_tril.clone()
 
         # Whiten the parameters by the current policy and standardise contexts and returns:
         # the fit is then well conditioned however small Sigma has become.
-        mean = torch.einsum("kij,nkj->nki", gain[idx], context) + bias[idx]
-        u = torch.linalg.solve_triangular(tril[idx], (theta - mean).unsqueeze(-1), upper=False).squeeze(-1)
         pool = (0, 1) if g.stationary else (0,)
         c_mean = context.mean(pool).reshape(g.n_blocks, g.context_dim)
         c_std = torch.ones_like(c_mean)
         if context.shape[0] > 1 and g.context_dim > 0:
             c_std = context.std(pool).reshape(g.n_blocks, g.context_dim)
         c_std = torch.where(c_std > 1e-12, c_std, torch.ones_like(c_std))
+        coords = Coordinates(gain, bias, tril, c_mean, c_std)
         z = (context - c_mean[idx]) / c_std[idx]
         y, r_loc, r_scale = self._normalise_returns(returns)
 
-        if self.model_structure == "full" and self.model_prior == 0:
+        if _buffer and self._incremental is not None:
+            r2 = self._incremental.fit(coords, theta, context, y, self.max_eigenvalue)
+        elif self.model_structure == "full" and self.model_prior == 0:
+            u = coords.whiten(theta, context, idx)[0]
             r2 = self.model.fit(u, z, y, max_eigenvalue=self.max_eigenvalue)
         else:
+            u = coords.whiten(theta, context, idx)[0]
             free = None
             if self.model_structure == "diagonal" or (
                 self.model_structure == "auto" and y.shape[0] < 1.5 * self.model.n_features
@@ -468,8 +495,10 @@ class MORE:
     # --- checkpointing ---------------------------------------------------------------------
     def state_dict(self) -> dict:
         """Everything needed to resume: the buffer, the warm start, the model, the evolution
-        path and the previous fit (the prior)."""
+        path, the previous fit (the prior) and the incremental fit's state (its Gram matrix and
+        features, ``(N + p) p`` floats, so that a resumed run continues bit for bit)."""
         return {
+            "incremental": None if self._incremental is None else self._incremental.state_dict(),
             "buffer": self.buffer.state_dict(),
             "warm": self._warm,
             "n_updates": self.n_updates,
@@ -484,6 +513,8 @@ class MORE:
         if tuple(state["hyper"])[3] != self.buffer_size:
             raise ValueError(f"checkpoint has buffer_size {state['hyper'][3]}, this MORE has {self.buffer_size}")
         self.buffer.load_state_dict(state["buffer"])
+        if self._incremental is not None:  # older checkpoints: rebuilt at the next update
+            self._incremental.load_state_dict(state.get("incremental"))
         self._warm = tuple(state["warm"])
         self.n_updates = int(state["n_updates"])
         self.model.load_state_dict(state["model"])
