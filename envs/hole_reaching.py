@@ -129,6 +129,11 @@ class HoleReachingEnv(EnvBase):
         oracle: the context is the final hole position, exact, at every step.
         config: the task's constants.
         seed: seed of the env's own random generator.
+        trial_seeds: several independent trials in one batch: ``n_envs`` is split into
+            ``len(trial_seeds)`` equal blocks of consecutive envs, each drawing from its own
+            generator (seeded with its entry; :meth:`set_trial_seeds` re-seeds them), so
+            that every block sees the random numbers of an env of ``n_envs / n_trials`` envs
+            run alone with that seed (tests/test_batched_trials.py).
         bound: ``None`` (today's DMP, nothing more reported) or how the replanned movement is
             kept within ``config.band`` of the first plan's trajectory (thesis §6): ``"none"``,
             ``"goal"`` (later goals clamped to the first plan's goal +- band), ``"box"`` (the
@@ -153,6 +158,7 @@ class HoleReachingEnv(EnvBase):
         seed: int | None = None,
         dtype: torch.dtype = torch.float32,
         bound: str | None = None,
+        trial_seeds: list[int] | None = None,
     ) -> None:
         if bound is not None and bound not in BOUNDS:
             raise ValueError(f"bound must be None or one of {BOUNDS}, got {bound!r}")
@@ -178,6 +184,14 @@ class HoleReachingEnv(EnvBase):
         self.trajectory: list[TensorDict] = []
         self.rng = torch.Generator()
         self.rng.manual_seed(0 if seed is None else int(seed))
+        self.rngs = [self.rng]
+        if trial_seeds is not None:
+            if len(trial_seeds) < 1 or n_envs % len(trial_seeds):
+                raise ValueError(
+                    f"trial_seeds must split n_envs={n_envs} into equal blocks, got {len(trial_seeds)} seeds"
+                )
+            self.rngs = [torch.Generator() for _ in trial_seeds]
+            self.set_trial_seeds(trial_seeds)
         self._make_specs()
         self._alloc()
 
@@ -210,10 +224,26 @@ class HoleReachingEnv(EnvBase):
         self.last_qdd = torch.zeros(n, 3, dtype=f)
 
     def _set_seed(self, seed: int | None) -> None:
+        if len(self.rngs) > 1:
+            raise ValueError("an env of several trials is seeded with set_trial_seeds, one seed per trial")
         self.rng.manual_seed(0 if seed is None else int(seed))
 
-    def _uniform(self, n: int, low: float, high: float) -> Tensor:
-        return low + (high - low) * torch.rand(n, generator=self.rng, dtype=self.sim_dtype)
+    def set_trial_seeds(self, seeds: list[int]) -> None:
+        """Seed each trial's generator (an env made with ``trial_seeds``)."""
+        if len(seeds) != len(self.rngs):
+            raise ValueError(f"seeds must have one entry per trial ({len(self.rngs)}), got {len(seeds)}")
+        for rng, seed in zip(self.rngs, seeds, strict=True):
+            rng.manual_seed(int(seed))
+
+    def _draw(self, idx: Tensor, draw) -> Tensor:
+        """``draw(generator, k)`` for the envs ``idx`` (ascending), each trial's block from its generator."""
+        if len(self.rngs) == 1:
+            return draw(self.rng, idx.numel())
+        counts = torch.bincount(idx // (self.n_envs // len(self.rngs)), minlength=len(self.rngs)).tolist()
+        return torch.cat([draw(rng, k) for rng, k in zip(self.rngs, counts, strict=True)])
+
+    def _uniform(self, idx: Tensor, low: float, high: float) -> Tensor:
+        return low + (high - low) * self._draw(idx, lambda g, k: torch.rand(k, generator=g, dtype=self.sim_dtype))
 
     # --- geometry --------------------------------------------------------------------------
     def hole_x(self, t: Tensor | int, idx: Tensor | None = None) -> Tensor:
@@ -277,7 +307,7 @@ class HoleReachingEnv(EnvBase):
         if self.variant == "partial":
             entry = torch.stack([x, torch.zeros_like(x)], -1)
             level = self.config.noise_per_metre * (ee - entry).norm(dim=-1, keepdim=True)
-            noise = 2 * torch.rand(feats.shape, generator=self.rng, dtype=feats.dtype) - 1
+            noise = 2 * self._draw(idx, lambda g, k: torch.rand(k, feats.shape[-1], generator=g, dtype=feats.dtype)) - 1
             feats = feats + level * noise
         return feats
 
@@ -287,15 +317,16 @@ class HoleReachingEnv(EnvBase):
         mask = None if tensordict is None else tensordict.get("_reset", None)
         idx = torch.arange(self.n_envs) if mask is None else mask.reshape(self.n_envs).nonzero().squeeze(-1)
         n = idx.numel()
-        start = self._uniform(n, *cfg.hole_range)
+        start = self._uniform(idx, *cfg.hole_range)
         shift = torch.zeros(n, dtype=self.sim_dtype)
         move = torch.full((n,), cfg.n_steps + 1, dtype=torch.long)
         if self.variant == "perturbed":
-            shift = self._uniform(n, *cfg.move_range)
+            shift = self._uniform(idx, *cfg.move_range)
             lo, hi = cfg.move_bounds
             leaves = (start + shift < lo) | (start + shift > hi)
             shift = torch.where(leaves, -shift, shift)  # mirror a move that would leave the range
-            move = torch.randint(cfg.move_step_range[0], cfg.move_step_range[1] + 1, (n,), generator=self.rng)
+            first, last = cfg.move_step_range
+            move = self._draw(idx, lambda g, k: torch.randint(first, last + 1, (k,), generator=g))
         self.hole_start[idx], self.hole_shift[idx], self.move_step[idx] = start, shift, move
         self.theta[idx] = 0.0
         self.plan_step[idx] = 0

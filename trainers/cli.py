@@ -99,6 +99,13 @@ def build_parser(experiment: str = "quick") -> argparse.ArgumentParser:
     p.add_argument(
         "--workers", type=_positive("workers"), default=2, help="trials run side by side in processes (default: 2)"
     )
+    p.add_argument(
+        "--batch-trials",
+        default="auto",
+        choices=("auto", "true", "false"),
+        help="run a hole reaching configuration's trials as one batch (auto, true: batched; the same numbers "
+        "as trial by trial, trainers/batched.py; false: trial by trial)",
+    )
     p.add_argument("--out", type=Path, default=None, help="output folder (default: runs/<experiment>)")
     overrides = p.add_argument_group(
         "overrides", f"Each sets the field in every configuration of the experiment; shown for --experiment {shown}."

@@ -52,9 +52,10 @@ def iteration_seed(seed: int, iteration: int) -> int:
     return seed * 1_000_003 + iteration
 
 
-def make_env(cfg: TrialConfig, n_envs: int, seed: int):
+def make_env(cfg: TrialConfig, n_envs: int, seed: int, trial_seeds: list[int] | None = None):
     """The configuration's env; the MuJoCo tasks are imported only when asked for, so that
-    hole reaching needs no ``robots`` extra."""
+    hole reaching needs no ``robots`` extra. ``trial_seeds`` (hole reaching only): several
+    trials in one batch (:mod:`trainers.batched`)."""
     threads = cfg.sim_threads or None
     if cfg.task == "table_tennis":
         from envs.table_tennis import TableTennisEnv
@@ -97,6 +98,7 @@ def make_env(cfg: TrialConfig, n_envs: int, seed: int):
         oracle=cfg.oracle,
         seed=seed,
         bound=None if cfg.bound == "auto" else cfg.bound,
+        trial_seeds=trial_seeds,
     )
 
 
@@ -186,15 +188,24 @@ def metric_loggers(cfg: TrialConfig, out_dir: Path) -> list:
     return loggers
 
 
-def run_trial(cfg: TrialConfig, out_dir: Path, progress: bool = True, stop_after: int | None = None) -> dict:
-    """Run (or resume) one trial; returns its per-iteration history and final numbers.
+@dataclasses.dataclass
+class Trial:
+    """One trial's learner and record: what :func:`run_trial` and the batched runner share."""
 
-    ``stop_after`` ends the run after that many iterations of this call, as an
-    interruption would (used by the resume test).
-    """
+    cfg: TrialConfig
+    out_dir: Path
+    policy: ReplanningPolicy
+    more: MORE
+    history: dict
+    start: int
+    wall: float
+    loggers: list
+
+
+def setup_trial(cfg: TrialConfig, out_dir: Path, env) -> Trial:
+    """Policy, model and MORE of a trial (``env`` gives the dimensions and the initial DMP),
+    resumed from its checkpoint (or transferred from ``init_from``) where there is one."""
     out_dir.mkdir(parents=True, exist_ok=True)
-    torch.set_num_threads(1)  # small dense algebra: one thread is fastest, and trials run side by side
-    env = make_env(cfg, cfg.n_samples, cfg.seed)
     theta0 = env.config.initial_params()
     policy = ReplanningPolicy(
         env.context_dim, env.param_dim, cfg.n_plans, cfg.stationary, theta0, cfg.init_std, cfg.replan_mode
@@ -222,53 +233,51 @@ def run_trial(cfg: TrialConfig, out_dir: Path, progress: bool = True, stop_after
         more.load_state_dict(ckpt["more"])
         history, start, wall = ckpt["history"], ckpt["iteration"], ckpt["wall"]
     trim_metrics(out_dir, start)  # rows written after that checkpoint are written again
+    return Trial(cfg, out_dir, policy, more, history, start, wall, metric_loggers(cfg, out_dir))
 
-    collector = Collector(
-        env,
-        policy,
-        frames_per_batch=cfg.n_samples * cfg.n_plans,  # one complete episode per env
-        total_frames=-1,
-        reset_at_each_iter=True,
-        auto_register_policy_transforms=False,
-    )
-    loggers = metric_loggers(cfg, out_dir)
-    batches = iter(collector)
-    end = cfg.n_iterations if stop_after is None else min(cfg.n_iterations, start + stop_after)
-    bar = tqdm(range(start, end), desc=cfg.name, disable=not progress, leave=False, initial=start, total=end)
-    t0 = time.perf_counter()
-    for it in bar:
-        env.set_seed(iteration_seed(cfg.seed, it))
-        policy.generator.manual_seed(iteration_seed(cfg.seed, it) + 1)
-        batch = next(batches)  # [n_samples, n_plans]: context, plan_step, action, ("next", "reward")
-        info = more.step(batch)
-        values = {k: float(info[k]) for k in METRICS} | outcomes(batch)
-        for k, value in values.items():
-            history.setdefault(k, []).append(value)
-            for logger in loggers:
-                logger.log_scalar(k, value, step=it)
-        if not bool(info["solved"]):
-            tqdm.write(f"{cfg.name} seed {cfg.seed} iteration {it}: {info['message']}")
-        bar.set_postfix(ret=f"{history['mean_return'][-1]:.2f}", H=f"{history['entropy'][-1]:.1f}")
-        if (it + 1) % cfg.checkpoint_every == 0 or it + 1 == end:
-            state = {
-                "config": dataclasses.asdict(cfg),
-                "policy": policy.state_dict(),
-                "more": more.state_dict(),
-                "history": history,
-                "iteration": it + 1,
-                "wall": wall + time.perf_counter() - t0,
-            }
-            save_checkpoint(state, out_dir)
-    collector.shutdown()
-    for logger in loggers[1:]:  # TensorBoard and W&B write in the background: finish them
+
+def seed_iteration(trial: Trial, it: int) -> None:
+    """Every iteration's randomness from ``(seed, iteration)``: the policy's noise here, the env's
+    by the caller (``env.set_seed``, or ``set_trial_seeds`` for a batch of trials)."""
+    trial.policy.generator.manual_seed(iteration_seed(trial.cfg.seed, it) + 1)
+
+
+def record_iteration(trial: Trial, it: int, batch, end: int, elapsed: float) -> None:
+    """``MORE.step`` on the trial's batch, its metrics, and a checkpoint when one is due
+    (``elapsed``: seconds of this call so far)."""
+    cfg, history = trial.cfg, trial.history
+    info = trial.more.step(batch)
+    values = {k: float(info[k]) for k in METRICS} | outcomes(batch)
+    for k, value in values.items():
+        history.setdefault(k, []).append(value)
+        for logger in trial.loggers:
+            logger.log_scalar(k, value, step=it)
+    if not bool(info["solved"]):
+        tqdm.write(f"{cfg.name} seed {cfg.seed} iteration {it}: {info['message']}")
+    if (it + 1) % cfg.checkpoint_every == 0 or it + 1 == end:
+        state = {
+            "config": dataclasses.asdict(cfg),
+            "policy": trial.policy.state_dict(),
+            "more": trial.more.state_dict(),
+            "history": history,
+            "iteration": it + 1,
+            "wall": trial.wall + elapsed,
+        }
+        save_checkpoint(state, trial.out_dir)
+
+
+def finish_trial(trial: Trial, elapsed: float) -> dict:
+    """Close the loggers, evaluate the mean policy of a complete trial; its result."""
+    cfg, history = trial.cfg, trial.history
+    for logger in trial.loggers[1:]:  # TensorBoard and W&B write in the background: finish them
         run = getattr(logger, "experiment", None)
         for close in ("finish", "close"):
             if hasattr(run, close):
                 getattr(run, close)()
                 break
-    wall += time.perf_counter() - t0
+    wall = trial.wall + elapsed
     done = len(history["mean_return"]) == cfg.n_iterations
-    evaluation = evaluate(policy, cfg) if done else {"return": float("nan")}
+    evaluation = evaluate(trial.policy, cfg) if done else {"return": float("nan")}
     return {
         "config": dataclasses.asdict(cfg),
         "history": history,
@@ -280,22 +289,77 @@ def run_trial(cfg: TrialConfig, out_dir: Path, progress: bool = True, stop_after
     }
 
 
+def run_trial(cfg: TrialConfig, out_dir: Path, progress: bool = True, stop_after: int | None = None) -> dict:
+    """Run (or resume) one trial; returns its per-iteration history and final numbers.
+
+    ``stop_after`` ends the run after that many iterations of this call, as an
+    interruption would (used by the resume test).
+    """
+    torch.set_num_threads(1)  # small dense algebra: one thread is fastest, and trials run side by side
+    env = make_env(cfg, cfg.n_samples, cfg.seed)
+    trial = setup_trial(cfg, out_dir, env)
+    collector = Collector(
+        env,
+        trial.policy,
+        frames_per_batch=cfg.n_samples * cfg.n_plans,  # one complete episode per env
+        total_frames=-1,
+        reset_at_each_iter=True,
+        auto_register_policy_transforms=False,
+    )
+    batches = iter(collector)
+    start = trial.start
+    end = cfg.n_iterations if stop_after is None else min(cfg.n_iterations, start + stop_after)
+    bar = tqdm(range(start, end), desc=cfg.name, disable=not progress, leave=False, initial=start, total=end)
+    t0 = time.perf_counter()
+    for it in bar:
+        env.set_seed(iteration_seed(cfg.seed, it))
+        seed_iteration(trial, it)
+        batch = next(batches)  # [n_samples, n_plans]: context, plan_step, action, ("next", "reward")
+        record_iteration(trial, it, batch, end, time.perf_counter() - t0)
+        bar.set_postfix(ret=f"{trial.history['mean_return'][-1]:.2f}", H=f"{trial.history['entropy'][-1]:.1f}")
+    collector.shutdown()
+    return finish_trial(trial, time.perf_counter() - t0)
+
+
 def _run(args):
+    """One job: a trial, or (a list of configs) a configuration's trials as one batch."""
     cfg, out, progress = args
     logging.getLogger("torchrl").setLevel(logging.WARNING)
-    return run_trial(cfg, out, progress=progress)
+    if isinstance(cfg, list):
+        from trainers.batched import run_trials_batched
+
+        return run_trials_batched(cfg, out, progress=progress)
+    return [run_trial(cfg, out, progress=progress)]
+
+
+def _cost(job) -> int:
+    """A job's rough cost (the model's features grow with n_plans^2 when non-stationary)."""
+    cfgs = job[0] if isinstance(job[0], list) else [job[0]]
+    c = cfgs[0]
+    return len(cfgs) * c.n_iterations * c.n_plans * (1 if c.stationary else c.n_plans)
 
 
 def run_experiment(
-    configs: list[TrialConfig], n_trials: int, out: Path, workers: int = 1, command: str | None = None
+    configs: list[TrialConfig],
+    n_trials: int,
+    out: Path,
+    workers: int = 1,
+    command: str | None = None,
+    batch_trials: str = "auto",
 ) -> dict:
     """All trials of all configurations, ``workers`` processes side by side; writes the summary.
 
-    Holds a lock on ``out`` (a second live run there is refused); the workers die with
-    this process.
+    ``batch_trials``: ``"auto"`` or ``"true"`` runs each hole reaching configuration's trials
+    as one batch (:mod:`trainers.batched`; the same numbers as trial by trial), ``"false"``
+    trial by trial. Holds a lock on ``out`` (a second live run there is refused); the workers
+    die with this process.
     """
     if n_trials < 1 or workers < 1:
         raise ValueError(f"n_trials and workers must be >= 1, got {n_trials} and {workers}")
+    if batch_trials not in ("auto", "true", "false"):
+        raise ValueError(f"batch_trials must be 'auto', 'true' or 'false', got {batch_trials!r}")
+    from trainers.batched import batchable
+
     names = {c.name for c in configs}
     for cfg in configs:
         if cfg.init_from and cfg.init_from not in names:
@@ -304,29 +368,38 @@ def run_experiment(
     for cfg in configs:
         if cfg.task != "hole_reaching" and cfg.sim_threads == 0:  # share the cores between the workers
             cfg = dataclasses.replace(cfg, sim_threads=max(1, (os.cpu_count() or 1) // workers))
-        for trial in range(n_trials):
-            tcfg = dataclasses.replace(cfg, seed=cfg.seed + trial)
-            jobs.append((tcfg, out / cfg.name / f"seed{tcfg.seed}", workers == 1))
+        tcfgs = [dataclasses.replace(cfg, seed=cfg.seed + trial) for trial in range(n_trials)]
+        dirs = [out / cfg.name / f"seed{t.seed}" for t in tcfgs]
+        if batch_trials != "false" and batchable(cfg):
+            jobs.append((tcfgs, dirs, workers == 1))
+        else:
+            jobs += [(t, d, workers == 1) for t, d in zip(tcfgs, dirs, strict=True)]
     with run_lock(out):
         t0 = time.perf_counter()
         results = []
+
+        def transferred(job):
+            return bool((job[0][0] if isinstance(job[0], list) else job[0]).init_from)
+
         # Transferred configurations start from others' checkpoints: those run in a second stage.
-        for stage in ([j for j in jobs if not j[0].init_from], [j for j in jobs if j[0].init_from]):
+        for stage in ([j for j in jobs if not transferred(j)], [j for j in jobs if transferred(j)]):
             if not stage:
                 continue
+            stage = sorted(stage, key=_cost, reverse=True)  # the longest first: the workers finish together
             if workers == 1:
-                results += [_run(job) for job in tqdm(stage, desc="trials")]
+                results += [r for job in tqdm(stage, desc="jobs") for r in _run(job)]
                 continue
             pool = mp.get_context("spawn").Pool(min(workers, len(stage)), init_worker, (os.getpid(),))
             finished = False
             try:
-                results += list(tqdm(pool.imap(_run, stage), total=len(stage), desc="trials"))
+                results += [r for rs in tqdm(pool.imap(_run, stage), total=len(stage), desc="jobs") for r in rs]
                 finished = True
             finally:
                 # Finished workers exit on their own (a terminated one leaves semaphores behind);
                 # after an error or an interrupt they are stopped.
                 pool.close() if finished else pool.terminate()
                 pool.join()
+        results.sort(key=lambda r: r["config"]["seed"])  # summaries list the trials by seed
         summary = summarise(configs, results, time.perf_counter() - t0)
         if command is not None:
             summary["command"] = command
@@ -453,7 +526,9 @@ def main(argv: list[str] | None = None) -> dict:
     command = shlex.join(["python", "trainers/more.py", *(sys.argv[1:] if argv is None else argv)])
     print(f"{args.experiment}: {len(configs)} configurations x {n_trials} trials -> {out}")
     try:
-        summary = run_experiment(configs, n_trials, out, workers=args.workers, command=command)
+        summary = run_experiment(
+            configs, n_trials, out, workers=args.workers, command=command, batch_trials=args.batch_trials
+        )
     except (CheckpointError, RunLocked) as err:
         raise SystemExit(f"trainers/more.py: error: {err}") from None
     print(results_table(summary))

@@ -1,0 +1,45 @@
+"""A configuration's trials run as one batch give each trial's numbers of the trial run alone."""
+
+import dataclasses
+
+import pytest
+import torch
+
+from trainers.batched import run_trials_batched
+from trainers.configs import TrialConfig
+from trainers.more import run_trial
+
+
+@pytest.mark.parametrize("variant, n_plans, stationary", [("perturbed", 3, False), ("partial", 2, True)])
+def test_batched_trials_equal_the_trials_run_alone_bit_for_bit(tmp_path, variant, n_plans, stationary):
+    base = TrialConfig(
+        name="batch", variant=variant, n_plans=n_plans, stationary=stationary, n_iterations=6, n_samples=12,
+        buffer_size=40, checkpoint_every=4, n_eval=20,
+    )  # fmt: skip
+    cfgs = [dataclasses.replace(base, seed=s) for s in (3, 4, 5)]
+    alone = [run_trial(c, tmp_path / "alone" / f"seed{c.seed}", progress=False) for c in cfgs]
+    batched = run_trials_batched(cfgs, [tmp_path / "batched" / f"seed{c.seed}" for c in cfgs], progress=False)
+    for a, b, c in zip(alone, batched, cfgs, strict=True):
+        assert a["history"] == b["history"]
+        assert a["eval_return"] == b["eval_return"] and a["final_return"] == b["final_return"]
+        ca = torch.load(tmp_path / "alone" / f"seed{c.seed}" / "checkpoint.pt", weights_only=False)
+        cb = torch.load(tmp_path / "batched" / f"seed{c.seed}" / "checkpoint.pt", weights_only=False)
+        for k in ca["policy"]:
+            assert torch.equal(ca["policy"][k], cb["policy"][k]), k
+        csv = "metrics/scalars/mean_return.csv"
+        assert (tmp_path / "alone" / f"seed{c.seed}" / csv).read_text() == (
+            tmp_path / "batched" / f"seed{c.seed}" / csv
+        ).read_text()
+
+
+def test_batched_trials_resume_from_their_checkpoints(tmp_path):
+    base = TrialConfig(name="batch", n_plans=2, n_iterations=5, n_samples=10, buffer_size=30, checkpoint_every=2)
+    cfgs = [dataclasses.replace(base, seed=s, n_eval=10) for s in (0, 1)]
+    dirs = [tmp_path / f"seed{c.seed}" for c in cfgs]
+    whole = run_trials_batched(cfgs, [tmp_path / "whole" / d.name for d in dirs], progress=False)
+    run_trials_batched([dataclasses.replace(c, n_iterations=2) for c in cfgs], dirs, progress=False)
+    resumed = run_trials_batched(cfgs, dirs, progress=False)
+    for a, b in zip(whole, resumed, strict=True):
+        assert a["history"] == b["history"] and a["eval_return"] == b["eval_return"]
+    with pytest.raises(ValueError, match="one configuration"):
+        run_trials_batched([cfgs[0], dataclasses.replace(cfgs[1], n_plans=3)], dirs, progress=False)
