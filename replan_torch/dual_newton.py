@@ -61,23 +61,26 @@ def newton_dual(lam, q, epsilon, beta, x0, max_iter: int = 100, rtol: float = 1e
     done = np.zeros(eta.shape, dtype=bool)
     for _ in range(max_iter):
         value, (g_e, g_o), (h_ee, h_eo, h_oo), _, _ = dual_parts(eta, omega, lam, q, epsilon, beta)
-        # Active bounds: a variable at its bound whose gradient pushes it out stays there.
-        fix_o = (omega <= 0.0) & (g_o > 0.0)
-        fix_e = (eta <= ETA_MIN) & (g_e > 0.0)
         det = h_ee * h_oo - h_eo**2
-        step_e = np.where(fix_o, -g_e / h_ee, -(h_oo * g_e - h_eo * g_o) / det)
-        step_o = np.where(fix_o, 0.0, -(h_ee * g_o - h_eo * g_e) / det)
-        step_o = np.where(fix_e & ~fix_o, -g_o / h_oo, step_o)
-        step_e = np.where(fix_e, 0.0, step_e)
+        step_e = -(h_oo * g_e - h_eo * g_o) / det
+        step_o = -(h_ee * g_o - h_eo * g_e) / det
+        # Active bounds: where the Newton step crosses a bound that the gradient pushes
+        # against, go to the bound and take the Newton step in the other variable alone.
+        pin_e = (eta + step_e <= ETA_MIN) & (g_e > 0.0)
+        pin_o = (omega + step_o <= 0.0) & (g_o > 0.0)
+        step_e = np.where(pin_e, ETA_MIN - eta, np.where(pin_o, -g_e / h_ee, step_e))
+        step_o = np.where(pin_o, -omega, np.where(pin_e, -g_o / h_oo, step_o))
+        slope = g_e * step_e + g_o * step_o
         small = (np.abs(step_e) <= rtol * eta) & (np.abs(step_o) <= rtol * np.maximum(omega, 1.0))
-        done |= small
+        # The predicted decrease is below the rounding of the dual's value: nothing left to gain.
+        flat = -slope <= 1e-15 * np.maximum(np.abs(value), 1.0)
+        done |= small | flat
         if done.all():
             break
-        slope = g_e * step_e + g_o * step_o
         t = np.where(done, 0.0, 1.0)
         accepted = done.copy()
         new_e, new_o = eta, omega
-        for _ in range(60):  # backtracking (Armijo), per row
+        for _ in range(40):  # backtracking (Armijo), per row
             cand_e = np.clip(eta + t * step_e, ETA_MIN, BOUND_MAX)
             cand_o = np.clip(omega + t * step_o, 0.0, BOUND_MAX)
             with np.errstate(invalid="ignore", divide="ignore"):
