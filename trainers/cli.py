@@ -106,6 +106,14 @@ def build_parser(experiment: str = "quick") -> argparse.ArgumentParser:
         help="run a hole reaching configuration's trials as one batch (auto, true: batched; the same numbers "
         "as trial by trial, trainers/batched.py; false: trial by trial)",
     )
+    p.add_argument(
+        "--backend",
+        default="local",
+        choices=("local", "ray"),
+        help="local: --workers processes here; ray: Ray tasks (the distributed extra), on a local Ray of "
+        "--workers CPUs or the cluster at --address; checkpoints under --out (shared by the nodes)",
+    )
+    p.add_argument("--address", default=None, help="with --backend ray: the Ray cluster's address (e.g. auto)")
     p.add_argument("--out", type=Path, default=None, help="output folder (default: runs/<experiment>)")
     overrides = p.add_argument_group(
         "overrides", f"Each sets the field in every configuration of the experiment; shown for --experiment {shown}."

@@ -346,16 +346,22 @@ def run_experiment(
     workers: int = 1,
     command: str | None = None,
     batch_trials: str = "auto",
+    backend: str = "local",
+    address: str | None = None,
 ) -> dict:
     """All trials of all configurations, ``workers`` processes side by side; writes the summary.
 
     ``batch_trials``: ``"auto"`` or ``"true"`` runs each hole reaching configuration's trials
     as one batch (:mod:`trainers.batched`; the same numbers as trial by trial), ``"false"``
-    trial by trial. Holds a lock on ``out`` (a second live run there is refused); the workers
+    trial by trial. ``backend``: ``"local"`` (``workers`` processes) or ``"ray"`` (Ray tasks,
+    :mod:`trainers.ray_backend`; ``address`` a cluster's, else a local Ray of ``workers``
+    CPUs). Holds a lock on ``out`` (a second live run there is refused); the workers
     die with this process.
     """
     if n_trials < 1 or workers < 1:
         raise ValueError(f"n_trials and workers must be >= 1, got {n_trials} and {workers}")
+    if backend not in ("local", "ray"):
+        raise ValueError(f"backend must be 'local' or 'ray', got {backend!r}")
     if batch_trials not in ("auto", "true", "false"):
         raise ValueError(f"batch_trials must be 'auto', 'true' or 'false', got {batch_trials!r}")
     from trainers.batched import batchable
@@ -386,6 +392,11 @@ def run_experiment(
             if not stage:
                 continue
             stage = sorted(stage, key=_cost, reverse=True)  # the longest first: the workers finish together
+            if backend == "ray":
+                from trainers.ray_backend import run_jobs_ray
+
+                results += run_jobs_ray(stage, address, num_cpus=workers)
+                continue
             if workers == 1:
                 results += [r for job in tqdm(stage, desc="jobs") for r in _run(job)]
                 continue
@@ -527,7 +538,14 @@ def main(argv: list[str] | None = None) -> dict:
     print(f"{args.experiment}: {len(configs)} configurations x {n_trials} trials -> {out}")
     try:
         summary = run_experiment(
-            configs, n_trials, out, workers=args.workers, command=command, batch_trials=args.batch_trials
+            configs,
+            n_trials,
+            out,
+            workers=args.workers,
+            command=command,
+            batch_trials=args.batch_trials,
+            backend=args.backend,
+            address=args.address,
         )
     except (CheckpointError, RunLocked) as err:
         raise SystemExit(f"trainers/more.py: error: {err}") from None
