@@ -50,13 +50,15 @@ class Coordinates:
     def __init__(self, gain: Tensor, bias: Tensor, tril: Tensor, c_mean: Tensor, c_std: Tensor) -> None:
         self.gain, self.bias, self.tril = gain.clone(), bias.clone(), tril.clone()
         self.c_mean, self.c_std = c_mean.clone(), c_std.clone()
+        eye = torch.eye(tril.shape[-1], dtype=torch.float64).expand_as(tril)
+        # L^-1 once per block: a triangular solve broadcast over [N, rho] copies L N rho times.
+        self.tril_inv = torch.linalg.solve_triangular(tril, eye, upper=False)
 
     def affine_from(self, ref: Coordinates) -> tuple[Tensor, Tensor]:
         """``(A [nb, d, d], a [nb, d])`` with ``x_self = A x_ref + a``, ``x = (u, z)``."""
         dt, dc = self.gain.shape[-2:]
         nb = self.gain.shape[0]
-        eye = torch.eye(dt, dtype=torch.float64).expand(nb, dt, dt)
-        l_inv = torch.linalg.solve_triangular(self.tril, eye, upper=False)
+        l_inv = self.tril_inv
         dk = ref.gain - self.gain
         A = torch.zeros(nb, dt + dc, dt + dc, dtype=torch.float64)
         A[:, :dt, :dt] = l_inv @ ref.tril
@@ -69,7 +71,7 @@ class Coordinates:
     def whiten(self, theta: Tensor, context: Tensor, idx: Tensor) -> tuple[Tensor, Tensor]:
         """``(u, z)`` of episodes ``theta [N, rho, dt]``, ``context [N, rho, dc]``; ``idx``: block of each step."""
         mean = torch.einsum("kij,nkj->nki", self.gain[idx], context) + self.bias[idx]
-        u = torch.linalg.solve_triangular(self.tril[idx], (theta - mean).unsqueeze(-1), upper=False).squeeze(-1)
+        u = torch.einsum("kij,nkj->nki", self.tril_inv[idx], theta - mean)
         return u, (context - self.c_mean[idx]) / self.c_std[idx]
 
 
