@@ -22,6 +22,9 @@ from replan_torch.incremental_fit import Coordinates, IncrementalFit
 from replan_torch.policy import ReplanningPolicy
 from replan_torch.reward_model import QuadraticRewardModel, _solve_psd
 
+# From this many model features on, fit="auto" keeps the Gram matrix incrementally.
+INCREMENTAL_FEATURES = 256
+
 
 class MORE:
     """Contextual model-based relative entropy stochastic search for replanning policies.
@@ -61,13 +64,17 @@ class MORE:
             towards 0.
         fit: ``"incremental"`` (:meth:`step` keeps the fit's Gram matrix over the buffer and
             changes it by the episodes that enter and leave, :mod:`replan_torch.incremental_fit`;
-            the same fit up to rounding) or ``"full"`` (rebuild it every update). The
+            the same fit up to rounding), ``"full"`` (rebuild it every update) or ``"auto"``
+            (incremental from :data:`INCREMENTAL_FEATURES` features on; below, its bookkeeping
+            costs more than the refit it saves: measured 12.5 vs 9.6 ms at 136). The
             incremental route serves the ``"full"`` model structure without a prior; with
             ``model_structure`` ``"diagonal"``/``"auto"`` or ``model_prior > 0``, and in
             :meth:`update` called directly, the fit is the full refit.
         refit_every: the incremental Gram matrix is rebuilt from scratch every this many
             updates (bounds the accumulated rounding and the anchor's distance from the
             current coordinates).
+        dual_solver: ``"newton"`` (:mod:`replan_torch.dual_newton`, L-BFGS-B as its fallback)
+            or ``"lbfgsb"`` (SciPy's L-BFGS-B only); the same optimum.
 
     Options (Hüttenrauch & Neumann, "Robust Black-Box Optimization for Stochastic Search
     and Episodic Reinforcement Learning", JMLR 25, 2024, "CAS-MORE"). The paper could not be
@@ -151,8 +158,9 @@ class MORE:
         return_transform: str = "standardise",
         model_structure: str = "full",
         model_prior: float = 0.0,
-        fit: str = "incremental",
+        fit: str = "auto",
         refit_every: int = 10,
+        dual_solver: str = "newton",
     ) -> None:
         g = policy.module
         if model is None:
@@ -190,7 +198,8 @@ class MORE:
             "entropy_control": (entropy_control, ("schedule", "path")),
             "return_transform": (return_transform, ("standardise", "rank", "robust")),
             "model_structure": (model_structure, ("full", "diagonal", "auto")),
-            "fit": (fit, ("incremental", "full")),
+            "fit": (fit, ("auto", "incremental", "full")),
+            "dual_solver": (dual_solver, ("newton", "lbfgsb")),
         }
         for name, (value, allowed) in choices.items():
             if value not in allowed:
@@ -218,7 +227,9 @@ class MORE:
         self.tensor_keys = self._AcceptedKeys()
         self._warm = (1.0, 0.0)
         self.n_updates = 0
-        self.fit = fit
+        self.fit, self.dual_solver = fit, dual_solver
+        if fit == "auto":
+            fit = "incremental" if model.n_features >= INCREMENTAL_FEATURES else "full"
         incremental = fit == "incremental" and model_structure == "full" and self.model_prior == 0
         self._incremental = IncrementalFit(model, self.buffer_size, int(refit_every)) if incremental else None
 
@@ -370,11 +381,11 @@ class MORE:
             sol_mean = mean_dual.solve_mean(self.epsilon_mean)
             dual = mean_dual.covariance_part(self.epsilon_cov, beta - float(log_det_l))
 
-        sol = dual.solve(self._warm)
+        sol = dual.solve(self._warm, method=self.dual_solver)
         for start in ((1.0, 0.0), (1.0, 1.0), (100.0, 0.0), (1e-2, 0.0)):
             if sol.success:
                 break
-            sol = dual.solve(start)
+            sol = dual.solve(start, method=self.dual_solver)
         message = sol.message
         solved = sol.success and (not self.split or sol_mean.success)
         extra = {}

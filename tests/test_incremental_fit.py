@@ -33,7 +33,15 @@ def test_incremental_fit_equals_the_full_refit_at_every_update(rho, stationary, 
     gen = torch.Generator().manual_seed(1)
     policy = ReplanningPolicy(dc, dt, rho, stationary, init_mean=torch.zeros(dt), init_std=0.5)
     policy.generator = torch.Generator().manual_seed(2)
-    more = MORE(policy, epsilon=0.5, gamma=0.99, buffer_size=buffer, refit_every=4, return_transform=transform)
+    more = MORE(
+        policy,
+        epsilon=0.5,
+        gamma=0.99,
+        buffer_size=buffer,
+        refit_every=4,
+        return_transform=transform,
+        fit="incremental",
+    )
     assert more._incremental is not None
     worst = 0.0
     for _ in range(25):  # several re-anchorings and FIFO wrap-arounds (30 new episodes per update)
@@ -52,9 +60,13 @@ def test_incremental_fit_equals_the_full_refit_at_every_update(rho, stationary, 
 
 def test_options_without_an_incremental_route_use_the_full_refit():
     policy = ReplanningPolicy(1, 2, 2, init_mean=torch.zeros(2))
-    assert MORE(policy, model_structure="auto")._incremental is None
-    assert MORE(policy, model_prior=0.1)._incremental is None
+    assert MORE(policy, model_structure="auto", fit="incremental")._incremental is None
+    assert MORE(policy, model_prior=0.1, fit="incremental")._incremental is None
     assert MORE(policy, fit="full")._incremental is None
+    # "auto": incremental for large models only (its bookkeeping costs more than a small refit).
+    assert MORE(policy)._incremental is None
+    big = ReplanningPolicy(3, 12, 4, init_mean=torch.zeros(12))
+    assert MORE(big)._incremental is not None
     with pytest.raises(ValueError, match="fit must be one of"):
         MORE(policy, fit="fast")
     with pytest.raises(ValueError, match="refit_every"):
