@@ -22,7 +22,6 @@ import dataclasses
 import json
 import logging
 import os
-import statistics
 import sys
 import tempfile
 import time
@@ -43,7 +42,8 @@ THESIS_TARGET_MIN, THESIS_BEFORE_MIN = 12.0, 63.6  # the issue's target and its 
 
 
 def more_step_times(rho: int, repeats: int) -> tuple[float, float, int]:
-    """Median ms of MORE.step at buffer 1000, before and after, interleaved; the feature count."""
+    """Fastest ms of MORE.step at buffer 1000 over ``repeats`` (the call least slowed by other
+    jobs on a shared machine), before and after, interleaved; the feature count."""
     torch.manual_seed(0)
     mores = {}
     for name, kwargs in (("before", {"fit": "full", "dual_solver": "lbfgsb"}), ("after", {})):
@@ -59,7 +59,7 @@ def more_step_times(rho: int, repeats: int) -> tuple[float, float, int]:
             t0 = time.perf_counter()
             more.step(batch)
             times[name].append(time.perf_counter() - t0)
-    return statistics.median(times["before"]) * 1e3, statistics.median(times["after"]) * 1e3, more.model.n_features
+    return min(times["before"]) * 1e3, min(times["after"]) * 1e3, more.model.n_features
 
 
 def drift(rho: int, updates: int) -> float:
@@ -118,6 +118,31 @@ def _loop_seconds(summary: dict, workers: int) -> float:
     return sum(walls) / (trials * iterations) / workers
 
 
+def _per_configuration(before_dir: Path, after: dict) -> list[str]:
+    """Seconds per trial (its loop), by configuration: the trials a stopped "before" run finished
+    (their checkpoints) against the "after" run's summary (batched: each trial's share)."""
+    import torch as _torch
+
+    rows = [
+        "",
+        "| configuration | before: s / trial (trials done) | after: s / trial | after / before |",
+        "|---|---|---|---|",
+    ]
+    for name, s in after["configs"].items():
+        walls = []
+        for ckpt in sorted((before_dir / name).glob("seed*/checkpoint.pt")):
+            state = _torch.load(ckpt, weights_only=False, map_location="cpu")
+            if state["iteration"] == s["config"]["n_iterations"]:
+                walls.append(state["wall"])
+        a = s["trial_wall_seconds"]["mean"]
+        if walls:
+            b = sum(walls) / len(walls)
+            rows.append(f"| {name} | {b:.1f} ({len(walls)}) | {a:.1f} | {a / b:.2f} |")
+        else:
+            rows.append(f"| {name} | not reached | {a:.1f} | |")
+    return rows
+
+
 def page(args, core_rows, drift_value, trainer_rows) -> str:
     load = os.getloadavg()
     out = [
@@ -134,6 +159,8 @@ def page(args, core_rows, drift_value, trainer_rows) -> str:
         '(`MORE(fit="full", dual_solver="lbfgsb")`). After: the incremental Gram matrix in anchor coordinates, '
         "single-thread OpenBLAS Cholesky, Newton on the dual (the defaults).",
         "",
+        f"Fastest of {args.repeats} calls each (the machine is shared: medians swing 2-3x with the other jobs).",
+        "",
         "| n_plans | features | before ms | after ms | speed-up | target ms | target met |",
         "|---|---|---|---|---|---|---|",
     ]
@@ -143,10 +170,11 @@ def page(args, core_rows, drift_value, trainer_rows) -> str:
         out.append(f"| {rho} | {p} | {before:.1f} | {after:.1f} | {before / after:.1f}x | {target or ''} | {met} |")
     out += [
         "",
-        "Where the after time misses its target, the rest is mostly one dense Cholesky factorisation of the "
-        "features' system per update (p^3/3 flops: about 0.6 GFLOP at 1217 features), which no incremental "
-        "Gram matrix removes: the ridge penalty is defined in the current whitened coordinates, so the system "
-        "changes as a whole every update. The machine's load (see above) inflates it further.",
+        "Where the after time misses its target: at 1216 features most of it is one dense Cholesky factorisation "
+        "of the features' system per update (p^3/3 flops, about 0.6 GFLOP), which no incremental Gram matrix "
+        "removes (the ridge penalty is defined in the current whitened coordinates, so the system changes as a "
+        "whole every update); at 541 features the factorisation is small and the rest is per-update bookkeeping "
+        "(the feature transforms, the dual, the Python around them). The machine's load (see above) inflates both.",
         "",
         f"Agreement with the full refit after {args.drift_updates} updates at n_plans = 4 (Gram matrix re-accumulated "
         f"every 10 updates): largest relative coefficient difference {drift_value:.1e}.",
@@ -179,6 +207,8 @@ def page(args, core_rows, drift_value, trainer_rows) -> str:
                 f"{next(iter(s['configs'].values()))['config']['n_iterations']} iterations; extrapolated linearly to "
                 f"the protocol's 1000 iterations: {minutes[label]:.0f} min."
             )
+        if args.thesis_before_dir:
+            out += _per_configuration(Path(args.thesis_before_dir), json.loads(Path(args.thesis_summary).read_text()))
         full_min = minutes["after"]
         out += [
             "",
@@ -247,6 +277,9 @@ def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--thesis-summary", default=None, help="summary.json of a hole reaching thesis run")
     p.add_argument("--thesis-before", default=None, help="summary.json of the same run with the code before")
+    p.add_argument(
+        "--thesis-before-dir", default=None, help="output folder of that run, stopped early: its finished trials"
+    )
     p.add_argument("--collectors", default=None, help="the JSON of benchmarks/collectors.py --json")
     p.add_argument("--table-tennis", nargs=2, default=None, help="summary.json of --workers 1 and --workers 2")
     p.add_argument("--repeats", type=int, default=15)
