@@ -44,11 +44,12 @@ def dual_parts(eta, omega, lam, q, epsilon, beta):
     return value, (epsilon - kl, ent - beta), (h_ee, h_eo, h_oo), kl, ent
 
 
-def newton_dual(lam, q, epsilon, beta, x0, max_iter: int = 100, rtol: float = 1e-9):
+def newton_dual(lam, q, epsilon, beta, x0, max_iter: int = 100, rtol: float = 1e-6):
     """Minimise the dual of every row: ``lam, q [B, n]``, ``epsilon, beta [B]``, ``x0 [B, 2]``.
 
-    Returns ``eta, omega, kl, entropy`` ``[B]`` and ``converged [B]`` (relative Newton step
-    below ``rtol``, or no further decrease possible in float64 at a stationary point).
+    Returns ``eta, omega, kl, entropy`` ``[B]`` and ``converged [B]`` (a relative Newton step
+    below ``rtol``, taken whole: the error after it is of the order of its square; or no
+    further decrease possible in float64).
 
     Examples:
         >>> lam, q = -np.array([[1.0, 2.0, 3.0]]), np.array([[1.0, 0.5, 0.2]])
@@ -71,10 +72,12 @@ def newton_dual(lam, q, epsilon, beta, x0, max_iter: int = 100, rtol: float = 1e
         step_e = np.where(pin_e, ETA_MIN - eta, np.where(pin_o, -g_e / h_ee, step_e))
         step_o = np.where(pin_o, -omega, np.where(pin_e, -g_o / h_oo, step_o))
         slope = g_e * step_e + g_o * step_o
-        small = (np.abs(step_e) <= rtol * eta) & (np.abs(step_o) <= rtol * np.maximum(omega, 1.0))
-        # The predicted decrease is below the rounding of the dual's value: nothing left to gain.
-        flat = -slope <= 1e-15 * np.maximum(np.abs(value), 1.0)
-        done |= small | flat
+        # Close to the optimum Newton's step is exact to its square: take it whole and stop
+        # (a line search there only sees the dual's rounding).
+        small = ~done & (np.abs(step_e) <= rtol * eta) & (np.abs(step_o) <= rtol * np.maximum(omega, 1.0))
+        eta = np.where(small, np.clip(eta + step_e, ETA_MIN, BOUND_MAX), eta)
+        omega = np.where(small, np.clip(omega + step_o, 0.0, BOUND_MAX), omega)
+        done |= small
         if done.all():
             break
         t = np.where(done, 0.0, 1.0)
