@@ -208,6 +208,12 @@ def page(args, core_rows, drift_value, trainer_rows) -> str:
                 f"the protocol's 1000 iterations: {minutes[label]:.0f} min."
             )
         if args.thesis_before_dir:
+            out += [
+                "",
+                f"Before, per configuration: the same command with `--out {args.thesis_before_dir}`, run in a "
+                "checkout of the commit before this work (`git archive 7f3ed5a`) and stopped after 12 minutes; "
+                "its finished trials' loop times (checkpoints) against this run's (batched: each trial's share).",
+            ]
             out += _per_configuration(Path(args.thesis_before_dir), json.loads(Path(args.thesis_summary).read_text()))
         full_min = minutes["after"]
         out += [
