@@ -71,9 +71,9 @@ class MORE:
             (incremental from :data:`INCREMENTAL_FEATURES` features on; below, its bookkeeping
             costs more than the refit it saves: measured 12.5 vs 9.6 ms at 136). The
             incremental route serves the ``"full"`` model structure without a prior; with
-            ``model_structure`` ``"diagonal"``/``"auto"``, ``model_prior > 0`` or an ``encoder`` (a
-            re-encoded buffer changes every context), and in :meth:`update` called directly, the
-            fit is the full refit.
+            ``model_structure`` ``"diagonal"``/``"auto"`` or ``model_prior > 0``, and in
+            :meth:`update` called directly, the fit is the full refit; a re-encoded buffer (the
+            encoder changed) rebuilds the Gram matrix.
         refit_every: the incremental Gram matrix is rebuilt from scratch every this many
             updates (bounds the accumulated rounding and the anchor's distance from the
             current coordinates).
@@ -251,8 +251,7 @@ class MORE:
         self.fit, self.dual_solver = fit, dual_solver
         if fit == "auto":
             fit = "incremental" if model.n_features >= INCREMENTAL_FEATURES else "full"
-        # A re-encoded buffer changes every stored context: with an encoder the fit is the full refit.
-        incremental = fit == "incremental" and model_structure == "full" and self.model_prior == 0 and encoder is None
+        incremental = fit == "incremental" and model_structure == "full" and self.model_prior == 0
         self._incremental = IncrementalFit(model, self.buffer_size, int(refit_every)) if incremental else None
 
     def set_keys(self, **kwargs) -> MORE:
@@ -357,6 +356,8 @@ class MORE:
             data = storage.get(idx)
             data["context"] = self._encode(data["raw"])
             storage.set(idx, data, set_cursor=False)  # a rewrite in place: the length and cursor stay
+            if self._incremental is not None:  # its Gram matrix holds the old features: rebuild it
+                self._incremental.reset()
         self._encoded_with = fp
 
     # --- the update --------------------------------------------------------------------

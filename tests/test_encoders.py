@@ -213,6 +213,25 @@ def test_more_re_encodes_its_buffer_when_the_encoder_changes():
     assert twin._encoded_with == enc.fingerprint()
 
 
+def test_the_incremental_fit_is_rebuilt_when_the_buffer_is_re_encoded():
+    # Same episodes through an incremental and a full-refit MORE: after the encoder changes,
+    # a Gram matrix kept from the old features would give another model than the refit.
+    models = []
+    for fit in ("incremental", "full"):
+        enc = LearnedEncoder.mlp("obs", 6, 2, hidden=(5,), seed=0)
+        policy = ReplanningPolicy(2, 1, n_plans=2, init_mean=torch.zeros(1))
+        policy.generator = torch.Generator().manual_seed(0)  # the same actions in both runs
+        more = MORE(policy, encoder=enc, buffer_size=200, fit=fit)
+        for seed in range(3):
+            more.step(_scan_batch(enc, policy, seed=seed))
+        with torch.no_grad():
+            enc.module.inner[0].bias.add_(0.5)
+        for seed in range(3, 5):
+            more.step(_scan_batch(enc, policy, seed=seed))
+        models.append(more.model.coefficients().clone())
+    assert torch.allclose(models[0], models[1], rtol=1e-6, atol=1e-9)
+
+
 def test_more_without_the_raw_keys_says_which_are_missing():
     enc = LearnedEncoder.mlp("obs", 6, 2, seed=0)
     policy = ReplanningPolicy(2, 1, n_plans=2)
