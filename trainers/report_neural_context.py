@@ -277,8 +277,14 @@ def page(run: Path, summary: dict, command: str, note: str, docs: Path) -> str:
         "A context encoder (`replan_torch.encoders`) turns raw observations into the context a replanning "
         "policy reads; MORE fits its model on the features the policy used and re-encodes its buffer when a "
         "learned encoder changes. "
-        f"Wall time of the whole run {summary['wall_seconds'] / 60:.1f} min on this 2-core machine, shared with "
-        "other jobs (so the times per trial are longer than the machine alone needs).",
+        "Trial wall times summed over the run: "
+        + ", ".join(
+            f"{sum(c['trial_wall_seconds']['mean'] * c['trial_wall_seconds']['n'] for c in cfgs.values()) / 60:.0f} "
+            f"min {'hole reaching' if task == 'hole' else 'table tennis' if task == 'tt' else task}"
+            for task, cfgs in tasks.items()
+        )
+        + f" (this invocation: {summary['wall_seconds'] / 60:.1f} min), on this 2-core machine shared with other "
+        "jobs, so the times per trial are longer than the machine alone needs.",
         "",
     ]
     for task, cfgs in tasks.items():
