@@ -13,7 +13,11 @@ arguments of ``make`` / ``make_vec`` go to the TorchRL env (``n_plans``, ``varia
 
 Spaces: the action is the DMP parameter vector of the segment (``Box`` of ``param_dim``,
 unbounded); the observation a ``Dict`` of ``"context"`` (``Box`` of ``context_dim``) and
-``"plan_step"`` (``Discrete(n_plans)``), what a replanning policy reads. ``terminated`` is
+``"plan_step"`` (``Discrete(n_plans)``), what a replanning policy reads, and the task's raw
+observations for context encoders where it has them (:data:`RAW`: hole reaching's
+``"hole_measured"``, with ``scan=n`` its depth scan ``"scan"``; with
+``measurement_window=W`` the ball tasks' camera window ``"measurements"``,
+``"measurement_times"`` and ``"measurement_mask"``, the mask a ``MultiBinary``). ``terminated`` is
 true after the last planning step; the task's outcomes (hit, caught, landing error, ...) are
 in ``info``. The vector env resets on the step after the episodes end (gymnasium's
 ``NEXT_STEP`` autoreset; all episodes of the batch end together). ``reset(seed=s)`` seeds
@@ -44,6 +48,10 @@ from tensordict import TensorDict
 from torchrl.envs import EnvBase
 
 _CORE = ("context", "plan_step", "reward", "done", "terminated", "truncated")
+# Raw observations for context encoders (replan_torch.encoders), where the TorchRL env has them:
+# hole reaching's measured hole (and its depth scan with scan=n), the ball tasks' camera window
+# (with measurement_window=W). The mask is a MultiBinary (gymnasium has no boolean Box).
+RAW = ("hole_measured", "scan", "measurements", "measurement_times", "measurement_mask")
 
 
 def _hole_reaching(n_envs: int, **kwargs) -> EnvBase:
@@ -101,9 +109,16 @@ class PlanningSegmentVectorEnv(gym.vector.VectorEnv):
         self.num_envs = num_envs
         self.n_plans = self.env.n_plans
         dim = self.env.context_dim
+        self.raw_keys = [k for k in RAW if k in self.env.observation_spec.keys()]
+        raw = {}
+        for key in self.raw_keys:
+            shape = tuple(self.env.observation_spec[key].shape[1:])
+            mask = key == "measurement_mask"
+            raw[key] = gym.spaces.MultiBinary(shape) if mask else gym.spaces.Box(-np.inf, np.inf, shape, np.float32)
         self.single_observation_space = gym.spaces.Dict(
             context=gym.spaces.Box(-np.inf, np.inf, (dim,), np.float32),
             plan_step=gym.spaces.Discrete(self.n_plans),
+            **raw,
         )
         self.single_action_space = gym.spaces.Box(-np.inf, np.inf, (self.env.param_dim,), np.float32)
         self.observation_space = gym.vector.utils.batch_space(self.single_observation_space, num_envs)
@@ -113,10 +128,13 @@ class PlanningSegmentVectorEnv(gym.vector.VectorEnv):
         self._ended = False
 
     def _obs(self, td: TensorDict) -> dict[str, np.ndarray]:
-        return {
+        obs = {
             "context": td["context"].numpy().astype(np.float32),
             "plan_step": td["plan_step"].reshape(self.num_envs).numpy().astype(np.int64),
         }
+        for key in self.raw_keys:
+            obs[key] = td[key].numpy().astype(np.int8 if key == "measurement_mask" else np.float32)
+        return obs
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
@@ -144,7 +162,7 @@ class PlanningSegmentVectorEnv(gym.vector.VectorEnv):
         info = {
             k: out[k].reshape(self.num_envs, *out[k].shape[2:]).numpy()
             for k in out.keys()
-            if k not in _CORE and not isinstance(out[k], TensorDict)
+            if k not in _CORE and k not in self.raw_keys and not isinstance(out[k], TensorDict)
         }
         reward = out["reward"].reshape(self.num_envs).numpy().astype(np.float64)
         return self._obs(out), reward, terminated, np.zeros(self.num_envs, dtype=bool), info
@@ -169,7 +187,7 @@ class PlanningSegmentEnv(gym.Env):
         self._over = True
 
     def _single(self, obs):
-        return {"context": obs["context"][0], "plan_step": np.int64(obs["plan_step"][0])}
+        return {k: np.int64(v[0]) if k == "plan_step" else v[0] for k, v in obs.items()}
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)

@@ -78,3 +78,24 @@ def test_mujoco_tasks_pass_gymnasiums_checker(name, outcome):
     a, b = _episode(env, 3, theta), _episode(env, 3, theta)
     np.testing.assert_array_equal(a[1], b[1])
     assert len(a[1]) == 2 and outcome in a[2]
+
+
+def test_raw_observations_for_encoders_are_in_the_observation():
+    # Hole reaching: the measured hole always, the depth scan when asked for; both the TorchRL env's.
+    env = gym.make("replan_torch/HoleReaching-v0", n_plans=3, variant="perturbed", scan=16)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        check_env(env.unwrapped, skip_render_check=True)
+    obs, _ = env.reset(seed=4)
+    assert obs["scan"].shape == (16,) and env.observation_space.contains(obs)
+    td = HoleReachingEnv(n_envs=1, n_plans=3, variant="perturbed", seed=4, scan=16).reset()
+    assert np.array_equal(obs["scan"], td["scan"][0].numpy()) and np.array_equal(
+        obs["hole_measured"], td["hole_measured"][0].numpy()
+    )
+    obs, _, _, _, info = env.step(env.unwrapped.initial_params)
+    assert "scan" not in info and "hole_measured" not in info  # observations, not outcomes
+    # The ball tasks' camera window, its mask a MultiBinary.
+    tt = gym.make("replan_torch/TableTennis-v0", n_plans=2, measurement_window=8, nthread=1)
+    obs, _ = tt.reset(seed=0)
+    assert obs["measurements"].shape == (8, 3) and obs["measurement_mask"].dtype == np.int8
+    assert tt.observation_space.contains(obs) and int(obs["measurement_mask"].sum()) == 8
