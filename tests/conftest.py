@@ -1,8 +1,16 @@
 import os
 
 import pytest
+import threadpoolctl  # noqa: F401
 import torch
+import torchrl.collectors  # noqa: F401
+import torchrl.envs  # noqa: F401
 from tensordict import TensorDict
+
+# torchrl and threadpoolctl (the MORE dual's BLAS limits) set process environment variables when
+# first imported (LAZY_LEGACY_OP, RAY_CLIENT_MODE with ray installed, KMP_DUPLICATE_LIB_OK): imported
+# here, before any test, so that the isolation check below does not blame them on whichever test
+# imports them first.
 
 
 def quadratic_batch(policy, A, a0, Q, n, context_sampler=None, generator=None):
