@@ -47,6 +47,20 @@ def quintic(p0, v0, p1, v1, duration: float, t: Tensor) -> Tensor:
     return a0 + a1 * s + a3 * s**3 + a4 * s**4 + a5 * s**5
 
 
+def camera_window(z: Tensor, first: int, ends: Tensor, size: int, camera_dt: float) -> tuple[Tensor, Tensor, Tensor]:
+    """The last ``size`` camera frames up to frame ``ends`` (counted from the launch, ``[n]`` or
+    ``[n, E]``), oldest first, from the measurements ``z [n, F, 3]`` of frames ``first, first + 1,
+    ...``. Frames before ``first`` (before the first detection) are padding: zero measurements and
+    times, mask ``False``. Returns the measurements ``[..., size, 3]``, their times (s since the
+    launch) ``[..., size]`` and the mask ``[..., size]``."""
+    idx = ends[..., None] - first - size + 1 + torch.arange(size)  # index into z, oldest first
+    valid = idx >= 0
+    rows = torch.arange(z.shape[0]).view(-1, *[1] * (idx.dim() - 1))
+    meas = z[rows, idx.clamp_min(0)]
+    times = (idx + first).double() * camera_dt
+    return torch.where(valid[..., None], meas, 0.0), torch.where(valid, times, 0.0), valid
+
+
 class BallTaskEnv(EnvBase):
     """Base class of the MuJoCo ball tasks (see the module's docstring).
 
@@ -201,16 +215,10 @@ class BallTaskEnv(EnvBase):
         ``detection_frames ..`` and each episode's start frame ``start [n]`` (from the launch)."""
         if not self.window:
             return
-        k = start - self.detection_frames  # index of the start frame in z
         w = self.window + self.window_lag  # kept; the newest window_lag frames are not yet seen
-        idx = k[:, None] - w + 1 + torch.arange(w)  # oldest first
-        valid = idx >= 0
-        rows = torch.arange(z.shape[0])[:, None]
-        meas = z[rows, idx.clamp_min(0)]
-        times = (idx + self.detection_frames).double() * self.camera_dt
-        self.meas_window = torch.where(valid[..., None], meas, 0.0)
-        self.meas_times = torch.where(valid, times, 0.0)
-        self.meas_mask = valid
+        self.meas_window, self.meas_times, self.meas_mask = camera_window(
+            z, self.detection_frames, start, w, self.camera_dt
+        )
 
     def _window_push(self, z: Tensor, times: Tensor) -> None:
         """Append frames ``z [n, F, 3]`` taken at ``times [n, F]`` and keep the last ``W``."""

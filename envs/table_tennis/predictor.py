@@ -35,6 +35,7 @@ from torch import Tensor, nn
 
 from replan_torch.ball_filter import BallEKF, ballistic_step
 
+from ..ball_task import camera_window
 from .env import TableTennisConfig, TableTennisEnv
 
 TARGETS = ("y", "z", "vx", "vy", "vz", "t")  # the ball at x = hit_x; t in seconds since the launch
@@ -95,11 +96,9 @@ def flight_windows(
     target, ok = crossing(times, truth, cfg.hit_x)
     first, last = env.plan_times[0] // env.frame, env.plan_times[env.n_plans - 1] // env.frame
     ends = torch.arange(first, last + 1) if every_frame else torch.tensor(env.plan_times[:-1]) // env.frame
-    idx = ends[:, None] - window + 1 + torch.arange(window)  # [E, W], oldest first
-    valid = idx >= env.detection_frames
-    meas = z[:, idx.clamp_min(0)]  # [n, E, W, 3]
-    mask = valid.expand(n_flights, -1, -1)
-    t = (idx.double() * cfg.camera_dt).expand(n_flights, -1, -1)
+    meas, t, mask = camera_window(  # [n, E, W, ...]: the env's own windows (BallTaskEnv._window_init)
+        z[:, env.detection_frames :], env.detection_frames, ends.expand(n_flights, -1), window, cfg.camera_dt
+    )
     keep = ok & ~torch.as_tensor(seg.unstable)
     n_ends = ends.numel()
     # The env's filter over the same measurements (its assumed noise, prior and delay).
@@ -111,9 +110,9 @@ def flight_windows(
     means, _ = env._filter(mean, cov, seen[:, 1:])
     filtered = torch.stack([mean, *means], 1)[:, ends - env.detection_frames]  # [n, E, 6]
     out = TensorDict(
-        measurements=torch.where(mask[..., None], meas, 0.0).float(),
-        measurement_times=torch.where(mask, t, 0.0).float(),
-        measurement_mask=mask.clone(),
+        measurements=meas.float(),
+        measurement_times=t.float(),
+        measurement_mask=mask,
         target=target[:, None].expand(-1, n_ends, -1).float(),
         flight=torch.arange(n_flights)[:, None].expand(-1, n_ends).clone(),
         time=(ends.double() * cfg.camera_dt).float().expand(n_flights, -1).clone(),
