@@ -22,7 +22,7 @@
   of noisy samples); it is kept to compare against, not in the experiment.
 
 Examples:
-    >>> from trainers.configs import TrialConfig
+    >>> from trainers.configs import TABLE_TENNIS_FEATURES, TrialConfig
     >>> cfg = TrialConfig(features="fourier", n_plans=2)
     >>> env_options(cfg)
     {'scan': 48}
@@ -38,7 +38,7 @@ import torch
 
 from replan_torch import MORE, LearnedEncoder, RadialBasisEncoder, RandomFourierEncoder, RewardWeightedEncoderFit
 from replan_torch.encoders import ContextEncoder
-from trainers.configs import TrialConfig
+from trainers.configs import TABLE_TENNIS_FEATURES, TrialConfig
 
 SCAN_FEATURES = ("fourier", "learned", "learned-mlp")
 WINDOW = 32  # camera frames in the table tennis window (the first plan has seen 12)
@@ -49,7 +49,7 @@ BANDWIDTH_SEED = 4242  # the reset episodes that set the Fourier bandwidth, the 
 def env_options(cfg: TrialConfig) -> dict:
     """Extra keyword arguments of the env that the features need (the hole reaching scan, the
     table tennis measurement window)."""
-    if cfg.features in ("last", "predictor"):
+    if cfg.features in TABLE_TENNIS_FEATURES:
         return {"measurement_window": WINDOW}
     return {"scan": cfg.scan_points} if cfg.features in SCAN_FEATURES else {}
 
@@ -94,9 +94,15 @@ def scan_bandwidth(cfg: TrialConfig) -> float:
     return RandomFourierEncoder.median_bandwidth(env.reset()["scan"])
 
 
+def fitted(cfg: TrialConfig) -> bool:
+    """Whether ``cfg``'s encoder is fitted between MORE updates (its state then lives only in the
+    checkpoints); the other encoders are fixed, rebuilt the same from the config."""
+    return cfg.features.startswith("learned")
+
+
 def make_encoder_fit(cfg: TrialConfig, more: MORE) -> RewardWeightedEncoderFit | None:
     """The between-updates fit of a learned encoder (``None`` for fixed features)."""
-    return RewardWeightedEncoderFit(more) if cfg.features.startswith("learned") else None
+    return RewardWeightedEncoderFit(more) if fitted(cfg) else None
 
 
 def actor(encoder: ContextEncoder | None, policy):
@@ -110,7 +116,7 @@ def actor(encoder: ContextEncoder | None, policy):
 
 def fit_due(cfg: TrialConfig, iteration: int) -> bool:
     """Whether the learned encoder is fitted after ``iteration`` (0-based)."""
-    return cfg.features.startswith("learned") and (iteration + 1) % cfg.encoder_every == 0
+    return fitted(cfg) and (iteration + 1) % cfg.encoder_every == 0
 
 
 class _LastMeasurement(torch.nn.Module):
@@ -134,6 +140,13 @@ def predictor_path(cfg: TrialConfig, root: Path) -> Path:
     return root / f"predictor-w{WINDOW}-f{cfg.predictor_flights}-s{cfg.predictor_steps}.pt"
 
 
+def train_ball_predictor(cfg: TrialConfig):
+    """Train the table tennis predictor with ``cfg``'s settings (seeded: the same every time)."""
+    from envs.table_tennis.predictor import train_predictor
+
+    return train_predictor(WINDOW, cfg.predictor_flights, cfg.predictor_steps, seed=0)
+
+
 def prepare(cfg: TrialConfig, root: Path, log=print) -> None:
     """Train what ``cfg``'s encoder needs once, in ``root`` (the table tennis predictor; a
     resumed run reuses it). ``trainers/more.py`` calls it before the trials start."""
@@ -142,10 +155,7 @@ def prepare(cfg: TrialConfig, root: Path, log=print) -> None:
     path = predictor_path(cfg, root)
     if path.exists():
         return
-    from envs.table_tennis.predictor import train_predictor
-
-    torch.manual_seed(0)
-    net, info = train_predictor(WINDOW, cfg.predictor_flights, cfg.predictor_steps, seed=0)
+    net, info = train_ball_predictor(cfg)
     root.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp")
     torch.save({"state": net.state_dict(), "info": info}, tmp)

@@ -43,7 +43,15 @@ from replan_torch import MORE, QuadraticRewardModel, ReplanningPolicy  # noqa: E
 from trainers.checkpoints import CheckpointError, check_config, load_checkpoint, save_checkpoint, trim_metrics  # noqa: E402
 from trainers.cli import overrides, parse_args  # noqa: E402
 from trainers.configs import TrialConfig, experiments, more_options  # noqa: E402
-from trainers.features import actor, env_options, fit_due, make_encoder, make_encoder_fit, prepare  # noqa: E402
+from trainers.features import (  # noqa: E402
+    actor,
+    env_options,
+    fit_due,
+    fitted,
+    make_encoder,
+    make_encoder_fit,
+    prepare,
+)
 from trainers.workers import RunLocked, init_worker, run_lock  # noqa: E402
 
 METRICS = ("mean_return", "eta", "omega", "kl", "entropy", "beta", "r2")
@@ -243,7 +251,7 @@ def setup_trial(cfg: TrialConfig, out_dir: Path, env) -> Trial:
 
     if cfg.init_from and load_checkpoint(out_dir, tqdm.write) is None:
         # Transfer (§5.4): K, b of the same seed's trained policy, a fresh Sigma.
-        source = out_dir.parents[len(Path(cfg.name).parts)] / cfg.init_from / f"seed{cfg.seed}"
+        source = root / cfg.init_from / f"seed{cfg.seed}"
         trained = load_checkpoint(source, tqdm.write)
         if trained is None:
             raise FileNotFoundError(
@@ -257,7 +265,7 @@ def setup_trial(cfg: TrialConfig, out_dir: Path, env) -> Trial:
         policy.load_state_dict(ckpt["policy"])
         if encoder is not None and ckpt.get("encoder") is not None:
             encoder.load_state_dict(ckpt["encoder"])
-        elif encoder is not None and cfg.features.startswith("learned"):
+        elif encoder is not None and fitted(cfg):
             # A fitted encoder's state lives only in the checkpoint; fixed ones are rebuilt as they were.
             raise CheckpointError(f"{out_dir / 'checkpoint.pt'} holds no state of the fitted encoder {cfg.features!r}")
         more.load_state_dict(ckpt["more"])
@@ -279,10 +287,10 @@ def record_iteration(trial: Trial, it: int, batch, end: int, elapsed: float) -> 
     cfg, history = trial.cfg, trial.history
     info = trial.more.step(batch)
     values = {k: float(info[k]) for k in METRICS} | outcomes(batch)
-    if cfg.features.startswith("learned"):  # the fit comes after the update: MORE re-encodes at the next step
-        fitted = trial.encoder_fit() if fit_due(cfg, it) else None  # 0, 0: no fit this iteration
-        values["encoder_accepted"] = 0.0 if fitted is None else float(fitted["accepted"])
-        values["encoder_kl"] = 0.0 if fitted is None else float(fitted["kl"])
+    if fitted(cfg):  # the fit comes after the update: MORE re-encodes at the next step
+        fit = trial.encoder_fit() if fit_due(cfg, it) else None  # 0, 0: no fit this iteration
+        values["encoder_accepted"] = 0.0 if fit is None else float(fit["accepted"])
+        values["encoder_kl"] = 0.0 if fit is None else float(fit["kl"])
     for k, value in values.items():
         history.setdefault(k, []).append(value)
         for logger in trial.loggers:

@@ -13,7 +13,6 @@ from __future__ import annotations
 from pathlib import Path
 
 import torch
-from torch import Tensor
 
 from trainers.report_common import compare, fmt
 
@@ -30,8 +29,12 @@ def requirements(run: Path, summary: dict) -> list[str]:
     names = {n[len(PREFIX) :] for n in configs(summary)}
     need = ["no-replanning", "ekf-nonstationary-r2", "predictor-stationary-r2"]
     lacking = [f"configuration {PREFIX}{n}" for n in need if n not in names]
-    if "predictor-stationary-r2" in names and not list(run.glob("predictor-*.pt")):
-        lacking.append(f"the trained predictor (predictor-*.pt) in {run}")
+    if "predictor-stationary-r2" in names:
+        from trainers.features import predictor_path
+
+        path = predictor_path(predictor_config(summary), run)
+        if not path.exists():
+            lacking.append(f"the trained predictor {path}")
     return lacking
 
 
@@ -72,49 +75,22 @@ def plot_curves(summary: dict, path: Path) -> None:
     plt.close(fig)
 
 
-@torch.no_grad()
-def predictor_errors(run: Path, n_flights: int = 400) -> tuple[dict, list[tuple[int, Tensor, Tensor]]]:
-    """The run's predictor (its training info) and its RMS errors per planning step on new
-    flights, beside those of the EKF's estimate carried to the plane."""
-    from envs.table_tennis import TableTennisConfig, prepare
-    from envs.table_tennis.predictor import BallPredictor, extrapolate, flight_windows
+def predictor_config(summary: dict):
+    """The :class:`TrialConfig` of the run's predictor configuration (its training settings)."""
+    from trainers.configs import TrialConfig
 
-    path = sorted(run.glob("predictor-*.pt"))[0]
-    state = torch.load(path, weights_only=True)
-    window = int(state["state"]["net.0.weight"].shape[1] // 5)
-    net = BallPredictor(window)
-    net.load_state_dict(state["state"])
-    net.eval()
-    cfg = TableTennisConfig()
-    test = flight_windows(n_flights, window=window, seed=2024, every_frame=False)
-    learned = net(test["measurements"], test["measurement_times"], test["measurement_mask"])
-    physics = extrapolate(test["filtered"], test["time"], cfg.hit_x, prepare(cfg).ball_model).float()
-    step = torch.arange(test.shape[0]) % 3
-    rows = []
-    for k in range(3):
-        sel = step == k
-        rows.append(
-            (
-                k,
-                (learned[sel] - test["target"][sel]).pow(2).mean(0).sqrt(),
-                (physics[sel] - test["target"][sel]).pow(2).nanmean(0).sqrt(),
-            )
-        )
-    return state["info"] | {"file": path.name}, rows
+    return TrialConfig(**configs(summary)[PREFIX + "predictor-stationary-r2"]["config"])
 
 
-def retrain_time(run: Path) -> tuple[float, float]:
+def retrain_time(cfg) -> tuple[float, float]:
     """Seconds to train the run's predictor again with its settings here, and the 1-minute load
     average before (the machine may be shared: the run's own time came under its load)."""
     import os
 
-    from envs.table_tennis.predictor import train_predictor
+    from trainers.features import train_ball_predictor
 
-    path = sorted(run.glob("predictor-*.pt"))[0]
-    # the settings are in the file name (trainers.features.predictor_path): predictor-w32-f6000-s3000.pt
-    fields = {f[0]: int(f[1:]) for f in path.stem.split("-")[1:]}
     load = os.getloadavg()[0]
-    _, info = train_predictor(fields["w"], fields["f"], fields["s"], seed=0)
+    _, info = train_ball_predictor(cfg)
     return info["wall_s"], load
 
 
@@ -224,9 +200,14 @@ def section(run: Path, summary: dict, docs: Path) -> list[str]:
                 "above.",
                 "",
             ]
-    info, rows = predictor_errors(run)
-    timing = retrain_time(run)
-    t_run, (t_page, load) = info["wall_s"], timing
+    from envs.table_tennis.predictor import errors_by_planning_step
+    from trainers.features import load_predictor, predictor_path
+
+    pcfg = predictor_config(summary)
+    net, info = load_predictor(pcfg, run)
+    info = info | {"file": predictor_path(pcfg, run).name}
+    rows = errors_by_planning_step(net)
+    t_run, (t_page, load) = info["wall_s"], retrain_time(pcfg)
     lines += [
         f"The predictor (`{info['file']}`): {info['n_train']} windows of simulated flights, a fifth of the flights "
         f"held out. Training it took {t_run:.0f} s in the run (the machine then shared by several jobs) and "

@@ -137,6 +137,27 @@ def extrapolate(state: Tensor, time: Tensor, plane_x: float, model, dt: float = 
     return torch.where(ok[:, None], out, float("nan"))
 
 
+@torch.no_grad()
+def errors_by_planning_step(net, n_flights: int = 400, seed: int = 2024, config: TableTennisConfig | None = None):
+    """RMS errors (:data:`TARGETS`, physical units) of ``net`` at each of a 3-step schedule's
+    planning steps on ``n_flights`` new flights, beside those of the hand-made predictor
+    (:func:`extrapolate` of the env's EKF estimate): a list of ``(step, learned [6], ekf [6])``."""
+    from .env import prepare
+
+    cfg = config or TableTennisConfig()
+    test = flight_windows(n_flights, window=net.window, seed=seed, config=cfg, every_frame=False)
+    learned = net(test["measurements"], test["measurement_times"], test["measurement_mask"])
+    physics = extrapolate(test["filtered"], test["time"], cfg.hit_x, prepare(cfg).ball_model).float()
+    step = torch.arange(test.shape[0]) % 3  # flight-major: the planning steps of each flight in turn
+    rows = []
+    for k in range(3):
+        sel = step == k
+        e_net = (learned[sel] - test["target"][sel]).pow(2).mean(0).sqrt()
+        e_ekf = (physics[sel] - test["target"][sel]).pow(2).nanmean(0).sqrt()  # NaN: never reaches the plane
+        rows.append((k, e_net, e_ekf))
+    return rows
+
+
 class BallPredictor(nn.Module):
     """An MLP from a measurement window to the ball's state at the hitting plane.
 
