@@ -14,7 +14,16 @@ from pathlib import Path
 import torch
 
 from envs.ball_catching import make_domain
-from trainers.report_common import checkpoints_lacking, compare, fmt, header, trained_policy, trial_policy
+from trainers.report_common import (
+    checkpoints_lacking,
+    compare,
+    fmt,
+    header,
+    plot_band,
+    save_figure,
+    trained_policy,
+    trial_policy,
+)
 
 COORDS = ("x", "y", "z")
 COLOURS = {"r2": "tab:blue", "no-replanning": "black", "scratch": "tab:orange"}
@@ -55,10 +64,7 @@ def plot_curves(summary: dict, path: Path) -> None:
             [(s["curve_mean"], s["curve_std"]), (s["curves"]["catch_rate"]["mean"], s["curves"]["catch_rate"]["std"])],
             strict=True,
         ):
-            m, sd = torch.tensor(m), torch.tensor(sd)
-            x = start + torch.arange(1, m.numel() + 1)
-            ax.plot(x, m, style, color=_colour(name), label=name.split("/", 1)[-1], lw=1.2)
-            ax.fill_between(x, m - sd, m + sd, color=_colour(name), alpha=0.12)
+            plot_band(ax, m, sd, _colour(name), name.split("/", 1)[-1], style, start=start)
     for ax, title in zip(axes, ("mean return", "catch rate"), strict=True):
         ax.axvline(pre_len + 0.5, color="0.5", lw=0.8)
         ax.set_title(f"ball catching: {title} of the iteration's samples (pretraining | deployment)", fontsize=10)
@@ -66,9 +72,7 @@ def plot_curves(summary: dict, path: Path) -> None:
         ax.grid(alpha=0.3)
     axes[0].set_ylabel("mean ± std over trials")
     axes[0].legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def policy_of(run: Path, s: dict) -> dict:

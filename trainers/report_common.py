@@ -60,6 +60,23 @@ def trial_policy(run: Path, s: dict, n_envs: int, seed: int):
     return env, trained_policy(run, s, cfg.seed, env)
 
 
+def plot_band(ax, mean, std, color, label: str, style: str = "-", alpha: float = 0.12, start: int = 0) -> None:
+    """A learning curve, mean ± std over trials per iteration (iterations ``start + 1, ...``)."""
+    m, sd = torch.tensor(mean), torch.tensor(std)
+    x = start + torch.arange(1, m.numel() + 1)
+    ax.plot(x, m, style, color=color, label=label, lw=1.2)
+    ax.fill_between(x, m - sd, m + sd, color=color, alpha=alpha)
+
+
+def save_figure(fig, path: Path) -> None:
+    """Lay out, write (120 dpi) and close a page's figure."""
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
 def compare(x: dict, y: dict, digits: int = 3) -> tuple[str, float]:
     """``"x vs y, +z s.e."`` of two summary statistics and the difference in standard errors."""
     se = (x["stderr"] ** 2 + y["stderr"] ** 2) ** 0.5

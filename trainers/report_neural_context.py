@@ -15,7 +15,7 @@ from pathlib import Path
 
 import torch
 
-from trainers.report_common import compare, fmt, header
+from trainers.report_common import compare, fmt, header, plot_band, save_figure
 
 PREFIX = "neural_context/"
 HOLE = ("no-replanning", "rbf", "fourier", "learned", "learned-unfitted", "oracle")
@@ -79,11 +79,8 @@ def plot_curves(tasks: dict, path: Path) -> None:
     fig, axes = plt.subplots(1, len(tasks), figsize=(7.5 * len(tasks), 4.2), squeeze=False)
     for ax, (task, cfgs) in zip(axes[0], tasks.items(), strict=True):
         for label, s in cfgs.items():
-            m, sd = torch.tensor(s["curve_mean"]), torch.tensor(s["curve_std"])
-            x = torch.arange(1, m.numel() + 1)
-            colour = COLOURS.get(label)
-            ax.plot(x, m, color=colour, label=HOLE_LABELS.get(label, label) if task == "hole" else label, lw=1.2)
-            ax.fill_between(x, m - sd, m + sd, color=colour, alpha=0.12)
+            name = HOLE_LABELS.get(label, label) if task == "hole" else label
+            plot_band(ax, s["curve_mean"], s["curve_std"], COLOURS.get(label), name)
         if task == "hole":
             lo = min(min(s["curve_mean"][len(s["curve_mean"]) // 10 :]) for s in cfgs.values())
             ax.set_ylim(max(lo * 1.3, -60.0), 0.5)  # the first iterations (about -90) would hide the end
@@ -92,9 +89,7 @@ def plot_curves(tasks: dict, path: Path) -> None:
         ax.set_ylabel("mean ± std over trials")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def gap_share(x: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor) -> torch.Tensor:

@@ -12,9 +12,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import torch
-
-from trainers.report_common import compare, fmt
+from trainers.report_common import compare, fmt, plot_band, save_figure
 
 PREFIX = "neural_context/tt-"
 CONTEXTS = {"ekf": "EKF estimate (p, v)", "predictor": "learned predictor", "last": "raw last measurement"}
@@ -59,10 +57,7 @@ def plot_curves(summary: dict, path: Path) -> None:
             ],
             strict=True,
         ):
-            m, sd = torch.tensor(m), torch.tensor(sd)
-            x = torch.arange(1, m.numel() + 1)
-            ax.plot(x, m, style, color=color, label=short, lw=1.2)
-            ax.fill_between(x, m - sd, m + sd, color=color, alpha=0.08)
+            plot_band(ax, m, sd, color, short, style, alpha=0.08)
     axes[0].set_title("table tennis: mean return of the iteration's samples", fontsize=10)
     axes[1].set_title("table tennis: return rate of the iteration's samples", fontsize=10)
     for ax in axes:
@@ -70,9 +65,7 @@ def plot_curves(summary: dict, path: Path) -> None:
         ax.grid(alpha=0.3)
     axes[0].set_ylabel("mean ± std over trials")
     axes[0].legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def predictor_config(summary: dict):

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import torch
 
-from trainers.report_common import checkpoints_lacking, compare, fmt, header, trial_policy
+from trainers.report_common import checkpoints_lacking, compare, fmt, header, plot_band, save_figure, trial_policy
 
 BOUNDS = ("box", "brake", "goal", "safe", "none")
 REACH_BOUNDS = ("box", "goal", "safe", "none")
@@ -64,18 +64,13 @@ def plot_curves(cfgs: dict, path: Path) -> None:
                 if key is None
                 else (s["curves"][key]["mean"], s["curves"][key]["std"])
             )
-            m, sd = torch.tensor(m), torch.tensor(sd)
-            x = torch.arange(1, m.numel() + 1)
-            ax.plot(x, m, color=COLOURS[b], label=labels[b], lw=1.2)
-            ax.fill_between(x, m - sd, m + sd, color=COLOURS[b], alpha=0.12)
+            plot_band(ax, m, sd, COLOURS[b], labels[b])
         ax.set_title(f"{title} of the iteration's samples", fontsize=10)
         ax.set_xlabel("iteration")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
     axes[0].set_ylabel("mean ± std over trials")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def _episodes(run: Path, cfgs: dict) -> dict:
@@ -138,9 +133,7 @@ def plot_trajectories(episodes: dict, box_deg: float, path: Path) -> int:
         top.legend(fontsize=6, loc="best")
     axes[0, 0].set_ylabel("angle from the start (deg)")
     axes[1, 0].set_ylabel("servo torque (share of its limit)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    save_figure(fig, path)
     return joint
 
 
@@ -285,9 +278,7 @@ def plot_reach(episodes: dict, band: float, path: Path) -> int:
         ax.grid(alpha=0.3)
         ax.legend(fontsize=6)
     axes[0, 0].set_ylabel("angle (rad)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    save_figure(fig, path)
     return joint
 
 

@@ -11,10 +11,17 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import torch
-
 from envs.table_tennis.plots import plot_paths_3d, record_episode, render_episode
-from trainers.report_common import checkpoints_lacking, compare, fmt, header, std_ratio_interval, trial_policy
+from trainers.report_common import (
+    checkpoints_lacking,
+    compare,
+    fmt,
+    header,
+    plot_band,
+    save_figure,
+    std_ratio_interval,
+    trial_policy,
+)
 
 OUTCOMES = ("hit_rate", "return_rate", "landing_error")
 
@@ -45,18 +52,13 @@ def plot_curves(summary: dict, path: Path) -> None:
         series = [("mean return", s["curve_mean"], s["curve_std"])]
         series += [(k.replace("_", " "), s["curves"][k]["mean"], s["curves"][k]["std"]) for k in OUTCOMES[:2]]
         for ax, (title, m, sd) in zip(axes, series, strict=True):
-            m, sd = torch.tensor(m), torch.tensor(sd)
-            x = torch.arange(1, m.numel() + 1)
-            ax.plot(x, m, color=color, label=label, lw=1.2)
-            ax.fill_between(x, m - sd, m + sd, color=color, alpha=0.15)
+            plot_band(ax, m, sd, color, label, alpha=0.15)
             ax.set_title(f"table tennis: {title} of the iteration's samples", fontsize=10)
             ax.set_xlabel("iteration")
             ax.grid(alpha=0.3)
     axes[0].set_ylabel("mean ± std over trials")
     axes[0].legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def pictures(run: Path, summary: dict, docs: Path) -> list[str]:
