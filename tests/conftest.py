@@ -44,6 +44,31 @@ def expected_kl(old, new, context):
     return total
 
 
+@pytest.fixture
+def interrupted_run():
+    """``interrupted_run(run, n)``: call ``run()`` with ``MORE.step`` interrupted (``KeyboardInterrupt``,
+    as a Ctrl-C or a kill would) at its ``n``-th call, then restore ``MORE.step``."""
+    from replan_torch import MORE
+
+    def interrupt(run, n: int) -> None:
+        real_step, calls = MORE.step, []
+
+        def crashing_step(self, batch):
+            calls.append(1)
+            if len(calls) == n:
+                raise KeyboardInterrupt
+            return real_step(self, batch)
+
+        MORE.step = crashing_step
+        try:
+            with pytest.raises(KeyboardInterrupt):
+                run()
+        finally:
+            MORE.step = real_step
+
+    return interrupt
+
+
 @pytest.fixture(autouse=True)
 def _seed():
     torch.manual_seed(0)

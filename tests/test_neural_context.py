@@ -6,13 +6,12 @@ import re
 import pytest
 import torch
 
-from replan_torch import MORE
 from trainers import report
 from trainers.configs import TrialConfig, experiments
 from trainers.more import run_experiment, run_trial
 
 
-def test_resume_with_a_learned_encoder_gives_the_same_result(tmp_path, monkeypatch):
+def test_resume_with_a_learned_encoder_gives_the_same_result(tmp_path, interrupted_run):
     cfg = TrialConfig(
         name="resume",
         features="learned",
@@ -26,18 +25,7 @@ def test_resume_with_a_learned_encoder_gives_the_same_result(tmp_path, monkeypat
     )
     whole = run_trial(cfg, tmp_path / "whole", progress=False)
     assert sum(whole["history"]["encoder_accepted"]) >= 1  # the encoder did change
-    real_step, calls = MORE.step, []
-
-    def crashing_step(self, batch):
-        calls.append(1)
-        if len(calls) == 6:
-            raise KeyboardInterrupt
-        return real_step(self, batch)
-
-    monkeypatch.setattr(MORE, "step", crashing_step)
-    with pytest.raises(KeyboardInterrupt):
-        run_trial(cfg, tmp_path / "split", progress=False)
-    monkeypatch.setattr(MORE, "step", real_step)
+    interrupted_run(lambda: run_trial(cfg, tmp_path / "split", progress=False), 6)
     resumed = run_trial(cfg, tmp_path / "split", progress=False)
     assert resumed["history"] == whole["history"] and resumed["eval_return"] == whole["eval_return"]
     a, b = (torch.load(tmp_path / d / "checkpoint.pt", weights_only=False) for d in ("whole", "split"))

@@ -6,14 +6,13 @@ from pathlib import Path
 import pytest
 import torch
 
-from replan_torch import MORE
 from trainers.configs import TrialConfig, experiments
 from trainers.more import main, run_trial
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def test_resume_gives_the_same_result_as_an_uninterrupted_run(tmp_path, monkeypatch):
+def test_resume_gives_the_same_result_as_an_uninterrupted_run(tmp_path, interrupted_run):
     cfg = TrialConfig(
         name="resume", n_plans=3, n_iterations=7, n_samples=20, buffer_size=60, checkpoint_every=2, n_eval=50
     )
@@ -23,18 +22,7 @@ def test_resume_gives_the_same_result_as_an_uninterrupted_run(tmp_path, monkeypa
     assert not part["complete"] and len(part["history"]["mean_return"]) == 3
     assert torch.load(tmp_path / "split" / "checkpoint.pt", weights_only=False)["iteration"] == 3
     # ... and a crash in iteration 5 leaves the checkpoint of iteration 4 behind.
-    real_step, calls = MORE.step, []
-
-    def crashing_step(self, batch):
-        calls.append(1)
-        if len(calls) == 2:
-            raise KeyboardInterrupt
-        return real_step(self, batch)
-
-    monkeypatch.setattr(MORE, "step", crashing_step)
-    with pytest.raises(KeyboardInterrupt):
-        run_trial(cfg, tmp_path / "split", progress=False)
-    monkeypatch.setattr(MORE, "step", real_step)
+    interrupted_run(lambda: run_trial(cfg, tmp_path / "split", progress=False), 2)
     assert torch.load(tmp_path / "split" / "checkpoint.pt", weights_only=False)["iteration"] == 4
     resumed = run_trial(cfg, tmp_path / "split", progress=False)
     assert resumed["complete"]
