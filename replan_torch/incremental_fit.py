@@ -38,8 +38,14 @@ from replan_torch.reward_model import QuadraticRewardModel
 
 # NumPy's BLAS (OpenBLAS) ignores torch.set_num_threads: with its default threads and the
 # cores busy (trials side by side) each small product costs thread hand-offs. One thread,
-# as for torch (and on AMD CPUs it beats torch's MKL by about 2x for these products).
+# as for torch (and on AMD CPUs it beats torch's MKL by about 2x for these products). Two
+# threads made MORE.step slower even on an idle 2-core machine (31 -> 48 ms at 1216
+# features: the factorisation is too small to amortise the hand-offs).
 _BLAS = ThreadpoolController()
+
+
+def _blas_threads():
+    return _BLAS.limit(limits=1, user_api="blas")
 
 
 class Coordinates:
@@ -94,11 +100,14 @@ def feature_transform(A: Tensor, a: Tensor, rows: Tensor, cols: Tensor) -> tuple
     nq = rows.numel()
     B = torch.zeros(nb, d + nq, d + nq, dtype=torch.float64)
     B[:, :d, :d] = A
-    Ai, Aj = A[:, rows], A[:, cols]  # [nb, nq, d]: rows i and j of A for each pair (i, j)
-    ai, aj = a[:, rows], a[:, cols]
+    Ai, Aj = A.index_select(1, rows), A.index_select(1, cols)  # [nb, nq, d]: rows i and j of A per pair (i, j)
+    ai, aj = a.index_select(1, rows), a.index_select(1, cols)
     B[:, d:, :d] = ai.unsqueeze(-1) * Aj + aj.unsqueeze(-1) * Ai
-    # x_i' x_j' = sum_kl A_ik A_jl x_k x_l: the pair k < l collects (k, l) and (l, k).
-    quad = Ai[:, :, rows] * Aj[:, :, cols] + Ai[:, :, cols] * Aj[:, :, rows]
+    # x_i' x_j' = sum_kl A_ik A_jl x_k x_l: the pair k < l collects (k, l) and (l, k), the
+    # symmetrised outer product of the two rows read at vech's positions.
+    outer = Ai.unsqueeze(-1) * Aj.unsqueeze(-2)  # [nb, nq, d, d]
+    outer = (outer + outer.transpose(-1, -2)).reshape(nb, nq, d * d)
+    quad = outer.index_select(2, rows * d + cols)
     B[:, d:, d:] = torch.where(rows == cols, 0.5, 1.0).to(torch.float64) * quad
     return B, torch.cat([a, ai * aj], -1)
 
@@ -149,7 +158,10 @@ class IncrementalFit:
         # Where each block's features sit in the stored order (for the penalty blocks).
         where = np.empty_like(self.perm)
         where[self.perm] = np.arange(self.perm.size)
-        self.block_slots = [where[1 + k * f : 1 + (k + 1) * f] for k in range(model.n_blocks)]
+        slots = np.stack([where[1 + k * f : 1 + (k + 1) * f] for k in range(model.n_blocks)])  # [nb, f]
+        # Flat (column-major) positions of the penalty blocks in the system: the blocks are
+        # disjoint, so one fancy-indexed addition places all of them.
+        self.penalty_at = (slots[:, :, None] + slots[:, None, :] * self.perm.size).reshape(-1)
         self.anchor: Coordinates | None = None
         self.cache = np.zeros((0, 0))
         self.gram = np.zeros((0, 0), order="F")
@@ -194,7 +206,7 @@ class IncrementalFit:
 
     def push(self, slots: Tensor, theta: Tensor, context: Tensor, filled: int) -> None:
         """Account for episodes written to ``slots``; ``filled``: slots in use before the write."""
-        with _BLAS.limit(limits=1, user_api="blas"):
+        with _blas_threads():
             self._push(slots, theta, context, filled)
 
     def _push(self, slots: Tensor, theta: Tensor, context: Tensor, filled: int) -> None:
@@ -220,7 +232,7 @@ class IncrementalFit:
     ) -> Tensor:
         """Fit ``model`` to the buffer (``theta, context`` in slot order, targets ``y``) in the
         coordinates ``coords``, project ``Rtt`` to eigenvalues ``<= max_eigenvalue``; returns R^2."""
-        with _BLAS.limit(limits=1, user_api="blas"):
+        with _blas_threads():
             return self._fit(coords, theta, context, y, max_eigenvalue)
 
     def _fit(self, coords, theta, context, y, max_eigenvalue) -> Tensor:
@@ -237,16 +249,12 @@ class IncrementalFit:
         inv = _Transform(*self._block_transform(coords, self.anchor), mult)
         y64 = y.to(torch.float64).numpy()
         rhs = feats.T @ y64 / n
-        system = self.gram / n  # lower triangle valid
-        # P = lam M^-1 D M^-T: lam B'_k B'_k' on the blocks (the bias is not penalised).
-        penalty = m.ridge * np.matmul(inv.B, inv.B.transpose(0, 2, 1))
-        for slots, block in zip(self.block_slots, penalty, strict=True):  # n_blocks: planning steps, not samples
-            system[np.ix_(slots, slots)] += block
         # One Cholesky factor of the system in the stored order: its leading block is the factor
-        # of the non-theta-theta block, which the refit after the projection needs.
-        factor, info = dpotrf(system, lower=1, clean=1)
+        # of the non-theta-theta block, which the refit after the projection needs. It
+        # factors the system in place (the system is a fresh array: one p x p copy fewer).
+        factor, info = dpotrf(self._system(n, inv), lower=1, clean=1, overwrite_a=1)
         if info != 0:  # not positive definite (a degenerate buffer): least squares, as _solve_psd
-            return self._fit_lstsq(system, rhs, feats, y64, fwd, inv, max_eigenvalue)
+            return self._fit_lstsq(self._system(n, inv), rhs, feats, y64, fwd, inv, max_eigenvalue)
         v = np.empty_like(rhs)
         v[perm] = _tri(factor, _tri(factor, rhs), trans=1)
         coef = self._project(inv.transpose_times(v), max_eigenvalue)  # in the current coordinates
@@ -257,6 +265,15 @@ class IncrementalFit:
         c_rest = factor[:nr, :nr]
         self._refit_rest(coef, _tri(c_rest, _tri(c_rest, x), trans=1), inv)
         return self._r2(coef, feats, y64, fwd)
+
+    def _system(self, n: int, inv: _Transform) -> np.ndarray:
+        """``Phi' Phi / n + P`` in the stored order, column-major; its lower triangle is valid."""
+        system = np.divide(self.gram, n, order="F")
+        # P = lam M^-1 D M^-T: lam B'_k B'_k' on the blocks (the bias is not penalised).
+        penalty = self.model.ridge * np.matmul(inv.B, inv.B.transpose(0, 2, 1))
+        flat = system.reshape(-1, order="F")  # a view, since system is column-major
+        flat[self.penalty_at] += penalty.reshape(-1)
+        return system
 
     def _project(self, coef: np.ndarray, max_eigenvalue: float) -> np.ndarray:
         """The coefficients with Rtt projected to eigenvalues <= max_eigenvalue, the others 0."""

@@ -76,7 +76,8 @@ class MORE:
             encoder changed) rebuilds the Gram matrix.
         refit_every: the incremental Gram matrix is rebuilt from scratch every this many
             updates (bounds the accumulated rounding and the anchor's distance from the
-            current coordinates).
+            current coordinates; the coefficients' difference from the full refit measured
+            the same at 10, 25 and 50, ``benchmarks/speed.py``).
         dual_solver: ``"newton"`` (:mod:`replan_torch.dual_newton`, L-BFGS-B as its fallback)
             or ``"lbfgsb"`` (SciPy's L-BFGS-B only); the same optimum.
 
@@ -174,7 +175,7 @@ class MORE:
         model_prior: float = 0.0,
         encoder=None,
         fit: str = "auto",
-        refit_every: int = 10,
+        refit_every: int = 25,
         dual_solver: str = "newton",
     ) -> None:
         g = policy.module
