@@ -26,6 +26,24 @@ from replan_torch.reward_model import QuadraticRewardModel, _solve_psd
 INCREMENTAL_FEATURES = 256
 
 
+@dataclass
+class _Pending:
+    """An update between its dual's construction and its solution (:meth:`MORE.step_many`)."""
+
+    dual: WhitenedDual
+    mean_dual: WhitenedDual | None  # the split update's mean problem, solved already
+    sol_mean: object
+    gain: Tensor
+    bias: Tensor
+    tril: Tensor
+    c_mean: Tensor
+    c_std: Tensor
+    z_mean: Tensor
+    beta: float
+    r2: Tensor
+    extra: dict  # diagnostics of the step around the update (mean_return, n_buffer)
+
+
 class MORE:
     """Contextual model-based relative entropy stochastic search for replanning policies.
 
@@ -370,6 +388,34 @@ class MORE:
         ``mean_return`` (of this batch), ``n_buffer`` and ``solved`` (False: the policy
         was kept, see ``message``).
         """
+        pending = self._store_and_prepare(batch)
+        return self._finish(pending, pending.dual.solve(self._warm, method=self.dual_solver))
+
+    @staticmethod
+    def step_many(mores: list[MORE], batches: list[TensorDictBase]) -> list[TensorDict]:
+        """:meth:`step` of several MOREs of one configuration (e.g. one per trial) with their
+        duals solved together: one vectorised Newton solve
+        (:meth:`replan_torch.dual.WhitenedDual.solve_many`) instead of one per MORE.
+
+        Each MORE's result equals its own :meth:`step` on its batch bit for bit: the batched
+        Newton iteration is row-wise (converged rows are held), and a dual it does not solve
+        gets the same L-BFGS-B fallback as in :meth:`WhitenedDual.solve`
+        (tests/test_batched_trials.py).
+        """
+        if len(mores) != len(batches):
+            raise ValueError(f"need one batch per MORE, got {len(batches)} batches for {len(mores)} MOREs")
+        pending = [m._store_and_prepare(b) for m, b in zip(mores, batches, strict=True)]
+        batched = all(m.dual_solver == "newton" for m in mores) and len({p.dual.n for p in pending}) == 1
+        if not batched:  # different sizes or the L-BFGS-B solver: one solve each
+            return [
+                m._finish(p, p.dual.solve(m._warm, method=m.dual_solver)) for m, p in zip(mores, pending, strict=True)
+            ]
+        sols = WhitenedDual.solve_many([p.dual for p in pending], [m._warm for m in mores])
+        sols = [sol if sol.success else p.dual.solve(m._warm, method="lbfgsb")
+                for m, p, sol in zip(mores, pending, sols, strict=True)]  # fmt: skip
+        return [m._finish(p, sol) for m, p, sol in zip(mores, pending, sols, strict=True)]
+
+    def _store_and_prepare(self, batch: TensorDictBase) -> _Pending:
         episodes = self.episodes(batch)
         filled = len(self.buffer)
         # With an encoder, episodes() has brought the buffer's features up to date.
@@ -377,17 +423,20 @@ class MORE:
         if self._incremental is not None:
             self._incremental.push(slots, episodes["action"], episodes["context"], filled)
         data = self.buffer[:]  # in slot order, as the incremental fit's cache
-        info = self.update(data["context"], data["action"], data["returns"], _buffer=True)
-        info["mean_return"] = episodes["returns"].mean()
-        info["n_buffer"] = torch.tensor(len(self.buffer))
-        return info
+        pending = self._prepare(data["context"], data["action"], data["returns"], _buffer=True)
+        pending.extra["mean_return"] = episodes["returns"].mean()
+        pending.extra["n_buffer"] = torch.tensor(len(self.buffer))
+        return pending
+
+    def update(self, context: Tensor, theta: Tensor, returns: Tensor) -> TensorDict:
+        """One MORE update from episodes ``context [N, rho, dc]``, ``theta [N, rho, dt]``, ``returns [N]``."""
+        pending = self._prepare(context, theta, returns)
+        return self._finish(pending, pending.dual.solve(self._warm, method=self.dual_solver))
 
     @torch.no_grad()
-    def update(self, context: Tensor, theta: Tensor, returns: Tensor, _buffer: bool = False) -> TensorDict:
-        """One MORE update from episodes ``context [N, rho, dc]``, ``theta [N, rho, dt]``, ``returns [N]``.
-
-        (``_buffer``: the episodes are the replay buffer's, in slot order; :meth:`step` only.)
-        """
+    def _prepare(self, context: Tensor, theta: Tensor, returns: Tensor, _buffer: bool = False) -> _Pending:
+        """The model fit and the dual of an update (``_buffer``: the episodes are the replay
+        buffer's, in slot order, as the incremental fit's cache)."""
         g = self.policy.module
         idx = g.block_index(torch.arange(g.n_plans))
         gain, bias, tril = g.gain.clone(), g.bias.clone(), g.scale_tril.clone()
@@ -444,8 +493,18 @@ class MORE:
             mean_dual = dual
             sol_mean = mean_dual.solve_mean(self.epsilon_mean)
             dual = mean_dual.covariance_part(self.epsilon_cov, beta - float(log_det_l))
+        else:
+            mean_dual = sol_mean = None
+        return _Pending(dual, mean_dual, sol_mean, gain, bias, tril, c_mean, c_std, z_mean, beta, r2, {})
 
-        sol = dual.solve(self._warm, method=self.dual_solver)
+    @torch.no_grad()
+    def _finish(self, pending: _Pending, sol) -> TensorDict:
+        """The rest of an update from the dual's first solution ``sol`` (from ``self._warm``):
+        retries from other starts if it failed, the new policy, the diagnostics."""
+        g = self.policy.module
+        dual, mean_dual, sol_mean = pending.dual, pending.mean_dual, pending.sol_mean
+        gain, bias, tril, c_mean, c_std = pending.gain, pending.bias, pending.tril, pending.c_mean, pending.c_std
+        z_mean, beta, r2 = pending.z_mean, pending.beta, pending.r2
         for start in ((1.0, 0.0), (1.0, 1.0), (100.0, 0.0), (1e-2, 0.0)):
             if sol.success:
                 break
@@ -497,6 +556,7 @@ class MORE:
             solved=torch.tensor(solved),
             message=message,
             **extra,
+            **pending.extra,
         )
 
     # --- options -------------------------------------------------------------------------

@@ -225,3 +225,41 @@ def test_set_keys_reads_renamed_entries():
     assert bool(info["solved"]) and len(more.buffer) == 30
     with pytest.raises(ValueError, match="is not a MORE key"):
         more.set_keys(rewards="x")
+
+
+@pytest.mark.parametrize("solver", ["newton", "lbfgsb"])
+def test_step_many_equals_each_step_alone_bit_for_bit(solver, monkeypatch):
+    """The duals of several MOREs solved together give each MORE's own update exactly."""
+    sizes = []
+    solve_many = WhitenedDual.solve_many
+
+    def counted(duals, starts, *args):
+        sizes.append(len(duals))
+        return solve_many(duals, starts, *args)
+
+    monkeypatch.setattr(WhitenedDual, "solve_many", staticmethod(counted))
+    torch.manual_seed(0)
+    rho, dt, dc = 3, 2, 1
+    A, a0, Q = _problem(dt, dc, rho)
+
+    def make(seed):
+        torch.manual_seed(seed)
+        policy = ReplanningPolicy(dc, dt, rho, init_std=1.0)
+        return MORE(policy, epsilon=0.3, gamma=0.99, buffer_size=60, refit_every=3, dual_solver=solver)
+
+    alone, together = [make(s) for s in range(3)], [make(s) for s in range(3)]
+    for it in range(6):
+        batches = [quadratic_batch(m.policy, A, a0, Q, 25, generator=torch.Generator().manual_seed(10 * it + i))
+                   for i, m in enumerate(alone)]  # fmt: skip
+        infos_alone = [m.step(b.clone()) for m, b in zip(alone, batches, strict=True)]
+        sizes.clear()
+        infos_many = MORE.step_many(together, [b.clone() for b in batches])
+        assert sizes == ([3] if solver == "newton" else [])  # one solve for the three duals
+        for ia, im, ma, mm in zip(infos_alone, infos_many, alone, together, strict=True):
+            assert bool(ia["solved"]) and ia["message"] == im["message"]
+            for k in ("eta", "omega", "kl", "entropy", "r2", "mean_return"):
+                assert torch.equal(ia[k], im[k]), k
+            for k, v in ma.policy.state_dict().items():
+                assert torch.equal(v, mm.policy.state_dict()[k]), k
+    with pytest.raises(ValueError, match="one batch per MORE"):
+        MORE.step_many(together, batches[:2])

@@ -5,10 +5,11 @@
 The env simulates ``n_trials x n_samples`` episodes at once (trial-major blocks, each with
 its own generator, :class:`envs.hole_reaching.HoleReachingEnv` ``trial_seeds``), the
 policy samples every trial's block from that trial's ``ReplanningPolicy`` and generator,
-and each trial's ``MORE.step`` gets its block of the batch. The per-trial work left in a
-loop over trials is MORE's (its model fit is a dense solve per trial, which batching
-would not make cheaper) and the bookkeeping: checkpoints, CSV metrics and results per
-trial as :func:`trainers.more.run_trial` writes them, and the same numbers
+and :meth:`replan_torch.MORE.step_many` updates every trial from its block: each trial's
+model fit, then all the duals in one vectorised Newton solve. The per-trial work left in
+a loop over trials is the model fit (a dense solve per trial, which stacking would not
+make cheaper: the same flops) and the bookkeeping: checkpoints, CSV metrics and results
+per trial as :func:`trainers.more.run_trial` writes them, and the same numbers
 (tests/test_batched_trials.py: bit for bit).
 """
 
@@ -23,6 +24,7 @@ from torch import Tensor, nn
 from torchrl.collectors import Collector
 from tqdm.auto import tqdm
 
+from replan_torch import MORE
 from trainers.configs import TrialConfig
 from trainers.more import Trial, finish_trial, iteration_seed, make_env, record_iteration, seed_iteration, setup_trial
 
@@ -105,10 +107,13 @@ def _run_group(trials: list[Trial], n: int, progress: bool) -> list[dict]:
             seed_iteration(trial, it)
         t_batch = time.perf_counter()
         batch = next(batches)  # [n_trials * n_samples, n_plans], trial-major
+        blocks = [batch[i * n : (i + 1) * n] for i in range(len(trials))]
+        # Each trial's model fit, then all their duals in one vectorised solve.
+        infos = MORE.step_many([t.more for t in trials], blocks)
         shared = (time.perf_counter() - t_batch) / len(trials)
         for i, trial in enumerate(trials):
             t_trial = time.perf_counter()
-            record_iteration(trial, it, batch[i * n : (i + 1) * n], end, spent[i] + shared)
+            record_iteration(trial, it, blocks[i], end, spent[i] + shared, info=infos[i])
             spent[i] += shared + time.perf_counter() - t_trial
         bar.set_postfix(ret=f"{sum(t.history['mean_return'][-1] for t in trials) / len(trials):.2f}")
     collector.shutdown()

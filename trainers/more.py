@@ -281,11 +281,12 @@ def seed_iteration(trial: Trial, it: int) -> None:
     trial.policy.generator.manual_seed(iteration_seed(trial.cfg.seed, it) + 1)
 
 
-def record_iteration(trial: Trial, it: int, batch, end: int, elapsed: float) -> None:
-    """``MORE.step`` on the trial's batch, its metrics, and a checkpoint when one is due
+def record_iteration(trial: Trial, it: int, batch, end: int, elapsed: float, info=None) -> None:
+    """``MORE.step`` on the trial's batch (or its result ``info``, when the step was taken
+    already: trainers/batched.py), its metrics, and a checkpoint when one is due
     (``elapsed``: seconds of this call so far)."""
     cfg, history = trial.cfg, trial.history
-    info = trial.more.step(batch)
+    info = trial.more.step(batch) if info is None else info
     values = {k: float(info[k]) for k in METRICS} | outcomes(batch)
     if fitted(cfg):  # the fit comes after the update: MORE re-encodes at the next step
         fit = trial.encoder_fit() if fit_due(cfg, it) else None  # 0, 0: no fit this iteration
