@@ -1,17 +1,21 @@
 """The speed page, docs/results/speed.md, from measurements made by this script and by commands.
 
-    python benchmarks/speed.py --thesis-summary runs/thesis50/summary.json \\
+    python benchmarks/speed.py --thesis-summary runs/thesis/summary.json \\
+        --thesis-reference OLD_PAGE.md --thesis-page docs/results/hole_reaching.md \\
         --collectors runs/collectors.json --table-tennis runs/tt_w1/summary.json runs/tt_w2/summary.json
 
 Measured here (one thread): ``MORE.step`` before (``fit="full"``, ``dual_solver="lbfgsb"``,
 the code paths of the previous release, kept as options) and after (the defaults), the
 two interleaved in one process so that the machine's load hits both alike; the
-incremental fit's agreement with the full refit after many updates; and the trainer's
-time per trial-iteration, a configuration's 10 trials batched (``trainers/batched.py``) vs
-one trial alone. Read from files: the hole reaching thesis protocol's ``summary.json``
-(its ``command`` and ``wall_seconds``), ``benchmarks/collectors.py --json`` and two table
-tennis ``summary.json`` files (``--workers 1`` and ``--workers 2``), from which the page
-extrapolates to k workers (said so where it does).
+incremental fit's agreement with the full refit, by the Gram matrix's rebuild period; and
+the trainer's time per trial-iteration, a configuration's trials batched
+(``trainers/batched.py``) vs one trial alone, for hole reaching and table tennis. Read
+from files: the hole reaching thesis protocol's ``summary.json`` (its ``command`` and
+``wall_seconds``; with ``--thesis-reference``, an earlier full run's page, and
+``--thesis-page``, the page ``trainers/report.py`` wrote from this run, the two runs'
+times per configuration and results cell by cell), ``benchmarks/collectors.py --json``
+and short table tennis runs' ``summary.json`` files, from which the page extrapolates to
+the protocol and to k workers (said so where it does).
 """
 
 from __future__ import annotations
@@ -21,7 +25,9 @@ import copy
 import dataclasses
 import json
 import logging
+import math
 import os
+import re
 import sys
 import tempfile
 import time
@@ -62,51 +68,86 @@ def more_step_times(rho: int, repeats: int) -> tuple[float, float, int]:
     return min(times["before"]) * 1e3, min(times["after"]) * 1e3, more.model.n_features
 
 
-def drift(rho: int, updates: int) -> float:
-    """Largest relative coefficient difference, incremental fit vs the full refit, at the last update."""
+REFIT_EVERY = (10, 25, 50)  # the Gram matrix's rebuild periods measured (MORE's default: 25)
+DRIFT_PLANS, DRIFT_WINDOW = (4, 9), 50
+
+
+def cholesky_ms(p: int, repeats: int) -> float:
+    """Fastest ms of one single-thread LAPACK Cholesky factorisation of a ``p x p`` SPD matrix
+    (the part of an update no incremental Gram matrix removes)."""
+    import numpy as np
+    from scipy.linalg.lapack import dpotrf
+    from threadpoolctl import threadpool_limits
+
+    x = np.random.default_rng(0).standard_normal((2 * p, p))
+    a = np.asfortranarray(x.T @ x / (2 * p) + 1e-6 * np.eye(p))
+    times = []
+    with threadpool_limits(limits=1, user_api="blas"):
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            dpotrf(a, lower=1, clean=1)
+            times.append(time.perf_counter() - t0)
+    return min(times) * 1e3
+
+
+def drift(rho: int, updates: int, refit_every: int, window: int = DRIFT_WINDOW) -> float:
+    """Largest relative coefficient difference, incremental fit vs the full refit, over the
+    ``window`` updates after ``updates`` (every phase of the rebuild cycle). At each of them
+    a copy refits in full and the incremental run continues from the copy's policy, so that
+    the two fits see the same buffer and coordinates."""
     torch.manual_seed(1)
     policy = ReplanningPolicy(3, 12, rho, init_mean=torch.zeros(12), init_std=0.3)
-    more = MORE(policy, QuadraticRewardModel(3, 12, rho), epsilon=0.5, gamma=0.999, buffer_size=1000)
-    for _ in range(updates - 1):
-        more.step(batch_for(policy, 50))
-    batch = batch_for(policy, 50)
-    full = copy.deepcopy(more)
-    full._incremental = None
-    full.step(batch.clone())
-    more.step(batch)
-    a, b = more.model.coefficients(), full.model.coefficients()
-    return float((a - b).abs().max() / b.abs().max())
+    more = MORE(
+        policy, QuadraticRewardModel(3, 12, rho), epsilon=0.5, gamma=0.999, buffer_size=1000, refit_every=refit_every
+    )
+    worst = 0.0
+    for k in range(updates + window):
+        batch = batch_for(policy, 50)
+        if k < updates:
+            more.step(batch)
+            continue
+        full = copy.deepcopy(more)
+        full._incremental = None
+        full.step(batch.clone())
+        more.step(batch)
+        a, b = more.model.coefficients(), full.model.coefficients()
+        worst = max(worst, float((a - b).abs().max() / b.abs().max()))
+        policy.module.load_state_dict(full.policy.module.state_dict())
+    return worst
 
 
-def trainer_times(iterations: int) -> list[tuple[str, float, float]]:
-    """ms per trial-iteration: 10 trials batched vs one trial alone (hole reaching, perturbed)."""
+def trainer_times(iterations: int, tt_iterations: int) -> list[tuple[str, int, float, float]]:
+    """ms per trial-iteration: a configuration's trials batched vs one trial alone (hole
+    reaching, perturbed: 10 trials; table tennis, thesis protocol's sizes: 7 trials x 100
+    episodes, one MuJoCo thread)."""
     from trainers.batched import run_trials_batched
     from trainers.configs import TrialConfig
     from trainers.more import run_trial
 
+    hole = [
+        (f"hole reaching {label}", TrialConfig(name="speed", n_plans=n_plans, stationary=st, n_eval=10), 10)
+        for label, n_plans, st in (
+            ("nonstationary-r9", 10, False),
+            ("nonstationary-r4", 5, False),
+            ("stationary-r9", 10, True),
+            ("no-replanning", 1, False),
+        )
+    ]
+    tt = TrialConfig(
+        name="speed", task="table_tennis", variant="table_tennis", n_plans=3, n_samples=100, buffer_size=500,
+        init_std=0.1, n_eval=10, sim_threads=1,
+    )  # fmt: skip
     rows = []
-    for label, n_plans, stationary in (
-        ("nonstationary-r9", 10, False),
-        ("nonstationary-r4", 5, False),
-        ("stationary-r9", 10, True),
-        ("no-replanning", 1, False),
-    ):
-        cfg = TrialConfig(name="speed", n_plans=n_plans, stationary=stationary, n_iterations=iterations, n_eval=10)
-        cfgs = [dataclasses.replace(cfg, seed=s) for s in range(10)]
+    for label, cfg, n_trials in [*hole, ("table tennis nonstationary-r2", tt, 7)]:
+        its = tt_iterations if cfg.task == "table_tennis" else iterations
+        cfgs = [dataclasses.replace(cfg, seed=s, n_iterations=its) for s in range(n_trials)]
         with tempfile.TemporaryDirectory() as d:
-            batched = run_trials_batched(cfgs, [Path(d) / f"seed{s}" for s in range(10)], progress=False)
+            batched = run_trials_batched(cfgs, [Path(d) / f"seed{s}" for s in range(n_trials)], progress=False)
         with tempfile.TemporaryDirectory() as d:
             alone = run_trial(cfgs[0], Path(d), progress=False)
-        per_batched = sum(r["wall"] for r in batched) / (10 * iterations) * 1e3
-        rows.append((label, per_batched, alone["wall"] / iterations * 1e3))
+        per_batched = sum(r["wall"] for r in batched) / (n_trials * its) * 1e3
+        rows.append((label, n_trials, per_batched, alone["wall"] / its * 1e3))
     return rows
-
-
-def _trial_iteration_seconds(summary: dict) -> tuple[float, int]:
-    """Wall seconds per trial-iteration of a whole run (set-up and evaluation included), and its trials."""
-    trials = sum(s["final_return"]["n"] for s in summary["configs"].values())
-    iterations = next(iter(summary["configs"].values()))["config"]["n_iterations"]
-    return summary["wall_seconds"] / (trials * iterations), trials
 
 
 def _loop_seconds(summary: dict, workers: int) -> float:
@@ -118,29 +159,138 @@ def _loop_seconds(summary: dict, workers: int) -> float:
     return sum(walls) / (trials * iterations) / workers
 
 
-def _per_configuration(before_dir: Path, after: dict) -> list[str]:
-    """Seconds per trial (its loop), by configuration: the trials a stopped "before" run finished
-    (their checkpoints) against the "after" run's summary (batched: each trial's share)."""
-    import torch as _torch
+def page_cells(markdown: str) -> dict[tuple[str, str, int], tuple[float, float]]:
+    """The ``mean ± s.e.`` cells of a results page: ``(section, row label, column) -> (mean, se)``
+    (the tables of ``trainers/report.py``; the two tables of a section have different columns)."""
+    cells, section = {}, ""
+    for line in markdown.splitlines():
+        if line.startswith("## "):
+            section = line[3:].strip()
+        if not line.startswith("|"):
+            continue
+        parts = [c.strip() for c in line.strip("|").split("|")]
+        for col, cell in enumerate(parts[1:], 1):
+            m = re.fullmatch(r"(-?[\d.]+) ± ([\d.]+)", cell)
+            if m:
+                cells[(section, parts[0], col)] = (float(m.group(1)), float(m.group(2)))
+    return cells
 
-    rows = [
+
+def compare_pages(old: str, new: str) -> tuple[int, list[tuple[tuple, float]]]:
+    """Cells in both pages and each one's difference in combined standard errors."""
+    a, b = page_cells(old), page_cells(new)
+    common = sorted(set(a) & set(b))
+    z = [(k, (b[k][0] - a[k][0]) / max(math.hypot(a[k][1], b[k][1]), 1e-12)) for k in common]
+    return len(common), z
+
+
+def _seconds_per_trial(markdown: str) -> dict[str, float]:
+    """The ``s / trial`` column of a hole reaching page's mean-policy tables: ``(section, name) -> s``."""
+    out, section, col = {}, "", None
+    for line in markdown.splitlines():
+        if line.startswith("## "):
+            section, col = line[3:].strip(), None
+        parts = [c.strip() for c in line.strip("|").split("|")] if line.startswith("|") else []
+        if "s / trial" in parts:
+            col = parts.index("s / trial")
+        elif col is not None and len(parts) > col and re.fullmatch(r"[\d.]+", parts[col]):
+            out[f"{section}/{parts[0]}"] = float(parts[col])
+    return out
+
+
+def _thesis_section(args) -> list[str]:
+    """The hole reaching thesis protocol: its wall time against the target, each configuration's
+    time per trial against the reference page's, and the results table against the reference's."""
+    s = json.loads(Path(args.thesis_summary).read_text())
+    iterations = next(iter(s["configs"].values()))["config"]["n_iterations"]
+    trials = sum(c["final_return"]["n"] for c in s["configs"].values())
+    minutes = s["wall_seconds"] / 60 * (1000 / iterations)
+    how = "measured" if iterations == 1000 else f"extrapolated linearly from {iterations} iterations"
+    met = "met" if minutes <= THESIS_TARGET_MIN else f"missed: {minutes / THESIS_TARGET_MIN:.1f}x the target"
+    out = [
         "",
-        "| configuration | before: s / trial (trials done) | after: s / trial | after / before |",
+        "## Hole reaching thesis protocol",
+        "",
+        f"`{s.get('command', '?')}`: {trials} trials x {iterations} iterations, {s['wall_seconds'] / 60:.1f} min "
+        f"wall; the protocol's 1000 iterations: {minutes:.1f} min ({how}). The issue's target: "
+        f"{THESIS_TARGET_MIN:.0f} min (its measurement of the code before: {THESIS_BEFORE_MIN} min) - {met}.",
+    ]
+    if not args.thesis_reference:
+        return out
+    old = Path(args.thesis_reference).read_text()
+    before = _seconds_per_trial(old)
+    out += [
+        "",
+        f"Per configuration, seconds of one trial's loop: the reference page `{args.thesis_reference}` (the "
+        "previous full run, trial by trial, 2 workers) against this run (batched: each trial's share of its "
+        "configuration's batch).",
+        "",
+        "| configuration | before s / trial | after s / trial | after / before |",
         "|---|---|---|---|",
     ]
-    for name, s in after["configs"].items():
-        walls = []
-        for ckpt in sorted((before_dir / name).glob("seed*/checkpoint.pt")):
-            state = _torch.load(ckpt, weights_only=False, map_location="cpu")
-            if state["iteration"] == s["config"]["n_iterations"]:
-                walls.append(state["wall"])
-        a = s["trial_wall_seconds"]["mean"]
-        if walls:
-            b = sum(walls) / len(walls)
-            rows.append(f"| {name} | {b:.1f} ({len(walls)}) | {a:.1f} | {a / b:.2f} |")
-        else:
-            rows.append(f"| {name} | not reached | {a:.1f} | |")
-    return rows
+    for name, c in s["configs"].items():
+        after, b = c["trial_wall_seconds"]["mean"], before.get(name)
+        out.append(f"| {name} | {b if b is not None else ''} | {after:.1f} | {after / b if b else math.nan:.2f} |")
+    if args.thesis_page:
+        n, z = compare_pages(old, Path(args.thesis_page).read_text())
+        far = [(k, v) for k, v in z if abs(v) > 2]
+        out += [
+            "",
+            f"Results against the reference: the {n} mean ± s.e. cells of `{args.thesis_page}` (written by "
+            "`trainers/report.py` from this run) and of the reference page, each cell's difference in combined "
+            f"standard errors: largest |z| {max(abs(v) for _, v in z):.2f}, "
+            f"{sum(abs(v) <= 2 for _, v in z)} of {n} within 2 s.e."
+            + (
+                ""
+                if not far
+                else "; beyond: " + ", ".join(f"{k[0]}/{k[1]} column {k[2]} (z = {v:+.1f})" for k, v in far)
+            )  # fmt: skip
+            + ". The runs share their seeds, but this one's fit rounds differently (the incremental Gram matrix, "
+            "Newton on the dual), and over 1000 iterations the difference grows: agreement is statistical.",
+        ]
+    return out
+
+
+def _workers(summary: dict) -> int:
+    m = re.search(r"--workers (\d+)", summary.get("command", ""))
+    return int(m.group(1)) if m else 1
+
+
+def _table_tennis_section(paths: list[str]) -> list[str]:
+    """The table tennis thesis protocol's time from short runs' summary.json (their commands say
+    the workers and whether the trials were batched), extrapolated to k Ray workers."""
+    protocol = 5 * 7 * 1000  # table_tennis_thesis: 5 configurations x 7 trials x 1000 iterations
+    runs = [json.loads(Path(p).read_text()) for p in paths]
+    out = [
+        "",
+        "## Table tennis thesis protocol (5 configurations x 7 trials x 1000 iterations)",
+        "",
+        "From the trials' loop times in each run's summary.json (set-up and the final evaluation left out), "
+        "times the protocol's trial-iterations.",
+        "",
+        "| command | s / trial-iteration | protocol wall time |",
+        "|---|---|---|",
+    ]
+    per = {}
+    for s in runs:
+        w = _workers(s)
+        sec = _loop_seconds(s, w)
+        per.setdefault((w, "--batch-trials true" in s.get("command", "")), sec)
+        out.append(f"| `{s.get('command', '?')}` | {sec:.2f} | {protocol * sec / 3600:.1f} h |")
+    if (1, False) in per and (2, False) in per:
+        speedup = per[(1, False)] / per[(2, False)]
+        efficiency = speedup / 2
+        out += [
+            "",
+            f"Two workers against one: {speedup:.2f}x. Extrapolated to k Ray workers of one core each, the 2-worker "
+            f"efficiency ({efficiency:.0%}) held, at most 35 tasks (trials) side by side:",
+            "",
+            "| Ray workers | protocol wall time |",
+            "|---|---|",
+        ]
+        for k in (4, 8, 16, 35):
+            out.append(f"| {k} | {protocol * per[(1, False)] / (k * efficiency) / 3600:.1f} h |")
+    return out
 
 
 def page(args, core_rows, drift_value, trainer_rows) -> str:
@@ -149,9 +299,9 @@ def page(args, core_rows, drift_value, trainer_rows) -> str:
         "# Speed",
         "",
         f"Written by `python benchmarks/speed.py` ({' '.join(sys.argv[1:]) or 'no arguments'}); torch "
-        f"{torch.__version__}, one thread, {os.cpu_count()} cores shared with other jobs (load average "
-        f"{load[0]:.1f} / {load[1]:.1f} / {load[2]:.1f} at the end of the run: the absolute times are inflated by "
-        "that load, the before/after ratios much less so, since the two were measured interleaved).",
+        f"{torch.__version__}, one thread, {os.cpu_count()} cores (load average {load[0]:.1f} / {load[1]:.1f} / "
+        f"{load[2]:.1f} at the end of the run, this script included; on a shared machine the absolute times "
+        "inflate, the before/after ratios much less, since the two were measured interleaved).",
         "",
         "## MORE.step, buffer 1000, 50 new episodes",
         "",
@@ -159,78 +309,60 @@ def page(args, core_rows, drift_value, trainer_rows) -> str:
         '(`MORE(fit="full", dual_solver="lbfgsb")`). After: the incremental Gram matrix in anchor coordinates, '
         "single-thread OpenBLAS Cholesky, Newton on the dual (the defaults).",
         "",
-        f"Fastest of {args.repeats} calls each (the machine is shared: medians swing 2-3x with the other jobs).",
+        f"Fastest of {args.repeats} calls each (the call least slowed by anything else on the machine).",
         "",
-        "| n_plans | features | before ms | after ms | speed-up | target ms | target met |",
-        "|---|---|---|---|---|---|---|",
+        "| n_plans | features | before ms | after ms | of which one Cholesky ms | speed-up | target ms | target met |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for rho, before, after, p in core_rows:
         target = TARGETS.get(rho)
-        met = "" if target is None else ("yes" if after <= target else f"no: {after / target:.1f}x the target")
-        out.append(f"| {rho} | {p} | {before:.1f} | {after:.1f} | {before / after:.1f}x | {target or ''} | {met} |")
+        met = "" if target is None else ("yes" if after <= target else f"no: {after / target:.2f}x the target")
+        chol = cholesky_ms(p, args.repeats)
+        out.append(
+            f"| {rho} | {p} | {before:.1f} | {after:.1f} | {chol:.1f} | {before / after:.1f}x | {target or ''} "
+            f"| {met} |"
+        )
     out += [
         "",
-        "Where the after time misses its target: at 1216 features most of it is one dense Cholesky factorisation "
-        "of the features' system per update (p^3/3 flops, about 0.6 GFLOP), which no incremental Gram matrix "
-        "removes (the ridge penalty is defined in the current whitened coordinates, so the system changes as a "
-        "whole every update); at 541 features the factorisation is small and the rest is per-update bookkeeping "
-        "(the feature transforms, the dual, the Python around them). The machine's load (see above) inflates both.",
+        "Each update factors the features' system once (the Cholesky column: the same factorisation timed alone). "
+        "No incremental Gram matrix removes it: the ridge penalty is defined in the current whitened coordinates, "
+        "so the system changes as a whole every update. The rest of an update is bookkeeping: the Gram "
+        "matrix's two rank-50 updates, the feature transforms between the anchor and the current coordinates, "
+        "the triangular solves, the eigenvalue projection, the dual.",
         "",
-        f"Agreement with the full refit after {args.drift_updates} updates at n_plans = 4 (Gram matrix re-accumulated "
-        f"every 10 updates): largest relative coefficient difference {drift_value:.1e}.",
+        f"Agreement with the full refit: the largest relative coefficient difference over the {DRIFT_WINDOW} "
+        f"updates after {args.drift_updates} (every phase of the Gram matrix's rebuild cycle), by rebuild period:",
         "",
-        f"## Trainer: ms per trial-iteration, hole reaching (perturbed), {args.trainer_iterations} iterations",
+        "| rebuild every | " + " | ".join(f"n_plans = {rho}" for rho in DRIFT_PLANS) + " |",
+        "|---|" + "---|" * len(DRIFT_PLANS),
+        *(
+            f"| {r}{' (default)' if r == 25 else ''} | "
+            + " | ".join(f"{drift_value[(rho, r)]:.1e}" for rho in DRIFT_PLANS)
+            + " |"
+            for r in REFIT_EVERY
+        ),
         "",
-        "| configuration | 10 trials batched | one trial alone | speed-up |",
-        "|---|---|---|---|",
+        "The rebuild period does not change the agreement; at 9 planning steps the features outnumber the "
+        "buffer's episodes (1216 > 1000) and the system's condition number (~1e9, set by the ridge) bounds it.",
+        "",
+        f"## Trainer: ms per trial-iteration, a configuration's trials batched vs one trial alone "
+        f"({args.trainer_iterations} iterations; table tennis {args.tt_iterations})",
+        "",
+        "| configuration | trials | batched | one trial alone | speed-up |",
+        "|---|---|---|---|---|",
     ]
-    for label, batched, alone in trainer_rows:
-        out.append(f"| {label} | {batched:.0f} | {alone:.0f} | {alone / batched:.2f}x |")
+    for label, n_trials, batched, alone in trainer_rows:
+        out.append(f"| {label} | {n_trials} | {batched:.0f} | {alone:.0f} | {alone / batched:.2f}x |")
     out += [
         "",
-        "Batched, the env, the collector and the sampling run once for the 10 trials; MORE still runs per trial "
-        "(its fit is a dense solve per trial), so the gain is largest where the env dominates (few planning "
-        "steps) and small for the non-stationary r9 policy, whose fit dominates.",
+        "Batched, the env, the collector and the sampling run once for all the trials, and their duals are "
+        "solved together (`MORE.step_many`); each trial's model fit is still its own dense solve (stacking the "
+        "trials would not change its flops), so the gain is largest where the env's Python dominates (few "
+        "planning steps) and small where the fit or the physics does (the non-stationary r9 policy; table "
+        "tennis, whose MuJoCo steps are the same work batched or not).",
     ]
     if args.thesis_summary:
-        out += ["", "## Hole reaching thesis protocol", ""]
-        runs = [("after", args.thesis_summary)] + ([("before", args.thesis_before)] if args.thesis_before else [])
-        minutes = {}
-        for label, path in runs:
-            s = json.loads(Path(path).read_text())
-            per, trials = _trial_iteration_seconds(s)
-            minutes[label] = per * trials * 1000 / 60
-            where = " (in a checkout of the commit before this work)" if label == "before" else ""
-            out.append(
-                f"- {label}: `{s.get('command', '?')}`{where}: "
-                f"{s['wall_seconds']:.0f} s wall for {trials} trials x "
-                f"{next(iter(s['configs'].values()))['config']['n_iterations']} iterations; extrapolated linearly to "
-                f"the protocol's 1000 iterations: {minutes[label]:.0f} min."
-            )
-        if args.thesis_before_dir:
-            out += [
-                "",
-                f"Before, per configuration: the same command with `--out {args.thesis_before_dir}`, run in a "
-                "checkout of the commit before this work (`git archive 7f3ed5a`) and stopped after 12 minutes; "
-                "its finished trials' loop times (checkpoints) against this run's (batched: each trial's share).",
-            ]
-            out += _per_configuration(Path(args.thesis_before_dir), json.loads(Path(args.thesis_summary).read_text()))
-        full_min = minutes["after"]
-        out += [
-            "",
-            "The 1000-iteration figures are extrapolations (the first 20 iterations fit a buffer that is not yet "
-            "full, so the true protocol costs somewhat more). "
-            + (f"After / before: {minutes['after'] / minutes['before']:.2f}. " if "before" in minutes else "")
-            + f"The issue's target is {THESIS_TARGET_MIN:.0f} min (its measurement before: {THESIS_BEFORE_MIN} min, on "
-            "a quieter machine) "
-            + (
-                "(met)."
-                if full_min <= THESIS_TARGET_MIN
-                else f"(missed by {full_min / THESIS_TARGET_MIN:.1f}x here; the machine was shared, see the load "
-                "above, and the non-stationary r9 fits, a dense 1351-feature solve per trial and iteration, are "
-                "not made cheaper by batching)."
-            ),
-        ]
+        out += _thesis_section(args)
     if args.collectors:
         c = json.loads(Path(args.collectors).read_text())
         out += [
@@ -252,52 +384,32 @@ def page(args, core_rows, drift_value, trainer_rows) -> str:
                     f"{r['episodes_per_s']:.0f} |"
                 )
     if args.table_tennis:
-        (one, two) = (json.loads(Path(p).read_text()) for p in args.table_tennis)
-        per1, per2 = _loop_seconds(one, 1), _loop_seconds(two, 2)
-        speedup = per1 / per2
-        protocol = 5 * 7 * 1000  # table_tennis_thesis: 5 configurations x 7 trials x 1000 iterations
-        out += [
-            "",
-            "## Table tennis thesis protocol (5 configurations x 7 trials x 1000 iterations)",
-            "",
-            f"Measured: `{one.get('command', '?')}` {per1:.2f} s per trial-iteration; "
-            f"`{two.get('command', '?')}` {per2:.2f} s (2-worker speed-up {speedup:.2f}x). Both from the trials' "
-            "loop times in summary.json (set-up and the final evaluation left out).",
-            "",
-            "| workers | protocol wall time | how |",
-            "|---|---|---|",
-            f"| 1 | {protocol * per1 / 3600:.1f} h | measured speed x the protocol's trial-iterations |",
-            f"| 2 | {protocol * per2 / 3600:.1f} h | measured speed x the protocol's trial-iterations |",
-        ]
-        efficiency = speedup / 2
-        for k in (4, 8, 16, 35):
-            hours = protocol * per1 / (k * efficiency) / 3600
-            out.append(
-                f"| {k} Ray workers | {hours:.1f} h | extrapolation: the 2-worker efficiency ({efficiency:.0%}) "
-                "held at k workers of one core each, at most 35 tasks (trials) side by side |"
-            )
+        out += _table_tennis_section(args.table_tennis)
     return "\n".join(out) + "\n"
 
 
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--thesis-summary", default=None, help="summary.json of a hole reaching thesis run")
-    p.add_argument("--thesis-before", default=None, help="summary.json of the same run with the code before")
-    p.add_argument(
-        "--thesis-before-dir", default=None, help="output folder of that run, stopped early: its finished trials"
-    )
+    p.add_argument("--thesis-reference", default=None, help="a hole reaching page of an earlier full run")
+    p.add_argument("--thesis-page", default=None, help="the hole reaching page written from --thesis-summary's run")
     p.add_argument("--collectors", default=None, help="the JSON of benchmarks/collectors.py --json")
-    p.add_argument("--table-tennis", nargs=2, default=None, help="summary.json of --workers 1 and --workers 2")
+    p.add_argument(
+        "--table-tennis", nargs="+", default=None, help="summary.json of short table tennis thesis runs (any workers)"
+    )
     p.add_argument("--repeats", type=int, default=15)
-    p.add_argument("--drift-updates", type=int, default=200)
+    p.add_argument("--drift-updates", type=int, default=100)
     p.add_argument("--trainer-iterations", type=int, default=20)
+    p.add_argument("--tt-iterations", type=int, default=3, help="table tennis iterations of the trainer timing")
     p.add_argument("--out", type=Path, default=ROOT / "docs" / "results" / "speed.md")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
     logging.getLogger("torchrl").setLevel(logging.WARNING)
     core_rows = [(rho, *more_step_times(rho, args.repeats)) for rho in (1, 4, 9)]
-    drift_value = drift(4, args.drift_updates)
-    trainer_rows = trainer_times(args.trainer_iterations)
+    drift_value = {
+        (rho, r): drift(rho, args.drift_updates, r, DRIFT_WINDOW) for rho in DRIFT_PLANS for r in REFIT_EVERY
+    }
+    trainer_rows = trainer_times(args.trainer_iterations, args.tt_iterations)
     text = page(args, core_rows, drift_value, trainer_rows)
     args.out.write_text(text)
     print(text)

@@ -97,6 +97,11 @@ class BallTaskEnv(EnvBase):
             (seconds since the launch) and ``"measurement_mask"`` ``[W]`` (``False`` on the
             padding before the first detection, where measurements and times are 0). For
             learned context encoders (:mod:`replan_torch.encoders`).
+        trial_seeds: several independent trials in one batch (:mod:`trainers.batched`):
+            ``n_envs`` is split into ``len(trial_seeds)`` equal blocks of consecutive envs,
+            each drawing its launches, redraws and camera noise from a generator of its own
+            (seeded with its entry; :meth:`set_trial_seeds` re-seeds them), so that each
+            block's episodes are those of an env of the block's size seeded alone.
     """
 
     def __init__(
@@ -131,6 +136,7 @@ class BallTaskEnv(EnvBase):
         goal_bounds: tuple[Tensor, Tensor] | None = None,
         brake_at_limits: bool = False,
         measurement_window: int = 0,
+        trial_seeds: list[int] | None = None,
     ) -> None:
         if replan_mode not in ("replace", "add"):
             raise ValueError(f"replan_mode must be 'replace' or 'add', got {replan_mode!r}")
@@ -167,6 +173,14 @@ class BallTaskEnv(EnvBase):
         self.trajectory: list[dict] = []
         self.rng = torch.Generator()
         self.rng.manual_seed(0 if seed is None else int(seed))
+        self.rngs = [self.rng]
+        if trial_seeds is not None:
+            if len(trial_seeds) < 1 or n_envs % len(trial_seeds):
+                raise ValueError(
+                    f"trial_seeds must split n_envs={n_envs} into equal blocks, got {len(trial_seeds)} seeds"
+                )
+            self.rngs = [torch.Generator() for _ in trial_seeds]
+            self.set_trial_seeds(trial_seeds)
         self._make_specs()
 
     # --- schedule and specs --------------------------------------------------------------------
@@ -240,14 +254,32 @@ class BallTaskEnv(EnvBase):
         }
 
     def _set_seed(self, seed: int | None) -> None:
+        if len(self.rngs) > 1:
+            raise ValueError("an env of several trials is seeded with set_trial_seeds, one seed per trial")
         self.rng.manual_seed(0 if seed is None else int(seed))
 
-    def _randn(self, *shape: int) -> Tensor:
-        return torch.randn(*shape, generator=self.rng, dtype=torch.float64)
+    def set_trial_seeds(self, seeds: list[int]) -> None:
+        """Seed each trial's generator (an env made with ``trial_seeds``)."""
+        if len(seeds) != len(self.rngs):
+            raise ValueError(f"seeds must have one entry per trial ({len(self.rngs)}), got {len(seeds)}")
+        for rng, seed in zip(self.rngs, seeds, strict=True):
+            rng.manual_seed(int(seed))
+
+    def _draw(self, idx: np.ndarray, draw) -> Tensor:
+        """``draw(generator, k)`` for the envs ``idx`` (ascending), each trial's block from its generator."""
+        if len(self.rngs) == 1:
+            return draw(self.rng, len(idx))
+        counts = np.bincount(np.asarray(idx) // (self.n_envs // len(self.rngs)), minlength=len(self.rngs))
+        return torch.cat([draw(rng, int(k)) for rng, k in zip(self.rngs, counts, strict=True)])
+
+    def _randn(self, idx: np.ndarray, *shape: int) -> Tensor:
+        """Standard normal draws ``[len(idx), *shape]`` for the envs ``idx``."""
+        return self._draw(idx, lambda g, k: torch.randn(k, *shape, generator=g, dtype=torch.float64))
 
     # --- what a task says -------------------------------------------------------------------
-    def _launch(self, n: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-        """Ball positions, velocities, spins ``[n, 3]`` at the launch and the camera's noise ``[n]``."""
+    def _launch(self, idx: np.ndarray) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """Ball positions, velocities, spins ``[n, 3]`` at the launch and the camera's noise ``[n]``
+        of the envs ``idx`` (ascending, ``n = len(idx)``; draw with :meth:`_draw`)."""
         raise NotImplementedError
 
     def _prior_velocity(self) -> tuple[Tensor, float]:
@@ -271,7 +303,7 @@ class BallTaskEnv(EnvBase):
     def _measure(self, positions: np.ndarray) -> Tensor:
         """Noisy camera measurements of true positions ``[B, F, 3]``."""
         p = torch.as_tensor(positions, dtype=torch.float64)
-        return p + self.meas_std[:, None, None] * self._randn(*p.shape)
+        return p + self.meas_std[:, None, None] * self._randn(np.arange(p.shape[0]), *p.shape[1:])
 
     def _filter(self, mean: Tensor, cov: Tensor, z: Tensor) -> tuple[list[Tensor], list[Tensor]]:
         """The filter's means and covariances after each camera frame of ``z [B, F, 3]``."""
@@ -319,7 +351,7 @@ class BallTaskEnv(EnvBase):
         stroke_steps = self.latest_start * self.substeps if nstep is None else int(nstep)
         steps = max(stroke_steps, self.launch_check_steps)
         qp, qv = self.ball_sim.qpos, self.ball_sim.qvel
-        pos, vel, spin, self.meas_std = self._launch(n)
+        pos, vel, spin, self.meas_std = self._launch(np.arange(n))
         state = np.tile(self.ball_sim.default_state(), (n, 1))
         state[:, qp.start : qp.start + 3] = pos.numpy()
         state[:, qv] = torch.cat([vel, spin], -1).numpy()
@@ -330,7 +362,7 @@ class BallTaskEnv(EnvBase):
             if not bad.any():
                 break
             idx = np.nonzero(bad)[0]
-            p, v, w, m = self._launch(idx.size)
+            p, v, w, m = self._launch(idx)
             state[idx, qp.start : qp.start + 3] = p.numpy()
             state[idx, qv] = torch.cat([v, w], -1).numpy()
             self.meas_std[torch.as_tensor(idx)] = m

@@ -43,3 +43,43 @@ def test_batched_trials_resume_from_their_checkpoints(tmp_path):
         assert a["history"] == b["history"] and a["eval_return"] == b["eval_return"]
     with pytest.raises(ValueError, match="one configuration"):
         run_trials_batched([cfgs[0], dataclasses.replace(cfgs[1], n_plans=3)], dirs, progress=False)
+
+
+@pytest.mark.parametrize(
+    "task, extra",
+    [
+        ("table_tennis", {"variant": "table_tennis", "n_plans": 2}),  # launches into the net are redrawn
+        ("ball_catching", {"variant": "ball_catching", "n_plans": 3, "replan_mode": "add"}),  # recorded throws
+        ("ball_catching", {"variant": "ball_catching", "n_plans": 2, "replan_mode": "add", "domain": "deploy"}),
+    ],
+)
+def test_mujoco_trials_batched_equal_the_trials_run_alone_bit_for_bit(tmp_path, task, extra):
+    base = TrialConfig(
+        name="batch", task=task, n_iterations=3, n_samples=8, buffer_size=24, checkpoint_every=2, n_eval=8,
+        init_std=0.05, sim_threads=1, **extra,
+    )  # fmt: skip
+    cfgs = [dataclasses.replace(base, seed=s) for s in (3, 4, 5)]
+    alone = [run_trial(c, tmp_path / "alone" / f"seed{c.seed}", progress=False) for c in cfgs]
+    batched = run_trials_batched(cfgs, [tmp_path / "batched" / f"seed{c.seed}" for c in cfgs], progress=False)
+    for a, b, c in zip(alone, batched, cfgs, strict=True):
+        assert a["history"] == b["history"]
+        assert a["eval"] == b["eval"] and a["final_return"] == b["final_return"]
+        ca = torch.load(tmp_path / "alone" / f"seed{c.seed}" / "checkpoint.pt", weights_only=False)
+        cb = torch.load(tmp_path / "batched" / f"seed{c.seed}" / "checkpoint.pt", weights_only=False)
+        for k in ca["policy"]:
+            assert torch.equal(ca["policy"][k], cb["policy"][k]), k
+    # The trials differ (their own seed streams), so equal histories are not one trial copied.
+    assert alone[0]["history"]["mean_return"] != alone[1]["history"]["mean_return"]
+
+
+def test_ball_task_trial_seeds_are_checked():
+    from envs.table_tennis import TableTennisEnv
+
+    with pytest.raises(ValueError, match="equal blocks"):
+        TableTennisEnv(5, 1, trial_seeds=[0, 1], nthread=1)
+    env = TableTennisEnv(4, 1, trial_seeds=[0, 1], nthread=1)
+    with pytest.raises(ValueError, match="set_trial_seeds"):
+        env.set_seed(3)
+    with pytest.raises(ValueError, match="one entry per trial"):
+        env.set_trial_seeds([1, 2, 3])
+    env.close()

@@ -1,9 +1,11 @@
-"""A configuration's trials as one batch: one hole reaching env, one collector, one rollout.
+"""A configuration's trials as one batch: one env, one collector, one rollout.
 
     python trainers/more.py --experiment thesis --workers 2 --batch-trials true
 
 The env simulates ``n_trials x n_samples`` episodes at once (trial-major blocks, each with
-its own generator, :class:`envs.hole_reaching.HoleReachingEnv` ``trial_seeds``), the
+its own generator: ``trial_seeds`` of :class:`envs.hole_reaching.HoleReachingEnv` and of the
+MuJoCo ball tasks, :class:`envs.ball_task.BallTaskEnv`, whose blocks then share
+``mujoco.rollout``'s threads), the
 policy samples every trial's block from that trial's ``ReplanningPolicy`` and generator,
 and :meth:`replan_torch.MORE.step_many` updates every trial from its block: each trial's
 model fit, then all the duals in one vectorised Newton solve. The per-trial work left in
@@ -44,11 +46,14 @@ class TrialBlocks(nn.Module):
         return torch.cat([a for a, _ in out]), torch.cat([lp for _, lp in out])
 
 
+BATCHED_TASKS = ("hole_reaching", "table_tennis", "ball_catching")
+
+
 def batchable(cfg: TrialConfig) -> bool:
-    """Whether a configuration's trials can run as one batch (hole reaching, not transferred, on
-    the env's own context: an encoder per trial, and the raw observations' noise streams, are
-    not batched)."""
-    return cfg.task == "hole_reaching" and not cfg.init_from and cfg.features == "default"
+    """Whether a configuration's trials can run as one batch (hole reaching or a MuJoCo ball
+    task, not transferred, on the env's own context: an encoder per trial, and the raw
+    observations' noise streams, are not batched; gymnasium's vector envs are seeded per env)."""
+    return cfg.task in BATCHED_TASKS and not cfg.init_from and cfg.features == "default"
 
 
 def run_trials_batched(cfgs: list[TrialConfig], out_dirs: list[Path], progress: bool = True) -> list[dict]:
@@ -61,7 +66,8 @@ def run_trials_batched(cfgs: list[TrialConfig], out_dirs: list[Path], progress: 
         raise ValueError("run_trials_batched runs the trials of one configuration: cfgs may differ in seed only")
     if not batchable(cfgs[0]):
         raise ValueError(
-            f"batched trials need task hole_reaching without init_from and features 'default', got {cfgs[0].task!r}"
+            f"batched trials need a task in {BATCHED_TASKS} without init_from and features 'default', "
+            f"got {cfgs[0].task!r}"
         )
     torch.set_num_threads(1)
     cfg0, n = cfgs[0], cfgs[0].n_samples

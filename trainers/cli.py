@@ -103,8 +103,8 @@ def build_parser(experiment: str = "quick") -> argparse.ArgumentParser:
         "--batch-trials",
         default="auto",
         choices=("auto", "true", "false"),
-        help="run a hole reaching configuration's trials as one batch (auto, true: batched; the same numbers "
-        "as trial by trial, trainers/batched.py; false: trial by trial)",
+        help="run a configuration's trials as one batch, the same numbers as trial by trial (trainers/batched.py; "
+        "true: hole reaching and the MuJoCo ball tasks; auto: hole reaching only; false: trial by trial)",
     )
     p.add_argument(
         "--backend",

@@ -64,8 +64,8 @@ def iteration_seed(seed: int, iteration: int) -> int:
 
 def make_env(cfg: TrialConfig, n_envs: int, seed: int, trial_seeds: list[int] | None = None):
     """The configuration's env; the MuJoCo tasks are imported only when asked for, so that
-    hole reaching needs no ``robots`` extra. ``trial_seeds`` (hole reaching only): several
-    trials in one batch (:mod:`trainers.batched`). With a context encoder (``cfg.features``)
+    hole reaching needs no ``robots`` extra. ``trial_seeds`` (hole reaching and the MuJoCo
+    ball tasks): several trials in one batch (:mod:`trainers.batched`). With a context encoder (``cfg.features``)
     the env's own ``context`` is left out: the encoder writes that key instead."""
     env = _make_env(cfg, n_envs, seed, trial_seeds)
     if cfg.features == "default":
@@ -87,6 +87,7 @@ def _make_env(cfg: TrialConfig, n_envs: int, seed: int, trial_seeds: list[int] |
             seed=seed,
             nthread=threads,
             late_start=cfg.late_start,
+            trial_seeds=trial_seeds,
             **env_options(cfg),
         )
     if cfg.task == "ball_catching":
@@ -100,6 +101,7 @@ def _make_env(cfg: TrialConfig, n_envs: int, seed: int, trial_seeds: list[int] |
             seed=seed,
             nthread=threads,
             bound="box" if cfg.bound == "auto" else cfg.bound,
+            trial_seeds=trial_seeds,
         )
     if cfg.task == "gym":
         from envs.gym_replanning import GymReplanningEnv
@@ -396,12 +398,13 @@ def run_experiment(
 ) -> dict:
     """All trials of all configurations, ``workers`` processes side by side; writes the summary.
 
-    ``batch_trials``: ``"auto"`` or ``"true"`` runs each hole reaching configuration's trials
-    as one batch (:mod:`trainers.batched`; the same numbers as trial by trial), ``"false"``
-    trial by trial. ``backend``: ``"local"`` (``workers`` processes) or ``"ray"`` (Ray tasks,
-    :mod:`trainers.ray_backend`; ``address`` a cluster's, else a local Ray of ``workers``
-    CPUs). Holds a lock on ``out`` (a second live run there is refused); the workers
-    die with this process.
+    ``batch_trials``: ``"true"`` runs each configuration's trials as one batch where the task
+    allows (:func:`trainers.batched.batchable`; the same numbers as trial by trial),
+    ``"auto"`` does so for hole reaching only (for the MuJoCo tasks it is an option:
+    ``docs/results/speed.md`` measures both), ``"false"`` runs trial by trial. ``backend``:
+    ``"local"`` (``workers`` processes) or ``"ray"`` (Ray tasks, :mod:`trainers.ray_backend`;
+    ``address`` a cluster's, else a local Ray of ``workers`` CPUs). Holds a lock on ``out``
+    (a second live run there is refused); the workers die with this process.
     """
     if n_trials < 1 or workers < 1:
         raise ValueError(f"n_trials and workers must be >= 1, got {n_trials} and {workers}")
@@ -421,7 +424,7 @@ def run_experiment(
             cfg = dataclasses.replace(cfg, sim_threads=max(1, (os.cpu_count() or 1) // workers))
         tcfgs = [dataclasses.replace(cfg, seed=cfg.seed + trial) for trial in range(n_trials)]
         dirs = [out / cfg.name / f"seed{t.seed}" for t in tcfgs]
-        if batch_trials != "false" and batchable(cfg):
+        if batchable(cfg) and (batch_trials == "true" or (batch_trials == "auto" and cfg.task == "hole_reaching")):
             jobs.append((tcfgs, dirs, workers == 1))
         else:
             jobs += [(t, d, workers == 1) for t, d in zip(tcfgs, dirs, strict=True)]

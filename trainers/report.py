@@ -211,6 +211,7 @@ def hole_reaching_page(run: Path, summary: dict, command: str, note: str, docs: 
     picture = episode_picture(run, summary, docs / "hole_reaching_episode.png")
     variants = list(dict.fromkeys(s["config"]["variant"] for s in summary["configs"].values()))
     any_cfg = next(iter(summary["configs"].values()))["config"]
+    n_trials = next(iter(summary["configs"].values()))["final_return"]["n"]
     hours = full_hours(summary)
     page = [
         "# Hole reaching results (thesis §5.1, §5.2)",
@@ -220,10 +221,9 @@ def hole_reaching_page(run: Path, summary: dict, command: str, note: str, docs: 
         f"    {command}",
         f"    python trainers/report.py {run}",
         "",
-        f"{note}".strip(),
-        "",
-        f"Protocol of this run: {len(summary['configs'])} configurations x {any_cfg['n_iterations']} iterations x "
-        f"{any_cfg['n_samples']} new episodes per "
+        *([note.strip(), ""] if note.strip() else []),
+        f"Protocol of this run: {len(summary['configs'])} configurations x {n_trials} trials x "
+        f"{any_cfg['n_iterations']} iterations x {any_cfg['n_samples']} new episodes per "
         f"iteration, the last {any_cfg['buffer_size']} kept; epsilon {any_cfg['epsilon']}, gamma {any_cfg['gamma']}, "
         f"h0 {any_cfg['h0']}, initial std {any_cfg['init_std']}. Replanning steps are the planning steps after the "
         "first (4 replanning steps = 5 planning steps), spaced uniformly over the 200 control steps. "

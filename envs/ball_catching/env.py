@@ -349,6 +349,7 @@ class BallCatchingEnv(BallTaskEnv):
         nthread: int | None = None,
         bound: str = "box",
         measurement_window: int = 0,
+        trial_seeds: list[int] | None = None,
     ) -> None:
         if bound not in BOUNDS:
             raise ValueError(f"bound must be one of {BOUNDS}, got {bound!r}")
@@ -402,19 +403,24 @@ class BallCatchingEnv(BallTaskEnv):
             goal_bounds=box if bound == "goal" else None,
             brake_at_limits=bound in ("brake", "safe"),
             measurement_window=measurement_window,
+            trial_seeds=trial_seeds,
         )
         self.torque_limit = torch.tensor(wam.torque_limit, dtype=torch.float64)
         # Thesis §5.4: the movement starts when the filtered ball crosses a plane (where the
         # nominal throw is pre_catch before the catch), not at a fixed time after the release.
         self.trigger = (0, task.trigger_x, -1.0)
 
-    def _launch(self, n: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    def _launch(self, idx: np.ndarray) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         sc = self.config.scene
+        n = len(idx)
         if self.throws is not None:
-            rows = self.throws[torch.randint(self.throws.shape[0], (n,), generator=self.rng)]
+            m = self.throws.shape[0]
+            rows = self.throws[self._draw(idx, lambda g, k: torch.randint(m, (k,), generator=g))]
             pos, vel = rows[:, :3], rows[:, 3:]
         else:
-            pos, vel = self.domain.thrower.sample(n, self.rng, air_drag(sc.ball_radius, sc.ball_mass))
+            drag = air_drag(sc.ball_radius, sc.ball_mass)
+            pv = self._draw(idx, lambda g, k: torch.cat(self.domain.thrower.sample(k, g, drag), -1))
+            pos, vel = pv[:, :3], pv[:, 3:]
         spin = torch.zeros(n, 3, dtype=torch.float64)
         return pos, vel, spin, torch.full((n,), self.domain.meas_std, dtype=torch.float64)
 

@@ -205,6 +205,7 @@ class TableTennisEnv(BallTaskEnv):
         nthread: int | None = None,
         late_start: bool = False,
         measurement_window: int = 0,
+        trial_seeds: list[int] | None = None,
     ) -> None:
         self.config = cfg = config or TableTennisConfig()
         self.task = task = prepare(cfg)
@@ -239,6 +240,7 @@ class TableTennisEnv(BallTaskEnv):
             filter_meas_std=cfg.filter_meas_std,
             detection_delay=cfg.detection_delay,
             measurement_window=measurement_window,
+            trial_seeds=trial_seeds,
         )
         self.flight_sim = BatchedMuJoCo(mujoco.MjModel.from_xml_string(task.xml["flight"]), nthread)
         # Launches are checked until well after the nominal ball has passed the net.
@@ -253,13 +255,13 @@ class TableTennisEnv(BallTaskEnv):
         low = (np.abs(x) <= reach) & (z - (sc.table_top + sc.net_height) <= sc.ball_radius)
         return (x[:, -1] > reach) & ~low.any(1)
 
-    def _launch(self, n: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    def _launch(self, idx: np.ndarray) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         cfg = self.config
         lo, hi = cfg.meas_std_range
-        meas_std = lo + (hi - lo) * torch.rand(n, generator=self.rng, dtype=torch.float64)
-        pos = torch.tensor(cfg.cannon_pos, dtype=torch.float64) + cfg.cannon_pos_std * self._randn(n, 3)
-        vel = torch.tensor(cfg.cannon_vel, dtype=torch.float64) + torch.tensor(cfg.cannon_vel_std) * self._randn(n, 3)
-        spin = cfg.cannon_spin_std * self._randn(n, 3)
+        meas_std = lo + (hi - lo) * self._draw(idx, lambda g, k: torch.rand(k, generator=g, dtype=torch.float64))
+        pos = torch.tensor(cfg.cannon_pos, dtype=torch.float64) + cfg.cannon_pos_std * self._randn(idx, 3)
+        vel = torch.tensor(cfg.cannon_vel, dtype=torch.float64) + torch.tensor(cfg.cannon_vel_std) * self._randn(idx, 3)
+        spin = cfg.cannon_spin_std * self._randn(idx, 3)
         return pos, vel, spin, meas_std
 
     def _prior_velocity(self) -> tuple[Tensor, float]:
