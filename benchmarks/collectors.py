@@ -7,8 +7,9 @@ them and sends the new policy to the collectors (``update_policy_weights_``), as
 trainer would with a multi-process collector. Rows: the trainer's ``Collector`` in this
 process (MuJoCo on 1 thread), ``MultiSyncCollector`` with 1 and 2 worker processes (the
 episodes split between them, 1 MuJoCo thread each) and ``Collector(backend="ray",
-num_collectors=k)`` with ``--ray`` (torchrl 0.15's ``RayCollector``; on this machine its
-workers aborted with the table tennis env, so it is opt-in). Prints a markdown table and, with
+num_collectors=k)`` with ``--ray`` (torchrl 0.15's ``RayCollector``, opt-in: it needs the
+``distributed`` extra and starts a local Ray; on a machine loaded by other jobs its workers
+once aborted with the table tennis env, on a quiet one they run). Prints a markdown table and, with
 ``--json PATH``, writes the numbers there (benchmarks/speed.py reads them).
 """
 
@@ -109,7 +110,9 @@ def main(argv=None) -> list[dict]:
                 f"{r['episodes_per_s']:.0f} |"
             )
     if args.json is not None:
-        args.json.write_text(json.dumps({"rows": rows, "load": os.getloadavg()[0], "samples": args.samples}))
+        command = "python benchmarks/collectors.py " + " ".join(argv if argv is not None else sys.argv[1:])
+        record = {"rows": rows, "load": os.getloadavg()[0], "samples": args.samples, "command": command.strip()}
+        args.json.write_text(json.dumps(record))
     return rows
 
 

@@ -1,7 +1,7 @@
 """The speed page, docs/results/speed.md, from measurements made by this script and by commands.
 
     python benchmarks/speed.py --thesis-summary runs/thesis/summary.json \\
-        --thesis-reference OLD_PAGE.md --thesis-page docs/results/hole_reaching.md \\
+        --thesis-reference b9a7cf3:docs/results/hole_reaching.md --thesis-page docs/results/hole_reaching.md \\
         --collectors runs/collectors.json --table-tennis runs/tt_w1/summary.json runs/tt_w2/summary.json
 
 Measured here (one thread): ``MORE.step`` before (``fit="full"``, ``dual_solver="lbfgsb"``,
@@ -28,6 +28,7 @@ import logging
 import math
 import os
 import re
+import subprocess
 import sys
 import tempfile
 import time
@@ -198,6 +199,13 @@ def _seconds_per_trial(markdown: str) -> dict[str, float]:
     return out
 
 
+def _read(spec: str) -> str:
+    """A file, or ``REV:PATH`` of this repository's history (``git show``)."""
+    if Path(spec).exists() or ":" not in spec:
+        return Path(spec).read_text()
+    return subprocess.run(["git", "show", spec], cwd=ROOT, check=True, capture_output=True, text=True).stdout
+
+
 def _thesis_section(args) -> list[str]:
     """The hole reaching thesis protocol: its wall time against the target, each configuration's
     time per trial against the reference page's, and the results table against the reference's."""
@@ -205,19 +213,19 @@ def _thesis_section(args) -> list[str]:
     iterations = next(iter(s["configs"].values()))["config"]["n_iterations"]
     trials = sum(c["final_return"]["n"] for c in s["configs"].values())
     minutes = s["wall_seconds"] / 60 * (1000 / iterations)
-    how = "measured" if iterations == 1000 else f"extrapolated linearly from {iterations} iterations"
+    how = "" if iterations == 1000 else f"; the protocol's 1000 iterations: {minutes:.1f} min, extrapolated linearly"
     met = "met" if minutes <= THESIS_TARGET_MIN else f"missed: {minutes / THESIS_TARGET_MIN:.1f}x the target"
     out = [
         "",
         "## Hole reaching thesis protocol",
         "",
         f"`{s.get('command', '?')}`: {trials} trials x {iterations} iterations, {s['wall_seconds'] / 60:.1f} min "
-        f"wall; the protocol's 1000 iterations: {minutes:.1f} min ({how}). The issue's target: "
+        f"wall{how}. The issue's target: "
         f"{THESIS_TARGET_MIN:.0f} min (its measurement of the code before: {THESIS_BEFORE_MIN} min) - {met}.",
     ]
     if not args.thesis_reference:
         return out
-    old = Path(args.thesis_reference).read_text()
+    old = _read(args.thesis_reference)
     before = _seconds_per_trial(old)
     out += [
         "",
@@ -239,7 +247,7 @@ def _thesis_section(args) -> list[str]:
             f"Results against the reference: the {n} mean ± s.e. cells of `{args.thesis_page}` (written by "
             "`trainers/report.py` from this run) and of the reference page, each cell's difference in combined "
             f"standard errors: largest |z| {max(abs(v) for _, v in z):.2f}, "
-            f"{sum(abs(v) <= 2 for _, v in z)} of {n} within 2 s.e."
+            f"{sum(abs(v) <= 2 for _, v in z)} of {n} within 2 s.e"
             + (
                 ""
                 if not far
@@ -277,19 +285,21 @@ def _table_tennis_section(paths: list[str]) -> list[str]:
         sec = _loop_seconds(s, w)
         per.setdefault((w, "--batch-trials true" in s.get("command", "")), sec)
         out.append(f"| `{s.get('command', '?')}` | {sec:.2f} | {protocol * sec / 3600:.1f} h |")
-    if (1, False) in per and (2, False) in per:
-        speedup = per[(1, False)] / per[(2, False)]
-        efficiency = speedup / 2
+    two = next((s for s in runs if _workers(s) == 2 and "--batch-trials true" not in s.get("command", "")), None)
+    if (1, False) in per and two is not None:
+        one_core = _loop_seconds(two, 1)  # a worker's own time per trial-iteration on one core
         out += [
             "",
-            f"Two workers against one: {speedup:.2f}x. Extrapolated to k Ray workers of one core each, the 2-worker "
-            f"efficiency ({efficiency:.0%}) held, at most 35 tasks (trials) side by side:",
+            f"Two workers against one: {per[(1, False)] / per[(2, False)]:.2f}x (one worker's MuJoCo runs on both "
+            f"cores, two workers' on one each). Extrapolated to k Ray workers of one core each, on machines of "
+            f"their own: a worker's speed in the 2-worker run ({one_core:.2f} s per trial-iteration) held, at most "
+            "35 tasks (trials) side by side:",
             "",
             "| Ray workers | protocol wall time |",
             "|---|---|",
         ]
         for k in (4, 8, 16, 35):
-            out.append(f"| {k} | {protocol * per[(1, False)] / (k * efficiency) / 3600:.1f} h |")
+            out.append(f"| {k} | {protocol * one_core / k / 3600:.1f} h |")
     return out
 
 
@@ -370,7 +380,8 @@ def page(args, core_rows, drift_value, trainer_rows) -> str:
             f"## Table tennis collectors, {c['samples']} episodes per iteration (MORE.step and "
             "update_policy_weights_ in the loop)",
             "",
-            f"`python benchmarks/collectors.py --json ...` (load average {c['load']:.1f} during it).",
+            f"`{c.get('command', 'python benchmarks/collectors.py --json ...')}` (load average {c['load']:.1f} "
+            "at its end).",
             "",
             "| backend | collectors | s / iteration | of which collection | episodes/s |",
             "|---|---|---|---|---|",
@@ -391,7 +402,9 @@ def page(args, core_rows, drift_value, trainer_rows) -> str:
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--thesis-summary", default=None, help="summary.json of a hole reaching thesis run")
-    p.add_argument("--thesis-reference", default=None, help="a hole reaching page of an earlier full run")
+    p.add_argument(
+        "--thesis-reference", default=None, help="a hole reaching page of an earlier full run (a file or REV:PATH)"
+    )
     p.add_argument("--thesis-page", default=None, help="the hole reaching page written from --thesis-summary's run")
     p.add_argument("--collectors", default=None, help="the JSON of benchmarks/collectors.py --json")
     p.add_argument(
