@@ -33,6 +33,7 @@ from replan_torch.robots.wam import N_JOINTS, WAMParams, limit_rate, servo_comma
 
 from .ball_scene import BALL_SENTINEL_Z
 from .mujoco_batch import BatchedMuJoCo, Segment
+from .trial_blocks import TrialBlocks
 
 
 def quintic(p0, v0, p1, v1, duration: float, t: Tensor) -> Tensor:
@@ -61,7 +62,7 @@ def camera_window(z: Tensor, first: int, ends: Tensor, size: int, camera_dt: flo
     return torch.where(valid[..., None], meas, 0.0), torch.where(valid, times, 0.0), valid
 
 
-class BallTaskEnv(EnvBase):
+class BallTaskEnv(TrialBlocks, EnvBase):
     """Base class of the MuJoCo ball tasks (see the module's docstring).
 
     Args:
@@ -173,14 +174,7 @@ class BallTaskEnv(EnvBase):
         self.trajectory: list[dict] = []
         self.rng = torch.Generator()
         self.rng.manual_seed(0 if seed is None else int(seed))
-        self.rngs = [self.rng]
-        if trial_seeds is not None:
-            if len(trial_seeds) < 1 or n_envs % len(trial_seeds):
-                raise ValueError(
-                    f"trial_seeds must split n_envs={n_envs} into equal blocks, got {len(trial_seeds)} seeds"
-                )
-            self.rngs = [torch.Generator() for _ in trial_seeds]
-            self.set_trial_seeds(trial_seeds)
+        self._init_trial_blocks(trial_seeds)
         self._make_specs()
 
     # --- schedule and specs --------------------------------------------------------------------
@@ -254,23 +248,8 @@ class BallTaskEnv(EnvBase):
         }
 
     def _set_seed(self, seed: int | None) -> None:
-        if len(self.rngs) > 1:
-            raise ValueError("an env of several trials is seeded with set_trial_seeds, one seed per trial")
+        self._check_one_trial()
         self.rng.manual_seed(0 if seed is None else int(seed))
-
-    def set_trial_seeds(self, seeds: list[int]) -> None:
-        """Seed each trial's generator (an env made with ``trial_seeds``)."""
-        if len(seeds) != len(self.rngs):
-            raise ValueError(f"seeds must have one entry per trial ({len(self.rngs)}), got {len(seeds)}")
-        for rng, seed in zip(self.rngs, seeds, strict=True):
-            rng.manual_seed(int(seed))
-
-    def _draw(self, idx: np.ndarray, draw) -> Tensor:
-        """``draw(generator, k)`` for the envs ``idx`` (ascending), each trial's block from its generator."""
-        if len(self.rngs) == 1:
-            return draw(self.rng, len(idx))
-        counts = np.bincount(np.asarray(idx) // (self.n_envs // len(self.rngs)), minlength=len(self.rngs))
-        return torch.cat([draw(rng, int(k)) for rng, k in zip(self.rngs, counts, strict=True)])
 
     def _randn(self, idx: np.ndarray, *shape: int) -> Tensor:
         """Standard normal draws ``[len(idx), *shape]`` for the envs ``idx``."""

@@ -52,6 +52,8 @@ from replan_torch.dmp import DMP
 from replan_torch.encoders import radial_basis
 from replan_torch.safe_dmp import SafeDMP
 
+from .trial_blocks import TrialBlocks
+
 VARIANTS = ("static", "perturbed", "partial")
 # Ways to keep the replanned movement near the first plan (thesis §6; see HoleReachingEnv).
 BOUNDS = ("none", "goal", "box", "safe")
@@ -130,7 +132,7 @@ def plan_times(n_plans: int, n_steps: int) -> list[int]:
     return [round(k * n_steps / n_plans) for k in range(n_plans)] + [n_steps]
 
 
-class HoleReachingEnv(EnvBase):
+class HoleReachingEnv(TrialBlocks, EnvBase):
     """Batched hole reaching, one TorchRL step per planning segment.
 
     Args:
@@ -208,17 +210,11 @@ class HoleReachingEnv(EnvBase):
         self.obs_rng, self.measure_rng = torch.Generator(), torch.Generator()
         self.rngs = [self.rng]
         self._set_seed(seed)
-        if trial_seeds is not None:
-            if scan:
-                # The scan's and the measured hole's noise have one stream for the batch: a trial's
-                # would differ from the same trial run alone. Batched trials are for the env's own context.
-                raise ValueError("trial_seeds (batched trials) is not supported with a scan; run the trials alone")
-            if len(trial_seeds) < 1 or n_envs % len(trial_seeds):
-                raise ValueError(
-                    f"trial_seeds must split n_envs={n_envs} into equal blocks, got {len(trial_seeds)} seeds"
-                )
-            self.rngs = [torch.Generator() for _ in trial_seeds]
-            self.set_trial_seeds(trial_seeds)
+        if trial_seeds is not None and scan:
+            # The scan's and the measured hole's noise have one stream for the batch: a trial's
+            # would differ from the same trial run alone. Batched trials are for the env's own context.
+            raise ValueError("trial_seeds (batched trials) is not supported with a scan; run the trials alone")
+        self._init_trial_blocks(trial_seeds)
         self._make_specs()
         self._alloc()
 
@@ -254,25 +250,10 @@ class HoleReachingEnv(EnvBase):
         self.last_qdd = torch.zeros(n, 3, dtype=f)
 
     def _set_seed(self, seed: int | None) -> None:
-        if len(self.rngs) > 1:
-            raise ValueError("an env of several trials is seeded with set_trial_seeds, one seed per trial")
+        self._check_one_trial()
         self.rng.manual_seed(0 if seed is None else int(seed))
         self.obs_rng.manual_seed((0 if seed is None else int(seed)) + 0x5EED)
         self.measure_rng.manual_seed((0 if seed is None else int(seed)) + 0x5EED + 1)
-
-    def set_trial_seeds(self, seeds: list[int]) -> None:
-        """Seed each trial's generator (an env made with ``trial_seeds``)."""
-        if len(seeds) != len(self.rngs):
-            raise ValueError(f"seeds must have one entry per trial ({len(self.rngs)}), got {len(seeds)}")
-        for rng, seed in zip(self.rngs, seeds, strict=True):
-            rng.manual_seed(int(seed))
-
-    def _draw(self, idx: Tensor, draw) -> Tensor:
-        """``draw(generator, k)`` for the envs ``idx`` (ascending), each trial's block from its generator."""
-        if len(self.rngs) == 1:
-            return draw(self.rng, idx.numel())
-        counts = torch.bincount(idx // (self.n_envs // len(self.rngs)), minlength=len(self.rngs)).tolist()
-        return torch.cat([draw(rng, k) for rng, k in zip(self.rngs, counts, strict=True)])
 
     def _uniform(self, idx: Tensor, low: float, high: float) -> Tensor:
         return low + (high - low) * self._draw(idx, lambda g, k: torch.rand(k, generator=g, dtype=self.sim_dtype))
