@@ -7,13 +7,16 @@ The target is the final return of ``table_tennis/nonstationary-r2`` on the commi
 read from that page, as ``benchmarks/hole_reaching_options.py`` does for hole reaching.
 Each MORE option set of ``trainers/configs.py`` (``--more-options``) runs the same
 configuration for half the page's iterations (the issue's bound: 50 %); the thesis's MORE
-is the page's own run. Trials resume from their checkpoints under ``--runs``.
+is the page's own run (``--reference-run``, made by the command on
+``docs/results/table_tennis.md``; its mean curve). Trials resume from their checkpoints
+under ``--runs``.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import logging
 import math
 import re
@@ -52,6 +55,9 @@ def main(argv=None) -> None:
     p.add_argument("--sets", nargs="+", default=sets, choices=sets)
     p.add_argument("--runs", type=Path, default=ROOT / "runs" / "tt_options")
     p.add_argument("--out", type=Path, default=ROOT / "docs" / "results")
+    p.add_argument(
+        "--reference-run", type=Path, default=ROOT / "runs" / "tt", help="the committed page's run (its summary.json)"
+    )
     args = p.parse_args(argv)
     logging.getLogger("torchrl").setLevel(logging.WARNING)
     target, page_iterations = page_target(ROOT / "docs" / "results" / "table_tennis.md")
@@ -89,6 +95,15 @@ def main(argv=None) -> None:
         "mean ± s.e. | return rate of the mean policy (100 balls) | policy entropy at the end | wall s / trial |",
         "|---|---|---|---|---|---|---|",
     ]
+    ref = args.reference_run / "summary.json"
+    if ref.exists():  # the thesis's MORE: the page's own run, its mean curve over the 7 trials
+        curve = json.loads(ref.read_text())["configs"][CONFIG]["curve_mean"]
+        lines.append(
+            f"| thesis (the page's run, `{args.reference_run.name}`: its mean curve over 7 trials) | "
+            f"{len(curve)} (its final return is the target) | | "
+            f"at iteration {n_iter}: {np.mean(curve[n_iter - 10 : n_iter]):.3f}; at {len(curve)}: "
+            f"{np.mean(curve[-10:]):.3f} | | | |"
+        )
     for name, results in rows.items():
         its = [iterations_to(r["history"]["mean_return"], target) for r in results]
         final = np.array([r["final_return"] for r in results])
