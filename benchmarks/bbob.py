@@ -179,6 +179,40 @@ def _fmt(x: float) -> str:
     return "∞" if not math.isfinite(x) else f"{x:.0f}"
 
 
+def _coverage(args, dims_c: list[int], dims_n: list[int]) -> str:
+    """What ran, and what of F1-F24 in d = 5, 10, 20 did not."""
+    uni_only = [d for d in dims_c if d not in args.multimodal_dims]
+    all_dims = [d for d in dims_c if d in args.multimodal_dims]
+    parts = []
+    if all_dims:
+        parts.append(f"{_fids(args.functions)} in d = {', '.join(map(str, all_dims))}")
+    if uni_only:
+        uni = [f for f in args.functions if f in UNIMODAL]
+        parts.append(f"the unimodal {_fids(uni)} in d = {', '.join(map(str, uni_only))}")
+    text = "Noiseless: " + "; ".join(parts) + "."
+    if dims_n:
+        text += (
+            f" With additive Gaussian noise of std {args.noise} on every evaluation: {_fids(args.noisy_functions)} "
+            f"in d = {', '.join(map(str, dims_n))}."
+        )
+    ran = {(f, d) for d in dims_c for f in args.functions if f in UNIMODAL or d in args.multimodal_dims}
+    missing = sorted({(d, f) for d in (5, 10, 20) for f in range(1, 25)} - {(d, f) for f, d in ran})
+    if missing:
+        by_dim = {d: [f for dd, f in missing if dd == d] for d in (5, 10, 20)}
+        text += " Not run: " + "; ".join(f"{_fids(fs)} in d = {d}" for d, fs in by_dim.items() if fs) + "."
+    return text
+
+
+def _lq_cost(runs: list[dict]) -> str:
+    """lq-CMA-ES's CPU milliseconds per evaluation by dimension, from the runs."""
+    out = []
+    for d in sorted({r["dim"] for r in runs if r["alg"] == "lq-CMA-ES"}):
+        rs = [r for r in runs if r["alg"] == "lq-CMA-ES" and r["dim"] == d]
+        evals = sum(r["trace"][-1][0] for r in rs)
+        out.append(f"d = {d}: {1e3 * sum(r['cpu_s'] for r in rs) / max(evals, 1):.1f} ms")
+    return ", ".join(out) or "none ran"
+
+
 def write_page(runs: list, out: Path, command: str, args) -> None:
     import matplotlib
 
@@ -223,17 +257,15 @@ def write_page(runs: list, out: Path, command: str, args) -> None:
         "## Protocol",
         "",
         f"- Functions of pycma's `cma.bbobbenchmarks` (the BBOB noiseless suite), instances "
-        f"{', '.join(map(str, args.instances))}. Noiseless: {_fids(args.functions)} in d = "
-        f"{', '.join(map(str, args.multimodal_dims))}; the unimodal {_fids(UNIMODAL)} in d = "
-        f"{', '.join(str(d) for d in dims_c if d not in args.multimodal_dims)}. With additive Gaussian noise of "
-        f"std {args.noise} on every evaluation: {_fids(args.noisy_functions)} in d = {', '.join(map(str, dims_n))}. "
-        "The rest of F1-F24 did not fit the time this run had (about 20 minutes of a shared 2-core machine).",
+        f"{', '.join(map(str, args.instances))}. {_coverage(args, dims_c, dims_n)}",
         f"- Budget {args.budget_per_dim} x d evaluations per run; every algorithm starts from the same "
         "x0 ~ U[-4, 4]^d (seeded per function, dimension and instance) with sigma0 = 2; a run stops at "
         "precision 1e-8. MORE's runtime counts its whole last population; CMA-ES's the evaluation that hit.",
-        f"- {', '.join(args.restricted) or 'No algorithm'} ran only noiseless on the unimodal functions in d = "
-        f"{args.dims[0]} "
-        "(the time this run had).",
+        *(
+            [f"- {', '.join(args.restricted)} ran only noiseless on the unimodal functions in d = {args.dims[0]}."]
+            if args.restricted
+            else []
+        ),
         "- Noiseless: the best evaluated precision f(x) - f_opt (COCO's measure). Noisy: the noise-free "
         "precision of the search distribution's mean (the recommendation), after each update.",
         "- MORE: `replan_torch.blackbox.MOREOptimizer` (a `ReplanningPolicy` with no context and one "
@@ -242,8 +274,8 @@ def write_page(runs: list, out: Path, command: str, args) -> None:
         *[f"  - {a}: `{MORE_SETS[a]}`" for a in more_sets],
         "- CMA-ES: pycma `CMAEvolutionStrategy` with its defaults. lq-CMA-ES: the same with "
         "`cma.fitness_models.SurrogatePopulation` and the model optimum injected, as in pycma's docs; "
-        f"run in d = {', '.join(map(str, args.lq_dims))} only (its pure-Python model costs ~10 ms per "
-        "evaluation in d = 10).",
+        f"run in d = {', '.join(map(str, args.lq_dims))} only (`--lq-dims`; its pure-Python model's CPU per "
+        f"evaluation in these runs: {_lq_cost(runs)}).",
         "- Runtime-to-target ECDF: for the 51 targets 1e2 .. 1e-8 (COCO's), the share of "
         "(function, instance, target) triples reached within the evaluations on the x axis.",
         f"- CPU seconds of the whole run: {', '.join(f'{a} {cpu[a]:.0f}' for a in algs)} "
@@ -382,7 +414,7 @@ def main(argv=None) -> None:
     p.add_argument("--instances", type=int, nargs="+", default=[1, 2, 3])
     p.add_argument("--budget-per-dim", type=int, default=500)
     p.add_argument("--lq-dims", type=int, nargs="*", default=[5],
-                   help="dimensions lq-CMA-ES runs in (pure Python, ~10 ms per evaluation in d = 10)")  # fmt: skip
+                   help="dimensions lq-CMA-ES runs in (its model is pure Python: the page gives its cost)")  # fmt: skip
     p.add_argument("--noise", type=float, default=0.1, help="std of the additive Gaussian noise")
     p.add_argument("--algorithms", nargs="+", default=ALGORITHMS, choices=ALGORITHMS)
     p.add_argument("--noisy-algorithms", nargs="+", default=[*MORE_SETS, "CMA-ES"], choices=ALGORITHMS)

@@ -10,18 +10,15 @@ from trainers.configs import TrialConfig
 from trainers.more import run_trial
 
 
-@pytest.mark.parametrize("variant, n_plans, stationary", [("perturbed", 3, False), ("partial", 2, True)])
-def test_batched_trials_equal_the_trials_run_alone_bit_for_bit(tmp_path, variant, n_plans, stationary):
-    base = TrialConfig(
-        name="batch", variant=variant, n_plans=n_plans, stationary=stationary, n_iterations=6, n_samples=12,
-        buffer_size=40, checkpoint_every=4, n_eval=20,
-    )  # fmt: skip
+def _assert_batched_equals_alone(tmp_path, base: TrialConfig, eval_key: str) -> None:
+    """Three trials of ``base`` run alone and as one batch: histories, evaluations, checkpointed
+    policies and CSV metrics equal."""
     cfgs = [dataclasses.replace(base, seed=s) for s in (3, 4, 5)]
     alone = [run_trial(c, tmp_path / "alone" / f"seed{c.seed}", progress=False) for c in cfgs]
     batched = run_trials_batched(cfgs, [tmp_path / "batched" / f"seed{c.seed}" for c in cfgs], progress=False)
     for a, b, c in zip(alone, batched, cfgs, strict=True):
         assert a["history"] == b["history"]
-        assert a["eval_return"] == b["eval_return"] and a["final_return"] == b["final_return"]
+        assert a[eval_key] == b[eval_key] and a["final_return"] == b["final_return"]
         ca = torch.load(tmp_path / "alone" / f"seed{c.seed}" / "checkpoint.pt", weights_only=False)
         cb = torch.load(tmp_path / "batched" / f"seed{c.seed}" / "checkpoint.pt", weights_only=False)
         for k in ca["policy"]:
@@ -30,6 +27,17 @@ def test_batched_trials_equal_the_trials_run_alone_bit_for_bit(tmp_path, variant
         assert (tmp_path / "alone" / f"seed{c.seed}" / csv).read_text() == (
             tmp_path / "batched" / f"seed{c.seed}" / csv
         ).read_text()
+    # The trials differ (their own seed streams), so equal histories are not one trial copied.
+    assert alone[0]["history"]["mean_return"] != alone[1]["history"]["mean_return"]
+
+
+@pytest.mark.parametrize("variant, n_plans, stationary", [("perturbed", 3, False), ("partial", 2, True)])
+def test_batched_trials_equal_the_trials_run_alone_bit_for_bit(tmp_path, variant, n_plans, stationary):
+    base = TrialConfig(
+        name="batch", variant=variant, n_plans=n_plans, stationary=stationary, n_iterations=6, n_samples=12,
+        buffer_size=40, checkpoint_every=4, n_eval=20,
+    )  # fmt: skip
+    _assert_batched_equals_alone(tmp_path, base, "eval_return")
 
 
 def test_batched_trials_resume_from_their_checkpoints(tmp_path):
@@ -58,18 +66,7 @@ def test_mujoco_trials_batched_equal_the_trials_run_alone_bit_for_bit(tmp_path, 
         name="batch", task=task, n_iterations=3, n_samples=8, buffer_size=24, checkpoint_every=2, n_eval=8,
         init_std=0.05, sim_threads=1, **extra,
     )  # fmt: skip
-    cfgs = [dataclasses.replace(base, seed=s) for s in (3, 4, 5)]
-    alone = [run_trial(c, tmp_path / "alone" / f"seed{c.seed}", progress=False) for c in cfgs]
-    batched = run_trials_batched(cfgs, [tmp_path / "batched" / f"seed{c.seed}" for c in cfgs], progress=False)
-    for a, b, c in zip(alone, batched, cfgs, strict=True):
-        assert a["history"] == b["history"]
-        assert a["eval"] == b["eval"] and a["final_return"] == b["final_return"]
-        ca = torch.load(tmp_path / "alone" / f"seed{c.seed}" / "checkpoint.pt", weights_only=False)
-        cb = torch.load(tmp_path / "batched" / f"seed{c.seed}" / "checkpoint.pt", weights_only=False)
-        for k in ca["policy"]:
-            assert torch.equal(ca["policy"][k], cb["policy"][k]), k
-    # The trials differ (their own seed streams), so equal histories are not one trial copied.
-    assert alone[0]["history"]["mean_return"] != alone[1]["history"]["mean_return"]
+    _assert_batched_equals_alone(tmp_path, base, "eval")
 
 
 def test_ball_task_trial_seeds_are_checked():
