@@ -33,7 +33,7 @@ from replan_torch.robots.wam import N_JOINTS, WAMParams, limit_rate, servo_comma
 
 from .ball_scene import BALL_SENTINEL_Z
 from .mujoco_batch import BatchedMuJoCo, Segment
-from .trial_blocks import TrialBlocks
+from .trial_generators import TrialGenerators
 
 
 def quintic(p0, v0, p1, v1, duration: float, t: Tensor) -> Tensor:
@@ -62,7 +62,7 @@ def camera_window(z: Tensor, first: int, ends: Tensor, size: int, camera_dt: flo
     return torch.where(valid[..., None], meas, 0.0), torch.where(valid, times, 0.0), valid
 
 
-class BallTaskEnv(TrialBlocks, EnvBase):
+class BallTaskEnv(TrialGenerators, EnvBase):
     """Base class of the MuJoCo ball tasks (see the module's docstring).
 
     Args:
@@ -174,7 +174,7 @@ class BallTaskEnv(TrialBlocks, EnvBase):
         self.trajectory: list[dict] = []
         self.rng = torch.Generator()
         self.rng.manual_seed(0 if seed is None else int(seed))
-        self._init_trial_blocks(trial_seeds)
+        self._init_trial_generators(trial_seeds)
         self._make_specs()
 
     # --- schedule and specs --------------------------------------------------------------------

@@ -52,7 +52,7 @@ from replan_torch.dmp import DMP
 from replan_torch.encoders import radial_basis
 from replan_torch.safe_dmp import SafeDMP
 
-from .trial_blocks import TrialBlocks
+from .trial_generators import TrialGenerators
 
 VARIANTS = ("static", "perturbed", "partial")
 # Ways to keep the replanned movement near the first plan (thesis §6; see HoleReachingEnv).
@@ -132,7 +132,7 @@ def plan_times(n_plans: int, n_steps: int) -> list[int]:
     return [round(k * n_steps / n_plans) for k in range(n_plans)] + [n_steps]
 
 
-class HoleReachingEnv(TrialBlocks, EnvBase):
+class HoleReachingEnv(TrialGenerators, EnvBase):
     """Batched hole reaching, one TorchRL step per planning segment.
 
     Args:
@@ -214,7 +214,7 @@ class HoleReachingEnv(TrialBlocks, EnvBase):
             # The scan's and the measured hole's noise have one stream for the batch: a trial's
             # would differ from the same trial run alone. Batched trials are for the env's own context.
             raise ValueError("trial_seeds (batched trials) is not supported with a scan; run the trials alone")
-        self._init_trial_blocks(trial_seeds)
+        self._init_trial_generators(trial_seeds)
         self._make_specs()
         self._alloc()
 

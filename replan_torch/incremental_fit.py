@@ -44,10 +44,6 @@ from replan_torch.reward_model import QuadraticRewardModel
 _BLAS = ThreadpoolController()
 
 
-def _blas_threads():
-    return _BLAS.limit(limits=1, user_api="blas")
-
-
 class Coordinates:
     """A whitening of the policy space: ``u = L^-1 (theta - K c - b)``, ``z = (c - m) / s``,
     per block; ``gain [nb, dt, dc]``, ``bias [nb, dt]``, ``tril [nb, dt, dt]``,
@@ -206,7 +202,7 @@ class IncrementalFit:
 
     def push(self, slots: Tensor, theta: Tensor, context: Tensor, filled: int) -> None:
         """Account for episodes written to ``slots``; ``filled``: slots in use before the write."""
-        with _blas_threads():
+        with _BLAS.limit(limits=1, user_api="blas"):
             self._push(slots, theta, context, filled)
 
     def _push(self, slots: Tensor, theta: Tensor, context: Tensor, filled: int) -> None:
@@ -232,7 +228,7 @@ class IncrementalFit:
     ) -> Tensor:
         """Fit ``model`` to the buffer (``theta, context`` in slot order, targets ``y``) in the
         coordinates ``coords``, project ``Rtt`` to eigenvalues ``<= max_eigenvalue``; returns R^2."""
-        with _blas_threads():
+        with _BLAS.limit(limits=1, user_api="blas"):
             return self._fit(coords, theta, context, y, max_eigenvalue)
 
     def _fit(self, coords, theta, context, y, max_eigenvalue) -> Tensor:

@@ -388,8 +388,7 @@ class MORE:
         ``mean_return`` (of this batch), ``n_buffer`` and ``solved`` (False: the policy
         was kept, see ``message``).
         """
-        pending = self._store_and_prepare(batch)
-        return self._finish(pending, pending.dual.solve(self._warm, method=self.dual_solver))
+        return self._finish(self._store_and_prepare(batch))
 
     @staticmethod
     def step_many(mores: list[MORE], batches: list[TensorDictBase]) -> list[TensorDict]:
@@ -400,16 +399,14 @@ class MORE:
         Each MORE's result equals its own :meth:`step` on its batch bit for bit: the batched
         Newton iteration is row-wise (converged rows are held), and a dual it does not solve
         gets the same L-BFGS-B fallback as in :meth:`WhitenedDual.solve`
-        (tests/test_batched_trials.py).
+        (tests/test_more.py, tests/test_batched_trials.py).
         """
         if len(mores) != len(batches):
             raise ValueError(f"need one batch per MORE, got {len(batches)} batches for {len(mores)} MOREs")
         pending = [m._store_and_prepare(b) for m, b in zip(mores, batches, strict=True)]
         batched = all(m.dual_solver == "newton" for m in mores) and len({p.dual.n for p in pending}) == 1
         if not batched:  # different sizes or the L-BFGS-B solver: one solve each
-            return [
-                m._finish(p, p.dual.solve(m._warm, method=m.dual_solver)) for m, p in zip(mores, pending, strict=True)
-            ]
+            return [m._finish(p) for m, p in zip(mores, pending, strict=True)]
         sols = WhitenedDual.solve_many([p.dual for p in pending], [m._warm for m in mores])
         sols = [sol if sol.success else p.dual.solve(m._warm, method="lbfgsb")
                 for m, p, sol in zip(mores, pending, sols, strict=True)]  # fmt: skip
@@ -430,8 +427,7 @@ class MORE:
 
     def update(self, context: Tensor, theta: Tensor, returns: Tensor) -> TensorDict:
         """One MORE update from episodes ``context [N, rho, dc]``, ``theta [N, rho, dt]``, ``returns [N]``."""
-        pending = self._prepare(context, theta, returns)
-        return self._finish(pending, pending.dual.solve(self._warm, method=self.dual_solver))
+        return self._finish(self._prepare(context, theta, returns))
 
     @torch.no_grad()
     def _prepare(self, context: Tensor, theta: Tensor, returns: Tensor, _buffer: bool = False) -> _Pending:
@@ -498,9 +494,12 @@ class MORE:
         return _Pending(dual, mean_dual, sol_mean, gain, bias, tril, c_mean, c_std, z_mean, beta, r2, {})
 
     @torch.no_grad()
-    def _finish(self, pending: _Pending, sol) -> TensorDict:
-        """The rest of an update from the dual's first solution ``sol`` (from ``self._warm``):
-        retries from other starts if it failed, the new policy, the diagnostics."""
+    def _finish(self, pending: _Pending, sol=None) -> TensorDict:
+        """The rest of an update from the dual's first solution ``sol`` from ``self._warm``
+        (``None``: solved here): retries from other starts if it failed, the new policy, the
+        diagnostics."""
+        if sol is None:
+            sol = pending.dual.solve(self._warm, method=self.dual_solver)
         g = self.policy.module
         dual, mean_dual, sol_mean = pending.dual, pending.mean_dual, pending.sol_mean
         gain, bias, tril, c_mean, c_std = pending.gain, pending.bias, pending.tril, pending.c_mean, pending.c_std

@@ -14,14 +14,14 @@ import torch
 from torch import Tensor
 
 
-class TrialBlocks:
+class TrialGenerators:
     """Mixin of :class:`envs.hole_reaching.HoleReachingEnv` and :class:`envs.ball_task.BallTaskEnv`:
     ``self.rng`` (the single trial's generator) and ``self.n_envs`` must be set first."""
 
     rng: torch.Generator
     n_envs: int
 
-    def _init_trial_blocks(self, trial_seeds: list[int] | None) -> None:
+    def _init_trial_generators(self, trial_seeds: list[int] | None) -> None:
         self.rngs = [self.rng]
         if trial_seeds is None:
             return
