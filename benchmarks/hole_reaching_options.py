@@ -49,6 +49,11 @@ def entropy_at(results: list[dict], iteration: int) -> float:
     return float(np.mean([r["history"]["entropy"][iteration - 1] for r in results]))
 
 
+def stderr(x: np.ndarray) -> float:
+    """Standard error of the mean over trials (NaN for one trial)."""
+    return x.std(ddof=1) / math.sqrt(len(x)) if len(x) > 1 else math.nan
+
+
 def iterations_to(curve: list[float], target: float, window: int = 10) -> float:
     c = np.asarray(curve)
     for i in range(len(c)):
@@ -105,11 +110,10 @@ def main(argv=None) -> None:
         its = [iterations_to(r["history"]["mean_return"], target) for r in results]
         final = np.array([r["final_return"] for r in results])
         at500 = np.array([np.mean(r["history"]["mean_return"][490:500]) for r in results])
-        se = lambda x: x.std(ddof=1) / math.sqrt(len(x)) if len(x) > 1 else math.nan  # noqa: E731
         lines.append(
             f"| {name} | {n_iter} | {', '.join('never' if not math.isfinite(i) else f'{i:.0f}' for i in its)} | "
             f"{'never' if not math.isfinite(np.median(its)) else f'{np.median(its):.0f}'} | "
-            f"{final.mean():.2f} ± {se(final):.2f} | {at500.mean():.2f} ± {se(at500):.2f} | "
+            f"{final.mean():.2f} ± {stderr(final):.2f} | {at500.mean():.2f} ± {stderr(at500):.2f} | "
             f"{entropy_at(results, 100):.0f} / {entropy_at(results, 500):.0f} | "
             f"{np.mean([r['wall'] for r in results]):.0f} |"
         )

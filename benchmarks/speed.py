@@ -160,16 +160,21 @@ def _loop_seconds(summary: dict, workers: int) -> float:
     return sum(walls) / (trials * iterations) / workers
 
 
-def page_cells(markdown: str) -> dict[tuple[str, str, int], tuple[float, float]]:
-    """The ``mean ± s.e.`` cells of a results page: ``(section, row label, column) -> (mean, se)``
-    (the tables of ``trainers/report.py``; the two tables of a section have different columns)."""
-    cells, section = {}, ""
+def _table_rows(markdown: str):
+    """``(section, cells)`` of every table row of a results page, under its ``## `` section."""
+    section = ""
     for line in markdown.splitlines():
         if line.startswith("## "):
             section = line[3:].strip()
-        if not line.startswith("|"):
-            continue
-        parts = [c.strip() for c in line.strip("|").split("|")]
+        elif line.startswith("|"):
+            yield section, [c.strip() for c in line.strip("|").split("|")]
+
+
+def page_cells(markdown: str) -> dict[tuple[str, str, int], tuple[float, float]]:
+    """The ``mean ± s.e.`` cells of a results page: ``(section, row label, column) -> (mean, se)``
+    (the tables of ``trainers/report.py``; the two tables of a section have different columns)."""
+    cells = {}
+    for section, parts in _table_rows(markdown):
         for col, cell in enumerate(parts[1:], 1):
             m = re.fullmatch(r"(-?[\d.]+) ± ([\d.]+)", cell)
             if m:
@@ -187,15 +192,12 @@ def compare_pages(old: str, new: str) -> tuple[int, list[tuple[tuple, float]]]:
 
 def _seconds_per_trial(markdown: str) -> dict[str, float]:
     """The ``s / trial`` column of a hole reaching page's mean-policy tables: ``(section, name) -> s``."""
-    out, section, col = {}, "", None
-    for line in markdown.splitlines():
-        if line.startswith("## "):
-            section, col = line[3:].strip(), None
-        parts = [c.strip() for c in line.strip("|").split("|")] if line.startswith("|") else []
+    out, col = {}, {}
+    for section, parts in _table_rows(markdown):
         if "s / trial" in parts:
-            col = parts.index("s / trial")
-        elif col is not None and len(parts) > col and re.fullmatch(r"[\d.]+", parts[col]):
-            out[f"{section}/{parts[0]}"] = float(parts[col])
+            col[section] = parts.index("s / trial")
+        elif section in col and len(parts) > col[section] and re.fullmatch(r"[\d.]+", parts[col[section]]):
+            out[f"{section}/{parts[0]}"] = float(parts[col[section]])
     return out
 
 
@@ -267,11 +269,15 @@ def _workers(summary: dict) -> int:
 def _table_tennis_section(paths: list[str]) -> list[str]:
     """The table tennis thesis protocol's time from short runs' summary.json (their commands say
     the workers and whether the trials were batched), extrapolated to k Ray workers."""
-    protocol = 5 * 7 * 1000  # table_tennis_thesis: 5 configurations x 7 trials x 1000 iterations
+    from trainers.configs import experiments
+
+    exp = experiments()["table_tennis_thesis"]
+    shape = (len(exp.configs), exp.n_trials, exp.configs[0].n_iterations)
+    protocol = math.prod(shape)
     runs = [json.loads(Path(p).read_text()) for p in paths]
     out = [
         "",
-        "## Table tennis thesis protocol (5 configurations x 7 trials x 1000 iterations)",
+        "## Table tennis thesis protocol ({} configurations x {} trials x {} iterations)".format(*shape),
         "",
         "From the trials' loop times in each run's summary.json (set-up and the final evaluation left out), "
         "times the protocol's trial-iterations.",
@@ -285,20 +291,19 @@ def _table_tennis_section(paths: list[str]) -> list[str]:
         sec = _loop_seconds(s, w)
         per.setdefault((w, "--batch-trials true" in s.get("command", "")), sec)
         out.append(f"| `{s.get('command', '?')}` | {sec:.2f} | {protocol * sec / 3600:.1f} h |")
-    two = next((s for s in runs if _workers(s) == 2 and "--batch-trials true" not in s.get("command", "")), None)
-    if (1, False) in per and two is not None:
-        one_core = _loop_seconds(two, 1)  # a worker's own time per trial-iteration on one core
+    if (1, False) in per and (2, False) in per:
+        one_core = 2 * per[(2, False)]  # a worker's own time per trial-iteration on one core
         out += [
             "",
             f"Two workers against one: {per[(1, False)] / per[(2, False)]:.2f}x (one worker's MuJoCo runs on both "
             f"cores, two workers' on one each). Extrapolated to k Ray workers of one core each, on machines of "
             f"their own: a worker's speed in the 2-worker run ({one_core:.2f} s per trial-iteration) held, at most "
-            "35 tasks (trials) side by side:",
+            f"{exp.n_trials * len(exp.configs)} tasks (trials) side by side:",
             "",
             "| Ray workers | protocol wall time |",
             "|---|---|",
         ]
-        for k in (4, 8, 16, 35):
+        for k in (4, 8, 16, exp.n_trials * len(exp.configs)):
             out.append(f"| {k} | {protocol * one_core / k / 3600:.1f} h |")
     return out
 

@@ -28,7 +28,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from hole_reaching_options import entropy_at, iterations_to  # noqa: E402
+from hole_reaching_options import entropy_at, iterations_to, stderr  # noqa: E402
 
 from trainers.configs import MORE_OPTION_SETS, experiments  # noqa: E402
 from trainers.more import run_trial  # noqa: E402
@@ -61,7 +61,8 @@ def main(argv=None) -> None:
     args = p.parse_args(argv)
     logging.getLogger("torchrl").setLevel(logging.WARNING)
     target, page_iterations = page_target(ROOT / "docs" / "results" / "table_tennis.md")
-    base = next(c for c in experiments()["table_tennis"].configs if c.name == CONFIG)
+    page_exp = experiments()["table_tennis"]
+    base = next(c for c in page_exp.configs if c.name == CONFIG)
     n_iter = page_iterations // 2
     rows = {}
     for name in args.sets:
@@ -74,7 +75,6 @@ def main(argv=None) -> None:
         rows[name] = results
 
     command = "python benchmarks/table_tennis_options.py " + " ".join(argv if argv is not None else sys.argv[1:])
-    se = lambda x: x.std(ddof=1) / math.sqrt(len(x)) if len(x) > 1 else math.nan  # noqa: E731
     lines = [
         "# Table tennis: iterations to the committed return with MORE's option sets",
         "",
@@ -86,8 +86,8 @@ def main(argv=None) -> None:
         f"the last {base.buffer_size} kept, epsilon {base.epsilon}, initial std {base.init_std}), {args.trials} "
         f"trials (seeds 0..{args.trials - 1}), {n_iter} iterations each: half of the {page_iterations} of the "
         f"committed page's run. Target: that configuration's final return **{target}** on "
-        "[table_tennis.md](table_tennis.md) (the thesis's MORE, 7 trials). Iterations to the target: the first "
-        "iteration at which the mean sampled return of the last 10 iterations reaches it.",
+        f"[table_tennis.md](table_tennis.md) (the thesis's MORE, {page_exp.n_trials} trials). Iterations to the "
+        "target: the first iteration at which the mean sampled return of the last 10 iterations reaches it.",
         "",
         *[f"- {name}: `{MORE_OPTION_SETS[name]}`" for name in rows],
         "",
@@ -97,9 +97,11 @@ def main(argv=None) -> None:
     ]
     ref = args.reference_run / "summary.json"
     if ref.exists():  # the thesis's MORE: the page's own run, its mean curve over the 7 trials
-        curve = json.loads(ref.read_text())["configs"][CONFIG]["curve_mean"]
+        reference = json.loads(ref.read_text())["configs"][CONFIG]
+        curve = reference["curve_mean"]
         lines.append(
-            f"| thesis (the page's run, `{args.reference_run.name}`: its mean curve over 7 trials) | "
+            f"| thesis (the page's run, `{args.reference_run.name}`: its mean curve over "
+            f"{reference['final_return']['n']} trials) | "
             f"{len(curve)} (its final return is the target) | | "
             f"at iteration {n_iter}: {np.mean(curve[n_iter - 10 : n_iter]):.3f}; at {len(curve)}: "
             f"{np.mean(curve[-10:]):.3f} | | | |"
@@ -111,8 +113,8 @@ def main(argv=None) -> None:
         med = float(np.median(its))
         lines.append(
             f"| {name} | {', '.join('never' if not math.isfinite(i) else f'{i:.0f}' for i in its)} | "
-            f"{'never' if not math.isfinite(med) else f'{med:.0f}'} | {final.mean():.3f} ± {se(final):.3f} | "
-            f"{rate.mean():.3f} ± {se(rate):.3f} | {entropy_at(results, n_iter):.1f} | "
+            f"{'never' if not math.isfinite(med) else f'{med:.0f}'} | {final.mean():.3f} ± {stderr(final):.3f} | "
+            f"{rate.mean():.3f} ± {stderr(rate):.3f} | {entropy_at(results, n_iter):.1f} | "
             f"{np.mean([r['wall'] for r in results]):.0f} |"
         )
     goal = f"Target of the issue: the committed return within {n_iter} iterations (50 %) in the median trial."

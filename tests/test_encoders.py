@@ -138,20 +138,26 @@ def test_the_version_follows_the_parameters():
     )
 
 
-def test_encoder_and_policy_run_under_a_collector():
-    env = HoleReachingEnv(n_envs=8, n_plans=4, seed=0, scan=16)
-    enc = LearnedEncoder.mlp("scan", 16, 3, seed=0)
-    policy = _policy(env)
+def _one_collector_batch(env, module):
+    """One batch of ``env``'s ``n_envs`` whole episodes from a TorchRL Collector running ``module``."""
     collector = Collector(
         env,
-        TensorDictSequential(enc, policy),
-        frames_per_batch=8 * 4,
+        module,
+        frames_per_batch=env.n_envs * env.n_plans,
         total_frames=-1,
         reset_at_each_iter=True,
         auto_register_policy_transforms=False,
     )
     batch = next(iter(collector))
     collector.shutdown()
+    return batch
+
+
+def test_encoder_and_policy_run_under_a_collector():
+    env = HoleReachingEnv(n_envs=8, n_plans=4, seed=0, scan=16)
+    enc = LearnedEncoder.mlp("scan", 16, 3, seed=0)
+    policy = _policy(env)
+    batch = _one_collector_batch(env, TensorDictSequential(enc, policy))
     assert batch.shape == (8, 4)
     with torch.no_grad():
         assert torch.allclose(batch["context"], enc.encode(batch["scan"]), atol=1e-6)
@@ -162,16 +168,7 @@ def test_an_encoder_of_another_size_writes_its_own_key_under_a_collector():
     env = HoleReachingEnv(n_envs=8, n_plans=4, seed=0, scan=16)  # the env's own context has 3 features
     enc = LearnedEncoder.mlp("scan", 16, 5, seed=0, out_key="features")
     policy = ReplanningPolicy(5, 12, 4, init_mean=env.config.initial_params(), context_key="features")
-    collector = Collector(
-        env,
-        TensorDictSequential(enc, policy),
-        frames_per_batch=8 * 4,
-        total_frames=-1,
-        reset_at_each_iter=True,
-        auto_register_policy_transforms=False,
-    )
-    batch = next(iter(collector))
-    collector.shutdown()
+    batch = _one_collector_batch(env, TensorDictSequential(enc, policy))
     assert batch["features"].shape == (8, 4, 5) and batch["context"].shape == (8, 4, 3)
     more = MORE(policy, encoder=enc, buffer_size=50)
     more.step(batch)
