@@ -12,3 +12,6 @@ ALL_OPTIONS = dict(
     model_structure="auto",
     model_prior=0.1,
 )
+# The same with CAS-MORE's step-size control instead of the library's path.
+CAS = dict(PATH, entropy_control="cas")
+ALL_OPTIONS_CAS = dict(ALL_OPTIONS, entropy_control="cas")

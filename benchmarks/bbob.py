@@ -28,7 +28,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from _more_sets import ALL_OPTIONS, PATH, THESIS  # noqa: E402
+from _more_sets import ALL_OPTIONS, ALL_OPTIONS_CAS, CAS, PATH, THESIS  # noqa: E402
 
 from replan_torch.blackbox import MOREOptimizer  # noqa: E402
 
@@ -41,8 +41,9 @@ UNIMODAL = (1, 2, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14)
 # definitions, not tested separately here).
 WHY = {
     5: "F5 (linear slope) is solved once the mean reaches the boundary: each MORE update moves the mean by at "
-    "most sqrt(2 epsilon) standard deviations and the path raises the entropy only gradually (capped at half "
-    "the covariance KL budget per update), while CMA-ES's step size grows geometrically.",
+    "most sqrt(2 epsilon) standard deviations and the path raises the entropy by at most 1 nat per update "
+    "(path_max_change: a factor e^(1/d) on the step size), while CMA-ES's step size can double within a few "
+    "generations.",
     6: "F6 (attractive sector) is 100 times steeper on one side of the optimum in every coordinate: a "
     "quadratic model, symmetric by construction, puts its optimum on the wrong side, and the mean overshoots.",
     7: "F7 (step ellipsoid) is piecewise constant: a least squares quadratic sees plateaus, and ranks tie.",
@@ -51,7 +52,13 @@ WHY = {
     13: "F13 (sharp ridge) is not differentiable along the ridge: the quadratic model fits the cone poorly.",
 }
 
-MORE_SETS = {"MORE thesis": THESIS, "MORE path": PATH, "MORE all options": ALL_OPTIONS}
+MORE_SETS = {
+    "MORE thesis": THESIS,
+    "MORE path": PATH,
+    "MORE all options": ALL_OPTIONS,
+    "MORE cas": CAS,
+    "MORE all options, cas": ALL_OPTIONS_CAS,
+}
 ALGORITHMS = [*MORE_SETS, "CMA-ES", "lq-CMA-ES"]
 
 
@@ -97,6 +104,9 @@ def run_cma(f, x0, sigma0, budget, noise, rng, seed, lq: bool) -> list:
         X = es.ask()
         es.tell(X, surrogate(X) if lq else [fitness(x) for x in X])
         if lq:
+            # CMA-ES counts a whole population per tell; the surrogate evaluated only some of it. Count the
+            # true evaluations, as pycma's fmin2 does with a surrogate, or maxfevals stops the run early.
+            es.countevals = state["n"]
             es.inject([surrogate.model.xopt])
         if noise > 0:
             prec = float(f(np.asarray(es.mean)[None])[0])
@@ -272,10 +282,11 @@ def write_page(runs: list, out: Path, command: str, args) -> None:
         "planning step, updated by `replan_torch.MORE`), 4 + floor(3 ln d) samples per update (CMA-ES's "
         "population size), the last 1.5 x (1 + d (d + 3) / 2) samples kept for the model fit.",
         *[f"  - {a}: `{MORE_SETS[a]}`" for a in more_sets],
-        "- CMA-ES: pycma `CMAEvolutionStrategy` with its defaults. lq-CMA-ES: the same with "
-        "`cma.fitness_models.SurrogatePopulation` and the model optimum injected, as in pycma's docs; "
-        f"run in d = {', '.join(map(str, args.lq_dims))} only (`--lq-dims`; its pure-Python model's CPU per "
-        f"evaluation in these runs: {_lq_cost(runs)}).",
+        "- CMA-ES: pycma `CMAEvolutionStrategy` with its defaults, no restarts (a run also ends at CMA-ES's "
+        "own termination criteria). lq-CMA-ES: the same with `cma.fitness_models.SurrogatePopulation` and "
+        "the model optimum injected, as in pycma's docs, its budget counted in true evaluations (as pycma's "
+        f"`fmin2` counts them with a surrogate); run in d = {', '.join(map(str, args.lq_dims))} (`--lq-dims`; "
+        f"its pure-Python model's CPU per evaluation in these runs: {_lq_cost(runs)}).",
         "- Runtime-to-target ECDF: for the 51 targets 1e2 .. 1e-8 (COCO's), the share of "
         "(function, instance, target) triples reached within the evaluations on the x axis.",
         f"- CPU seconds of the whole run: {', '.join(f'{a} {cpu[a]:.0f}' for a in algs)} "

@@ -26,7 +26,7 @@ from torch import Tensor
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from _more_sets import ALL_OPTIONS, PATH, THESIS  # noqa: E402
+from _more_sets import ALL_OPTIONS, ALL_OPTIONS_CAS, CAS, PATH, THESIS  # noqa: E402
 
 from replan_torch import MORE, ReplanningPolicy  # noqa: E402
 
@@ -37,6 +37,8 @@ SETS = {
     "split": dict(epsilon_mean=0.5, epsilon_cov=0.1, gamma=0.99, h0=-300.0),
     "path": PATH,
     "all options": ALL_OPTIONS,
+    "cas": CAS,
+    "all options, cas": ALL_OPTIONS_CAS,
 }
 TARGETS = {"quadratic": 1e-6, "rastrigin": 0.1}  # Rastrigin: below 0.1, the global basin
 

@@ -137,11 +137,27 @@ def main(argv=None) -> None:
         ref = entropy_at(rows["thesis"][1], 100)
         for name, (_, results) in rows.items():
             if name != "thesis" and entropy_at(results, 100) < ref - 20:
+                drop = (entropy_at(results, 1) - entropy_at(results, 100)) / 99
+                if MORE_OPTION_SETS[name]["entropy_control"] == "path":
+                    cause = (
+                        f"it falls by {drop:.1f} nats per update: the path's entropy bound lies below the entropy "
+                        "whenever the mean's steps are shorter than random ones, and the KL-bounded covariance "
+                        "step goes down to it"
+                    )
+                elif drop > 1.0:
+                    # CAS-MORE's path changes the entropy by at most 1 nat per update (MORE's
+                    # path_max_change): the rest of the fall is the covariance's own KL-bounded step.
+                    cause = (
+                        f"it falls by {drop:.1f} nats per update, more than the path's largest change (1 nat): "
+                        "without an entropy bound the covariance takes its whole KL-bounded step"
+                    )
+                else:
+                    cause = f"it falls by {drop:.1f} nats per update: the path reads the mean's steps as short"
                 lines.append(
                     f"- {name}: its policy entropy at iteration 100 is {entropy_at(results, 100):.0f} against the "
                     f"thesis schedule's {ref:.0f} (500: {entropy_at(results, 500):.0f} vs "
-                    f"{entropy_at(rows['thesis'][1], 500):.0f}): the evolution path shrinks the search distribution "
-                    "long before the return is reached, and the return stalls (premature convergence)."
+                    f"{entropy_at(rows['thesis'][1], 500):.0f}); {cause}. The search distribution shrinks long "
+                    "before the return is reached, and the return stalls (premature convergence)."
                 )
     (args.out / "hole_reaching_options.md").write_text("\n".join(lines) + "\n")
 

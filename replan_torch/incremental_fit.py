@@ -34,7 +34,7 @@ from scipy.linalg.lapack import dpotrf
 from threadpoolctl import ThreadpoolController
 from torch import Tensor
 
-from replan_torch.reward_model import QuadraticRewardModel
+from replan_torch.reward_model import QuadraticRewardModel, project_negative_definite
 
 # NumPy's BLAS (OpenBLAS) ignores torch.set_num_threads: with its default threads and the
 # cores busy (trials side by side) each small product costs thread hand-offs. One thread,
@@ -275,8 +275,7 @@ class IncrementalFit:
         """The coefficients with Rtt projected to eigenvalues <= max_eigenvalue, the others 0."""
         m = self.model
         m._set(torch.from_numpy(coef))
-        lam, vecs = torch.linalg.eigh(m.matrices().Rtt)
-        Rtt = vecs @ torch.diag_embed(lam.clamp_max(max_eigenvalue)) @ vecs.transpose(-1, -2)
+        Rtt = project_negative_definite(m.matrices().Rtt, max_eigenvalue)
         out = np.zeros_like(coef)
         out[self.tt] = m._vech_coefficients(Rtt).numpy()
         return out

@@ -25,6 +25,10 @@ from replan_torch.reward_model import QuadraticRewardModel, _solve_psd
 # From this many model features on, fit="auto" keeps the Gram matrix incrementally.
 INCREMENTAL_FEATURES = 256
 
+# The entropy bound of a "path" update, this far below the current entropy: never active
+# (its multiplier stays 0), so the covariance step is bounded by the KL alone.
+_NO_ENTROPY_BOUND = 1e4
+
 
 @dataclass
 class _Pending:
@@ -39,6 +43,7 @@ class _Pending:
     c_mean: Tensor
     c_std: Tensor
     z_mean: Tensor
+    z_second: Tensor
     beta: float
     r2: Tensor
     extra: dict  # diagnostics of the step around the update (mean_return, n_buffer)
@@ -65,12 +70,17 @@ class MORE:
         epsilon_mean, epsilon_cov: separate KL bounds for the mean part and the covariance
             part of the update (give both or neither; with them ``epsilon`` is unused).
             See "Options" below.
-        entropy_control: ``"schedule"`` (the thesis's ``beta = gamma (H - h0) + h0``) or
-            ``"path"`` (an evolution path of the mean's steps sets ``beta``; ``gamma`` and
-            ``h0`` are then unused).
-        path_rate, path_damping: the path's cumulation rate ``c`` in ``(0, 1]`` and damping
-            ``> 0``; ``None``: ``c = 4 / (m + 4)`` and ``1 + c``, ``m`` the number of policy
+        entropy_control: ``"schedule"`` (the thesis's ``beta = gamma (H - h0) + h0``),
+            ``"path"`` (an evolution path of the mean's steps sets ``beta``) or ``"cas"``
+            (CAS-MORE's step-size control: no entropy bound in the update, an evolution path
+            then rescales the covariance); with either path ``gamma`` and ``h0`` are unused.
+        path_rate: the path's cumulation rate ``c`` in ``(0, 1]``; ``None``: ``4 / (m + 4)``
+            for ``"path"``, ``1 / (2 + m^0.7)`` for ``"cas"``, ``m`` the number of policy
             dimensions the bounds count.
+        path_damping: ``"path"``'s damping ``> 0`` (``None``: ``1 + c``).
+        path_correlation, path_max_change: ``"cas"``'s correlation ``rho`` in ``[0, 1)`` of
+            the steps that count as neutral (default 0.25) and its largest entropy change
+            per update in nats (default 1).
         return_transform: ``"standardise"`` (mean 0, std 1), ``"rank"`` (standardised ranks,
             ties averaged) or ``"robust"`` (median 0, MAD-based scale 1, the bad tail clipped
             at ``-3``) before the model fit.
@@ -110,9 +120,10 @@ class MORE:
     collected again.
 
     Options (Hüttenrauch & Neumann, "Robust Black-Box Optimization for Stochastic Search
-    and Episodic Reinforcement Learning", JMLR 25, 2024, "CAS-MORE"). The paper could not be
-    read while writing this; the equations are derived here and are meant to follow its
-    ideas, not its numbered equations:
+    and Episodic Reinforcement Learning", JMLR 25, 2024, "CAS-MORE"). The paper itself
+    could not be read while writing this; the equations are derived here, and ``"cas"``
+    follows the authors' public implementation (github.com/ALRhub/cas-more,
+    ``cas_more_algo.py``), read for its rules, not copied:
 
     * Split bounds. ``KL(N(mu, S) || N(mu0, S0))`` is the sum of a mean part
       ``1/2 (mu - mu0)' S0^-1 (mu - mu0)`` and a covariance part
@@ -123,27 +134,45 @@ class MORE:
       the other from the same model: the mean (``K, b``) with the covariance held, by a 1-D
       root search on its multiplier, and the covariance with the mean held and the entropy
       bound, by the same 2-D dual with the mean term removed.
-    * Evolution path. After every update the shift of the mean at the average context,
-      in the coordinates whitened by the symmetric square root of the old covariance and
-      divided by its largest possible length ``sqrt(2 epsilon_mean)`` (``epsilon`` without
-      split bounds), is cumulated as in CMA-ES's step-size adaptation,
-      ``p <- (1 - c) p + sqrt(c (2 - c)) delta``. The next entropy bound is
-      ``beta = H(pi) + m (c / damping) (|p| / E|N(0, I_m)| m^-1/2 - 1)``: above the current
-      entropy when the steps keep one direction at full length (a slope), below it when
-      they are short or cancel (near an optimum). The increase is capped at the isotropic
-      growth that uses half the covariance KL budget, so the bounds stay feasible.
+    * Evolution path (``"path"``, this library's reading of the paper's idea). After every
+      update the shift of the mean at the average context, in the coordinates whitened by
+      the symmetric square root of the old covariance and divided by its largest possible
+      length ``sqrt(2 epsilon_mean)`` (``epsilon`` without split bounds), is cumulated as in
+      CMA-ES's step-size adaptation, ``p <- (1 - c) p + sqrt(c (2 - c)) delta``. The next
+      entropy bound is ``beta = H(pi) + m (c / damping) (|p| / E|N(0, I_m)| m^-1/2 - 1)``:
+      above the current entropy when the steps keep one direction at full length (a
+      slope), below it when they are short or cancel (near an optimum). The increase is
+      capped at the isotropic growth that uses half the covariance KL budget, so the
+      bounds stay feasible.
+    * CAS-MORE's step-size control (``"cas"``, the rules of the authors' implementation).
+      The update's covariance step has no entropy bound, only the KL bound. The mean's step
+      (of the mean function, see below for contexts), in the same units, is cumulated as
+      above, and the path's length compared with the reference ``L`` that the same
+      recursion gives for full-length steps at angle ``(1 - rho) pi / 2`` to the path
+      (``rho = 0.25``: steps from a mostly reused buffer are correlated, so uncorrelated
+      steps, CMA-ES's neutral case, would read as short). The new covariance is then scaled
+      so that the entropy changes by ``|p| / L - 1`` nats, clipped to ``+-1``. The scaling
+      adds ``~ change^2 / m`` to the update's KL (the authors' implementation accepts the
+      same). Defaults as theirs: ``c = 1 / (2 + m^0.7)``.
     * Robust fit. Rank or median/MAD normalisation of the returns (the update is then
       invariant to any increasing, or any increasing affine, transform of the returns);
-      the least squares pulled towards the previous model (the paper uses a recursive
-      least squares estimate; this is its batch, one-step-memory analogue); the model's
-      complexity grown from diagonal to full as the buffer fills.
+      the least squares pulled towards the previous model (the authors' implementation
+      instead pulls it, with a ridge weight of 1e-8, towards a fixed isotropic concave
+      model, and clips the standardised returns at +-3 repeatedly while their kurtosis
+      exceeds 0.55); the model's complexity grown from diagonal to full as the buffer
+      fills (theirs: linear, diagonal, full).
 
     The paper's algorithm is non-contextual. Here every part carries over unchanged in
     form: the KL parts are expectations over the buffer's contexts (``K`` moves with the
     mean), a non-stationary policy sums them over its planning steps and a stationary
-    one pools its steps' contexts, as for the joint bound; the path follows the stacked
+    one pools its steps' contexts, as for the joint bound. ``"path"`` follows the stacked
     mean (all blocks) at the average context, so context-dependent changes of ``K`` do not
-    feed it.
+    feed it; ``"cas"`` follows the step of the stacked mean function: its value at the
+    average context and its slope ``K`` along the principal axes of the buffer's contexts,
+    scaled by their standard deviations, so that a full-length step is 1 as without
+    contexts (with the value alone, the changes of ``K`` that use most of a contextual
+    update's mean budget read as short steps, and the entropy collapsed before the optimum
+    was found: ``tests/test_more_options.py``).
 
     Examples:
         >>> policy = ReplanningPolicy(context_dim=0, param_dim=2, init_mean=torch.ones(2))
@@ -188,6 +217,8 @@ class MORE:
         entropy_control: str = "schedule",
         path_rate: float | None = None,
         path_damping: float | None = None,
+        path_correlation: float = 0.25,
+        path_max_change: float = 1.0,
         return_transform: str = "standardise",
         model_structure: str = "full",
         model_prior: float = 0.0,
@@ -229,7 +260,7 @@ class MORE:
             if value is not None and not (math.isfinite(float(value)) and value > 0):
                 raise ValueError(f"{name} must be a finite number > 0, got {value}")
         choices = {
-            "entropy_control": (entropy_control, ("schedule", "path")),
+            "entropy_control": (entropy_control, ("schedule", "path", "cas")),
             "return_transform": (return_transform, ("standardise", "rank", "robust")),
             "model_structure": (model_structure, ("full", "diagonal", "auto")),
             "fit": (fit, ("auto", "incremental", "full")),
@@ -239,12 +270,17 @@ class MORE:
             if value not in allowed:
                 raise ValueError(f"{name} must be one of {allowed}, got {value!r}")
         m = g.n_blocks * g.param_dim
-        path_rate = 4.0 / (m + 4.0) if path_rate is None else path_rate
+        if path_rate is None:
+            path_rate = 1.0 / (2.0 + m**0.7) if entropy_control == "cas" else 4.0 / (m + 4.0)
         path_damping = 1.0 + path_rate if path_damping is None else path_damping
         if not (math.isfinite(float(path_rate)) and 0 < path_rate <= 1):
             raise ValueError(f"path_rate must lie in (0, 1], got {path_rate}")
         if not (math.isfinite(float(path_damping)) and path_damping > 0):
             raise ValueError(f"path_damping must be a finite number > 0, got {path_damping}")
+        if not (math.isfinite(float(path_correlation)) and 0 <= path_correlation < 1):
+            raise ValueError(f"path_correlation must lie in [0, 1), got {path_correlation}")
+        if not (math.isfinite(float(path_max_change)) and path_max_change > 0):
+            raise ValueError(f"path_max_change must be a finite number > 0, got {path_max_change}")
         if not (math.isfinite(float(model_prior)) and model_prior >= 0):
             raise ValueError(f"model_prior must be a finite number >= 0, got {model_prior}")
         if isinstance(refit_every, bool) or int(refit_every) != refit_every or refit_every < 1:
@@ -255,12 +291,15 @@ class MORE:
         self.entropy_control, self.return_transform = entropy_control, return_transform
         self.model_structure, self.model_prior = model_structure, float(model_prior)
         self.path_rate, self.path_damping = float(path_rate), float(path_damping)
+        self.path_correlation, self.path_max_change = float(path_correlation), float(path_max_change)
         self.buffer = ReplayBuffer(storage=LazyTensorStorage(self.buffer_size))
         if encoder is not None and getattr(encoder, "context_dim", g.context_dim) != g.context_dim:
             raise ValueError(f"encoder.context_dim = {encoder.context_dim} differs from the policy's {g.context_dim}")
         self.encoder = encoder
         self._encoded_with = None if encoder is None else encoder.fingerprint()  # the buffer's features
-        self._path = torch.zeros(m, dtype=torch.float64)
+        # "cas" follows the mean function (value and slope), "path" the mean at the average context.
+        self._path = torch.zeros(m * (1 + g.context_dim) if entropy_control == "cas" else m, dtype=torch.float64)
+        self._path_reference = 0.0  # the neutral path length after the same steps
         self._prior: dict | None = None  # the last fit and the coordinates it was made in
         self.tensor_keys = self._AcceptedKeys()
         if encoder is not None:  # the features the policy read are the encoder's output
@@ -479,6 +518,9 @@ class MORE:
         h_old = float(g.entropy())
         if self.entropy_control == "path":
             beta = self._path_entropy_bound(h_old)
+        elif self.entropy_control == "cas":
+            # No entropy bound: the covariance takes its KL-bounded step, the path rescales it after.
+            beta = h_old - _NO_ENTROPY_BOUND
         else:
             beta = self.gamma * (h_old - self.h0) + self.h0
         eps = self.epsilon_cov if self.split else self.epsilon
@@ -491,7 +533,7 @@ class MORE:
             dual = mean_dual.covariance_part(self.epsilon_cov, beta - float(log_det_l))
         else:
             mean_dual = sol_mean = None
-        return _Pending(dual, mean_dual, sol_mean, gain, bias, tril, c_mean, c_std, z_mean, beta, r2, {})
+        return _Pending(dual, mean_dual, sol_mean, gain, bias, tril, c_mean, c_std, z_mean, z_second, beta, r2, {})
 
     @torch.no_grad()
     def _finish(self, pending: _Pending, sol=None) -> TensorDict:
@@ -541,10 +583,15 @@ class MORE:
                 if self.entropy_control == "path":
                     step_u = (gain_u @ z_mean.unsqueeze(-1)).squeeze(-1) + bias_u
                     self._cumulate_path(tril, step_u)
+                elif self.entropy_control == "cas":
+                    self._cumulate_cas_path(tril, gain_u, bias_u, z_mean, pending.z_second)
+                    beta = self._rescale_by_path()
             else:
                 solved, message = False, "new policy not finite or not positive definite; kept the old one"
         else:
             message = f"dual not solved ({message}); kept the old policy"
+        if self.entropy_control == "cas" and not solved:
+            beta = float(g.entropy())  # no rescale: the entropy stays
         return TensorDict(
             eta=torch.tensor(sol.eta, dtype=torch.float64),
             omega=torch.tensor(sol.omega, dtype=torch.float64),
@@ -616,15 +663,47 @@ class MORE:
 
     def _cumulate_path(self, tril: Tensor, step_u: Tensor) -> None:
         """Add the mean's step (whitened by the old policy's Cholesky factor ``tril``) to the path."""
-        # Re-express the step with the symmetric root S^-1/2 of the old covariance: its frame
-        # does not turn with the Cholesky factor's arbitrary rotation from one update to the next.
+        step = self._symmetric_frame(tril, step_u.unsqueeze(-1)).reshape(-1)
+        c = self.path_rate
+        self._path = (1.0 - c) * self._path + math.sqrt(c * (2.0 - c)) * step
+
+    def _symmetric_frame(self, tril: Tensor, step_u: Tensor) -> Tensor:
+        """Whitened steps ``[n_blocks, d, k]`` re-expressed with the symmetric root S^-1/2 of the
+        old covariance, in units of the largest mean step ``sqrt(2 epsilon_mean)``."""
+        # The frame then does not turn with the Cholesky factor's arbitrary rotation from one
+        # update to the next.
         cov = tril @ tril.transpose(-1, -2)
         lam, vecs = torch.linalg.eigh(cov)
         root_inv = vecs @ torch.diag_embed(lam.rsqrt()) @ vecs.transpose(-1, -2)
-        step = (root_inv @ tril @ step_u.unsqueeze(-1)).reshape(-1)
-        step = step / math.sqrt(2.0 * (self.epsilon_mean if self.split else self.epsilon))
+        return (root_inv @ tril @ step_u) / math.sqrt(2.0 * (self.epsilon_mean if self.split else self.epsilon))
+
+    def _cumulate_cas_path(self, tril, gain_u, bias_u, z_mean, z_second) -> None:
+        """Add the mean function's step (whitened by the old policy's Cholesky factor ``tril``)
+        to the path, and the neutral steps' to the reference length."""
+        # The step of the mean function c -> K c + b over the buffer's contexts: its value at
+        # the average context and its slope along the contexts' principal axes. Its squared
+        # length is twice the mean part of the KL, so a full step is 1 with or without contexts.
+        z_cov = z_second - z_mean.unsqueeze(-1) * z_mean.unsqueeze(-2)
+        lam_z, vecs_z = torch.linalg.eigh(z_cov)
+        slope_u = gain_u @ vecs_z * lam_z.clamp_min(0.0).sqrt().unsqueeze(-2)
+        step_u = torch.cat([((gain_u @ z_mean.unsqueeze(-1)).squeeze(-1) + bias_u).unsqueeze(-1), slope_u], -1)
+        step = self._symmetric_frame(tril, step_u).reshape(-1)
         c = self.path_rate
-        self._path = (1.0 - c) * self._path + math.sqrt(c * (2.0 - c)) * step
+        a = c * (2.0 - c)
+        self._path = (1.0 - c) * self._path + math.sqrt(a) * step
+        # The same recursion for full-length steps at angle (1 - rho) pi / 2 to the path so far.
+        L, cos = self._path_reference, math.cos((1.0 - self.path_correlation) * math.pi / 2.0)
+        self._path_reference = math.sqrt((1.0 - c) ** 2 * L**2 + a + 2.0 * (1.0 - c) * math.sqrt(a) * L * cos)
+
+    @torch.no_grad()
+    def _rescale_by_path(self) -> float:
+        """Scale the new covariance so that the entropy changes by ``|p| / L - 1`` nats (clipped
+        to ``path_max_change``); returns the entropy it set."""
+        g = self.policy.module
+        change = float(self._path.norm()) / self._path_reference - 1.0
+        change = max(-self.path_max_change, min(self.path_max_change, change))
+        g.scale_tril.mul_(math.exp(change / (g.n_blocks * g.param_dim)))
+        return float(g.entropy())
 
     # --- checkpointing ---------------------------------------------------------------------
     def state_dict(self) -> dict:
@@ -639,6 +718,7 @@ class MORE:
             "model": self.model.state_dict(),
             "hyper": (self.epsilon, self.gamma, self.h0, self.buffer_size),
             "path": self._path.clone(),
+            "path_reference": self._path_reference,
             "encoded_with": self._encoded_with,
             "prior": None if self._prior is None else {k: v.clone() if torch.is_tensor(v) else v
                                                        for k, v in self._prior.items()},
@@ -655,12 +735,15 @@ class MORE:
         self.model.load_state_dict(state["model"])
         # Checkpoints from before the options carry neither: a fresh path and no prior.
         path = state.get("path")
+        if path is not None and path.shape != self._path.shape and self.entropy_control == "schedule":
+            path = None  # unused by the schedule (a "cas" run's path is longer with contexts)
         if path is not None and path.shape != self._path.shape:
             raise ValueError(
                 f"checkpoint has an evolution path of shape {tuple(path.shape)}, "
                 f"this MORE needs {tuple(self._path.shape)}"
             )
         self._path = torch.zeros_like(self._path) if path is None else path.clone().to(torch.float64)
+        self._path_reference = float(state.get("path_reference", 0.0))
         self._prior = state.get("prior")
         if self.encoder is not None:
             self._encoded_with = state.get("encoded_with")

@@ -27,6 +27,17 @@ class RewardMatrices(NamedTuple):
     r0: Tensor  # []
 
 
+def project_negative_definite(Rtt: Tensor, max_eigenvalue: float) -> Tensor:
+    """``Rtt [..., d, d]`` with its eigenvalues clamped to ``<= max_eigenvalue`` (< 0).
+
+    Also to ``<= -1e-10 |lambda|_max`` of each matrix: rebuilt from its eigenvalues, the matrix
+    carries float64 roundoff of ~1e-16 |lambda|_max per entry, which turns an absolute -1e-8
+    positive once the curvatures span ~1e8 (seen on BBOB's F23)."""
+    lam, vecs = torch.linalg.eigh(Rtt)
+    cap = torch.clamp_max(-1e-10 * lam.abs().amax(-1, keepdim=True), max_eigenvalue)
+    return vecs @ torch.diag_embed(torch.minimum(lam, cap)) @ vecs.transpose(-1, -2)
+
+
 class QuadraticRewardModel(nn.Module):
     """A ``torch.nn.Linear`` over quadratic features of ``(theta_k, c_k)``, float64.
 
@@ -165,8 +176,7 @@ class QuadraticRewardModel(nn.Module):
             coef[free] = _solve_psd(gram[free][:, free] + torch.diag(penalty[free]), rhs[free])
         if max_eigenvalue is not None:
             self._set(coef)
-            lam, vecs = torch.linalg.eigh(self.matrices().Rtt)
-            Rtt = vecs @ torch.diag_embed(lam.clamp_max(max_eigenvalue)) @ vecs.transpose(-1, -2)
+            Rtt = project_negative_definite(self.matrices().Rtt, max_eigenvalue)
             tt = torch.cat([torch.zeros(1, dtype=torch.bool), self._tt_mask.repeat(self.n_blocks)])
             coef = torch.zeros_like(coef)
             coef[tt] = self._vech_coefficients(Rtt)

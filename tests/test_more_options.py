@@ -122,6 +122,68 @@ def test_evolution_path_covers_the_stacked_non_stationary_policy():
     torch.testing.assert_close(policy.bias, a0, atol=1e-2, rtol=0)
 
 
+def test_cas_path_raises_the_entropy_on_a_slope_and_lowers_it_at_an_optimum():
+    dt = 4
+    slope = torch.tensor([1.0, -2.0, 0.5, 1.0], dtype=F64)
+    policy = ReplanningPolicy(0, dt, init_mean=torch.zeros(dt), init_std=0.1)
+    more = MORE(policy, epsilon=0.2, entropy_control="cas", buffer_size=100)
+    c = 1.0 / (2.0 + dt**0.7)  # the default rate
+    assert more.path_rate == pytest.approx(c)
+    h_start = float(policy.entropy())
+    changes = []
+    for it in range(30):
+        h_old = float(policy.entropy())
+        info = more.step(_linear_batch(policy, slope, 40))
+        assert bool(info["solved"]), info["message"]
+        assert float(info["entropy"]) == pytest.approx(float(info["beta"]), abs=1e-9)  # the entropy the path set
+        changes.append(float(info["entropy"]) - h_old)
+        if it == 0:  # one full-length step: reference sqrt(c (2 - c)), the path as long or shorter
+            assert more._path_reference == pytest.approx(math.sqrt(c * (2 - c)), rel=1e-12)
+            assert float(more._path.norm()) <= more._path_reference + 1e-12
+    # The reference converges to the fixed point of its recursion (steps at angle 3/8 pi).
+    a, cos = c * (2 - c), math.cos(0.375 * math.pi)
+    fixed = ((1 - c) * cos + math.sqrt((1 - c) ** 2 * cos**2 + a)) / math.sqrt(a)
+    assert more._path_reference == pytest.approx(fixed, rel=1e-2)
+    # On a slope the steps keep one direction: the path outgrows the reference, the entropy rises.
+    assert float(more._path.norm()) > more._path_reference
+    assert min(changes[5:]) > 0.05
+    assert max(changes) <= 1.0 + 1e-9  # path_max_change; MORE's own covariance step only shrinks here
+    assert float(policy.entropy()) > h_start + 3.0  # sigma grew by more than e^(3/4)
+    # The thesis's schedule lets the entropy fall on the same slope.
+    ref = ReplanningPolicy(0, dt, init_mean=torch.zeros(dt), init_std=0.1)
+    ref_more = MORE(ref, epsilon=0.2, gamma=0.99, buffer_size=100)
+    for _ in range(30):
+        ref_more.step(_linear_batch(ref, slope, 40))
+    assert float(ref.entropy()) < h_start
+
+    # At the optimum of a quadratic the steps are short and cancel: the entropy falls.
+    A, a0, Q = _problem(dt, 0, 1)
+    opt = ReplanningPolicy(0, dt, init_mean=a0[0], init_std=1.0)
+    opt_more = MORE(opt, epsilon=0.2, entropy_control="cas", buffer_size=100)
+    changes = []
+    for _ in range(25):
+        h_old = float(opt.entropy())
+        info = opt_more.step(quadratic_batch(opt, A, a0, Q, 40))
+        changes.append(float(info["entropy"]) - h_old)
+    assert max(changes[3:]) < -0.1
+    assert float(opt_more._path.norm()) < 0.5 * opt_more._path_reference
+    assert float(opt.entropy()) < float(policy.entropy()) - 10.0
+
+
+def test_cas_path_follows_the_stacked_mean_function_to_the_optimum():
+    dt, dc, rho = 2, 1, 3
+    A, a0, Q = _problem(dt, dc, rho)
+    policy = ReplanningPolicy(dc, dt, rho, init_mean=torch.zeros(dt), init_std=1.0)
+    more = MORE(policy, epsilon_mean=0.2, epsilon_cov=0.1, entropy_control="cas", buffer_size=200)
+    assert more._path.shape == (rho * dt * (1 + dc),)  # the mean function: value and slope per block
+    for _ in range(40):
+        info = more.step(quadratic_batch(policy, A, a0, Q, 50))
+        assert bool(info["solved"]), info["message"]
+        assert float(info["entropy"]) == pytest.approx(float(info["beta"]), abs=1e-9)
+    assert float(more._path.norm()) > 0
+    torch.testing.assert_close(policy.bias, a0, atol=1e-2, rtol=0)
+
+
 def _run(transform, returns_map, return_transform, n_iter=6, **options):
     A, a0, Q = _problem(3, 1, 2)
     policy = ReplanningPolicy(1, 3, 2, init_mean=torch.zeros(3), init_std=1.0)
@@ -213,10 +275,11 @@ def test_model_prior_is_the_previous_model_in_new_coordinates():
     assert plain._prior is None and more.model_prior == 1e6
 
 
-def test_options_resume_exactly_from_a_checkpoint(tmp_path):
+@pytest.mark.parametrize("entropy_control", ["path", "cas"])
+def test_options_resume_exactly_from_a_checkpoint(tmp_path, entropy_control):
     A, a0, Q = _problem(3, 1, 2)
     options = dict(
-        epsilon_mean=0.3, epsilon_cov=0.1, entropy_control="path", return_transform="robust",
+        epsilon_mean=0.3, epsilon_cov=0.1, entropy_control=entropy_control, return_transform="robust",
         model_structure="auto", model_prior=0.05,
     )  # fmt: skip
 
@@ -257,13 +320,24 @@ def test_options_resume_exactly_from_a_checkpoint(tmp_path):
         assert torch.equal(x, y)
 
 
+def test_checkpoints_with_the_value_only_path_load_where_the_path_is_unused():
+    # "path" and the schedule keep n_blocks x param_dim numbers, "cas" also K's slope: a
+    # schedule run resumes from either, a "cas" run must not take the shorter path.
+    policy = ReplanningPolicy(2, 3, 2)
+    state = MORE(policy).state_dict()
+    state["path"] = torch.zeros(2 * 3, dtype=F64)
+    MORE(policy).load_state_dict(state)
+    with pytest.raises(ValueError, match=r"evolution path of shape \(6,\), this MORE needs \(18,\)"):
+        MORE(policy, entropy_control="cas").load_state_dict(state)
+
+
 def test_bad_options_name_the_argument():
     policy = ReplanningPolicy(1, 2)
     with pytest.raises(ValueError, match="give both epsilon_mean and epsilon_cov or neither"):
         MORE(policy, epsilon_mean=0.1)
     with pytest.raises(ValueError, match="epsilon_cov must be a finite number > 0"):
         MORE(policy, epsilon_mean=0.1, epsilon_cov=-1.0)
-    with pytest.raises(ValueError, match=r"entropy_control must be one of \('schedule', 'path'\)"):
+    with pytest.raises(ValueError, match=r"entropy_control must be one of \('schedule', 'path', 'cas'\)"):
         MORE(policy, entropy_control="csa")
     with pytest.raises(ValueError, match="return_transform must be one of"):
         MORE(policy, return_transform="ranks")
@@ -271,15 +345,20 @@ def test_bad_options_name_the_argument():
         MORE(policy, model_structure="sparse")
     with pytest.raises(ValueError, match=r"path_rate must lie in \(0, 1\]"):
         MORE(policy, path_rate=0.0)
+    with pytest.raises(ValueError, match=r"path_correlation must lie in \[0, 1\)"):
+        MORE(policy, path_correlation=1.0)
+    with pytest.raises(ValueError, match="path_max_change must be a finite number > 0"):
+        MORE(policy, path_max_change=math.inf)
     with pytest.raises(ValueError, match="model_prior must be a finite number >= 0"):
         MORE(policy, model_prior=math.nan)
     with pytest.raises(ValueError, match="structure must be 'full' or 'diagonal'"):
         QuadraticRewardModel(1, 2).feature_mask("tri")
 
 
-def test_black_box_optimiser_reaches_1e_8_on_a_rotated_ellipsoid():
+@pytest.mark.parametrize("entropy_control", ["path", "cas"])
+def test_black_box_optimiser_reaches_1e_8_on_a_rotated_ellipsoid(entropy_control):
     _, _, Q = _problem(4, 0, 1)
-    opt = MOREOptimizer(torch.full((4,), 2.0, dtype=F64), 1.0, seed=1, epsilon=0.5, entropy_control="path")
+    opt = MOREOptimizer(torch.full((4,), 2.0, dtype=F64), 1.0, seed=1, epsilon=0.5, entropy_control=entropy_control)
     best = math.inf
     while best > 1e-8 and opt.n_evaluations < 3000:
         x = opt.ask()
@@ -292,3 +371,19 @@ def test_black_box_optimiser_reaches_1e_8_on_a_rotated_ellipsoid():
     opt.ask()
     with pytest.raises(ValueError, match=r"x and values must have shapes \[8, 4\] and \[8\]"):
         opt.tell(x[:3], values[:3])
+
+
+@pytest.mark.parametrize("name", ["thesis", "path", "split-path", "all", "cas", "split-cas", "all-cas"])
+def test_trainer_option_sets_build_and_update(name):
+    from trainers.configs import MORE_OPTION_SETS, TrialConfig, more_options
+
+    options = more_options(TrialConfig(more_options=name, epsilon=0.4))
+    if MORE_OPTION_SETS[name].get("split"):
+        assert (options["epsilon_mean"], options["epsilon_cov"]) == (0.4, pytest.approx(0.08))
+    assert options.get("entropy_control", "schedule") == MORE_OPTION_SETS[name].get("entropy_control", "schedule")
+    A, a0, Q = _problem(2, 1, 2)
+    policy = ReplanningPolicy(1, 2, 2, init_mean=torch.zeros(2), init_std=1.0)
+    more = MORE(policy, epsilon=0.4, buffer_size=100, **options)
+    for _ in range(3):
+        info = more.step(quadratic_batch(policy, A, a0, Q, 40))
+        assert bool(info["solved"]), info["message"]

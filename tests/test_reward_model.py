@@ -2,6 +2,7 @@ import pytest
 import torch
 
 from replan_torch import QuadraticRewardModel
+from replan_torch.reward_model import project_negative_definite
 
 
 def _sym(n, nb):
@@ -70,6 +71,29 @@ def test_projection_to_negative_definite_then_refit():
     sol = torch.linalg.lstsq(phi[:, keep], (r - fixed)[:, None]).solution
     resid_lstsq = (r - fixed - (phi[:, keep] @ sol).squeeze(-1)).pow(2).sum()
     assert resid_model <= resid_lstsq * (1 + 1e-8) + 1e-10
+
+
+def test_projection_stays_negative_definite_across_a_wide_curvature_range():
+    # Curvatures spanning 1e10 with directions of positive curvature: the matrix rebuilt from
+    # eigenvalues clamped at an absolute -1e-8 alone came out indefinite in 47 of 50 seeds.
+    dt, n = 6, 300
+    for seed in range(10):
+        gen = torch.Generator().manual_seed(seed)
+        theta = torch.randn(n, 1, dt, dtype=torch.float64, generator=gen)
+        Q = torch.linalg.qr(torch.randn(dt, dt, dtype=torch.float64, generator=gen))[0]
+        R = Q @ torch.diag(torch.tensor([-1e10, -1e6, 1.0, 5.0, -1.0, 2.0], dtype=torch.float64)) @ Q.T
+        r = torch.einsum("ni,ij,nj->n", theta[:, 0], R, theta[:, 0])
+        model = QuadraticRewardModel(0, dt, 1, ridge=0.0)
+        model.fit(theta, torch.zeros(n, 1, 0, dtype=torch.float64), r, max_eigenvalue=-1e-8)
+        lam = torch.linalg.eigvalsh(model.matrices().Rtt)
+        assert bool((lam < 0).all()), (seed, lam)
+        assert float(lam.min()) == pytest.approx(-1e10, rel=1e-6)  # the strong curvature is kept
+    # The projection both fits use (the incremental fit's too), on the matrix itself.
+    R = torch.diag(torch.tensor([-1e12, 3.0, -1e-12], dtype=torch.float64)).expand(2, 3, 3)
+    Q = torch.linalg.qr(torch.randn(3, 3, dtype=torch.float64, generator=gen))[0]
+    lam = torch.linalg.eigvalsh(project_negative_definite(Q @ R @ Q.T, -1e-8))
+    assert bool((lam < 0).all()), lam
+    torch.testing.assert_close(lam[:, -1], torch.full((2,), -100.0, dtype=torch.float64), rtol=1e-3, atol=0)
 
 
 def test_shape_errors():

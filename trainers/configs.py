@@ -117,10 +117,10 @@ class TrialConfig:
     init_std: float = _option(0.3, "initial exploration standard deviation", _real(0.0))
     more_options: str = _option(
         "thesis",
-        "MORE option set (Hüttenrauch & Neumann 2024, see MORE_OPTION_SETS): thesis, path (entropy from an "
+        "MORE option set (Hüttenrauch & Neumann 2024, see MORE_OPTION_SETS): thesis, path (entropy bound from an "
         "evolution path), split-path (also KL bounds epsilon for the mean, epsilon / 5 for the covariance), all "
-        "(also the robust fit)",
-        _choice("thesis", "path", "split-path", "all"),
+        "(also the robust fit); cas, split-cas, all-cas: the same with CAS-MORE's step-size control",
+        _choice("thesis", "path", "split-path", "all", "cas", "split-cas", "all-cas"),
     )
     ridge: float = _option(1e-6, "ridge penalty of the reward model fit", _real(0.0, open_low=False))
     n_eval: int = _option(1000, "episodes of the final evaluation of the mean policy", _integer(1), identity=False)
@@ -235,6 +235,10 @@ MORE_OPTION_SETS = {
         "model_prior": 0.1,
     },
 }
+# The same with CAS-MORE's step-size control (MORE's entropy_control="cas") for the path.
+MORE_OPTION_SETS["cas"] = dict(MORE_OPTION_SETS["path"], entropy_control="cas")
+MORE_OPTION_SETS["split-cas"] = dict(MORE_OPTION_SETS["split-path"], entropy_control="cas")
+MORE_OPTION_SETS["all-cas"] = dict(MORE_OPTION_SETS["all"], entropy_control="cas")
 
 
 def more_options(cfg: TrialConfig) -> dict:
