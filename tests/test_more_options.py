@@ -71,6 +71,29 @@ def _linear_batch(policy, slope, n):
     return td
 
 
+def _schedule_entropy_on_slope(dt, slope):
+    """The policy entropy after 30 updates of the thesis's schedule on a linear return."""
+    ref = ReplanningPolicy(0, dt, init_mean=torch.zeros(dt), init_std=0.1)
+    ref_more = MORE(ref, epsilon=0.2, gamma=0.99, buffer_size=100)
+    for _ in range(30):
+        ref_more.step(_linear_batch(ref, slope, 40))
+    return float(ref.entropy())
+
+
+def _at_an_optimum(dt, entropy_control, key):
+    """25 updates started at the optimum of a quadratic: the policy, its MORE and, per update,
+    ``info[key]`` minus the entropy before it."""
+    A, a0, Q = _problem(dt, 0, 1)
+    opt = ReplanningPolicy(0, dt, init_mean=a0[0], init_std=1.0)
+    opt_more = MORE(opt, epsilon=0.2, entropy_control=entropy_control, buffer_size=100)
+    changes = []
+    for _ in range(25):
+        h_old = float(opt.entropy())
+        info = opt_more.step(quadratic_batch(opt, A, a0, Q, 40))
+        changes.append(float(info[key]) - h_old)
+    return opt, opt_more, changes
+
+
 def test_evolution_path_raises_the_entropy_bound_on_a_slope_and_lowers_it_at_an_optimum():
     dt = 4
     slope = torch.tensor([1.0, -2.0, 0.5, 1.0], dtype=F64)
@@ -88,36 +111,29 @@ def test_evolution_path_raises_the_entropy_bound_on_a_slope_and_lowers_it_at_an_
     assert margins[0] == pytest.approx(-dt * 0.5 / 1.5, abs=1e-12)
     assert min(margins[5:]) > 0.05
     assert float(policy.entropy()) > h_start + 3.0  # sigma grew by more than e^(3/4)
-    # The thesis's schedule lets the entropy fall on the same slope.
-    ref = ReplanningPolicy(0, dt, init_mean=torch.zeros(dt), init_std=0.1)
-    ref_more = MORE(ref, epsilon=0.2, gamma=0.99, buffer_size=100)
-    for _ in range(30):
-        ref_more.step(_linear_batch(ref, slope, 40))
-    assert float(ref.entropy()) < h_start
+    assert _schedule_entropy_on_slope(dt, slope) < h_start  # the thesis's schedule lets it fall there
 
     # At the optimum of a quadratic the steps are short and cancel: the bound falls below H.
-    A, a0, Q = _problem(dt, 0, 1)
-    opt = ReplanningPolicy(0, dt, init_mean=a0[0], init_std=1.0)
-    opt_more = MORE(opt, epsilon=0.2, entropy_control="path", buffer_size=100)
-    margins = []
-    for _ in range(25):
-        h_old = float(opt.entropy())
-        info = opt_more.step(quadratic_batch(opt, A, a0, Q, 40))
-        margins.append(float(info["beta"]) - h_old)
+    opt, _, margins = _at_an_optimum(dt, "path", "beta")
     assert max(margins[3:]) < -0.1
     assert float(opt.entropy()) < float(policy.entropy()) - 10.0
 
 
-def test_evolution_path_covers_the_stacked_non_stationary_policy():
+@pytest.mark.parametrize("entropy_control", ["path", "cas"])
+def test_both_paths_follow_the_stacked_non_stationary_policy_to_the_optimum(entropy_control):
     dt, dc, rho = 2, 1, 3
     A, a0, Q = _problem(dt, dc, rho)
     policy = ReplanningPolicy(dc, dt, rho, init_mean=torch.zeros(dt), init_std=1.0)
-    more = MORE(policy, epsilon_mean=0.2, epsilon_cov=0.1, entropy_control="path", buffer_size=200)
-    assert more._path.shape == (rho * dt,)
+    more = MORE(policy, epsilon_mean=0.2, epsilon_cov=0.1, entropy_control=entropy_control, buffer_size=200)
+    # "path": the stacked mean at the average context; "cas": the mean function, value and slope per block.
+    assert more._path.shape == ((rho * dt,) if entropy_control == "path" else (rho * dt * (1 + dc),))
     for _ in range(40):
         info = more.step(quadratic_batch(policy, A, a0, Q, 50))
         assert bool(info["solved"]), info["message"]
-        assert float(info["entropy"]) >= float(info["beta"]) - 1e-6
+        if entropy_control == "path":  # a lower bound on the entropy
+            assert float(info["entropy"]) >= float(info["beta"]) - 1e-6
+        else:  # the entropy the rescaling set
+            assert float(info["entropy"]) == pytest.approx(float(info["beta"]), abs=1e-9)
     assert float(more._path.norm()) > 0
     torch.testing.assert_close(policy.bias, a0, atol=1e-2, rtol=0)
 
@@ -149,39 +165,13 @@ def test_cas_path_raises_the_entropy_on_a_slope_and_lowers_it_at_an_optimum():
     assert min(changes[5:]) > 0.05
     assert max(changes) <= 1.0 + 1e-9  # path_max_change; MORE's own covariance step only shrinks here
     assert float(policy.entropy()) > h_start + 3.0  # sigma grew by more than e^(3/4)
-    # The thesis's schedule lets the entropy fall on the same slope.
-    ref = ReplanningPolicy(0, dt, init_mean=torch.zeros(dt), init_std=0.1)
-    ref_more = MORE(ref, epsilon=0.2, gamma=0.99, buffer_size=100)
-    for _ in range(30):
-        ref_more.step(_linear_batch(ref, slope, 40))
-    assert float(ref.entropy()) < h_start
+    assert _schedule_entropy_on_slope(dt, slope) < h_start  # the thesis's schedule lets it fall there
 
     # At the optimum of a quadratic the steps are short and cancel: the entropy falls.
-    A, a0, Q = _problem(dt, 0, 1)
-    opt = ReplanningPolicy(0, dt, init_mean=a0[0], init_std=1.0)
-    opt_more = MORE(opt, epsilon=0.2, entropy_control="cas", buffer_size=100)
-    changes = []
-    for _ in range(25):
-        h_old = float(opt.entropy())
-        info = opt_more.step(quadratic_batch(opt, A, a0, Q, 40))
-        changes.append(float(info["entropy"]) - h_old)
+    opt, opt_more, changes = _at_an_optimum(dt, "cas", "entropy")
     assert max(changes[3:]) < -0.1
     assert float(opt_more._path.norm()) < 0.5 * opt_more._path_reference
     assert float(opt.entropy()) < float(policy.entropy()) - 10.0
-
-
-def test_cas_path_follows_the_stacked_mean_function_to_the_optimum():
-    dt, dc, rho = 2, 1, 3
-    A, a0, Q = _problem(dt, dc, rho)
-    policy = ReplanningPolicy(dc, dt, rho, init_mean=torch.zeros(dt), init_std=1.0)
-    more = MORE(policy, epsilon_mean=0.2, epsilon_cov=0.1, entropy_control="cas", buffer_size=200)
-    assert more._path.shape == (rho * dt * (1 + dc),)  # the mean function: value and slope per block
-    for _ in range(40):
-        info = more.step(quadratic_batch(policy, A, a0, Q, 50))
-        assert bool(info["solved"]), info["message"]
-        assert float(info["entropy"]) == pytest.approx(float(info["beta"]), abs=1e-9)
-    assert float(more._path.norm()) > 0
-    torch.testing.assert_close(policy.bias, a0, atol=1e-2, rtol=0)
 
 
 def _run(transform, returns_map, return_transform, n_iter=6, **options):
