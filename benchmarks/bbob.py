@@ -41,9 +41,9 @@ UNIMODAL = (1, 2, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14)
 # definitions, not tested separately here).
 WHY = {
     5: "F5 (linear slope) is solved once the mean reaches the boundary: each MORE update moves the mean by at "
-    "most sqrt(2 epsilon) standard deviations and the path raises the entropy by at most 1 nat per update "
-    "(path_max_change: a factor e^(1/d) on the step size), while CMA-ES's step size can double within a few "
-    "generations.",
+    "most sqrt(2 epsilon) standard deviations and the entropy rises only gradually (the library's path: "
+    "capped at half the covariance KL budget per update; CAS-MORE's: at most 1 nat, a factor e^(1/d) on the "
+    "step size), while CMA-ES's step size can double within a few generations.",
     6: "F6 (attractive sector) is 100 times steeper on one side of the optimum in every coordinate: a "
     "quadratic model, symmetric by construction, puts its optimum on the wrong side, and the mean overshoots.",
     7: "F7 (step ellipsoid) is piecewise constant: a least squares quadratic sees plateaus, and ranks tie.",

@@ -25,7 +25,7 @@ from replan_torch.reward_model import QuadraticRewardModel, _solve_psd
 # From this many model features on, fit="auto" keeps the Gram matrix incrementally.
 INCREMENTAL_FEATURES = 256
 
-# The entropy bound of a "path" update, this far below the current entropy: never active
+# The entropy bound of a "cas" update, this far below the current entropy: never active
 # (its multiplier stays 0), so the covariance step is bounded by the KL alone.
 _NO_ENTROPY_BOUND = 1e4
 
@@ -580,11 +580,14 @@ class MORE:
                 g.scale_tril.copy_(new_tril)
                 self._warm = (sol.eta, sol.omega)
                 self.n_updates += 1
-                if self.entropy_control == "path":
-                    step_u = (gain_u @ z_mean.unsqueeze(-1)).squeeze(-1) + bias_u
+                if self.entropy_control in ("path", "cas"):
+                    # The mean's step at the average context; "cas" adds its slope along the contexts.
+                    step_u = ((gain_u @ z_mean.unsqueeze(-1)).squeeze(-1) + bias_u).unsqueeze(-1)
+                    if self.entropy_control == "cas":
+                        step_u = torch.cat([step_u, self._context_slope(gain_u, z_mean, pending.z_second)], -1)
                     self._cumulate_path(tril, step_u)
-                elif self.entropy_control == "cas":
-                    self._cumulate_cas_path(tril, gain_u, bias_u, z_mean, pending.z_second)
+                if self.entropy_control == "cas":
+                    self._extend_path_reference()
                     beta = self._rescale_by_path()
             else:
                 solved, message = False, "new policy not finite or not positive definite; kept the old one"
@@ -662,36 +665,32 @@ class MORE:
         return h_old + min(change, 0.5 * m * x)
 
     def _cumulate_path(self, tril: Tensor, step_u: Tensor) -> None:
-        """Add the mean's step (whitened by the old policy's Cholesky factor ``tril``) to the path."""
-        step = self._symmetric_frame(tril, step_u.unsqueeze(-1)).reshape(-1)
-        c = self.path_rate
-        self._path = (1.0 - c) * self._path + math.sqrt(c * (2.0 - c)) * step
-
-    def _symmetric_frame(self, tril: Tensor, step_u: Tensor) -> Tensor:
-        """Whitened steps ``[n_blocks, d, k]`` re-expressed with the symmetric root S^-1/2 of the
-        old covariance, in units of the largest mean step ``sqrt(2 epsilon_mean)``."""
-        # The frame then does not turn with the Cholesky factor's arbitrary rotation from one
-        # update to the next.
+        """Add the mean's step ``[n_blocks, d, k]`` (whitened by the old policy's Cholesky factor
+        ``tril``) to the path, in units of the largest mean step ``sqrt(2 epsilon_mean)``."""
+        # Re-express the step with the symmetric root S^-1/2 of the old covariance: its frame
+        # does not turn with the Cholesky factor's arbitrary rotation from one update to the next.
         cov = tril @ tril.transpose(-1, -2)
         lam, vecs = torch.linalg.eigh(cov)
         root_inv = vecs @ torch.diag_embed(lam.rsqrt()) @ vecs.transpose(-1, -2)
-        return (root_inv @ tril @ step_u) / math.sqrt(2.0 * (self.epsilon_mean if self.split else self.epsilon))
+        step = (root_inv @ tril @ step_u) / math.sqrt(2.0 * (self.epsilon_mean if self.split else self.epsilon))
+        c = self.path_rate
+        self._path = (1.0 - c) * self._path + math.sqrt(c * (2.0 - c)) * step.reshape(-1)
 
-    def _cumulate_cas_path(self, tril, gain_u, bias_u, z_mean, z_second) -> None:
-        """Add the mean function's step (whitened by the old policy's Cholesky factor ``tril``)
-        to the path, and the neutral steps' to the reference length."""
-        # The step of the mean function c -> K c + b over the buffer's contexts: its value at
-        # the average context and its slope along the contexts' principal axes. Its squared
-        # length is twice the mean part of the KL, so a full step is 1 with or without contexts.
+    @staticmethod
+    def _context_slope(gain_u: Tensor, z_mean: Tensor, z_second: Tensor) -> Tensor:
+        """The whitened gain's step along the principal axes of the buffer's contexts, scaled by
+        their standard deviations ``[n_blocks, d, d_z]``: with the step at the average context
+        its squared length is twice the mean part of the KL, so a full step is 1 with or without
+        contexts."""
         z_cov = z_second - z_mean.unsqueeze(-1) * z_mean.unsqueeze(-2)
         lam_z, vecs_z = torch.linalg.eigh(z_cov)
-        slope_u = gain_u @ vecs_z * lam_z.clamp_min(0.0).sqrt().unsqueeze(-2)
-        step_u = torch.cat([((gain_u @ z_mean.unsqueeze(-1)).squeeze(-1) + bias_u).unsqueeze(-1), slope_u], -1)
-        step = self._symmetric_frame(tril, step_u).reshape(-1)
+        return gain_u @ vecs_z * lam_z.clamp_min(0.0).sqrt().unsqueeze(-2)
+
+    def _extend_path_reference(self) -> None:
+        """The reference length after one more step: the path's recursion for full-length steps
+        at angle ``(1 - rho) pi / 2`` to the path so far."""
         c = self.path_rate
         a = c * (2.0 - c)
-        self._path = (1.0 - c) * self._path + math.sqrt(a) * step
-        # The same recursion for full-length steps at angle (1 - rho) pi / 2 to the path so far.
         L, cos = self._path_reference, math.cos((1.0 - self.path_correlation) * math.pi / 2.0)
         self._path_reference = math.sqrt((1.0 - c) ** 2 * L**2 + a + 2.0 * (1.0 - c) * math.sqrt(a) * L * cos)
 

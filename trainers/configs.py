@@ -57,6 +57,25 @@ def _real(low: float | None = None, high: float | None = None, open_low: bool = 
     return check
 
 
+# Keyword arguments of replan_torch.MORE per option set; "thesis" is MORE as the thesis ran it.
+MORE_OPTION_SETS = {
+    "thesis": {},
+    "path": {"entropy_control": "path"},
+    "split-path": {"split": True, "entropy_control": "path"},
+    "all": {
+        "split": True,
+        "entropy_control": "path",
+        "return_transform": "robust",
+        "model_structure": "auto",
+        "model_prior": 0.1,
+    },
+}
+# The same with CAS-MORE's step-size control (MORE's entropy_control="cas") for the path.
+MORE_OPTION_SETS["cas"] = dict(MORE_OPTION_SETS["path"], entropy_control="cas")
+MORE_OPTION_SETS["split-cas"] = dict(MORE_OPTION_SETS["split-path"], entropy_control="cas")
+MORE_OPTION_SETS["all-cas"] = dict(MORE_OPTION_SETS["all"], entropy_control="cas")
+
+
 def _choice(*values: str):
     def check(v):
         return None if v in values else "one of " + ", ".join(repr(x) for x in values)
@@ -120,7 +139,7 @@ class TrialConfig:
         "MORE option set (Hüttenrauch & Neumann 2024, see MORE_OPTION_SETS): thesis, path (entropy bound from an "
         "evolution path), split-path (also KL bounds epsilon for the mean, epsilon / 5 for the covariance), all "
         "(also the robust fit); cas, split-cas, all-cas: the same with CAS-MORE's step-size control",
-        _choice("thesis", "path", "split-path", "all", "cas", "split-cas", "all-cas"),
+        _choice(*MORE_OPTION_SETS),
     )
     ridge: float = _option(1e-6, "ridge penalty of the reward model fit", _real(0.0, open_low=False))
     n_eval: int = _option(1000, "episodes of the final evaluation of the mean policy", _integer(1), identity=False)
@@ -220,25 +239,6 @@ class TrialConfig:
     def identity(self) -> dict:
         """The fields that decide a trial's results (what a checkpoint must agree on)."""
         return {f.name: getattr(self, f.name) for f in fields(self) if f.metadata["identity"]}
-
-
-# Keyword arguments of replan_torch.MORE per option set; "thesis" is MORE as the thesis ran it.
-MORE_OPTION_SETS = {
-    "thesis": {},
-    "path": {"entropy_control": "path"},
-    "split-path": {"split": True, "entropy_control": "path"},
-    "all": {
-        "split": True,
-        "entropy_control": "path",
-        "return_transform": "robust",
-        "model_structure": "auto",
-        "model_prior": 0.1,
-    },
-}
-# The same with CAS-MORE's step-size control (MORE's entropy_control="cas") for the path.
-MORE_OPTION_SETS["cas"] = dict(MORE_OPTION_SETS["path"], entropy_control="cas")
-MORE_OPTION_SETS["split-cas"] = dict(MORE_OPTION_SETS["split-path"], entropy_control="cas")
-MORE_OPTION_SETS["all-cas"] = dict(MORE_OPTION_SETS["all"], entropy_control="cas")
 
 
 def more_options(cfg: TrialConfig) -> dict:
