@@ -16,7 +16,8 @@ from envs.gym_tasks import ARM_TASKS, PUSHER_GOAL_HOME, MovingTarget  # noqa: E4
 from replan_torch import ReplanningPolicy  # noqa: E402
 from replan_torch.dmp import DMP  # noqa: E402
 from trainers.cli import parse_args  # noqa: E402
-from trainers.configs import TrialConfig, experiments  # noqa: E402
+from trainers.configs import TrialConfig  # noqa: E402
+from trainers.experiments import experiments  # noqa: E402
 from trainers.more import run_trial  # noqa: E402
 
 
@@ -268,7 +269,7 @@ def test_gymnasium_page_from_tiny_runs(tmp_path, monkeypatch):
     import dataclasses
 
     from trainers import report, report_gym
-    from trainers.configs import experiments
+    from trainers.experiments import experiments
     from trainers.more import run_experiment
 
     monkeypatch.setattr(report_gym, "IK_EPISODES", 8)

@@ -7,7 +7,8 @@ import pytest
 import torch
 
 from trainers import report
-from trainers.configs import TrialConfig, experiments
+from trainers.configs import TrialConfig
+from trainers.experiments import experiments
 from trainers.more import run_experiment, run_trial
 
 

@@ -10,7 +10,7 @@ import pytest
 
 from envs.rendering import render_offscreen
 from trainers import report
-from trainers.configs import experiments
+from trainers.experiments import experiments
 from trainers.more import run_experiment
 
 

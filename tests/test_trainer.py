@@ -6,7 +6,8 @@ from pathlib import Path
 import pytest
 import torch
 
-from trainers.configs import TrialConfig, experiments
+from trainers.configs import TrialConfig
+from trainers.experiments import experiments
 from trainers.more import main, run_trial
 
 ROOT = Path(__file__).resolve().parents[1]

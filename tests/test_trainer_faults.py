@@ -15,7 +15,8 @@ import torch
 from trainers.checkpoints import CheckpointError, load_checkpoint, read_checkpoint
 from trainers.cli import _uses as uses
 from trainers.cli import parse_args
-from trainers.configs import TrialConfig, experiments
+from trainers.configs import TrialConfig
+from trainers.experiments import experiments
 from trainers.more import main, run_trial
 from trainers.workers import RunLocked, run_lock
 

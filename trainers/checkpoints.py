@@ -16,8 +16,8 @@ from pathlib import Path
 import torch
 
 from trainers.configs import identity_of
+from trainers.layout import LATEST, METRICS, PREVIOUS
 
-LATEST, PREVIOUS = "checkpoint.pt", "checkpoint.prev.pt"
 _KEYS = ("config", "policy", "more", "history", "iteration", "wall")
 
 
@@ -89,7 +89,7 @@ def check_config(state: dict, config: dict, path: Path) -> None:
 def trim_metrics(folder: Path, iterations: int) -> None:
     """Keep only the rows of iterations ``< iterations`` in the CSV metrics of ``folder``
     (those written after the checkpoint the run resumes from are written again)."""
-    for csv in (folder / "metrics" / "scalars").glob("*.csv"):
+    for csv in (folder / METRICS / "scalars").glob("*.csv"):
         rows = []
         for line in csv.read_text().splitlines():
             step, sep, _ = line.partition(",")

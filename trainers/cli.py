@@ -11,7 +11,8 @@ import argparse
 import dataclasses
 from pathlib import Path
 
-from trainers.configs import Experiment, TrialConfig, experiments
+from trainers.configs import TrialConfig
+from trainers.experiments import Experiment, experiments
 
 TRUE, FALSE = ("true", "yes", "1"), ("false", "no", "0")
 DESCRIPTION = (

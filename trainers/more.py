@@ -42,7 +42,8 @@ from envs.hole_reaching import HoleReachingEnv  # noqa: E402
 from replan_torch import MORE, QuadraticRewardModel, ReplanningPolicy  # noqa: E402
 from trainers.checkpoints import CheckpointError, check_config, load_checkpoint, save_checkpoint, trim_metrics  # noqa: E402
 from trainers.cli import overrides, parse_args  # noqa: E402
-from trainers.configs import TrialConfig, experiments, more_options  # noqa: E402
+from trainers.configs import TrialConfig, more_options  # noqa: E402
+from trainers.experiments import experiments  # noqa: E402
 from trainers.features import (  # noqa: E402
     actor,
     env_options,

@@ -1,0 +1,39 @@
+"""The layout of a run folder of ``trainers/more.py``: the one place that names its files.
+
+    <run>/summary.json                     the experiment's results (:mod:`trainers.summary`)
+    <run>/learning_curves.png              its learning curves
+    <run>/.lock                            held while a run writes here (:mod:`trainers.workers`)
+    <run>/predictor-*.pt                   what an encoder trains once per run (:mod:`trainers.features`)
+    <run>/<configuration>/seed<seed>/      one trial:
+        checkpoint.pt, checkpoint.prev.pt  its latest and previous checkpoints (:mod:`trainers.checkpoints`)
+        metrics/scalars/*.csv              its metrics, one row per iteration (TorchRL's CSV logger)
+
+A configuration's name may hold a slash (``perturbed/oracle``): its trials are then two
+folders down.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+SUMMARY = "summary.json"
+CURVES = "learning_curves.png"
+LATEST, PREVIOUS = "checkpoint.pt", "checkpoint.prev.pt"
+METRICS = "metrics"  # the CSV logger's experiment name: <trial>/metrics/scalars/<metric>.csv
+
+
+def trial_dir(run: Path, name: str, seed: int) -> Path:
+    """The folder of the trial ``seed`` of configuration ``name`` in the run folder ``run``."""
+    return Path(run) / name / f"seed{seed}"
+
+
+def checkpoint_path(run: Path, name: str, seed: int) -> Path:
+    """The latest checkpoint of that trial."""
+    return trial_dir(run, name, seed) / LATEST
+
+
+def run_of(trial: Path, name: str) -> Path:
+    """The run folder that holds ``trial``, the folder of a trial of configuration ``name``
+    (a trial run alone, outside a run folder, is its own)."""
+    depth = len(Path(name).parts)
+    return trial.parents[depth] if len(trial.parents) > depth else trial
