@@ -15,8 +15,8 @@ def test_envs_want_a_positive_integer_batch(n_envs):
 
 @pytest.mark.parametrize("task", ["table_tennis", "ball_catching"])
 def test_mujoco_envs_want_a_positive_integer_batch(task):
+    from trainers.build import make_env
     from trainers.configs import TrialConfig
-    from trainers.more import make_env
 
     cfg = TrialConfig(task=task, variant=task, n_plans=1)
     for n_envs in (0, 2.5):

@@ -5,9 +5,8 @@ import dataclasses
 import pytest
 import torch
 
-from trainers.batched import run_trials_batched
 from trainers.configs import TrialConfig
-from trainers.more import run_trial
+from trainers.more import run_trial, run_trials_batched
 
 
 def _assert_batched_equals_alone(tmp_path, base: TrialConfig, eval_key: str) -> None:

@@ -3,16 +3,17 @@
     python trainers/more.py --experiment thesis --backend ray                  # a local Ray
     python trainers/more.py --experiment thesis --backend ray --address auto   # a running cluster
 
-A job is a configuration's trials as one batch (hole reaching, :mod:`trainers.batched`)
-or one trial; each is a task of one CPU. The tasks write their checkpoints and metrics
-under the output folder, which on a cluster must be a path every node sees (a shared
-file system): an interrupted experiment then resumes from them as a local one does,
-whichever node runs a task. The driver shows the progress (jobs done) and writes the
-summary. Ray is the ``distributed`` extra (``pip install -e '.[distributed]'``).
+A job (:class:`trainers.experiment.Job`) is a configuration's trials as one batch or one
+trial; each is a task of one CPU. The tasks write their checkpoints and metrics under the
+output folder, which on a cluster must be a path every node sees (a shared file system): an
+interrupted experiment then resumes from them as a local one does, whichever node runs a
+task. The driver shows the progress (jobs done) and writes the summary. Ray is the
+``distributed`` extra (``pip install -e '.[distributed]'``).
 """
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 from tqdm.auto import tqdm
@@ -31,15 +32,13 @@ def _ray():
     return ray
 
 
-def run_jobs_ray(jobs: list[tuple], address: str | None = None, num_cpus: int | None = None) -> list[dict]:
-    """Run ``trainers.more._run`` jobs as Ray tasks; returns their results in job order.
+def run_jobs_ray(jobs: list, train, address: str | None = None, num_cpus: int | None = None) -> list[dict]:
+    """Run the jobs with ``train`` as Ray tasks; returns their trials' results in job order.
 
     Starts Ray (``address`` None: a local one with ``num_cpus``, default all cores) unless
     it is running already, and stops it again if it started it.
     """
     ray = _ray()
-    from trainers.more import _run
-
     started = not ray.is_initialized()
     if started:
         local = address is None
@@ -52,9 +51,12 @@ def run_jobs_ray(jobs: list[tuple], address: str | None = None, num_cpus: int | 
             runtime_env={"env_vars": {"PYTHONPATH": str(ROOT)}} if local else None,
         )
     try:
-        task = ray.remote(num_cpus=1)(_run)
+        task = ray.remote(num_cpus=1)(train)
         # Paths resolved on the driver: a task's working directory is Ray's, not ours.
-        refs = {task.remote((cfg, _absolute(out), False)): i for i, (cfg, out, _) in enumerate(jobs)}
+        refs = {
+            task.remote(dataclasses.replace(job, out_dirs=[Path(o).resolve() for o in job.out_dirs], progress=False)): i
+            for i, job in enumerate(jobs)
+        }
         results: list = [None] * len(jobs)
         pending = list(refs)
         with tqdm(total=len(jobs), desc="ray jobs") as bar:
@@ -67,7 +69,3 @@ def run_jobs_ray(jobs: list[tuple], address: str | None = None, num_cpus: int | 
         if started:
             ray.shutdown()
     return [r for rs in results for r in rs]
-
-
-def _absolute(out):
-    return [Path(o).resolve() for o in out] if isinstance(out, list) else Path(out).resolve()

@@ -37,9 +37,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from envs.plotting import plot_episode  # noqa: E402
 from replan_torch import ReplanningPolicy  # noqa: E402
+from trainers.build import make_env  # noqa: E402
 from trainers.configs import TrialConfig  # noqa: E402
-from trainers.more import make_env, plot_learning_curves  # noqa: E402
 from trainers.report_common import checkpoints_lacking, compare  # noqa: E402
+from trainers.summary import plot_learning_curves  # noqa: E402
 
 DOCS = Path(__file__).resolve().parents[1] / "docs" / "results"
 # Thesis Table 1 (perturbed hole reaching, final rewards on the thesis's own reward scale),

@@ -52,8 +52,8 @@ def trained_policy(run: Path, s: dict, trial_seed: int, env):
 
 def trial_policy(run: Path, s: dict, n_envs: int, seed: int):
     """The env of a configuration ``s`` of the summary and the policy its first trial ended with."""
+    from trainers.build import make_env
     from trainers.configs import TrialConfig
-    from trainers.more import make_env
 
     cfg = TrialConfig(**{**s["config"], "seed": s["seeds"][0]})
     env = make_env(cfg, n_envs, seed=seed)

@@ -25,8 +25,8 @@ import torch
 from envs.gym_replanning import GymReplanningEnv
 from envs.gym_tasks import arm_task
 from replan_torch import ReplanningPolicy
-from trainers.more import plot_learning_curves
 from trainers.report_common import compare, fmt
+from trainers.summary import plot_learning_curves
 
 IK_EPISODES = 500  # episodes of the inverse-kinematics reference per row
 IK_SEED = 1_000_003
@@ -193,7 +193,7 @@ def _label(s: dict) -> str:
 def still_arm_section(cfgs: dict, env_id: str, n_eval: int) -> list[str]:
     """Pusher's reference: the arm held still never touches the cylinder, so its final
     distance is where the cylinder started; a learned policy pushes only where it ends nearer."""
-    from trainers.more import EVAL_SEED
+    from trainers.trial import EVAL_SEED
 
     lines = [
         "### A reference: the arm held still",

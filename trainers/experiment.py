@@ -1,0 +1,142 @@
+"""An experiment's trials as jobs: scheduled on worker processes or Ray tasks, summarised at the end.
+
+A *job* is a configuration's trials as one batch (:func:`trainers.batched.batchable`) or one
+trial; :func:`run_experiment` runs every job with the training function it is given (the
+trainer's loop, ``trainers.more.train_job``), the longest first so that the workers finish
+together, and the transferred configurations after those they start from. It holds a lock
+on the run folder (a second live run there is refused), the workers die with it
+(:mod:`trainers.workers`), and it writes ``summary.json`` and the learning curves
+(:mod:`trainers.summary`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import multiprocessing as mp
+import os
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+from tqdm.auto import tqdm
+
+from trainers.batched import batchable
+from trainers.configs import TrialConfig
+from trainers.features import prepare
+from trainers.layout import trial_dir
+from trainers.summary import summarise, write_summary
+from trainers.workers import init_worker, run_lock
+
+BACKENDS = ("local", "ray")
+BATCH_TRIALS = ("auto", "true", "false")
+
+
+@dataclasses.dataclass
+class Job:
+    """Trials of one configuration that run together (one, or a batch), and where they write."""
+
+    cfgs: list[TrialConfig]
+    out_dirs: list[Path]
+    progress: bool = True  # the job's own progress bar (only where it runs in this process)
+
+    @property
+    def cost(self) -> int:
+        """A rough cost (the model's features grow with n_plans^2 when non-stationary)."""
+        c = self.cfgs[0]
+        return len(self.cfgs) * c.n_iterations * c.n_plans * (1 if c.stationary else c.n_plans)
+
+    @property
+    def transferred(self) -> bool:
+        return bool(self.cfgs[0].init_from)
+
+
+def plan_jobs(configs: list[TrialConfig], n_trials: int, out: Path, workers: int, batch_trials: str) -> list[Job]:
+    """The jobs of ``n_trials`` trials (seeds ``seed, seed + 1, ...``) of each configuration.
+
+    ``batch_trials``: ``"true"`` runs each configuration's trials as one batch where the task
+    allows (the same numbers as trial by trial), ``"auto"`` does so for hole reaching only (for
+    the MuJoCo tasks it is an option: ``docs/results/speed.md`` measures both), ``"false"``
+    runs trial by trial.
+    """
+    jobs = []
+    for cfg in configs:
+        if cfg.task != "hole_reaching" and cfg.sim_threads == 0:  # share the cores between the workers
+            cfg = dataclasses.replace(cfg, sim_threads=max(1, (os.cpu_count() or 1) // workers))
+        tcfgs = [dataclasses.replace(cfg, seed=cfg.seed + trial) for trial in range(n_trials)]
+        dirs = [trial_dir(out, cfg.name, t.seed) for t in tcfgs]
+        if batchable(cfg) and (batch_trials == "true" or (batch_trials == "auto" and cfg.task == "hole_reaching")):
+            jobs.append(Job(tcfgs, dirs, workers == 1))
+        else:
+            jobs += [Job([t], [d], workers == 1) for t, d in zip(tcfgs, dirs, strict=True)]
+    return jobs
+
+
+def run_experiment(
+    configs: list[TrialConfig],
+    n_trials: int,
+    out: Path,
+    train: Callable[[Job], list[dict]],
+    workers: int = 1,
+    command: str | None = None,
+    batch_trials: str = "auto",
+    backend: str = "local",
+    address: str | None = None,
+    experiment: str | None = None,
+) -> dict:
+    """All trials of all configurations, ``workers`` processes side by side; writes the summary.
+
+    ``train`` runs one job and returns its trials' results (a module-level function: worker
+    processes and Ray tasks import it by name). ``backend``: ``"local"`` (``workers``
+    processes) or ``"ray"`` (Ray tasks, :mod:`trainers.ray_backend`; ``address`` a cluster's,
+    else a local Ray of ``workers`` CPUs). ``command`` and ``experiment`` are recorded in the
+    summary: the command that made the run and the catalogue's name of what it ran.
+    """
+    if n_trials < 1 or workers < 1:
+        raise ValueError(f"n_trials and workers must be >= 1, got {n_trials} and {workers}")
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+    if batch_trials not in BATCH_TRIALS:
+        raise ValueError(f"batch_trials must be one of {BATCH_TRIALS}, got {batch_trials!r}")
+    names = {c.name for c in configs}
+    for cfg in configs:
+        if cfg.init_from and cfg.init_from not in names:
+            raise ValueError(f"{cfg.name} starts from {cfg.init_from!r}, which is not a configuration of this run")
+    jobs = plan_jobs(configs, n_trials, out, workers, batch_trials)
+    with run_lock(out):
+        t0 = time.perf_counter()
+        for cfg in configs:  # what the encoders need, once per run folder, before the workers start
+            prepare(cfg, out, tqdm.write)
+        results = []
+        # Transferred configurations start from others' checkpoints: those run in a second stage.
+        for stage in ([j for j in jobs if not j.transferred], [j for j in jobs if j.transferred]):
+            if stage:
+                stage = sorted(stage, key=lambda j: j.cost, reverse=True)  # the longest first
+                results += _run_stage(stage, train, workers, backend, address)
+        results.sort(key=lambda r: r["config"]["seed"])  # summaries list the trials by seed
+        summary = summarise(configs, results, time.perf_counter() - t0)
+        if experiment is not None:
+            summary["experiment"] = experiment
+        if command is not None:
+            summary["command"] = command
+        write_summary(summary, out)
+    return summary
+
+
+def _run_stage(stage: list[Job], train, workers: int, backend: str, address: str | None) -> list[dict]:
+    if backend == "ray":
+        from trainers.ray_backend import run_jobs_ray
+
+        return run_jobs_ray(stage, train, address, num_cpus=workers)
+    if workers == 1:
+        return [r for job in tqdm(stage, desc="jobs") for r in train(job)]
+    pool = mp.get_context("spawn").Pool(min(workers, len(stage)), init_worker, (os.getpid(),))
+    finished = False
+    try:
+        results = [r for rs in tqdm(pool.imap(train, stage), total=len(stage), desc="jobs") for r in rs]
+        finished = True
+    finally:
+        # Finished workers exit on their own (a terminated one leaves semaphores behind);
+        # after an error or an interrupt they are stopped.
+        pool.close() if finished else pool.terminate()
+        pool.join()
+    return results

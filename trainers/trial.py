@@ -1,0 +1,236 @@
+"""One trial's life cycle: set up (or resumed, or transferred), one iteration recorded, finished.
+
+A trial's randomness is seeded from ``(seed, iteration)`` at every iteration
+(:func:`iteration_seed`), its metrics go to TorchRL's CSV logger (and TensorBoard or
+Weights & Biases beside it), and a checkpoint is written every ``checkpoint_every``
+iterations (:mod:`trainers.checkpoints`): an interrupted trial resumes with the same result
+and the same CSVs. At the end the mean policy is evaluated on fixed episodes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import torch
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.record.loggers import CSVLogger
+from tqdm.auto import tqdm
+
+from replan_torch import MORE, ReplanningPolicy
+from trainers.build import make_env, make_learner
+from trainers.checkpoints import CheckpointError, check_config, load_checkpoint, save_checkpoint, trim_metrics
+from trainers.configs import TrialConfig
+from trainers.features import actor, fit_due, fitted
+from trainers.layout import LATEST, run_of, trial_dir
+from trainers.layout import METRICS as METRICS_DIR
+
+METRICS = ("mean_return", "eta", "omega", "kl", "entropy", "beta", "r2")
+EVAL_SEED = 1_000_003  # the same evaluation episodes for every configuration and trial
+
+
+def iteration_seed(seed: int, iteration: int) -> int:
+    return seed * 1_000_003 + iteration
+
+
+def outcomes(batch) -> dict[str, float]:
+    """Episode outcomes of a MuJoCo task's batch ``[n, n_plans]``. Table tennis: hit and
+    return rates, the landing error of the returned balls (NaN when none came back) and the
+    launches redrawn because they hit the net; ball catching: catch rate, mean closest
+    ball-cup distance, how often the +-10 degree limit was hit and the mean peak torque
+    (share of the limit); both: the share of control steps the joint velocity and
+    acceleration limits changed."""
+    last = batch["next"][:, -1]
+    keys = last.keys()
+    out = {}
+    if "hit" in keys:
+        returned = last["returned"].squeeze(-1) > 0
+        error = last["landing_error"].squeeze(-1)[returned]
+        out = {
+            "hit_rate": float(last["hit"].mean()),
+            "return_rate": float(returned.float().mean()),
+            "landing_error": float(error.mean()) if error.numel() else float("nan"),
+        }
+    if "caught" in keys:
+        out = {
+            "catch_rate": float(last["caught"].mean()),
+            "min_distance": float(last["min_distance"].mean()),
+            "limit_rate": float(last["limit_hit"].mean()),
+            "peak_torque": float(last["peak_torque"].mean()),
+            "torque_jump": float(last["torque_jump"].mean()),
+            "torque_jump_max": float(last["torque_jump"].max()),
+            "max_excursion": float(last["max_excursion"].mean()),
+        }
+        for key in ("box_reached", "jerk_rms"):
+            if key in keys:
+                out[key] = float(last[key].mean())
+    if "band_reached" in keys:  # hole reaching with a bound (envs.hole_reaching.MOTION_OUTCOMES)
+        for key in ("limit_hit", "band_reached", "accel_peak", "accel_jump", "jerk_rms", "contact_steps"):
+            out["limit_rate" if key == "limit_hit" else key] = float(last[key].mean())
+        out["accel_jump_max"] = float(last["accel_jump"].max())
+    if "final_distance" in keys:  # gym arms (the task's distance to success), hole reaching with a bound
+        out["final_distance"] = float(last["final_distance"].mean())
+    if "unstable" in keys:
+        out["unstable_rate"] = float(last["unstable"].mean())
+    if "rate_limited" in keys:  # share of control steps whose command the joint limits changed
+        out["rate_limited"] = float(last["rate_limited"].mean())
+    if "redrawn" in keys:  # launches drawn again per episode (their balls hit the net)
+        out["redrawn"] = float(last["redrawn"].mean())
+    return out
+
+
+@torch.no_grad()
+def evaluate(policy, cfg: TrialConfig) -> dict[str, float]:
+    """Mean return (and the task's outcomes) of the policy's mean on ``n_eval`` fixed episodes;
+    ``policy``: the :class:`ReplanningPolicy`, or the encoder and policy in sequence."""
+    env = make_env(cfg, cfg.n_eval, EVAL_SEED)
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        td = env.rollout(cfg.n_plans, policy, break_when_any_done=False)
+    env.close()
+    return {"return": float(td["next", "reward"].sum((1, 2)).mean()), **outcomes(td)}
+
+
+def metric_loggers(cfg: TrialConfig, out_dir: Path) -> list:
+    """TorchRL loggers of a trial: the CSV files (always: resume trims them, the pages read
+    the checkpoints) and ``cfg.logger``'s TensorBoard or Weights & Biases run beside them."""
+    loggers = [CSVLogger(exp_name=METRICS_DIR, log_dir=str(out_dir))]
+    name = f"{cfg.name}/seed{cfg.seed}"
+    try:
+        if cfg.logger == "tensorboard":
+            from torchrl.record.loggers import TensorboardLogger
+
+            loggers.append(TensorboardLogger(exp_name="tensorboard", log_dir=str(out_dir)))
+        elif cfg.logger == "wandb":
+            from torchrl.record.loggers import WandbLogger
+
+            loggers.append(
+                WandbLogger(
+                    exp_name=name.replace("/", "-"),
+                    save_dir=str(out_dir),
+                    project="replan-torch",
+                    config=dataclasses.asdict(cfg),
+                    log_env_packages=False,
+                )
+            )
+    except ImportError as err:  # the package behind the logger is an extra
+        raise SystemExit(
+            f"trainers/more.py: error: --logger {cfg.logger} needs the {cfg.logger} extra "
+            f"(pip install -e '.[{cfg.logger}]'): {err}"
+        ) from None
+    return loggers
+
+
+@dataclasses.dataclass
+class Trial:
+    """One trial's learner and record, whether it runs alone or in a batch of trials."""
+
+    cfg: TrialConfig
+    out_dir: Path
+    policy: ReplanningPolicy
+    more: MORE
+    history: dict
+    start: int
+    wall: float
+    loggers: list
+    encoder: object = None  # the context encoder in front of the policy (None: the env's context)
+    encoder_fit: object = None  # its fit between MORE updates (None: fixed features)
+
+    @property
+    def actor(self):
+        """What the collector and the evaluation run: the policy, behind the encoder if any."""
+        return actor(self.encoder, self.policy)
+
+
+def setup_trial(cfg: TrialConfig, out_dir: Path, env) -> Trial:
+    """The learner of a trial (``env`` gives the dimensions and the initial DMP), resumed
+    from its checkpoint (or transferred from ``init_from``) where there is one."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    root = run_of(out_dir, cfg.name)
+    learner = make_learner(cfg, env, root)
+    policy, encoder, more = learner.policy, learner.encoder, learner.more
+    history = {k: [] for k in METRICS}
+    start, wall = 0, 0.0
+
+    if cfg.init_from and load_checkpoint(out_dir, tqdm.write) is None:
+        # Transfer (§5.4): K, b of the same seed's trained policy, a fresh Sigma.
+        source = trial_dir(root, cfg.init_from, cfg.seed)
+        trained = load_checkpoint(source, tqdm.write)
+        if trained is None:
+            raise FileNotFoundError(
+                f"{cfg.name} starts from {source}, which has no checkpoint: run {cfg.init_from} first"
+            )
+        policy.load_state_dict(trained["policy"])
+        policy.reset_covariance(cfg.init_std)
+    ckpt = load_checkpoint(out_dir, tqdm.write)
+    if ckpt is not None:
+        check_config(ckpt, dataclasses.asdict(cfg), out_dir / LATEST)
+        policy.load_state_dict(ckpt["policy"])
+        if encoder is not None and ckpt.get("encoder") is not None:
+            encoder.load_state_dict(ckpt["encoder"])
+        elif encoder is not None and fitted(cfg):
+            # A fitted encoder's state lives only in the checkpoint; fixed ones are rebuilt as they were.
+            raise CheckpointError(f"{out_dir / LATEST} holds no state of the fitted encoder {cfg.features!r}")
+        more.load_state_dict(ckpt["more"])
+        history, start, wall = ckpt["history"], ckpt["iteration"], ckpt["wall"]
+    trim_metrics(out_dir, start)  # rows written after that checkpoint are written again
+    loggers = metric_loggers(cfg, out_dir)
+    return Trial(cfg, out_dir, policy, more, history, start, wall, loggers, encoder, learner.encoder_fit)
+
+
+def seed_iteration(trial: Trial, it: int) -> None:
+    """Every iteration's randomness from ``(seed, iteration)``: the policy's noise here, the env's
+    by the caller (``env.set_seed``, or ``set_trial_seeds`` for a batch of trials)."""
+    trial.policy.generator.manual_seed(iteration_seed(trial.cfg.seed, it) + 1)
+
+
+def record_iteration(trial: Trial, it: int, batch, end: int, elapsed: float, info=None) -> None:
+    """``MORE.step`` on the trial's batch (or its result ``info``, when the step was taken
+    already for a batch of trials, ``MORE.step_many``), its metrics, and a checkpoint when
+    one is due (``elapsed``: seconds of this call so far)."""
+    cfg, history = trial.cfg, trial.history
+    info = trial.more.step(batch) if info is None else info
+    values = {k: float(info[k]) for k in METRICS} | outcomes(batch)
+    if fitted(cfg):  # the fit comes after the update: MORE re-encodes at the next step
+        fit = trial.encoder_fit() if fit_due(cfg, it) else None  # 0, 0: no fit this iteration
+        values["encoder_accepted"] = 0.0 if fit is None else float(fit["accepted"])
+        values["encoder_kl"] = 0.0 if fit is None else float(fit["kl"])
+    for k, value in values.items():
+        history.setdefault(k, []).append(value)
+        for logger in trial.loggers:
+            logger.log_scalar(k, value, step=it)
+    if not bool(info["solved"]):
+        tqdm.write(f"{cfg.name} seed {cfg.seed} iteration {it}: {info['message']}")
+    if (it + 1) % cfg.checkpoint_every == 0 or it + 1 == end:
+        state = {
+            "config": dataclasses.asdict(cfg),
+            "policy": trial.policy.state_dict(),
+            "encoder": None if trial.encoder is None else trial.encoder.state_dict(),
+            "more": trial.more.state_dict(),
+            "history": history,
+            "iteration": it + 1,
+            "wall": trial.wall + elapsed,
+        }
+        save_checkpoint(state, trial.out_dir)
+
+
+def finish_trial(trial: Trial, elapsed: float) -> dict:
+    """Close the loggers, evaluate the mean policy of a complete trial; its result."""
+    cfg, history = trial.cfg, trial.history
+    for logger in trial.loggers[1:]:  # TensorBoard and W&B write in the background: finish them
+        run = getattr(logger, "experiment", None)
+        for close in ("finish", "close"):
+            if hasattr(run, close):
+                getattr(run, close)()
+                break
+    wall = trial.wall + elapsed
+    done = len(history["mean_return"]) == cfg.n_iterations
+    evaluation = evaluate(trial.actor, cfg) if done else {"return": float("nan")}
+    return {
+        "config": dataclasses.asdict(cfg),
+        "history": history,
+        "complete": done,
+        "final_return": sum(history["mean_return"][-10:]) / max(1, len(history["mean_return"][-10:])),
+        "eval_return": evaluation.pop("return"),
+        "eval": evaluation,
+        "wall": wall,
+    }
