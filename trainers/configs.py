@@ -107,7 +107,7 @@ class TrialConfig:
         "the MuJoCo tasks: their task name)",
         _choice(*HOLE_VARIANTS, "table_tennis", "ball_catching"),
     )
-    n_plans: int = _option(5, "planning steps rho (1 = no replanning; 5 = 4 replans)", _integer(1))
+    n_plans: int = _option(5, "planning steps per episode (1 = no replanning; 5 = the first plan and 4 replans)", _integer(1))
     stationary: bool = _option(False, "share one sub-policy over all planning steps", _boolean)
     oracle: bool = _option(False, "context = true final hole position from the start", _boolean)
     replan_mode: str = _option("replace", "'replace' or 'add' the replanned parameters", _choice("replace", "add"))
@@ -121,7 +121,7 @@ class TrialConfig:
     n_samples: int = _option(50, "new episodes per iteration", _integer(2))
     buffer_size: int = _option(1000, "episodes kept for the model fit (FIFO)", _integer(2))
     epsilon: float = _option(0.5, "KL bound per update", _real(0.0))
-    gamma: float = _option(0.999, "entropy schedule factor (SPEC: 0.999 beats 0.99)", _real(0.0, 1.0))
+    gamma: float = _option(0.999, "entropy schedule: each update may keep only this share of the entropy above h0 (the bound is gamma (H - h0) + h0)", _real(0.0, 1.0))
     h0: float = _option(-75.0, "asymptotic entropy of the schedule", _real())
     init_std: float = _option(0.3, "initial exploration standard deviation", _real(0.0))
     more_options: str = _option(

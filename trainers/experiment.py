@@ -6,29 +6,47 @@ trainer's loop, ``trainers.more.train_job``), the longest first so that the work
 together, and the transferred configurations after those they start from. It holds a lock
 on the run folder (a second live run there is refused), the workers die with it
 (:mod:`trainers.workers`), and it writes ``summary.json`` and the learning curves
-(:mod:`trainers.summary`).
+(:mod:`trainers.summary`). Before anything runs it checks the extras the run needs
+(:mod:`trainers.extras`) and the checkpoints it would resume from, and says what it
+resumes; one progress bar counts every trial's iterations, in this process or in the
+workers (Ray tasks show jobs done). A failure in a worker ends the run with that worker's
+message (:class:`JobFailed`); Ctrl-C stops the workers and raises :class:`Interrupted`.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import multiprocessing as mp
 import os
+import threading
 import time
+import traceback
 from collections.abc import Callable
 from pathlib import Path
 
 from tqdm.auto import tqdm
 
+from trainers import workers as _workers
 from trainers.batched import batchable
+from trainers.checkpoints import check_config, load_checkpoint
 from trainers.configs import TrialConfig
+from trainers.extras import check_extras
 from trainers.features import prepare
-from trainers.layout import trial_dir
+from trainers.layout import LATEST, trial_dir
 from trainers.summary import summarise, write_summary
 from trainers.workers import init_worker, run_lock
 
 BACKENDS = ("local", "ray")
 BATCH_TRIALS = ("auto", "true", "false")
+
+
+class JobFailed(RuntimeError):
+    """A job failed in a worker process or a Ray task; the message is the worker's error."""
+
+
+class Interrupted(RuntimeError):
+    """The run was stopped (Ctrl-C); its checkpoints are kept."""
 
 
 @dataclasses.dataclass
@@ -37,7 +55,6 @@ class Job:
 
     cfgs: list[TrialConfig]
     out_dirs: list[Path]
-    progress: bool = True  # the job's own progress bar (only where it runs in this process)
 
     @property
     def cost(self) -> int:
@@ -65,10 +82,52 @@ def plan_jobs(configs: list[TrialConfig], n_trials: int, out: Path, workers: int
         tcfgs = [dataclasses.replace(cfg, seed=cfg.seed + trial) for trial in range(n_trials)]
         dirs = [trial_dir(out, cfg.name, t.seed) for t in tcfgs]
         if batchable(cfg) and (batch_trials == "true" or (batch_trials == "auto" and cfg.task == "hole_reaching")):
-            jobs.append(Job(tcfgs, dirs, workers == 1))
+            jobs.append(Job(tcfgs, dirs))
         else:
-            jobs += [Job([t], [d], workers == 1) for t, d in zip(tcfgs, dirs, strict=True)]
+            jobs += [Job([t], [d]) for t, d in zip(tcfgs, dirs, strict=True)]
     return jobs
+
+
+def resume_points(jobs: list[Job]) -> dict[Path, int]:
+    """The iteration each trial would resume from (0: from the start), its checkpoint checked
+    against its configuration here, before any worker starts."""
+    starts = {}
+    for job in jobs:
+        for cfg, folder in zip(job.cfgs, job.out_dirs, strict=True):
+            state = load_checkpoint(folder, log=lambda message: None)  # a damaged latest one is reported later
+            if state is not None:
+                check_config(state, dataclasses.asdict(cfg), folder / LATEST)
+            starts[folder] = 0 if state is None else state["iteration"]
+    return starts
+
+
+def describe_resume(out: Path, jobs: list[Job], starts: dict[Path, int]) -> str | None:
+    """One line on what a rerun resumes (None for a fresh run)."""
+    ends = {d: c.n_iterations for j in jobs for c, d in zip(j.cfgs, j.out_dirs, strict=True)}
+    resumed = [d for d, s in starts.items() if s > 0]
+    if not resumed:
+        return None
+    if all(starts[d] == ends[d] for d in ends):
+        return f"{out} is complete ({len(ends)} trials at their last iteration): evaluating and summarising it again"
+    done = sum(starts.values())
+    return (
+        f"resuming {out}: {len(resumed)} of {len(ends)} trials from their checkpoints, "
+        f"{done} of {sum(ends.values())} trial-iterations done"
+    )
+
+
+def worker_job(train: Callable[[Job], list[dict]], job: Job) -> list[dict]:
+    """``train(job)`` in a worker: any failure comes back as :class:`JobFailed` with one line
+    (a ``SystemExit`` raised in a pool's worker would otherwise leave the pool waiting)."""
+    try:
+        return train(job)
+    except BaseException as err:  # noqa: B036 - everything, SystemExit included, must reach the parent
+        where = traceback.extract_tb(err.__traceback__)[-1] if err.__traceback__ else None
+        at = f" (at {Path(where.filename).name}:{where.lineno})" if where else ""
+        trial = f"{job.cfgs[0].name} seed {job.cfgs[0].seed}" + (
+            f" (+{len(job.cfgs) - 1} trials)" if len(job.cfgs) > 1 else ""
+        )
+        raise JobFailed(f"{trial}: {type(err).__name__}: {err}{at}") from None
 
 
 def run_experiment(
@@ -101,17 +160,32 @@ def run_experiment(
     for cfg in configs:
         if cfg.init_from and cfg.init_from not in names:
             raise ValueError(f"{cfg.name} starts from {cfg.init_from!r}, which is not a configuration of this run")
+    check_extras(configs, backend)
     jobs = plan_jobs(configs, n_trials, out, workers, batch_trials)
     with run_lock(out):
+        starts = resume_points(jobs)
+        said = describe_resume(out, jobs, starts)
+        if said:
+            tqdm.write(said)
         t0 = time.perf_counter()
         for cfg in configs:  # what the encoders need, once per run folder, before the workers start
             prepare(cfg, out, tqdm.write)
+        total = sum(c.n_iterations for j in jobs for c in j.cfgs)
+        bar = tqdm(total=total, initial=sum(starts.values()), desc=experiment or "trial-iterations", unit="it")
         results = []
-        # Transferred configurations start from others' checkpoints: those run in a second stage.
-        for stage in ([j for j in jobs if not j.transferred], [j for j in jobs if j.transferred]):
-            if stage:
-                stage = sorted(stage, key=lambda j: j.cost, reverse=True)  # the longest first
-                results += _run_stage(stage, train, workers, backend, address)
+        try:
+            # Transferred configurations start from others' checkpoints: those run in a second stage.
+            for stage in ([j for j in jobs if not j.transferred], [j for j in jobs if j.transferred]):
+                if stage:
+                    stage = sorted(stage, key=lambda j: j.cost, reverse=True)  # the longest first
+                    results += _run_stage(stage, train, workers, backend, address, bar)
+        except KeyboardInterrupt:
+            raise Interrupted(
+                f"interrupted at {bar.n} of {total} trial-iterations; the checkpoints in {out} are kept: "
+                "rerun the same command to resume"
+            ) from None
+        finally:
+            bar.close()
         results.sort(key=lambda r: r["config"]["seed"])  # summaries list the trials by seed
         summary = summarise(configs, results, time.perf_counter() - t0)
         if experiment is not None:
@@ -122,21 +196,40 @@ def run_experiment(
     return summary
 
 
-def _run_stage(stage: list[Job], train, workers: int, backend: str, address: str | None) -> list[dict]:
+def _run_stage(stage: list[Job], train, workers: int, backend: str, address: str | None, bar) -> list[dict]:
+    def advance(name: str, seed: int, iteration: int, mean_return: float) -> None:
+        bar.update()
+        bar.set_postfix_str(f"{name} seed {seed}: return {mean_return:.2f}", refresh=False)
+
     if backend == "ray":
         from trainers.ray_backend import run_jobs_ray
 
         return run_jobs_ray(stage, train, address, num_cpus=workers)
     if workers == 1:
-        return [r for job in tqdm(stage, desc="jobs") for r in train(job)]
-    pool = mp.get_context("spawn").Pool(min(workers, len(stage)), init_worker, (os.getpid(),))
+        _workers.set_progress(advance)
+        try:
+            return [r for job in stage for r in train(job)]
+        finally:
+            _workers.set_progress(None)
+    context = mp.get_context("spawn")
+    queue = context.Queue()
+    listener = threading.Thread(target=_listen, args=(queue, advance), daemon=True)
+    listener.start()
+    pool = context.Pool(min(workers, len(stage)), init_worker, (os.getpid(), queue))
     finished = False
     try:
-        results = [r for rs in tqdm(pool.imap(train, stage), total=len(stage), desc="jobs") for r in rs]
+        results = [r for rs in pool.imap(functools.partial(worker_job, train), stage) for r in rs]
         finished = True
     finally:
         # Finished workers exit on their own (a terminated one leaves semaphores behind);
         # after an error or an interrupt they are stopped.
         pool.close() if finished else pool.terminate()
         pool.join()
+        queue.put(None)
+        listener.join()
     return results
+
+
+def _listen(queue, advance) -> None:
+    for item in iter(queue.get, None):
+        advance(*item)

@@ -103,7 +103,7 @@ def _gym(env_id: str, replans: int, **common) -> list[TrialConfig]:
 
 
 def _neural_context_tt(**common) -> list[TrialConfig]:
-    """Issue 11, thesis §3.1: table tennis with the EKF's context, the learned ball predictor
+    """Thesis §3.1 (context features): table tennis with the EKF's context, the learned ball predictor
     and the raw last measurement, each with a stationary and a non-stationary policy (2
     replans), and no replanning. Without the trace (it hurts, docs/results/table_tennis.md)."""
     base = TrialConfig(task="table_tennis", variant="table_tennis", init_std=0.1, trace="off", **common)
@@ -124,7 +124,7 @@ def _neural_context_tt(**common) -> list[TrialConfig]:
 
 
 def _neural_context(**common) -> list[TrialConfig]:
-    """Issue 11, hole reaching: where the context of perturbed hole reaching (4 replans,
+    """Thesis §3.1 (context features), hole reaching: where the context of perturbed hole reaching (4 replans,
     non-stationary) comes from. No replanning and the oracle bound it; between them the
     hand-made radial-basis features of the measured hole, random Fourier features of a
     48-point depth scan, and a keypoint encoder of the scan learned between MORE updates,
@@ -209,7 +209,7 @@ def experiments() -> dict[str, Experiment]:
             _neural_context(n_iterations=NEURAL_CONTEXT_ITERATIONS, n_eval=1000)
             + _neural_context_tt(n_iterations=TT_NEURAL_CONTEXT_ITERATIONS, n_samples=100, buffer_size=500, n_eval=500),
             n_trials=5,
-            description="issue 11, 5 trials: perturbed hole reaching (4 replans, non-stationary) with the context "
+            description="context features, 5 trials: perturbed hole reaching (4 replans, non-stationary) with the context "
             "from the hand-made radial-basis features, random Fourier features of a depth scan, a learned keypoint "
             f"encoder of the scan and the same encoder unfitted, against no replanning and the oracle "
             f"({NEURAL_CONTEXT_ITERATIONS} iterations x 50 samples, last 1000 kept); table tennis "

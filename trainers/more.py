@@ -40,9 +40,10 @@ from trainers.checkpoints import CheckpointError
 from trainers.cli import overrides, parse_args
 from trainers.configs import TrialConfig
 from trainers.experiments import experiments
+from trainers.extras import ExtraMissing
 from trainers.summary import results_table
 from trainers.trial import Trial, finish_trial, iteration_seed, record_iteration, seed_iteration, setup_trial
-from trainers.workers import RunLocked
+from trainers.workers import RunLocked, report_progress
 
 
 def train(cfgs: list[TrialConfig], out_dirs: list[Path], progress: bool = True, stop_after=None) -> list[dict]:
@@ -104,6 +105,7 @@ def learn(trials: list[Trial], env, progress: bool = True, stop_after: int | Non
             t_trial = time.perf_counter()
             record_iteration(trial, it, blocks[i], end, spent[i] + shared, info=infos[i])
             spent[i] += shared + time.perf_counter() - t_trial
+            report_progress(trial.cfg.name, trial.cfg.seed, it, trial.history["mean_return"][-1])
         returns = [t.history["mean_return"][-1] for t in trials]
         bar.set_postfix(ret=f"{sum(returns) / len(returns):.2f}", H=f"{trials[0].history['entropy'][-1]:.1f}")
     collector.shutdown()
@@ -132,7 +134,7 @@ def run_trials_batched(cfgs: list[TrialConfig], out_dirs: list[Path], progress: 
 def train_job(job: experiment.Job) -> list[dict]:
     """One job of an experiment (in a worker process or a Ray task): its trials' results."""
     logging.getLogger("torchrl").setLevel(logging.WARNING)
-    return train(job.cfgs, job.out_dirs, job.progress)
+    return train(job.cfgs, job.out_dirs, progress=False)  # the experiment shows one bar for all trials
 
 
 def run_experiment(configs: list[TrialConfig], n_trials: int, out: Path, **options) -> dict:
@@ -170,7 +172,10 @@ def main(argv: list[str] | None = None) -> dict:
             address=args.address,
             experiment=args.experiment,
         )
-    except (CheckpointError, RunLocked) as err:
+    except experiment.Interrupted as err:
+        print(f"trainers/more.py: {err}", file=sys.stderr)
+        raise SystemExit(130) from None
+    except (CheckpointError, RunLocked, ExtraMissing, experiment.JobFailed) as err:
         raise SystemExit(f"trainers/more.py: error: {err}") from None
     print(results_table(summary))
     print(f"wall time {summary['wall_seconds']:.0f} s; curves: {out / 'learning_curves.png'}")

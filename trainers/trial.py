@@ -21,6 +21,7 @@ from replan_torch import MORE, ReplanningPolicy
 from trainers.build import make_env, make_learner
 from trainers.checkpoints import CheckpointError, check_config, load_checkpoint, save_checkpoint, trim_metrics
 from trainers.configs import TrialConfig
+from trainers.extras import ExtraMissing
 from trainers.features import actor, fit_due, fitted
 from trainers.layout import LATEST, run_of, trial_dir
 from trainers.layout import METRICS as METRICS_DIR
@@ -112,10 +113,9 @@ def metric_loggers(cfg: TrialConfig, out_dir: Path) -> list:
                     log_env_packages=False,
                 )
             )
-    except ImportError as err:  # the package behind the logger is an extra
-        raise SystemExit(
-            f"trainers/more.py: error: --logger {cfg.logger} needs the {cfg.logger} extra "
-            f"(pip install -e '.[{cfg.logger}]'): {err}"
+    except ImportError as err:  # the package behind the logger is an extra (trainers.extras checks it first)
+        raise ExtraMissing(
+            f"--logger {cfg.logger} needs the {cfg.logger} extra (pip install -e '.[{cfg.logger}]'): {err}"
         ) from None
     return loggers
 

@@ -1,11 +1,14 @@
-"""Trials side by side in worker processes that die with their parent, and one run per folder.
+"""Trials side by side in worker processes that die with their parent, report their progress, and one run per folder.
 
 A killed parent (``kill -9``, a closed terminal, a cluster's pre-emption) must not leave
 its workers training on, racing the restarted run for the same checkpoints and CSVs: on
 Linux each worker asks the kernel for ``SIGKILL`` when its parent goes
 (``PR_SET_PDEATHSIG``), and a watchdog thread checks the parent elsewhere. A second run
 on an output folder that a live run holds is refused (an advisory ``flock``, released by
-the kernel however the holder ends).
+the kernel however the holder ends). Ctrl-C is the parent's to handle: workers ignore
+``SIGINT`` and are stopped by it. Every trial-iteration is reported through
+:func:`report_progress` to the parent's one progress bar (a queue from a worker, a direct
+call in the parent).
 """
 
 from __future__ import annotations
@@ -29,8 +32,26 @@ def _watch_parent(parent: int) -> None:
         time.sleep(0.5)
 
 
-def init_worker(parent: int) -> None:
-    """Pool initializer: die with ``parent``; quiet TorchRL; no process-shared tqdm lock."""
+_progress = None  # where this process reports its trial-iterations: a queue (a worker) or a function
+
+
+def set_progress(channel) -> None:
+    """Report this process's trial-iterations to ``channel``: a queue, a function, or None."""
+    global _progress
+    _progress = channel
+
+
+def report_progress(name: str, seed: int, iteration: int, mean_return: float) -> None:
+    """One trial-iteration done (nothing happens where no one listens)."""
+    if _progress is None:
+        return
+    item = (name, seed, iteration, mean_return)
+    _progress(*item) if callable(_progress) else _progress.put(item)
+
+
+def init_worker(parent: int, progress=None) -> None:
+    """Pool initializer: die with ``parent``; leave Ctrl-C to it; report progress to its
+    queue ``progress``; quiet TorchRL; no process-shared tqdm lock."""
     if sys.platform.startswith("linux"):
         try:
             import ctypes
@@ -41,6 +62,8 @@ def init_worker(parent: int) -> None:
     if os.getppid() != parent:  # the parent died before the request took effect
         os._exit(1)
     threading.Thread(target=_watch_parent, args=(parent,), daemon=True).start()
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent stops the pool on Ctrl-C: no traceback per worker
+    set_progress(progress)
     # tqdm's default lock is a multiprocessing semaphore; a worker ended by its pool
     # would leak it ("leaked semaphore" warnings at exit). Workers show no bars anyway.
     from tqdm.auto import tqdm
