@@ -1,17 +1,12 @@
-"""MORE option sets the benchmark pages share (keyword arguments of ``replan_torch.MORE``)."""
+"""MORE option sets the benchmark pages share (keyword arguments of ``replan_torch.MORE``), from the library's table."""
+
+from replan_torch.option_sets import more_arguments
 
 # The thesis's MORE (SPEC §4: epsilon 0.5, gamma 0.99) with h0 far below any entropy these
 # runs reach: the library default h0 = -75 alone would stop d = 10 short of 1e-8.
-THESIS = dict(epsilon=0.5, gamma=0.99, h0=-300.0)
-PATH = dict(epsilon=0.5, entropy_control="path")
-ALL_OPTIONS = dict(
-    epsilon_mean=0.5,
-    epsilon_cov=0.1,
-    entropy_control="path",
-    return_transform="robust",
-    model_structure="auto",
-    model_prior=0.1,
-)
+THESIS = dict(more_arguments("thesis", 0.5), gamma=0.99, h0=-300.0)
+PATH = more_arguments("path", 0.5)
+ALL_OPTIONS = more_arguments("all", 0.5)
 # The same with CAS-MORE's step-size control instead of the library's path.
-CAS = dict(PATH, entropy_control="cas")
-ALL_OPTIONS_CAS = dict(ALL_OPTIONS, entropy_control="cas")
+CAS = more_arguments("cas", 0.5)
+ALL_OPTIONS_CAS = more_arguments("all-cas", 0.5)

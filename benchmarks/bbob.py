@@ -1,6 +1,6 @@
 """BBOB F1-F24: MORE (the thesis's and with the 2024 options) vs CMA-ES and lq-CMA-ES.
 
-    python benchmarks/bbob.py --out docs/results        # writes bbob.md, bbob_ecdf.png, bbob_runs.json
+    python -m benchmarks.bbob --out docs/results        # writes bbob.md, bbob_ecdf.png, bbob_runs.json
 
 Every algorithm starts from the same ``x0 ~ U[-4, 4]^d`` (seeded by the instance) with
 ``sigma0 = 2`` and gets the same number of objective evaluations. Noiseless runs record the
@@ -26,11 +26,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from _more_sets import ALL_OPTIONS, ALL_OPTIONS_CAS, CAS, PATH, THESIS  # noqa: E402
-
-from replan_torch.blackbox import MOREOptimizer  # noqa: E402
+from benchmarks._more_sets import ALL_OPTIONS, ALL_OPTIONS_CAS, CAS, PATH, THESIS
+from replan_torch.blackbox import MOREOptimizer
 
 ROOT = Path(__file__).resolve().parents[1]
 TARGETS = 10.0 ** np.arange(2.0, -8.01, -0.2)  # COCO's 51 precision targets, 1e2 .. 1e-8
@@ -460,7 +457,7 @@ def main(argv=None) -> None:
     runs = [r for r in runs if (r["alg"], r["fid"], r["dim"], r["inst"], r["noise"], r["budget"]) in wanted]
     store.write_text(json.dumps(runs))  # only the runs of this command, compacted
     words = [w for w in (argv if argv is not None else sys.argv[1:]) if w != "--report-only"]
-    command = "python benchmarks/bbob.py " + " ".join(words)
+    command = "python -m benchmarks.bbob " + " ".join(words)
     write_page(runs, args.out, command.strip(), args)
 
 

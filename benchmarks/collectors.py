@@ -1,6 +1,6 @@
 """Table tennis episodes/s with one and several TorchRL collectors, MORE in the loop.
 
-    python benchmarks/collectors.py [--threads 1] [--iterations 6] [--samples 100]
+    python -m benchmarks.collectors [--threads 1] [--iterations 6] [--samples 100]
 
 Each iteration collects ``--samples`` whole episodes (2 replans), runs ``MORE.step`` on
 them and sends the new policy to the collectors (``update_policy_weights_``), as the
@@ -26,13 +26,10 @@ import time
 from pathlib import Path
 
 import torch
+from torchrl.collectors import Collector, MultiSyncCollector
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from torchrl.collectors import Collector, MultiSyncCollector  # noqa: E402
-
-from envs.table_tennis import TableTennisEnv  # noqa: E402
-from replan_torch import MORE, QuadraticRewardModel, ReplanningPolicy  # noqa: E402
+from envs.table_tennis import TableTennisEnv
+from replan_torch import MORE, QuadraticRewardModel, ReplanningPolicy
 
 N_PLANS = 3
 
@@ -110,7 +107,7 @@ def main(argv=None) -> list[dict]:
                 f"{r['episodes_per_s']:.0f} |"
             )
     if args.json is not None:
-        command = "python benchmarks/collectors.py " + " ".join(argv if argv is not None else sys.argv[1:])
+        command = "python -m benchmarks.collectors " + " ".join(argv if argv is not None else sys.argv[1:])
         record = {"rows": rows, "load": os.getloadavg()[0], "samples": args.samples, "command": command.strip()}
         args.json.write_text(json.dumps(record))
     return rows

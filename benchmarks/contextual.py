@@ -1,6 +1,6 @@
 """Contextual MORE with and without the 2024 options: a contextual quadratic and a contextual Rastrigin.
 
-    python benchmarks/contextual.py --out docs/results      # writes contextual.md and contextual.png
+    python -m benchmarks.contextual --out docs/results      # writes contextual.md and contextual.png
 
 The optimum moves with the context, ``theta*(c) = A c + a0``; the policy must learn
 ``K = A`` and ``b = a0``. Rewards (maximised): ``-(theta - theta*)' Q (theta - theta*)``
@@ -24,11 +24,8 @@ import torch
 from tensordict import TensorDict
 from torch import Tensor
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from _more_sets import ALL_OPTIONS, ALL_OPTIONS_CAS, CAS, PATH, THESIS  # noqa: E402
-
-from replan_torch import MORE, ReplanningPolicy  # noqa: E402
+from benchmarks._more_sets import ALL_OPTIONS, ALL_OPTIONS_CAS, CAS, PATH, THESIS
+from replan_torch import MORE, ReplanningPolicy
 
 ROOT = Path(__file__).resolve().parents[1]
 F64 = torch.float64
@@ -127,7 +124,7 @@ def main(argv=None) -> None:
     fig.savefig(args.out / "contextual.png", dpi=110)
     plt.close(fig)
 
-    command = "python benchmarks/contextual.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    command = "python -m benchmarks.contextual " + " ".join(argv if argv is not None else sys.argv[1:])
     lines = [
         "# Contextual MORE: thesis vs the 2024 options",
         "",

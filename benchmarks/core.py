@@ -1,6 +1,6 @@
 """Speed of the core library: DMP rollout, policy sampling, model fit and MORE.step.
 
-    python benchmarks/core.py [--threads 1]
+    python -m benchmarks.core [--threads 1]
 
 Prints a markdown table (median wall time of repeated calls) to compare run to run.
 Targets on a 2-core machine: DMP rollout of 1000 x 200 steps x 3 DoF in 50 ms; a
@@ -9,18 +9,11 @@ MORE.step in 30 ms at n_plans = 4 and 200 ms at n_plans = 9.
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
-
 import torch
 from tensordict import TensorDict
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from _timing import median_time, setup  # noqa: E402
-
-from replan_torch import DMP, MORE, QuadraticRewardModel, ReplanningPolicy  # noqa: E402
+from benchmarks._timing import median_time, setup
+from replan_torch import DMP, MORE, QuadraticRewardModel, ReplanningPolicy
 
 
 def batch_for(policy: ReplanningPolicy, n: int) -> TensorDict:

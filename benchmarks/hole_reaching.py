@@ -1,6 +1,6 @@
 """Speed of hole reaching: env episodes per second and wall time per trainer iteration.
 
-    python benchmarks/hole_reaching.py [--threads 1]
+    python -m benchmarks.hole_reaching [--threads 1]
 
 The peer: a popular numpy HoleReacher steps one episode at a time at about 25-37
 episodes/s on this machine. Targets: >= 20,000 episodes/s at 5000 parallel episodes,
@@ -9,20 +9,13 @@ one 1000-iteration trial at n_plans = 4 within 60 s.
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
-
 import torch
 from tensordict import TensorDict
 from torchrl.collectors import Collector
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from _timing import median_time, setup  # noqa: E402
-
-from envs.hole_reaching import HoleReachingEnv  # noqa: E402
-from replan_torch import MORE, ReplanningPolicy  # noqa: E402
+from benchmarks._timing import median_time, setup
+from envs.hole_reaching import HoleReachingEnv
+from replan_torch import MORE, ReplanningPolicy
 
 
 def env_only(n_envs: int, n_plans: int = 4) -> float:

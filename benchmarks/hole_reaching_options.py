@@ -1,6 +1,6 @@
 """Hole reaching (perturbed, 4 replanning steps, non-stationary): iterations to the thesis-protocol return.
 
-    python benchmarks/hole_reaching_options.py      # writes docs/results/hole_reaching_options.md
+    python -m benchmarks.hole_reaching_options      # writes docs/results/hole_reaching_options.md
 
 The target is the final return of ``perturbed/nonstationary-r4`` on the committed page
 ``docs/results/hole_reaching.md`` (mean over the last 10 of 1000 iterations, 10 trials),
@@ -24,10 +24,9 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from trainers.configs import MORE_OPTION_SETS, experiments  # noqa: E402
-from trainers.more import run_trial  # noqa: E402
+from replan_torch.option_sets import MORE_OPTION_SETS
+from trainers.configs import experiments
+from trainers.more import run_trial
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = "perturbed/nonstationary-r4"
@@ -83,7 +82,7 @@ def main(argv=None) -> None:
             print(name, seed, iterations_to(r["history"]["mean_return"], target), r["final_return"], flush=True)
         rows[name] = (n_iter, results)
 
-    command = "python benchmarks/hole_reaching_options.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    command = "python -m benchmarks.hole_reaching_options " + " ".join(argv if argv is not None else sys.argv[1:])
     lines = [
         "# Hole reaching: iterations to the thesis-protocol return with MORE's option sets",
         "",

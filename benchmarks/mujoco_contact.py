@@ -1,6 +1,6 @@
 """Ball contact recipes in MuJoCo against the rules of table tennis (groundwork for §5.3).
 
-    python benchmarks/mujoco_contact.py
+    python -m benchmarks.mujoco_contact
 
 Prints, for the SPEC §6.2 recipe and neighbouring ``solref`` settings, the rebound height
 of a ball dropped from 305 mm onto the table (the rule: 240-260 mm), also from 300 and
@@ -13,15 +13,10 @@ twice a sphere's) or the scene's :data:`envs.ball_scene.BALL_FLUIDCOEF` (real dr
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
-
 import mujoco
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from envs.ball_scene import BALL_FLUIDCOEF  # noqa: E402
+from envs.ball_scene import BALL_FLUIDCOEF
 
 MUJOCO_DEFAULT_FLUIDCOEF = "0.5 0.25 1.5 1.0 1.0"
 

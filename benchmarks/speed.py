@@ -1,6 +1,6 @@
 """The speed page, docs/results/speed.md, from measurements made by this script and by commands.
 
-    python benchmarks/speed.py --thesis-summary runs/thesis/summary.json \\
+    python -m benchmarks.speed --thesis-summary runs/thesis/summary.json \\
         --thesis-reference b9a7cf3:docs/results/hole_reaching.md --thesis-page docs/results/hole_reaching.md \\
         --collectors runs/collectors.json --table-tennis runs/tt_w1/summary.json runs/tt_w2/summary.json
 
@@ -13,7 +13,7 @@ the trainer's time per trial-iteration, a configuration's trials batched
 from files: the hole reaching thesis protocol's ``summary.json`` (its ``command`` and
 ``wall_seconds``; with ``--thesis-reference``, an earlier full run's page, and
 ``--thesis-page``, the page ``trainers/report.py`` wrote from this run, the two runs'
-times per configuration and results cell by cell), ``benchmarks/collectors.py --json``
+times per configuration and results cell by cell), ``python -m benchmarks.collectors --json``
 and short table tennis runs' ``summary.json`` files, from which the page extrapolates to
 the protocol and to k workers (said so where it does).
 """
@@ -36,12 +36,8 @@ from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from core import batch_for  # noqa: E402
-
-from replan_torch import MORE, QuadraticRewardModel, ReplanningPolicy  # noqa: E402
+from benchmarks.core import batch_for
+from replan_torch import MORE, QuadraticRewardModel, ReplanningPolicy
 
 ROOT = Path(__file__).resolve().parents[1]
 TARGETS = {4: 8.0, 9: 25.0}  # ms, issue 12
@@ -313,7 +309,7 @@ def page(args, core_rows, drift_value, trainer_rows) -> str:
     out = [
         "# Speed",
         "",
-        f"Written by `python benchmarks/speed.py` ({' '.join(sys.argv[1:]) or 'no arguments'}); torch "
+        f"Written by `python -m benchmarks.speed` ({' '.join(sys.argv[1:]) or 'no arguments'}); torch "
         f"{torch.__version__}, one thread, {os.cpu_count()} cores (load average {load[0]:.1f} / {load[1]:.1f} / "
         f"{load[2]:.1f} at the end of the run, this script included; on a shared machine the absolute times "
         "inflate, the before/after ratios much less, since the two were measured interleaved).",
@@ -385,7 +381,7 @@ def page(args, core_rows, drift_value, trainer_rows) -> str:
             f"## Table tennis collectors, {c['samples']} episodes per iteration (MORE.step and "
             "update_policy_weights_ in the loop)",
             "",
-            f"`{c.get('command', 'python benchmarks/collectors.py --json ...')}` (load average {c['load']:.1f} "
+            f"`{c.get('command', 'python -m benchmarks.collectors --json ...')}` (load average {c['load']:.1f} "
             "at its end).",
             "",
             "| backend | collectors | s / iteration | of which collection | episodes/s |",
@@ -411,7 +407,7 @@ def main(argv=None) -> None:
         "--thesis-reference", default=None, help="a hole reaching page of an earlier full run (a file or REV:PATH)"
     )
     p.add_argument("--thesis-page", default=None, help="the hole reaching page written from --thesis-summary's run")
-    p.add_argument("--collectors", default=None, help="the JSON of benchmarks/collectors.py --json")
+    p.add_argument("--collectors", default=None, help="the JSON of python -m benchmarks.collectors --json")
     p.add_argument(
         "--table-tennis", nargs="+", default=None, help="summary.json of short table tennis thesis runs (any workers)"
     )

@@ -1,6 +1,6 @@
 """Speed of table tennis: MuJoCo steps per second through the collector vs raw rollout.
 
-    python benchmarks/table_tennis.py [--threads 1]
+    python -m benchmarks.table_tennis [--threads 1]
 
 For a batch of episodes the env simulates three kinds of MuJoCo steps: the ball alone
 before the stroke (0.5 ms), the arm and the ball during it (0.5 ms) and, for balls that
@@ -17,19 +17,12 @@ The peer: a popular MuJoCo table tennis env (2 ms physics step, 2.8 s episodes) 
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
-
 import mujoco
+from torchrl.collectors import Collector
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from _timing import median_time, setup  # noqa: E402
-from torchrl.collectors import Collector  # noqa: E402
-
-from envs.table_tennis import TableTennisEnv  # noqa: E402
-from replan_torch import ReplanningPolicy  # noqa: E402
+from benchmarks._timing import median_time, setup
+from envs.table_tennis import TableTennisEnv
+from replan_torch import ReplanningPolicy
 
 
 class Recorder:

@@ -1,7 +1,7 @@
 """Does the WAM's table tennis stroke have to start before the bounce? Swing lengths against
 the joint velocity and acceleration limits, and the late single plan.
 
-    python benchmarks/table_tennis_limits.py
+    python -m benchmarks.table_tennis_limits
 
 For swings (stroke start to hit) of several lengths, the planned demonstration's peak joint
 velocity and acceleration as shares of the WAM's limits (``WAMParams``; planning refuses a
@@ -13,19 +13,15 @@ stroke compressed into the time left; the command limited).
 from __future__ import annotations
 
 import re
-import sys
 from dataclasses import replace
-from pathlib import Path
 
 import torch
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from benchmarks._timing import setup  # noqa: E402
-from envs.table_tennis import TableTennisConfig, TableTennisEnv, prepare  # noqa: E402
-from envs.table_tennis.stroke import limit_usage  # noqa: E402
-from replan_torch import ReplanningPolicy  # noqa: E402
+from benchmarks._timing import setup
+from envs.table_tennis import TableTennisConfig, TableTennisEnv, prepare
+from envs.table_tennis.stroke import limit_usage
+from replan_torch import ReplanningPolicy
 
 
 def usage(cfg: TableTennisConfig, pre_hit: float) -> tuple[float, float]:

@@ -1,6 +1,6 @@
 """Table tennis (non-stationary, 2 replans): iterations to the committed page's return with MORE's option sets.
 
-    python benchmarks/table_tennis_options.py    # writes docs/results/table_tennis_options.md
+    python -m benchmarks.table_tennis_options    # writes docs/results/table_tennis_options.md
 
 The target is the final return of ``table_tennis/nonstationary-r2`` on the committed page
 ``docs/results/table_tennis.md`` (mean over the last 10 iterations of that page's run),
@@ -25,13 +25,10 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from hole_reaching_options import entropy_at, iterations_to, stderr  # noqa: E402
-
-from trainers.configs import MORE_OPTION_SETS, experiments  # noqa: E402
-from trainers.more import run_trial  # noqa: E402
+from benchmarks.hole_reaching_options import entropy_at, iterations_to, stderr
+from replan_torch.option_sets import MORE_OPTION_SETS
+from trainers.configs import experiments
+from trainers.more import run_trial
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = "table_tennis/nonstationary-r2"
@@ -74,7 +71,7 @@ def main(argv=None) -> None:
             print(name, seed, iterations_to(r["history"]["mean_return"], target), r["final_return"], flush=True)
         rows[name] = results
 
-    command = "python benchmarks/table_tennis_options.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    command = "python -m benchmarks.table_tennis_options " + " ".join(argv if argv is not None else sys.argv[1:])
     lines = [
         "# Table tennis: iterations to the committed return with MORE's option sets",
         "",

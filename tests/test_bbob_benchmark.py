@@ -1,13 +1,8 @@
 """The BBOB benchmark's runs: each algorithm spends the budget it is given, counted in true evaluations."""
 
-import sys
-from pathlib import Path
-
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-
-import bbob  # noqa: E402
+from benchmarks import bbob
 
 
 @pytest.mark.parametrize("alg", ["CMA-ES", "lq-CMA-ES"])

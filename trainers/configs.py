@@ -14,6 +14,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field, fields, replace
 
+from replan_torch.option_sets import MORE_OPTION_SETS, more_arguments
+
 TT_SHORT_ITERATIONS = 200
 # Pusher's budget on a 2-core machine (gym_pusher); 100 control steps an episode, twice
 # Reacher's, with a 7-DoF arm.
@@ -55,25 +57,6 @@ def _real(low: float | None = None, high: float | None = None, open_low: bool = 
         )
 
     return check
-
-
-# Keyword arguments of replan_torch.MORE per option set; "thesis" is MORE as the thesis ran it.
-MORE_OPTION_SETS = {
-    "thesis": {},
-    "path": {"entropy_control": "path"},
-    "split-path": {"split": True, "entropy_control": "path"},
-    "all": {
-        "split": True,
-        "entropy_control": "path",
-        "return_transform": "robust",
-        "model_structure": "auto",
-        "model_prior": 0.1,
-    },
-}
-# The same with CAS-MORE's step-size control (MORE's entropy_control="cas") for the path.
-MORE_OPTION_SETS["cas"] = dict(MORE_OPTION_SETS["path"], entropy_control="cas")
-MORE_OPTION_SETS["split-cas"] = dict(MORE_OPTION_SETS["split-path"], entropy_control="cas")
-MORE_OPTION_SETS["all-cas"] = dict(MORE_OPTION_SETS["all"], entropy_control="cas")
 
 
 def _choice(*values: str):
@@ -243,9 +226,8 @@ class TrialConfig:
 
 def more_options(cfg: TrialConfig) -> dict:
     """The extra ``MORE`` arguments of ``cfg.more_options`` (split bounds scaled from ``cfg.epsilon``)."""
-    options = dict(MORE_OPTION_SETS[cfg.more_options])
-    if options.pop("split", False):
-        options.update(epsilon_mean=cfg.epsilon, epsilon_cov=cfg.epsilon / 5)
+    options = more_arguments(cfg.more_options, cfg.epsilon)
+    options.pop("epsilon", None)  # the trainer passes cfg.epsilon to MORE itself
     return options
 
 
