@@ -8,6 +8,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field, fields
 
+from replan_torch.option_sets import MORE_OPTION_SETS, more_arguments
+
 TASKS = ("hole_reaching", "table_tennis", "ball_catching", "gym")
 GYM_VARIANTS = ("static", "perturbed")  # envs.gym_replanning.VARIANTS, spelled out: no gymnasium needed here
 HOLE_VARIANTS = ("static", "perturbed", "partial")
@@ -45,25 +47,6 @@ def _real(low: float | None = None, high: float | None = None, open_low: bool = 
         )
 
     return check
-
-
-# Keyword arguments of replan_torch.MORE per option set; "thesis" is MORE as the thesis ran it.
-MORE_OPTION_SETS = {
-    "thesis": {},
-    "path": {"entropy_control": "path"},
-    "split-path": {"split": True, "entropy_control": "path"},
-    "all": {
-        "split": True,
-        "entropy_control": "path",
-        "return_transform": "robust",
-        "model_structure": "auto",
-        "model_prior": 0.1,
-    },
-}
-# The same with CAS-MORE's step-size control (MORE's entropy_control="cas") for the path.
-MORE_OPTION_SETS["cas"] = dict(MORE_OPTION_SETS["path"], entropy_control="cas")
-MORE_OPTION_SETS["split-cas"] = dict(MORE_OPTION_SETS["split-path"], entropy_control="cas")
-MORE_OPTION_SETS["all-cas"] = dict(MORE_OPTION_SETS["all"], entropy_control="cas")
 
 
 def _choice(*values: str):
@@ -107,7 +90,9 @@ class TrialConfig:
         "the MuJoCo tasks: their task name)",
         _choice(*HOLE_VARIANTS, "table_tennis", "ball_catching"),
     )
-    n_plans: int = _option(5, "planning steps per episode (1 = no replanning; 5 = the first plan and 4 replans)", _integer(1))
+    n_plans: int = _option(
+        5, "planning steps per episode (1 = no replanning; 5 = the first plan and 4 replans)", _integer(1)
+    )
     stationary: bool = _option(False, "share one sub-policy over all planning steps", _boolean)
     oracle: bool = _option(False, "context = true final hole position from the start", _boolean)
     replan_mode: str = _option("replace", "'replace' or 'add' the replanned parameters", _choice("replace", "add"))
@@ -121,7 +106,11 @@ class TrialConfig:
     n_samples: int = _option(50, "new episodes per iteration", _integer(2))
     buffer_size: int = _option(1000, "episodes kept for the model fit (FIFO)", _integer(2))
     epsilon: float = _option(0.5, "KL bound per update", _real(0.0))
-    gamma: float = _option(0.999, "entropy schedule: each update may keep only this share of the entropy above h0 (the bound is gamma (H - h0) + h0)", _real(0.0, 1.0))
+    gamma: float = _option(
+        0.999,
+        "entropy schedule: each update may keep only this share of the entropy above h0 (the bound is gamma (H - h0) + h0)",
+        _real(0.0, 1.0),
+    )
     h0: float = _option(-75.0, "asymptotic entropy of the schedule", _real())
     init_std: float = _option(0.3, "initial exploration standard deviation", _real(0.0))
     more_options: str = _option(
@@ -233,9 +222,8 @@ class TrialConfig:
 
 def more_options(cfg: TrialConfig) -> dict:
     """The extra ``MORE`` arguments of ``cfg.more_options`` (split bounds scaled from ``cfg.epsilon``)."""
-    options = dict(MORE_OPTION_SETS[cfg.more_options])
-    if options.pop("split", False):
-        options.update(epsilon_mean=cfg.epsilon, epsilon_cov=cfg.epsilon / 5)
+    options = more_arguments(cfg.more_options, cfg.epsilon)
+    options.pop("epsilon", None)  # the trainer passes cfg.epsilon to MORE itself
     return options
 
 
