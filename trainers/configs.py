@@ -108,7 +108,8 @@ class TrialConfig:
     epsilon: float = _option(0.5, "KL bound per update", _real(0.0))
     gamma: float = _option(
         0.999,
-        "entropy schedule: each update may keep only this share of the entropy above h0 (the bound is gamma (H - h0) + h0)",
+        "entropy schedule: each update keeps at least this share of the entropy above h0 (the bound is "
+        "gamma (H - h0) + h0)",
         _real(0.0, 1.0),
     )
     h0: float = _option(-75.0, "asymptotic entropy of the schedule", _real())

@@ -209,9 +209,9 @@ def experiments() -> dict[str, Experiment]:
             _neural_context(n_iterations=NEURAL_CONTEXT_ITERATIONS, n_eval=1000)
             + _neural_context_tt(n_iterations=TT_NEURAL_CONTEXT_ITERATIONS, n_samples=100, buffer_size=500, n_eval=500),
             n_trials=5,
-            description="context features, 5 trials: perturbed hole reaching (4 replans, non-stationary) with the context "
-            "from the hand-made radial-basis features, random Fourier features of a depth scan, a learned keypoint "
-            f"encoder of the scan and the same encoder unfitted, against no replanning and the oracle "
+            description="context features, 5 trials: perturbed hole reaching (4 replans, non-stationary) with the "
+            "context from the hand-made radial-basis features, random Fourier features of a depth scan, a learned "
+            f"keypoint encoder of the scan and the same encoder unfitted, against no replanning and the oracle "
             f"({NEURAL_CONTEXT_ITERATIONS} iterations x 50 samples, last 1000 kept); table tennis "
             f"({TT_NEURAL_CONTEXT_ITERATIONS} iterations x 100 samples, last 500 kept) with the EKF context, the "
             "learned ball predictor and the raw last measurement, stationary and non-stationary with 2 replans, "
