@@ -19,6 +19,7 @@ import dataclasses
 import functools
 import multiprocessing as mp
 import os
+import signal
 import threading
 import time
 import traceback
@@ -119,8 +120,14 @@ def describe_resume(out: Path, jobs: list[Job], starts: dict[Path, int]) -> str 
 def worker_job(train: Callable[[Job], list[dict]], job: Job) -> list[dict]:
     """``train(job)`` in a worker: any failure comes back as :class:`JobFailed` with one line
     (a ``SystemExit`` raised in a pool's worker would otherwise leave the pool waiting)."""
+    if _workers.stop_requested():  # the run was interrupted: the jobs not started are left
+        return []
     try:
         return train(job)
+    except KeyboardInterrupt:
+        if _workers.stop_requested():
+            return []
+        raise
     except BaseException as err:  # noqa: B036 - everything, SystemExit included, must reach the parent
         where = traceback.extract_tb(err.__traceback__)[-1] if err.__traceback__ else None
         at = f" (at {Path(where.filename).name}:{where.lineno})" if where else ""
@@ -215,16 +222,34 @@ def _run_stage(stage: list[Job], train, workers: int, backend: str, address: str
     queue = context.Queue()
     listener = threading.Thread(target=_listen, args=(queue, advance), daemon=True)
     listener.start()
-    pool = context.Pool(min(workers, len(stage)), init_worker, (os.getpid(), queue))
-    finished = False
+    # Workers start with Ctrl-C ignored (an ignored signal stays ignored across exec): this
+    # process stops them; a Ctrl-C while they import would print a traceback from each.
+    main_thread = threading.current_thread() is threading.main_thread()  # only there can signals be set
+    handler = signal.signal(signal.SIGINT, signal.SIG_IGN) if main_thread else None
+    stop = context.Event()
+    try:
+        pool = context.Pool(min(workers, len(stage)), init_worker, (os.getpid(), queue, stop))
+    finally:
+        if main_thread:
+            signal.signal(signal.SIGINT, handler)
     try:
         results = [r for rs in pool.imap(functools.partial(worker_job, train), stage) for r in rs]
-        finished = True
-    finally:
-        # Finished workers exit on their own (a terminated one leaves semaphores behind);
-        # after an error or an interrupt they are stopped.
-        pool.close() if finished else pool.terminate()
+        pool.close()  # finished workers exit on their own
         pool.join()
+    except KeyboardInterrupt:
+        stop.set()  # each worker ends its current iteration (its checkpoints are written) and exits
+        pool.close()
+        try:
+            pool.join()
+        except KeyboardInterrupt:  # a second Ctrl-C: at once
+            pool.terminate()
+            pool.join()
+        raise
+    except BaseException:
+        pool.terminate()  # an error: the other workers are stopped
+        pool.join()
+        raise
+    finally:
         queue.put(None)
         listener.join()
     return results

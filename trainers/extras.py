@@ -49,7 +49,7 @@ def check_extras(configs: list[TrialConfig], backend: str = "local") -> None:
     needs: dict[str, str] = {}
     for cfg in configs:
         for extra, reason in needed_extras(cfg).items():
-            needs.setdefault(extra, f"{cfg.name} ({reason})")
+            needs.setdefault(extra, reason if reason.startswith("--") else f"{cfg.name} ({reason})")
     if backend == "ray":
         needs["distributed"] = "--backend ray"
     for extra, reason in needs.items():

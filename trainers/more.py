@@ -43,7 +43,7 @@ from trainers.experiments import experiments
 from trainers.extras import ExtraMissing
 from trainers.summary import results_table
 from trainers.trial import Trial, finish_trial, iteration_seed, record_iteration, seed_iteration, setup_trial
-from trainers.workers import RunLocked, report_progress
+from trainers.workers import RunLocked, report_progress, stop_requested
 
 
 def train(cfgs: list[TrialConfig], out_dirs: list[Path], progress: bool = True, stop_after=None) -> list[dict]:
@@ -89,6 +89,8 @@ def learn(trials: list[Trial], env, progress: bool = True, stop_after: int | Non
     bar = tqdm(range(start, end), desc=desc, disable=not progress, leave=False, initial=start, total=end)
     spent = [0.0] * len(trials)  # each trial's share of the wall time: a shared rollout split evenly
     for it in bar:
+        if stop_requested():  # Ctrl-C in the parent of this worker: stop between iterations
+            raise KeyboardInterrupt
         if alone:
             env.set_seed(iteration_seed(cfg.seed, it))
         else:  # each trial's block of envs draws from its own generator

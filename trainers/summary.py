@@ -50,23 +50,33 @@ def summarise(configs: list[TrialConfig], results: list[dict], wall: float) -> d
     return out
 
 
+def _cell(stat: dict, digits: int = 3) -> str:
+    """A statistic over trials: ``mean ± s.e.``, the mean alone for one trial, a dash where
+    there is no value (a landing error when no ball came back)."""
+    if stat["mean"] != stat["mean"]:  # NaN
+        return "–"
+    if stat["n"] < 2:
+        return f"{stat['mean']:.{digits}f}"
+    return f"{stat['mean']:.{digits}f} ± {stat['stderr']:.{digits}f}"
+
+
 def results_table(summary: dict) -> str:
+    """The results as a Markdown table: a row per configuration, mean ± standard error over
+    its trials (the mean alone where a configuration ran one trial)."""
     extra = list(dict.fromkeys(k for s in summary["configs"].values() for k in s.get("eval", {})))
+    several = any(s["final_return"]["n"] > 1 for s in summary["configs"].values())
+    spread = " (mean ± s.e.)" if several else " (one trial)"
     rows = [
-        "| configuration | planning steps | final return (mean ± s.e.) | mean-policy return (± s.e.) | "
+        f"| configuration | planning steps | final return{spread} | mean-policy return | "
         + "".join(f"{k.replace('_', ' ')} | " for k in extra)
         + "s / trial |",
         "|---|---|---|---|" + "---|" * len(extra) + "---|",
     ]
     for name, s in summary["configs"].items():
-        f, e, w = s["final_return"], s["eval_return"], s["trial_wall_seconds"]
-        cells = "".join(
-            f"{s['eval'][k]['mean']:.3f} ± {s['eval'][k]['stderr']:.3f} | " if k in s.get("eval", {}) else " | "
-            for k in extra
-        )
+        cells = "".join(f"{_cell(s['eval'][k])} | " if k in s.get("eval", {}) else " | " for k in extra)
         rows.append(
-            f"| {name} | {s['config']['n_plans']} | {f['mean']:.3f} ± {f['stderr']:.3f} | "
-            f"{e['mean']:.3f} ± {e['stderr']:.3f} | {cells}{w['mean']:.1f} |"
+            f"| {name} | {s['config']['n_plans']} | {_cell(s['final_return'])} | {_cell(s['eval_return'])} | "
+            f"{cells}{s['trial_wall_seconds']['mean']:.1f} |"
         )
     return "\n".join(rows)
 
@@ -84,34 +94,52 @@ def _curve_style(cfg: dict) -> tuple:
     return matplotlib.colormaps["Reds" if cfg["stationary"] else "Blues"](shade), "-"
 
 
+def _distinct_styles(cfgs: list[dict]) -> list[tuple]:
+    """The thesis's colour of each configuration, and the next free colour of matplotlib's
+    cycle where two configurations of one panel would share one (e.g. the ablations)."""
+    import matplotlib
+
+    palette = [matplotlib.colors.to_rgba(c) for c in matplotlib.colormaps["tab10"].colors]
+    styles, used = [], set()
+    for cfg in cfgs:
+        color, style = _curve_style(cfg)
+        if matplotlib.colors.to_rgba(color) in used:
+            color = next(c for c in palette if c not in used)
+        used.add(matplotlib.colors.to_rgba(color))
+        styles.append((color, style))
+    return styles
+
+
 def plot_learning_curves(summary: dict, path: Path) -> None:
+    """The mean sampled return per iteration of each configuration, a panel per variant; the
+    band is the standard deviation over the trials (n in the legend)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     variants = list(dict.fromkeys(s["config"]["variant"] for s in summary["configs"].values()))
-    fig, axes = plt.subplots(1, len(variants), figsize=(6.5 * len(variants), 4.5), squeeze=False)
+    fig, axes = plt.subplots(1, len(variants), figsize=(8.0 * len(variants), 4.5), squeeze=False)
     for ax, variant in zip(axes[0], variants, strict=True):
-        for name, s in summary["configs"].items():
-            if s["config"]["variant"] != variant:
-                continue
+        panel = {name: s for name, s in summary["configs"].items() if s["config"]["variant"] == variant}
+        for (name, s), (color, style) in zip(
+            panel.items(), _distinct_styles([s["config"] for s in panel.values()]), strict=True
+        ):
             m, sd = torch.tensor(s["curve_mean"]), torch.tensor(s["curve_std"])
             x = torch.arange(1, m.numel() + 1)
-            color, style = _curve_style(s["config"])
-            ax.plot(x, m, style, color=color, label=name.split("/", 1)[-1], lw=1.2)
-            ax.fill_between(x, m - sd, m + sd, color=color, alpha=0.12)
-        first = next(s["config"] for s in summary["configs"].values() if s["config"]["variant"] == variant)
+            n = s["final_return"]["n"]
+            ax.plot(x, m, style, color=color, label=f"{name.split('/', 1)[-1]} (n = {n})", lw=1.2)
+            if n > 1:
+                ax.fill_between(x, m - sd, m + sd, color=color, alpha=0.12, lw=0)
+        first = next(iter(panel.values()))["config"]
         task = "hole reaching" if first.get("task") != "gym" else first["env_id"]
         ax.set_title(
             f"{task}, {variant}" if variant in ("static", "perturbed", "partial") else variant.replace("_", " ")
         )
         ax.set_xlabel("iteration")
-        ax.set_ylabel("mean return of the iteration's samples")
-        lows = [min(s["curve_mean"][len(s["curve_mean"]) // 10 :]) for s in summary["configs"].values()]
-        ax.set_ylim(bottom=max(min(lows) * 1.2, -150), top=0)
+        ax.set_ylabel("mean return of the iteration's episodes\n(line: mean over trials, band: ± 1 std)")
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
+        ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)

@@ -6,9 +6,10 @@ Linux each worker asks the kernel for ``SIGKILL`` when its parent goes
 (``PR_SET_PDEATHSIG``), and a watchdog thread checks the parent elsewhere. A second run
 on an output folder that a live run holds is refused (an advisory ``flock``, released by
 the kernel however the holder ends). Ctrl-C is the parent's to handle: workers ignore
-``SIGINT`` and are stopped by it. Every trial-iteration is reported through
-:func:`report_progress` to the parent's one progress bar (a queue from a worker, a direct
-call in the parent).
+``SIGINT``; the parent asks them to stop after their current iteration, so that they exit as
+finished workers do (a terminated one would leave the replay buffers' semaphores behind).
+Every trial-iteration is reported through :func:`report_progress` to the parent's one
+progress bar (a queue from a worker, a direct call in the parent).
 """
 
 from __future__ import annotations
@@ -33,6 +34,12 @@ def _watch_parent(parent: int) -> None:
 
 
 _progress = None  # where this process reports its trial-iterations: a queue (a worker) or a function
+_stop = None  # set by the parent on Ctrl-C: a worker ends its trial's current iteration and exits
+
+
+def stop_requested() -> bool:
+    """Whether the parent asked this worker to stop (after a Ctrl-C)."""
+    return _stop is not None and _stop.is_set()
 
 
 def set_progress(channel) -> None:
@@ -49,9 +56,12 @@ def report_progress(name: str, seed: int, iteration: int, mean_return: float) ->
     _progress(*item) if callable(_progress) else _progress.put(item)
 
 
-def init_worker(parent: int, progress=None) -> None:
-    """Pool initializer: die with ``parent``; leave Ctrl-C to it; report progress to its
-    queue ``progress``; quiet TorchRL; no process-shared tqdm lock."""
+def init_worker(parent: int, progress=None, stop=None) -> None:
+    """Pool initializer: die with ``parent``; leave Ctrl-C to it (``stop``, an event it sets,
+    ends the worker's trial after its current iteration); report progress to its queue
+    ``progress``; quiet TorchRL; no process-shared tqdm lock."""
+    global _stop
+    _stop = stop
     if sys.platform.startswith("linux"):
         try:
             import ctypes
