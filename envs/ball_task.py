@@ -27,7 +27,7 @@ from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from replan_torch.ball_filter import BallEKF, BallModel
-from replan_torch.checks import positive_int
+from replan_torch.checks import check_replan_mode, positive_int
 from replan_torch.dmp import DMP
 from replan_torch.robots.wam import N_JOINTS, WAMParams, limit_rate, servo_command
 
@@ -139,8 +139,7 @@ class BallTaskEnv(TrialGenerators, EnvBase):
         measurement_window: int = 0,
         trial_seeds: list[int] | None = None,
     ) -> None:
-        if replan_mode not in ("replace", "add"):
-            raise ValueError(f"replan_mode must be 'replace' or 'add', got {replan_mode!r}")
+        check_replan_mode(replan_mode)
         n_envs, n_plans = positive_int("n_envs", n_envs), positive_int("n_plans", n_plans)
         super().__init__(batch_size=torch.Size([n_envs]))
         self.n_envs, self.n_plans, self.replan_mode = n_envs, n_plans, replan_mode

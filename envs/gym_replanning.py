@@ -36,12 +36,11 @@ from torch import Tensor
 from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 
+from envs.gym_choices import VARIANTS
 from envs.gym_tasks import ArmTask, arm_task
 from envs.hole_reaching import plan_times
-from replan_torch.checks import positive_int
+from replan_torch.checks import check_replan_mode, positive_int
 from replan_torch.dmp import DMP
-
-VARIANTS = ("static", "perturbed")
 
 
 def sub_env_seeds(seed: int, n_envs: int) -> list[int]:
@@ -106,8 +105,7 @@ class GymReplanningEnv(EnvBase):
             raise ValueError(f"variant must be one of {VARIANTS}, got {variant!r}")
         if variant == "perturbed" and task.moving_target is None and env_fn is None:
             raise ValueError(f"variant 'perturbed' needs a task with a moving target; {task.env_id} has none")
-        if replan_mode not in ("replace", "add"):
-            raise ValueError(f"replan_mode must be 'replace' or 'add', got {replan_mode!r}")
+        check_replan_mode(replan_mode)
         n_envs, n_plans = positive_int("n_envs", n_envs), positive_int("n_plans", n_plans)
         super().__init__(batch_size=torch.Size([n_envs]))
         self.config, self.task = task, task  # ``config.initial_params()`` as the other envs have it

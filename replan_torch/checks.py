@@ -10,3 +10,16 @@ def positive_int(name: str, value) -> int:
     if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 1:
         raise ValueError(f"{name} must be a positive integer, got {value!r}")
     return int(value)
+
+
+# How a replanned segment's parameters follow from the action (SPEC §2): ``theta_k = a_k``
+# or ``theta_k = theta_{k-1} + a_k``.
+REPLAN_MODES = ("replace", "add")
+
+
+def check_replan_mode(value) -> str:
+    """``value`` if it is one of :data:`REPLAN_MODES`, else ``ValueError`` naming ``replan_mode``."""
+    if value not in REPLAN_MODES:
+        choices = " or ".join(repr(mode) for mode in REPLAN_MODES)
+        raise ValueError(f"replan_mode must be {choices}, got {value!r}")
+    return value

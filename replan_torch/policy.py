@@ -17,6 +17,8 @@ import torch
 from tensordict.nn import InteractionType, TensorDictModule, interaction_type
 from torch import Tensor, nn
 
+from .checks import check_replan_mode
+
 _MEAN_TYPES = (InteractionType.DETERMINISTIC, InteractionType.MODE, InteractionType.MEAN, InteractionType.MEDIAN)
 
 
@@ -195,8 +197,7 @@ class ReplanningPolicy(TensorDictModule):
         action_key="action",
         log_prob_key="action_log_prob",
     ) -> None:
-        if replan_mode not in ("replace", "add"):
-            raise ValueError(f"replan_mode must be 'replace' or 'add', got {replan_mode!r}")
+        check_replan_mode(replan_mode)
         if replan_mode == "add" and stationary and n_plans > 1:
             raise ValueError(
                 "replan_mode='add' needs stationary=False: its first block holds the initial "

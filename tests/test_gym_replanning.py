@@ -315,3 +315,10 @@ def test_readme_gym_example_runs():
     scope: dict = {}
     exec(compile(code, "README.md#gymnasium", "exec"), scope)
     assert bool(scope["info"]["solved"]) and scope["batch"].shape == (20, 5)
+
+
+def test_the_choices_importable_without_gymnasium_are_the_envs():
+    from envs import gym_choices, gym_replanning  # tests/test_choices.py imports gym_choices without gymnasium
+
+    assert gym_replanning.VARIANTS is gym_choices.VARIANTS
+    assert tuple(ARM_TASKS) == gym_choices.ARM_TASK_IDS

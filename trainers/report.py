@@ -35,7 +35,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from envs.plotting import plot_episode  # noqa: E402
+from envs.hole_reaching.plots import plot_episode  # noqa: E402
 from replan_torch import ReplanningPolicy  # noqa: E402
 from trainers.configs import TrialConfig  # noqa: E402
 from trainers.more import make_env, plot_learning_curves  # noqa: E402

@@ -27,9 +27,10 @@ Reward (at the last step): ``-(d / 0.1)^2 + 0.5 * caught``, ``d`` the closest di
 the ball's centre to the centre of the cup's opening; ``caught``: the ball ends inside the
 cup. The last step also reports ``min_distance``, ``limit_hit``, ``peak_torque`` (the
 largest servo torque over the torque limit), ``torque_jump``, ``max_excursion``,
-``box_reached``, ``jerk_rms`` and ``unstable``. Where the box cuts the (rate-limited)
-trajectory the desired velocity is zero, as on the thesis's robot; the env's ``bound`` picks
-that box or one of the alternatives of thesis §6 (:data:`BOUNDS`).
+``box_reached``, ``jerk_rms`` (§6's motion metrics, :mod:`envs.motion`) and ``unstable``.
+Where the box cuts the (rate-limited) trajectory the desired velocity is zero, as on the
+thesis's robot; the env's ``bound`` picks that box or one of the alternatives of thesis §6
+(:data:`BOUNDS`).
 """
 
 from __future__ import annotations
@@ -51,7 +52,9 @@ from replan_torch.robots.wam import N_JOINTS, WAMParams, WAMToolKinematics
 from replan_torch.safe_dmp import SafeDMP
 
 from ..ball_task import BallTaskEnv, quintic
+from ..motion import continued, excursion, jerk_squares, largest_jump, peak, reached, root_mean
 from ..mujoco_batch import BatchedMuJoCo, Segment
+from .choices import BOUNDS
 from .scene import CatchSceneConfig, ball_catching_mjcf
 
 EPISODE_INFO = (
@@ -66,12 +69,6 @@ EPISODE_INFO = (
     "unstable",
 )
 THROWS_FILE = Path(__file__).resolve().parents[1] / "data" / "ball_catching_throws.csv"
-# How the trajectory is kept near the start (thesis §6): the +-10 degree box that cuts it
-# (zero desired velocity where it cuts, the joints stopping there), the same box with a rate
-# limit that brakes for it, the DMP goal clamped to the box, the safe DMP (replan_torch.SafeDMP
-# on the box's range, braking as "brake" does) or nothing.
-BOUNDS = ("box", "brake", "goal", "safe", "none")
-DOMAINS = ("pretrain", "deploy", "deploy-thrower", "deploy-camera", "deploy-lag", "deploy-filter", "deploy-servos")
 
 
 def air_drag(radius: float, mass: float, drag_coefficient: float = 0.47, air_density: float = 1.2) -> float:
@@ -150,9 +147,6 @@ def make_domain(name: str) -> CatchDomain:
     if name not in parts:
         raise ValueError(f"domain must be one of {tuple(parts)}, got {name!r}")
     return parts[name]
-
-
-SHIFT_PARTS = ("deploy-thrower", "deploy-camera", "deploy-lag", "deploy-filter", "deploy-servos")
 
 
 @dataclass(frozen=True)
@@ -447,26 +441,21 @@ class BallCatchingEnv(BallTaskEnv):
         distance = (ball - sensors[..., :3]).norm(dim=-1).amin(-1)
         self.min_distance = torch.minimum(self.min_distance, distance)
         share = sensors[..., 9:16] / self.torque_limit  # servo torque over its limit, [B, T, 7]
-        self.peak_torque = torch.maximum(self.peak_torque, share.abs().amax((-1, -2)))
+        self.peak_torque = peak(self.peak_torque, share)
         # The largest change of a servo torque within one control step (a share of its limit):
         # the spikes a cut trajectory causes (thesis §6).
-        per_step = share[:, self.substeps - 1 :: self.substeps]
-        if self._prev_torque is not None:
-            per_step = torch.cat([self._prev_torque[:, None], per_step], 1)
-        if per_step.shape[1] > 1:
-            self.torque_jump = torch.maximum(self.torque_jump, per_step.diff(dim=1).abs().amax((-1, -2)))
-        self._prev_torque = per_step[:, -1]
+        per_step = continued(self._prev_torque, share[:, self.substeps - 1 :: self.substeps])
+        self.torque_jump = largest_jump(self.torque_jump, per_step)
+        self._prev_torque = per_step[:, -1:]
         q = torch.as_tensor(seg.states[:, :, 1 : 1 + N_JOINTS])
-        self.excursion = torch.maximum(self.excursion, (q - self.start_q).abs().amax((-1, -2)))
+        self.excursion = torch.maximum(self.excursion, excursion(q, self.start_q))
         # Joint jerk: second differences of the joint velocities at the control rate.
         qv = self.full_sim.qvel.start
         qd = torch.as_tensor(seg.states[:, self.substeps - 1 :: self.substeps, qv : qv + N_JOINTS])
-        if self._prev_qd is not None:
-            qd = torch.cat([self._prev_qd, qd], 1)
+        qd = continued(self._prev_qd, qd)
         if qd.shape[1] > 2:
-            jerk = qd.diff(n=2, dim=1) / self.config.control_dt**2
-            self.jerk_sq += jerk.pow(2).sum((1, 2))
-            self.jerk_steps += jerk.shape[1]
+            self.jerk_sq += jerk_squares(qd, 2, self.config.control_dt)
+            self.jerk_steps += qd.shape[1] - 2
         self._prev_qd = qd[:, -2:]
         self._last_sensors = sensors[:, -1]
 
@@ -494,8 +483,8 @@ class BallCatchingEnv(BallTaskEnv):
             "torque_jump": self.torque_jump.float()[:, None],
             "max_excursion": self.excursion.float()[:, None],
             # the joints reached the +-10 degree box (within 0.1 degree), whatever keeps them near it
-            "box_reached": (self.excursion >= cfg.joint_range - math.radians(0.1)).float()[:, None],
-            "jerk_rms": (self.jerk_sq / max(self.jerk_steps * N_JOINTS, 1)).sqrt().float()[:, None],
+            "box_reached": reached(self.excursion, cfg.joint_range - math.radians(0.1)).float()[:, None],
+            "jerk_rms": root_mean(self.jerk_sq, max(self.jerk_steps * N_JOINTS, 1)).float()[:, None],
             "unstable": unstable.float()[:, None],
         }
         return reward.float()[:, None], info

@@ -47,25 +47,14 @@ from torch import Tensor
 from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from replan_torch.checks import positive_int
+from replan_torch.checks import check_replan_mode, positive_int
 from replan_torch.dmp import DMP
 from replan_torch.encoders import radial_basis
 from replan_torch.safe_dmp import SafeDMP
 
-from .trial_generators import TrialGenerators
-
-VARIANTS = ("static", "perturbed", "partial")
-# Ways to keep the replanned movement near the first plan (thesis §6; see HoleReachingEnv).
-BOUNDS = ("none", "goal", "box", "safe")
-MOTION_OUTCOMES = (
-    "limit_hit",
-    "band_reached",
-    "accel_peak",
-    "accel_jump",
-    "jerk_rms",
-    "contact_steps",
-    "final_distance",
-)
+from ..motion import MOTION_OUTCOMES, MotionOutcomes
+from ..trial_generators import TrialGenerators
+from .choices import BOUNDS, VARIANTS
 
 
 @dataclass(frozen=True)
@@ -153,8 +142,8 @@ class HoleReachingEnv(TrialGenerators, EnvBase):
             kept within ``config.band`` of the first plan's trajectory (thesis §6): ``"none"``,
             ``"goal"`` (later goals clamped to the first plan's goal +- band), ``"box"`` (the
             trajectory cut at the band) or ``"safe"`` (:class:`~replan_torch.SafeDMP`). With a
-            bound the last step also reports :data:`MOTION_OUTCOMES`: whether a bound acted
-            (``limit_hit``), whether the joints reached the band (``band_reached``), the largest
+            bound the last step also reports :data:`~envs.motion.MOTION_OUTCOMES`: whether a bound
+            acted (``limit_hit``), whether the joints reached the band (``band_reached``), the largest
             joint acceleration and its largest change in one step (``accel_peak``,
             ``accel_jump``), the RMS jerk, the steps in contact and the final distance.
         scan: 0 (none) or the number of points of the depth scan ``"scan"`` (see the module).
@@ -184,8 +173,7 @@ class HoleReachingEnv(TrialGenerators, EnvBase):
             raise ValueError(f"bound must be None or one of {BOUNDS}, got {bound!r}")
         if variant not in VARIANTS:
             raise ValueError(f"variant must be one of {VARIANTS}, got {variant!r}")
-        if replan_mode not in ("replace", "add"):
-            raise ValueError(f"replan_mode must be 'replace' or 'add', got {replan_mode!r}")
+        check_replan_mode(replan_mode)
         n_envs, n_plans = positive_int("n_envs", n_envs), positive_int("n_plans", n_plans)
         self.config = config or HoleReachingConfig()
         if not 1 <= n_plans <= self.config.n_steps:
@@ -246,8 +234,12 @@ class HoleReachingEnv(TrialGenerators, EnvBase):
         self.state = self.dmp.reset(q0)
         self.ref = self.plain.reset(q0)
         self.first_theta = torch.zeros(n, self.param_dim, dtype=f)
-        self.motion = {key: torch.zeros(n, dtype=f) for key in MOTION_OUTCOMES}
-        self.last_qdd = torch.zeros(n, 3, dtype=f)
+        self.motion = None
+        if self.bound is not None:
+            cfg = self.config
+            # Where the cut or the safe DMP's saturation acts on the trajectory.
+            acting = {"box": cfg.band * (1 - 1e-4), "safe": cfg.band * (1 - cfg.safe_margin)}.get(self.bound)
+            self.motion = MotionOutcomes(n, 3, cfg.dt, cfg.band, acting, f)
 
     def _set_seed(self, seed: int | None) -> None:
         self._check_one_trial()
@@ -370,9 +362,8 @@ class HoleReachingEnv(TrialGenerators, EnvBase):
         self.state = type(self.state)(*(_scatter(o, idx, new) for o, new in zip(self.state, fresh, strict=True)))
         fresh = self.plain.reset(q0)
         self.ref = type(self.ref)(*(_scatter(o, idx, new) for o, new in zip(self.ref, fresh, strict=True)))
-        for key in MOTION_OUTCOMES:
-            self.motion[key][idx] = 0.0
-        self.last_qdd[idx] = 0.0
+        if self.motion is not None:
+            self.motion.reset(idx)
         if self.record:
             self.trajectory = []
         ee = self.kinematics(q0)[0][..., -1, :]
@@ -396,10 +387,7 @@ class HoleReachingEnv(TrialGenerators, EnvBase):
 
     def _motion_out(self, last: Tensor | bool) -> dict[str, Tensor]:
         """The motion outcomes (with a bound), reported at an episode's last step only."""
-        if self.bound is None:
-            return {}
-        mask = torch.as_tensor(last).expand(self.n_envs).to(self.sim_dtype)
-        return {key: (value * mask).unsqueeze(-1) for key, value in self.motion.items()}
+        return {} if self.motion is None else self.motion.report(last)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDict:
         action = tensordict.get("action").to(self.sim_dtype)
@@ -443,9 +431,7 @@ class HoleReachingEnv(TrialGenerators, EnvBase):
         elif self.bound == "goal":  # later goals within the band of the first plan's
             first = self.first_theta[idx, -3:]
             clamped = torch.minimum(torch.maximum(theta[:, -3:], first - self.config.band), first + self.config.band)
-            self.motion["limit_hit"][idx] = torch.maximum(
-                self.motion["limit_hit"][idx], (clamped != theta[:, -3:]).any(-1).to(self.sim_dtype)
-            )
+            self.motion.clamped(idx, (clamped != theta[:, -3:]).any(-1))
             theta = torch.cat([theta[:, :-3], clamped], -1)
         self.theta[idx] = theta
         weights, goal = self.dmp.split_params(theta)
@@ -455,14 +441,14 @@ class HoleReachingEnv(TrialGenerators, EnvBase):
         if not all(bool(torch.isfinite(t).all()) for t in (traj.x, traj.xdd)):
             raise FloatingPointError(f"DMP integration diverged in planning segment {k}")
         self.state = type(self.state)(*(_scatter(o, idx, n) for o, n in zip(self.state, traj.final, strict=True)))
-        if self.bound is not None:
+        if self.motion is not None:
             self._track_motion(idx, start, end, traj)
         steps = torch.arange(start + 1, end + 1)
         hole = self.hole_x(steps, idx)  # [n, T_seg]
         joints, step = self.kinematics(traj.x)
         contacts = self.contacts(joints, step, hole).sum(-1).to(self.sim_dtype)
-        if self.bound is not None:
-            self.motion["contact_steps"][idx] += contacts
+        if self.motion is not None:
+            self.motion.values["contact_steps"][idx] += contacts
         accel = traj.xdd.pow(2).sum((-1, -2))
         reward = -cfg.contact_penalty * contacts - cfg.accel_weight * accel
         if start < cfg.reward_step <= end:
@@ -470,8 +456,8 @@ class HoleReachingEnv(TrialGenerators, EnvBase):
             ee = joints[:, j, -1, :]
             bottom = torch.stack([hole[:, j], torch.full_like(hole[:, j], -cfg.hole_depth)], -1)
             reward = reward - cfg.distance_weight * (ee - bottom).pow(2).sum(-1)
-            if self.bound is not None:
-                self.motion["final_distance"][idx] = (ee - bottom).norm(dim=-1)
+            if self.motion is not None:
+                self.motion.values["final_distance"][idx] = (ee - bottom).norm(dim=-1)
         if self.record:
             self.trajectory.append(TensorDict(q=traj.x, qdd=traj.xdd, hole_x=hole, batch_size=[idx.numel()]))
         next_ctx, next_obs = None, {}
@@ -483,25 +469,11 @@ class HoleReachingEnv(TrialGenerators, EnvBase):
 
     def _track_motion(self, idx: Tensor, start: int, end: int, traj) -> None:
         """Update the motion outcomes of the envs ``idx`` with the trajectory of steps ``start..end``."""
-        n_steps = end - start
         weights, goal = self.plain.split_params(self.first_theta[idx])
         ref_state = type(self.ref)(*(s[idx] for s in self.ref))
-        ref = self.plain.segment(ref_state, goal, weights, n_steps)  # the first plan, never replanned
+        ref = self.plain.segment(ref_state, goal, weights, end - start)  # the first plan, never replanned
         self.ref = type(self.ref)(*(_scatter(o, idx, n) for o, n in zip(self.ref, ref.final, strict=True)))
-        m, band = self.motion, self.config.band
-        off = (traj.x - ref.x).abs().amax((-1, -2))
-        m["band_reached"][idx] = torch.maximum(m["band_reached"][idx], (off >= band * (1 - 1e-4)).to(off.dtype))
-        if self.bound in ("box", "safe"):  # the cut or the saturation acted
-            acting = band * (1 - 1e-4) if self.bound == "box" else band * (1 - self.config.safe_margin)
-            m["limit_hit"][idx] = torch.maximum(m["limit_hit"][idx], (off > acting).to(off.dtype))
-        qdd = torch.cat([self.last_qdd[idx].unsqueeze(-2), traj.xdd], -2)
-        m["accel_peak"][idx] = torch.maximum(m["accel_peak"][idx], traj.xdd.abs().amax((-1, -2)))
-        jump = qdd.diff(dim=-2)
-        m["accel_jump"][idx] = torch.maximum(m["accel_jump"][idx], jump.abs().amax((-1, -2)))
-        # RMS jerk over the episode so far (the first step's jump from rest included).
-        total = m["jerk_rms"][idx].pow(2) * start * 3 + (jump / self.config.dt).pow(2).sum((-1, -2))
-        m["jerk_rms"][idx] = (total / (end * 3)).sqrt()
-        self.last_qdd[idx] = traj.xdd[:, -1]
+        self.motion.segment(idx, start, end, traj.x, ref.x, traj.xdd)
 
 
 def _scatter(old: Tensor, idx: Tensor, new: Tensor) -> Tensor:

@@ -7,7 +7,7 @@ from pathlib import Path
 import torch
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from envs.hole_reaching import HoleReachingEnv
+from .env import HoleReachingEnv
 
 
 def _hole_outline(x: float, width: float, depth: float, reach: float = 3.2):

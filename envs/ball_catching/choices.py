@@ -1,0 +1,11 @@
+"""Ball catching's named choices, importable without MuJoCo (what a trainer's options check against)."""
+
+# How the trajectory is kept near the start (thesis §6): the +-10 degree box that cuts it
+# (zero desired velocity where it cuts, the joints stopping there), the same box with a rate
+# limit that brakes for it, the DMP goal clamped to the box, the safe DMP (replan_torch.SafeDMP
+# on the box's range, braking as "brake" does) or nothing.
+BOUNDS = ("box", "brake", "goal", "safe", "none")
+# The transfer experiment's domains (make_domain): the lab, the deployment, and each part of
+# the shift between them alone (SHIFT_PARTS).
+DOMAINS = ("pretrain", "deploy", "deploy-thrower", "deploy-camera", "deploy-lag", "deploy-filter", "deploy-servos")
+SHIFT_PARTS = ("deploy-thrower", "deploy-camera", "deploy-lag", "deploy-filter", "deploy-servos")
