@@ -8,11 +8,17 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field, fields
 
+# The tasks' own choices, from modules that import neither MuJoCo nor gymnasium.
+from envs.ball_catching.choices import BOUNDS as CATCH_BOUNDS
+from envs.ball_catching.choices import DOMAINS
+from envs.gym_choices import ARM_TASK_IDS
+from envs.gym_choices import VARIANTS as GYM_VARIANTS
+from envs.hole_reaching.choices import BOUNDS as HOLE_BOUNDS
+from envs.hole_reaching.choices import VARIANTS as HOLE_VARIANTS
+from replan_torch.checks import REPLAN_MODES
 from replan_torch.option_sets import MORE_OPTION_SETS, more_arguments
 
 TASKS = ("hole_reaching", "table_tennis", "ball_catching", "gym")
-GYM_VARIANTS = ("static", "perturbed")  # envs.gym_replanning.VARIANTS, spelled out: no gymnasium needed here
-HOLE_VARIANTS = ("static", "perturbed", "partial")
 HOLE_FEATURES = ("rbf", "fourier", "learned", "learned-mlp")
 TABLE_TENNIS_FEATURES = ("last", "predictor")
 FEATURES = ("default", *HOLE_FEATURES, *TABLE_TENNIS_FEATURES)  # trainers.features.make_encoder
@@ -95,7 +101,7 @@ class TrialConfig:
     )
     stationary: bool = _option(False, "share one sub-policy over all planning steps", _boolean)
     oracle: bool = _option(False, "context = true final hole position from the start", _boolean)
-    replan_mode: str = _option("replace", "'replace' or 'add' the replanned parameters", _choice("replace", "add"))
+    replan_mode: str = _option("replace", "'replace' or 'add' the replanned parameters", _choice(*REPLAN_MODES))
     n_iterations: int = _option(
         1000,
         "MORE iterations per trial; on ball_catching it sets both phases, pretraining and deployment, to this "
@@ -137,10 +143,7 @@ class TrialConfig:
         "pretrain",
         "ball catching domain: pretrain, deploy, or one part of the shift (deploy-thrower, -camera, -lag, "
         "-filter, -servos)",
-        # envs.ball_catching.DOMAINS, spelled out so that hole reaching needs no MuJoCo
-        _choice(
-            "pretrain", "deploy", "deploy-thrower", "deploy-camera", "deploy-lag", "deploy-filter", "deploy-servos"
-        ),
+        _choice(*DOMAINS),
     )
     trace: str = _option(
         "auto",
@@ -156,12 +159,12 @@ class TrialConfig:
         "today's DMP), box (ball catching: the thesis's cut at +-10 degrees, zero desired velocity there; hole "
         "reaching: the trajectory cut at a band around the first plan), brake (ball catching: the rate limit "
         "brakes for the box), goal (the DMP goal clamped), safe (the safe DMP), none",
-        _choice("auto", "box", "brake", "goal", "safe", "none"),  # envs.*.BOUNDS, spelled out (no MuJoCo needed)
+        _choice("auto", *dict.fromkeys((*CATCH_BOUNDS, *HOLE_BOUNDS))),
     )
     env_id: str = _option(
         "Reacher-v5",
         "task gym: the gymnasium arm (a built-in ArmTask of envs.gym_tasks)",
-        _choice("Reacher-v5", "Pusher-v5"),  # envs.gym_tasks.ARM_TASKS, spelled out: no gymnasium needed here
+        _choice(*ARM_TASK_IDS),
     )
     init_from: str = _option(
         "",

@@ -14,12 +14,16 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 
+from envs.ball_catching.choices import BOUNDS as CATCH_BOUNDS
+from envs.hole_reaching.choices import BOUNDS as HOLE_BOUNDS
 from trainers.configs import TrialConfig
 
 TT_SHORT_ITERATIONS = 200
 # Pusher's budget on a 2-core machine (gym_pusher); 100 control steps an episode, twice
 # Reacher's, with a 7-DoF arm.
 PUSHER_TRIALS, PUSHER_ITERATIONS = 3, 180
+# Safe replanning's hole reaching bounds: ball catching's that hole reaching has, in the page's order.
+REACH_BOUNDS = tuple(b for b in CATCH_BOUNDS if b in HOLE_BOUNDS)
 
 
 def _hole_reaching(variant: str, replans: tuple[int, ...], **common) -> list[TrialConfig]:
@@ -78,13 +82,11 @@ def _safe_replanning(**common) -> list[TrialConfig]:
     base = TrialConfig(
         task="ball_catching", variant="ball_catching", replan_mode="add", domain="pretrain", n_plans=3, **common
     )
-    catch = [
-        replace(base, name=f"safe_replanning/catch-{b}", bound=b) for b in ("box", "brake", "goal", "safe", "none")
-    ]
+    catch = [replace(base, name=f"safe_replanning/catch-{b}", bound=b) for b in CATCH_BOUNDS]
     # Perturbed hole reaching, non-stationary with 4 replans (the hole page's protocol): the
     # bounds of a band around the first plan, against today's unbounded DMP.
     reach = TrialConfig(variant="perturbed", n_plans=5, n_iterations=1000, n_eval=1000)
-    return catch + [replace(reach, name=f"safe_replanning/reach-{b}", bound=b) for b in ("box", "goal", "safe", "none")]
+    return catch + [replace(reach, name=f"safe_replanning/reach-{b}", bound=b) for b in REACH_BOUNDS]
 
 
 def _gym(env_id: str, replans: int, **common) -> list[TrialConfig]:
