@@ -163,3 +163,19 @@ def test_a_one_trial_table_has_no_spread_and_no_nan():
     table = results_table(summary)
     assert "±" not in table and "nan" not in table
     assert "| tt/a | 1 | -1.500 | -1.500 | -1.500 | – |" in table
+
+
+@pytest.mark.parametrize(
+    ("experiment", "blocked", "extra"), [("table_tennis", "mujoco", "robots"), ("gym", "gymnasium", "gym")]
+)
+def test_without_mujoco_or_gymnasium_the_run_names_the_extra(experiment, blocked, extra, tmp_path):
+    code = (
+        f"import sys; sys.modules[{blocked!r}] = None\n"  # as if the package were not installed
+        "from trainers.more import main\n"
+        f"main(['--experiment', {experiment!r}, '--workers', '2', '--out', {str(tmp_path)!r}])\n"
+    )
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert run.returncode == 1
+    assert "Traceback" not in run.stderr
+    assert f"needs the {extra} extra ({blocked}" in run.stderr and f"pip install -e '.[{extra}]'" in run.stderr
+    assert not any(tmp_path.rglob("seed*"))
