@@ -26,6 +26,7 @@ import numpy as np
 
 from replan_torch.option_sets import MORE_OPTION_SETS
 from trainers.experiments import experiments
+from trainers.layout import trial_dir
 from trainers.more import run_trial
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -77,7 +78,7 @@ def main(argv=None) -> None:
         cfg = dataclasses.replace(base, more_options=name, n_iterations=n_iter, n_eval=100)
         results = []
         for seed in range(args.trials):
-            r = run_trial(dataclasses.replace(cfg, seed=seed), args.runs / name / f"seed{seed}", progress=False)
+            r = run_trial(dataclasses.replace(cfg, seed=seed), trial_dir(args.runs, name, seed), progress=False)
             results.append(r)
             print(name, seed, iterations_to(r["history"]["mean_return"], target), r["final_return"], flush=True)
         rows[name] = (n_iter, results)

@@ -118,6 +118,7 @@ def trainer_times(iterations: int, tt_iterations: int) -> list[tuple[str, int, f
     reaching, perturbed: 10 trials; table tennis, thesis protocol's sizes: 7 trials x 100
     episodes, one MuJoCo thread)."""
     from trainers.configs import TrialConfig
+    from trainers.layout import trial_dir
     from trainers.more import run_trial, run_trials_batched
 
     hole = [
@@ -138,7 +139,7 @@ def trainer_times(iterations: int, tt_iterations: int) -> list[tuple[str, int, f
         its = tt_iterations if cfg.task == "table_tennis" else iterations
         cfgs = [dataclasses.replace(cfg, seed=s, n_iterations=its) for s in range(n_trials)]
         with tempfile.TemporaryDirectory() as d:
-            batched = run_trials_batched(cfgs, [Path(d) / f"seed{s}" for s in range(n_trials)], progress=False)
+            batched = run_trials_batched(cfgs, [trial_dir(d, cfg.name, s) for s in range(n_trials)], progress=False)
         with tempfile.TemporaryDirectory() as d:
             alone = run_trial(cfgs[0], Path(d), progress=False)
         per_batched = sum(r["wall"] for r in batched) / (n_trials * its) * 1e3
