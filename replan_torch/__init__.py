@@ -1,5 +1,6 @@
 """replan-torch: learning replanning policies with direct policy search (contextual MORE)."""
 
+from replan_torch.diagnostics import describe
 from replan_torch.dmp import DMP, DMPState, DMPTrajectory
 from replan_torch.dual import WhitenedDual
 from replan_torch.encoder_fit import RewardWeightedEncoderFit
@@ -26,5 +27,6 @@ __all__ = [
     "SafeDMP",
     "SafeDMPState",
     "WhitenedDual",
+    "describe",
 ]
 __version__ = "0.1.0"

@@ -99,3 +99,79 @@ def test_raw_observations_for_encoders_are_in_the_observation():
     obs, _ = tt.reset(seed=0)
     assert obs["measurements"].shape == (8, 3) and obs["measurement_mask"].dtype == np.int8
     assert tt.observation_space.contains(obs) and int(obs["measurement_mask"].sum()) == 8
+
+
+def test_hole_reaching_renders_rgb_arrays_of_the_episode_so_far():
+    env = gym.make("replan_torch/HoleReaching-v0", n_plans=3, variant="perturbed", render_mode="rgb_array",
+                   render_size=(120, 160))  # fmt: skip
+    assert "rgb_array" in env.metadata["render_modes"] and env.metadata["render_fps"] == 1.5  # 3 plans in 2 s
+    env.reset(seed=0)
+    first = env.render()  # gym.make's checker also checks the first render's mode, fps and output
+    env.step(env.unwrapped.initial_params)
+    second = env.render()
+    for frame in (first, second):
+        assert frame.shape == (120, 160, 3) and frame.dtype == np.uint8
+    assert not np.array_equal(first, second)  # the arm moved
+    _check(gym.make("replan_torch/HoleReaching-v0", n_plans=2, render_mode="rgb_array", render_size=(60, 80)))
+    # gymnasium's own wrapper collects the frames.
+    frames = gym.make("replan_torch/HoleReaching-v0", n_plans=2, render_mode="rgb_array_list", render_size=(60, 80))
+    frames.reset(seed=1)
+    frames.step(frames.unwrapped.initial_params)
+    assert [f.shape for f in frames.render()] == [(60, 80, 3)] * 2
+
+
+@pytest.mark.parametrize("mode", ["vector_entry_point", "sync"])
+def test_vector_envs_render_one_picture_per_episode(mode):
+    vec = gym.make_vec("replan_torch/HoleReaching-v0", num_envs=2, vectorization_mode=mode, n_plans=2,
+                       render_mode="rgb_array", render_size=(60, 80))  # fmt: skip
+    vec.reset(seed=3)
+    vec.step(np.tile(HoleReachingEnv(n_envs=1).config.initial_params().numpy(), (2, 1)))
+    frames = vec.render()
+    assert len(frames) == 2 and all(f.shape == (60, 80, 3) and f.dtype == np.uint8 for f in frames)
+
+
+def test_an_unknown_render_mode_names_the_argument_and_the_choices():
+    with pytest.raises(ValueError, match=r"render_mode must be None or one of \['rgb_array'\], got 'rgb'"):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # gymnasium warns first that the mode is not declared
+            gym.make("replan_torch/HoleReaching-v0", render_mode="rgb")
+    with pytest.raises(ValueError, match="render_mode must be None or one of"):
+        envs.gymnasium_envs.PlanningSegmentVectorEnv("HoleReaching", 2, render_mode="video")
+
+
+def _mujoco_frames(name):
+    env = gym.make(f"replan_torch/{name}-v0", n_plans=2, nthread=1, render_mode="rgb_array", render_size=(60, 80))
+    env.reset(seed=0)
+    frames = [env.render()]
+    env.step(env.unwrapped.initial_params)
+    frames.append(env.render())
+    env.close()
+    for frame in frames:
+        assert frame.shape == (60, 80, 3) and frame.dtype == np.uint8
+    return frames
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["TableTennis", "BallCatching"])
+def test_mujoco_tasks_without_offscreen_gl_warn_once_and_sketch_the_scene(name, monkeypatch):
+    pytest.importorskip("mujoco")
+    monkeypatch.setattr(envs.gymnasium_envs, "_NO_GL", {})
+    monkeypatch.setattr(envs.gymnasium_envs.rendering, "backends", lambda: ("no-such-backend",))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        first, second = _mujoco_frames(name)
+    said = [str(w.message) for w in caught if "offscreen GL" in str(w.message)]
+    assert len(said) == 1 and said[0].startswith("no offscreen GL for MuJoCo (no-such-backend: ")
+    assert "\n" not in said[0] and not np.array_equal(first, second)
+
+
+@pytest.mark.slow
+def test_mujoco_tasks_render_offscreen_where_gl_works(monkeypatch):
+    pytest.importorskip("mujoco")
+    monkeypatch.setattr(envs.gymnasium_envs, "_NO_GL", {})  # try the backends afresh
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        _mujoco_frames("TableTennis")
+    said = [str(w.message) for w in caught if "offscreen GL" in str(w.message)]
+    if said:
+        pytest.skip(said[0])
