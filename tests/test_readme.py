@@ -1,6 +1,13 @@
 import re
 from pathlib import Path
 
+import pytest
+
+try:  # imported when the tests are collected: it sets PYGAME_HIDE_SUPPORT_PROMPT, which a test may not
+    import gymnasium
+except ImportError:
+    gymnasium = None
+
 README = Path(__file__).resolve().parents[1] / "README.md"
 
 
@@ -16,3 +23,15 @@ def test_readme_gives_the_two_commands():
     text = README.read_text()
     assert "pip install torch==2.13.0 && pip install -e . && python trainers/more.py" in text
     assert 'pip install torch==2.13.0 && pip install -e ".[test]" && python -m pytest -q' in text
+
+
+def test_readme_gymnasium_block_runs_and_prints_a_line_per_iteration(capsys):
+    if gymnasium is None:
+        pytest.skip("needs the gym extra")
+    pytest.importorskip("mujoco")
+    blocks = re.findall(r"```python\n(.*?)```", README.read_text(), re.S)
+    code = next(block for block in blocks if "GymReplanningEnv" in block)
+    exec(compile(code, "README.md", "exec"), {})
+    lines = capsys.readouterr().out.splitlines()
+    assert [line.split(" | ")[0] for line in lines] == ["iteration 0", "iteration 1", "iteration 2"]
+    assert all(" | kl " in line and "(bound 0.5)" in line for line in lines)
