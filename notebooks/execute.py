@@ -48,11 +48,10 @@ def main(argv: list[str] | None = None) -> int:
     paths = [p if p.exists() else FOLDER / p for p in args.notebooks] or sorted(FOLDER.glob("*.ipynb"))
     failed = []
     for path in paths:
-        print(f"{path.name} ...", end=" ", flush=True)
         try:
-            print(f"{execute(path, args.timeout):.0f} s")
+            print(f"{path.name}: {execute(path, args.timeout):.0f} s", flush=True)
         except CellExecutionError as error:
-            print("failed, not saved")
+            print(f"{path.name}: failed, not saved", flush=True)
             print(str(error).strip().splitlines()[-1], file=sys.stderr)
             failed.append(path.name)
     if failed:
