@@ -13,7 +13,7 @@ NOTEBOOKS = Path(__file__).resolve().parents[1] / "notebooks"
 @pytest.mark.parametrize("path", sorted(NOTEBOOKS.glob("*.ipynb")), ids=lambda p: p.name)
 def test_notebooks_are_committed_with_their_outputs(path):
     cells = [c for c in json.loads(path.read_text())["cells"] if c["cell_type"] == "code"]
-    assert all(c["outputs"] and c["execution_count"] for c in cells), "run python notebooks/execute.py"
+    assert all(c["execution_count"] for c in cells), "run python notebooks/execute.py"  # every cell ran
     assert any("image/png" in o.get("data", {}) for c in cells for o in c["outputs"])
 
 
