@@ -4,16 +4,21 @@ from replan_torch.dmp import DMP, DMPState, DMPTrajectory
 from replan_torch.dual import WhitenedDual
 from replan_torch.encoder_fit import RewardWeightedEncoderFit
 from replan_torch.encoders import ContextEncoder, LearnedEncoder, RadialBasisEncoder, RandomFourierEncoder
+from replan_torch.entropy_control import CASStepSizeControl, EntropyControl, EntropySchedule, EvolutionPath
 from replan_torch.more import MORE
 from replan_torch.policy import ReplanningGaussian, ReplanningPolicy
 from replan_torch.reward_model import QuadraticRewardModel, RewardMatrices
 from replan_torch.safe_dmp import SafeDMP, SafeDMPState
 
 __all__ = [
+    "CASStepSizeControl",
     "DMP",
     "DMPState",
     "DMPTrajectory",
     "ContextEncoder",
+    "EntropyControl",
+    "EntropySchedule",
+    "EvolutionPath",
     "LearnedEncoder",
     "MORE",
     "QuadraticRewardModel",

@@ -12,22 +12,19 @@ import math
 from dataclasses import dataclass
 
 import torch
-from scipy.optimize import brentq
 from tensordict import TensorDict, TensorDictBase
 from torch import Tensor
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 
 from replan_torch.dual import WhitenedDual
+from replan_torch.entropy_control import EntropyControl, MeanStep, make_entropy_control
 from replan_torch.incremental_fit import Coordinates, IncrementalFit
 from replan_torch.policy import ReplanningPolicy
+from replan_torch.return_transforms import RETURN_TRANSFORMS
 from replan_torch.reward_model import QuadraticRewardModel, _solve_psd
 
 # From this many model features on, fit="auto" keeps the Gram matrix incrementally.
 INCREMENTAL_FEATURES = 256
-
-# The entropy bound of a "cas" update, this far below the current entropy: never active
-# (its multiplier stays 0), so the covariance step is bounded by the KL alone.
-_NO_ENTROPY_BOUND = 1e4
 
 
 @dataclass
@@ -53,7 +50,8 @@ class MORE:
     """Contextual model-based relative entropy stochastic search for replanning policies.
 
     maximise ``E_mu E_pi R`` subject to ``E_mu KL(pi || pi_old) <= epsilon`` and
-    ``H(pi) >= beta``, with ``beta = gamma (H(pi_old) - h0) + h0``. For a non-stationary
+    ``H(pi) >= beta``, with ``beta = gamma (H(pi_old) - h0) + h0`` (the thesis's schedule; the
+    entropy controller sets ``beta``, see ``entropy_control``). For a non-stationary
     policy KL and entropy are those of the stacked policy (sums over the planning steps);
     for a stationary one those of the shared sub-policy, its contexts pooled over steps.
 
@@ -70,10 +68,16 @@ class MORE:
         epsilon_mean, epsilon_cov: separate KL bounds for the mean part and the covariance
             part of the update (give both or neither; with them ``epsilon`` is unused).
             See "Options" below.
-        entropy_control: ``"schedule"`` (the thesis's ``beta = gamma (H - h0) + h0``),
-            ``"path"`` (an evolution path of the mean's steps sets ``beta``) or ``"cas"``
-            (CAS-MORE's step-size control: no entropy bound in the update, an evolution path
-            then rescales the covariance); with either path ``gamma`` and ``h0`` are unused.
+        entropy_control: ``"schedule"`` (the thesis's ``beta = gamma (H - h0) + h0``,
+            :class:`~replan_torch.entropy_control.EntropySchedule`), ``"path"`` (an evolution
+            path of the mean's steps sets ``beta``, :class:`~replan_torch.entropy_control.EvolutionPath`)
+            or ``"cas"`` (CAS-MORE's step-size control: no entropy bound in the update, an
+            evolution path then rescales the covariance,
+            :class:`~replan_torch.entropy_control.CASStepSizeControl`), or an
+            :class:`~replan_torch.entropy_control.EntropyControl` instance (one per MORE: it
+            holds the run's state). With either path ``gamma`` and ``h0`` are unused, with an
+            instance also the ``path_*`` arguments. The attribute ``entropy_control`` is the
+            instance.
         path_rate: the path's cumulation rate ``c`` in ``(0, 1]``; ``None``: ``4 / (m + 4)``
             for ``"path"``, ``1 / (2 + m^0.7)`` for ``"cas"``, ``m`` the number of policy
             dimensions the bounds count.
@@ -83,7 +87,8 @@ class MORE:
             per update in nats (default 1).
         return_transform: ``"standardise"`` (mean 0, std 1), ``"rank"`` (standardised ranks,
             ties averaged) or ``"robust"`` (median 0, MAD-based scale 1, the bad tail clipped
-            at ``-3``) before the model fit.
+            at ``-3``) before the model fit (:mod:`replan_torch.return_transforms`), or a
+            function ``returns -> (y, loc, scale)`` as those are.
         model_structure: ``"full"`` quadratic, ``"diagonal"`` (no ``theta_i theta_j`` cross
             terms) or ``"auto"`` (diagonal until the buffer holds ``1.5 x`` the full
             model's number of features, full from then on).
@@ -134,26 +139,18 @@ class MORE:
       the other from the same model: the mean (``K, b``) with the covariance held, by a 1-D
       root search on its multiplier, and the covariance with the mean held and the entropy
       bound, by the same 2-D dual with the mean term removed.
-    * Evolution path (``"path"``, this library's reading of the paper's idea). After every
-      update the shift of the mean at the average context, in the coordinates whitened by
-      the symmetric square root of the old covariance and divided by its largest possible
-      length ``sqrt(2 epsilon_mean)`` (``epsilon`` without split bounds), is cumulated as in
-      CMA-ES's step-size adaptation, ``p <- (1 - c) p + sqrt(c (2 - c)) delta``. The next
-      entropy bound is ``beta = H(pi) + m (c / damping) (|p| / E|N(0, I_m)| m^-1/2 - 1)``:
-      above the current entropy when the steps keep one direction at full length (a
-      slope), below it when they are short or cancel (near an optimum). The increase is
-      capped at the isotropic growth that uses half the covariance KL budget, so the
-      bounds stay feasible.
-    * CAS-MORE's step-size control (``"cas"``, the rules of the authors' implementation).
-      The update's covariance step has no entropy bound, only the KL bound. The mean's step
-      (of the mean function, see below for contexts), in the same units, is cumulated as
-      above, and the path's length compared with the reference ``L`` that the same
-      recursion gives for full-length steps at angle ``(1 - rho) pi / 2`` to the path
-      (``rho = 0.25``: steps from a mostly reused buffer are correlated, so uncorrelated
-      steps, CMA-ES's neutral case, would read as short). The new covariance is then scaled
-      so that the entropy changes by ``|p| / L - 1`` nats, clipped to ``+-1``. The scaling
-      adds ``~ change^2 / m`` to the update's KL (the authors' implementation accepts the
-      same). Defaults as theirs: ``c = 1 / (2 + m^0.7)``.
+    * Evolution path (``"path"``, this library's reading of the paper's idea,
+      :class:`~replan_torch.entropy_control.EvolutionPath`). The mean's steps, whitened by
+      the old covariance and in units of the largest step ``sqrt(2 epsilon_mean)``
+      (``epsilon`` without split bounds), are cumulated as in CMA-ES's step-size adaptation,
+      and the path's length relative to that of random steps raises or lowers the next
+      entropy bound, capped so the bounds stay feasible.
+    * CAS-MORE's step-size control (``"cas"``, the rules of the authors' implementation,
+      :class:`~replan_torch.entropy_control.CASStepSizeControl`). The update's covariance
+      step has no entropy bound, only the KL bound; a path of the mean function's steps,
+      compared with the length that correlated full-length steps would give, then rescales
+      the new covariance by up to 1 nat of entropy. The rescaling adds ``~ change^2 / m``
+      to the update's KL (the authors' implementation accepts the same).
     * Robust fit. Rank or median/MAD normalisation of the returns (the update is then
       invariant to any increasing, or any increasing affine, transform of the returns);
       the least squares pulled towards the previous model (the authors' implementation
@@ -167,12 +164,8 @@ class MORE:
     mean), a non-stationary policy sums them over its planning steps and a stationary
     one pools its steps' contexts, as for the joint bound. ``"path"`` follows the stacked
     mean (all blocks) at the average context, so context-dependent changes of ``K`` do not
-    feed it; ``"cas"`` follows the step of the stacked mean function: its value at the
-    average context and its slope ``K`` along the principal axes of the buffer's contexts,
-    scaled by their standard deviations, so that a full-length step is 1 as without
-    contexts (with the value alone, the changes of ``K`` that use most of a contextual
-    update's mean budget read as short steps, and the entropy collapsed before the optimum
-    was found: ``tests/test_more_options.py``).
+    feed it; ``"cas"`` follows the step of the stacked mean function, its value at the
+    average context and its slope ``K`` (the controllers' docstrings say how and why).
 
     Examples:
         >>> policy = ReplanningPolicy(context_dim=0, param_dim=2, init_mean=torch.ones(2))
@@ -214,12 +207,12 @@ class MORE:
         max_eigenvalue: float = -1e-8,
         epsilon_mean: float | None = None,
         epsilon_cov: float | None = None,
-        entropy_control: str = "schedule",
+        entropy_control: str | EntropyControl = "schedule",
         path_rate: float | None = None,
         path_damping: float | None = None,
         path_correlation: float = 0.25,
         path_max_change: float = 1.0,
-        return_transform: str = "standardise",
+        return_transform="standardise",
         model_structure: str = "full",
         model_prior: float = 0.0,
         encoder=None,
@@ -259,9 +252,16 @@ class MORE:
         for name, value in (("epsilon_mean", epsilon_mean), ("epsilon_cov", epsilon_cov)):
             if value is not None and not (math.isfinite(float(value)) and value > 0):
                 raise ValueError(f"{name} must be a finite number > 0, got {value}")
+        entropy_control = make_entropy_control(
+            entropy_control, gamma, h0, path_rate, path_damping, path_correlation, path_max_change
+        )
+        if not (
+            callable(return_transform) or (isinstance(return_transform, str) and return_transform in RETURN_TRANSFORMS)
+        ):
+            raise ValueError(
+                f"return_transform must be one of {tuple(RETURN_TRANSFORMS)} or a function, got {return_transform!r}"
+            )
         choices = {
-            "entropy_control": (entropy_control, ("schedule", "path", "cas")),
-            "return_transform": (return_transform, ("standardise", "rank", "robust")),
             "model_structure": (model_structure, ("full", "diagonal", "auto")),
             "fit": (fit, ("auto", "incremental", "full")),
             "dual_solver": (dual_solver, ("newton", "lbfgsb")),
@@ -269,18 +269,6 @@ class MORE:
         for name, (value, allowed) in choices.items():
             if value not in allowed:
                 raise ValueError(f"{name} must be one of {allowed}, got {value!r}")
-        m = g.n_blocks * g.param_dim
-        if path_rate is None:
-            path_rate = 1.0 / (2.0 + m**0.7) if entropy_control == "cas" else 4.0 / (m + 4.0)
-        path_damping = 1.0 + path_rate if path_damping is None else path_damping
-        if not (math.isfinite(float(path_rate)) and 0 < path_rate <= 1):
-            raise ValueError(f"path_rate must lie in (0, 1], got {path_rate}")
-        if not (math.isfinite(float(path_damping)) and path_damping > 0):
-            raise ValueError(f"path_damping must be a finite number > 0, got {path_damping}")
-        if not (math.isfinite(float(path_correlation)) and 0 <= path_correlation < 1):
-            raise ValueError(f"path_correlation must lie in [0, 1), got {path_correlation}")
-        if not (math.isfinite(float(path_max_change)) and path_max_change > 0):
-            raise ValueError(f"path_max_change must be a finite number > 0, got {path_max_change}")
         if not (math.isfinite(float(model_prior)) and model_prior >= 0):
             raise ValueError(f"model_prior must be a finite number >= 0, got {model_prior}")
         if isinstance(refit_every, bool) or int(refit_every) != refit_every or refit_every < 1:
@@ -288,18 +276,18 @@ class MORE:
         self.split = epsilon_mean is not None
         self.epsilon_mean = None if epsilon_mean is None else float(epsilon_mean)
         self.epsilon_cov = None if epsilon_cov is None else float(epsilon_cov)
-        self.entropy_control, self.return_transform = entropy_control, return_transform
+        entropy_control.bind(g, self.epsilon_mean if self.split else self.epsilon,
+                             self.epsilon_cov if self.split else self.epsilon)  # fmt: skip
+        self.entropy_control = entropy_control
+        self.return_transform = (
+            RETURN_TRANSFORMS[return_transform] if isinstance(return_transform, str) else return_transform
+        )
         self.model_structure, self.model_prior = model_structure, float(model_prior)
-        self.path_rate, self.path_damping = float(path_rate), float(path_damping)
-        self.path_correlation, self.path_max_change = float(path_correlation), float(path_max_change)
         self.buffer = ReplayBuffer(storage=LazyTensorStorage(self.buffer_size))
         if encoder is not None and getattr(encoder, "context_dim", g.context_dim) != g.context_dim:
             raise ValueError(f"encoder.context_dim = {encoder.context_dim} differs from the policy's {g.context_dim}")
         self.encoder = encoder
         self._encoded_with = None if encoder is None else encoder.fingerprint()  # the buffer's features
-        # "cas" follows the mean function (value and slope), "path" the mean at the average context.
-        self._path = torch.zeros(m * (1 + g.context_dim) if entropy_control == "cas" else m, dtype=torch.float64)
-        self._path_reference = 0.0  # the neutral path length after the same steps
         self._prior: dict | None = None  # the last fit and the coordinates it was made in
         self.tensor_keys = self._AcceptedKeys()
         if encoder is not None:  # the features the policy read are the encoder's output
@@ -486,7 +474,7 @@ class MORE:
         c_std = torch.where(c_std > 1e-12, c_std, torch.ones_like(c_std))
         coords = Coordinates(gain, bias, tril, c_mean, c_std)
         z = (context - c_mean[idx]) / c_std[idx]
-        y, r_loc, r_scale = self._normalise_returns(returns)
+        y, r_loc, r_scale = self.return_transform(returns)
 
         if _buffer and self._incremental is not None:
             r2 = self._incremental.fit(coords, theta, context, y, self.max_eigenvalue)
@@ -515,14 +503,7 @@ class MORE:
         zz = z.unsqueeze(-1) * z.unsqueeze(-2)
         z_second = zz.mean(pool).reshape(g.n_blocks, g.context_dim, g.context_dim)
         log_det_l = torch.diagonal(tril, dim1=-2, dim2=-1).log().sum()
-        h_old = float(g.entropy())
-        if self.entropy_control == "path":
-            beta = self._path_entropy_bound(h_old)
-        elif self.entropy_control == "cas":
-            # No entropy bound: the covariance takes its KL-bounded step, the path rescales it after.
-            beta = h_old - _NO_ENTROPY_BOUND
-        else:
-            beta = self.gamma * (h_old - self.h0) + self.h0
+        beta = self.entropy_control.entropy_bound(float(g.entropy()))
         eps = self.epsilon_cov if self.split else self.epsilon
         dual = WhitenedDual(M.Rtt, M.Rtc, M.rt, z_mean, z_second, eps, beta - float(log_det_l))
         if self.split:
@@ -552,7 +533,7 @@ class MORE:
             sol = dual.solve(start, method=self.dual_solver)
         message = sol.message
         solved = sol.success and (not self.split or sol_mean.success)
-        extra = {}
+        extra, step = {}, None
         if self.split:
             extra = dict(
                 eta_mean=torch.tensor(sol_mean.eta, dtype=torch.float64),
@@ -580,21 +561,12 @@ class MORE:
                 g.scale_tril.copy_(new_tril)
                 self._warm = (sol.eta, sol.omega)
                 self.n_updates += 1
-                if self.entropy_control in ("path", "cas"):
-                    # The mean's step at the average context; "cas" adds its slope along the contexts.
-                    step_u = ((gain_u @ z_mean.unsqueeze(-1)).squeeze(-1) + bias_u).unsqueeze(-1)
-                    if self.entropy_control == "cas":
-                        step_u = torch.cat([step_u, self._context_slope(gain_u, z_mean, pending.z_second)], -1)
-                    self._cumulate_path(tril, step_u)
-                if self.entropy_control == "cas":
-                    self._extend_path_reference()
-                    beta = self._rescale_by_path()
+                step = MeanStep(tril, gain_u, bias_u, z_mean, pending.z_second)
             else:
                 solved, message = False, "new policy not finite or not positive definite; kept the old one"
         else:
             message = f"dual not solved ({message}); kept the old policy"
-        if self.entropy_control == "cas" and not solved:
-            beta = float(g.entropy())  # no rescale: the entropy stays
+        beta = self.entropy_control.after_update(g, beta, step)
         return TensorDict(
             eta=torch.tensor(sol.eta, dtype=torch.float64),
             omega=torch.tensor(sol.omega, dtype=torch.float64),
@@ -609,30 +581,6 @@ class MORE:
         )
 
     # --- options -------------------------------------------------------------------------
-    def _normalise_returns(self, returns: Tensor) -> tuple[Tensor, float, float]:
-        """Returns -> fit targets ``y``, with the affine ``(loc, scale)`` used (rank: ``(0, 1)``)."""
-        if self.return_transform == "rank":
-            # Average ranks of tied returns, standardised: invariant to any increasing map.
-            values, inverse, counts = torch.unique(returns, sorted=True, return_inverse=True, return_counts=True)
-            first = torch.cumsum(counts, 0) - counts
-            ranks = (first + 0.5 * (counts - 1)).to(torch.float64)[inverse]
-            r_std = ranks.std() if ranks.numel() > 1 else ranks.new_tensor(1.0)
-            return (ranks - ranks.mean()) / (r_std if r_std > 0 else 1.0), 0.0, 1.0
-        if self.return_transform == "robust":
-            loc = returns.median()
-            scale = 1.4826 * (returns - loc).abs().median()
-            if not scale > 0:  # more than half the returns tie: fall back to the std
-                scale = returns.std() if returns.numel() > 1 else returns.new_tensor(1.0)
-            scale = scale if scale > 0 else returns.new_tensor(1.0)
-            # A minimised objective's bad tail is the long one (old, far-off samples in the
-            # buffer reach orders of magnitude below the median); clipped, it cannot bend the
-            # quadratic fit. The good side is bounded by the optimum and is kept.
-            return ((returns - loc) / scale).clamp_min(-3.0), float(loc), float(scale)
-        r_mean = returns.mean()
-        r_std = returns.std() if returns.numel() > 1 else returns.new_tensor(1.0)
-        scale = r_std if r_std > 0 else returns.new_tensor(1.0)
-        return (returns - r_mean) / scale, float(r_mean), float(scale)
-
     def _prior_coefficients(self, theta, context, u, z, r_loc, r_scale) -> Tensor | None:
         """The previous fit as coefficients of the current features: the previous model,
         evaluated on the buffer in the coordinates it was fitted in and mapped to the current
@@ -653,75 +601,31 @@ class MORE:
         gram = a.T @ a / a.shape[0] + self.model.ridge * torch.eye(a.shape[1], dtype=torch.float64)
         return _solve_psd(gram, a.T @ y_prev / a.shape[0])
 
-    def _path_entropy_bound(self, h_old: float) -> float:
-        """``beta`` from the evolution path, capped so the covariance bound stays feasible."""
-        m = self._path.numel()
-        expected = math.sqrt(2.0) * math.exp(math.lgamma((m + 1) / 2) - math.lgamma(m / 2)) / math.sqrt(m)
-        change = m * self.path_rate / self.path_damping * (float(self._path.norm()) / expected - 1.0)
-        # Largest isotropic growth S -> s S whose covariance KL, m/2 (s - 1 - ln s), is half
-        # the covariance budget (the mean and the anisotropic shrinking keep the rest).
-        budget = 0.5 * (self.epsilon_cov if self.split else self.epsilon)
-        x = brentq(lambda v: math.expm1(v) - v - 2.0 * budget / m, 0.0, 50.0, xtol=1e-12)
-        return h_old + min(change, 0.5 * m * x)
-
-    def _cumulate_path(self, tril: Tensor, step_u: Tensor) -> None:
-        """Add the mean's step ``[n_blocks, d, k]`` (whitened by the old policy's Cholesky factor
-        ``tril``) to the path, in units of the largest mean step ``sqrt(2 epsilon_mean)``."""
-        # Re-express the step with the symmetric root S^-1/2 of the old covariance: its frame
-        # does not turn with the Cholesky factor's arbitrary rotation from one update to the next.
-        cov = tril @ tril.transpose(-1, -2)
-        lam, vecs = torch.linalg.eigh(cov)
-        root_inv = vecs @ torch.diag_embed(lam.rsqrt()) @ vecs.transpose(-1, -2)
-        step = (root_inv @ tril @ step_u) / math.sqrt(2.0 * (self.epsilon_mean if self.split else self.epsilon))
-        c = self.path_rate
-        self._path = (1.0 - c) * self._path + math.sqrt(c * (2.0 - c)) * step.reshape(-1)
-
-    @staticmethod
-    def _context_slope(gain_u: Tensor, z_mean: Tensor, z_second: Tensor) -> Tensor:
-        """The whitened gain's step along the principal axes of the buffer's contexts, scaled by
-        their standard deviations ``[n_blocks, d, d_z]``: with the step at the average context
-        its squared length is twice the mean part of the KL, so a full step is 1 with or without
-        contexts."""
-        z_cov = z_second - z_mean.unsqueeze(-1) * z_mean.unsqueeze(-2)
-        lam_z, vecs_z = torch.linalg.eigh(z_cov)
-        return gain_u @ vecs_z * lam_z.clamp_min(0.0).sqrt().unsqueeze(-2)
-
-    def _extend_path_reference(self) -> None:
-        """The reference length after one more step: the path's recursion for full-length steps
-        at angle ``(1 - rho) pi / 2`` to the path so far."""
-        c = self.path_rate
-        a = c * (2.0 - c)
-        L, cos = self._path_reference, math.cos((1.0 - self.path_correlation) * math.pi / 2.0)
-        self._path_reference = math.sqrt((1.0 - c) ** 2 * L**2 + a + 2.0 * (1.0 - c) * math.sqrt(a) * L * cos)
-
-    @torch.no_grad()
-    def _rescale_by_path(self) -> float:
-        """Scale the new covariance so that the entropy changes by ``|p| / L - 1`` nats (clipped
-        to ``path_max_change``); returns the entropy it set."""
-        g = self.policy.module
-        change = float(self._path.norm()) / self._path_reference - 1.0
-        change = max(-self.path_max_change, min(self.path_max_change, change))
-        g.scale_tril.mul_(math.exp(change / (g.n_blocks * g.param_dim)))
-        return float(g.entropy())
-
     # --- checkpointing ---------------------------------------------------------------------
     def state_dict(self) -> dict:
-        """Everything needed to resume: the buffer, the warm start, the model, the evolution
-        path, the previous fit (the prior) and the incremental fit's state (its Gram matrix and
-        features, ``(N + p) p`` floats, so that a resumed run continues bit for bit)."""
-        return {
+        """Everything needed to resume: the buffer, the warm start, the model, the entropy
+        controller's state (e.g. its evolution path), the previous fit (the prior) and the
+        incremental fit's state (its Gram matrix and features, ``(N + p) p`` floats, so that a
+        resumed run continues bit for bit).
+
+        The controller's entries (``"path"``, ``"path_reference"``) sit beside MORE's own, where
+        they were before the controllers were classes, so older checkpoints load unchanged."""
+        own = {
             "incremental": None if self._incremental is None else self._incremental.state_dict(),
             "buffer": self.buffer.state_dict(),
             "warm": self._warm,
             "n_updates": self.n_updates,
             "model": self.model.state_dict(),
             "hyper": (self.epsilon, self.gamma, self.h0, self.buffer_size),
-            "path": self._path.clone(),
-            "path_reference": self._path_reference,
             "encoded_with": self._encoded_with,
             "prior": None if self._prior is None else {k: v.clone() if torch.is_tensor(v) else v
                                                        for k, v in self._prior.items()},
         }  # fmt: skip
+        control = self.entropy_control.state_dict()
+        clash = sorted(own.keys() & control.keys())
+        if clash:
+            raise ValueError(f"the entropy controller's state keys {clash} are MORE's own; rename them")
+        return own | control
 
     def load_state_dict(self, state: dict) -> None:
         if tuple(state["hyper"])[3] != self.buffer_size:
@@ -732,17 +636,8 @@ class MORE:
         self._warm = tuple(state["warm"])
         self.n_updates = int(state["n_updates"])
         self.model.load_state_dict(state["model"])
-        # Checkpoints from before the options carry neither: a fresh path and no prior.
-        path = state.get("path")
-        if path is not None and path.shape != self._path.shape and self.entropy_control == "schedule":
-            path = None  # unused by the schedule (a "cas" run's path is longer with contexts)
-        if path is not None and path.shape != self._path.shape:
-            raise ValueError(
-                f"checkpoint has an evolution path of shape {tuple(path.shape)}, "
-                f"this MORE needs {tuple(self._path.shape)}"
-            )
-        self._path = torch.zeros_like(self._path) if path is None else path.clone().to(torch.float64)
-        self._path_reference = float(state.get("path_reference", 0.0))
+        self.entropy_control.load_state_dict(state)
+        # Checkpoints from before the options carry no prior.
         self._prior = state.get("prior")
         if self.encoder is not None:
             self._encoded_with = state.get("encoded_with")

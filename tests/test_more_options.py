@@ -8,6 +8,14 @@ from conftest import quadratic_batch
 
 from replan_torch import MORE, QuadraticRewardModel, ReplanningPolicy
 from replan_torch.blackbox import MOREOptimizer
+from replan_torch.entropy_control import (
+    CASStepSizeControl,
+    EntropyControl,
+    EntropySchedule,
+    EvolutionPath,
+    make_entropy_control,
+)
+from replan_torch.return_transforms import median_mad, ranks, standardise
 
 F64 = torch.float64
 
@@ -126,7 +134,7 @@ def test_both_paths_follow_the_stacked_non_stationary_policy_to_the_optimum(entr
     policy = ReplanningPolicy(dc, dt, rho, init_mean=torch.zeros(dt), init_std=1.0)
     more = MORE(policy, epsilon_mean=0.2, epsilon_cov=0.1, entropy_control=entropy_control, buffer_size=200)
     # "path": the stacked mean at the average context; "cas": the mean function, value and slope per block.
-    assert more._path.shape == ((rho * dt,) if entropy_control == "path" else (rho * dt * (1 + dc),))
+    assert more.entropy_control.path.shape == ((rho * dt,) if entropy_control == "path" else (rho * dt * (1 + dc),))
     for _ in range(40):
         info = more.step(quadratic_batch(policy, A, a0, Q, 50))
         assert bool(info["solved"]), info["message"]
@@ -134,7 +142,7 @@ def test_both_paths_follow_the_stacked_non_stationary_policy_to_the_optimum(entr
             assert float(info["entropy"]) >= float(info["beta"]) - 1e-6
         else:  # the entropy the rescaling set
             assert float(info["entropy"]) == pytest.approx(float(info["beta"]), abs=1e-9)
-    assert float(more._path.norm()) > 0
+    assert float(more.entropy_control.path.norm()) > 0
     torch.testing.assert_close(policy.bias, a0, atol=1e-2, rtol=0)
 
 
@@ -144,7 +152,7 @@ def test_cas_path_raises_the_entropy_on_a_slope_and_lowers_it_at_an_optimum():
     policy = ReplanningPolicy(0, dt, init_mean=torch.zeros(dt), init_std=0.1)
     more = MORE(policy, epsilon=0.2, entropy_control="cas", buffer_size=100)
     c = 1.0 / (2.0 + dt**0.7)  # the default rate
-    assert more.path_rate == pytest.approx(c)
+    assert more.entropy_control.rate == pytest.approx(c)
     h_start = float(policy.entropy())
     changes = []
     for it in range(30):
@@ -154,14 +162,14 @@ def test_cas_path_raises_the_entropy_on_a_slope_and_lowers_it_at_an_optimum():
         assert float(info["entropy"]) == pytest.approx(float(info["beta"]), abs=1e-9)  # the entropy the path set
         changes.append(float(info["entropy"]) - h_old)
         if it == 0:  # one full-length step: reference sqrt(c (2 - c)), the path as long or shorter
-            assert more._path_reference == pytest.approx(math.sqrt(c * (2 - c)), rel=1e-12)
-            assert float(more._path.norm()) <= more._path_reference + 1e-12
+            assert more.entropy_control.reference == pytest.approx(math.sqrt(c * (2 - c)), rel=1e-12)
+            assert float(more.entropy_control.path.norm()) <= more.entropy_control.reference + 1e-12
     # The reference converges to the fixed point of its recursion (steps at angle 3/8 pi).
     a, cos = c * (2 - c), math.cos(0.375 * math.pi)
     fixed = ((1 - c) * cos + math.sqrt((1 - c) ** 2 * cos**2 + a)) / math.sqrt(a)
-    assert more._path_reference == pytest.approx(fixed, rel=1e-2)
+    assert more.entropy_control.reference == pytest.approx(fixed, rel=1e-2)
     # On a slope the steps keep one direction: the path outgrows the reference, the entropy rises.
-    assert float(more._path.norm()) > more._path_reference
+    assert float(more.entropy_control.path.norm()) > more.entropy_control.reference
     assert min(changes[5:]) > 0.05
     assert max(changes) <= 1.0 + 1e-9  # path_max_change; MORE's own covariance step only shrinks here
     assert float(policy.entropy()) > h_start + 3.0  # sigma grew by more than e^(3/4)
@@ -170,7 +178,7 @@ def test_cas_path_raises_the_entropy_on_a_slope_and_lowers_it_at_an_optimum():
     # At the optimum of a quadratic the steps are short and cancel: the entropy falls.
     opt, opt_more, changes = _at_an_optimum(dt, "cas", "entropy")
     assert max(changes[3:]) < -0.1
-    assert float(opt_more._path.norm()) < 0.5 * opt_more._path_reference
+    assert float(opt_more.entropy_control.path.norm()) < 0.5 * opt_more.entropy_control.reference
     assert float(opt.entropy()) < float(policy.entropy()) - 10.0
 
 
@@ -209,7 +217,7 @@ def test_rank_transform_is_invariant_to_increasing_maps_and_robust_to_affine_one
 def test_robust_transform_clips_the_bad_tail():
     more = MORE(ReplanningPolicy(0, 2), return_transform="robust")
     returns = torch.cat([torch.linspace(-1.0, 1.0, 21, dtype=F64), torch.tensor([-1e6], dtype=F64)])
-    y, loc, scale = more._normalise_returns(returns)
+    y, loc, scale = more.return_transform(returns)
     assert float(y.min()) == -3.0 and float(y.max()) > 1.0
     assert loc == pytest.approx(-0.1, abs=1e-12)  # the lower median of the 22 values (torch.median)
 
@@ -304,7 +312,7 @@ def test_options_resume_exactly_from_a_checkpoint(tmp_path, entropy_control):
     more.load_state_dict(state["more"])
     policy.generator.set_state(state["rng"][0])
     gen.set_state(state["rng"][1])
-    assert float(more._path.norm()) > 0 and more._prior is not None
+    assert float(more.entropy_control.path.norm()) > 0 and more._prior is not None
     steps(policy, more, gen, 5)
     for x, y in zip(whole, _blocks(policy), strict=True):
         assert torch.equal(x, y)
@@ -377,3 +385,139 @@ def test_trainer_option_sets_build_and_update(name):
     for _ in range(3):
         info = more.step(quadratic_batch(policy, A, a0, Q, 40))
         assert bool(info["solved"]), info["message"]
+
+
+class _FixedMargin(EntropyControl):
+    """A user's controller: ``beta = H - 0.5``; records the steps it is given."""
+
+    name = "fixed-margin"
+
+    def __init__(self):
+        self.steps = []
+
+    def entropy_bound(self, entropy):
+        return entropy - 0.5
+
+    def after_update(self, policy, beta, step):
+        self.steps.append(step)
+        return beta
+
+
+def test_a_controller_instance_sets_the_bound_and_sees_the_mean_step_the_update_made():
+    dt, dc, rho = 2, 1, 2
+    A, a0, Q = _problem(dt, dc, rho)
+    policy = ReplanningPolicy(dc, dt, rho, init_mean=torch.zeros(dt), init_std=1.0)
+    control = _FixedMargin()
+    more = MORE(policy, epsilon=0.3, entropy_control=control, buffer_size=100)
+    assert more.entropy_control is control
+    for _ in range(4):
+        old = _blocks(policy)
+        h_old = float(policy.entropy())
+        info = more.step(quadratic_batch(policy, A, a0, Q, 40))
+        assert bool(info["solved"]) and float(info["beta"]) == h_old - 0.5
+        assert float(info["entropy"]) >= h_old - 0.5 - 1e-6
+        # The step is the new mean minus the old one, L (gain z + bias), at any context.
+        step = control.steps[-1]
+        context = more.buffer[:]["context"]
+        c_mean, c_std = context.mean(0), context.std(0)
+        c = torch.randn(7, rho, dc, dtype=F64)
+        z = (c - c_mean) / c_std
+        moved = torch.einsum("kij,nkj->nki", policy.gain - old[0], c) + policy.bias - old[1]
+        whitened = torch.einsum("kij,nkj->nki", step.gain, z) + step.bias
+        torch.testing.assert_close(moved, torch.einsum("kij,nkj->nki", step.tril, whitened), rtol=0, atol=1e-12)
+        torch.testing.assert_close(step.tril @ step.tril.mT, old[2], rtol=1e-12, atol=0)
+        torch.testing.assert_close(step.z_mean, torch.zeros(rho, dc, dtype=F64), rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("name", ["schedule", "path", "cas"])
+def test_a_controller_by_name_or_as_an_instance_gives_the_same_run(name):
+    A, a0, Q = _problem(2, 1, 2)
+    args = dict(gamma=0.9, h0=-3.0, path_rate=0.3, path_damping=2.0, path_correlation=0.1, path_max_change=0.5)
+    instance = {"schedule": EntropySchedule(0.9, -3.0), "path": EvolutionPath(0.3, 2.0),
+                "cas": CASStepSizeControl(0.3, 0.1, 0.5)}[name]  # fmt: skip
+    runs = []
+    for control in (name, instance):
+        policy = ReplanningPolicy(1, 2, 2, init_mean=torch.zeros(2), init_std=1.0)
+        policy.generator = torch.Generator().manual_seed(1)
+        more = MORE(policy, epsilon=0.3, buffer_size=100, entropy_control=control, **args)
+        gen = torch.Generator().manual_seed(2)
+        betas = [more.step(quadratic_batch(policy, A, a0, Q, 30, generator=gen))["beta"] for _ in range(6)]
+        runs.append((_blocks(policy), betas, more.entropy_control.state_dict()))
+    (blocks_a, betas_a, state_a), (blocks_b, betas_b, state_b) = runs
+    assert all(torch.equal(x, y) for x, y in zip(blocks_a, blocks_b, strict=True))
+    assert all(torch.equal(x, y) for x, y in zip(betas_a, betas_b, strict=True))
+    assert state_a.keys() == state_b.keys() == {"schedule": set(), "path": {"path"},
+                                                "cas": {"path", "path_reference"}}[name]  # fmt: skip
+    assert all(torch.equal(torch.as_tensor(state_a[k]), torch.as_tensor(state_b[k])) for k in state_a)
+    if name != "schedule":  # a path is one run's; the schedule holds no state
+        with pytest.raises(ValueError, match="holds another MORE's path already; give each MORE its own"):
+            MORE(ReplanningPolicy(1, 2, 2), entropy_control=instance)
+
+
+@pytest.mark.parametrize("name", ["path", "cas"])
+def test_a_paths_state_round_trips_and_is_a_copy(name):
+    A, a0, Q = _problem(2, 1, 2)
+    policy = ReplanningPolicy(1, 2, 2, init_mean=torch.zeros(2), init_std=1.0)
+    more = MORE(policy, epsilon_mean=0.3, epsilon_cov=0.1, buffer_size=100, entropy_control=name)
+    for _ in range(3):
+        more.step(quadratic_batch(policy, A, a0, Q, 30))
+    state = more.entropy_control.state_dict()
+    saved = state["path"].clone()
+    more.step(quadratic_batch(policy, A, a0, Q, 30))  # moves the path, not the saved copy
+    assert torch.equal(state["path"], saved) and not torch.equal(more.entropy_control.path, saved)
+    fresh = make_entropy_control(name)
+    fresh.bind(policy.module, 0.3, 0.1)
+    assert float(fresh.path.norm()) == 0.0
+    fresh.load_state_dict(state)
+    assert torch.equal(fresh.path, saved) and fresh.state_dict().keys() == state.keys()
+    if name == "cas":
+        assert fresh.reference == state["path_reference"] > 0
+    fresh.load_state_dict({})  # a checkpoint from before the options: a fresh path
+    assert torch.equal(fresh.path, torch.zeros_like(saved))
+
+
+@pytest.mark.parametrize("name", ["schedule", "path", "cas"])
+def test_step_many_equals_each_step_alone_with_every_controller(name):
+    A, a0, Q = _problem(2, 1, 2)
+
+    def make(seed):
+        torch.manual_seed(seed)
+        return MORE(ReplanningPolicy(1, 2, 2, init_std=1.0), epsilon=0.3, buffer_size=60, entropy_control=name)
+
+    alone, together = [make(s) for s in range(3)], [make(s) for s in range(3)]
+    for it in range(5):
+        batches = [quadratic_batch(m.policy, A, a0, Q, 25, generator=torch.Generator().manual_seed(10 * it + i))
+                   for i, m in enumerate(alone)]  # fmt: skip
+        infos_alone = [m.step(b.clone()) for m, b in zip(alone, batches, strict=True)]
+        infos_many = MORE.step_many(together, [b.clone() for b in batches])
+        for ia, im, ma, mm in zip(infos_alone, infos_many, alone, together, strict=True):
+            assert bool(ia["solved"]) and torch.equal(ia["beta"], im["beta"]) and torch.equal(ia["kl"], im["kl"])
+            assert all(torch.equal(v, mm.policy.state_dict()[k]) for k, v in ma.policy.state_dict().items())
+            assert ma.entropy_control.state_dict().keys() == mm.entropy_control.state_dict().keys()
+            for k, v in ma.entropy_control.state_dict().items():
+                assert torch.equal(torch.as_tensor(v), torch.as_tensor(mm.entropy_control.state_dict()[k])), k
+
+
+def test_return_transforms_by_name_or_as_a_function():
+    returns = torch.tensor([3.0, 1.0, 2.0, 2.0, -50.0], dtype=F64)
+    assert MORE(ReplanningPolicy(0, 2), return_transform="rank").return_transform is ranks
+    y, loc, scale = standardise(returns)
+    torch.testing.assert_close(loc + scale * y, returns, rtol=0, atol=1e-12)  # affine: it maps back
+    assert (float(y.mean()), float(y.std())) == (pytest.approx(0.0, abs=1e-12), pytest.approx(1.0, rel=1e-12))
+    y, loc, scale = median_mad(returns)
+    assert (loc, scale) == (2.0, pytest.approx(1.4826))  # median 2, MAD 1
+    assert float(y[-1]) == -3.0  # the bad tail clipped
+    torch.testing.assert_close(loc + scale * y[:-1], returns[:-1], rtol=0, atol=1e-12)
+    y, loc, scale = ranks(returns)
+    want = torch.tensor([4.0, 1.0, 2.5, 2.5, 0.0], dtype=F64)  # -50 lowest, the tie at 2 averaged
+    torch.testing.assert_close(y, (want - want.mean()) / want.std(), rtol=0, atol=1e-12)
+    assert (loc, scale) == (0.0, 1.0)
+    seen = []
+
+    def halve(r):
+        seen.append(r.shape)
+        return r / 2.0, 0.0, 2.0
+
+    more = MORE(ReplanningPolicy(0, 2, init_std=1.0), buffer_size=40, return_transform=halve)
+    more.step(quadratic_batch(more.policy, *_problem(2, 0, 1), 20))
+    assert seen == [(20,)]
