@@ -71,7 +71,7 @@ def describe(info: TensorDictBase | Mapping, more=None) -> str:
 
     entropy, beta = _num(info, "entropy"), _num(info, "beta")
     if entropy is not None:
-        if more is not None and getattr(more, "entropy_control", None) == "cas":
+        if more is not None and getattr(more.entropy_control, "name", more.entropy_control) == "cas":
             parts.append(f"entropy {entropy:.2f} (no bound: set by the step-size path)")
         elif beta is not None:
             parts.append(f"entropy {entropy:.2f} (bound {beta:.2f})")
