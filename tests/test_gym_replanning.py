@@ -268,9 +268,10 @@ def test_gymnasium_page_from_tiny_runs(tmp_path, monkeypatch):
     meaningless), a section each, and names its files; two runs of one env are refused."""
     import dataclasses
 
-    from trainers import report, report_gym
+    from trainers import report
     from trainers.experiments import experiments
     from trainers.more import run_experiment
+    from trainers.pages import gymnasium as report_gym
 
     monkeypatch.setattr(report_gym, "IK_EPISODES", 8)
     monkeypatch.setattr(report_gym, "SPEED_STEPS", 100)

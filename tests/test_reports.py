@@ -1,8 +1,12 @@
 """The results pages build from tiny runs (numbers meaningless, every code path taken), only
-from runs that can make them, and never half-written."""
+from runs that can make them, never half-written, and into the run's own folder unless asked."""
 
 import dataclasses
+import json
 import re
+import subprocess
+import sys
+from pathlib import Path
 
 import mujoco
 import numpy as np
@@ -12,6 +16,7 @@ from envs.rendering import render_offscreen
 from trainers import report
 from trainers.experiments import experiments
 from trainers.more import run_experiment
+from trainers.pages import PAGES
 
 
 def _tiny(name: str, **changes):
@@ -48,9 +53,9 @@ def test_table_tennis_page_without_gl_keeps_the_3d_plots(tmp_path, monkeypatch, 
 
 
 def test_ball_catching_page(tmp_path, monkeypatch):
-    from trainers import report_ball_catching
+    from trainers.pages import ball_catching
 
-    monkeypatch.setattr(report_ball_catching, "SWEEP_THROWS", 6)
+    monkeypatch.setattr(ball_catching, "SWEEP_THROWS", 6)
     run = tmp_path / "run"
     configs = [dataclasses.replace(c, n_iterations=2) for c in _tiny("ball_catching")]
     run_experiment(configs, n_trials=1, out=run, workers=1)
@@ -63,24 +68,70 @@ def test_ball_catching_page(tmp_path, monkeypatch):
     _pictures_agree(tmp_path / "ball_catching.md", tmp_path)
 
 
-def test_quick_run_gets_a_page_and_a_lacking_run_a_message(tmp_path):
+def _files(folder):
+    return {p.name: p.read_bytes() for p in folder.iterdir() if p.is_file()}
+
+
+def test_quick_run_gets_a_page_and_a_lacking_run_a_message(tmp_path, monkeypatch, capsys):
     run = tmp_path / "quick"
     configs = [dataclasses.replace(c, n_iterations=2, n_eval=20) for c in experiments()["quick"].configs]
+    # Without experiment=: a summary as written before summaries recorded their experiment.
     run_experiment(configs, n_trials=2, out=run, workers=1, command="python trainers/more.py --n-iterations 2")
+    committed = _files(report.DOCS)
+    report.main([str(run)])  # by default into the run's own folder, the committed pages untouched
+    assert _files(report.DOCS) == committed
+    page = run / "report" / "hole_reaching.md"
+    assert f"    python trainers/report.py {run}\n" in page.read_text()
+    _pictures_agree(page, page.parent)
     docs = tmp_path / "docs"
+    monkeypatch.setattr(report, "DOCS", docs)  # stands in for docs/results
     report.main([str(run), "--out-dir", str(docs)])
     text = (docs / "hole_reaching.md").read_text()
     assert "python trainers/more.py --n-iterations 2" in text and "| nonstationary-r4 | 5 |" in text
+    assert f"    python trainers/report.py {run} --out-dir docs/results\n" in text  # how it is made again
     assert "not tested here (only 4 replanning steps were run)" in text
     _pictures_agree(docs / "hole_reaching.md", docs)
-    before = {p.name: p.read_bytes() for p in docs.iterdir()}
+    assert "replaced" not in capsys.readouterr().out
+    summary = json.loads((run / "summary.json").read_text())
+    (run / "summary.json").write_text(json.dumps(summary | {"experiment": "quick", "command": "python again"}))
+    report.main([str(run), "--out-dir", str(docs)])  # the page found from the recorded experiment
+    printed = capsys.readouterr().out
+    assert f"replaced {docs / 'hole_reaching.md'}, the page of: python trainers/more.py --n-iterations 2\n" in printed
+    assert "    python again\n" in (docs / "hole_reaching.md").read_text()
+    before = _files(docs)
     oracle_only = tmp_path / "oracle"
     run_experiment([configs[-1]], n_trials=1, out=oracle_only, workers=1)
     with pytest.raises(SystemExit, match="lacks: configuration perturbed/no-replanning"):
         report.main([str(oracle_only), "--out-dir", str(docs)])
-    assert {p.name: p.read_bytes() for p in docs.iterdir()} == before  # nothing touched
+    assert _files(docs) == before  # nothing touched
     with pytest.raises(SystemExit, match="summary.json does not exist"):
         report.main([str(tmp_path / "nowhere"), "--out-dir", str(docs)])
+
+
+@pytest.mark.parametrize(
+    "summary, message",
+    [
+        ({"experiment": "no_such", "configs": {}}, "no results page reads the experiment 'no_such'"),
+        ({"configs": {"perturbed/mystery": {}}}, "no experiment of trainers/experiments.py has all of its"),
+        ({"configs": {"perturbed/no-replanning": {}}}, r"fit experiments of several pages \(quick, thesis, gym"),
+    ],
+)
+def test_a_run_without_a_page_gets_one_line_saying_what_to_do(tmp_path, summary, message):
+    (tmp_path / "summary.json").write_text(json.dumps(summary))
+    with pytest.raises(SystemExit, match=message) as err:
+        report.main([str(tmp_path), "--out-dir", str(tmp_path / "docs")])
+    assert "\n" not in str(err.value) and "trainers/report.py: error: " in str(err.value)
+    assert not (tmp_path / "docs").exists()
+
+
+def test_every_experiment_has_one_page_and_listing_them_imports_no_simulator():
+    served = [e for page in PAGES.values() for e in page.experiments]
+    assert sorted(served) == sorted(experiments())
+    assert {p.name for p in PAGES.values()} == set(PAGES)
+    code = "import sys, trainers.pages; print(sorted({'mujoco', 'gymnasium'} & set(sys.modules)))"
+    root = Path(__file__).resolve().parents[1]
+    out = subprocess.run([sys.executable, "-c", code], cwd=root, capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]"
 
 
 def test_rendering_reports_why_it_failed_or_writes_a_picture(tmp_path, monkeypatch):
@@ -105,7 +156,7 @@ def test_rendering_reports_why_it_failed_or_writes_a_picture(tmp_path, monkeypat
 
 
 def test_the_variance_ratio_interval_brackets_the_ratio():
-    from trainers.report_common import std_ratio_interval
+    from trainers.pages.common import std_ratio_interval
 
     a, b = [1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0], [10.0, 30.0, 20.0, 50.0, 40.0, 70.0, 60.0]
     ratio, lo, hi = std_ratio_interval(a, b)

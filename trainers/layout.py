@@ -4,6 +4,7 @@
     <run>/learning_curves.png              its learning curves
     <run>/.lock                            held while a run writes here (:mod:`trainers.workers`)
     <run>/predictor-*.pt                   what an encoder trains once per run (:mod:`trainers.features`)
+    <run>/report/                          its results page and pictures, by default (:mod:`trainers.report`)
     <run>/<configuration>/seed<seed>/      one trial:
         checkpoint.pt, checkpoint.prev.pt  its latest and previous checkpoints (:mod:`trainers.checkpoints`)
         metrics/scalars/*.csv              its metrics, one row per iteration (TorchRL's CSV logger)
@@ -19,6 +20,7 @@ from pathlib import Path
 SUMMARY = "summary.json"
 CURVES = "learning_curves.png"
 LATEST, PREVIOUS = "checkpoint.pt", "checkpoint.prev.pt"
+REPORT = "report"
 METRICS = "metrics"  # the CSV logger's experiment name: <trial>/metrics/scalars/<metric>.csv
 
 

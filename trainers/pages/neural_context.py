@@ -15,10 +15,16 @@ from pathlib import Path
 
 import torch
 
-from trainers.report_common import compare, fmt, header, plot_band, save_figure
+from trainers.experiments import experiments
+from trainers.pages.common import compare, fmt, header, plot_band, save_figure
 
 PREFIX = "neural_context/"
-HOLE = ("no-replanning", "rbf", "fourier", "learned", "learned-unfitted", "oracle")
+# The hole reaching section's configurations (``neural_context/hole-<label>``), by label.
+HOLE = tuple(
+    c.name.removeprefix(f"{PREFIX}hole-")
+    for c in experiments()["neural_context"].configs
+    if c.name.startswith(f"{PREFIX}hole-")
+)
 HOLE_LABELS = {
     "no-replanning": "no replanning",
     "rbf": "hand-made: radial-basis features of the measured hole",
@@ -50,8 +56,9 @@ def _tasks(summary: dict) -> dict[str, dict]:
     return out
 
 
-def requirements(run: Path, summary: dict) -> list[str]:
-    """Hole reaching needs all six configurations (the gap needs both ends and the hand-made context)."""
+def requirements(runs: list[Path], summaries: list[dict]) -> list[str]:
+    """Hole reaching needs all its configurations (the gap needs both ends and the hand-made context)."""
+    (run,), (summary,) = runs, summaries
     tasks = _tasks(summary)
     if not tasks:
         return [f"configurations named {PREFIX}..."]
@@ -59,15 +66,15 @@ def requirements(run: Path, summary: dict) -> list[str]:
     if "hole" in tasks:
         lacking += [f"configuration {PREFIX}hole-{k}" for k in HOLE if k not in tasks["hole"]]
     if "tt" in tasks:
-        from trainers import report_neural_context_tt
+        from trainers.pages import neural_context_tt
 
-        lacking += report_neural_context_tt.requirements(run, summary)
+        lacking += neural_context_tt.requirements(run, summary)
     return lacking
 
 
 def plot_curves(tasks: dict, path: Path) -> None:
     """Mean return of each iteration's samples, mean ± std over trials, a panel per task
-    (table tennis has its own figure, :mod:`trainers.report_neural_context_tt`)."""
+    (table tennis has its own figure, :mod:`trainers.pages.neural_context_tt`)."""
     tasks = {k: v for k, v in tasks.items() if k != "tt"}
     if not tasks:
         return
@@ -264,10 +271,11 @@ def generic_section(task: str, cfgs: dict) -> list[str]:
     return lines + [""]
 
 
-def page(run: Path, summary: dict, command: str, note: str, docs: Path) -> str:
+def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str, docs: Path) -> str:
+    (run,), (summary,) = runs, summaries
     tasks = _tasks(summary)
     plot_curves(tasks, docs / "neural_context_curves.png")
-    lines = header("Neural context features (issue 11)", run, command, note)
+    lines = header("Neural context features (issue 11)", commands, note)
     lines += [
         "A context encoder (`replan_torch.encoders`) turns raw observations into the context a replanning "
         "policy reads; MORE fits its model on the features the policy used and re-encodes its buffer when a "
@@ -286,9 +294,9 @@ def page(run: Path, summary: dict, command: str, note: str, docs: Path) -> str:
         if task == "hole":
             lines += hole_section(cfgs)
         elif task == "tt":  # table tennis: its own module (the predictor, the MuJoCo task)
-            from trainers import report_neural_context_tt
+            from trainers.pages import neural_context_tt
 
-            lines += report_neural_context_tt.section(run, summary, docs)
+            lines += neural_context_tt.section(run, summary, docs)
         else:
             lines += generic_section(task, cfgs)
     return "\n".join(lines)

@@ -1,4 +1,4 @@
-"""Write ``docs/results/ball_catching.md`` from a ball catching run of ``trainers/more.py``.
+"""The ball catching page (``ball_catching.md``, thesis §5.4) from a run of ``--experiment ball_catching``.
 
     python trainers/more.py --experiment ball_catching --out runs/ball_catching
     python trainers/report.py runs/ball_catching --command "python trainers/more.py --experiment ball_catching"
@@ -14,7 +14,9 @@ from pathlib import Path
 import torch
 
 from envs.ball_catching import make_domain
-from trainers.report_common import (
+from trainers.experiments import experiments
+from trainers.layout import checkpoint_path
+from trainers.pages.common import (
     checkpoints_lacking,
     compare,
     fmt,
@@ -29,13 +31,12 @@ COORDS = ("x", "y", "z")
 COLOURS = {"r2": "tab:blue", "no-replanning": "black", "scratch": "tab:orange"}
 
 
-NEEDED = ("pretrain-r2", "pretrain-no-replanning", "transfer-r2", "transfer-no-replanning", "scratch-r2")
-
-
-def requirements(run: Path, summary: dict) -> list[str]:
-    """What the page needs and the run lacks: the experiment's five configurations and the
+def requirements(runs: list[Path], summaries: list[dict]) -> list[str]:
+    """What the page needs and the run lacks: the experiment's configurations and the
     transferred policy's checkpoint."""
-    lacking = [f"configuration ball_catching/{n}" for n in NEEDED if f"ball_catching/{n}" not in summary["configs"]]
+    (run,), (summary,) = runs, summaries
+    needed = [c.name for c in experiments()["ball_catching"].configs]
+    lacking = [f"configuration {name}" for name in needed if name not in summary["configs"]]
     return lacking or checkpoints_lacking(run, summary, ["ball_catching/transfer-r2"])
 
 
@@ -77,7 +78,7 @@ def plot_curves(summary: dict, path: Path) -> None:
 
 def policy_of(run: Path, s: dict) -> dict:
     seed = s["seeds"][0]
-    return torch.load(run / s["config"]["name"] / f"seed{seed}" / "checkpoint.pt", weights_only=False)["policy"]
+    return torch.load(checkpoint_path(run, s["config"]["name"], seed), weights_only=False)["policy"]
 
 
 def plot_policy(state: dict, path: Path, title: str) -> list[str]:
@@ -199,14 +200,15 @@ def torque_split(run: Path, s: dict, n: int = 300) -> str:
     return "; ".join(parts)
 
 
-def page(run: Path, summary: dict, command: str, note: str, docs: Path) -> str:
+def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str, docs: Path) -> str:
+    (run,), (summary,) = runs, summaries
     plot_curves(summary, docs / "ball_catching_curves.png")
     cfgs = summary["configs"]
     any_cfg = next(iter(cfgs.values()))["config"]
     n_trials = next(iter(cfgs.values()))["final_return"]["n"]
     dep = make_domain("deploy")
     pre = make_domain("pretrain")
-    lines = header("Ball catching results (thesis §5.4)", run, command, note) + [
+    lines = header("Ball catching results (thesis §5.4)", commands, note) + [
         f"Protocol: {n_trials} trials; {any_cfg['n_samples']} new episodes per iteration, the last "
         f"{any_cfg['buffer_size']} kept; epsilon {any_cfg['epsilon']}; initial std {any_cfg['init_std']} rad on "
         f"the DMP goal, reset on transfer to {cfgs['ball_catching/transfer-r2']['config']['init_std']} rad (a scaled "

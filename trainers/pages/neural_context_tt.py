@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from trainers.report_common import compare, fmt, plot_band, save_figure
+from trainers.pages.common import compare, fmt, plot_band, save_figure
 
 PREFIX = "neural_context/tt-"
 CONTEXTS = {"ekf": "EKF estimate (p, v)", "predictor": "learned predictor", "last": "raw last measurement"}

@@ -1,4 +1,4 @@
-"""Write ``docs/results/safe_replanning.md`` from a run of ``--experiment safe_replanning``.
+"""The safe replanning page (``safe_replanning.md``, thesis §6) from a run of ``--experiment safe_replanning``.
 
     python trainers/more.py --experiment safe_replanning --workers 2 --out runs/safe
     python trainers/report.py runs/safe
@@ -15,10 +15,16 @@ from pathlib import Path
 
 import torch
 
-from trainers.report_common import checkpoints_lacking, compare, fmt, header, plot_band, save_figure, trial_policy
+from trainers.experiments import experiments
+from trainers.pages.common import checkpoints_lacking, compare, fmt, header, plot_band, save_figure, trial_policy
 
-BOUNDS = ("box", "brake", "goal", "safe", "none")
-REACH_BOUNDS = ("box", "goal", "safe", "none")
+
+def _bounds(task: str) -> dict[str, str]:
+    """The experiment's configuration of each bound on ``task``, in the catalogue's order."""
+    return {c.bound: c.name for c in experiments()["safe_replanning"].configs if c.task == task}
+
+
+CATCH, REACH = _bounds("ball_catching"), _bounds("hole_reaching")  # bound -> configuration name
 REACH_LABELS = {
     "box": "band cut (the joint box's way)",
     "goal": "clamped goal",
@@ -36,9 +42,10 @@ COLOURS = {"box": "tab:red", "brake": "tab:purple", "goal": "tab:orange", "safe"
 PLOT_THROWS = 3
 
 
-def requirements(run: Path, summary: dict) -> list[str]:
-    """The nine configurations and their first trials' checkpoints (the trajectory plots)."""
-    names = [f"safe_replanning/catch-{b}" for b in BOUNDS] + [f"safe_replanning/reach-{b}" for b in REACH_BOUNDS]
+def requirements(runs: list[Path], summaries: list[dict]) -> list[str]:
+    """The experiment's configurations and their first trials' checkpoints (the trajectory plots)."""
+    (run,), (summary,) = runs, summaries
+    names = [*CATCH.values(), *REACH.values()]
     lacking = [f"configuration {n}" for n in names if n not in summary["configs"]]
     return lacking or checkpoints_lacking(run, summary, names)
 
@@ -52,13 +59,13 @@ def plot_curves(cfgs: dict, path: Path) -> None:
 
     fig, axes = plt.subplots(1, 3, figsize=(17, 4))
     panels = [
-        (axes[0], "catch", BOUNDS, LABELS, None, "ball catching: mean return"),
-        (axes[1], "catch", BOUNDS, LABELS, "catch_rate", "ball catching: catch rate"),
-        (axes[2], "reach", REACH_BOUNDS, REACH_LABELS, None, "perturbed hole reaching: mean return"),
+        (axes[0], CATCH, LABELS, None, "ball catching: mean return"),
+        (axes[1], CATCH, LABELS, "catch_rate", "ball catching: catch rate"),
+        (axes[2], REACH, REACH_LABELS, None, "perturbed hole reaching: mean return"),
     ]
-    for ax, task, bounds, labels, key, title in panels:
-        for b in bounds:
-            s = cfgs[f"safe_replanning/{task}-{b}"]
+    for ax, bounds, labels, key, title in panels:
+        for b, name in bounds.items():
+            s = cfgs[name]
             m, sd = (
                 (s["curve_mean"], s["curve_std"])
                 if key is None
@@ -82,8 +89,8 @@ def _episodes(run: Path, cfgs: dict) -> dict:
 
     start = prepare(CatchingConfig()).start_q.numpy()
     out = {}
-    for b in BOUNDS:
-        env, policy = trial_policy(run, cfgs[f"safe_replanning/catch-{b}"], PLOT_THROWS, seed=23)
+    for b, name in CATCH.items():
+        env, policy = trial_policy(run, cfgs[name], PLOT_THROWS, seed=23)
         env.record = True
         with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
             last = env.rollout(env.n_plans, policy, break_when_any_done=False)["next"][:, -1]
@@ -137,17 +144,18 @@ def plot_trajectories(episodes: dict, box_deg: float, path: Path) -> int:
     return joint
 
 
-def page(run: Path, summary: dict, command: str, note: str, docs: Path) -> str:
+def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str, docs: Path) -> str:
     from envs.ball_catching import CatchingConfig
 
-    cfgs = {name.removeprefix("safe_replanning/catch-"): s for name, s in summary["configs"].items()}
+    (run,), (summary,) = runs, summaries
+    cfgs = {b: summary["configs"][name] for b, name in CATCH.items()}
     any_cfg = cfgs["box"]["config"]
     n_trials = len(cfgs["box"]["seeds"])
     box_deg = math.degrees(CatchingConfig().joint_range)
     plot_curves(summary["configs"], docs / "safe_replanning_curves.png")
     joint = plot_trajectories(_episodes(run, summary["configs"]), box_deg, docs / "safe_replanning_trajectories.png")
     cc = CatchingConfig()
-    lines = header("Safe replanning (thesis §6)", run, command, note) + [
+    lines = header("Safe replanning (thesis §6)", commands, note) + [
         f"Wall time {summary['wall_seconds'] / 60:.1f} min on this 2-core machine.",
         "",
         "![learning curves](safe_replanning_curves.png)",
@@ -182,7 +190,7 @@ def page(run: Path, summary: dict, command: str, note: str, docs: Path) -> str:
         "torque jump | worst torque jump | jerk RMS (rad/s³) | max excursion (deg) |",
         "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
-    for b in BOUNDS:
+    for b in CATCH:
         s = cfgs[b]
         e = s["eval"]
         lines.append(
@@ -242,8 +250,8 @@ def _reach_episodes(run: Path, cfgs: dict, n: int = PLOT_THROWS) -> dict:
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
     out = {}
-    for b in REACH_BOUNDS:
-        env, policy = trial_policy(run, cfgs[f"safe_replanning/reach-{b}"], n, seed=29)
+    for b, name in REACH.items():
+        env, policy = trial_policy(run, cfgs[name], n, seed=29)
         env.record = True
         with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
             td = env.rollout(env.n_plans, policy, break_when_any_done=False)
@@ -285,7 +293,7 @@ def plot_reach(episodes: dict, band: float, path: Path) -> int:
 def reach_section(run: Path, summary: dict, docs: Path | None = None) -> list[str]:
     from envs.hole_reaching import HoleReachingConfig
 
-    cfgs = {name.removeprefix("safe_replanning/reach-"): s for name, s in summary["configs"].items()}
+    cfgs = {b: summary["configs"][name] for b, name in REACH.items()}
     hc = HoleReachingConfig()
     c = cfgs["none"]["config"]
     lines = [
@@ -310,7 +318,7 @@ def reach_section(run: Path, summary: dict, docs: Path | None = None) -> list[st
         "peak acceleration (rad/s²) | acceleration jump | worst acceleration jump | jerk RMS (rad/s³) |",
         "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
-    for b in REACH_BOUNDS:
+    for b in REACH:
         s = cfgs[b]
         e = s["eval"]
         lines.append(

@@ -1,4 +1,4 @@
-"""Write ``docs/results/table_tennis.md`` from a table tennis run of ``trainers/more.py``.
+"""The table tennis page (``table_tennis.md``, thesis §5.3) from a run of ``--experiment table_tennis``.
 
     python trainers/more.py --experiment table_tennis --out runs/table_tennis
     python trainers/report.py runs/table_tennis --command "python trainers/more.py --experiment table_tennis ..."
@@ -12,7 +12,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from envs.table_tennis.plots import plot_paths_3d, record_episode, render_episode
-from trainers.report_common import (
+from trainers.pages.common import (
     checkpoints_lacking,
     compare,
     fmt,
@@ -26,9 +26,10 @@ from trainers.report_common import (
 OUTCOMES = ("hit_rate", "return_rate", "landing_error")
 
 
-def requirements(run: Path, summary: dict) -> list[str]:
+def requirements(runs: list[Path], summaries: list[dict]) -> list[str]:
     """What the page needs and the run lacks: a configuration without and one with replanning,
     and the first trials' checkpoints."""
+    (run,), (summary,) = runs, summaries
     plans = [s["config"]["n_plans"] for s in summary["configs"].values()]
     lacking = [] if 1 in plans else ["a configuration without replanning (n_plans 1)"]
     lacking += [] if any(n > 1 for n in plans) else ["a configuration with replanning (n_plans > 1)"]
@@ -106,10 +107,11 @@ def _find(cfgs: dict, suffix: str) -> dict | None:
     return next((s for name, s in cfgs.items() if name.split("/", 1)[-1] == suffix), None)
 
 
-def page(run: Path, summary: dict, command: str, note: str, docs: Path) -> str:
+def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str, docs: Path) -> str:
     from envs.table_tennis import TableTennisConfig, prepare
     from replan_torch.robots.wam import WAMParams
 
+    (run,), (summary,) = runs, summaries
     plot_curves(summary, docs / "table_tennis_curves.png")
     cfgs = summary["configs"]
     any_cfg = next(iter(cfgs.values()))["config"]
@@ -120,7 +122,7 @@ def page(run: Path, summary: dict, command: str, note: str, docs: Path) -> str:
     tt = TableTennisConfig()
     task, wam = prepare(tt), WAMParams()
     redrawn = sum(s["eval"].get("redrawn", {"mean": 0.0})["mean"] for s in cfgs.values()) / len(cfgs)
-    lines = header("Table tennis results (thesis §5.3)", run, command, note) + [
+    lines = header("Table tennis results (thesis §5.3)", commands, note) + [
         f"Protocol of this run: {n_trials} trials x {any_cfg['n_iterations']} iterations x {any_cfg['n_samples']} "
         f"new episodes per iteration, the last {any_cfg['buffer_size']} kept; epsilon {any_cfg['epsilon']}, "
         f"gamma {any_cfg['gamma']}, h0 {any_cfg['h0']}, initial std {any_cfg['init_std']} rad on the DMP goal. "
