@@ -1,4 +1,4 @@
-"""The table tennis section of ``docs/results/neural_context.md`` (issue 11, thesis §3.1).
+"""The table tennis section of ``docs/results/neural_context.md`` (thesis §3.1).
 
 Configurations ``neural_context/tt-*`` of ``--experiment neural_context``: the EKF's context,
 the learned ball predictor and the raw last measurement, each with a stationary and a
@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from trainers.report_common import compare, fmt, plot_band, save_figure
+from trainers.pages.common import compare, fmt, plot_band, save_figure
 
 PREFIX = "neural_context/tt-"
 CONTEXTS = {"ekf": "EKF estimate (p, v)", "predictor": "learned predictor", "last": "raw last measurement"}
