@@ -28,7 +28,14 @@ from trainers.pages.common import (
 )
 
 COORDS = ("x", "y", "z")
-COLOURS = {"r2": "tab:blue", "no-replanning": "black", "scratch": "tab:orange"}
+# A colour per configuration: pretraining and its transfer apart, replanning in blues and purples.
+COLOURS = {
+    "pretrain-r2": "tab:blue",
+    "pretrain-no-replanning": "black",
+    "transfer-r2": "tab:purple",
+    "transfer-no-replanning": "0.55",
+    "scratch-r2": "tab:orange",
+}
 
 
 def requirements(runs: list[Path], summaries: list[dict]) -> list[str]:
@@ -41,10 +48,7 @@ def requirements(runs: list[Path], summaries: list[dict]) -> list[str]:
 
 
 def _colour(name: str) -> str:
-    short = name.split("/", 1)[-1]
-    if short.startswith("scratch"):
-        return COLOURS["scratch"]
-    return COLOURS["r2"] if short.endswith("r2") else COLOURS["no-replanning"]
+    return COLOURS.get(name.split("/", 1)[-1], "tab:green")
 
 
 def plot_curves(summary: dict, path: Path) -> None:
@@ -60,19 +64,22 @@ def plot_curves(summary: dict, path: Path) -> None:
     for name, s in cfgs.items():
         start = pre_len if s["config"]["domain"] == "deploy" else 0
         style = "--" if name.split("/", 1)[-1].startswith("scratch") else "-"
-        for ax, (m, sd) in zip(
+        for ax, (m, sd), limits in zip(
             axes,
             [(s["curve_mean"], s["curve_std"]), (s["curves"]["catch_rate"]["mean"], s["curves"]["catch_rate"]["std"])],
+            [(None, None), (0.0, 1.0)],  # a catch rate lies in [0, 1]
             strict=True,
         ):
-            plot_band(ax, m, sd, _colour(name), name.split("/", 1)[-1], style, start=start)
+            plot_band(ax, m, sd, _colour(name), name.split("/", 1)[-1], style, start=start, limits=limits)
     for ax, title in zip(axes, ("mean return", "catch rate"), strict=True):
         ax.axvline(pre_len + 0.5, color="0.5", lw=0.8)
-        ax.set_title(f"ball catching: {title} of the iteration's samples (pretraining | deployment)", fontsize=10)
+        ax.set_title(f"{title} of the iteration's episodes (pretraining | deployment)", fontsize=10)
         ax.set_xlabel("iteration")
         ax.grid(alpha=0.3)
-    axes[0].set_ylabel("mean ± std over trials")
-    axes[0].legend(fontsize=8)
+    n = next(iter(cfgs.values()))["final_return"]["n"]
+    axes[0].set_ylabel(f"mean ± std over {n} trials")
+    axes[1].set_ylim(0, 1)
+    axes[1].legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)  # off the data
     save_figure(fig, path)
 
 

@@ -10,7 +10,12 @@ from trainers.layout import checkpoint_path
 
 
 def fmt(s: dict, digits: int = 3) -> str:
-    """``mean ± stderr`` of a summary's statistics."""
+    """``mean ± stderr`` of a summary's statistics; the mean alone for one trial, a dash where
+    there is no value (e.g. a landing error when no ball came back)."""
+    if s["mean"] != s["mean"]:  # NaN
+        return "–"
+    if s.get("n", 2) < 2:
+        return f"{s['mean']:.{digits}f}"
     return f"{s['mean']:.{digits}f} ± {s['stderr']:.{digits}f}"
 
 
@@ -61,12 +66,18 @@ def trial_policy(run: Path, s: dict, n_envs: int, seed: int):
     return env, trained_policy(run, s, cfg.seed, env)
 
 
-def plot_band(ax, mean, std, color, label: str, style: str = "-", alpha: float = 0.12, start: int = 0) -> None:
-    """A learning curve, mean ± std over trials per iteration (iterations ``start + 1, ...``)."""
+def plot_band(
+    ax, mean, std, color, label: str, style: str = "-", alpha: float = 0.12, start: int = 0, limits=(None, None)
+) -> None:
+    """A learning curve, mean ± std over trials per iteration (iterations ``start + 1, ...``);
+    the band clipped to ``limits``, what the quantity can take (a rate: 0 and 1)."""
     m, sd = torch.tensor(mean), torch.tensor(std)
     x = start + torch.arange(1, m.numel() + 1)
     ax.plot(x, m, style, color=color, label=label, lw=1.2)
-    ax.fill_between(x, m - sd, m + sd, color=color, alpha=alpha)
+    lo, hi = m - sd, m + sd
+    if limits != (None, None):
+        lo, hi = lo.clamp(*limits), hi.clamp(*limits)
+    ax.fill_between(x, lo, hi, color=color, alpha=alpha)
 
 
 def save_figure(fig, path: Path) -> None:
