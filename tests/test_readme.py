@@ -11,12 +11,19 @@ except ImportError:
 README = Path(__file__).resolve().parents[1] / "README.md"
 
 
-def test_readme_tour_runs_and_learns():
-    code = re.search(r"```python\n(.*?)```", README.read_text(), re.S).group(1)
+def test_readme_tour_runs_learns_and_prints_what_the_readme_shows(capsys):
+    text = README.read_text()
+    code = re.search(r"```python\n(.*?)```", text, re.S).group(1)
     scope: dict = {}
     exec(compile(code, "README.md", "exec"), scope)
     info = scope["info"]
     assert bool(info["solved"]) and float(info["mean_return"]) > -20.0
+    printed = capsys.readouterr().out.splitlines()
+    shown = [line.strip() for line in text.splitlines() if line.startswith("    iteration ")]
+    assert shown[0] == printed[0].strip() and shown[1] == printed[1].strip()  # the seeded run's first lines
+    last = float(shown[-1].split("| return ")[1].split()[0])
+    assert shown[-1].split(" | ")[0] == printed[-1].split(" | ")[0]
+    assert abs(float(printed[-1].split("| return ")[1].split()[0]) - last) < 1.0  # 100 updates on: float noise
 
 
 def test_readme_gives_the_two_commands():
