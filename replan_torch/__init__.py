@@ -1,5 +1,6 @@
 """replan-torch: learning replanning policies with direct policy search (contextual MORE)."""
 
+from replan_torch.chunk_actor import DMPChunkActor, JointReader, PDController, ReplanningActor
 from replan_torch.dmp import DMP, DMPState, DMPTrajectory
 from replan_torch.dual import WhitenedDual
 from replan_torch.encoder_fit import RewardWeightedEncoderFit
@@ -8,19 +9,25 @@ from replan_torch.more import MORE
 from replan_torch.policy import ReplanningGaussian, ReplanningPolicy
 from replan_torch.reward_model import QuadraticRewardModel, RewardMatrices
 from replan_torch.safe_dmp import SafeDMP, SafeDMPState
+from replan_torch.segments import PlanningSegments
 
 __all__ = [
     "DMP",
+    "DMPChunkActor",
     "DMPState",
     "DMPTrajectory",
     "ContextEncoder",
+    "JointReader",
     "LearnedEncoder",
     "MORE",
+    "PDController",
+    "PlanningSegments",
     "QuadraticRewardModel",
     "RadialBasisEncoder",
     "RandomFourierEncoder",
     "RewardWeightedEncoderFit",
     "ReplanningGaussian",
+    "ReplanningActor",
     "ReplanningPolicy",
     "RewardMatrices",
     "SafeDMP",

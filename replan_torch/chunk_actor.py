@@ -108,10 +108,10 @@ class JointReader(TensorDictModuleBase):
         self.out_keys = [position_key, velocity_key]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        fresh = _flag(tensordict, self.init_key).unsqueeze(-1)
         q, qd = self.joint_state(tensordict.get(self.observation_key).to(torch.float64))
         previous = tensordict.get(self.position_key, None)
         if self.wrap_angles and previous is not None:
-            fresh = _flag(tensordict, self.init_key).unsqueeze(-1)
             q = torch.where(fresh, q, unwrap_angles(q, previous.to(torch.float64)))
         tensordict.set(self.position_key, q)
         tensordict.set(self.velocity_key, qd)
@@ -198,7 +198,13 @@ class DMPChunkActor(TensorDictModuleBase):
             plan_step = torch.where(is_init, 0, last + 1)
             carried, theta_prev = self._unpack(previous[..., -1, :])
             fresh = self.dmp.reset(q)
-            carried = DMPState(*(torch.where(self._right(is_init, a), b, a) for a, b in zip(carried, fresh, strict=True)))
+            restart = self._right(is_init, q)
+            carried = DMPState(
+                torch.where(restart, fresh.x, carried.x),
+                torch.where(restart, fresh.v, carried.v),
+                torch.where(is_init, fresh.s, carried.s),
+                torch.where(restart, fresh.x0, carried.x0),
+            )
         if bool((plan_step >= self.n_plans).any()):
             raise ValueError(
                 f"the episode runs past its n_plans={self.n_plans} planning segments of {self.segment_steps} "
