@@ -186,3 +186,15 @@ def test_planning_segments_refuses_an_episode_that_ended_early():
     data = _steps([1, 2, 1, 2], [0, 0, 0, 0], [0, 1, 0, 0], [1, 0, 1, 0])
     with pytest.raises(ValueError, match="ended before its last"):
         PlanningSegments(2)(data)
+
+
+def test_readme_section_runs():
+    import re
+    from pathlib import Path
+
+    text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    section = text.split("## Replanning on any TorchRL env", 1)[1]
+    code = re.search(r"```python\n(.*?)```", section, re.S).group(1)
+    scope: dict = {}
+    exec(compile(code, "README.md", "exec"), scope)
+    assert bool(scope["info"]["solved"]) and scope["batch"].shape == (8, RHO)
