@@ -198,3 +198,37 @@ def test_readme_section_runs():
     scope: dict = {}
     exec(compile(code, "README.md", "exec"), scope)
     assert bool(scope["info"]["solved"]) and scope["batch"].shape == (8, RHO)
+
+
+def test_dm_control_reacher_through_dmcontrolenv():
+    """A second env family: dm_control's reacher through TorchRL's DMControlEnv, the same actor
+    and PlanningSegments; the context is the target (its radius within the task's range)."""
+    pytest.importorskip("dm_control")
+    from envs.dm_control_reacher import REACHER, make_reacher
+
+    env = make_reacher(2)
+    env.set_seed(0)
+    policy = ReplanningPolicy(2, REACHER.param_dim, RHO, init_mean=REACHER.initial_params(), init_std=0.3)
+    actor = ReplanningActor.for_arm(REACHER, policy, dt=0.02, segment_steps=L, action_spec=env.action_spec)
+    collector = _collector(env, actor, 2 * RHO * L, 2 * RHO * L)
+    data = next(iter(collector))
+    batch = PlanningSegments(RHO)(data)
+    assert batch.shape == (2, RHO)
+    radius = batch["context"][..., 1]
+    assert bool(((radius > 0.05 - 1e-3) & (radius < 0.2 + 1e-3)).all())
+    # The distance reward is minus the fingertip's distance; dm_control's own is kept beside it.
+    torch.testing.assert_close(
+        data["next", "reward"], -data["next", "to_target"].norm(dim=-1, keepdim=True).to(data["next", "reward"].dtype)
+    )
+    assert set(data["next", "in_target"].unique().tolist()) <= {0.0, 1.0}
+
+
+def test_dm_control_page_rebuilds_from_its_data():
+    import json
+    from pathlib import Path
+
+    from benchmarks.chunk_actor import DATA, PAGE, render
+
+    if not Path(DATA).exists():
+        pytest.skip("no stored run data")
+    assert render(json.loads(Path(DATA).read_text())) == Path(PAGE).read_text()
