@@ -135,6 +135,31 @@ def test_plain_gym_env_without_batch_dims():
     assert batch.shape == (2, RHO) and batch["env_steps"].eq(L).all()
 
 
+def test_encoder_context_and_setpoint_actions():
+    """The context from an encoder run at planning steps gives the episodes of the task's
+    context function; without a PD controller the setpoint is the action."""
+    from tensordict.nn import TensorDictModule
+
+    from replan_torch import PDController
+
+    def run(make_actor):
+        env = _reacher(2, seeds=[5, 6])
+        policy = _policy()
+        policy.generator = torch.Generator().manual_seed(1)
+        return env.rollout(RHO * L, make_actor(policy, env), break_when_any_done=False)
+
+    expected = run(lambda p, env: ReplanningActor.for_arm(TASK, p, 0.02, L, action_spec=env.action_spec))
+    encoder = TensorDictModule(TASK.context, in_keys=["observation", "joint_position"], out_keys=["context"])
+    pd = PDController(TASK.kp, TASK.kd, -1.0, 1.0)
+    got = run(lambda p, env: ReplanningActor(p, arm_dmp(TASK, 0.02, RHO * L), L, TASK.joint_state,
+                                              wrap_angles=True, encoder=encoder, pd=pd))  # fmt: skip
+    assert torch.equal(got["context"], expected["context"]) and torch.equal(got["action"], expected["action"])
+    td = _reacher(2).reset()
+    setpoints = ReplanningActor(_policy(), arm_dmp(TASK, 0.02, RHO * L), L, TASK.joint_state, wrap_angles=True,
+                                context_fn=TASK.context)(td)  # fmt: skip
+    assert setpoints["action"].shape == (2, 2 * TASK.n_dofs) and "setpoint" not in setpoints.keys()
+
+
 def test_needs_init_tracker_and_whole_episodes():
     actor = ReplanningActor.for_arm(TASK, _policy(), dt=0.02, segment_steps=L)
     with pytest.raises(KeyError, match="InitTracker"):
