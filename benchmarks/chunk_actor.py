@@ -154,6 +154,7 @@ def learn(n_iterations: int, n_envs: int, n_eval: int, seed: int = 0) -> dict:
             info = more.step(segments(batch))
             curve.append(round(float(info["mean_return"]), 3))
             hits.append(round(float(batch["next", "in_target"].sum()) / n_envs, 3))
+            print(f"{label}: iteration {len(curve)}, mean return {curve[-1]:.2f}, in target {hits[-1]:.2f}", flush=True)
         wall = time.perf_counter() - t0
         collector.shutdown()
         # The mean policy on the same seeds, on the distance reward and on dm_control's own.
@@ -198,7 +199,8 @@ def render(data: dict) -> str:
     lines = [
         "# Replanning on dm_control's reacher, and the chunk actor's cost per env step",
         "",
-        f"Made by `{data['command']}` at commit `{data['commit']}` on {data['machine']}.",
+        f"Made by `python -m benchmarks.chunk_actor` (last: `{data['command']}` at commit `{data['commit']}`) on "
+        f"{data['machine']}, a 2-core machine shared with other jobs (the times are what it gave then).",
         "",
         "A replanning DMP policy on TorchRL envs that step once per control step, as an action-chunk actor",
         "(`replan_torch.ReplanningActor` under TorchRL's `MultiStepActorWrapper`, one chunk per planning",
@@ -296,6 +298,12 @@ def write_page(data: dict) -> None:
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--page", action="store_true", help="rewrite the page from the stored data only")
+    p.add_argument(
+        "--part",
+        choices=["all", "overhead", "learning"],
+        default="all",
+        help="measure only this part, keeping the stored data of the other",
+    )
     p.add_argument("--n-iterations", type=int, default=40)
     p.add_argument("--n-envs", type=int, default=16)
     p.add_argument("--n-eval", type=int, default=32)
@@ -304,20 +312,16 @@ def main(argv=None) -> None:
     logging.getLogger("torchrl").setLevel(logging.WARNING)
     torch.set_num_threads(1)
     if not args.page:
-        data = {
-            "command": "python -m benchmarks.chunk_actor",
-            "commit": _commit(),
-            "machine": f"{platform.machine()}, {torch.get_num_threads()} torch thread",
-            "settings": {
-                "n_iterations": args.n_iterations,
-                "n_envs": args.n_envs,
-                "n_eval": args.n_eval,
-                "overhead_envs": 8,
-            },  # fmt: skip
-            "overhead": overhead(8),
-            "learning": learn(args.n_iterations, args.n_envs, args.n_eval),
-            "note": args.note,
-        }
+        data = json.loads(DATA.read_text()) if args.part != "all" and DATA.exists() else {}
+        command = "python -m benchmarks.chunk_actor" + (f" --part {args.part}" if args.part != "all" else "")
+        data.update(command=command, commit=_commit(), machine=f"{platform.machine()}, 1 torch thread")
+        settings = data.setdefault("settings", {"overhead_envs": 8})
+        if args.part in ("all", "overhead"):
+            data["overhead"] = overhead(settings["overhead_envs"])
+        if args.part in ("all", "learning"):
+            settings.update(n_iterations=args.n_iterations, n_envs=args.n_envs, n_eval=args.n_eval)
+            data["learning"] = learn(args.n_iterations, args.n_envs, args.n_eval)
+        data.setdefault("note", args.note)
         DATA.write_text(json.dumps(data, indent=1) + "\n")
     data = json.loads(DATA.read_text())
     if args.note:
