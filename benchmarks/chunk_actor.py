@@ -60,7 +60,7 @@ def overhead(n_envs: int = 8) -> dict:
     import gymnasium as gym
     import numpy as np
     from dm_control import suite
-    from torchrl.envs import GymEnv, InitTracker, SerialEnv, TransformedEnv
+    from torchrl.envs import GymEnv, GymWrapper, InitTracker, SerialEnv, TransformedEnv
 
     from envs.dm_control_reacher import REACHER, make_reacher
     from envs.gym_replanning import GymReplanningEnv
@@ -98,6 +98,21 @@ def overhead(n_envs: int = 8) -> dict:
         ),
         "GymReplanningEnv (one step per segment)": _per_step(
             lambda: wrapper.rollout(N_STEPS // SEGMENT, policy_for(task), break_when_any_done=False), steps
+        ),
+    }
+    # The same episodes as one TorchRL env over gymnasium's own vector env (no SerialEnv of envs).
+    vec = gym.vector.SyncVectorEnv(
+        [lambda: gym.make("Reacher-v5")] * n_envs, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP
+    )
+    env = TransformedEnv(GymWrapper(vec), InitTracker())
+    actor = ReplanningActor.for_arm(task, policy_for(task), dt=0.02, segment_steps=SEGMENT, action_spec=env.action_spec)
+    const = _zero_action(env)
+    rows["Reacher-v5 (gymnasium), GymWrapper(SyncVectorEnv)"] = {
+        "TorchRL env step, constant action": _per_step(
+            lambda: env.rollout(N_STEPS, const, break_when_any_done=False), steps
+        ),
+        "TorchRL env step, ReplanningActor": _per_step(
+            lambda: env.rollout(N_STEPS, actor, break_when_any_done=False), steps
         ),
     }
     dmc = suite.load("reacher", "easy", task_kwargs={"random": 0, "time_limit": 1.0})
@@ -173,6 +188,13 @@ def learn(n_iterations: int, n_envs: int, n_eval: int, seed: int = 0) -> dict:
             "eval_distance": [round(float(x), 4) for x in evals["distance"]],
             "eval_in_target": [round(float(x), 4) for x in evals["in_target"]],
         }
+    # A reference: one plan whose goal is the target's inverse kinematics (the elbow bent one way).
+    reference = {}
+    actor = _ik_reference()
+    for name, dense in (("distance", True), ("in_target", False)):
+        evaluator = Evaluator(make_reacher(n_envs, dense=dense), actor, num_trajectories=n_eval, max_steps=N_STEPS)
+        reference[name] = evaluator.evaluate_episodes(seed=1000 + seed)["episode_reward"].to(torch.float64)
+        evaluator.shutdown()
     generator = torch.Generator().manual_seed(0)
     first, second = list(CONFIGS)
     comparison = {}
@@ -182,7 +204,29 @@ def learn(n_iterations: int, n_envs: int, n_eval: int, seed: int = 0) -> dict:
         for label in CONFIGS:
             est = bootstrap_estimate(episodes[label][name], statistic="mean", generator=generator)
             results[label][f"eval_{name}_mean"] = {k: round(float(v), 3) for k, v in est.items()}
-    return {"configs": results, "paired": {"first": second, "second": first, **comparison}}
+    ik = {f"eval_{name}_mean": {k: round(float(v), 3) for k, v in
+          bootstrap_estimate(reference[name], statistic="mean", generator=generator).items()}
+          for name in reference}  # fmt: skip
+    return {"configs": results, "paired": {"first": second, "second": first, **comparison}, "ik_reference": ik}
+
+
+def _ik_reference():
+    """The actor of one plan, no forcing term, whose goal is the target's inverse kinematics."""
+    from envs.dm_control_reacher import LINKS, REACHER
+    from replan_torch import PDController, ReplanningActor, ReplanningPolicy
+    from replan_torch.chunk_actor import arm_dmp
+
+    def goal(obs, q):
+        angle, radius = REACHER.context(obs, q).unbind(-1)
+        elbow = torch.acos(((radius**2 - LINKS[0] ** 2 - LINKS[1] ** 2) / (2 * LINKS[0] * LINKS[1])).clamp(-1, 1))
+        shoulder = angle - torch.atan2(LINKS[1] * elbow.sin(), LINKS[0] + LINKS[1] * elbow.cos())
+        return torch.stack([shoulder, elbow], -1)
+
+    policy = ReplanningPolicy(2, REACHER.param_dim, 1, init_mean=torch.zeros(REACHER.param_dim), init_std=1e-6)
+    policy.module.gain[0, -2:] = torch.eye(2, dtype=torch.float64)  # theta's goal = the "context", the IK goal
+    pd = PDController(REACHER.kp, REACHER.kd, -1.0, 1.0)
+    dmp = arm_dmp(REACHER, 0.02, N_STEPS)
+    return ReplanningActor(policy, dmp, N_STEPS, REACHER.joint_state, context_fn=goal, pd=pd)
 
 
 def _commit() -> str:
@@ -210,8 +254,10 @@ def render(data: dict) -> str:
         "",
         f"Microseconds per control step of one episode ({s['overhead_envs']} episodes at once, the best of 5",
         "runs; one episode = 50 control steps). *Simulator step*: the env's own `step` without TorchRL;",
-        "*constant action*: the TorchRL env (a `SerialEnv` of the episodes) under a policy that writes a",
-        "constant action; *ReplanningActor*: the same env under the chunk actor, whose cost is the difference.",
+        "*constant action*: the TorchRL env (a `SerialEnv` of the episodes, or one `GymWrapper` over gymnasium's",
+        "`SyncVectorEnv`) under a policy that writes a constant action; *ReplanningActor*: the same env under",
+        "the chunk actor, whose cost is the difference; `GymReplanningEnv`: the same episodes in the",
+        "project's wrapper env, one TorchRL step per planning segment.",
         "",
     ]
     ov = data["overhead"]
@@ -250,6 +296,14 @@ def render(data: dict) -> str:
             f"| {label} | {r['n_plans']} | {d['estimate']:.2f} [{d['ci_low']:.2f}, {d['ci_high']:.2f}] "
             f"| {h['estimate']:.2f} [{h['ci_low']:.2f}, {h['ci_high']:.2f}] "
             f"| {r['curve'][-1]:.2f} | {r['wall_s']:.0f} |"
+        )
+    ik = data["learning"].get("ik_reference")
+    if ik is not None:
+        d, h = ik["eval_distance_mean"], ik["eval_in_target_mean"]
+        lines.append(
+            f"| reference: the goal at the target's inverse kinematics | 1 | {d['estimate']:.2f} "
+            f"[{d['ci_low']:.2f}, {d['ci_high']:.2f}] | {h['estimate']:.2f} [{h['ci_low']:.2f}, {h['ci_high']:.2f}] "
+            "| - | - |"
         )
     p = data["learning"]["paired"]
     lines += [
