@@ -11,7 +11,8 @@ earned. :class:`PlanningSegments` makes the one from the other, as a ``Collector
   its first step, its reward the sum of its steps' rewards;
 - an episode is ``n_plans`` consecutive segments of one env from a reset (``is_init``) to a
   done; episodes cut by the batch's edges are left out (a batch of
-  ``frames_per_batch = n_envs * k * episode_steps`` from a fresh reset has none).
+  ``frames_per_batch = n_envs * k * episode_steps`` from a fresh reset has none, nor has one of
+  ``Collector(trajs_per_batch=n)``, whose rows are whole episodes).
 """
 
 from __future__ import annotations
