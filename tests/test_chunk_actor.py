@@ -8,7 +8,7 @@ pytest.importorskip("mujoco")
 import torch  # noqa: E402
 from tensordict import TensorDict  # noqa: E402
 from torchrl.collectors import Collector  # noqa: E402
-from torchrl.envs import GymEnv, InitTracker, SerialEnv, TransformedEnv  # noqa: E402
+from torchrl.envs import GymEnv, GymWrapper, InitTracker, SerialEnv, TransformedEnv  # noqa: E402
 
 from envs.gym_replanning import GymReplanningEnv, sub_env_seeds  # noqa: E402
 from envs.gym_tasks import ARM_TASKS  # noqa: E402
@@ -32,9 +32,12 @@ def _policy(mode="replace", stationary=False, std=0.5):
     )
 
 
-def _reacher(n_envs, seeds=None):
+def _reacher(n_envs, seeds=None, variant="static"):
     def make(i):
-        env = GymEnv("Reacher-v5")
+        if variant == "perturbed":  # the target moves once, as GymReplanningEnv's variant has it
+            env = GymWrapper(TASK.moving(gym.make("Reacher-v5")))
+        else:
+            env = GymEnv("Reacher-v5")
         if seeds is not None:
             env.set_seed(seeds[i])
         return env
@@ -98,21 +101,24 @@ def test_chunks_are_one_dmp_replanned_in_place_with_pd_torques():
     torch.testing.assert_close(q[:, 1:], unwrap_angles(q[:, 1:], q[:, :-1]))
 
 
-@pytest.mark.parametrize("mode,stationary", [("replace", False), ("add", False), ("replace", True)])
-def test_same_returns_as_gym_replanning_env_on_the_same_seeds(mode, stationary):
+@pytest.mark.parametrize(
+    "mode,stationary,variant",
+    [("replace", False, "static"), ("add", False, "static"), ("replace", True, "static"), ("add", False, "perturbed")],
+)
+def test_same_returns_as_gym_replanning_env_on_the_same_seeds(mode, stationary, variant):
     """The chunk actor on TorchRL's GymEnv and GymReplanningEnv (the DMP inside one env step per
     segment) run the same episodes: the same contexts and samples bit for bit, the same returns
     up to float32 rewards, over two batches."""
     n, seed = 3, 11
     seeds = sub_env_seeds(seed, n)
-    ref_env = GymReplanningEnv(TASK, n_envs=n, n_plans=RHO, seed=seed, replan_mode=mode)
+    ref_env = GymReplanningEnv(TASK, n_envs=n, n_plans=RHO, variant=variant, seed=seed, replan_mode=mode)
     ref_env.reset()  # as GymEnv.set_seed does: the collector's episodes continue the seeded streams
     ref_policy = _policy(mode, stationary)
     ref = _collector(ref_env, ref_policy, n * RHO, 2 * n * RHO)
     ref_policy.generator = torch.Generator().manual_seed(5)
     expected = list(ref)
 
-    env = _reacher(n, seeds)
+    env = _reacher(n, seeds, variant)
     policy = _policy(mode, stationary)
     actor = ReplanningActor.for_arm(TASK, policy, dt=0.02, segment_steps=L, action_spec=env.action_spec)
     collector = _collector(env, actor, n * RHO * L, 2 * n * RHO * L, postproc=PlanningSegments(RHO))
