@@ -54,7 +54,7 @@ def run_jobs_ray(jobs: list, train, address: str | None = None, num_cpus: int | 
         task = ray.remote(num_cpus=1)(train)
         # Paths resolved on the driver: a task's working directory is Ray's, not ours.
         refs = {
-            task.remote(dataclasses.replace(job, out_dirs=[Path(o).resolve() for o in job.out_dirs], progress=False)): i
+            task.remote(dataclasses.replace(job, out_dirs=[Path(o).resolve() for o in job.out_dirs])): i
             for i, job in enumerate(jobs)
         }
         results: list = [None] * len(jobs)
