@@ -148,6 +148,15 @@ class DMP:
                 f"got {tuple(goal.shape)} and {tuple(weights.shape)}"
             )
 
+    def drive(self, s0: Tensor, x0: Tensor, goal: Tensor, weights: Tensor, n_steps: int) -> Tensor:
+        """The part of ``tau dv/dt`` that does not depend on ``(x, v)``, for each of the next
+        ``n_steps`` steps from phase ``s0 [*B]``: ``C (g - (g - x0) s + f(s))``, ``[*B, n_steps, n_dofs]``.
+        A segment's step is then ``tau dv/dt = drive_t - C x - D v`` (what
+        :class:`~replan_torch.ReplanningController` computes at each control step)."""
+        s = self.phases(s0, n_steps)
+        forcing = torch.einsum("...tb,...db->...td", self.forcing_basis(s), weights)
+        return self.spring * (goal.unsqueeze(-2) - (goal - x0).unsqueeze(-2) * s.unsqueeze(-1) + forcing)
+
     def segment(
         self,
         state: DMPState,
@@ -162,10 +171,7 @@ class DMP:
         from the position ``x`` at that step's start (e.g. :class:`~replan_torch.SafeDMP`'s pull
         towards its band)."""
         self.check_plan(goal, weights)
-        # Everything that does not depend on (x, v) is computed for the whole segment at once.
-        s = self.phases(state.s, n_steps)
-        forcing = torch.einsum("...tb,...db->...td", self.forcing_basis(s), weights)
-        drive = self.spring * (goal.unsqueeze(-2) - (goal - state.x0).unsqueeze(-2) * s.unsqueeze(-1) + forcing)
+        drive = self.drive(state.s, state.x0, goal, weights, n_steps)
         x, xd, xdd = [], [], []
         h = self.dt / self.tau
         cur_x, cur_v = state.x, state.v

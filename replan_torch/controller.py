@@ -1,0 +1,359 @@
+"""A trained replanning policy as a real-time controller: contexts in, joint setpoints out.
+
+:class:`ReplanningController` runs a :class:`~replan_torch.saved_policy.SavedPolicy` on a
+robot: :meth:`~ReplanningController.reset` at the start configuration,
+:meth:`~ReplanningController.observe` whenever a context is measured, and
+:meth:`~ReplanningController.command` once per control cycle for the desired joint
+positions and velocities. At each planning time the next command replans: the policy's
+mean (or a sample) for the latest context becomes the DMP's parameters for the next
+segment, and the DMP carries on from where it is, so the commanded position and velocity
+stay continuous (only the acceleration jumps).
+
+The commands are the envs' own: the controller integrates the DMP with the same
+operations in the same dtype as :meth:`DMP.segment <replan_torch.DMP.segment>`, so that a
+replayed episode gives the same setpoints bit for bit. The work is split so that a
+control step is small and fixed: at a replan the parts of the DMP's acceleration that do
+not depend on its state are computed for the whole segment at once
+(:class:`PlanStep`), and a control step is then six in-place operations on preallocated
+buffers (:class:`ControlStep`): after the first segment no tensor is allocated in a
+control step of a plain DMP. Both are ``torch.nn.Module`` s that ``torch.export`` takes
+(:meth:`ReplanningController.export`) for a C++ host.
+
+A :class:`~replan_torch.SafeDMP` (a band around the first plan or a fixed range) is
+integrated a segment at a time at the replan, its setpoints then read out step by step;
+``safe_band=False`` runs the plain DMP on the same basis instead.
+
+This module needs torch only.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor, nn
+
+from replan_torch.dmp import DMP
+from replan_torch.safe_dmp import SafeDMP
+from replan_torch.saved_policy import SavedPolicy
+
+
+class PlanStep(nn.Module):
+    """One replan on tensors: the action for a context, the DMP's new parameters and the
+    state-free part of ``tau dv/dt`` for the next ``n_steps`` steps (:meth:`DMP.drive
+    <replan_torch.DMP.drive>`).
+
+    ``forward(context64, gain, bias, scale_tril, noise, theta_prev, low, high, s0, x0)``
+    returns ``(theta, drive [*B, n_steps, n_dofs])``: ``action = K c + b (+ L noise)`` in
+    float64, cast as the policy and the env cast it; ``theta = action`` or, with ``add``,
+    ``theta_prev + action``; the goal clamped to ``[low, high]`` (``-inf, inf``: not).
+
+    Args:
+        dmp: the DMP (its basis and constants are copied).
+        n_steps: the length of the segment the drive is computed for.
+        add: the new parameters are added to the previous ones.
+        sample: add ``L noise`` (else the mean; ``noise`` is then ignored).
+        weights: the fixed weights ``[*B, n_dofs, n_basis]`` when the action is the goal alone.
+        context_dtype, dtype: the dtypes of the env's context (the policy casts its action to
+            it) and of the env's DMP.
+    """
+
+    def __init__(
+        self,
+        dmp: DMP,
+        n_steps: int,
+        add: bool,
+        sample: bool,
+        weights: Tensor | None,
+        context_dtype: torch.dtype,
+        dtype: torch.dtype,
+    ) -> None:
+        super().__init__()
+        self.n_dofs, self.n_basis, self.n_steps = dmp.n_dofs, dmp.n_basis, int(n_steps)
+        self.spring, self.log_decay = dmp.spring, math.log(dmp.phase_decay)
+        self.add, self.sample = bool(add), bool(sample)
+        self.context_dtype, self.dtype = context_dtype, dtype
+        self.register_buffer("centres", dmp.centres.to(dtype))
+        self.register_buffer("widths", dmp.widths.to(dtype))
+        self.register_buffer("steps", torch.arange(self.n_steps, dtype=dtype))
+        self.goal_only = weights is not None
+        self.register_buffer("weights", torch.zeros(0, dtype=dtype) if weights is None else weights.to(dtype))
+
+    def forward(
+        self,
+        context: Tensor,
+        gain: Tensor,
+        bias: Tensor,
+        scale_tril: Tensor,
+        noise: Tensor,
+        theta_prev: Tensor,
+        low: Tensor,
+        high: Tensor,
+        s0: Tensor,
+        x0: Tensor,
+    ) -> tuple[Tensor, Tensor]:
+        # The policy's operations (ReplanningGaussian.forward), then the env's.
+        action = torch.einsum("...ij,...j->...i", gain, context) + bias
+        if self.sample:
+            action = action + torch.einsum("...ij,...j->...i", scale_tril, noise)
+        action = action.to(self.context_dtype).to(self.dtype)
+        theta = theta_prev + action if self.add else action
+        d = self.n_dofs
+        goal = torch.minimum(torch.maximum(theta[..., -d:], low), high)
+        theta = torch.cat([theta[..., :-d], goal], -1)
+        if self.goal_only:
+            weights = self.weights
+        else:
+            weights = theta[..., :-d].reshape(*theta.shape[:-1], d, self.n_basis)
+        # DMP.drive: phases, forcing basis, drive.
+        s = s0.unsqueeze(-1) * torch.exp(self.steps * self.log_decay)
+        psi = torch.exp(-self.widths * (s.unsqueeze(-1) - self.centres) ** 2)
+        basis = s.unsqueeze(-1) * psi / psi.sum(-1, keepdim=True).clamp_min(1e-300)
+        forcing = torch.einsum("...tb,...db->...td", basis, weights)
+        drive = self.spring * (goal.unsqueeze(-2) - (goal - x0).unsqueeze(-2) * s.unsqueeze(-1) + forcing)
+        return theta, drive
+
+
+class ControlStep(nn.Module):
+    """One control step of a DMP on tensors: ``forward(drive_t, x, v) -> (x, v, dx/dt)`` with
+    ``tau dv/dt = drive_t - C x - D v`` and semi-implicit Euler (:meth:`DMP.segment
+    <replan_torch.DMP.segment>`'s step); the functional form of what
+    :class:`ReplanningController` does in place."""
+
+    def __init__(self, dmp: DMP) -> None:
+        super().__init__()
+        self.spring, self.damping, self.h, self.tau = dmp.spring, dmp.damping, dmp.dt / dmp.tau, dmp.tau
+
+    def forward(self, drive: Tensor, x: Tensor, v: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        acc = drive - self.spring * x - self.damping * v
+        v = v + self.h * acc
+        x = x + self.h * v
+        return x, v, v / self.tau
+
+
+class ReplanningController:
+    """Setpoints at the control rate from a trained replanning policy.
+
+    Args:
+        policy: the :class:`~replan_torch.saved_policy.SavedPolicy` (``load_policy(path)``).
+        sample: draw each segment's parameters from the policy (``generator``: the random
+            generator, ``None`` for torch's global one) instead of taking its mean.
+        safe_band: run the trained :class:`~replan_torch.SafeDMP` (when it is one); ``False``
+            runs the plain DMP on the same basis.
+        batch_shape: leading dimensions of several robots (or replayed episodes) at once;
+            ``()`` for one robot.
+
+    Times are in seconds since :meth:`reset`; control step ``n`` is at ``t = n dt`` with
+    the DMP's ``dt``. The commands of step ``n`` are the DMP's state after ``n`` steps,
+    so ``command(0)`` is the start. Planning step ``k`` takes effect in the step after
+    ``plan_times[k]``: the context observed last before then is the one used. After the
+    last segment the DMP goes on with the last parameters (it settles at the goal).
+
+    :meth:`command` returns tensors the controller owns and overwrites at the next call:
+    copy them to keep them.
+
+    Examples:
+        >>> from replan_torch import DMP, ReplanningPolicy
+        >>> dmp = DMP(n_dofs=2, n_basis=3, dt=0.01, tau=1.0)
+        >>> policy = ReplanningPolicy(1, dmp.param_dim, n_plans=2, init_mean=torch.ones(8), init_std=0.1)
+        >>> ctrl = ReplanningController.from_objects(policy, dmp, plan_times=[0, 50, 100])
+        >>> ctrl.reset(torch.zeros(2))
+        >>> ctrl.observe(0.0, torch.tensor([0.5]))
+        >>> q, qd = ctrl.command(0.01)
+        >>> q.shape, ctrl.plan_step
+        (torch.Size([2]), 0)
+    """
+
+    def __init__(
+        self,
+        policy: SavedPolicy,
+        *,
+        sample: bool = False,
+        generator: torch.Generator | None = None,
+        safe_band: bool = True,
+        batch_shape: tuple[int, ...] = (),
+    ) -> None:
+        self.policy = policy
+        dmp = policy.make_dmp()
+        if isinstance(dmp, SafeDMP) and not safe_band:
+            d = policy.dmp
+            dmp = DMP(d["n_dofs"], d["n_basis"], d["dt"], d["tau"], d["alpha_s"], d["damping"])
+            dmp.centres, dmp.widths = d["centres"].clone(), d["widths"].clone()
+        self.dmp = dmp
+        self.stepwise = not isinstance(dmp, SafeDMP)
+        self.sample, self.generator = bool(sample), generator
+        self.batch_shape = torch.Size(batch_shape)
+        self.dtype, self.context_dtype = policy.torch_dtype, getattr(torch, policy.context_dtype)
+        self.dt, self.n_dofs = dmp.dt, dmp.n_dofs
+        self.times = list(policy.plan_times)
+        self.n_plans = policy.n_plans
+        self.segment_lengths = [b - a for a, b in zip(self.times[:-1], self.times[1:], strict=True)]
+        self.max_steps = max(self.segment_lengths)
+        b, d, f = self.batch_shape, self.n_dofs, self.dtype
+        # The policy's blocks, each expanded over the batch as the policy gathers them.
+        blocks = (policy.gain, policy.bias, policy.scale_tril)
+        n_blocks = policy.gain.shape[0]
+        self.blocks = [tuple(t[k].expand(*b, *t.shape[1:]).contiguous() for t in blocks) for k in range(n_blocks)]
+        weights = None
+        if policy.action == "goal":
+            weights = policy.weights.expand(*b, *policy.weights.shape[-2:]).contiguous()
+        mode_add = policy.replan_mode == "add"
+        self._plans = {}
+        for n in sorted(set(self.segment_lengths)):
+            self._plans[(n, False)] = PlanStep(dmp, n, False, self.sample, weights, self.context_dtype, f)
+            self._plans[(n, True)] = PlanStep(dmp, n, mode_add, self.sample, weights, self.context_dtype, f)
+        self.step_module = ControlStep(dmp)
+        # Buffers: everything a control step touches.
+        self.context = torch.zeros(*b, policy.context_dim, dtype=torch.float64)
+        self.noise = torch.zeros(*b, policy.param_dim, dtype=torch.float64)
+        self.theta = torch.zeros(*b, policy.param_dim, dtype=f)
+        self.x, self.v = torch.zeros(*b, d, dtype=f), torch.zeros(*b, d, dtype=f)
+        self.qd = torch.zeros(*b, d, dtype=f)
+        self.acc, self.tmp = torch.zeros(*b, d, dtype=f), torch.zeros(*b, d, dtype=f)
+        self.drive = torch.zeros(self.max_steps, *b, d, dtype=f)
+        self._drive_rows = list(self.drive.unbind(0))  # views made once: a step indexes a list
+        self.seg_x = torch.zeros(self.max_steps, *b, d, dtype=f)  # SafeDMP: the segment's setpoints
+        self.seg_xd = torch.zeros(self.max_steps, *b, d, dtype=f)
+        self._seg_rows = list(zip(self.seg_x.unbind(0), self.seg_xd.unbind(0), strict=True))
+        inf = torch.full((*b, d), math.inf, dtype=f)
+        self.no_low, self.no_high = -inf, inf
+        self.low, self.high = self.no_low.clone(), self.no_high.clone()
+        if policy.goal_bounds is not None:
+            self.low.copy_(policy.goal_bounds[0].to(f).expand(*b, d))
+            self.high.copy_(policy.goal_bounds[1].to(f).expand(*b, d))
+        self.state = None
+        self.n = 0  # control steps integrated since the reset
+        self.plan_step = -1  # the planning step whose segment is running (-1: none yet)
+        self.n_replans = 0
+        self._observed = False
+        self._seg_start, self._seg_len = 0, 0
+
+    @classmethod
+    def from_objects(cls, policy, dmp: DMP, plan_times: list[int], **kwargs) -> ReplanningController:
+        """From a :class:`~replan_torch.ReplanningPolicy`, its DMP and planning times (control
+        steps ``[s_1 = 0, ..., s_rho, T]``) without a file; ``kwargs``: :class:`SavedPolicy`'s
+        fields (``goal_band``, ``dtype``, ...) and this class's options."""
+        own = {k: kwargs.pop(k) for k in ("sample", "generator", "safe_band", "batch_shape") if k in kwargs}
+        return cls(SavedPolicy.from_policy(policy, dmp, plan_times, **kwargs), **own)
+
+    # --- the loop ------------------------------------------------------------------------
+    def reset(self, q0: Tensor, qd0: Tensor | None = None) -> None:
+        """Start at joint positions ``q0 [*batch_shape, n_dofs]`` (at rest, or with velocities ``qd0``)."""
+        q0 = torch.as_tensor(q0, dtype=self.dtype).expand(*self.batch_shape, self.n_dofs)
+        v0 = None if qd0 is None else torch.as_tensor(qd0, dtype=self.dtype) * self.dmp.tau
+        self.state = self.dmp.reset(q0, v0)
+        self.x.copy_(self.state.x)
+        self.v.copy_(self.state.v)
+        torch.div(self.v, self.dmp.tau, out=self.qd)
+        self.theta.zero_()
+        if self.policy.goal_bounds is None:  # a goal band is set again by the first plan
+            self.low.copy_(self.no_low)
+            self.high.copy_(self.no_high)
+        self.n, self.plan_step, self.n_replans = 0, -1, 0
+        self._observed = False
+        self._seg_start, self._seg_len = 0, 0
+
+    def observe(self, t: float, context: Tensor) -> None:
+        """The context ``[*batch_shape, context_dim]`` measured at time ``t``: the next replan uses it."""
+        self.context.copy_(context)
+        self._observed = True
+
+    def command(self, t: float) -> tuple[Tensor, Tensor]:
+        """The desired joint positions and velocities at time ``t`` (``[*batch_shape, n_dofs]``
+        each), integrating (and replanning) up to its control step."""
+        if self.state is None:
+            raise RuntimeError("call reset(q0) before command(t)")
+        target = round(t / self.dt)
+        while self.n < target:
+            if self.n == self._seg_start + self._seg_len:
+                self._replan()
+            j = self.n - self._seg_start
+            if self.stepwise:
+                self._step(self._drive_rows[j])
+            else:
+                x, xd = self._seg_rows[j]
+                self.x.copy_(x)
+                self.qd.copy_(xd)
+            self.n += 1
+        return self.x, self.qd
+
+    def _step(self, drive: Tensor) -> None:
+        # DMP.segment's step, in place: acc = drive - C x - D v; v += h acc; x += h v.
+        m = self.step_module
+        torch.mul(self.x, m.spring, out=self.tmp)
+        torch.sub(drive, self.tmp, out=self.acc)
+        torch.mul(self.v, m.damping, out=self.tmp)
+        self.acc.sub_(self.tmp)
+        torch.mul(self.acc, m.h, out=self.tmp)
+        self.v.add_(self.tmp)
+        torch.mul(self.v, m.h, out=self.tmp)
+        self.x.add_(self.tmp)
+        torch.div(self.v, m.tau, out=self.qd)
+
+    def _replan(self) -> None:
+        """Start the next segment at control step ``self.n``: a new plan at a planning time,
+        the last plan continued after the end."""
+        if self.plan_step >= 0:
+            self._end_segment()
+        k = self.plan_step + 1
+        if k < self.n_plans:
+            if not self._observed:
+                raise RuntimeError(f"no context observed before planning step {k} (control step {self.n})")
+            length = self.segment_lengths[k]
+            plan = self._plans[(length, k > 0)]
+            gain, bias, tril = self.blocks[0 if self.policy.stationary else k]
+            if self.sample:
+                torch.randn(self.noise.shape, dtype=torch.float64, generator=self.generator, out=self.noise)
+            theta, drive = plan(
+                self.context, gain, bias, tril, self.noise, self.theta, self.low, self.high, self.state.s, self.state.x0
+            )
+            if k == 0 and self.policy.goal_band is not None:  # later goals within the band of the first
+                first = theta[..., -self.n_dofs :]
+                self.low.copy_(first - self.policy.goal_band)
+                self.high.copy_(first + self.policy.goal_band)
+            self.theta.copy_(theta)
+            self.plan_step, self.n_replans = k, self.n_replans + 1
+        else:  # after the end: the last plan goes on
+            length, drive = self.max_steps, None
+        goal, weights = self._split(self.theta)
+        if self.stepwise:
+            if drive is None:
+                drive = self.dmp.drive(self.state.s, self.state.x0, goal, weights, length)
+            self.drive[:length].copy_(drive.movedim(-2, 0))
+        else:
+            traj = self.dmp.segment(self.state, goal, weights, length)
+            self.seg_x[:length].copy_(traj.x.movedim(-2, 0))
+            self.seg_xd[:length].copy_(traj.xd.movedim(-2, 0))
+            self._next_state = traj.final
+        self._seg_start, self._seg_len = self.n, length
+
+    def _end_segment(self) -> None:
+        """The DMP's state at the end of the segment, as :meth:`DMP.segment` leaves it."""
+        if self.stepwise:
+            s = self.state.s * self.dmp.phase_decay**self._seg_len
+            self.state = type(self.state)(self.x.clone(), self.v.clone(), s, self.state.x0)
+        else:
+            self.state = self._next_state
+
+    def _split(self, theta: Tensor) -> tuple[Tensor, Tensor]:
+        if self.policy.action == "goal":
+            return theta, self.policy.weights.to(self.dtype).expand(*self.batch_shape, *self.policy.weights.shape[-2:])
+        weights, goal = self.dmp.split_params(theta)
+        return goal, weights
+
+    # --- export ----------------------------------------------------------------------------
+    def export(self):
+        """``(control_step, plans)``: :func:`torch.export.export` of :class:`ControlStep` and
+        of the :class:`PlanStep` of each planning step (a list), traced on this controller's
+        shapes, for a host that runs them without Python."""
+        b, d = self.batch_shape, self.n_dofs
+        x = torch.zeros(*b, d, dtype=self.dtype)
+        step = torch.export.export(self.step_module, (x, x, x))
+        plans = []
+        for k in range(self.n_plans):
+            plan = self._plans[(self.segment_lengths[k], k > 0)]
+            gain, bias, tril = self.blocks[0 if self.policy.stationary else k]
+            args = (self.context, gain, bias, tril, self.noise, self.theta, self.low, self.high)
+            args += (torch.ones(b, dtype=self.dtype), x)
+            plans.append(torch.export.export(plan, args))
+        return step, plans
