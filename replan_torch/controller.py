@@ -202,7 +202,8 @@ class ReplanningController:
         for n in sorted(set(self.segment_lengths)):
             self._plans[(n, False)] = PlanStep(dmp, n, False, self.sample, weights, self.context_dtype, f)
             self._plans[(n, True)] = PlanStep(dmp, n, mode_add, self.sample, weights, self.context_dtype, f)
-        self.step_module = ControlStep(dmp)
+        self.step_module = m = ControlStep(dmp)
+        self._constants = tuple(torch.tensor(c, dtype=torch.float64) for c in (m.spring, m.damping, m.h, m.tau))
         # Buffers: everything a control step touches.
         self.context = torch.zeros(*b, policy.context_dim, dtype=torch.float64)
         self.noise = torch.zeros(*b, policy.param_dim, dtype=torch.float64)
@@ -278,17 +279,18 @@ class ReplanningController:
         return self.x, self.qd
 
     def _step(self, drive: Tensor) -> None:
-        # DMP.segment's step, in place: acc = drive - C x - D v; v += h acc; x += h v.
-        m = self.step_module
-        torch.mul(self.x, m.spring, out=self.tmp)
+        # DMP.segment's step, in place: acc = drive - C x - D v; v += h acc; x += h v. The
+        # constants are 0-dim tensors: a Python number would be wrapped in a new one each call.
+        spring, damping, h, tau = self._constants
+        torch.mul(self.x, spring, out=self.tmp)
         torch.sub(drive, self.tmp, out=self.acc)
-        torch.mul(self.v, m.damping, out=self.tmp)
+        torch.mul(self.v, damping, out=self.tmp)
         self.acc.sub_(self.tmp)
-        torch.mul(self.acc, m.h, out=self.tmp)
+        torch.mul(self.acc, h, out=self.tmp)
         self.v.add_(self.tmp)
-        torch.mul(self.v, m.h, out=self.tmp)
+        torch.mul(self.v, h, out=self.tmp)
         self.x.add_(self.tmp)
-        torch.div(self.v, m.tau, out=self.qd)
+        torch.div(self.v, tau, out=self.qd)
 
     def _replan(self) -> None:
         """Start the next segment at control step ``self.n``: a new plan at a planning time,
@@ -348,7 +350,7 @@ class ReplanningController:
         shapes, for a host that runs them without Python."""
         b, d = self.batch_shape, self.n_dofs
         x = torch.zeros(*b, d, dtype=self.dtype)
-        step = torch.export.export(self.step_module, (x, x, x))
+        step = torch.export.export(self.step_module, (x.clone(), x.clone(), x.clone()))
         plans = []
         for k in range(self.n_plans):
             plan = self._plans[(self.segment_lengths[k], k > 0)]

@@ -6,6 +6,7 @@
     <run>/predictor-*.pt                   what an encoder trains once per run (:mod:`trainers.features`)
     <run>/<configuration>/seed<seed>/      one trial:
         checkpoint.pt, checkpoint.prev.pt  its latest and previous checkpoints (:mod:`trainers.checkpoints`)
+        policy.pt                          its final policy, for a robot (:mod:`replan_torch.saved_policy`)
         metrics/scalars/*.csv              its metrics, one row per iteration (TorchRL's CSV logger)
 
 A configuration's name may hold a slash (``perturbed/oracle``): its trials are then two
@@ -19,6 +20,7 @@ from pathlib import Path
 SUMMARY = "summary.json"
 CURVES = "learning_curves.png"
 LATEST, PREVIOUS = "checkpoint.pt", "checkpoint.prev.pt"
+POLICY = "policy.pt"  # written when the trial completes (trainers.policy_file)
 METRICS = "metrics"  # the CSV logger's experiment name: <trial>/metrics/scalars/<metric>.csv
 
 
@@ -30,6 +32,11 @@ def trial_dir(run: Path, name: str, seed: int) -> Path:
 def checkpoint_path(run: Path, name: str, seed: int) -> Path:
     """The latest checkpoint of that trial."""
     return trial_dir(run, name, seed) / LATEST
+
+
+def policy_path(run: Path, name: str, seed: int) -> Path:
+    """The saved policy of that trial (once it has completed)."""
+    return trial_dir(run, name, seed) / POLICY
 
 
 def run_of(trial: Path, name: str) -> Path:

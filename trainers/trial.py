@@ -4,7 +4,8 @@ A trial's randomness is seeded from ``(seed, iteration)`` at every iteration
 (:func:`iteration_seed`), its metrics go to TorchRL's CSV logger (and TensorBoard or
 Weights & Biases beside it), and a checkpoint is written every ``checkpoint_every``
 iterations (:mod:`trainers.checkpoints`): an interrupted trial resumes with the same result
-and the same CSVs. At the end the mean policy is evaluated on fixed episodes.
+and the same CSVs. At the end the mean policy is evaluated on fixed episodes and the policy
+is written for a robot (:mod:`trainers.policy_file`).
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ from trainers.extras import ExtraMissing
 from trainers.features import actor, fit_due, fitted
 from trainers.layout import LATEST, run_of, trial_dir
 from trainers.layout import METRICS as METRICS_DIR
+from trainers.policy_file import write_policy
 
 METRICS = ("mean_return", "eta", "omega", "kl", "entropy", "beta", "r2")
 EVAL_SEED = 1_000_003  # the same evaluation episodes for every configuration and trial
@@ -225,6 +227,8 @@ def finish_trial(trial: Trial, elapsed: float) -> dict:
     wall = trial.wall + elapsed
     done = len(history["mean_return"]) == cfg.n_iterations
     evaluation = evaluate(trial.actor, cfg) if done else {"return": float("nan")}
+    if done:
+        write_policy(cfg, trial.policy, trial.encoder, trial.out_dir)
     return {
         "config": dataclasses.asdict(cfg),
         "history": history,

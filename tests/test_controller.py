@@ -1,0 +1,238 @@
+"""The saved policy and the real-time controller: the file, the envs' commands bit for bit,
+continuity at replans, the exported computations, no allocation in a control step."""
+
+import dataclasses
+import subprocess
+import sys
+
+import pytest
+import torch
+from torch.profiler import ProfilerActivity, profile
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from envs.hole_reaching import HoleReachingEnv
+from replan_torch import DMP, ReplanningController, ReplanningPolicy, SavedPolicy, load_policy, save_policy
+from replan_torch.saved_policy import SavedPolicyError
+
+
+def _trained_policy(env, mode="replace", stationary=False, seed=0):
+    """A policy with random gains and means near the env's initial DMP (as if trained)."""
+    policy = ReplanningPolicy(
+        env.context_dim, env.param_dim, env.n_plans, stationary, env.config.initial_params(), 0.2, mode
+    )
+    g = torch.Generator().manual_seed(seed)
+    gauss = policy.module
+    gauss.gain.copy_(torch.randn(gauss.gain.shape, generator=g, dtype=torch.float64))
+    gauss.bias.add_(0.1 * torch.randn(gauss.bias.shape, generator=g, dtype=torch.float64))
+    return policy
+
+
+def _saved(env, policy) -> SavedPolicy:
+    band = env.config.band if env.bound == "goal" else None
+    return SavedPolicy.from_policy(
+        policy, env.dmp, env.times, dtype=env.sim_dtype, goal_band=band, start_q=env.config.start_q, task="hole"
+    )
+
+
+def _replay(ctrl, env, contexts):
+    """The controller's setpoints for the env's recorded episodes: ``[n, T, 3]`` twice."""
+    n = env.n_envs
+    ctrl.reset(env.config.start_q.to(env.sim_dtype).expand(n, 3))
+    qs, qds = [], []
+    for step in range(1, env.config.n_steps + 1):
+        if step - 1 in env.times[:-1]:  # the context measured at the planning step
+            ctrl.observe((step - 1) * env.config.dt, contexts[:, env.times.index(step - 1)])
+        q, qd = ctrl.command(step * env.config.dt)
+        qs.append(q.clone())
+        qds.append(qd.clone())
+    return torch.stack(qs, 1), torch.stack(qds, 1)
+
+
+def test_save_and_load_give_the_same_policy(tmp_path):
+    env = HoleReachingEnv(n_envs=2, n_plans=3, bound="safe")
+    saved = _saved(env, _trained_policy(env))
+    loaded = load_policy(save_policy(tmp_path / "policy.pt", saved))
+    for field in dataclasses.fields(SavedPolicy):
+        a, b = getattr(saved, field.name), getattr(loaded, field.name)
+        if isinstance(a, dict):
+            assert a.keys() == b.keys()
+            for k in a:
+                assert torch.equal(a[k], b[k]) if torch.is_tensor(a[k]) else a[k] == b[k], k
+        else:
+            assert torch.equal(a, b) if torch.is_tensor(a) else a == b, field.name
+    dmp = loaded.make_dmp()
+    assert type(dmp).__name__ == "SafeDMP" and torch.equal(dmp.centres, env.dmp.centres)
+    assert torch.equal(dmp.widths, env.dmp.widths) and torch.equal(dmp.delta, env.dmp.delta)
+    # Plain tensors and containers only: torch's safe loader reads it.
+    assert torch.load(tmp_path / "policy.pt", weights_only=True)["version"] == 1
+
+
+@pytest.mark.parametrize("version", [0, 2, None])
+def test_another_version_is_refused_naming_it(tmp_path, version):
+    env = HoleReachingEnv(n_envs=1, n_plans=2)
+    path = save_policy(tmp_path / "policy.pt", _saved(env, _trained_policy(env)))
+    record = torch.load(path, weights_only=True)
+    record["version"] = version
+    torch.save(record, path)
+    with pytest.raises(SavedPolicyError, match=f"version {version!r}; this library reads version 1"):
+        load_policy(path)
+
+
+def test_a_file_that_is_no_saved_policy_is_refused(tmp_path):
+    torch.save({"policy": {}}, tmp_path / "checkpoint.pt")
+    with pytest.raises(SavedPolicyError, match="not a saved policy"):
+        load_policy(tmp_path / "checkpoint.pt")
+    (tmp_path / "junk.pt").write_text("junk")
+    with pytest.raises(SavedPolicyError, match="not a saved policy"):
+        load_policy(tmp_path / "junk.pt")
+
+
+def test_loading_and_running_need_neither_torchrl_nor_tensordict(tmp_path):
+    env = HoleReachingEnv(n_envs=1, n_plans=2)
+    path = save_policy(tmp_path / "policy.pt", _saved(env, _trained_policy(env)))
+    code = f"""
+import sys, torch
+from replan_torch import ReplanningController, load_policy
+ctrl = ReplanningController(load_policy({str(path)!r}))
+ctrl.reset(torch.tensor([1.5708, 0.0, 0.0]))
+ctrl.observe(0.0, torch.tensor([0.5, 1.0, 0.5]))
+for n in range(1, 201):
+    q, qd = ctrl.command(n * 0.01)
+assert ctrl.n_replans == 2
+print(sorted(m for m in ("torchrl", "tensordict", "trainers", "envs") if m in sys.modules))
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]"
+
+
+@pytest.mark.parametrize(
+    ("mode", "bound", "stationary", "sample"),
+    [
+        ("replace", None, False, False),
+        ("replace", None, True, False),
+        ("add", None, False, True),
+        ("replace", "goal", False, False),
+        ("replace", "safe", False, True),
+        ("add", "box", False, False),
+    ],
+)
+def test_hole_reaching_commands_equal_the_envs_bit_for_bit(tmp_path, mode, bound, stationary, sample):
+    env = HoleReachingEnv(n_envs=3, n_plans=4, variant="perturbed", replan_mode=mode, seed=3, bound=bound)
+    env.record = True
+    policy = _trained_policy(env, mode, stationary)
+    policy.generator = torch.Generator().manual_seed(11)
+    kind = ExplorationType.RANDOM if sample else ExplorationType.DETERMINISTIC
+    with torch.no_grad(), set_exploration_type(kind):
+        td = env.rollout(env.n_plans, policy, break_when_any_done=False)
+    q_env = torch.cat([seg["q"] for seg in env.trajectory], 1)
+    saved = load_policy(save_policy(tmp_path / "policy.pt", _saved(env, policy)))
+    generator = torch.Generator().manual_seed(11)
+    ctrl = ReplanningController(saved, sample=sample, generator=generator, batch_shape=(env.n_envs,))
+    q, qd = _replay(ctrl, env, td["context"])
+    assert torch.equal(q, q_env)
+    assert ctrl.n_replans == env.n_plans
+    # The velocities are the DMP's own (DMP.segment's), not differences of positions.
+    weights, goal = env.dmp.split_params(td["action"][:, 0].to(env.sim_dtype))
+    if mode == "replace" and bound is None:
+        first = env.dmp.rollout(env.config.start_q.to(env.sim_dtype).expand(3, 3), goal, weights, env.times[1])
+        assert torch.equal(qd[:, : env.times[1]], first.xd)
+
+
+def test_position_and_velocity_are_continuous_at_replans():
+    env = HoleReachingEnv(n_envs=4, n_plans=5, variant="perturbed", seed=5)
+    policy = _trained_policy(env, seed=2)
+    policy.module.gain.mul_(5.0)  # very different plans from one segment to the next
+    ctrl = ReplanningController(_saved(env, policy), batch_shape=(4,))
+    contexts = torch.rand(4, 5, 3, generator=torch.Generator().manual_seed(0))
+    dt, tau = env.config.dt, env.dmp.tau
+    ctrl.reset(env.config.start_q.to(env.sim_dtype).expand(4, 3))
+    q, qd, qdd = [], [], []
+    for step in range(1, env.config.n_steps + 1):
+        if step - 1 in env.times[:-1]:
+            ctrl.observe((step - 1) * dt, contexts[:, env.times.index(step - 1)])
+        x, xd = ctrl.command(step * dt)
+        q.append(x.clone())
+        qd.append(xd.clone())
+        qdd.append(ctrl.acc / tau**2)  # the acceleration of this step
+    q, qd, qdd = (torch.stack(t, 1) for t in (q, qd, qdd))
+    dq, dqd = q.diff(dim=1), qd.diff(dim=1)
+    # Every step, replans included, moves the position by dt times the velocity and the
+    # velocity by dt times a bounded acceleration: no jump in either.
+    assert torch.allclose(dq, dt * qd[:, 1:], atol=1e-6)
+    assert torch.allclose(dqd, dt * qdd[:, 1:], atol=1e-5)
+    assert qdd.abs().max() < 1e3
+    # Only the acceleration jumps at a replan (each replan did change the plan).
+    jump = qdd.diff(dim=1).abs().amax((0, 2))
+    at = [t - 1 for t in env.times[1:-1]]  # qdd[t] - qdd[t - 1]: the step after the replan
+    assert jump[at].min() > 10 * jump[[j - 1 for j in at]].max()
+
+
+def test_the_exported_computations_give_the_controllers_numbers():
+    env = HoleReachingEnv(n_envs=1, n_plans=3, replan_mode="add", bound="goal")
+    policy = _trained_policy(env, "add")
+    ctrl = ReplanningController(_saved(env, policy), batch_shape=(1,))
+    contexts = torch.rand(1, 3, 3, generator=torch.Generator().manual_seed(1))
+    q, qd = _replay(ctrl, env, contexts)
+    step, plans = ctrl.export()
+    # The same loop on the exported programs alone.
+    x = env.config.start_q.to(env.sim_dtype).expand(1, 3).clone()
+    v, s, x0 = torch.zeros_like(x), torch.ones(1, dtype=env.sim_dtype), x.clone()
+    theta = torch.zeros(1, env.param_dim, dtype=env.sim_dtype)
+    low, high = torch.full_like(x, -torch.inf), torch.full_like(x, torch.inf)
+    noise = torch.zeros(1, env.param_dim, dtype=torch.float64)
+    out_q, out_qd = [], []
+    for k in range(env.n_plans):
+        gain, bias, tril = ctrl.blocks[k]
+        c = contexts[:, k].to(torch.float64)
+        theta, drive = plans[k].module()(c, gain, bias, tril, noise, theta, low, high, s, x0)
+        if k == 0:
+            low, high = theta[:, -3:] - env.config.band, theta[:, -3:] + env.config.band
+        for j in range(drive.shape[-2]):
+            x, v, xd = step.module()(drive[:, j], x, v)
+            out_q.append(x)
+            out_qd.append(xd)
+        s = s * env.dmp.phase_decay ** drive.shape[-2]
+    assert torch.equal(torch.stack(out_q, 1), q) and torch.equal(torch.stack(out_qd, 1), qd)
+
+
+def test_a_control_step_allocates_no_tensor_after_the_first_segment():
+    dmp = DMP(n_dofs=7, n_basis=8, dt=0.002, tau=0.6)
+    policy = ReplanningPolicy(3, dmp.param_dim, n_plans=2, init_mean=torch.zeros(dmp.param_dim), init_std=0.1)
+    ctrl = ReplanningController.from_objects(policy, dmp, plan_times=[0, 150, 300])
+    ctrl.reset(torch.zeros(7))
+    ctrl.observe(0.0, torch.tensor([0.5, 0.1, 0.2]))
+    ctrl.command(0.002)  # the first plan
+    with profile(activities=[ProfilerActivity.CPU], profile_memory=True) as prof:
+        for n in range(2, 150):
+            ctrl.command(n * 0.002)
+    assert not [e for e in prof.events() if e.name == "[memory]"]
+    with profile(activities=[ProfilerActivity.CPU], profile_memory=True) as prof:
+        ctrl.command(0.302)  # the replan: allocates, so the check above does see allocations
+    assert [e for e in prof.events() if e.name == "[memory]"]
+
+
+def test_a_completed_trial_writes_its_policy_and_the_controller_replays_its_evaluation(tmp_path):
+    from trainers.configs import TrialConfig
+    from trainers.more import run_trial
+    from trainers.trial import EVAL_SEED
+
+    cfg = TrialConfig(name="saved", n_plans=3, n_iterations=2, n_samples=10, buffer_size=30, n_eval=4)
+    run_trial(cfg, tmp_path, progress=False)
+    saved = load_policy(tmp_path / "policy.pt")
+    ckpt = torch.load(tmp_path / "checkpoint.pt", weights_only=False)
+    assert torch.equal(saved.gain, ckpt["policy"]["module.gain"])
+    assert torch.equal(saved.scale_tril, ckpt["policy"]["module.scale_tril"])
+    assert (saved.task, saved.n_plans, saved.replan_mode, saved.encoder) == ("hole_reaching", 3, "replace", None)
+    assert saved.options["n_iterations"] == 2
+    # The trainer's evaluation episodes, replayed through the saved policy alone.
+    from trainers.build import make_env
+
+    env = make_env(cfg, cfg.n_eval, EVAL_SEED)
+    env.record = True
+    policy = ReplanningPolicy(env.context_dim, env.param_dim, cfg.n_plans)
+    policy.load_state_dict(ckpt["policy"])
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        td = env.rollout(cfg.n_plans, policy, break_when_any_done=False)
+    q_env = torch.cat([seg["q"] for seg in env.trajectory], 1)
+    q, _ = _replay(ReplanningController(saved, batch_shape=(cfg.n_eval,)), env, td["context"])
+    assert torch.equal(q, q_env)
