@@ -15,21 +15,22 @@ replayed episode gives the same setpoints bit for bit. The work is split so that
 control step is small and fixed: at a replan the parts of the DMP's acceleration that do
 not depend on its state are computed for the whole segment at once
 (:class:`PlanStep`), and a control step is then six in-place operations on preallocated
-buffers (:class:`ControlStep`): after the first segment no tensor is allocated in a
-control step of a plain DMP. Both are ``torch.nn.Module`` s that ``torch.export`` takes
+buffers (:class:`ControlStep`): after the first segment no tensor or array is allocated in
+a control step of a plain DMP. Both are ``torch.nn.Module`` s that ``torch.export`` takes
 (:meth:`ReplanningController.export`) for a C++ host.
 
 A :class:`~replan_torch.SafeDMP` (a band around the first plan or a fixed range) is
 integrated a segment at a time at the replan, its setpoints then read out step by step;
 ``safe_band=False`` runs the plain DMP on the same basis instead.
 
-This module needs torch only.
+This module needs torch (and NumPy, which torch's CPU tensors share their memory with).
 """
 
 from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 
@@ -43,10 +44,11 @@ class PlanStep(nn.Module):
     state-free part of ``tau dv/dt`` for the next ``n_steps`` steps (:meth:`DMP.drive
     <replan_torch.DMP.drive>`).
 
-    ``forward(context64, gain, bias, scale_tril, noise, theta_prev, low, high, s0, x0)``
-    returns ``(theta, drive [*B, n_steps, n_dofs])``: ``action = K c + b (+ L noise)`` in
-    float64, cast as the policy and the env cast it; ``theta = action`` or, with ``add``,
-    ``theta_prev + action``; the goal clamped to ``[low, high]`` (``-inf, inf``: not).
+    ``forward(context64, gain, bias, scale_tril, noise, theta_prev, low, high, s, basis, x0)``
+    (``s, basis``: the segment's :meth:`phases`) returns ``(theta, drive [*B, n_steps, n_dofs])``:
+    ``action = K c + b (+ L noise)`` in float64, cast as the policy and the env cast it;
+    ``theta = action`` or, with ``add``, ``theta_prev + action``; the goal clamped to
+    ``[low, high]`` (``-inf, inf``: not).
 
     Args:
         dmp: the DMP (its basis and constants are copied).
@@ -79,6 +81,15 @@ class PlanStep(nn.Module):
         self.goal_only = weights is not None
         self.register_buffer("weights", torch.zeros(0, dtype=dtype) if weights is None else weights.to(dtype))
 
+    def phases(self, s0: Tensor) -> tuple[Tensor, Tensor]:
+        """The phases ``[*B, n_steps]`` of the segment from phase ``s0 [*B]`` and the forcing
+        term's basis ``[*B, n_steps, n_basis]`` (:meth:`DMP.phases <replan_torch.DMP.phases>`,
+        :meth:`DMP.forcing_basis <replan_torch.DMP.forcing_basis>`). They depend on the
+        planning step alone (every movement starts at phase 1): a controller computes them once."""
+        s = s0.unsqueeze(-1) * torch.exp(self.steps * self.log_decay)
+        psi = torch.exp(-self.widths * (s.unsqueeze(-1) - self.centres) ** 2)
+        return s, s.unsqueeze(-1) * psi / psi.sum(-1, keepdim=True).clamp_min(1e-300)
+
     def forward(
         self,
         context: Tensor,
@@ -89,7 +100,8 @@ class PlanStep(nn.Module):
         theta_prev: Tensor,
         low: Tensor,
         high: Tensor,
-        s0: Tensor,
+        s: Tensor,
+        basis: Tensor,
         x0: Tensor,
     ) -> tuple[Tensor, Tensor]:
         # The policy's operations (ReplanningGaussian.forward), then the env's.
@@ -105,10 +117,7 @@ class PlanStep(nn.Module):
             weights = self.weights
         else:
             weights = theta[..., :-d].reshape(*theta.shape[:-1], d, self.n_basis)
-        # DMP.drive: phases, forcing basis, drive.
-        s = s0.unsqueeze(-1) * torch.exp(self.steps * self.log_decay)
-        psi = torch.exp(-self.widths * (s.unsqueeze(-1) - self.centres) ** 2)
-        basis = s.unsqueeze(-1) * psi / psi.sum(-1, keepdim=True).clamp_min(1e-300)
+        # DMP.drive on the segment's phases and basis.
         forcing = torch.einsum("...tb,...db->...td", basis, weights)
         drive = self.spring * (goal.unsqueeze(-2) - (goal - x0).unsqueeze(-2) * s.unsqueeze(-1) + forcing)
         return theta, drive
@@ -202,8 +211,14 @@ class ReplanningController:
         for n in sorted(set(self.segment_lengths)):
             self._plans[(n, False)] = PlanStep(dmp, n, False, self.sample, weights, self.context_dtype, f)
             self._plans[(n, True)] = PlanStep(dmp, n, mode_add, self.sample, weights, self.context_dtype, f)
+        # Each segment's phases and basis: the same in every movement.
+        self._phases, s0 = [], torch.ones(b, dtype=f)
+        for k, n in enumerate(self.segment_lengths):
+            self._phases.append(self._plans[(n, k > 0)].phases(s0))
+            s0 = s0 * dmp.phase_decay**n
         self.step_module = m = ControlStep(dmp)
-        self._constants = tuple(torch.tensor(c, dtype=torch.float64) for c in (m.spring, m.damping, m.h, m.tau))
+        np_dtype = torch.empty(0, dtype=self.dtype).numpy().dtype
+        self._constants = tuple(np.array(c, dtype=np_dtype) for c in (m.spring, m.damping, m.h, m.tau))
         # Buffers: everything a control step touches.
         self.context = torch.zeros(*b, policy.context_dim, dtype=torch.float64)
         self.noise = torch.zeros(*b, policy.param_dim, dtype=torch.float64)
@@ -212,7 +227,8 @@ class ReplanningController:
         self.qd = torch.zeros(*b, d, dtype=f)
         self.acc, self.tmp = torch.zeros(*b, d, dtype=f), torch.zeros(*b, d, dtype=f)
         self.drive = torch.zeros(self.max_steps, *b, d, dtype=f)
-        self._drive_rows = list(self.drive.unbind(0))  # views made once: a step indexes a list
+        self._drive_arrays = [row.numpy() for row in self.drive.unbind(0)]  # views made once
+        self._arrays = tuple(t.numpy() for t in (self.x, self.v, self.acc, self.tmp, self.qd))
         self.seg_x = torch.zeros(self.max_steps, *b, d, dtype=f)  # SafeDMP: the segment's setpoints
         self.seg_xd = torch.zeros(self.max_steps, *b, d, dtype=f)
         self._seg_rows = list(zip(self.seg_x.unbind(0), self.seg_xd.unbind(0), strict=True))
@@ -270,7 +286,7 @@ class ReplanningController:
                 self._replan()
             j = self.n - self._seg_start
             if self.stepwise:
-                self._step(self._drive_rows[j])
+                self._step(j)
             else:
                 x, xd = self._seg_rows[j]
                 self.x.copy_(x)
@@ -278,19 +294,23 @@ class ReplanningController:
             self.n += 1
         return self.x, self.qd
 
-    def _step(self, drive: Tensor) -> None:
-        # DMP.segment's step, in place: acc = drive - C x - D v; v += h acc; x += h v. The
-        # constants are 0-dim tensors: a Python number would be wrapped in a new one each call.
+    def _step(self, j: int) -> None:
+        # DMP.segment's step in place: acc = drive_j - C x - D v; v += h acc; x += h v. On
+        # NumPy views of the buffers (a NumPy call on 7 numbers costs a third of torch's), with
+        # the constants as 0-dim arrays of the buffers' dtype: IEEE operations on the same
+        # numbers, so the results are torch's bit for bit.
+        x, v, acc, tmp, qd = self._arrays
         spring, damping, h, tau = self._constants
-        torch.mul(self.x, spring, out=self.tmp)
-        torch.sub(drive, self.tmp, out=self.acc)
-        torch.mul(self.v, damping, out=self.tmp)
-        self.acc.sub_(self.tmp)
-        torch.mul(self.acc, h, out=self.tmp)
-        self.v.add_(self.tmp)
-        torch.mul(self.v, h, out=self.tmp)
-        self.x.add_(self.tmp)
-        torch.div(self.v, tau, out=self.qd)
+        mul, sub, add = np.multiply, np.subtract, np.add
+        mul(x, spring, out=tmp)
+        sub(self._drive_arrays[j], tmp, out=acc)
+        mul(v, damping, out=tmp)
+        sub(acc, tmp, out=acc)
+        mul(acc, h, out=tmp)
+        add(v, tmp, out=v)
+        mul(v, h, out=tmp)
+        add(x, tmp, out=x)
+        np.divide(v, tau, out=qd)
 
     def _replan(self) -> None:
         """Start the next segment at control step ``self.n``: a new plan at a planning time,
@@ -306,8 +326,9 @@ class ReplanningController:
             gain, bias, tril = self.blocks[0 if self.policy.stationary else k]
             if self.sample:
                 torch.randn(self.noise.shape, dtype=torch.float64, generator=self.generator, out=self.noise)
-            theta, drive = plan(
-                self.context, gain, bias, tril, self.noise, self.theta, self.low, self.high, self.state.s, self.state.x0
+            s, basis = self._phases[k]
+            theta, drive = plan.forward(
+                self.context, gain, bias, tril, self.noise, self.theta, self.low, self.high, s, basis, self.state.x0
             )
             if k == 0 and self.policy.goal_band is not None:  # later goals within the band of the first
                 first = theta[..., -self.n_dofs :]
@@ -345,9 +366,10 @@ class ReplanningController:
 
     # --- export ----------------------------------------------------------------------------
     def export(self):
-        """``(control_step, plans)``: :func:`torch.export.export` of :class:`ControlStep` and
-        of the :class:`PlanStep` of each planning step (a list), traced on this controller's
-        shapes, for a host that runs them without Python."""
+        """``(control_step, plans, phases)``: :func:`torch.export.export` of :class:`ControlStep`
+        and of the :class:`PlanStep` of each planning step (a list), traced on this
+        controller's shapes, and each planning step's ``(s, basis)`` (constants of the policy,
+        :meth:`PlanStep.phases`): what a host needs to run the controller without Python."""
         b, d = self.batch_shape, self.n_dofs
         x = torch.zeros(*b, d, dtype=self.dtype)
         step = torch.export.export(self.step_module, (x.clone(), x.clone(), x.clone()))
@@ -356,6 +378,5 @@ class ReplanningController:
             plan = self._plans[(self.segment_lengths[k], k > 0)]
             gain, bias, tril = self.blocks[0 if self.policy.stationary else k]
             args = (self.context, gain, bias, tril, self.noise, self.theta, self.low, self.high)
-            args += (torch.ones(b, dtype=self.dtype), x)
-            plans.append(torch.export.export(plan, args))
-        return step, plans
+            plans.append(torch.export.export(plan, (*args, *self._phases[k], x)))
+        return step, plans, [tuple(t.clone() for t in p) for p in self._phases]

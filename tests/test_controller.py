@@ -4,7 +4,9 @@ continuity at replans, the exported computations, no allocation in a control ste
 import dataclasses
 import subprocess
 import sys
+import tracemalloc
 
+import numpy as np
 import pytest
 import torch
 from torch.profiler import ProfilerActivity, profile
@@ -111,6 +113,7 @@ print(sorted(m for m in ("torchrl", "tensordict", "trainers", "envs") if m in sy
         ("replace", None, False, False),
         ("replace", None, True, False),
         ("add", None, False, True),
+        ("add", "goal", False, True),
         ("replace", "goal", False, False),
         ("replace", "safe", False, True),
         ("add", "box", False, False),
@@ -173,10 +176,10 @@ def test_the_exported_computations_give_the_controllers_numbers():
     ctrl = ReplanningController(_saved(env, policy), batch_shape=(1,))
     contexts = torch.rand(1, 3, 3, generator=torch.Generator().manual_seed(1))
     q, qd = _replay(ctrl, env, contexts)
-    step, plans = ctrl.export()
+    step, plans, phases = ctrl.export()
     # The same loop on the exported programs alone.
     x = env.config.start_q.to(env.sim_dtype).expand(1, 3).clone()
-    v, s, x0 = torch.zeros_like(x), torch.ones(1, dtype=env.sim_dtype), x.clone()
+    v, x0 = torch.zeros_like(x), x.clone()
     theta = torch.zeros(1, env.param_dim, dtype=env.sim_dtype)
     low, high = torch.full_like(x, -torch.inf), torch.full_like(x, torch.inf)
     noise = torch.zeros(1, env.param_dim, dtype=torch.float64)
@@ -184,31 +187,48 @@ def test_the_exported_computations_give_the_controllers_numbers():
     for k in range(env.n_plans):
         gain, bias, tril = ctrl.blocks[k]
         c = contexts[:, k].to(torch.float64)
-        theta, drive = plans[k].module()(c, gain, bias, tril, noise, theta, low, high, s, x0)
+        theta, drive = plans[k].module()(c, gain, bias, tril, noise, theta, low, high, *phases[k], x0)
         if k == 0:
             low, high = theta[:, -3:] - env.config.band, theta[:, -3:] + env.config.band
         for j in range(drive.shape[-2]):
             x, v, xd = step.module()(drive[:, j], x, v)
             out_q.append(x)
             out_qd.append(xd)
-        s = s * env.dmp.phase_decay ** drive.shape[-2]
     assert torch.equal(torch.stack(out_q, 1), q) and torch.equal(torch.stack(out_qd, 1), qd)
 
 
-def test_a_control_step_allocates_no_tensor_after_the_first_segment():
+def test_a_control_step_allocates_no_tensor_or_array_after_the_first_segment():
     dmp = DMP(n_dofs=7, n_basis=8, dt=0.002, tau=0.6)
     policy = ReplanningPolicy(3, dmp.param_dim, n_plans=2, init_mean=torch.zeros(dmp.param_dim), init_std=0.1)
     ctrl = ReplanningController.from_objects(policy, dmp, plan_times=[0, 150, 300])
     ctrl.reset(torch.zeros(7))
     ctrl.observe(0.0, torch.tensor([0.5, 0.1, 0.2]))
-    ctrl.command(0.002)  # the first plan
+    ctrl.command(0.004)  # the first plan and a step
+    # torch's CPU allocator: no allocation at all in the steps, some in a replan.
     with profile(activities=[ProfilerActivity.CPU], profile_memory=True) as prof:
-        for n in range(2, 150):
+        for n in range(3, 100):
             ctrl.command(n * 0.002)
     assert not [e for e in prof.events() if e.name == "[memory]"]
     with profile(activities=[ProfilerActivity.CPU], profile_memory=True) as prof:
-        ctrl.command(0.302)  # the replan: allocates, so the check above does see allocations
+        ctrl.command(0.302)
     assert [e for e in prof.events() if e.name == "[memory]"]
+    # NumPy and Python: tracemalloc sees every allocation; over many steps the peak rises by
+    # less than one array of 7 numbers would take (the interpreter's transient ints and floats).
+    ctrl.reset(torch.zeros(7))
+    ctrl.observe(0.0, torch.tensor([0.5, 0.1, 0.2]))
+    ctrl.command(0.004)
+    one_array = 7 * 8 + sys.getsizeof(np.zeros(0))
+    tracemalloc.start()
+    try:
+        ctrl.command(0.006)
+        base = tracemalloc.get_traced_memory()[0]
+        tracemalloc.reset_peak()
+        for n in range(4, 150):
+            ctrl.command(n * 0.002)
+        current, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert current - base < 64 and peak - base < one_array, (current - base, peak - base)
 
 
 def test_a_completed_trial_writes_its_policy_and_the_controller_replays_its_evaluation(tmp_path):
