@@ -39,6 +39,13 @@ from replan_torch.safe_dmp import SafeDMP
 from replan_torch.saved_policy import SavedPolicy
 
 
+def _matvec(m: Tensor, v: Tensor) -> Tensor:
+    """``einsum("...ij,...j->...i", m, v)`` as the batched product einsum reduces it to, without
+    einsum's parsing."""
+    out = torch.bmm(m.reshape(-1, *m.shape[-2:]), v.reshape(-1, v.shape[-1], 1))
+    return out.reshape(*m.shape[:-1])
+
+
 class PlanStep(nn.Module):
     """One replan on tensors: the action for a context, the DMP's new parameters and the
     state-free part of ``tau dv/dt`` for the next ``n_steps`` steps (:meth:`DMP.drive
@@ -105,9 +112,9 @@ class PlanStep(nn.Module):
         x0: Tensor,
     ) -> tuple[Tensor, Tensor]:
         # The policy's operations (ReplanningGaussian.forward), then the env's.
-        action = torch.einsum("...ij,...j->...i", gain, context) + bias
+        action = _matvec(gain, context) + bias
         if self.sample:
-            action = action + torch.einsum("...ij,...j->...i", scale_tril, noise)
+            action = action + _matvec(scale_tril, noise)
         action = action.to(self.context_dtype).to(self.dtype)
         theta = theta_prev + action if self.add else action
         d = self.n_dofs
@@ -118,7 +125,8 @@ class PlanStep(nn.Module):
         else:
             weights = theta[..., :-d].reshape(*theta.shape[:-1], d, self.n_basis)
         # DMP.drive on the segment's phases and basis.
-        forcing = torch.einsum("...tb,...db->...td", basis, weights)
+        forcing = torch.bmm(basis.reshape(-1, *basis.shape[-2:]), weights.reshape(-1, *weights.shape[-2:]).mT)
+        forcing = forcing.reshape(*basis.shape[:-1], weights.shape[-2])
         drive = self.spring * (goal.unsqueeze(-2) - (goal - x0).unsqueeze(-2) * s.unsqueeze(-1) + forcing)
         return theta, drive
 
