@@ -256,3 +256,19 @@ def test_a_completed_trial_writes_its_policy_and_the_controller_replays_its_eval
     q_env = torch.cat([seg["q"] for seg in env.trajectory], 1)
     q, _ = _replay(ReplanningController(saved, batch_shape=(cfg.n_eval,)), env, td["context"])
     assert torch.equal(q, q_env)
+
+
+def test_deploy_replays_an_episode_and_plots_it(tmp_path, capsys):
+    from replan_torch.deploy import main as deploy
+    from trainers.configs import TrialConfig
+    from trainers.layout import trial_dir
+    from trainers.more import run_trial
+
+    cfg = TrialConfig(name="tiny", n_plans=3, n_iterations=1, n_samples=10, buffer_size=30, n_eval=4, seed=2)
+    run_trial(cfg, trial_dir(tmp_path, cfg.name, cfg.seed), progress=False)
+    deploy([str(tmp_path), "--episode", "1"])
+    out = capsys.readouterr().out
+    assert "2 replans; the controller's setpoints equal the simulation's bit for bit" in out
+    assert (trial_dir(tmp_path, "tiny", 2) / "deploy-episode1.png").stat().st_size > 10_000
+    with pytest.raises(SystemExit, match="0 saved policies match"):
+        deploy([str(tmp_path), "--seed", "7"])

@@ -1,0 +1,145 @@
+"""Replay an episode with a saved policy and plot the commanded trajectory, the replans marked.
+
+    python -m replan_torch.deploy RUN [--config NAME] [--seed SEED] [--episode I] [--out FILE]
+
+``RUN`` is a run folder of ``trainers/more.py`` (the trial's ``policy.pt`` is found under
+it), a trial's folder, or a ``policy.pt``. The trainer's evaluation episodes are simulated
+with the policy's mean; the :class:`~replan_torch.ReplanningController` then replays
+episode ``I`` from its contexts alone, and the plot shows its commanded joint positions and
+velocities at the control rate with a line at every replan. The command also says whether
+the controller's setpoints equal the simulation's bit for bit. Hole reaching only, for now.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+from pathlib import Path
+
+import torch
+
+from replan_torch.controller import ReplanningController
+from replan_torch.saved_policy import SavedPolicy, load_policy
+
+POLICY_FILE = "policy.pt"  # trainers.layout.POLICY
+
+
+def find_policy(run: Path, config: str | None, seed: int | None) -> Path:
+    """The one ``policy.pt`` under ``run`` of configuration ``config`` and seed ``seed``
+    (either may be left out when only one trial matches)."""
+    run = Path(run)
+    if run.is_file():
+        return run
+    found = sorted(run.rglob(POLICY_FILE))
+    if config is not None:
+        found = [p for p in found if p.parent.parent.relative_to(run).as_posix() == config or p.parent == run]
+    if seed is not None:
+        found = [p for p in found if p.parent.name == f"seed{seed}"]
+    if len(found) != 1:
+        names = ", ".join(str(p.parent.relative_to(run)) for p in found) or "none"
+        raise SystemExit(
+            f"{run}: {len(found)} saved policies match ({names}); name one with --config and --seed "
+            "(a trial writes its policy.pt when it completes)"
+        )
+    return found[0]
+
+
+@torch.no_grad()
+def replay(saved: SavedPolicy, episode: int, root: Path) -> dict:
+    """Simulate the trainer's evaluation episodes with the policy's mean and replay episode
+    ``episode`` with the controller: its commands, the simulation's, and the replans' steps."""
+    from tensordict.nn import TensorDictSequential
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    from replan_torch.policy import ReplanningPolicy
+    from trainers.build import make_env
+    from trainers.configs import TrialConfig
+    from trainers.features import make_encoder
+    from trainers.trial import EVAL_SEED
+
+    if saved.task != "hole_reaching":
+        raise SystemExit(f"replaying {saved.task!r} episodes is not supported yet: hole reaching only")
+    fields = {f.name for f in dataclasses.fields(TrialConfig)}
+    cfg = TrialConfig(**{k: v for k, v in saved.options.items() if k in fields})
+    if not 0 <= episode < cfg.n_eval:
+        raise SystemExit(f"--episode must lie in [0, {cfg.n_eval}) (the trainer's evaluation episodes)")
+    env = make_env(cfg, cfg.n_eval, EVAL_SEED)
+    base = getattr(env, "base_env", env)
+    base.record = True
+    policy = ReplanningPolicy(saved.context_dim, saved.param_dim, saved.n_plans, saved.stationary)
+    policy.replan_mode = saved.replan_mode
+    for name in ("gain", "bias", "scale_tril"):
+        getattr(policy.module, name).copy_(getattr(saved, name))
+    actor = policy
+    if saved.encoder is not None:
+        encoder = make_encoder(cfg, base, root)
+        encoder.load_state_dict(saved.encoder["state"])
+        actor = TensorDictSequential(encoder, policy)
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        td = env.rollout(cfg.n_plans, actor, break_when_any_done=False)
+    q_env = torch.cat([seg["q"] for seg in base.trajectory], 1)
+    ctrl = ReplanningController(saved, batch_shape=(cfg.n_eval,))
+    ctrl.reset(saved.start_q.to(ctrl.dtype).expand(cfg.n_eval, -1))
+    dt, times = ctrl.dt, saved.plan_times
+    q, qd = [ctrl.x.clone()], [ctrl.qd.clone()]
+    for n in range(1, times[-1] + 1):
+        if n - 1 in times[:-1]:
+            ctrl.observe((n - 1) * dt, td["context"][:, times.index(n - 1)])
+        x, xd = ctrl.command(n * dt)
+        q.append(x.clone())
+        qd.append(xd.clone())
+    q, qd = torch.stack(q, 1), torch.stack(qd, 1)
+    return {
+        "t": torch.arange(times[-1] + 1) * dt,
+        "q": q[episode],
+        "qd": qd[episode],
+        "same": bool(torch.equal(q[:, 1:], q_env)),
+        "replans": [t * dt for t in times[1:-1]],
+        "return": float(td["next", "reward"][episode].sum()),
+    }
+
+
+def plot(result: dict, path: Path, title: str) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(2, 1, figsize=(7, 5), sharex=True)
+    for ax, key, label in ((axes[0], "q", "q_des (rad)"), (axes[1], "qd", "qd_des (rad/s)")):
+        for j in range(result[key].shape[-1]):
+            ax.plot(result["t"], result[key][:, j], label=f"joint {j + 1}")
+        for i, t in enumerate(result["replans"]):
+            ax.axvline(t, color="grey", linestyle="--", linewidth=0.8, label="replan" if i == 0 else None)
+        ax.set_ylabel(label)
+    axes[0].legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize="small")
+    axes[1].set_xlabel("time (s)")
+    axes[0].set_title(title, fontsize="medium")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("run", type=Path, help="a run folder, a trial's folder or a policy.pt")
+    p.add_argument("--config", help="the configuration's name (when the run has several)")
+    p.add_argument("--seed", type=int, help="the trial's seed (when the configuration has several)")
+    p.add_argument("--episode", type=int, default=0, help="which of the trainer's evaluation episodes")
+    p.add_argument("--out", type=Path, help="the picture (default: deploy-episode<I>.png beside the policy)")
+    args = p.parse_args(argv)
+    path = find_policy(args.run, args.config, args.seed)
+    saved = load_policy(path)
+    root = args.run if args.run.is_dir() else path.parent
+    result = replay(saved, args.episode, root)
+    out = args.out or path.parent / f"deploy-episode{args.episode}.png"
+    name = saved.options.get("name", "")
+    title = f"{name} seed {saved.options.get('seed', '?')}, episode {args.episode}: return {result['return']:.2f}"
+    plot(result, out, title)
+    same = "equal the simulation's bit for bit" if result["same"] else "DIFFER from the simulation's"
+    print(f"{path}: {len(result['replans'])} replans; the controller's setpoints {same}; wrote {out}")
+
+
+if __name__ == "__main__":
+    main()
