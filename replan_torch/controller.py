@@ -23,6 +23,11 @@ A :class:`~replan_torch.SafeDMP` (a band around the first plan or a fixed range)
 integrated a segment at a time at the replan, its setpoints then read out step by step;
 ``safe_band=False`` runs the plain DMP on the same basis instead.
 
+The ball tasks put their setpoints through the WAM's velocity and acceleration limits and
+a joint box before the servos; a saved policy of theirs carries these ``command_limits``
+and the controller applies them, step by step, with the env's operations (this stage
+allocates: it is torch operations on new tensors).
+
 This module needs torch (and NumPy, which torch's CPU tensors share their memory with).
 """
 
@@ -246,6 +251,10 @@ class ReplanningController:
         if policy.goal_bounds is not None:
             self.low.copy_(policy.goal_bounds[0].to(f).expand(*b, d))
             self.high.copy_(policy.goal_bounds[1].to(f).expand(*b, d))
+        # The ball tasks' stage between the DMP and the servos: a rate limiter, then the box.
+        self.limits = policy.command_limits
+        self.cmd_q, self.cmd_qd = torch.zeros(*b, d, dtype=f), torch.zeros(*b, d, dtype=f)
+        self.q_out, self.qd_out = torch.zeros(*b, d, dtype=f), torch.zeros(*b, d, dtype=f)
         self.state = None
         self.n = 0  # control steps integrated since the reset
         self.plan_step = -1  # the planning step whose segment is running (-1: none yet)
@@ -271,6 +280,10 @@ class ReplanningController:
         self.v.copy_(self.state.v)
         torch.div(self.v, self.dmp.tau, out=self.qd)
         self.theta.zero_()
+        self.cmd_q.copy_(self.x)
+        self.cmd_qd.copy_(self.qd)
+        self.q_out.copy_(self.x)
+        self.qd_out.copy_(self.qd)
         if self.policy.goal_bounds is None:  # a goal band is set again by the first plan
             self.low.copy_(self.no_low)
             self.high.copy_(self.no_high)
@@ -299,8 +312,42 @@ class ReplanningController:
                 x, xd = self._seg_rows[j]
                 self.x.copy_(x)
                 self.qd.copy_(xd)
+            if self.limits is not None:
+                self._limit()
             self.n += 1
+        if self.limits is not None:
+            return self.q_out, self.qd_out
         return self.x, self.qd
+
+    def _limit(self) -> None:
+        """The ball tasks' command stage, one step of :func:`~replan_torch.robots.wam.limit_rate`
+        (its operations exactly) on the DMP's setpoints, then the box: where it cuts, the
+        desired velocity is zero."""
+        lim, dt = self.limits, self.limits["dt"]
+        q, qd = self.cmd_q, self.cmd_qd
+        if lim["velocity"] is not None:
+            vmax, amax = lim["velocity"].to(self.dtype), lim["accel"].to(self.dtype)
+            dv = amax * dt
+            v_t = self.qd
+            err = self.x - q - dt * v_t
+            closing = torch.minimum(err.abs() / (lim["catch_up"] * dt), torch.sqrt(2 * amax * err.abs()))
+            want = v_t + torch.sign(err) * closing
+            v = torch.minimum(torch.maximum(want, qd - dv), qd + dv).clamp(-vmax, vmax)
+            if lim["brake"]:
+                low, high = lim["box"]
+                room_hi, room_lo = (high - q).clamp_min(0.0), (q - low).clamp_min(0.0)
+                stop_hi = -amax * dt + torch.sqrt((amax * dt) ** 2 + 2 * amax * room_hi)
+                stop_lo = -amax * dt + torch.sqrt((amax * dt) ** 2 + 2 * amax * room_lo)
+                v = torch.minimum(torch.maximum(v, -stop_lo), stop_hi)
+            self.cmd_q.copy_(q + v * dt)
+            self.cmd_qd.copy_(v)
+        else:
+            self.cmd_q.copy_(self.x)
+            self.cmd_qd.copy_(self.qd)
+        low, high = lim["box"]
+        boxed = torch.minimum(torch.maximum(self.cmd_q, low), high)
+        self.q_out.copy_(boxed)
+        self.qd_out.copy_(torch.where(boxed != self.cmd_q, torch.zeros_like(self.cmd_qd), self.cmd_qd))
 
     def _step(self, j: int) -> None:
         # DMP.segment's step in place: acc = drive_j - C x - D v; v += h acc; x += h v. On

@@ -28,6 +28,10 @@ Format, version 1 (a dict):
     dtype            the dtype the simulation integrated the DMP in ("float32", "float64")
     context_dtype    the dtype of the env's context (the policy's action is cast to it)
     start_q          [n_dofs]: the task's start configuration (None if it has none)
+    command_limits   None, or what the env does to the DMP's setpoints before the servos (the
+                     ball tasks): {"velocity", "accel": [n_dofs] limits (None: not limited),
+                     "catch_up": steps, "dt", "brake": brake for the box at the acceleration
+                     limits, "box": [low, high] where the setpoints are cut}
     context_dim      length of the context c_k
     encoder          None (the policy reads the env's context), or {"name", "state"}: the
                      context comes from an encoder (``name``, the trainer's ``--features``)
@@ -77,6 +81,7 @@ class SavedPolicy:
     dtype: str = "float64"
     context_dtype: str = "float64"
     start_q: Tensor | None = None
+    command_limits: dict | None = None
     context_dim: int = 0
     encoder: dict | None = None
     task: str = ""
@@ -122,6 +127,7 @@ class SavedPolicy:
         dtype: torch.dtype = torch.float64,
         context_dtype: torch.dtype | None = None,
         start_q: Tensor | None = None,
+        command_limits: dict | None = None,
         encoder=None,
         encoder_name: str = "",
         task: str = "",
@@ -146,6 +152,7 @@ class SavedPolicy:
             dtype=str(dtype).removeprefix("torch."),
             context_dtype=str(context_dtype or dtype).removeprefix("torch."),
             start_q=None if start_q is None else torch.as_tensor(start_q).clone(),
+            command_limits=command_limits,
             encoder=None if encoder is None else {"name": encoder_name, "state": dict(encoder.state_dict())},
             task=task,
             options=dict(options or {}),

@@ -272,3 +272,58 @@ def test_deploy_replays_an_episode_and_plots_it(tmp_path, capsys):
     assert (trial_dir(tmp_path, "tiny", 2) / "deploy-episode1.png").stat().st_size > 10_000
     with pytest.raises(SystemExit, match="0 saved policies match"):
         deploy([str(tmp_path), "--seed", "7"])
+
+
+@pytest.mark.parametrize("brake", [False, True])
+def test_the_ball_tasks_command_stage_equals_theirs(brake):
+    """The ball tasks' commands (BallTaskEnv._step): the goal-only DMP, each segment through
+    the WAM's rate limiter from the last command, then the box; the controller gives the same
+    setpoints step by step."""
+    from replan_torch.robots.wam import WAMParams, limit_rate
+
+    wam, n, times = WAMParams(), 2, [0, 40, 75, 115, 300]
+    g = torch.Generator().manual_seed(4)
+    dmp = DMP(7, 8, 0.002, 0.6, 4.0, 25.0)
+    start = torch.tensor(wam.lower, dtype=torch.float64) / 2 + torch.tensor(wam.upper, dtype=torch.float64) / 2
+    low, high = start - 0.17, start + 0.17  # a box of +-10 degrees, as ball catching's
+    policy = ReplanningPolicy(3, 7, 4, init_mean=start + 0.3, init_std=0.1)
+    policy.module.gain.copy_(0.5 * torch.randn(policy.module.gain.shape, generator=g, dtype=torch.float64))
+    weights = 0.3 * torch.randn(7, 8, generator=g, dtype=torch.float64)
+    limits = {
+        "velocity": torch.tensor(wam.velocity_limit, dtype=torch.float64),
+        "accel": torch.tensor(wam.accel_limit, dtype=torch.float64),
+        "catch_up": 10,
+        "dt": 0.002,
+        "brake": brake,
+        "box": [low, high],
+    }
+    contexts = torch.rand(n, 4, 3, generator=g)
+    # The env's way, a segment at a time.
+    state = dmp.reset(start.expand(n, 7))
+    cmd_q, cmd_qd = start.expand(n, 7).clone(), torch.zeros(n, 7, dtype=torch.float64)
+    expected_q, expected_qd = [], []
+    for k in range(4):
+        goal = policy.module.mean(contexts[:, k], torch.full((n,), k)).to(torch.float64)
+        traj = dmp.segment(state, goal, weights.expand(n, 7, 8), times[k + 1] - times[k])
+        state = traj.final
+        q, qd, _ = limit_rate(traj.x, traj.xd, cmd_q, cmd_qd, wam, 0.002, box=(low, high) if brake else None)
+        cmd_q, cmd_qd = q[:, -1], qd[:, -1]
+        boxed = torch.minimum(torch.maximum(q, low), high)
+        expected_q.append(boxed)
+        expected_qd.append(torch.where(boxed != q, torch.zeros_like(qd), qd))
+    ctrl = ReplanningController.from_objects(
+        policy, dmp, times, action="goal", weights=weights, command_limits=limits, batch_shape=(n,),
+        context_dtype=torch.float32,
+    )  # fmt: skip
+    ctrl.reset(start.expand(n, 7))
+    got_q, got_qd = [], []
+    for step in range(1, times[-1] + 1):
+        if step - 1 in times[:-1]:
+            ctrl.observe((step - 1) * 0.002, contexts[:, times.index(step - 1)])
+        q, qd = ctrl.command(step * 0.002)
+        got_q.append(q.clone())
+        got_qd.append(qd.clone())
+    expected_q, expected_qd = torch.cat(expected_q, 1), torch.cat(expected_qd, 1)
+    assert (torch.stack(got_q, 1) != torch.stack(got_q, 1).clamp(low, high)).sum() == 0
+    assert torch.equal(torch.stack(got_q, 1), expected_q) and torch.equal(torch.stack(got_qd, 1), expected_qd)
+    assert bool((expected_q == low).any() | (expected_q == high).any()) or brake  # the box did act

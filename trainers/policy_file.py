@@ -34,6 +34,15 @@ def saved_policy_of(cfg: TrialConfig, policy, encoder=None, env=None) -> SavedPo
             times = [t - start for t in base.plan_times]  # from the movement's start
             extra = {"action": "goal", "weights": base.weights[0], "dtype": torch.float64, "start_q": base.start_q}
             extra["goal_bounds"] = base.goal_bounds
+            rate = base.enforce_rate_limits  # the rate limiter, then the box cut (BallTaskEnv._step)
+            extra["command_limits"] = {
+                "velocity": torch.tensor(base.wam.velocity_limit, dtype=torch.float64) if rate else None,
+                "accel": torch.tensor(base.wam.accel_limit, dtype=torch.float64) if rate else None,
+                "catch_up": 10,
+                "dt": base.control_dt,
+                "brake": base.brake_at_limits,
+                "box": [b.clone() for b in base.limits],
+            }
         else:
             raise ValueError(f"the task {cfg.task!r} has no DMP that a saved policy can describe")
         context_dtype = base.observation_spec["context"].dtype if "context" in base.observation_spec.keys() else None
