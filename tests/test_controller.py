@@ -327,3 +327,47 @@ def test_the_ball_tasks_command_stage_equals_theirs(brake):
     assert (torch.stack(got_q, 1) != torch.stack(got_q, 1).clamp(low, high)).sum() == 0
     assert torch.equal(torch.stack(got_q, 1), expected_q) and torch.equal(torch.stack(got_qd, 1), expected_qd)
     assert bool((expected_q == low).any() | (expected_q == high).any()) or brake  # the box did act
+
+
+def _replay_ball_task(task: str, n_plans: int, **options):
+    """A ball task's episodes (2) with a random policy, and the controller's replay of them
+    from its saved policy file: the env's setpoints and the controller's."""
+    pytest.importorskip("mujoco")
+    from trainers.build import make_env
+    from trainers.configs import TrialConfig
+    from trainers.policy_file import saved_policy_of
+
+    cfg = TrialConfig(task=task, variant=task, n_plans=n_plans, n_eval=2, **options)
+    env = make_env(cfg, 2, 5)
+    env.record = True
+    policy = ReplanningPolicy(env.context_dim, env.param_dim, n_plans, False, env.config.initial_params(), 0.05)
+    g = torch.Generator().manual_seed(0)
+    policy.module.gain.copy_(0.3 * torch.randn(policy.module.gain.shape, generator=g, dtype=torch.float64))
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        td = env.rollout(n_plans, policy, break_when_any_done=False)
+    segments = [s for s in env.trajectory if "q_des" in s]
+    expected = [torch.cat([torch.as_tensor(s[key]) for s in segments], 1) for key in ("q_des", "qd_des")]
+    saved = saved_policy_of(cfg, policy, env=env)
+    env.close()
+    ctrl = ReplanningController(saved, batch_shape=(2,))
+    ctrl.reset(saved.start_q.expand(2, -1).to(ctrl.dtype))
+    times, got = saved.plan_times, ([], [])
+    for step in range(1, times[-1] + 1):
+        if step - 1 in times[:-1]:
+            ctrl.observe((step - 1) * ctrl.dt, td["context"][:, times.index(step - 1)])
+        for out, value in zip(got, ctrl.command(step * ctrl.dt), strict=True):
+            out.append(value.clone())
+    return expected, [torch.stack(g, 1) for g in got]
+
+
+@pytest.mark.parametrize("bound", ["box", "safe"])
+def test_ball_catching_commands_equal_the_envs_bit_for_bit(bound):
+    """The goal-only DMP, the rate limiter and the box (``box``), or the safe DMP braking for
+    the box (``safe``): the setpoints the servos get, replayed from the contexts alone."""
+    (q_env, qd_env), (q, qd) = _replay_ball_task("ball_catching", 4, bound=bound)
+    assert torch.equal(q, q_env) and torch.equal(qd, qd_env)
+
+
+def test_table_tennis_commands_equal_the_envs_bit_for_bit():
+    (q_env, qd_env), (q, qd) = _replay_ball_task("table_tennis", 3)
+    assert torch.equal(q, q_env) and torch.equal(qd, qd_env)
