@@ -6,8 +6,10 @@
 it), a trial's folder, or a ``policy.pt``. The trainer's evaluation episodes are simulated
 with the policy's mean; the :class:`~replan_torch.ReplanningController` then replays
 episode ``I`` from its contexts alone, and the plot shows its commanded joint positions and
-velocities at the control rate with a line at every replan. The command also says whether
-the controller's setpoints equal the simulation's bit for bit. Hole reaching only, for now.
+velocities at the control rate with a line at every replan (for the ball tasks: from the
+movement's start, the setpoints the servos get). The command also says whether the
+controller's setpoints equal the simulation's bit for bit. The gym tasks have no saved
+policy.
 """
 
 from __future__ import annotations
@@ -57,8 +59,6 @@ def replay(saved: SavedPolicy, episode: int, root: Path) -> dict:
     from trainers.features import make_encoder
     from trainers.trial import EVAL_SEED
 
-    if saved.task != "hole_reaching":
-        raise SystemExit(f"replaying {saved.task!r} episodes is not supported yet: hole reaching only")
     fields = {f.name for f in dataclasses.fields(TrialConfig)}
     cfg = TrialConfig(**{k: v for k, v in saved.options.items() if k in fields})
     if not 0 <= episode < cfg.n_eval:
@@ -77,7 +77,8 @@ def replay(saved: SavedPolicy, episode: int, root: Path) -> dict:
         actor = TensorDictSequential(encoder, policy)
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         td = env.rollout(cfg.n_plans, actor, break_when_any_done=False)
-    q_env = torch.cat([seg["q"] for seg in base.trajectory], 1)
+    key = "q" if saved.task == "hole_reaching" else "q_des"  # the ball tasks: after their limits
+    q_env = torch.cat([torch.as_tensor(seg[key]) for seg in base.trajectory if key in seg], 1)
     ctrl = ReplanningController(saved, batch_shape=(cfg.n_eval,))
     ctrl.reset(saved.start_q.to(ctrl.dtype).expand(cfg.n_eval, -1))
     dt, times = ctrl.dt, saved.plan_times
