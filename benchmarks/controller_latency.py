@@ -16,8 +16,11 @@ of the step counter, the tuple of the returned tensors): a C++ host running the 
 programs (:meth:`ReplanningController.export <replan_torch.ReplanningController.export>`)
 has none of those.
 
+A second controller adds ball catching's command stage (the WAM's velocity and
+acceleration limits, a +-10 degree box), which the real task's setpoints pass through.
+
 Targets: a control step <= 50 us and a replan <= 500 us at p99, no tensor allocated in a
-control step.
+control step. The ball filter at the camera's rate is not part of this benchmark.
 """
 
 from __future__ import annotations
@@ -30,14 +33,16 @@ import torch
 from torch.profiler import ProfilerActivity, profile
 
 from replan_torch import DMP, ReplanningController, SavedPolicy
+from replan_torch.robots.wam import WAMParams
 from replan_torch.saved_policy import dmp_to_dict
 
 N_JOINTS, N_BASIS, DT, TAU = 7, 8, 0.002, 0.6
 PLAN_TIMES = [0, 40, 75, 115, 300]
 
 
-def make_controller() -> ReplanningController:
-    """A controller with ball catching's DMP and a random policy near a resting pose."""
+def make_controller(limits: bool = False) -> ReplanningController:
+    """A controller with ball catching's DMP and a random policy near a resting pose; with
+    ``limits`` also the task's command stage (the WAM's rate limits, a +-10 degree box)."""
     g = torch.Generator().manual_seed(0)
     dmp = DMP(N_JOINTS, N_BASIS, DT, TAU, alpha_s=4.0, damping=25.0)
     n_plans = len(PLAN_TIMES) - 1
@@ -54,6 +59,19 @@ def make_controller() -> ReplanningController:
         weights=torch.randn(N_JOINTS, N_BASIS, generator=g, dtype=torch.float64),
         dtype="float64",
         context_dtype="float32",
+        command_limits=None
+        if not limits
+        else {
+            "velocity": torch.tensor(WAMParams().velocity_limit, dtype=torch.float64),
+            "accel": torch.tensor(WAMParams().accel_limit, dtype=torch.float64),
+            "catch_up": 10,
+            "dt": DT,
+            "brake": False,
+            "box": [
+                torch.full((N_JOINTS,), -0.17, dtype=torch.float64),
+                torch.full((N_JOINTS,), 0.17, dtype=torch.float64),
+            ],
+        },
     )
     return ReplanningController(saved, sample=True, generator=torch.Generator().manual_seed(1))
 
@@ -102,19 +120,25 @@ def main(argv=None) -> None:
     if hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
     torch.set_num_threads(1)
-    ctrl = make_controller()
     contexts = torch.rand(args.episodes + 1, len(PLAN_TIMES) - 1, 3, generator=torch.Generator().manual_seed(2))
-    episode(ctrl, contexts[0], [], [])  # warm-up
-    steps, replans = [], []
-    for i in range(args.episodes):
-        episode(ctrl, contexts[i + 1], steps, replans)
-    alloc_steps, alloc_replans = allocations(ctrl, contexts[0])
-    print(
-        f"WAM, {N_JOINTS} joints at {1 / DT:.0f} Hz, one core, torch {torch.__version__}, {args.episodes} movements\n"
-    )
+    rows = []
+    for limits in (False, True):
+        ctrl = make_controller(limits)
+        episode(ctrl, contexts[0], [], [])  # warm-up
+        steps, replans = [], []
+        for i in range(args.episodes):
+            episode(ctrl, contexts[i + 1], steps, replans)
+        alloc_steps, alloc_replans = allocations(ctrl, contexts[0])
+        if not limits:
+            rows.append(("control step", steps, 50, alloc_steps))
+            rows.append(("replan", replans, 500, alloc_replans))
+        else:
+            rows.append(("control step, with the WAM's limits and box", steps, 50, alloc_steps))
+    setting = f"{N_JOINTS} joints at {1 / DT:.0f} Hz, one core, torch {torch.__version__}"
+    print(f"WAM, {setting}, {args.episodes} movements\n")
     print("| call | n | p50 (us) | p99 (us) | max (us) | target p99 (us) | tensors allocated / episode |")
     print("|---|---:|---:|---:|---:|---:|---:|")
-    for name, ns, target, alloc in (("control step", steps, 50, alloc_steps), ("replan", replans, 500, alloc_replans)):
+    for name, ns, target, alloc in rows:
         p50, p99, worst = quantiles(ns)
         print(f"| {name} | {len(ns)} | {p50:.1f} | {p99:.1f} | {worst:.1f} | {target} | {alloc} |")
 

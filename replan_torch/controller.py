@@ -25,8 +25,8 @@ integrated a segment at a time at the replan, its setpoints then read out step b
 
 The ball tasks put their setpoints through the WAM's velocity and acceleration limits and
 a joint box before the servos; a saved policy of theirs carries these ``command_limits``
-and the controller applies them, step by step, with the env's operations (this stage
-allocates: it is torch operations on new tensors).
+and the controller applies them, step by step, with the env's operations (on NumPy views
+of preallocated buffers, like the DMP's step).
 
 This module needs torch (and NumPy, which torch's CPU tensors share their memory with).
 """
@@ -255,6 +255,20 @@ class ReplanningController:
         self.limits = policy.command_limits
         self.cmd_q, self.cmd_qd = torch.zeros(*b, d, dtype=f), torch.zeros(*b, d, dtype=f)
         self.q_out, self.qd_out = torch.zeros(*b, d, dtype=f), torch.zeros(*b, d, dtype=f)
+        self._limit_constants, self._limit_arrays, self._box = None, None, None
+        if self.limits is not None:
+            work = [torch.zeros(*b, d, dtype=f) for _ in range(5)] + [torch.zeros(*b, d, dtype=torch.bool)]
+            self._work = work  # err, a, b, want, v, cut: the NumPy views' memory
+            owned = (self.cmd_q, self.cmd_qd, self.q_out, self.qd_out, *work)
+            self._limit_arrays = tuple(t.numpy() for t in owned)
+            self._box = tuple(bound.to(f).expand(*b, d).contiguous().numpy() for bound in self.limits["box"])
+            if self.limits["velocity"] is not None:
+                dt = self.limits["dt"]
+                vmax, amax = self.limits["velocity"].to(f), self.limits["accel"].to(f)
+                # limit_rate's constants, computed as it computes them.
+                consts = (torch.tensor(dt, dtype=f), amax * dt, vmax, -vmax, 2 * amax)
+                consts += (torch.tensor(self.limits["catch_up"] * dt, dtype=f), -amax * dt, (amax * dt) ** 2)
+                self._limit_constants = tuple(t.numpy() for t in consts)
         self.state = None
         self.n = 0  # control steps integrated since the reset
         self.plan_step = -1  # the planning step whose segment is running (-1: none yet)
@@ -320,34 +334,57 @@ class ReplanningController:
         return self.x, self.qd
 
     def _limit(self) -> None:
-        """The ball tasks' command stage, one step of :func:`~replan_torch.robots.wam.limit_rate`
-        (its operations exactly) on the DMP's setpoints, then the box: where it cuts, the
-        desired velocity is zero."""
-        lim, dt = self.limits, self.limits["dt"]
-        q, qd = self.cmd_q, self.cmd_qd
-        if lim["velocity"] is not None:
-            vmax, amax = lim["velocity"].to(self.dtype), lim["accel"].to(self.dtype)
-            dv = amax * dt
-            v_t = self.qd
-            err = self.x - q - dt * v_t
-            closing = torch.minimum(err.abs() / (lim["catch_up"] * dt), torch.sqrt(2 * amax * err.abs()))
-            want = v_t + torch.sign(err) * closing
-            v = torch.minimum(torch.maximum(want, qd - dv), qd + dv).clamp(-vmax, vmax)
-            if lim["brake"]:
-                low, high = lim["box"]
-                room_hi, room_lo = (high - q).clamp_min(0.0), (q - low).clamp_min(0.0)
-                stop_hi = -amax * dt + torch.sqrt((amax * dt) ** 2 + 2 * amax * room_hi)
-                stop_lo = -amax * dt + torch.sqrt((amax * dt) ** 2 + 2 * amax * room_lo)
-                v = torch.minimum(torch.maximum(v, -stop_lo), stop_hi)
-            self.cmd_q.copy_(q + v * dt)
-            self.cmd_qd.copy_(v)
+        """The ball tasks' command stage: one step of :func:`~replan_torch.robots.wam.limit_rate`
+        on the DMP's setpoints (its operations, in its order, on NumPy views of preallocated
+        buffers; the square roots torch's), then the box: where it cuts, the desired velocity
+        is zero."""
+        c = self._limit_constants
+        q, qd, q_out, qd_out, err, a, b, want, v, cut = self._limit_arrays
+        x, v_t = self._arrays[0], self._arrays[4]  # the DMP's position and velocity
+        a_t, b_t = self._work[1], self._work[2]  # the tensors behind a and b
+        if c is not None:
+            dt, dv, vmax, neg_vmax, two_amax, catch_up_dt, neg_amax_dt, amax_dt_sq = c
+            np.multiply(v_t, dt, out=a)
+            np.subtract(x, q, out=err)
+            np.subtract(err, a, out=err)  # err = x - q - dt v_t
+            np.abs(err, out=a)
+            np.divide(a, catch_up_dt, out=b)
+            np.multiply(two_amax, a, out=a)
+            torch.sqrt(a_t, out=a_t)  # torch's: its vectorised square root is not NumPy's to the bit
+            np.minimum(b, a, out=b)  # closing
+            np.sign(err, out=a)
+            np.multiply(a, b, out=a)
+            np.add(v_t, a, out=want)
+            np.subtract(qd, dv, out=a)
+            np.maximum(want, a, out=v)
+            np.add(qd, dv, out=a)
+            np.minimum(v, a, out=v)
+            np.maximum(v, neg_vmax, out=v)
+            np.minimum(v, vmax, out=v)
+            if self.limits["brake"]:  # the largest speed towards each bound that still stops before it
+                low, high = self._box
+                for room, room_t, bound, out in ((a, a_t, high, True), (b, b_t, low, False)):
+                    np.subtract(bound, q, out=room) if out else np.subtract(q, bound, out=room)
+                    np.maximum(room, 0.0, out=room)
+                    np.multiply(two_amax, room, out=room)
+                    np.add(amax_dt_sq, room, out=room)
+                    torch.sqrt(room_t, out=room_t)
+                    np.add(neg_amax_dt, room, out=room)
+                np.negative(b, out=b)
+                np.maximum(v, b, out=v)
+                np.minimum(v, a, out=v)
+            np.multiply(v, dt, out=a)
+            np.add(q, a, out=q)
+            np.copyto(qd, v)
         else:
-            self.cmd_q.copy_(self.x)
-            self.cmd_qd.copy_(self.qd)
-        low, high = lim["box"]
-        boxed = torch.minimum(torch.maximum(self.cmd_q, low), high)
-        self.q_out.copy_(boxed)
-        self.qd_out.copy_(torch.where(boxed != self.cmd_q, torch.zeros_like(self.cmd_qd), self.cmd_qd))
+            np.copyto(q, x)
+            np.copyto(qd, v_t)
+        low, high = self._box
+        np.maximum(q, low, out=q_out)
+        np.minimum(q_out, high, out=q_out)
+        np.not_equal(q_out, q, out=cut)
+        np.copyto(qd_out, qd)
+        np.copyto(qd_out, 0.0, where=cut)
 
     def _step(self, j: int) -> None:
         # DMP.segment's step in place: acc = drive_j - C x - D v; v += h acc; x += h v. On
