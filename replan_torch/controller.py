@@ -262,6 +262,9 @@ class ReplanningController:
             owned = (self.cmd_q, self.cmd_qd, self.q_out, self.qd_out, *work)
             self._limit_arrays = tuple(t.numpy() for t in owned)
             self._box = tuple(bound.to(f).expand(*b, d).contiguous().numpy() for bound in self.limits["box"])
+            self._zero = np.zeros((), dtype=self._box[0].dtype)
+            self._zero_t = torch.zeros((), dtype=f)
+            self._rooms = ((self._limit_arrays[5], work[1]), (self._limit_arrays[6], work[2]))
             if self.limits["velocity"] is not None:
                 dt = self.limits["dt"]
                 vmax, amax = self.limits["velocity"].to(f), self.limits["accel"].to(f)
@@ -341,7 +344,7 @@ class ReplanningController:
         c = self._limit_constants
         q, qd, q_out, qd_out, err, a, b, want, v, cut = self._limit_arrays
         x, v_t = self._arrays[0], self._arrays[4]  # the DMP's position and velocity
-        a_t, b_t = self._work[1], self._work[2]  # the tensors behind a and b
+        a_t, zero = self._work[1], self._zero  # the tensor behind a; a 0-dim zero
         if c is not None:
             dt, dv, vmax, neg_vmax, two_amax, catch_up_dt, neg_amax_dt, amax_dt_sq = c
             np.multiply(v_t, dt, out=a)
@@ -363,9 +366,10 @@ class ReplanningController:
             np.minimum(v, vmax, out=v)
             if self.limits["brake"]:  # the largest speed towards each bound that still stops before it
                 low, high = self._box
-                for room, room_t, bound, out in ((a, a_t, high, True), (b, b_t, low, False)):
-                    np.subtract(bound, q, out=room) if out else np.subtract(q, bound, out=room)
-                    np.maximum(room, 0.0, out=room)
+                np.subtract(high, q, out=a)  # the room to each bound
+                np.subtract(q, low, out=b)
+                for room, room_t in self._rooms:  # made once: no tuple is built here
+                    np.maximum(room, zero, out=room)
                     np.multiply(two_amax, room, out=room)
                     np.add(amax_dt_sq, room, out=room)
                     torch.sqrt(room_t, out=room_t)
@@ -383,8 +387,7 @@ class ReplanningController:
         np.maximum(q, low, out=q_out)
         np.minimum(q_out, high, out=q_out)
         np.not_equal(q_out, q, out=cut)
-        np.copyto(qd_out, qd)
-        np.copyto(qd_out, 0.0, where=cut)
+        torch.where(self._work[5], self._zero_t, self.cmd_qd, out=self.qd_out)  # NumPy's where= allocates
 
     def _step(self, j: int) -> None:
         # DMP.segment's step in place: acc = drive_j - C x - D v; v += h acc; x += h v. On

@@ -197,10 +197,14 @@ def test_the_exported_computations_give_the_controllers_numbers():
     assert torch.equal(torch.stack(out_q, 1), q) and torch.equal(torch.stack(out_qd, 1), qd)
 
 
-def test_a_control_step_allocates_no_tensor_or_array_after_the_first_segment():
+@pytest.mark.parametrize("limits", [False, True])
+def test_a_control_step_allocates_no_tensor_or_array_after_the_first_segment(limits):
     dmp = DMP(n_dofs=7, n_basis=8, dt=0.002, tau=0.6)
     policy = ReplanningPolicy(3, dmp.param_dim, n_plans=2, init_mean=torch.zeros(dmp.param_dim), init_std=0.1)
-    ctrl = ReplanningController.from_objects(policy, dmp, plan_times=[0, 150, 300])
+    box = [torch.full((7,), -0.1, dtype=torch.float64), torch.full((7,), 0.1, dtype=torch.float64)]
+    wam = {"velocity": torch.full((7,), 3.0, dtype=torch.float64), "accel": torch.full((7,), 7.0, dtype=torch.float64)}
+    stage = wam | {"catch_up": 10, "dt": 0.002, "brake": True, "box": box} if limits else None
+    ctrl = ReplanningController.from_objects(policy, dmp, plan_times=[0, 150, 300], command_limits=stage)
     ctrl.reset(torch.zeros(7))
     ctrl.observe(0.0, torch.tensor([0.5, 0.1, 0.2]))
     ctrl.command(0.004)  # the first plan and a step
