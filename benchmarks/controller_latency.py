@@ -11,10 +11,13 @@ to one CPU and torch to one thread. Every call of ``command(t)`` is timed with
 
 Allocation: torch's profiler (``profile_memory=True``) records every allocation of torch's
 CPU allocator, so the table counts those made by the control steps and the replans of one
-episode after the first. It does not see the Python interpreter's own objects (the ints
-of the step counter, the tuple of the returned tensors): a C++ host running the exported
-programs (:meth:`ReplanningController.export <replan_torch.ReplanningController.export>`)
-has none of those.
+episode after the first. It does not see NumPy's (the control step runs on NumPy views of
+the controller's tensors) nor the Python interpreter's own objects; tests/test_controller.py
+checks those with ``tracemalloc``: over a segment's control steps the traced peak rises by
+less than one array of 7 numbers would take (the interpreter's transient ints and floats).
+A C++ host running the exported programs
+(:meth:`ReplanningController.export <replan_torch.ReplanningController.export>`) has none
+of the interpreter's.
 
 A second controller adds ball catching's command stage (the WAM's velocity and
 acceleration limits, a +-10 degree box), which the real task's setpoints pass through.
