@@ -1,0 +1,477 @@
+"""A trained replanning policy as a real-time controller: contexts in, joint setpoints out.
+
+:class:`ReplanningController` runs a :class:`~replan_torch.saved_policy.SavedPolicy` on a
+robot: :meth:`~ReplanningController.reset` at the start configuration,
+:meth:`~ReplanningController.observe` whenever a context is measured, and
+:meth:`~ReplanningController.command` once per control cycle for the desired joint
+positions and velocities. At each planning time the next command replans: the policy's
+mean (or a sample) for the latest context becomes the DMP's parameters for the next
+segment, and the DMP carries on from where it is, so the commanded position and velocity
+stay continuous (only the acceleration jumps).
+
+The commands are the envs' own: the controller integrates the DMP with the same
+operations in the same dtype as :meth:`DMP.segment <replan_torch.DMP.segment>`, so that a
+replayed episode gives the same setpoints bit for bit. The work is split so that a
+control step is small and fixed: at a replan the parts of the DMP's acceleration that do
+not depend on its state are computed for the whole segment at once
+(:class:`PlanStep`), and a control step is then six in-place operations on preallocated
+buffers (:class:`ControlStep`): after the first segment no tensor or array is allocated in
+a control step of a plain DMP. Both are ``torch.nn.Module`` s that ``torch.export`` takes
+(:meth:`ReplanningController.export`) for a C++ host.
+
+A :class:`~replan_torch.SafeDMP` (a band around the first plan or a fixed range) is
+integrated a segment at a time at the replan, its setpoints then read out step by step;
+``safe_band=False`` runs the plain DMP on the same basis instead.
+
+The ball tasks put their setpoints through the WAM's velocity and acceleration limits and
+a joint box before the servos; a saved policy of theirs carries these ``command_limits``
+and the controller applies them, step by step, with the env's operations (on NumPy views
+of preallocated buffers, like the DMP's step).
+
+This module needs torch (and NumPy, which torch's CPU tensors share their memory with).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from replan_torch.dmp import DMP
+from replan_torch.safe_dmp import SafeDMP
+from replan_torch.saved_policy import SavedPolicy
+
+
+def _matvec(m: Tensor, v: Tensor) -> Tensor:
+    """``einsum("...ij,...j->...i", m, v)`` as the batched product einsum reduces it to, without
+    einsum's parsing."""
+    out = torch.bmm(m.reshape(-1, *m.shape[-2:]), v.reshape(-1, v.shape[-1], 1))
+    return out.reshape(*m.shape[:-1])
+
+
+class PlanStep(nn.Module):
+    """One replan on tensors: the action for a context, the DMP's new parameters and the
+    state-free part of ``tau dv/dt`` for the next ``n_steps`` steps (:meth:`DMP.drive
+    <replan_torch.DMP.drive>`).
+
+    ``forward(context64, gain, bias, scale_tril, noise, theta_prev, low, high, s, basis, x0)``
+    (``s, basis``: the segment's :meth:`phases`) returns ``(theta, drive [*B, n_steps, n_dofs])``:
+    ``action = K c + b (+ L noise)`` in float64, cast as the policy and the env cast it;
+    ``theta = action`` or, with ``add``, ``theta_prev + action``; the goal clamped to
+    ``[low, high]`` (``-inf, inf``: not).
+
+    Args:
+        dmp: the DMP (its basis and constants are copied).
+        n_steps: the length of the segment the drive is computed for.
+        add: the new parameters are added to the previous ones.
+        sample: add ``L noise`` (else the mean; ``noise`` is then ignored).
+        weights: the fixed weights ``[*B, n_dofs, n_basis]`` when the action is the goal alone.
+        context_dtype, dtype: the dtypes of the env's context (the policy casts its action to
+            it) and of the env's DMP.
+    """
+
+    def __init__(
+        self,
+        dmp: DMP,
+        n_steps: int,
+        add: bool,
+        sample: bool,
+        weights: Tensor | None,
+        context_dtype: torch.dtype,
+        dtype: torch.dtype,
+    ) -> None:
+        super().__init__()
+        self.n_dofs, self.n_basis, self.n_steps = dmp.n_dofs, dmp.n_basis, int(n_steps)
+        self.spring, self.log_decay = dmp.spring, math.log(dmp.phase_decay)
+        self.add, self.sample = bool(add), bool(sample)
+        self.context_dtype, self.dtype = context_dtype, dtype
+        self.register_buffer("centres", dmp.centres.to(dtype))
+        self.register_buffer("widths", dmp.widths.to(dtype))
+        self.register_buffer("steps", torch.arange(self.n_steps, dtype=dtype))
+        self.goal_only = weights is not None
+        self.register_buffer("weights", torch.zeros(0, dtype=dtype) if weights is None else weights.to(dtype))
+
+    def phases(self, s0: Tensor) -> tuple[Tensor, Tensor]:
+        """The phases ``[*B, n_steps]`` of the segment from phase ``s0 [*B]`` and the forcing
+        term's basis ``[*B, n_steps, n_basis]`` (:meth:`DMP.phases <replan_torch.DMP.phases>`,
+        :meth:`DMP.forcing_basis <replan_torch.DMP.forcing_basis>`). They depend on the
+        planning step alone (every movement starts at phase 1): a controller computes them once."""
+        s = s0.unsqueeze(-1) * torch.exp(self.steps * self.log_decay)
+        psi = torch.exp(-self.widths * (s.unsqueeze(-1) - self.centres) ** 2)
+        return s, s.unsqueeze(-1) * psi / psi.sum(-1, keepdim=True).clamp_min(1e-300)
+
+    def forward(
+        self,
+        context: Tensor,
+        gain: Tensor,
+        bias: Tensor,
+        scale_tril: Tensor,
+        noise: Tensor,
+        theta_prev: Tensor,
+        low: Tensor,
+        high: Tensor,
+        s: Tensor,
+        basis: Tensor,
+        x0: Tensor,
+    ) -> tuple[Tensor, Tensor]:
+        # The policy's operations (ReplanningGaussian.forward), then the env's.
+        action = _matvec(gain, context) + bias
+        if self.sample:
+            action = action + _matvec(scale_tril, noise)
+        action = action.to(self.context_dtype).to(self.dtype)
+        theta = theta_prev + action if self.add else action
+        d = self.n_dofs
+        goal = torch.minimum(torch.maximum(theta[..., -d:], low), high)
+        theta = torch.cat([theta[..., :-d], goal], -1)
+        if self.goal_only:
+            weights = self.weights
+        else:
+            weights = theta[..., :-d].reshape(*theta.shape[:-1], d, self.n_basis)
+        # DMP.drive on the segment's phases and basis.
+        forcing = torch.bmm(basis.reshape(-1, *basis.shape[-2:]), weights.reshape(-1, *weights.shape[-2:]).mT)
+        forcing = forcing.reshape(*basis.shape[:-1], weights.shape[-2])
+        drive = self.spring * (goal.unsqueeze(-2) - (goal - x0).unsqueeze(-2) * s.unsqueeze(-1) + forcing)
+        return theta, drive
+
+
+class ControlStep(nn.Module):
+    """One control step of a DMP on tensors: ``forward(drive_t, x, v) -> (x, v, dx/dt)`` with
+    ``tau dv/dt = drive_t - C x - D v`` and semi-implicit Euler (:meth:`DMP.segment
+    <replan_torch.DMP.segment>`'s step); the functional form of what
+    :class:`ReplanningController` does in place."""
+
+    def __init__(self, dmp: DMP) -> None:
+        super().__init__()
+        self.spring, self.damping, self.h, self.tau = dmp.spring, dmp.damping, dmp.dt / dmp.tau, dmp.tau
+
+    def forward(self, drive: Tensor, x: Tensor, v: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        acc = drive - self.spring * x - self.damping * v
+        v = v + self.h * acc
+        x = x + self.h * v
+        return x, v, v / self.tau
+
+
+class ReplanningController:
+    """Setpoints at the control rate from a trained replanning policy.
+
+    Args:
+        policy: the :class:`~replan_torch.saved_policy.SavedPolicy` (``load_policy(path)``).
+        sample: draw each segment's parameters from the policy (``generator``: the random
+            generator, ``None`` for torch's global one) instead of taking its mean.
+        safe_band: run the trained :class:`~replan_torch.SafeDMP` (when it is one); ``False``
+            runs the plain DMP on the same basis.
+        batch_shape: leading dimensions of several robots (or replayed episodes) at once;
+            ``()`` for one robot.
+
+    Times are in seconds since :meth:`reset`; control step ``n`` is at ``t = n dt`` with
+    the DMP's ``dt``. The commands of step ``n`` are the DMP's state after ``n`` steps,
+    so ``command(0)`` is the start. Planning step ``k`` takes effect in the step after
+    ``plan_times[k]``: the context observed last before then is the one used. After the
+    last segment the DMP goes on with the last parameters (it settles at the goal).
+
+    :meth:`command` returns tensors the controller owns and overwrites at the next call:
+    copy them to keep them.
+
+    Examples:
+        >>> from replan_torch import DMP, ReplanningPolicy
+        >>> dmp = DMP(n_dofs=2, n_basis=3, dt=0.01, tau=1.0)
+        >>> policy = ReplanningPolicy(1, dmp.param_dim, n_plans=2, init_mean=torch.ones(8), init_std=0.1)
+        >>> ctrl = ReplanningController.from_objects(policy, dmp, plan_times=[0, 50, 100])
+        >>> ctrl.reset(torch.zeros(2))
+        >>> ctrl.observe(0.0, torch.tensor([0.5]))
+        >>> q, qd = ctrl.command(0.01)
+        >>> q.shape, ctrl.plan_step
+        (torch.Size([2]), 0)
+    """
+
+    def __init__(
+        self,
+        policy: SavedPolicy,
+        *,
+        sample: bool = False,
+        generator: torch.Generator | None = None,
+        safe_band: bool = True,
+        batch_shape: tuple[int, ...] = (),
+    ) -> None:
+        self.policy = policy
+        dmp = policy.make_dmp()
+        if isinstance(dmp, SafeDMP) and not safe_band:
+            d = policy.dmp
+            dmp = DMP(d["n_dofs"], d["n_basis"], d["dt"], d["tau"], d["alpha_s"], d["damping"])
+            dmp.centres, dmp.widths = d["centres"].clone(), d["widths"].clone()
+        self.dmp = dmp
+        self.stepwise = not isinstance(dmp, SafeDMP)
+        self.sample, self.generator = bool(sample), generator
+        self.batch_shape = torch.Size(batch_shape)
+        self.dtype, self.context_dtype = policy.torch_dtype, getattr(torch, policy.context_dtype)
+        self.dt, self.n_dofs = dmp.dt, dmp.n_dofs
+        self.times = list(policy.plan_times)
+        self.n_plans = policy.n_plans
+        self.segment_lengths = [b - a for a, b in zip(self.times[:-1], self.times[1:], strict=True)]
+        self.max_steps = max(self.segment_lengths)
+        b, d, f = self.batch_shape, self.n_dofs, self.dtype
+        # The policy's blocks, each expanded over the batch as the policy gathers them.
+        blocks = (policy.gain, policy.bias, policy.scale_tril)
+        n_blocks = policy.gain.shape[0]
+        self.blocks = [tuple(t[k].expand(*b, *t.shape[1:]).contiguous() for t in blocks) for k in range(n_blocks)]
+        weights = None
+        if policy.action == "goal":
+            weights = policy.weights.expand(*b, *policy.weights.shape[-2:]).contiguous()
+        mode_add = policy.replan_mode == "add"
+        self._plans = {}
+        for n in sorted(set(self.segment_lengths)):
+            self._plans[(n, False)] = PlanStep(dmp, n, False, self.sample, weights, self.context_dtype, f)
+            self._plans[(n, True)] = PlanStep(dmp, n, mode_add, self.sample, weights, self.context_dtype, f)
+        # Each segment's phases and basis: the same in every movement.
+        self._phases, s0 = [], torch.ones(b, dtype=f)
+        for k, n in enumerate(self.segment_lengths):
+            self._phases.append(self._plans[(n, k > 0)].phases(s0))
+            s0 = s0 * dmp.phase_decay**n
+        self.step_module = m = ControlStep(dmp)
+        np_dtype = torch.empty(0, dtype=self.dtype).numpy().dtype
+        self._constants = tuple(np.array(c, dtype=np_dtype) for c in (m.spring, m.damping, m.h, m.tau))
+        # Buffers: everything a control step touches.
+        self.context = torch.zeros(*b, policy.context_dim, dtype=torch.float64)
+        self.noise = torch.zeros(*b, policy.param_dim, dtype=torch.float64)
+        self.theta = torch.zeros(*b, policy.param_dim, dtype=f)
+        self.x, self.v = torch.zeros(*b, d, dtype=f), torch.zeros(*b, d, dtype=f)
+        self.qd = torch.zeros(*b, d, dtype=f)
+        self.acc, self.tmp = torch.zeros(*b, d, dtype=f), torch.zeros(*b, d, dtype=f)
+        self.drive = torch.zeros(self.max_steps, *b, d, dtype=f)
+        self._drive_arrays = [row.numpy() for row in self.drive.unbind(0)]  # views made once
+        self._arrays = tuple(t.numpy() for t in (self.x, self.v, self.acc, self.tmp, self.qd))
+        self.seg_x = torch.zeros(self.max_steps, *b, d, dtype=f)  # SafeDMP: the segment's setpoints
+        self.seg_xd = torch.zeros(self.max_steps, *b, d, dtype=f)
+        self._seg_rows = list(zip(self.seg_x.unbind(0), self.seg_xd.unbind(0), strict=True))
+        inf = torch.full((*b, d), math.inf, dtype=f)
+        self.no_low, self.no_high = -inf, inf
+        self.low, self.high = self.no_low.clone(), self.no_high.clone()
+        if policy.goal_bounds is not None:
+            self.low.copy_(policy.goal_bounds[0].to(f).expand(*b, d))
+            self.high.copy_(policy.goal_bounds[1].to(f).expand(*b, d))
+        # The ball tasks' stage between the DMP and the servos: a rate limiter, then the box.
+        self.limits = policy.command_limits
+        self.cmd_q, self.cmd_qd = torch.zeros(*b, d, dtype=f), torch.zeros(*b, d, dtype=f)
+        self.q_out, self.qd_out = torch.zeros(*b, d, dtype=f), torch.zeros(*b, d, dtype=f)
+        self._limit_constants, self._limit_arrays, self._box = None, None, None
+        if self.limits is not None:
+            work = [torch.zeros(*b, d, dtype=f) for _ in range(5)] + [torch.zeros(*b, d, dtype=torch.bool)]
+            self._work = work  # err, a, b, want, v, cut: the NumPy views' memory
+            owned = (self.cmd_q, self.cmd_qd, self.q_out, self.qd_out, *work)
+            self._limit_arrays = tuple(t.numpy() for t in owned)
+            self._box = tuple(bound.to(f).expand(*b, d).contiguous().numpy() for bound in self.limits["box"])
+            self._zero = np.zeros((), dtype=self._box[0].dtype)
+            self._zero_t = torch.zeros((), dtype=f)
+            self._rooms = ((self._limit_arrays[5], work[1]), (self._limit_arrays[6], work[2]))
+            if self.limits["velocity"] is not None:
+                dt = self.limits["dt"]
+                vmax, amax = self.limits["velocity"].to(f), self.limits["accel"].to(f)
+                # limit_rate's constants, computed as it computes them.
+                consts = (torch.tensor(dt, dtype=f), amax * dt, vmax, -vmax, 2 * amax)
+                consts += (torch.tensor(self.limits["catch_up"] * dt, dtype=f), -amax * dt, (amax * dt) ** 2)
+                self._limit_constants = tuple(t.numpy() for t in consts)
+        self.state = None
+        self.n = 0  # control steps integrated since the reset
+        self.plan_step = -1  # the planning step whose segment is running (-1: none yet)
+        self.n_replans = 0
+        self._observed = False
+        self._seg_start, self._seg_len = 0, 0
+
+    @classmethod
+    def from_objects(cls, policy, dmp: DMP, plan_times: list[int], **kwargs) -> ReplanningController:
+        """From a :class:`~replan_torch.ReplanningPolicy`, its DMP and planning times (control
+        steps ``[s_1 = 0, ..., s_rho, T]``) without a file; ``kwargs``: :class:`SavedPolicy`'s
+        fields (``goal_band``, ``dtype``, ...) and this class's options."""
+        own = {k: kwargs.pop(k) for k in ("sample", "generator", "safe_band", "batch_shape") if k in kwargs}
+        return cls(SavedPolicy.from_policy(policy, dmp, plan_times, **kwargs), **own)
+
+    # --- the loop ------------------------------------------------------------------------
+    def reset(self, q0: Tensor, qd0: Tensor | None = None) -> None:
+        """Start at joint positions ``q0 [*batch_shape, n_dofs]`` (at rest, or with velocities ``qd0``)."""
+        q0 = torch.as_tensor(q0, dtype=self.dtype).expand(*self.batch_shape, self.n_dofs)
+        v0 = None if qd0 is None else torch.as_tensor(qd0, dtype=self.dtype) * self.dmp.tau
+        self.state = self.dmp.reset(q0, v0)
+        self.x.copy_(self.state.x)
+        self.v.copy_(self.state.v)
+        torch.div(self.v, self.dmp.tau, out=self.qd)
+        self.theta.zero_()
+        self.cmd_q.copy_(self.x)
+        self.cmd_qd.copy_(self.qd)
+        self.q_out.copy_(self.x)
+        self.qd_out.copy_(self.qd)
+        if self.policy.goal_bounds is None:  # a goal band is set again by the first plan
+            self.low.copy_(self.no_low)
+            self.high.copy_(self.no_high)
+        self.n, self.plan_step, self.n_replans = 0, -1, 0
+        self._observed = False
+        self._seg_start, self._seg_len = 0, 0
+
+    def observe(self, t: float, context: Tensor) -> None:
+        """The context ``[*batch_shape, context_dim]`` measured at time ``t``: the next replan uses it."""
+        self.context.copy_(context)
+        self._observed = True
+
+    def command(self, t: float) -> tuple[Tensor, Tensor]:
+        """The desired joint positions and velocities at time ``t`` (``[*batch_shape, n_dofs]``
+        each), integrating (and replanning) up to its control step."""
+        if self.state is None:
+            raise RuntimeError("call reset(q0) before command(t)")
+        target = round(t / self.dt)
+        while self.n < target:
+            if self.n == self._seg_start + self._seg_len:
+                self._replan()
+            j = self.n - self._seg_start
+            if self.stepwise:
+                self._step(j)
+            else:
+                x, xd = self._seg_rows[j]
+                self.x.copy_(x)
+                self.qd.copy_(xd)
+            if self.limits is not None:
+                self._limit()
+            self.n += 1
+        if self.limits is not None:
+            return self.q_out, self.qd_out
+        return self.x, self.qd
+
+    def _limit(self) -> None:
+        """The ball tasks' command stage: one step of :func:`~replan_torch.robots.wam.limit_rate`
+        on the DMP's setpoints (its operations, in its order, on NumPy views of preallocated
+        buffers; the square roots torch's), then the box: where it cuts, the desired velocity
+        is zero."""
+        c = self._limit_constants
+        q, qd, q_out, qd_out, err, a, b, want, v, cut = self._limit_arrays
+        x, v_t = self._arrays[0], self._arrays[4]  # the DMP's position and velocity
+        a_t, zero = self._work[1], self._zero  # the tensor behind a; a 0-dim zero
+        if c is not None:
+            dt, dv, vmax, neg_vmax, two_amax, catch_up_dt, neg_amax_dt, amax_dt_sq = c
+            np.multiply(v_t, dt, out=a)
+            np.subtract(x, q, out=err)
+            np.subtract(err, a, out=err)  # err = x - q - dt v_t
+            np.abs(err, out=a)
+            np.divide(a, catch_up_dt, out=b)
+            np.multiply(two_amax, a, out=a)
+            torch.sqrt(a_t, out=a_t)  # torch's: its vectorised square root is not NumPy's to the bit
+            np.minimum(b, a, out=b)  # closing
+            np.sign(err, out=a)
+            np.multiply(a, b, out=a)
+            np.add(v_t, a, out=want)
+            np.subtract(qd, dv, out=a)
+            np.maximum(want, a, out=v)
+            np.add(qd, dv, out=a)
+            np.minimum(v, a, out=v)
+            np.maximum(v, neg_vmax, out=v)
+            np.minimum(v, vmax, out=v)
+            if self.limits["brake"]:  # the largest speed towards each bound that still stops before it
+                low, high = self._box
+                np.subtract(high, q, out=a)  # the room to each bound
+                np.subtract(q, low, out=b)
+                for room, room_t in self._rooms:  # made once: no tuple is built here
+                    np.maximum(room, zero, out=room)
+                    np.multiply(two_amax, room, out=room)
+                    np.add(amax_dt_sq, room, out=room)
+                    torch.sqrt(room_t, out=room_t)
+                    np.add(neg_amax_dt, room, out=room)
+                np.negative(b, out=b)
+                np.maximum(v, b, out=v)
+                np.minimum(v, a, out=v)
+            np.multiply(v, dt, out=a)
+            np.add(q, a, out=q)
+            np.copyto(qd, v)
+        else:
+            np.copyto(q, x)
+            np.copyto(qd, v_t)
+        low, high = self._box
+        np.maximum(q, low, out=q_out)
+        np.minimum(q_out, high, out=q_out)
+        np.not_equal(q_out, q, out=cut)
+        torch.where(self._work[5], self._zero_t, self.cmd_qd, out=self.qd_out)  # NumPy's where= allocates
+
+    def _step(self, j: int) -> None:
+        # DMP.segment's step in place: acc = drive_j - C x - D v; v += h acc; x += h v. On
+        # NumPy views of the buffers (a NumPy call on 7 numbers costs a third of torch's), with
+        # the constants as 0-dim arrays of the buffers' dtype: IEEE operations on the same
+        # numbers, so the results are torch's bit for bit.
+        x, v, acc, tmp, qd = self._arrays
+        spring, damping, h, tau = self._constants
+        mul, sub, add = np.multiply, np.subtract, np.add
+        mul(x, spring, out=tmp)
+        sub(self._drive_arrays[j], tmp, out=acc)
+        mul(v, damping, out=tmp)
+        sub(acc, tmp, out=acc)
+        mul(acc, h, out=tmp)
+        add(v, tmp, out=v)
+        mul(v, h, out=tmp)
+        add(x, tmp, out=x)
+        np.divide(v, tau, out=qd)
+
+    def _replan(self) -> None:
+        """Start the next segment at control step ``self.n``: a new plan at a planning time,
+        the last plan continued after the end."""
+        if self.plan_step >= 0:
+            self._end_segment()
+        k = self.plan_step + 1
+        if k < self.n_plans:
+            if not self._observed:
+                raise RuntimeError(f"no context observed before planning step {k} (control step {self.n})")
+            length = self.segment_lengths[k]
+            plan = self._plans[(length, k > 0)]
+            gain, bias, tril = self.blocks[0 if self.policy.stationary else k]
+            if self.sample:
+                torch.randn(self.noise.shape, dtype=torch.float64, generator=self.generator, out=self.noise)
+            s, basis = self._phases[k]
+            theta, drive = plan.forward(
+                self.context, gain, bias, tril, self.noise, self.theta, self.low, self.high, s, basis, self.state.x0
+            )
+            if k == 0 and self.policy.goal_band is not None:  # later goals within the band of the first
+                first = theta[..., -self.n_dofs :]
+                self.low.copy_(first - self.policy.goal_band)
+                self.high.copy_(first + self.policy.goal_band)
+            self.theta.copy_(theta)
+            self.plan_step, self.n_replans = k, self.n_replans + 1
+        else:  # after the end: the last plan goes on
+            length, drive = self.max_steps, None
+        goal, weights = self._split(self.theta)
+        if self.stepwise:
+            if drive is None:
+                drive = self.dmp.drive(self.state.s, self.state.x0, goal, weights, length)
+            self.drive[:length].copy_(drive.movedim(-2, 0))
+        else:
+            traj = self.dmp.segment(self.state, goal, weights, length)
+            self.seg_x[:length].copy_(traj.x.movedim(-2, 0))
+            self.seg_xd[:length].copy_(traj.xd.movedim(-2, 0))
+            self._next_state = traj.final
+        self._seg_start, self._seg_len = self.n, length
+
+    def _end_segment(self) -> None:
+        """The DMP's state at the end of the segment, as :meth:`DMP.segment` leaves it."""
+        if self.stepwise:
+            s = self.state.s * self.dmp.phase_decay**self._seg_len
+            self.state = type(self.state)(self.x.clone(), self.v.clone(), s, self.state.x0)
+        else:
+            self.state = self._next_state
+
+    def _split(self, theta: Tensor) -> tuple[Tensor, Tensor]:
+        if self.policy.action == "goal":
+            return theta, self.policy.weights.to(self.dtype).expand(*self.batch_shape, *self.policy.weights.shape[-2:])
+        weights, goal = self.dmp.split_params(theta)
+        return goal, weights
+
+    # --- export ----------------------------------------------------------------------------
+    def export(self):
+        """``(control_step, plans, phases)``: :func:`torch.export.export` of :class:`ControlStep`
+        and of the :class:`PlanStep` of each planning step (a list), traced on this
+        controller's shapes, and each planning step's ``(s, basis)`` (constants of the policy,
+        :meth:`PlanStep.phases`): what a host needs to run the controller without Python."""
+        b, d = self.batch_shape, self.n_dofs
+        x = torch.zeros(*b, d, dtype=self.dtype)
+        step = torch.export.export(self.step_module, (x.clone(), x.clone(), x.clone()))
+        plans = []
+        for k in range(self.n_plans):
+            plan = self._plans[(self.segment_lengths[k], k > 0)]
+            gain, bias, tril = self.blocks[0 if self.policy.stationary else k]
+            args = (self.context, gain, bias, tril, self.noise, self.theta, self.low, self.high)
+            plans.append(torch.export.export(plan, (*args, *self._phases[k], x)))
+        return step, plans, [tuple(t.clone() for t in p) for p in self._phases]
