@@ -73,7 +73,7 @@ class TableTennisConfig:
     # Stroke start to hit. Within the WAM's acceleration limits the swing needs at least
     # ~0.40 s, far more than the 0.20 s from the nominal bounce to the hit: the first plan
     # must be made before the bounce (measured by planning shorter swings: plan_stroke refuses
-    # them; python benchmarks/table_tennis_limits.py prints the table).
+    # them; python -m benchmarks.table_tennis_limits prints the table).
     pre_hit: float = 0.45
     post_hit: float = 0.45  # the follow-through to rest (the simulation ends end_after_hit after the hit)
     control_dt: float = 0.002  # the servo setpoints' rate (500 Hz, the WAM's)

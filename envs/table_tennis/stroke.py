@@ -22,7 +22,7 @@ so that anyone can regenerate it:
    (:class:`replan_torch.robots.wam.WAMParams`), else planning fails and says how long the
    swing would have to be. With the limits the swing towards the hit needs about 0.40 s,
    more than the nominal ball's 0.20 s from the bounce to the hit: the stroke must start
-   before the bounce, before the estimate is good (``python benchmarks/table_tennis_limits.py``).
+   before the bounce, before the estimate is good (``python -m benchmarks.table_tennis_limits``).
 """
 
 from __future__ import annotations

@@ -138,7 +138,7 @@ def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str
         f"velocity limits {wam.velocity_limit} rad/s and acceleration limits {wam.accel_limit} rad/s^2 (Barrett "
         "publishes no per-joint figures; these are the empirically determined limits of a WAM swinging a racket, "
         "from CORE Robotics Lab's wheelchair tennis robot, see `replan_torch/robots/wam.py`). Within them the swing "
-        "to the hit needs at least 0.40 s (`python benchmarks/table_tennis_limits.py`), while the nominal ball "
+        "to the hit needs at least 0.40 s (`python -m benchmarks.table_tennis_limits`), while the nominal ball "
         f"bounces {task.hit_time - task.bounce_time:.2f} s before the hit: the first plan is made "
         f"{tt.pre_hit} s before the nominal hit, before the bounce. The stroke planner uses the racket's "
         f"restitution measured in the simulation ({task.stroke.restitution:.3f} at the demonstration's impact). "
