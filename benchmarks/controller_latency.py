@@ -79,8 +79,9 @@ def make_controller(limits: bool = False) -> ReplanningController:
     return ReplanningController(saved, sample=True, generator=torch.Generator().manual_seed(1))
 
 
-def episode(ctrl: ReplanningController, contexts: torch.Tensor, steps: list, replans: list) -> None:
-    """One movement, every ``command`` timed (ns) into ``steps`` or ``replans``."""
+def _walk(ctrl: ReplanningController, contexts: torch.Tensor, measure):
+    """One movement: the contexts observed at the planning times, and every ``command`` run by
+    ``measure(t)``; yields what each measured and whether that command replanned."""
     ctrl.reset(torch.zeros(N_JOINTS))
     k = 0
     for n in range(1, PLAN_TIMES[-1] + 1):
@@ -88,26 +89,33 @@ def episode(ctrl: ReplanningController, contexts: torch.Tensor, steps: list, rep
             ctrl.observe((n - 1) * DT, contexts[k])
             k += 1
         before = ctrl.n_replans
+        value = measure(n * DT)
+        yield value, ctrl.n_replans != before
+
+
+def episode(ctrl: ReplanningController, contexts: torch.Tensor, steps: list, replans: list) -> None:
+    """One movement, every ``command`` timed (ns) into ``steps`` or ``replans``."""
+
+    def timed(t: float) -> int:
         t0 = time.perf_counter_ns()
-        ctrl.command(n * DT)
-        t1 = time.perf_counter_ns()
-        (replans if ctrl.n_replans != before else steps).append(t1 - t0)
+        ctrl.command(t)
+        return time.perf_counter_ns() - t0
+
+    for ns, replanned in _walk(ctrl, contexts, timed):
+        (replans if replanned else steps).append(ns)
 
 
 def allocations(ctrl: ReplanningController, contexts: torch.Tensor) -> tuple[int, int]:
     """Allocations of torch's CPU allocator in the control steps and in the replans of one episode."""
-    counts = [0, 0]
-    ctrl.reset(torch.zeros(N_JOINTS))
-    k = 0
-    for n in range(1, PLAN_TIMES[-1] + 1):
-        if k < len(PLAN_TIMES) - 1 and n - 1 == PLAN_TIMES[k]:
-            ctrl.observe((n - 1) * DT, contexts[k])
-            k += 1
-        before = ctrl.n_replans
+
+    def allocated(t: float) -> int:
         with profile(activities=[ProfilerActivity.CPU], profile_memory=True) as prof:
-            ctrl.command(n * DT)
-        made = sum(1 for e in prof.events() if e.name == "[memory]" and e.cpu_memory_usage > 0)
-        counts[ctrl.n_replans != before] += made
+            ctrl.command(t)
+        return sum(1 for e in prof.events() if e.name == "[memory]" and e.cpu_memory_usage > 0)
+
+    counts = [0, 0]
+    for made, replanned in _walk(ctrl, contexts, allocated):
+        counts[replanned] += made
     return counts[0], counts[1]
 
 
