@@ -38,6 +38,18 @@ CONFIGS = {  # label: (n_plans, stationary)
 }
 
 
+def _torchrl_steps(env, const, actor, steps: int) -> dict:
+    """The env's cost per step through TorchRL: with a constant action, and with the actor."""
+    return {
+        "TorchRL env step, constant action": _per_step(
+            lambda: env.rollout(N_STEPS, const, break_when_any_done=False), steps
+        ),
+        "TorchRL env step, ReplanningActor": _per_step(
+            lambda: env.rollout(N_STEPS, actor, break_when_any_done=False), steps
+        ),
+    }
+
+
 def _zero_action(env):
     from tensordict.nn import TensorDictModule
 
@@ -90,12 +102,7 @@ def overhead(n_envs: int = 8) -> dict:
     wrapper = GymReplanningEnv(task, n_envs=n_envs, n_plans=N_STEPS // SEGMENT, seed=0)
     rows["Reacher-v5 (gymnasium)"] = {
         "simulator step": _per_step(raw_gym, steps),
-        "TorchRL env step, constant action": _per_step(
-            lambda: env.rollout(N_STEPS, const, break_when_any_done=False), steps
-        ),
-        "TorchRL env step, ReplanningActor": _per_step(
-            lambda: env.rollout(N_STEPS, actor, break_when_any_done=False), steps
-        ),
+        **_torchrl_steps(env, const, actor, steps),
         "GymReplanningEnv (one step per segment)": _per_step(
             lambda: wrapper.rollout(N_STEPS // SEGMENT, policy_for(task), break_when_any_done=False), steps
         ),
@@ -107,14 +114,7 @@ def overhead(n_envs: int = 8) -> dict:
     env = TransformedEnv(GymWrapper(vec), InitTracker())
     actor = ReplanningActor.for_arm(task, policy_for(task), dt=0.02, segment_steps=SEGMENT, action_spec=env.action_spec)
     const = _zero_action(env)
-    rows["Reacher-v5 (gymnasium), GymWrapper(SyncVectorEnv)"] = {
-        "TorchRL env step, constant action": _per_step(
-            lambda: env.rollout(N_STEPS, const, break_when_any_done=False), steps
-        ),
-        "TorchRL env step, ReplanningActor": _per_step(
-            lambda: env.rollout(N_STEPS, actor, break_when_any_done=False), steps
-        ),
-    }
+    rows["Reacher-v5 (gymnasium), GymWrapper(SyncVectorEnv)"] = _torchrl_steps(env, const, actor, steps)
     dmc = suite.load("reacher", "easy", task_kwargs={"random": 0, "time_limit": 1.0})
     action = np.zeros(2)
 
@@ -131,12 +131,7 @@ def overhead(n_envs: int = 8) -> dict:
     const = _zero_action(env)
     rows["reacher-easy (dm_control)"] = {
         "simulator step": _per_step(raw_dmc, steps),
-        "TorchRL env step, constant action": _per_step(
-            lambda: env.rollout(N_STEPS, const, break_when_any_done=False), steps
-        ),
-        "TorchRL env step, ReplanningActor": _per_step(
-            lambda: env.rollout(N_STEPS, actor, break_when_any_done=False), steps
-        ),
+        **_torchrl_steps(env, const, actor, steps),
     }
     return {name: {k: round(v * 1e6, 1) for k, v in row.items()} for name, row in rows.items()}
 
