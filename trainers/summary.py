@@ -50,12 +50,12 @@ def summarise(configs: list[TrialConfig], results: list[dict], wall: float) -> d
     return out
 
 
-def _cell(stat: dict, digits: int = 3) -> str:
+def fmt(stat: dict, digits: int = 3) -> str:
     """A statistic over trials: ``mean ± s.e.``, the mean alone for one trial, a dash where
-    there is no value (a landing error when no ball came back)."""
+    there is no value (e.g. a landing error when no ball came back). The table's and the pages'."""
     if stat["mean"] != stat["mean"]:  # NaN
         return "–"
-    if stat["n"] < 2:
+    if stat.get("n", 2) < 2:
         return f"{stat['mean']:.{digits}f}"
     return f"{stat['mean']:.{digits}f} ± {stat['stderr']:.{digits}f}"
 
@@ -73,9 +73,9 @@ def results_table(summary: dict) -> str:
         "|---|---|---|---|" + "---|" * len(extra) + "---|",
     ]
     for name, s in summary["configs"].items():
-        cells = "".join(f"{_cell(s['eval'][k])} | " if k in s.get("eval", {}) else " | " for k in extra)
+        cells = "".join(f"{fmt(s['eval'][k])} | " if k in s.get("eval", {}) else " | " for k in extra)
         rows.append(
-            f"| {name} | {s['config']['n_plans']} | {_cell(s['final_return'])} | {_cell(s['eval_return'])} | "
+            f"| {name} | {s['config']['n_plans']} | {fmt(s['final_return'])} | {fmt(s['eval_return'])} | "
             f"{cells}{s['trial_wall_seconds']['mean']:.1f} |"
         )
     return "\n".join(rows)

@@ -7,16 +7,7 @@ from pathlib import Path
 import torch
 
 from trainers.layout import checkpoint_path
-
-
-def fmt(s: dict, digits: int = 3) -> str:
-    """``mean ± stderr`` of a summary's statistics; the mean alone for one trial, a dash where
-    there is no value (e.g. a landing error when no ball came back)."""
-    if s["mean"] != s["mean"]:  # NaN
-        return "–"
-    if s.get("n", 2) < 2:
-        return f"{s['mean']:.{digits}f}"
-    return f"{s['mean']:.{digits}f} ± {s['stderr']:.{digits}f}"
+from trainers.summary import fmt  # noqa: F401 - the pages' number format, the results table's
 
 
 def header(title: str, commands: list[str], note: str) -> list[str]:
