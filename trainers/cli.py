@@ -153,6 +153,13 @@ def build_parser(experiment: str = "quick") -> argparse.ArgumentParser:
         help="seed of the first trial; trial k uses seed N + k (default: 0)",
     )
     run.add_argument("--out", type=Path, default=None, metavar="DIR", help="output folder (default: runs/<experiment>)")
+    run.add_argument(
+        "--note",
+        default=None,
+        metavar="TEXT",
+        help="a sentence kept with the run (DIR/note.md) and printed on its results page, e.g. how it departs "
+        "from the experiment's protocol",
+    )
     how = p.add_argument_group("how it runs")
     how.add_argument(
         "--workers", type=_positive("workers"), default=2, metavar="N",

@@ -2,6 +2,7 @@
 
     <run>/summary.json                     the experiment's results (:mod:`trainers.summary`)
     <run>/learning_curves.png              its learning curves
+    <run>/note.md                          the run's note (``--note``), which its results page prints
     <run>/.lock                            held while a run writes here (:mod:`trainers.workers`)
     <run>/predictor-*.pt                   what an encoder trains once per run (:mod:`trainers.features`)
     <run>/report/                          its results page and pictures, by default (:mod:`trainers.report`)
@@ -20,6 +21,7 @@ from pathlib import Path
 
 SUMMARY = "summary.json"
 CURVES = "learning_curves.png"
+NOTE = "note.md"
 LATEST, PREVIOUS = "checkpoint.pt", "checkpoint.prev.pt"
 REPORT = "report"
 POLICY = "policy.pt"  # written when the trial completes (trainers.policy_file)

@@ -41,6 +41,7 @@ from trainers.cli import overrides, parse_args
 from trainers.configs import TrialConfig
 from trainers.experiments import experiments
 from trainers.extras import ExtraMissing
+from trainers.layout import NOTE
 from trainers.summary import results_table
 from trainers.trial import Trial, finish_trial, iteration_seed, record_iteration, seed_iteration, setup_trial
 from trainers.workers import RunLocked, report_progress, stop_requested
@@ -162,6 +163,9 @@ def main(argv: list[str] | None = None) -> dict:
     n_trials = args.trials or exp.n_trials
     command = shlex.join(["python", "trainers/more.py", *(sys.argv[1:] if argv is None else argv)])
     print(f"{args.experiment}: {len(configs)} configurations x {n_trials} trials -> {out}")
+    if args.note is not None:  # the note is part of the run: its page prints it from here
+        out.mkdir(parents=True, exist_ok=True)
+        (out / NOTE).write_text(args.note.strip() + "\n")
     try:
         summary = run_experiment(
             configs,

@@ -46,7 +46,10 @@ def summarise(configs: list[TrialConfig], results: list[dict], wall: float) -> d
             "curve_mean": curves.mean(0).tolist(),
             "curve_std": (curves.std(0) if len(rs) > 1 else torch.zeros(curves.shape[1])).tolist(),
             "seeds": [r["config"]["seed"] for r in rs],
+            "code_versions": sorted({v for r in rs for v in r.get("code_versions", ["unrecorded"])}),
         }
+    # Every version any trial ran under: a page is made only of a run of one (trainers.version).
+    out["code_versions"] = sorted({v for s in out["configs"].values() for v in s["code_versions"]})
     return out
 
 

@@ -27,6 +27,7 @@ from trainers.features import actor, fit_due, fitted
 from trainers.layout import LATEST, run_of, trial_dir
 from trainers.layout import METRICS as METRICS_DIR
 from trainers.policy_file import write_policy
+from trainers.version import code_version
 
 METRICS = ("mean_return", "eta", "omega", "kl", "entropy", "beta", "r2")
 EVAL_SEED = 1_000_003  # the same evaluation episodes for every configuration and trial
@@ -136,6 +137,9 @@ class Trial:
     loggers: list
     encoder: object = None  # the context encoder in front of the policy (None: the env's context)
     encoder_fit: object = None  # its fit between MORE updates (None: fixed features)
+    # The code versions it ran under, in order (trainers.version): more than one when it was
+    # resumed after the code changed; a page made of it would mix them.
+    code_versions: list = dataclasses.field(default_factory=list)
 
     @property
     def actor(self):
@@ -174,9 +178,14 @@ def setup_trial(cfg: TrialConfig, out_dir: Path, env) -> Trial:
             raise CheckpointError(f"{out_dir / LATEST} holds no state of the fitted encoder {cfg.features!r}")
         more.load_state_dict(ckpt["more"])
         history, start, wall = ckpt["history"], ckpt["iteration"], ckpt["wall"]
+        versions = list(ckpt.get("code_versions", ["unrecorded"]))  # a checkpoint from before they were kept
+    else:
+        versions = []
+    if not versions or versions[-1] != code_version():
+        versions.append(code_version())
     trim_metrics(out_dir, start)  # rows written after that checkpoint are written again
     loggers = metric_loggers(cfg, out_dir)
-    return Trial(cfg, out_dir, policy, more, history, start, wall, loggers, encoder, learner.encoder_fit)
+    return Trial(cfg, out_dir, policy, more, history, start, wall, loggers, encoder, learner.encoder_fit, versions)
 
 
 def seed_iteration(trial: Trial, it: int) -> None:
@@ -211,6 +220,7 @@ def record_iteration(trial: Trial, it: int, batch, end: int, elapsed: float, inf
             "history": history,
             "iteration": it + 1,
             "wall": trial.wall + elapsed,
+            "code_versions": trial.code_versions,
         }
         save_checkpoint(state, trial.out_dir)
 
@@ -237,4 +247,5 @@ def finish_trial(trial: Trial, elapsed: float) -> dict:
         "eval_return": evaluation.pop("return"),
         "eval": evaluation,
         "wall": wall,
+        "code_versions": trial.code_versions,
     }
