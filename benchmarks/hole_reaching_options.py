@@ -6,7 +6,7 @@ The target is the final return of ``perturbed/nonstationary-r4`` on the committe
 ``docs/results/hole_reaching.md`` (mean over the last 10 of 1000 iterations, 10 trials),
 read from that page. Each MORE option set of ``trainers/configs.py`` (``--more-options``)
 runs the same configuration; a trial's iterations to the target is the first iteration at
-which the mean return of the last 10 iterations reaches it. The issue's target: at most
+which the mean return of the last 10 iterations reaches it. The target: at most
 50 % of the iterations, so the option sets run half the thesis protocol's iterations and
 the thesis's MORE runs all of them, as the reference. Trials resume from their checkpoints
 under ``--runs``.
@@ -96,7 +96,7 @@ def main(argv=None) -> None:
         f"trials (seeds 0..{args.trials - 1}). Target: the final return **{target}** of that configuration on "
         "[hole_reaching.md](hole_reaching.md) (10 trials x 1000 iterations). Iterations to the target: the first "
         "iteration at which the mean sampled return of the last 10 iterations reaches it. The option sets run "
-        f"{base.n_iterations // 2} iterations (the issue's bound: 50 % of {base.n_iterations}); the thesis's MORE "
+        f"{base.n_iterations // 2} iterations (the target's bound: 50 % of {base.n_iterations}); the thesis's MORE "
         f"runs all {base.n_iterations}.",
         "",
         *[f"- {name}: `{opts}`" for name, opts in MORE_OPTION_SETS.items() if name in rows],
@@ -120,7 +120,7 @@ def main(argv=None) -> None:
     limit = experiments()["thesis"].configs[0].n_iterations // 2
     lines += [
         "",
-        f"Target of the issue: the committed return within {limit} iterations (50 %) in the median trial.",
+        f"Target: the committed return within {limit} iterations (50 %) in the median trial.",
         "",
     ]
     for name, (_, results) in rows.items():

@@ -40,8 +40,8 @@ from benchmarks.core import batch_for
 from replan_torch import MORE, QuadraticRewardModel, ReplanningPolicy
 
 ROOT = Path(__file__).resolve().parents[1]
-TARGETS = {4: 8.0, 9: 25.0}  # ms, issue 12
-THESIS_TARGET_MIN, THESIS_BEFORE_MIN = 12.0, 63.6  # the issue's target and its measurement of the old code
+TARGETS = {4: 8.0, 9: 25.0}  # ms: the targets set for MORE.step
+THESIS_TARGET_MIN = 12.0  # the target set for the thesis protocol's wall time
 
 
 def more_step_times(rho: int, repeats: int) -> tuple[float, float, int]:
@@ -213,13 +213,16 @@ def _thesis_section(args) -> list[str]:
     minutes = s["wall_seconds"] / 60 * (1000 / iterations)
     how = "" if iterations == 1000 else f"; the protocol's 1000 iterations: {minutes:.1f} min, extrapolated linearly"
     met = "met" if minutes <= THESIS_TARGET_MIN else f"missed: {minutes / THESIS_TARGET_MIN:.1f}x the target"
+    before = ""
+    if args.thesis_reference:  # the reference page's own wall time, as that page states it
+        found = re.search(r"Total wall time ([0-9.]+) min", _read(args.thesis_reference))
+        before = f" (the reference page's run: {found.group(1)} min)" if found else ""
     out = [
         "",
         "## Hole reaching thesis protocol",
         "",
         f"`{s.get('command', '?')}`: {trials} trials x {iterations} iterations, {s['wall_seconds'] / 60:.1f} min "
-        f"wall{how}. The issue's target: "
-        f"{THESIS_TARGET_MIN:.0f} min (its measurement of the code before: {THESIS_BEFORE_MIN} min) - {met}.",
+        f"wall{how}. The target: {THESIS_TARGET_MIN:.0f} min{before} - {met}.",
     ]
     if not args.thesis_reference:
         return out

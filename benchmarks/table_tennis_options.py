@@ -6,7 +6,7 @@ The target is the final return of ``table_tennis/nonstationary-r2`` on the commi
 ``docs/results/table_tennis.md`` (mean over the last 10 iterations of that page's run),
 read from that page, as ``benchmarks/hole_reaching_options.py`` does for hole reaching.
 Each MORE option set of ``trainers/configs.py`` (``--more-options``) runs the same
-configuration for half the page's iterations (the issue's bound: 50 %); the thesis's MORE
+configuration for half the page's iterations (the target's bound: 50 %); the thesis's MORE
 is the page's own run (``--reference-run``, made by the command on
 ``docs/results/table_tennis.md``; its mean curve). Trials resume from their checkpoints
 under ``--runs``.
@@ -115,7 +115,7 @@ def main(argv=None) -> None:
             f"{rate.mean():.3f} ± {stderr(rate):.3f} | {entropy_at(results, n_iter):.1f} | "
             f"{np.mean([r['wall'] for r in results]):.0f} |"
         )
-    goal = f"Target of the issue: the committed return within {n_iter} iterations (50 %) in the median trial."
+    goal = f"Target: the committed return within {n_iter} iterations (50 %) in the median trial."
     lines += ["", goal, ""]
     for name, results in rows.items():
         med = float(np.median([iterations_to(r["history"]["mean_return"], target) for r in results]))

@@ -15,3 +15,47 @@ def test_cma_runs_spend_the_budget_in_true_evaluations(alg):
     evaluations = run["trace"][-1][0]
     assert budget <= evaluations < budget + 10, evaluations
     assert bbob.best_precision(run["trace"]) > bbob.FINAL
+
+
+def test_bipop_restarts_until_the_budget_is_spent_and_stops_at_the_target(monkeypatch):
+    calls = {"n": 0}
+    real = bbob.run_bipop
+
+    def counting(f, x0, sigma0, budget, seed):
+        def counted(x):
+            calls["n"] += len(x)
+            return f(x)
+
+        return real(counted, x0, sigma0, budget, seed)
+
+    monkeypatch.setattr(bbob, "run_bipop", counting)
+    # Rastrigin in d = 5 is not solved in 3000 evaluations: the first run stops on its own criteria long
+    # before (CMA-ES alone ends there), and the restarts spend the rest of the budget, not one evaluation more.
+    alone = bbob.one_run("CMA-ES", 15, 5, 1, 3000, 0.0)
+    run = bbob.one_run("BIPOP-CMA-ES", 15, 5, 1, 3000, 0.0)
+    assert calls["n"] == 3000 and alone["trace"][-1][0] < 2500
+    assert bbob.best_precision(run["trace"]) <= bbob.best_precision(alone["trace"])
+    calls["n"] = 0
+    sphere = bbob.one_run("BIPOP-CMA-ES", 1, 5, 1, 3000, 0.0)  # solved in the first run: no restart
+    assert bbob.best_precision(sphere["trace"]) <= bbob.FINAL and calls["n"] == sphere["trace"][-1][0] < 1500
+    with pytest.raises(ValueError, match="noiseless"):
+        bbob.one_run("BIPOP-CMA-ES", 1, 5, 1, 100, 0.1)
+
+
+def test_the_page_compares_only_pairs_the_baseline_solved(tmp_path):
+    runs = [
+        bbob.one_run(alg, fid, 2, 1, 400, 0.0)
+        for alg in ("MORE thesis", "CMA-ES", "BIPOP-CMA-ES")
+        for fid in (1, 13)  # sphere: both solve it; sharp ridge in 800 evaluations: BIPOP does not
+    ]
+    args = bbob.main.__globals__["argparse"].Namespace(
+        instances=[1], budget_per_dim=400, restricted=[], lq_dims=[], noise=0.1, noisy_functions=[], dims=[2],
+        functions=[1, 13], multimodal_dims=[2], noisy_dims=[],
+    )  # fmt: skip
+    bbob.write_page(runs, tmp_path, "python -m benchmarks.bbob (test)", args)
+    text = (tmp_path / "bbob.md").read_text()
+    assert "### Against BIPOP-CMA-ES" in text and "### Against lq-CMA-ES" not in text
+    solved = {fid for r in runs if r["alg"] == "BIPOP-CMA-ES" and bbob.best_precision(r["trace"]) <= bbob.FINAL
+              for fid in [r["fid"]]}  # fmt: skip
+    assert solved == {1}
+    assert "Not compared (BIPOP-CMA-ES did not reach 1e-8 within the budget): F13 d=2" in text

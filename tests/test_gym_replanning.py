@@ -274,8 +274,6 @@ def test_gymnasium_page_from_tiny_runs(tmp_path, monkeypatch):
     from trainers.pages import gymnasium as report_gym
 
     monkeypatch.setattr(report_gym, "IK_EPISODES", 8)
-    monkeypatch.setattr(report_gym, "SPEED_STEPS", 100)
-    monkeypatch.setattr(report_gym, "SPEED_BATCHES", 1)
     runs = []
     for name in ("gym", "gym_pusher"):
         configs = [
@@ -295,7 +293,7 @@ def test_gymnasium_page_from_tiny_runs(tmp_path, monkeypatch):
     reacher, pusher = text.split("\n## Reacher-v5\n")[1].split("\n## Pusher-v5\n")
     for part, env_id in ((reacher, "reacher"), (pusher, "pusher")):
         assert "| non-stationary, 4 replans (add) | perturbed | 5 |" in part
-        assert "`GymReplanningEnv`, 5 planning steps" in part and "plain `SyncVectorEnv`" in part
+        assert "a higher mean-policy return than no replanning: " in part and "CPU s" not in part  # timings elsewhere
         assert f"![learning curves](gymnasium_{env_id}_curves.png)" in part
         assert (docs / f"gymnasium_{env_id}_curves.png").stat().st_size > 10_000
         assert "The moving " in part and "of mean-policy return (static" in part and "Rise of the mean" in part
@@ -305,6 +303,15 @@ def test_gymnasium_page_from_tiny_runs(tmp_path, monkeypatch):
     assert not list(docs.glob(".staging-*"))
     with pytest.raises(SystemExit, match="one run per env_id"):
         report.main([str(runs[1]), str(runs[1]), "--out-dir", str(docs)])
+
+
+def test_the_wrapper_speed_benchmark_prints_its_table(capsys):
+    from benchmarks import gymnasium_speed
+
+    gymnasium_speed.main(["--env", "Reacher-v5", "--plans", "1", "2", "--steps", "60", "--batches", "1"])
+    rows = capsys.readouterr().out.splitlines()
+    assert rows[0].startswith("| env | what |") and len(rows) == 6
+    assert all(float(r.split("|")[3]) > 0 for r in rows[2:])  # a rate for every row
 
 
 def test_readme_gym_example_runs():

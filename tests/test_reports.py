@@ -44,7 +44,7 @@ def test_table_tennis_page_without_gl_keeps_the_3d_plots(tmp_path, monkeypatch, 
     monkeypatch.setenv("MUJOCO_GL", "disable")  # GL unavailable, as on a machine without EGL and OSMesa
     report.main([str(run), "--out-dir", str(docs)])
     text = (docs / "table_tennis.md").read_text()
-    assert "| table_tennis/nonstationary-r2 | 3 |" in text and "claims, checked" in text and "    python x" in text
+    assert "| table_tennis/nonstationary-r2 | 3 |" in text and "## The thesis's claims" in text and "    python x" in text
     printed = capsys.readouterr().out
     assert "table tennis page: no rendered scene (" in printed and "the 3-D plots stand in" in printed
     assert (docs / "table_tennis_curves.png").stat().st_size > 10_000
@@ -89,7 +89,7 @@ def test_quick_run_gets_a_page_and_a_lacking_run_a_message(tmp_path, monkeypatch
     text = (docs / "hole_reaching.md").read_text()
     assert "python trainers/more.py --n-iterations 2" in text and "| nonstationary-r4 | 5 |" in text
     assert f"    python trainers/report.py {run} --out-dir docs/results\n" in text  # how it is made again
-    assert "not tested here (only 4 replanning steps were run)" in text
+    assert "**not tested** (nonstationary-r1, nonstationary-r9 not run)" in text
     _pictures_agree(docs / "hole_reaching.md", docs)
     assert "replaced" not in capsys.readouterr().out
     summary = json.loads((run / "summary.json").read_text())
@@ -104,8 +104,39 @@ def test_quick_run_gets_a_page_and_a_lacking_run_a_message(tmp_path, monkeypatch
     with pytest.raises(SystemExit, match="lacks: configuration perturbed/no-replanning"):
         report.main([str(oracle_only), "--out-dir", str(docs)])
     assert _files(docs) == before  # nothing touched
-    with pytest.raises(SystemExit, match="summary.json does not exist"):
+    with pytest.raises(SystemExit, match="is not a run folder"):
         report.main([str(tmp_path / "nowhere"), "--out-dir", str(docs)])
+
+
+def test_a_stored_run_makes_the_same_page_and_keeps_only_what_the_page_needs(tmp_path, monkeypatch):
+    run = tmp_path / "quick"
+    configs = [dataclasses.replace(c, n_iterations=3, n_eval=20) for c in experiments()["quick"].configs]
+    run_experiment(configs, n_trials=2, out=run, workers=1, command="python trainers/more.py", experiment="quick")
+    (run / "note.md").write_text("A sentence on this run.\n")
+    report.main([str(run), "--out-dir", str(tmp_path / "direct")])
+    report.main([str(run), "--store", str(tmp_path / "store"), "--out-dir", str(tmp_path / "stored")])
+    stored = tmp_path / "store" / "quick"
+    kept = sorted(str(p.relative_to(stored)) for p in stored.rglob("*") if p.is_file())
+    assert kept == ["note.md", "perturbed/nonstationary-r4/seed0/policy.pt", "summary.json"]
+    direct, again = (tmp_path / d / "hole_reaching.md" for d in ("direct", "stored"))
+    assert "A sentence on this run." in again.read_text() and "Made by the code at commit" in again.read_text()
+    # The same page but for the report command it quotes (and the curves kept to 6 digits).
+    strip = lambda text: [x for x in text.splitlines() if not x.startswith("    python trainers/report.py")]  # noqa: E731
+    assert strip(direct.read_text()) == strip(again.read_text())
+    assert f"    python trainers/report.py {stored}\n" in again.read_text()
+    _pictures_agree(again, again.parent)
+    # A summary mixing code versions (a trial resumed after the code changed) makes no page.
+    summary = json.loads((stored / "summary.json").read_text())
+    (stored / "summary.json").write_text(json.dumps(summary | {"code_versions": ["abc", "def"]}))
+    with pytest.raises(SystemExit, match="mixes trials of the code versions abc, def"):
+        report.main([str(stored), "--out-dir", str(tmp_path / "mixed")])
+    (stored / "summary.json").write_text('{"configs": ')  # cut short
+    with pytest.raises(SystemExit, match=r"summary.json is damaged \("):
+        report.main([str(stored), "--out-dir", str(tmp_path / "mixed")])
+    (tmp_path / "a_file").write_text("")
+    with pytest.raises(SystemExit, match="--out-dir .*a_file is a file, not a folder"):
+        report.main([str(run), "--out-dir", str(tmp_path / "a_file")])
+    assert not (tmp_path / "mixed").exists()
 
 
 @pytest.mark.parametrize(

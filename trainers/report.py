@@ -4,6 +4,8 @@
     python trainers/report.py runs/thesis                            # runs/thesis/report/hole_reaching.md
     python trainers/report.py runs/thesis --out-dir docs/results     # replaces the committed page
     python trainers/report.py runs/gym runs/gym_pusher               # one page of several runs
+    python trainers/report.py runs/thesis --store results/hole_reaching --out-dir docs/results
+                                         # keep what the page needs in the repository, make it from there
 
 The page is the one registered for the run's experiment (:mod:`trainers.pages`), which
 ``summary.json`` records; for a summary from before it did, the experiment of the catalogue
@@ -11,7 +13,12 @@ that has all the run's configurations. The gymnasium page takes one run per env,
 each; its default folder is the first run's. Every number on a page comes from the run's
 ``summary.json``; the pictures come from the checkpoints of its first trials. The page quotes
 the command that made the run (recorded in ``summary.json``; ``--command`` overrides it) and
-the report's own.
+the report's own, the run's note (``trainers/more.py --note``, kept in the run folder) and the
+code version that made the run: a page is made from one code version only.
+
+``--store DIR`` copies what the page needs of each run into ``DIR/<run folder's name>``
+(:mod:`trainers.store`) and makes the page from that copy; the committed pages are made so, from
+``results/``, and quote the command that makes them again from it.
 
 The committed pages under ``docs/results/`` change only when ``--out-dir docs/results`` asks
 for it; a page that is replaced is named, with the command of the run it was made from. A page
@@ -31,6 +38,8 @@ from pathlib import Path
 
 from trainers.layout import REPORT, SUMMARY
 from trainers.pages import MissingExtra, find_page
+from trainers.store import STORE, read_note, store_run
+from trainers.version import UNKNOWN
 
 DOCS = Path(__file__).resolve().parents[1] / "docs" / "results"
 PROG = "trainers/report.py"
@@ -66,6 +75,47 @@ def publish(stage: Path, out_dir: Path, prefix: str) -> list[Path]:
     return written
 
 
+def is_stored(run: Path) -> bool:
+    """Whether ``run`` is a stored run of the repository's ``results/`` (:mod:`trainers.store`)."""
+    return run.resolve().is_relative_to(STORE)
+
+
+def read_summary(run: Path) -> dict:
+    """The run's summary; a one-line error naming the file when it is missing or damaged."""
+    path = run / SUMMARY
+    if not run.is_dir():
+        raise SystemExit(f"{PROG}: error: {run} is not a run folder (make one with trainers/more.py --out {run})")
+    if not path.exists():
+        raise SystemExit(f"{PROG}: error: {path} does not exist: run trainers/more.py --out {run} to the end")
+    try:
+        summary = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise SystemExit(f"{PROG}: error: {path} is damaged ({err}): run trainers/more.py --out {run} again") from None
+    if not isinstance(summary, dict) or not isinstance(summary.get("configs"), dict):
+        raise SystemExit(f"{PROG}: error: {path} is not a summary of trainers/more.py (it has no configurations)")
+    return summary
+
+
+def one_version(runs: list[Path], summaries: list[dict]) -> str:
+    """The code version the runs were made with; an error where they mix versions."""
+    versions = sorted({v for s in summaries for v in s.get("code_versions", ["unrecorded"])})
+    if len(versions) > 1:
+        where = ", ".join(str(r) for r in runs)
+        raise SystemExit(
+            f"{PROG}: error: {where} mixes trials of the code versions {', '.join(versions)} (a trial resumed after "
+            "the code changed): a page is made from one code version; rerun the run with one"
+        )
+    return versions[0]
+
+
+def provenance(version: str) -> str:
+    """The page's sentence on the code that made its run."""
+    if version in ("unrecorded", UNKNOWN):
+        return "The run did not record the code version that made it."
+    commit, _, modified = version.partition("+")
+    return f"Made by the code at commit `{commit}`" + (" with local changes." if modified else ".")
+
+
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0])
     p.add_argument(
@@ -77,7 +127,14 @@ def main(argv=None) -> None:
     p.add_argument(
         "--command", default=None, help="the command that produced the run (default: the one in summary.json)"
     )
-    p.add_argument("--note", default="", help="a sentence on how the run differs from the thesis protocol")
+    p.add_argument(
+        "--store",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="copy what the page needs of each run (summary, note, pictured policies) into DIR/<run folder name> "
+        "and make the page from the copy (the committed pages: --store results/<page>)",
+    )
     p.add_argument(
         "--out-dir",
         type=Path,
@@ -86,12 +143,7 @@ def main(argv=None) -> None:
         "committed page and says which run's page it replaced)",
     )
     args = p.parse_args(argv)
-    summaries = []
-    for run in args.run:
-        path = run / SUMMARY
-        if not path.exists():
-            raise SystemExit(f"{PROG}: error: {path} does not exist: run trainers/more.py --out {run}")
-        summaries.append(json.loads(path.read_text()))
+    summaries = [read_summary(run) for run in args.run]
     pages = []
     for run, summary in zip(args.run, summaries, strict=True):
         try:
@@ -113,9 +165,25 @@ def main(argv=None) -> None:
     if lacking:
         runs = " ".join(str(r) for r in args.run)
         raise SystemExit(f"{PROG}: error: {runs} cannot make the {page.name} page; it lacks: " + "; ".join(lacking))
-    out_dir = args.out_dir if args.out_dir is not None else args.run[0] / REPORT
-    report = f"python {PROG} " + " ".join(str(r) for r in args.run)
-    if out_dir.resolve() == DOCS:  # the committed page says how it is made again
+    version = one_version(args.run, summaries)
+    runs = args.run
+    if args.store is not None:
+        if len({r.resolve().name for r in runs}) < len(runs):
+            raise SystemExit(f"{PROG}: error: --store keeps each run under its folder's name; these runs share one")
+        if args.store.exists() and not args.store.is_dir():
+            raise SystemExit(f"{PROG}: error: --store {args.store} is a file, not a folder")
+        curves = page.curves()
+        runs = [
+            store_run(r, args.store / r.resolve().name, curves, page.pictured(s), page.files())
+            for r, s in zip(runs, summaries, strict=True)
+        ]
+        summaries = [read_summary(r) for r in runs]
+        print(f"stored what the {page.name} page needs in " + ", ".join(str(r) for r in runs))
+    out_dir = args.out_dir if args.out_dir is not None else runs[0] / REPORT
+    if out_dir.exists() and not out_dir.is_dir():
+        raise SystemExit(f"{PROG}: error: --out-dir {out_dir} is a file, not a folder")
+    report = f"python {PROG} " + " ".join(str(r) for r in runs)
+    if out_dir.resolve() == DOCS or all(is_stored(r) for r in runs):  # the committed page's command
         report += " --out-dir docs/results"
     commands = [args.command or s.get("command") or "(command not recorded in summary.json)" for s in summaries]
     target = out_dir / f"{page.name}.md"
@@ -123,7 +191,8 @@ def main(argv=None) -> None:
     out_dir.mkdir(parents=True, exist_ok=True)
     stage = Path(tempfile.mkdtemp(prefix=".staging-", dir=out_dir))
     try:
-        text = page.make(args.run, summaries, [*commands, report], args.note, stage)
+        note = "\n\n".join(x for x in [provenance(version), *(read_note(r) for r in runs)] if x)
+        text = page.make(runs, summaries, [*commands, report], note, stage)
         (stage / target.name).write_text(text)
         publish(stage, out_dir, page.name)
     finally:

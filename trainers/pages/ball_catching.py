@@ -15,17 +15,17 @@ import torch
 
 from envs.ball_catching import make_domain
 from trainers.experiments import experiments
-from trainers.layout import checkpoint_path
 from trainers.pages.common import (
-    checkpoints_lacking,
-    compare,
     fmt,
     header,
     plot_band,
+    policies_lacking,
+    policy_state,
     save_figure,
     trained_policy,
     trial_policy,
 )
+from trainers.verdict import Claim, Verdict, all_of, claims_section, greater, hypothesis, untested
 
 COORDS = ("x", "y", "z")
 # A colour per configuration: pretraining and its transfer apart, replanning in blues and purples.
@@ -37,6 +37,8 @@ COLOURS = {
     "scratch-r2": "tab:orange",
 }
 
+CURVES = ("catch_rate",)  # per-iteration curves the page reads beside the mean return
+
 
 def requirements(runs: list[Path], summaries: list[dict]) -> list[str]:
     """What the page needs and the run lacks: the experiment's configurations and the
@@ -44,7 +46,57 @@ def requirements(runs: list[Path], summaries: list[dict]) -> list[str]:
     (run,), (summary,) = runs, summaries
     needed = [c.name for c in experiments()["ball_catching"].configs]
     lacking = [f"configuration {name}" for name in needed if name not in summary["configs"]]
-    return lacking or checkpoints_lacking(run, summary, ["ball_catching/transfer-r2"])
+    return lacking or policies_lacking(run, summary, list(summary["configs"]))
+
+
+def pictured(summary: dict) -> list[tuple[str, int]]:
+    """The trials whose final policies the page reads: every trial (the sweeps and Fig. 9 run them all)."""
+    return [(name, seed) for name, s in summary["configs"].items() for seed in s["seeds"]]
+
+
+# The thesis's reading of its Fig. 9 (§5.4), in its words, and how the page tests each.
+FIRST_STEP_X = Claim(
+    "For example, the first subpolicy is rather insensitive to variations in the x -position of the ball, which is "
+    "sensible because the trajectory is started when the ball crosses a plane perpendicular on the x -axis.",
+    "§5.4, Fig. 9",
+    "planning step 1's sensitivity to the ball's x (the sum over joints of |K|'s x column) is below its "
+    "sensitivities to y and to z.",
+)
+THIRD_STEP_Y = Claim(
+    "On the other hand, the third subpolicy is most sensitive to the y -position, which is the horizontal axis "
+    "perpendicular to the throwing direction.",
+    "§5.4, Fig. 9",
+    "planning step 3's sensitivity to the ball's y is above its sensitivities to x and to z.",
+)
+
+
+def sensitivities(run: Path, s: dict) -> torch.Tensor:
+    """``[trials, steps, 3]``: per trial's final policy, the sum over joints of ``|K_k|`` per ball coordinate."""
+    return torch.stack(
+        [policy_state(run, s["config"]["name"], seed)["module.gain"].abs().sum(1) for seed in s["seeds"]]
+    )
+
+
+def _stat(values: torch.Tensor) -> dict:
+    n = values.numel()
+    std = float(values.std()) if n > 1 else 0.0
+    return {"mean": float(values.mean()), "stderr": std / n**0.5, "n": n}
+
+
+def fig9_claims(run: Path, s: dict) -> list[tuple[Claim, Verdict]]:
+    """Fig. 9's claims on the sensitivities of every trial's final policy (mean ± s.e. over trials)."""
+    sens = sensitivities(run, s)
+    if sens.shape[1] < 3:
+        why = untested(f"the policy has {sens.shape[1]} planning steps, the thesis's 3")
+        return [(FIRST_STEP_X, why), (THIRD_STEP_Y, why)]
+
+    def gt(step: int, a: int, b: int) -> Verdict:
+        return greater(_stat(sens[:, step, a]), _stat(sens[:, step, b]), COORDS[a], COORDS[b], 2)
+
+    return [
+        (FIRST_STEP_X, all_of([gt(0, 1, 0), gt(0, 2, 0)])),
+        (THIRD_STEP_Y, all_of([gt(2, 1, 0), gt(2, 1, 2)])),
+    ]
 
 
 def _colour(name: str) -> str:
@@ -85,7 +137,7 @@ def plot_curves(summary: dict, path: Path) -> None:
 
 def policy_of(run: Path, s: dict) -> dict:
     seed = s["seeds"][0]
-    return torch.load(checkpoint_path(run, s["config"]["name"], seed), weights_only=False)["policy"]
+    return policy_state(run, s["config"]["name"], seed)
 
 
 def plot_policy(state: dict, path: Path, title: str) -> list[str]:
@@ -225,8 +277,7 @@ def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str
         f"{cfgs['ball_catching/transfer-r2']['config']['n_iterations']} iterations. Replanning adds to the DMP "
         "goal (3 planning steps, 84 parameters). The commanded trajectory is held to the WAM's joint velocity and "
         "acceleration limits, then cut to ±10° around the start with the desired velocity zero where it is cut "
-        "(as on the thesis's robot), and the simulated joints stop at the box (stiff joint stops: the servo lags its "
-        "setpoint, so without them a joint arriving at speed overshot the box by up to 3.7°). The movement starts "
+        "(as on the thesis's robot), and the simulated joints stop at the box (stiff joint stops). The movement starts "
         "when the filtered ball crosses the plane where the "
         "nominal throw is 0.35 s before the catch. The cup is round, its opening of radius 2 r. Wall time "
         f"{summary['wall_seconds'] / 60:.1f} min on this 2-core machine.",
@@ -271,21 +322,30 @@ def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str
             f"{fmt(e['limit_rate'], 2)} | {fmt(e['peak_torque'], 2)} | {jump} | {excursion} |"
         )
 
-    def z(a: str, b: str, key: str = "catch_rate") -> str:
-        text, score = compare(cfgs[a]["eval"][key], cfgs[b]["eval"][key])
-        verdict = "holds" if score > 2 else "does not hold"
-        return f"{text}; the thesis's claim that the first is better {verdict} here"
+    def gt(a: str, b: str) -> str:
+        short = (a.split("/", 1)[-1], b.split("/", 1)[-1])
+        return str(greater(cfgs[a]["eval"]["catch_rate"], cfgs[b]["eval"]["catch_rate"], *short))
 
+    transfer = cfgs["ball_catching/transfer-r2"]
     lines += [
         "",
-        "Comparisons (mean-policy catch rate, difference in standard errors):",
+        *claims_section(
+            fig9_claims(run, transfer),
+            f"sensitivities of the {transfer['final_return']['n']} trials' final transferred policies",
+        ),
+        f'The thesis\'s real robot caught "roughly 10% of throws" (§5.4); the transferred policy here catches '
+        f"{fmt(transfer['eval']['catch_rate'])} of simulated deployment throws (a reference, not a test: the "
+        "thesis's throws and robot are not these).",
         "",
-        "- transferred vs learned from scratch in deployment: "
-        f"{z('ball_catching/transfer-r2', 'ball_catching/scratch-r2')}",
-        f"- transferred, replanning vs no replanning: "
-        f"{z('ball_catching/transfer-r2', 'ball_catching/transfer-no-replanning')}",
-        f"- pretraining, replanning vs no replanning: "
-        f"{z('ball_catching/pretrain-r2', 'ball_catching/pretrain-no-replanning')}",
+        "This project's own comparisons (not claims of the thesis; the thesis runs neither a policy learned from "
+        "scratch nor one without replanning), on the mean policies' catch rates, by the same rule:",
+        "",
+        "- transferred above learned from scratch in deployment: "
+        f"{gt('ball_catching/transfer-r2', 'ball_catching/scratch-r2')}",
+        f"- transferred, replanning above no replanning: "
+        f"{gt('ball_catching/transfer-r2', 'ball_catching/transfer-no-replanning')}",
+        f"- pretraining, replanning above no replanning: "
+        f"{gt('ball_catching/pretrain-r2', 'ball_catching/pretrain-no-replanning')}",
         "",
         "## Learning curves (cf. Fig. 8)",
         "",
@@ -329,10 +389,12 @@ def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str
         f"its mean (the thesis: about 10 % on its real robot). Measured: its setpoints run into the ±10° box in "
         f"{best['limit_rate']['mean']:.0%} of the episodes, and its mean closest ball-opening distance, "
         f"{100 * best['min_distance']['mean']:.1f} cm, is of the order of the opening's radius "
-        f"({100 * half:.0f} cm). The likely limits, not separated by an experiment here: the box (the catch points "
-        "spread over a disc of 0.5 m diameter, and the policy pushes against the box for most balls), the "
-        "linear map from three filtered positions to seven joint goals, which has to serve the whole disc, and, "
-        "in the deployment domain, the estimate's lag, the doubled camera noise, the softer servos and a budget "
-        "of 41 iterations of 40 throws for 84 parameters.",
+        f"({100 * half:.0f} cm). "
+        + hypothesis(
+            "the limits are the box (the catch points spread over a disc of 0.5 m diameter, and the policy pushes "
+            "against the box for most balls), the linear map from three filtered positions to seven joint goals, "
+            "which has to serve the whole disc, and, in the deployment domain, the estimate's lag, the doubled "
+            "camera noise, the softer servos and a budget of 41 iterations of 40 throws for 84 parameters."
+        ),
     ]
     return "\n".join(lines)

@@ -6,12 +6,12 @@ from pathlib import Path
 
 import torch
 
-from trainers.layout import checkpoint_path
+from trainers.layout import policy_path
 from trainers.summary import fmt  # noqa: F401 - the pages' number format, the results table's
 
 
 def header(title: str, commands: list[str], note: str) -> list[str]:
-    """The title and the commands that made the page (the run's, then the report's)."""
+    """The title, the commands that made the page (the run's, then the report's) and the run's note."""
     return [
         f"# {title}",
         "",
@@ -19,19 +19,31 @@ def header(title: str, commands: list[str], note: str) -> list[str]:
         "",
         *(f"    {c}" for c in commands),
         "",
-        note.strip(),
-        "",
+        *([note.strip(), ""] if note.strip() else []),
     ]
 
 
-def checkpoints_lacking(run: Path, summary: dict, names) -> list[str]:
-    """The first trials' checkpoints (the pictures' policies) of ``names`` that are missing."""
-    out = []
-    for name in names:
-        path = checkpoint_path(run, name, summary["configs"][name]["seeds"][0])
-        if not path.exists():
-            out.append(f"checkpoint {path}")
-    return out
+def first_trials(summary: dict, names) -> list[tuple[str, int]]:
+    """``(configuration, seed)`` of the first trial of each of ``names`` that the run has."""
+    return [(n, summary["configs"][n]["seeds"][0]) for n in names if n in summary["configs"]]
+
+
+def policies_lacking(run: Path, summary: dict, names) -> list[str]:
+    """The first trials' final policies (the pictures' policies) of ``names`` that are missing."""
+    return [
+        f"final policy {policy_path(run, n, seed)}"
+        for n, seed in first_trials(summary, names)
+        if not policy_path(run, n, seed).exists()
+    ]
+
+
+def policy_state(run: Path, name: str, seed: int) -> dict:
+    """The state dict of the policy that trial ``seed`` of configuration ``name`` ended with,
+    read from its saved policy file (``policy.pt``, :mod:`replan_torch.saved_policy`)."""
+    from replan_torch.saved_policy import load_policy
+
+    saved = load_policy(policy_path(run, name, seed))
+    return {"module.gain": saved.gain, "module.bias": saved.bias, "module.scale_tril": saved.scale_tril}
 
 
 def trained_policy(run: Path, s: dict, trial_seed: int, env):
@@ -39,11 +51,10 @@ def trained_policy(run: Path, s: dict, trial_seed: int, env):
     from replan_torch import ReplanningPolicy
 
     c = s["config"]
-    ckpt = torch.load(checkpoint_path(run, c["name"], trial_seed), weights_only=False)
     policy = ReplanningPolicy(
         env.context_dim, env.param_dim, c["n_plans"], c["stationary"], replan_mode=c["replan_mode"]
     )
-    policy.load_state_dict(ckpt["policy"])
+    policy.load_state_dict(policy_state(run, c["name"], trial_seed))
     return policy
 
 

@@ -5,17 +5,16 @@
     python trainers/report.py runs/gym runs/gym_pusher
 
 Each run (one ``env_id``) gives a section of the page. Besides the run's numbers (from
-``summary.json``) a section measures, when it is made: the step rate of the plain
-gymnasium env against the episodes per second of the replanning wrapper, and, for
-``Reacher-v5``, a hand-made reference policy whose goal is the exact inverse kinematics of
-the target it sees, with and without replanning (what chasing the moved target is worth
-under the env's own reward).
+``summary.json``) a section simulates, seeded, when it is made: for ``Reacher-v5`` a hand-made
+reference policy whose goal is the exact inverse kinematics of the target it sees, with and
+without replanning (what chasing the moved target is worth under the env's own reward), and for
+``Pusher-v5`` the arm held still. The wrapper's speed is a timing, not a result of the runs: it is
+``python -m benchmarks.gymnasium_speed``, not on the page (which is made again byte for byte).
 """
 
 from __future__ import annotations
 
 import math
-import time
 from pathlib import Path
 
 import gymnasium as gym
@@ -24,14 +23,12 @@ import torch
 
 from envs.gym_replanning import GymReplanningEnv
 from envs.gym_tasks import arm_task
-from replan_torch import ReplanningPolicy
-from trainers.pages.common import compare, fmt
+from trainers.pages.common import fmt
 from trainers.summary import plot_learning_curves
+from trainers.verdict import RULE, greater
 
 IK_EPISODES = 500  # episodes of the inverse-kinematics reference per row
 IK_SEED = 1_000_003
-SPEED_STEPS = 3000  # control steps of the plain env's timing
-SPEED_BATCHES = 6  # batches of 50 episodes of the wrapper's timing
 
 
 # What each built-in arm's section calls its target, its context and its distance.
@@ -73,48 +70,6 @@ def run_requirements(summary: dict) -> list[str]:
         if not all(math.isfinite(v) for v in s["trials"]["eval_return"]):
             lacking.append(f"finished trials of {name} (an evaluation is missing)")
     return lacking
-
-
-# --- speed ------------------------------------------------------------------------------
-def plain_step_rate(env_id: str, n_steps: int, n_envs: int = 50) -> dict[str, float]:
-    """Control steps per CPU second of the plain env with random actions: one ``gymnasium.make``
-    env, and a ``SyncVectorEnv`` of ``n_envs`` (steps of all sub-envs counted). CPU time of this
-    process, not wall time, so that other work on a shared machine does not enter."""
-    env = gym.make(env_id)
-    env.reset(seed=0)
-    env.action_space.seed(0)
-    t0 = time.process_time()
-    for _ in range(n_steps):
-        _, _, terminated, truncated, _ = env.step(env.action_space.sample())
-        if terminated or truncated:
-            env.reset()
-    single = n_steps / (time.process_time() - t0)
-    env.close()
-    vec = gym.vector.SyncVectorEnv([lambda: gym.make(env_id)] * n_envs)
-    vec.reset(seed=0)
-    vec.action_space.seed(0)
-    rounds = max(1, n_steps // n_envs)
-    t0 = time.process_time()
-    for _ in range(rounds):
-        vec.step(vec.action_space.sample())
-    vector = rounds * n_envs / (time.process_time() - t0)
-    vec.close()
-    return {"single": single, "vector": vector}
-
-
-def wrapper_rate(env_id: str, n_plans: int, n_batches: int, n_envs: int = 50) -> dict[str, float]:
-    """Episodes (and control steps) per CPU second of :class:`GymReplanningEnv` with a sampling policy."""
-    env = GymReplanningEnv(env_id, n_envs=n_envs, n_plans=n_plans, variant="static", seed=0)
-    policy = ReplanningPolicy(env.context_dim, env.param_dim, n_plans, init_mean=env.config.initial_params())
-    policy.generator = torch.Generator().manual_seed(0)
-    env.rollout(n_plans, policy, break_when_any_done=False)  # warm up
-    t0 = time.process_time()
-    for _ in range(n_batches):
-        env.rollout(n_plans, policy, break_when_any_done=False)
-    cpu = time.process_time() - t0
-    env.close()
-    episodes = n_batches * n_envs / cpu
-    return {"episodes": episodes, "steps": episodes * env.n_steps}
 
 
 # --- the inverse kinematics reference (Reacher) ---------------------------------------------
@@ -217,14 +172,11 @@ def still_arm_section(cfgs: dict, env_id: str, n_eval: int) -> list[str]:
             f"{fmt(best['eval']['final_distance'], 4)} ({_label(best)}) |"
         )
         d = best["eval"]["final_distance"]
-        start = {"mean": r["final_distance"], "stderr": r["distance_stderr"]}
-        text, z = compare(d, start, 3)
-        pushed = (
-            "nearer the goal than" if z < -2 else "farther from the goal than" if z > 2 else "as far from the goal as"
-        )
+        start = {"mean": r["final_distance"], "stderr": r["distance_stderr"], "n": n_eval}
         verdicts.append(
-            f"- {variant}: the best learned policy leaves the cylinder {pushed} where it started ({text}); its "
-            f"return against the still arm's: {best['eval_return']['mean']:.2f} vs {r['return']:.2f}."
+            f"- {variant}: the best learned policy leaves the cylinder nearer the goal than where it started: "
+            f"{greater(start, d, 'start', 'learned', 3)}; its return against the still arm's: "
+            f"{best['eval_return']['mean']:.2f} vs {r['return']:.2f}."
         )
     return lines + ["", *verdicts, ""]
 
@@ -240,15 +192,12 @@ def perturbation_cost(cfgs: dict, target: str) -> str | None:
     best = max(replanning, key=lambda s: s["eval_return"]["mean"])
     cost = static["mean"] - moved["mean"]
     won = best["eval_return"]["mean"] - moved["mean"]
-    verdict = (
-        f"wins back {won:+.2f}, {100 * won / cost:.0f} % of it"
-        if won > 0 and cost > 0
-        else f"wins none of it back ({won:+.2f})"
-    )
+    share = f", {100 * won / cost:.0f} % of the cost" if cost > 0 else ""
     return (
         f"The moving {target} costs the policy without replanning {cost:.2f} of mean-policy return (static "
-        f"{static['mean']:.2f}, perturbed {moved['mean']:.2f}); the best replanning configuration ({_label(best)}) "
-        f"{verdict}."
+        f"{static['mean']:.2f}, perturbed {moved['mean']:.2f}). The best replanning configuration ({_label(best)}) "
+        f"changes the perturbed return by {won:+.2f}{share}; that it wins any back: "
+        f"{greater(best['eval_return'], moved, 'replanning', 'no replanning', 2)}."
     )
 
 
@@ -282,8 +231,7 @@ def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str
         "",
         *(f"    {c}" for c in commands),
         "",
-        note.strip(),
-        "",
+        *([note.strip(), ""] if note.strip() else []),
     ]
     for summary in summaries:
         lines += section(summary, docs)
@@ -343,13 +291,13 @@ def section(summary: dict, docs: Path) -> list[str]:
         for s in group.values():
             if s is base:
                 continue
-            text, z = compare(s["eval_return"], base["eval_return"], 2)
-            d_text, _ = compare(s["eval"]["final_distance"], base["eval"]["final_distance"], 3)
-            word = "better than" if z > 2 else "worse than" if z < -2 else "not distinguishable from"
+            ret = greater(s["eval_return"], base["eval_return"], "replanning", "no replanning", 2)
+            dist = greater(base["eval"]["final_distance"], s["eval"]["final_distance"], "no replanning", "replanning")
             verdicts.append(
-                f"- {variant}, {_label(s)}: mean-policy return {text}: {word} no replanning; final distance {d_text}."
+                f"- {variant}, {_label(s)}: a higher mean-policy return than no replanning: {ret}; a smaller final "
+                f"distance: {dist}."
             )
-    lines += ["Against no replanning (difference in standard errors of the two means):", "", *verdicts, ""]
+    lines += [f"Against no replanning ({RULE}):", "", *verdicts, ""]
     cost = perturbation_cost(cfgs, words["target"])
     if cost:
         lines += [cost, ""]
@@ -373,15 +321,16 @@ def section(summary: dict, docs: Path) -> list[str]:
                 lines.append(f"| {variant} | {k} | {r['return']:.2f} ± {r['stderr']:.2f} | {r['final_distance']:.4f} |")
         w_dist, w_ctrl = reacher_reward_weights()
         once, most = ik["perturbed", 1], ik["perturbed", max(plans)]
-        pays = "pays" if most["return"] > once["return"] else "does not pay"
+        stat = lambda r: {"mean": r["return"], "stderr": r["stderr"], "n": n}  # noqa: E731
+        pays = greater(stat(most), stat(once), f"{max(plans)} plans", "1 plan", 2)
         lines += [
             "",
             f"Reaching the moved target costs torque, and Reacher-v5's reward charges `sum(u^2)` per step at "
             f"weight {w_ctrl:g} against the fingertip's distance at weight {w_dist:g}. With exact inverse "
             f"kinematics, replanning {max(plans) - 1} times cuts the final distance on the moving target from "
             f"{once['final_distance']:.4f} m to {most['final_distance']:.4f} m and changes the return from "
-            f"{once['return']:.2f} to {most['return']:.2f}: under this reward, chasing the target at this DMP's "
-            f"speed {pays}.",
+            f"{once['return']:.2f} to {most['return']:.2f}. That chasing the target at this DMP's speed pays under "
+            f"this reward: {pays}.",
             "",
         ]
     if env_id == "Pusher-v5":
@@ -394,38 +343,6 @@ def section(summary: dict, docs: Path) -> list[str]:
         f"![learning curves]({curves_name(env_id)})",
         "",
         late_gains(cfgs),
-        "",
-    ]
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)  # as trainers/more.py trains
-    try:
-        plain = plain_step_rate(env_id, SPEED_STEPS)
-        rates = {
-            k: wrapper_rate(env_id, k, SPEED_BATCHES) for k in sorted({s["config"]["n_plans"] for s in cfgs.values()})
-        }
-    finally:
-        torch.set_num_threads(threads)
-    lines += [
-        "### Speed",
-        "",
-        "Measured when this page was made, in CPU seconds of the measuring process (the machine is shared, "
-        "so wall time would count other work); `SyncVectorEnv` of 50 sub-envs, torch on one thread as in training.",
-        "",
-        "| what | control steps / CPU s | episodes / CPU s |",
-        "|---|---|---|",
-        f"| plain `gymnasium.make({env_id!r})`, random actions, one env | {plain['single']:.0f} | "
-        f"{plain['single'] / n_steps:.0f} |",
-        f"| plain `SyncVectorEnv`, random actions | {plain['vector']:.0f} | {plain['vector'] / n_steps:.0f} |",
-    ]
-    for k, r in rates.items():
-        lines.append(
-            f"| `GymReplanningEnv`, {k} planning step{'s' if k > 1 else ''}, DMP + PD + policy | {r['steps']:.0f} | "
-            f"{r['episodes']:.0f} |"
-        )
-    lines += [
-        "",
-        f"The wrapper runs at {min(r['steps'] for r in rates.values()) / plain['vector']:.2f}x to "
-        f"{max(r['steps'] for r in rates.values()) / plain['vector']:.2f}x the plain vector env's step rate.",
         "",
     ]
     return lines

@@ -10,29 +10,137 @@ from the checkpoint of a first trial.
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
-
-import torch
 
 from envs.hole_reaching.plots import plot_episode
 from replan_torch import ReplanningPolicy
 from trainers.build import make_env
 from trainers.configs import TrialConfig
-from trainers.layout import checkpoint_path
-from trainers.pages.common import checkpoints_lacking, compare
+from trainers.pages.common import first_trials, fmt, header, policies_lacking, policy_state
 from trainers.summary import plot_learning_curves
+from trainers.verdict import Claim, Verdict, all_of, claims_section, greater, not_greater, untested
 
 # Thesis Table 1 (perturbed hole reaching, final rewards on the thesis's own reward scale),
 # quoted for comparison of the ordering, not of the values.
 THESIS_TABLE1 = {"stationary": (-70.0, -64.3, -82.8), "nonstationary": (-44.4, -12.2, -50.0), "none": -111.4}
+EPISODE = "perturbed/nonstationary-r4"  # the trial whose learned episode the page shows
+CURVES: tuple[str, ...] = ()  # the page plots the mean return only
+
+# The thesis's claims (§5.1, §5.2), in its words, and how the page tests each. "r<k>": k
+# replanning steps; the comparisons are of the final return, the thesis's measure.
+NO_REPLANNING = Claim(
+    "Unable to adapt to a change in the hole position, it fails to reach adequate performance.",
+    "§5.1, Fig. 3, on no replanning",
+    "every replanning policy ends above no replanning.",
+)
+STATIONARY_R4 = Claim(
+    "The red graph shows that replanning with a stationary policy that has an equal number of parameters (12) "
+    "as the non-replanning policy improves the performance radically. It has 4 replanning steps.",
+    "§5.1, Fig. 3",
+    "stationary r4 ends above no replanning.",
+)
+NONSTATIONARY_BEST = Claim(
+    "The best performance was reached with a non-stationary replanning policy (blue).",
+    "§5.1, Fig. 3",
+    "the best non-stationary policy ends above every stationary one and no replanning.",
+)
+TABLE1_NONSTATIONARY = Claim(
+    "As listed in Table 1, more replanning steps are not better by default.",
+    "§5.1, Table 1, its non-stationary row: -44.4, -12.2, -50.0 for 1, 4, 9 replanning steps",
+    "non-stationary r4 ends above r1 and above r9.",
+)
+TABLE1_STATIONARY = Claim(
+    "As listed in Table 1, more replanning steps are not better by default.",
+    "§5.1, Table 1, its stationary row: -70.0, -64.3, -82.8 for 1, 4, 9 replanning steps",
+    "stationary r4 ends above r1, and r1 above r9 (r9 worst).",
+)
+PARTIAL_STATIONARY = Claim(
+    "The performance of a replanning policy with a stationary policy is displayed in red. Compared to the "
+    "non-replanning policy, the performance cannot be improved.",
+    "§5.2, Fig. 4",
+    "no stationary policy ends above no replanning (a claim of no gain: a difference test can refute it, "
+    "not prove it).",
+)
+PARTIAL_BEST = Claim(
+    "As before, the best performance was achieved with a non-stationary replanning policy (blue).",
+    "§5.2, Fig. 4",
+    "the best non-stationary policy ends above every stationary one and no replanning.",
+)
 
 
 def _fmt(s: dict) -> str:
-    return f"{s['mean']:.2f} ± {s['stderr']:.2f}"
+    return fmt(s, 2)
 
 
-def variant_tables(summary: dict, variant: str) -> str:
+def _names(cfgs: dict, kind: str, replans: list[int]) -> list[str]:
+    return [f"{kind}-r{r}" for r in replans]
+
+
+def thesis_claims(variant: str, cfgs: dict, replans: list[int]) -> list[tuple[Claim, Verdict]]:
+    """The thesis's claims for ``variant`` and their verdicts on the final returns."""
+    final = {k: s["final_return"] for k, s in cfgs.items()}
+    ns, st = _names(cfgs, "nonstationary", replans), _names(cfgs, "stationary", replans)
+    top = max(ns, key=lambda k: final[k]["mean"])
+
+    def gt(a: str, b: str) -> Verdict:
+        return greater(final[a], final[b], a, b, 2)
+
+    def missing(*names: str) -> Verdict | None:
+        lacking = [n for n in names if n not in final]
+        return untested(f"{', '.join(lacking)} not run") if lacking else None
+
+    def no_gain(a: str) -> Verdict:
+        return not_greater(final[a], final["no-replanning"], a, "no-replanning", 2)
+
+    beats_all = all_of(gt(top, k) for k in [*st, "no-replanning"])
+    if variant == "perturbed":
+        return [
+            (NO_REPLANNING, all_of(gt(k, "no-replanning") for k in [*st, *ns])),
+            (STATIONARY_R4, missing("stationary-r4") or gt("stationary-r4", "no-replanning")),
+            (NONSTATIONARY_BEST, beats_all),
+            (
+                TABLE1_NONSTATIONARY,
+                missing("nonstationary-r1", "nonstationary-r4", "nonstationary-r9")
+                or all_of([gt("nonstationary-r4", "nonstationary-r1"), gt("nonstationary-r4", "nonstationary-r9")]),
+            ),
+            (
+                TABLE1_STATIONARY,
+                missing("stationary-r1", "stationary-r4", "stationary-r9")
+                or all_of([gt("stationary-r4", "stationary-r1"), gt("stationary-r1", "stationary-r9")]),
+            ),
+        ]
+    if variant == "partial":
+        return [
+            (
+                PARTIAL_STATIONARY,
+                all_of(not_greater(final[k], final["no-replanning"], k, "no-replanning", 2) for k in st),
+            ),
+            (PARTIAL_BEST, beats_all),
+        ]
+    return []
+
+
+def own_comparisons(cfgs: dict, replans: list[int]) -> list[str]:
+    """The project's own comparisons, on the mean policies' returns (the same 1000 evaluation
+    episodes for every trial), each with its verdict by the page's rule."""
+    ev = {k: s["eval_return"] for k, s in cfgs.items()}
+
+    def gt(a: str, b: str) -> str:
+        return f"{a} above {b}: {greater(ev[a], ev[b], a, b, 2)}"
+
+    out = []
+    for r in replans:
+        out.append(gt(f"nonstationary-r{r}", f"stationary-r{r}"))
+        out.append(gt(f"stationary-r{r}", "no-replanning"))
+    ranked = sorted(replans, key=lambda r: -ev[f"nonstationary-r{r}"]["mean"])
+    top = f"nonstationary-r{ranked[0]}"
+    if len(ranked) > 1:
+        out.append(f"{top}, the best mean policy, " + gt(top, f"nonstationary-r{ranked[1]}").split(" ", 1)[1])
+    out.append(gt("oracle", top))
+    return out
+
+
+def variant_tables(summary: dict, variant: str) -> list[str]:
     cfgs = {name.split("/", 1)[1]: s for name, s in summary["configs"].items() if s["config"]["variant"] == variant}
     replans = sorted({s["config"]["n_plans"] - 1 for k, s in cfgs.items() if k.startswith("stationary")})
     none, oracle = cfgs["no-replanning"], cfgs["oracle"]
@@ -72,89 +180,23 @@ def variant_tables(summary: dict, variant: str) -> str:
             f"| {name} | {s['config']['n_plans']} | {_fmt(s['eval_return'])} | {gap(s):.0f} % | "
             f"{s['trial_wall_seconds']['mean']:.0f} |"
         )
-    lines += ["", "What came out (differences of mean-policy returns in units of their standard error):", ""]
-    lines += [f"- {claim}" for claim in orderings(cfgs, replans)]
-    lines += ["", "The thesis's claims for this variant, checked (2 s.e.):", ""]
-    lines += [f"- {claim}" for claim in thesis_claims(variant, cfgs, replans)]
-    return "\n".join(lines)
-
-
-def _z(cfgs: dict, a: str, b: str) -> float | None:
-    """Difference of mean-policy returns ``a - b`` in standard errors (None for one trial)."""
-    _, z = compare(cfgs[a]["eval_return"], cfgs[b]["eval_return"])
-    return None if math.isnan(z) else z
-
-
-def _better(cfgs: dict, a: str, b: str) -> bool:
-    z = _z(cfgs, a, b)
-    return z is not None and z > 2
-
-
-def thesis_claims(variant: str, cfgs: dict, replans: list[int]) -> list[str]:
-    def verdict(ok: bool) -> str:
-        return "holds here" if ok else "does not hold here"
-
-    if cfgs["no-replanning"]["eval_return"]["n"] < 2:
-        return ["not judged: a run of one trial has no standard errors"]
-    ns = [f"nonstationary-r{r}" for r in replans]
-    st = [f"stationary-r{r}" for r in replans]
-    best = max(ns, key=lambda k: cfgs[k]["eval_return"]["mean"])
-    if variant == "perturbed":
-        order = all(_better(cfgs, n, s) and _better(cfgs, s, "no-replanning") for n, s in zip(ns, st, strict=True))
-        return [
-            f"non-stationary > stationary > no replanning at every number of replanning steps: {verdict(order)}",
-            f"4 replanning steps are best for the non-stationary policy: {verdict(best == 'nonstationary-r4')} "
-            f"(best: {best})"
-            if len(replans) > 1
-            else f"4 replanning steps are best for the non-stationary policy: not tested here (only {replans[0]} "
-            "replanning steps were run)",
-        ]
-    if variant == "partial":
-        no_gain = not any(_better(cfgs, s, "no-replanning") for s in st)
-        ns_best = all(_better(cfgs, best, k) or k == best for k in st + ["no-replanning"])
-        return [
-            f"stationary replanning is no better than no replanning: {verdict(no_gain)}",
-            f"non-stationary replanning is best: {verdict(ns_best)}",
-        ]
-    return []
-
-
-def orderings(cfgs: dict, replans: list[int]) -> list[str]:
-    """Pairwise comparisons of the configurations, in standard errors."""
-
-    def cmp(a: str, b: str) -> str:
-        z = _z(cfgs, a, b)
-        if z is None:  # a single trial: no standard error to judge by
-            x, y = cfgs[a]["eval_return"], cfgs[b]["eval_return"]
-            return f"{a}: {x['mean']:.2f}, {b}: {y['mean']:.2f} (one trial)"
-        word = "better than" if z > 2 else ("worse than" if z < -2 else "not distinguishable from")
-        return f"{a} is {word} {b} ({z:+.1f} s.e.)"
-
-    out = []
-    for r in replans:
-        out.append(cmp(f"nonstationary-r{r}", f"stationary-r{r}"))
-        out.append(cmp(f"stationary-r{r}", "no-replanning"))
-    ranked = sorted(replans, key=lambda r: -cfgs[f"nonstationary-r{r}"]["eval_return"]["mean"])
-    best = ranked[0]
-    if len(ranked) > 1:
-        out.append(
-            f"the best non-stationary policy has {best} replanning steps; "
-            + cmp(f"nonstationary-r{best}", f"nonstationary-r{ranked[1]}")
-        )
-    out.append(cmp("oracle", f"nonstationary-r{best}"))
-    return out
+    lines += ["", *claims_section(thesis_claims(variant, cfgs, replans), "final returns over trials", "###")]
+    lines += [
+        "This project's own comparisons (not claims of the thesis), on the mean policies' returns, by the same rule:",
+        "",
+    ]
+    lines += [f"- {c}" for c in own_comparisons(cfgs, replans)]
+    return lines
 
 
 def episode_picture(run: Path, summary: dict, path: Path) -> str | None:
-    name = "perturbed/nonstationary-r4"
-    if name not in summary["configs"]:
+    if EPISODE not in summary["configs"]:
         return None
-    s = summary["configs"][name]
+    s = summary["configs"][EPISODE]
     cfg = TrialConfig(**{**s["config"], "seed": s["seeds"][0]})
-    ckpt = torch.load(checkpoint_path(run, name, cfg.seed), weights_only=False)
     env = make_env(cfg, 200, seed=7)
     policy = ReplanningPolicy(env.context_dim, env.param_dim, cfg.n_plans, cfg.stationary, replan_mode=cfg.replan_mode)
-    policy.load_state_dict(ckpt["policy"])
+    policy.load_state_dict(policy_state(run, EPISODE, cfg.seed))
     env.reset()
     # Show an episode whose hole moves far and early enough for a replan to react.
     score = env.hole_shift.abs() * (env.move_step < 100)
@@ -182,10 +224,12 @@ def requirements(runs: list[Path], summaries: list[dict]) -> list[str]:
         ns = {k.split("-r", 1)[1] for k in names if k.startswith("nonstationary-r")}
         if not st or st != ns:
             lacking.append(f"stationary and non-stationary configurations of {variant} with the same replanning steps")
-    name = "perturbed/nonstationary-r4"
-    if name in summary["configs"]:
-        lacking += checkpoints_lacking(run, summary, [name])
-    return lacking
+    return lacking + policies_lacking(run, summary, [EPISODE])
+
+
+def pictured(summary: dict) -> list[tuple[str, int]]:
+    """The trials whose final policies the page's pictures show."""
+    return first_trials(summary, [EPISODE])
 
 
 def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str, docs: Path) -> str:
@@ -197,13 +241,7 @@ def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str
     n_trials = next(iter(summary["configs"].values()))["final_return"]["n"]
     hours = full_hours(summary)
     page = [
-        "# Hole reaching results (thesis §5.1, §5.2)",
-        "",
-        "Generated by `trainers/report.py` from the run",
-        "",
-        *(f"    {c}" for c in commands),
-        "",
-        *([note.strip(), ""] if note.strip() else []),
+        *header("Hole reaching results (thesis §5.1, §5.2)", commands, note),
         f"Protocol of this run: {len(summary['configs'])} configurations x {n_trials} trials x "
         f"{any_cfg['n_iterations']} iterations x {any_cfg['n_samples']} new episodes per "
         f"iteration, the last {any_cfg['buffer_size']} kept; epsilon {any_cfg['epsilon']}, gamma {any_cfg['gamma']}, "
@@ -219,7 +257,7 @@ def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str
         "",
     ]
     for variant in variants:
-        page += [f"## {variant}", "", variant_tables(summary, variant), ""]
+        page += [f"## {variant}", "", *variant_tables(summary, variant), ""]
     page += ["## Learning curves", "", "Mean ± std over trials of each iteration's mean sampled return.", ""]
     page += ["![learning curves](hole_reaching_curves.png)", ""]
     if picture:

@@ -16,7 +16,8 @@ from pathlib import Path
 import torch
 
 from trainers.experiments import experiments
-from trainers.pages.common import compare, fmt, header, plot_band, save_figure
+from trainers.pages.common import fmt, header, plot_band, save_figure
+from trainers.verdict import RULE, greater, hypothesis, interval_target
 
 PREFIX = "neural_context/"
 # The hole reaching section's configurations (``neural_context/hole-<label>``), by label.
@@ -54,6 +55,10 @@ def _tasks(summary: dict) -> dict[str, dict]:
         task, _, label = name[len(PREFIX) :].partition("-")
         out.setdefault(task, {})[label] = s
     return out
+
+
+CURVES = ("return_rate", "encoder_accepted", "encoder_kl")  # per-iteration curves the page reads
+FILES = ("predictor-*.pt",)  # the run's trained ball predictor, which the table tennis section evaluates
 
 
 def requirements(runs: list[Path], summaries: list[dict]) -> list[str]:
@@ -199,7 +204,7 @@ def hole_section(cfgs: dict) -> list[str]:
         )
     point, blo, bhi = target_ratio(cfgs)
     fpoint, fblo, fbhi = target_ratio(cfgs, "final_return")
-    verdict = "met" if point >= TARGET else f"missed by {100 * (TARGET - point):.0f} percentage points"
+    verdict = interval_target(point, blo, bhi, TARGET, "share of the gap")
     lines += [
         "",
         "### The target",
@@ -208,45 +213,40 @@ def hole_section(cfgs: dict) -> list[str]:
         "replanning and the oracle*, i.e. `(learned - none) / (hand-made - none) >= 0.9`:",
         "",
         f"- mean-policy returns: **{point:.0%}** (95 % bootstrap interval over trials {blo:.0%} to {bhi:.0%}): "
-        f"**{verdict}**.",
+        f"**{verdict.word}** (met where the whole interval is at or above {TARGET:.0%}).",
         f"- final returns of the samples: {fpoint:.0%} ({fblo:.0%} to {fbhi:.0%}).",
         "",
     ]
     upoint, ublo, ubhi = target_ratio(cfgs, which="learned-unfitted")
     fourier_share = target_ratio(cfgs, which="fourier")[0]
-    _, z_fit = compare(cfgs["learned"]["eval_return"], cfgs["learned-unfitted"]["eval_return"], 2)
-    effect = (
-        "is not distinguishable from zero in this run (|difference| < 2 standard errors)"
-        if abs(z_fit) < 2
-        else f"is {'positive' if z_fit > 0 else 'negative'} ({z_fit:+.1f} standard errors)"
-    )
+    fitting = greater(cfgs["learned"]["eval_return"], cfgs["learned-unfitted"]["eval_return"], "fitted", "unfitted", 2)
+    unfitted = interval_target(upoint, ublo, ubhi, TARGET, "the unfitted encoder's share")
     control = (
-        f"the same encoder left at its random initialisation closes {upoint:.0%} of the hand-made gap "
-        f"({ublo:.0%} to {ubhi:.0%}), and the effect of the fitting between MORE updates {effect}."
+        f"The same encoder left at its random initialisation closes {upoint:.0%} of the hand-made gap "
+        f"({ublo:.0%} to {ubhi:.0%}; the target for it alone: {unfitted.word}), and that the fitting between MORE "
+        f"updates adds to it: {fitting}."
     )
-    if upoint >= TARGET and z_fit < 2:
-        control = (
-            f"What meets it is the encoder's architecture, not its fitting: {control} A spatial softmax over a "
-            "scan in which the hole is the one deep region gives a keypoint that moves with the hole's position "
-            "already at its random initialisation, and MORE learns on those features as on hand-made ones."
+    if unfitted.passed and not fitting.passed:
+        control += " " + hypothesis(
+            "a spatial softmax over a scan in which the hole is the one deep region gives a keypoint that moves "
+            "with the hole's position already at its random initialisation, and MORE learns on those features as "
+            "on hand-made ones."
         )
-    else:
-        control = control[0].upper() + control[1:]
     lines += [
         f"{control} Random Fourier features of the same scan close {fourier_share:.0%} of the hand-made gap.",
         "",
-        "Differences of mean-policy returns (in units of their standard error):",
+        f"Comparisons of mean-policy returns ({RULE}):",
         "",
     ]
     pairs = [
-        ("learned", "rbf", "learned vs hand-made"),
-        ("learned", "learned-unfitted", "learned vs the same encoder unfitted (what the fitting adds)"),
-        ("learned", "fourier", "learned vs random Fourier features"),
-        ("fourier", "no-replanning", "random Fourier vs no replanning"),
-        ("rbf", "oracle", "hand-made vs oracle"),
+        ("learned", "rbf", "learned above hand-made"),
+        ("learned", "learned-unfitted", "learned above the same encoder unfitted (what the fitting adds)"),
+        ("learned", "fourier", "learned above random Fourier features"),
+        ("fourier", "no-replanning", "random Fourier above no replanning"),
+        ("oracle", "rbf", "the oracle above hand-made"),
     ]
     for a, b, text in pairs:
-        lines.append(f"- {text}: {compare(cfgs[a]['eval_return'], cfgs[b]['eval_return'], 2)[0]}")
+        lines.append(f"- {text}: {greater(cfgs[a]['eval_return'], cfgs[b]['eval_return'], a, b, 2)}")
     f = _fits(cfgs["learned"])
     lines += [
         "",

@@ -12,11 +12,11 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from trainers.pages.common import compare, fmt, plot_band, save_figure
+from trainers.pages.common import fmt, plot_band, save_figure
+from trainers.verdict import MISSES, PREMISE, RULE, UNCLEAR, Verdict, greater, premise_fails
 
 PREFIX = "neural_context/tt-"
 CONTEXTS = {"ekf": "EKF estimate (p, v)", "predictor": "learned predictor", "last": "raw last measurement"}
-TARGET_Z = 2.0  # "within 2 s.e."
 
 
 def configs(summary: dict) -> dict:
@@ -75,18 +75,6 @@ def predictor_config(summary: dict):
     return TrialConfig(**configs(summary)[PREFIX + "predictor-stationary-r2"]["config"])
 
 
-def retrain_time(cfg) -> tuple[float, float]:
-    """Seconds to train the run's predictor again with its settings here, and the 1-minute load
-    average before (the machine may be shared: the run's own time came under its load)."""
-    import os
-
-    from trainers.features import train_ball_predictor
-
-    load = os.getloadavg()[0]
-    _, info = train_ball_predictor(cfg)
-    return info["wall_s"], load
-
-
 def section(run: Path, summary: dict, docs: Path) -> list[str]:
     """The section's markdown lines; writes ``neural_context_tt_curves.png`` into ``docs``."""
     cs = configs(summary)
@@ -137,18 +125,21 @@ def section(run: Path, summary: dict, docs: Path) -> list[str]:
         return s["eval"]["return_rate"]
 
     target, ref = get("predictor-stationary-r2"), get("ekf-nonstationary-r2")
-    text, z = compare(rate(target), rate(ref))
-    behind = rate(ref)["mean"] - rate(target)["mean"]
-    verdict = (
-        "**met**"
-        if behind <= 0 or z >= -TARGET_Z
-        else f"**missed**: {behind:.3f} below, {-z:.1f} s.e. where 2 were allowed"
-    )
+    s_ekf, ns_ekf = get("ekf-stationary-r2"), get("ekf-nonstationary-r2")
+    premise = greater(rate(ns_ekf), rate(s_ekf), "non-stationary", "stationary") if s_ekf and ns_ekf else None
+    behind = greater(rate(ref), rate(target), "EKF non-stationary", "predictor stationary")
+    if premise is not None and not premise.passed:
+        verdict = premise_fails(f"on the EKF context the non-stationary policy returns more balls: {premise}")
+    elif behind.passed:
+        verdict = Verdict(MISSES, behind.test)
+    else:
+        verdict = Verdict(UNCLEAR, behind.test + "; no loss shown")
     lines += [
-        "The target and the thesis's claim, checked (mean-policy return rates; 2 s.e.):",
+        f"The target and the comparisons (mean-policy return rates; {RULE}):",
         "",
-        f"- the stationary policy on the learned predictor within 2 s.e. of the non-stationary policy on the EKF "
-        f"context: {verdict} ({text}).",
+        "- the target, the stationary policy on the learned predictor as good as the non-stationary policy on the "
+        "EKF context (its premise: the stationary policy fails on the EKF context, whose meaning changes along the "
+        f"movement, thesis §3.1): **{verdict.word}** ({verdict.test}).",
     ]
     pairs = [
         ("ekf-stationary-r2", "ekf-nonstationary-r2", "on the EKF context, stationary against non-stationary"),
@@ -168,31 +159,21 @@ def section(run: Path, summary: dict, docs: Path) -> list[str]:
     ]
     for a, b, what in pairs:
         if get(a) and get(b):
-            t, zz = compare(rate(get(a)), rate(get(b)))
-            word = "better" if zz > TARGET_Z else ("worse" if zz < -TARGET_Z else "no difference measurable here")
-            lines.append(f"- {what}: {word} ({t}).")
+            lines.append(f"- {what}, the first above the second: {greater(rate(get(a)), rate(get(b)), a, b)}.")
     lines.append("")
-    s_ekf, ns_ekf = get("ekf-stationary-r2"), get("ekf-nonstationary-r2")
-    if s_ekf and ns_ekf:
-        premise, z_premise = compare(rate(s_ekf), rate(ns_ekf))
+    if verdict.word == PREMISE:
 
         def rise(s):  # how much the sampled return still rose over the last 10 iterations
             c = s["curve_mean"]
             return sum(c[-5:]) / 5 - sum(c[-10:-5]) / 5
 
-        if z_premise > -TARGET_Z:
-            lines += [
-                "What this does and does not show. The target's premise, thesis §3.1's stationary policy failing "
-                "on a context whose meaning changes along the movement, does not hold in this run: on the EKF "
-                f"context the stationary policy is not worse than the non-stationary one ({premise}). "
-                f"With {any_cfg['n_iterations']} iterations the non-stationary policy, three times the parameters, "
-                "is still learning: its sampled mean return rose by "
-                f"{rise(ns_ekf):+.3f} from the 5 iterations before the last 5 to the last 5 (stationary: "
-                f"{rise(s_ekf):+.3f}). So the target is met, but against a non-stationary reference that the budget "
-                "holds back; the predictor's own effect is the stationary pair, predictor against EKF context, "
-                "above.",
-                "",
-            ]
+        lines += [
+            f"With {any_cfg['n_iterations']} iterations the non-stationary policy, three times the parameters, "
+            f"was still learning: its sampled mean return rose by {rise(ns_ekf):+.3f} from the 5 iterations before "
+            f"the last 5 to the last 5 (stationary: {rise(s_ekf):+.3f}). The predictor's own effect is the "
+            "stationary pair, predictor against EKF context, above.",
+            "",
+        ]
     from envs.table_tennis.predictor import errors_by_planning_step
     from trainers.features import load_predictor, predictor_path
 
@@ -200,13 +181,11 @@ def section(run: Path, summary: dict, docs: Path) -> list[str]:
     net, info = load_predictor(pcfg, run)
     info = info | {"file": predictor_path(pcfg, run).name}
     rows = errors_by_planning_step(net)
-    t_run, (t_page, load) = info["wall_s"], retrain_time(pcfg)
+    t_run = info["wall_s"]
     lines += [
         f"The predictor (`{info['file']}`): {info['n_train']} windows of simulated flights, a fifth of the flights "
-        f"held out. Training it took {t_run:.0f} s in the run (the machine then shared by several jobs) and "
-        f"{t_page:.0f} s when this page was written (the same settings trained again, load average {load:.1f} on "
-        f"the 2 cores); target under 5 minutes: {'met' if min(t_run, t_page) < 300 else 'missed'}"
-        f"{'' if max(t_run, t_page) < 300 else ' on the quieter machine, missed under the load of the run'}. "
+        f"held out. Training it took {t_run:.0f} s of wall time in the run (target under 5 minutes: "
+        f"{'met' if t_run < 300 else 'missed'}; a single timing on a shared machine, so no interval). "
         "Its RMS error at the policy's three planning steps on 400 new "
         "flights, against the hand-made predictor, the EKF's estimate carried to the plane by the filter's own ball "
         "model (`envs.table_tennis.predictor.extrapolate`):",

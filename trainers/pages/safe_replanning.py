@@ -16,7 +16,32 @@ from pathlib import Path
 import torch
 
 from trainers.experiments import experiments
-from trainers.pages.common import checkpoints_lacking, compare, fmt, header, plot_band, save_figure, trial_policy
+from trainers.pages.common import first_trials, fmt, header, plot_band, policies_lacking, save_figure, trial_policy
+from trainers.verdict import (
+    FAILS,
+    MET,
+    MISSES,
+    UNCLEAR,
+    Claim,
+    Verdict,
+    claims_section,
+    greater,
+    hypothesis,
+)
+
+# The thesis's claims (§6, future work) that the catching bounds test.
+SPIKES = Claim(
+    "But whenever the trajectory is cut off by the limit, the desired joint velocity for the PD-controller becomes "
+    "zero, frequently resulting in considerable torque spikes.",
+    "§6",
+    "the box's largest torque change per control step is above the unbounded DMP's.",
+)
+CLAMPING = Claim(
+    "Such behavior can be prevented by clamping the goal position. However, this implies greatly reducing the "
+    "influence of a replanning policy on the earlier parts of the trajectory.",
+    "§6",
+    "the box catches more than the clamped goal (what the policy loses of its influence, measured as catches).",
+)
 
 
 def _bounds(task: str) -> dict[str, str]:
@@ -41,13 +66,20 @@ LABELS = {
 COLOURS = {"box": "tab:red", "brake": "tab:purple", "goal": "tab:orange", "safe": "tab:green", "none": "0.3"}
 PLOT_THROWS = 3
 
+CURVES = ("catch_rate",)  # per-iteration curves the page reads beside the mean return
+
 
 def requirements(runs: list[Path], summaries: list[dict]) -> list[str]:
-    """The experiment's configurations and their first trials' checkpoints (the trajectory plots)."""
+    """The experiment's configurations and their first trials' final policies (the trajectory plots)."""
     (run,), (summary,) = runs, summaries
     names = [*CATCH.values(), *REACH.values()]
     lacking = [f"configuration {n}" for n in names if n not in summary["configs"]]
-    return lacking or checkpoints_lacking(run, summary, names)
+    return lacking or policies_lacking(run, summary, names)
+
+
+def pictured(summary: dict) -> list[tuple[str, int]]:
+    """The trials whose final policies the trajectory plots show: the first of each bound."""
+    return first_trials(summary, [*CATCH.values(), *REACH.values()])
 
 
 def plot_curves(cfgs: dict, path: Path) -> None:
@@ -200,38 +232,36 @@ def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str
             f"{e['jerk_rms']['stderr']:.0f} | {math.degrees(e['max_excursion']['mean']):.1f} |"
         )
     safe, box = cfgs["safe"]["eval"], cfgs["box"]["eval"]
-    text, z = compare(safe["catch_rate"], box["catch_rate"])
+    brake, goal, none = cfgs["brake"]["eval"], cfgs["goal"]["eval"], cfgs["none"]["eval"]
+    worse = greater(box["catch_rate"], safe["catch_rate"], "box", "safe DMP")
+    as_well = Verdict(MISSES, worse.test) if worse.passed else Verdict(UNCLEAR, worse.test + "; no loss shown")
+    five = {k: 5 * safe["torque_jump"][k] for k in ("mean", "stderr")} | {"n": safe["torque_jump"]["n"]}
+    cut = greater(box["torque_jump"], five, "box", "5 x safe DMP")
+    cut = Verdict(MET if cut.passed else MISSES if cut.word == FAILS else cut.word, cut.test)
     ratio = box["torque_jump"]["mean"] / safe["torque_jump"]["mean"]
     worst = box["torque_jump_max"]["mean"] / safe["torque_jump_max"]["mean"]
-    held = "holds" if abs(z) <= 2 else "does not hold"
-    cut = "met" if ratio >= 5 else f"missed (by a factor {5 / ratio:.1f})"
-    brake = cfgs["brake"]["eval"]
-    bt, bz = compare(safe["torque_jump"], brake["torque_jump"])
-    goal, none = cfgs["goal"]["eval"], cfgs["none"]["eval"]
-    gt, gz = compare(goal["catch_rate"], box["catch_rate"])
-    spikes = box["torque_jump"]["mean"] / none["torque_jump"]["mean"]
+    checked = [
+        (SPIKES, greater(box["torque_jump"], none["torque_jump"], "box", "unbounded")),
+        (CLAMPING, greater(box["catch_rate"], goal["catch_rate"], "box", "clamped goal")),
+    ]
     lines += [
         "",
-        "Verdicts:",
+        *claims_section(checked, "the mean policies' evaluation numbers over trials (torque jump, catch rate)"),
+        "This project's targets for the safe DMP, by the same rule:",
         "",
-        f"- Target 1, the safe DMP catches as well as the joint box (within 2 s.e.): catch rate {text}; it {held}.",
-        f"- Target 2, its largest torque jump at least 5x smaller than the box's: {ratio:.1f}x smaller per "
-        f"episode ({box['torque_jump']['mean']:.3f} vs {safe['torque_jump']['mean']:.3f}), {worst:.1f}x in the "
-        f"worst episode; the target is {cut}.",
-        f"- What the braking rate limit alone does (same box, no safe DMP): torque jump safe DMP vs braking box {bt}.",
-        f"- Thesis §6, the box's cut makes torque spikes: its torque jump is {spikes:.1f}x the unbounded DMP's "
-        f"({box['torque_jump']['mean']:.3f} vs {none['torque_jump']['mean']:.3f}).",
-        f"- Thesis §6, clamping the goal reduces the replanning policy's influence: catch rate clamped goal vs "
-        f"box {gt} ({'lower' if gz < -2 else 'not clearly lower'}); its torque jumps are the smallest "
-        f"({goal['torque_jump']['mean']:.3f}).",
-        f"- Where the safe DMP's jumps come from: its command stays inside the box (limit "
-        f"{safe['limit_rate']['mean']:.2f}), yet the simulated joints reach the box in "
-        f"{safe['box_reached']['mean']:.0%} of the episodes (likely the servo's lag behind a command that "
-        "creeps up to the edge, so that the joint stops engage; not separated by an experiment here), against "
-        "the unbounded DMP's "
-        f"{none['torque_jump']['mean']:.3f} without stops; the unbounded DMP catches as often "
-        f"({compare(none['catch_rate'], box['catch_rate'])[0]} against the box) with joints "
-        f"{math.degrees(none['max_excursion']['mean']):.0f}° from the start.",
+        f"- Target 1, the safe DMP catches as well as the joint box: **{as_well.word}** ({as_well.test}). A test of "
+        "a difference cannot show that there is none: the target is missed where the box is shown to catch more, "
+        "and otherwise not distinguishable.",
+        f"- Target 2, its torque jump at least 5x smaller than the box's: **{cut.word}** ({cut.test}; "
+        f"{ratio:.1f}x smaller per episode, {worst:.1f}x in the worst episode).",
+        f"- What the braking rate limit alone does (same box, no safe DMP), a smaller torque jump with the safe DMP: "
+        f"{greater(brake['torque_jump'], safe['torque_jump'], 'braking box', 'safe DMP')}.",
+        "- The unbounded DMP catches more than the box: "
+        f"{greater(none['catch_rate'], box['catch_rate'], 'unbounded', 'box')}; "
+        f"its joints go {math.degrees(none['max_excursion']['mean']):.0f}° from the start.",
+        f"- The safe DMP's command stays inside the box (limit {safe['limit_rate']['mean']:.2f}), yet the simulated "
+        f"joints reach the box in {safe['box_reached']['mean']:.0%} of the episodes. "
+        + hypothesis("the servo lags behind a command that creeps up to the edge, so that the joint stops engage."),
         "",
         f"The same throws under every bound: the first trial's mean policy of each bound on {PLOT_THROWS} throws, "
         f"joint {joint + 1} (the one the bounds move furthest): commanded (dashed) and simulated (solid) angle "
@@ -328,17 +358,16 @@ def reach_section(run: Path, summary: dict, docs: Path | None = None) -> list[st
             f"{fmt(e['accel_jump_max'], 1)} | {fmt(e['jerk_rms'], 0)} |"
         )
     safe, box = cfgs["safe"], cfgs["box"]
-    text, z = compare(safe["eval_return"], box["eval_return"], 2)
     ratio = box["eval"]["accel_jump"]["mean"] / safe["eval"]["accel_jump"]["mean"]
-    free, zf = compare(safe["eval_return"], cfgs["none"]["eval_return"], 2)
     left = cfgs["none"]["eval"]["band_reached"]["mean"]
     lines += [
         "",
-        f"- The safe DMP against the band cut: mean-policy return {text} (within 2 s.e.: "
-        f"{'yes' if abs(z) <= 2 else 'no'}); its largest acceleration jump {ratio:.1f}x smaller.",
-        f"- What staying near the first plan costs: safe DMP vs unbounded, return {free}; the unbounded "
-        f"policy leaves a {hc.band} rad band around its first plan in {left:.0%} of the episodes, so every "
-        "bound of this width takes away adaptation the task needs.",
+        "- The band cut returns more than the safe DMP: "
+        f"{greater(box['eval_return'], safe['eval_return'], 'cut', 'safe DMP', 2)}; "
+        f"the safe DMP's largest acceleration jump is {ratio:.1f}x smaller.",
+        f"- Staying near the first plan costs return (unbounded above the safe DMP): "
+        f"{greater(cfgs['none']['eval_return'], safe['eval_return'], 'unbounded', 'safe DMP', 2)}; the unbounded "
+        f"policy leaves a {hc.band} rad band around its first plan in {left:.0%} of the episodes.",
         "",
     ]
     if docs is not None:

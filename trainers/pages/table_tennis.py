@@ -4,7 +4,7 @@
     python trainers/report.py runs/table_tennis --command "python trainers/more.py --experiment table_tennis ..."
 
 Every number on the page comes from the run's ``summary.json``; the pictures come from the
-checkpoints of the first trial of each configuration, run on fixed episodes.
+final policies of the first trial of each configuration, run on fixed episodes.
 """
 
 from __future__ import annotations
@@ -13,15 +13,16 @@ from pathlib import Path
 
 from envs.table_tennis.plots import plot_paths_3d, record_episode, render_episode
 from trainers.pages.common import (
-    checkpoints_lacking,
-    compare,
+    first_trials,
     fmt,
     header,
     plot_band,
+    policies_lacking,
     save_figure,
     std_ratio_interval,
     trial_policy,
 )
+from trainers.verdict import Claim, Verdict, claims_section, greater, interval_below, untested
 
 OUTCOMES = ("hit_rate", "return_rate", "landing_error")
 
@@ -33,7 +34,15 @@ def requirements(runs: list[Path], summaries: list[dict]) -> list[str]:
     plans = [s["config"]["n_plans"] for s in summary["configs"].values()]
     lacking = [] if 1 in plans else ["a configuration without replanning (n_plans 1)"]
     lacking += [] if any(n > 1 for n in plans) else ["a configuration with replanning (n_plans > 1)"]
-    return lacking + checkpoints_lacking(run, summary, list(summary["configs"]))
+    return lacking + policies_lacking(run, summary, list(summary["configs"]))
+
+
+CURVES = ("hit_rate", "return_rate")  # plotted beside the mean return
+
+
+def pictured(summary: dict) -> list[tuple[str, int]]:
+    """The trials whose final policies the pictures show: the first of each configuration."""
+    return first_trials(summary, list(summary["configs"]))
 
 
 def plot_curves(summary: dict, path: Path) -> None:
@@ -103,6 +112,48 @@ def pictures(run: Path, summary: dict, docs: Path) -> list[str]:
     return lines
 
 
+# The thesis's claims (§5.3), in its words, and how the page tests each.
+IMPROVES = Claim(
+    "In this experiment, the average performance of the non-stationary policy significantly improves upon the "
+    "non-replanning policy.",
+    "§5.3, Fig. 6",
+    "the non-stationary policy (2 replans, the filter's trace in the context, as in the thesis) ends above no "
+    "replanning.",
+)
+LESS_VARIABLE = Claim(
+    "Moreover, the variance of the average rewards is greatly reduced.",
+    "§5.3, Fig. 6",
+    "the standard deviation over trials of the final return, replanning over no replanning, has its 95 % "
+    "bootstrap interval (trials resampled within each policy) below 1.",
+)
+WAITING = Claim(
+    "A trivial approach to solve this issue would be to wait until the state measurement is accurate enough before "
+    "determining a trajectory [23]. Unfortunately, this strategy is infeasible because of the robot's physical "
+    "limitations.",
+    "§5.3",
+    "replanning ends above one plan made late, when the estimate is better (`late-single-plan`).",
+)
+
+
+def thesis_claims(cfgs: dict, ns: dict, none: dict) -> list[tuple[Claim, Verdict]]:
+    """The thesis's claims and their verdicts on the final returns over trials."""
+    name = ns["config"]["name"].split("/", 1)[-1]
+    out = [(IMPROVES, greater(ns["final_return"], none["final_return"], name, "no-replanning"))]
+    n = min(len(ns["trials"]["final_return"]), len(none["trials"]["final_return"]))
+    if n > 2:
+        ratio, lo, hi = std_ratio_interval(ns["trials"]["final_return"], none["trials"]["final_return"])
+        out.append((LESS_VARIABLE, interval_below(ratio, lo, hi, 1.0, f"std ratio over {n} trials")))
+    else:
+        out.append((LESS_VARIABLE, untested(f"{n} trials are too few for a bootstrap interval")))
+    late = _find(cfgs, "late-single-plan")
+    out.append(
+        (WAITING, greater(ns["final_return"], late["final_return"], name, "late-single-plan"))
+        if late is not None
+        else (WAITING, untested("late-single-plan not run"))
+    )
+    return out
+
+
 def _find(cfgs: dict, suffix: str) -> dict | None:
     return next((s for name, s in cfgs.items() if name.split("/", 1)[-1] == suffix), None)
 
@@ -166,42 +217,27 @@ def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str
             f"{fmt(e['hit_rate'])} | {fmt(e['return_rate'])} | {fmt(e['landing_error'])} | {limited} | "
             f"{s['final_return']['std']:.3f} | {s['trial_wall_seconds']['mean']:.0f} |"
         )
-    text, z = compare(ns["eval_return"], none["eval_return"])
-    lines += ["", "The thesis's claims, checked (mean-policy returns; 2 s.e.):", ""]
-    lines.append(
-        f"- replanning is clearly better than no replanning: {'holds' if z > 2 else 'does not hold'} here "
-        f"({text}; return rate {ns['eval']['return_rate']['mean']:.0%} vs {none['eval']['return_rate']['mean']:.0%})."
-    )
-    plain = _find(cfgs, ns["config"]["name"].split("/", 1)[-1] + "-no-trace")
-    if plain is not None:
-        text, z = compare(plain["eval_return"], none["eval_return"])
-        lines.append(
-            f"- the same with replanning whose context lacks the trace: {'holds' if z > 2 else 'does not hold'} "
-            f"({text}; return rate {plain['eval']['return_rate']['mean']:.0%} vs "
-            f"{none['eval']['return_rate']['mean']:.0%})."
-        )
-    if "trials" in ns and n_trials > 2:
-        ratio, lo, hi = std_ratio_interval(ns["trials"]["final_return"], none["trials"]["final_return"])
-        verdict = "holds" if hi < 1 else ("does not hold" if lo > 1 else "is not supported by this run")
-        lines.append(
-            f"- with smaller variance across trials: {verdict} (std of the final return over trials, replanning "
-            f"over no replanning: {ratio:.2f}, 95 % bootstrap interval [{lo:.2f}, {hi:.2f}] from {n_trials} trials "
-            "each; the claim needs the whole interval below 1)."
-        )
-    lines += ["", "What the trace and the timing buy (ablations):", ""]
+    lines += ["", *claims_section(thesis_claims(cfgs, ns, none), "final returns over trials")]
+    lines += [
+        "This project's own comparisons (not claims of the thesis), on the mean policies' returns, by the same rule:",
+        "",
+    ]
     pairs = [
-        ("the trace, with replanning", ns, _find(cfgs, ns["config"]["name"].split("/", 1)[-1] + "-no-trace")),
-        ("the trace, without replanning", _find(cfgs, "no-replanning-trace"), none),
-        ("planning early (no replanning) over one late plan", none, _find(cfgs, "late-single-plan")),
-        ("replanning over one late plan", ns, _find(cfgs, "late-single-plan")),
+        (
+            "the trace helps the replanning policy",
+            ns,
+            _find(cfgs, ns["config"]["name"].split("/", 1)[-1] + "-no-trace"),
+        ),
+        ("the trace helps without replanning", _find(cfgs, "no-replanning-trace"), none),
+        ("planning early (no replanning) beats one late plan", none, _find(cfgs, "late-single-plan")),
     ]
     for label, a, b in pairs:
         if a is None or b is None:
             continue
-        text, z = compare(a["eval_return"], b["eval_return"])
-        word = "helps" if z > 2 else ("hurts" if z < -2 else "makes no difference measurable here")
         short_a, short_b = (c["config"]["name"].split("/", 1)[-1] for c in (a, b))
-        lines.append(f"- {label}: {word} ({short_a} vs {short_b}: {text}).")
+        lines.append(f"- {label}: {greater(a['eval_return'], b['eval_return'], short_a, short_b)}.")
+    rates = ", ".join(f"{n.split('/', 1)[-1]} {s['eval']['return_rate']['mean']:.0%}" for n, s in cfgs.items())
+    lines += ["", f"Return rates of the mean policies: {rates}."]
     lines += [
         "",
         "## Learning curves (cf. Fig. 6)",

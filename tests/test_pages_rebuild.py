@@ -1,0 +1,63 @@
+"""Every committed results page made from stored data (``results/``) is made again by the command
+it quotes, byte for byte: no page holds a number its stored runs and its generator do not give."""
+
+import re
+import shlex
+from pathlib import Path
+
+import pytest
+
+from trainers import report
+
+ROOT = Path(__file__).resolve().parents[1]
+DOCS = ROOT / "docs" / "results"
+
+
+def rebuild_commands() -> list[tuple[str, str]]:
+    """(page, command) for each committed page whose quoted report command reads ``results/``."""
+    out = []
+    for page in sorted(DOCS.glob("*.md")):
+        for line in page.read_text().splitlines():
+            command = line.strip()
+            if line.startswith("    ") and command.startswith("python trainers/report.py results/"):
+                out.append((page.name, command))
+    return out
+
+
+def test_the_hole_reaching_page_is_made_from_stored_data():
+    assert "hole_reaching.md" in {name for name, _ in rebuild_commands()}
+
+
+@pytest.mark.parametrize("name, command", rebuild_commands(), ids=[n for n, _ in rebuild_commands()])
+def test_a_page_is_made_again_from_its_stored_runs_byte_for_byte(name, command, tmp_path, monkeypatch):
+    argv = shlex.split(command)[2:]
+    assert argv[-2:] == ["--out-dir", "docs/results"], command
+    monkeypatch.chdir(ROOT)  # the stored runs are named relative to the checkout
+    report.main([*argv[:-2], "--out-dir", str(tmp_path)])
+    assert (tmp_path / name).read_text() == (DOCS / name).read_text()
+    shown = set(re.findall(r"!\[[^\]]*\]\(([^)]+)\)", (tmp_path / name).read_text()))
+    assert shown <= {p.name for p in tmp_path.glob("*.png")}
+
+
+def test_the_bbob_page_is_made_again_from_its_stored_runs(tmp_path, monkeypatch):
+    from benchmarks import bbob
+
+    page = (DOCS / "bbob.md").read_text()
+    command = next(line.strip() for line in page.splitlines() if line.startswith("    python -m benchmarks.bbob"))
+    argv = shlex.split(command)[3:]
+    assert argv[argv.index("--out") + 1] == "docs/results", command
+    (tmp_path / "docs" / "results").mkdir(parents=True)
+    (tmp_path / "docs" / "results" / "bbob_runs.json").write_bytes((DOCS / "bbob_runs.json").read_bytes())
+    monkeypatch.chdir(tmp_path)  # the page names its folder as the command did
+    bbob.main([*argv, "--report-only"])
+    assert (tmp_path / "docs" / "results" / "bbob.md").read_text() == page
+
+
+def test_the_dm_control_page_is_its_stored_data_rendered():
+    import json
+
+    pytest.importorskip("dm_control")
+    from benchmarks import chunk_actor
+
+    data = json.loads(chunk_actor.DATA.read_text())
+    assert chunk_actor.render(data) == chunk_actor.PAGE.read_text()
