@@ -44,7 +44,8 @@ def test_table_tennis_page_without_gl_keeps_the_3d_plots(tmp_path, monkeypatch, 
     monkeypatch.setenv("MUJOCO_GL", "disable")  # GL unavailable, as on a machine without EGL and OSMesa
     report.main([str(run), "--out-dir", str(docs)])
     text = (docs / "table_tennis.md").read_text()
-    assert "| table_tennis/nonstationary-r2 | 3 |" in text and "## The thesis's claims" in text and "    python x" in text
+    assert "| table_tennis/nonstationary-r2 | 3 |" in text and "    python x" in text
+    assert "## The thesis's claims" in text
     printed = capsys.readouterr().out
     assert "table tennis page: no rendered scene (" in printed and "the 3-D plots stand in" in printed
     assert (docs / "table_tennis_curves.png").stat().st_size > 10_000
