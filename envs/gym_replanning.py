@@ -26,6 +26,7 @@ defines one) and ``"env_steps"`` [1] (control steps the segment ran).
 from __future__ import annotations
 
 import math
+import numbers
 from collections.abc import Callable
 
 import gymnasium as gym
@@ -107,6 +108,10 @@ class GymReplanningEnv(EnvBase):
             raise ValueError(f"variant 'perturbed' needs a task with a moving target; {task.env_id} has none")
         check_replan_mode(replan_mode)
         n_envs, n_plans = positive_int("n_envs", n_envs), positive_int("n_plans", n_plans)
+        if seed is not None and (isinstance(seed, bool) or not isinstance(seed, numbers.Integral)):
+            raise TypeError(f"seed must be None or an integer, got {seed!r}")
+        if not (isinstance(dtype, torch.dtype) and dtype.is_floating_point):
+            raise TypeError(f"dtype must be a floating-point torch.dtype such as torch.float32, got {dtype!r}")
         super().__init__(batch_size=torch.Size([n_envs]))
         self.config, self.task = task, task  # ``config.initial_params()`` as the other envs have it
         self.n_envs, self.n_plans, self.variant, self.replan_mode = n_envs, n_plans, variant, replan_mode
@@ -146,7 +151,12 @@ class GymReplanningEnv(EnvBase):
         if plan_steps is None:
             self.times = plan_times(n_plans, n_steps)
         else:
-            steps = [int(t) for t in plan_steps]
+            try:
+                steps = [int(t) for t in plan_steps]
+            except (TypeError, ValueError):
+                raise TypeError(
+                    f"plan_steps must be a list of {n_plans} integer control steps, got {plan_steps!r}"
+                ) from None
             if (
                 len(steps) != n_plans
                 or steps[0] != 0

@@ -38,6 +38,7 @@ reached by pushing it, where a goal moved towards the base could not.
 from __future__ import annotations
 
 import math
+import numbers
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -205,9 +206,18 @@ ARM_TASKS: dict[str, ArmTask] = {
 
 def arm_task(env_id: str) -> ArmTask:
     """The built-in :class:`ArmTask` of ``env_id``; a clear error for an unknown id."""
-    if env_id not in ARM_TASKS:
+    if not isinstance(env_id, str) or env_id not in ARM_TASKS:
         raise ValueError(f"env_id must be one of {sorted(ARM_TASKS)} (or pass your own ArmTask), got {env_id!r}")
     return ARM_TASKS[env_id]
+
+
+def _pair(value, kind) -> bool:
+    """``value`` is a pair of numbers of ``kind`` (not bools): a tuple, a list, an array."""
+    try:
+        pair = tuple(value)
+    except TypeError:
+        return False
+    return len(pair) == 2 and all(isinstance(v, kind) and not isinstance(v, bool) for v in pair)
 
 
 class MovingTarget(gym.Wrapper):
@@ -249,15 +259,28 @@ class MovingTarget(gym.Wrapper):
         shift_range: tuple[float, float] | None = None,
     ) -> None:
         super().__init__(env)
-        if not 0 <= move_steps[0] <= move_steps[1]:
-            raise ValueError(f"move_steps must be (first, last) with 0 <= first <= last, got {move_steps}")
-        if not 0 <= angle_range[0] <= angle_range[1]:
-            raise ValueError(f"angle_range must be (low, high) with 0 <= low <= high, got {angle_range}")
-        if shift_range is not None and not 0 <= shift_range[0] <= shift_range[1]:
-            raise ValueError(f"shift_range must be (low, high) with 0 <= low <= high, got {shift_range}")
-        nq = env.unwrapped.model.nq
-        if not 0 <= index < nq - (shift_range is None):
-            raise ValueError(f"index must be a qpos index of the target's joint (the model has nq={nq}), got {index}")
+        if not (_pair(move_steps, numbers.Integral) and 0 <= move_steps[0] <= move_steps[1]):
+            raise ValueError(f"move_steps must be (first, last) integers with 0 <= first <= last, got {move_steps!r}")
+        for name, value in (("angle_range", angle_range), ("shift_range", shift_range)):
+            if value is None and name == "shift_range":
+                continue
+            if not (_pair(value, numbers.Real) and 0 <= value[0] <= value[1] < math.inf):
+                raise ValueError(f"{name} must be (low, high) finite numbers with 0 <= low <= high, got {value!r}")
+        model = getattr(env.unwrapped, "model", None)
+        if not isinstance(model, mujoco.MjModel):
+            raise TypeError(
+                f"env must be a MuJoCo gymnasium env (env.unwrapped.model), got {type(env.unwrapped).__name__}"
+            )
+        nq = model.nq
+        if (
+            isinstance(index, bool)
+            or not isinstance(index, numbers.Integral)
+            or not 0 <= index < nq - (shift_range is None)
+        ):
+            raise ValueError(
+                f"index must be a qpos index of the target's joint (an integer in [0, {nq - (shift_range is None)}), "
+                f"the model has nq={nq}), got {index!r}"
+            )
         self.index, self.move_steps, self.angle_range = int(index), move_steps, angle_range
         self.shift_range = shift_range
         self._rng = np.random.default_rng()

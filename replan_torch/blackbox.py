@@ -9,12 +9,13 @@ maximises). This is the route the BBOB benchmark (``benchmarks/bbob.py``) takes.
 from __future__ import annotations
 
 import math
+import numbers
 
 import torch
 from tensordict import TensorDict
 from torch import Tensor
 
-from replan_torch.checks import positive_int
+from replan_torch.checks import positive_int, positive_number
 from replan_torch.more import MORE
 from replan_torch.policy import ReplanningPolicy
 
@@ -50,9 +51,17 @@ class MOREOptimizer:
         seed: int = 0,
         **more_options,
     ) -> None:
-        x0 = torch.as_tensor(x0, dtype=torch.float64)
+        try:
+            x0 = torch.as_tensor(x0, dtype=torch.float64)
+        except (TypeError, ValueError, RuntimeError):
+            raise TypeError(f"x0 must be a tensor [dim] of numbers, got {x0!r}") from None
         if x0.dim() != 1 or x0.numel() < 1:
             raise ValueError(f"x0 must have shape [dim] with dim >= 1, got {tuple(x0.shape)}")
+        if not bool(torch.isfinite(x0).all()):
+            raise ValueError(f"x0 has non-finite values at {(~torch.isfinite(x0)).nonzero().flatten().tolist()[:10]}")
+        positive_number("sigma0", sigma0)
+        if isinstance(seed, bool) or not isinstance(seed, numbers.Integral):
+            raise TypeError(f"seed must be an integer, got {seed!r}")
         dim = x0.numel()
         self.dim = dim
         self.popsize = positive_int("popsize", 4 + int(3 * math.log(dim)) if popsize is None else popsize)
@@ -87,16 +96,42 @@ class MOREOptimizer:
     def tell(self, x: Tensor, values: Tensor) -> TensorDict:
         """Update from the objective ``values [popsize]`` of the last :meth:`ask`'s ``x``.
 
+        ``x`` must be that population unchanged and ``values`` finite (give a failed evaluation a
+        penalised value); otherwise ``ValueError``, and nothing is stored: tell again.
+
         Returns MORE's diagnostics of the update.
         """
         if self._batch is None:
             raise RuntimeError("tell() needs a preceding ask()")
-        x = torch.as_tensor(x, dtype=torch.float64)
-        values = torch.as_tensor(values, dtype=torch.float64).reshape(-1)
-        if x.shape != (self.popsize, self.dim) or values.shape != (self.popsize,):
+        try:
+            x = torch.as_tensor(x, dtype=torch.float64)
+            values = torch.as_tensor(values, dtype=torch.float64)
+        except (TypeError, ValueError, RuntimeError):
+            raise TypeError(
+                f"x and values must be tensors [{self.popsize}, {self.dim}] and [{self.popsize}] of numbers, "
+                f"got {type(x).__name__} and {type(values).__name__}"
+            ) from None
+        # values: [popsize], or with extra dims of size 1 ([popsize, 1], [1, popsize])
+        if (
+            x.shape != (self.popsize, self.dim)
+            or values.numel() != self.popsize
+            or sum(n != 1 for n in values.shape) > 1
+        ):
             raise ValueError(
                 f"x and values must have shapes [{self.popsize}, {self.dim}] and [{self.popsize}], "
                 f"got {tuple(x.shape)} and {tuple(values.shape)}"
+            )
+        values = values.reshape(-1)
+        bad = ~torch.isfinite(values)
+        if bool(bad.any()):
+            raise ValueError(
+                f"values has non-finite entries for samples {bad.nonzero().flatten().tolist()[:10]}: give a failed "
+                "evaluation a finite (penalised) value; nothing was stored, tell() again with the same x"
+            )
+        # x as ask() returned it (up to float32 rounding): MORE fits its model on the samples it drew
+        if not torch.allclose(x, self._batch["action"][:, 0], rtol=1e-6, atol=1e-12):
+            raise ValueError(
+                "x must be the population of the last ask(), unchanged (ask() again replaces it); nothing was stored"
             )
         batch, self._batch = self._batch, None
         batch["action"] = x.unsqueeze(1)

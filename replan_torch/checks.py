@@ -2,7 +2,27 @@
 
 from __future__ import annotations
 
+import math
 import numbers
+
+
+def as_number(value) -> float:
+    """``value`` as a ``float``, or NaN where it is not one real number (a bool, a string,
+    ``None``, a tensor of several values): a range check on the result then refuses it."""
+    if isinstance(value, (bool, str, bytes)):
+        return math.nan
+    try:
+        return float(value)
+    except (TypeError, ValueError, RuntimeError):  # RuntimeError: a tensor of several values
+        return math.nan
+
+
+def positive_number(name: str, value) -> float:
+    """``value`` as a ``float`` if it is a finite number > 0 (not a bool), else ``ValueError`` naming ``name``."""
+    v = as_number(value)
+    if not (math.isfinite(v) and v > 0):
+        raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
+    return v
 
 
 def positive_int(name: str, value) -> int:

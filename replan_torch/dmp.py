@@ -22,6 +22,8 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
+from replan_torch.checks import as_number
+
 
 class DMPState(NamedTuple):
     """Integration state of a batch of DMPs; every field has leading dims ``[*B]``."""
@@ -129,9 +131,16 @@ class DMP:
 
     def reset(self, x0: Tensor, v0: Tensor | None = None) -> DMPState:
         """Start a batch of DMPs at ``x0 [*B, n_dofs]`` (with scaled velocity ``v0``)."""
-        if x0.shape[-1] != self.n_dofs:
+        if not torch.is_tensor(x0):
+            raise TypeError(f"x0 must be a tensor [*B, n_dofs={self.n_dofs}], got {type(x0).__name__}")
+        if x0.shape[-1:] != (self.n_dofs,):
             raise ValueError(f"x0 must have last dim n_dofs={self.n_dofs}, got {tuple(x0.shape)}")
-        v = torch.zeros_like(x0) if v0 is None else v0.expand_as(x0).clone()
+        if v0 is not None and not torch.is_tensor(v0):
+            raise TypeError(f"v0 must be None or a tensor, got {type(v0).__name__}")
+        try:
+            v = torch.zeros_like(x0) if v0 is None else v0.expand_as(x0).clone()
+        except RuntimeError:
+            raise ValueError(f"v0 must broadcast to x0's shape {tuple(x0.shape)}, got {tuple(v0.shape)}") from None
         return DMPState(x0.clone(), v, torch.ones(x0.shape[:-1], dtype=x0.dtype, device=x0.device), x0.clone())
 
     def step(self, state: DMPState, goal: Tensor, weights: Tensor) -> tuple[DMPState, Tensor]:
@@ -142,6 +151,8 @@ class DMP:
     def check_plan(self, goal: Tensor, weights: Tensor) -> None:
         """Raise a ``ValueError`` naming the shapes unless ``goal [*, n_dofs]`` and ``weights
         [*, n_dofs, n_basis]`` are a plan of this DMP."""
+        if not (torch.is_tensor(goal) and torch.is_tensor(weights)):
+            raise TypeError(f"goal and weights must be tensors, got {type(goal).__name__} and {type(weights).__name__}")
         if goal.shape[-1] != self.n_dofs or weights.shape[-2:] != (self.n_dofs, self.n_basis):
             raise ValueError(
                 f"goal must end in ({self.n_dofs},) and weights in ({self.n_dofs}, {self.n_basis}), "
@@ -211,8 +222,18 @@ class DMP:
         squares problem on the forcing term that the demonstration's finite-difference
         velocity and acceleration imply. Returns ``(weights [*B, n_dofs, n_basis], goal)``.
         """
+        if not (torch.is_tensor(demo) and demo.is_floating_point()):
+            got = demo.dtype if torch.is_tensor(demo) else type(demo).__name__
+            raise TypeError(f"demo must be a floating-point tensor [*B, T>=3, {self.n_dofs}], got {got}")
         if demo.dim() < 2 or demo.shape[-1] != self.n_dofs or demo.shape[-2] < 3:
             raise ValueError(f"demo must have shape [*B, T>=3, {self.n_dofs}], got {tuple(demo.shape)}")
+        bad = ~torch.isfinite(demo).all(-1).reshape(-1, demo.shape[-2]).all(0)
+        if bool(bad.any()):
+            raise ValueError(
+                f"demo has non-finite values at steps {bad.nonzero().flatten().tolist()[:10]}: the fit would be NaN"
+            )
+        if not (math.isfinite(as_number(ridge)) and as_number(ridge) >= 0.0):
+            raise ValueError(f"ridge must be a finite number >= 0, got {ridge!r}")
         dtype = demo.dtype
         demo64 = demo.to(torch.float64)
         n = demo64.shape[-2]

@@ -44,13 +44,15 @@ from __future__ import annotations
 
 import hashlib
 import math
+import numbers
 from collections.abc import Sequence
 
 import torch
+from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule
 from torch import Tensor, nn
 
-from replan_torch.checks import positive_int
+from replan_torch.checks import positive_int, positive_number
 
 
 def radial_basis(x: Tensor, centres: Sequence[float] | Tensor, width: float) -> Tensor:
@@ -74,9 +76,22 @@ class ContextEncoder(TensorDictModule):
             in_keys = [in_keys]
         if not in_keys:
             raise ValueError("in_keys must name at least one raw observation key")
+        if not callable(module):
+            raise TypeError(f"module must be a torch.nn.Module, got {type(module).__name__}")
         super().__init__(_Checked(module, positive_int("context_dim", context_dim)), list(in_keys), [out_key])
         self.context_dim = int(context_dim)
         self._version, self._fingerprint = 0, self.fingerprint()
+
+    def forward(self, *args, **kwargs):
+        """``TensorDictModule.forward``, with a clear ``KeyError`` for raw keys the tensordict lacks."""
+        if args and isinstance(args[0], TensorDictBase):
+            missing = [key for key in self.in_keys if args[0].get(key, None) is None]
+            if missing:
+                have = sorted(map(str, args[0].keys(include_nested=True, leaves_only=True)))
+                raise KeyError(
+                    f"{type(self).__name__} reads in_keys {missing}, which the tensordict lacks (it has {have})"
+                )
+        return super().forward(*args, **kwargs)
 
     def fingerprint(self) -> str:
         """A hash of every parameter's and buffer's value (and name, dtype, shape)."""
@@ -119,14 +134,14 @@ class _Checked(nn.Module):
 
 
 class _RadialBasis(nn.Module):
-    def __init__(self, centres: Tensor, width: float) -> None:
+    def __init__(self, centres: Tensor, width: float, in_key="position") -> None:
         super().__init__()
         self.register_buffer("centres", centres)
-        self.width = width
+        self.width, self.in_key = width, in_key
 
     def forward(self, x: Tensor) -> Tensor:
         if x.shape[-1:] != (1,):
-            raise ValueError(f"the position must have shape [*, 1], got {tuple(x.shape)}")
+            raise ValueError(f"the position {self.in_key!r} must have shape [*, 1], got {tuple(x.shape)}")
         return radial_basis(x.squeeze(-1), self.centres, self.width)
 
 
@@ -145,23 +160,30 @@ class RadialBasisEncoder(ContextEncoder):
         in_key="hole_measured",
         out_key="context",
     ) -> None:
-        if not (math.isfinite(float(width)) and width > 0):
-            raise ValueError(f"width must be a finite number > 0, got {width!r}")
-        c = torch.as_tensor(centres, dtype=torch.float64)
+        positive_number("width", width)
+        try:
+            c = torch.as_tensor(centres, dtype=torch.float64)
+        except (TypeError, ValueError, RuntimeError):
+            raise TypeError(f"centres must be a non-empty 1-D sequence of numbers, got {centres!r}") from None
         if c.dim() != 1 or c.numel() == 0:
             raise ValueError(f"centres must be a non-empty 1-D sequence, got shape {tuple(c.shape)}")
-        super().__init__(_RadialBasis(c, float(width)), [in_key], c.numel(), out_key)
+        if not bool(torch.isfinite(c).all()):
+            raise ValueError(f"centres has non-finite values, got {c.tolist()}")
+        super().__init__(_RadialBasis(c, float(width), in_key), [in_key], c.numel(), out_key)
 
 
 class _RandomFourier(nn.Module):
-    def __init__(self, weight: Tensor, phase: Tensor) -> None:
+    def __init__(self, weight: Tensor, phase: Tensor, in_key="input") -> None:
         super().__init__()
         self.register_buffer("weight", weight)
         self.register_buffer("phase", phase)
+        self.in_key = in_key
 
     def forward(self, x: Tensor) -> Tensor:
         if x.shape[-1:] != self.weight.shape[:1]:
-            raise ValueError(f"the input must have shape [*, {self.weight.shape[0]}], got {tuple(x.shape)}")
+            raise ValueError(
+                f"the input {self.in_key!r} must have shape [*, {self.weight.shape[0]}] (in_dim), got {tuple(x.shape)}"
+            )
         return torch.cos(x @ self.weight.to(x.dtype) + self.phase.to(x.dtype))
 
 
@@ -182,13 +204,12 @@ class RandomFourierEncoder(ContextEncoder):
         self, in_dim: int, context_dim: int, bandwidth: float, seed: int = 0, in_key="scan", out_key="context"
     ) -> None:
         in_dim = positive_int("in_dim", in_dim)
-        if not (math.isfinite(float(bandwidth)) and bandwidth > 0):
-            raise ValueError(f"bandwidth must be a finite number > 0, got {bandwidth!r}")
+        positive_number("bandwidth", bandwidth)
         g = torch.Generator().manual_seed(int(seed))
         d = positive_int("context_dim", context_dim)
         weight = torch.randn(in_dim, d, generator=g, dtype=torch.float64) / bandwidth
         phase = 2 * math.pi * torch.rand(d, generator=g, dtype=torch.float64)
-        super().__init__(_RandomFourier(weight, phase), [in_key], d, out_key)
+        super().__init__(_RandomFourier(weight, phase, in_key), [in_key], d, out_key)
 
     @staticmethod
     def median_bandwidth(x: Tensor) -> float:
@@ -211,9 +232,19 @@ class SpatialSoftmax(nn.Module):
 
     def __init__(self, positions: Tensor, context_dim: int, kernel: int = 9, hidden: int = 16) -> None:
         super().__init__()
-        if kernel % 2 != 1:
+        if positive_int("kernel", kernel) % 2 != 1:
             raise ValueError(f"kernel must be odd (the scores keep the signal's length), got {kernel}")
-        self.register_buffer("positions", torch.as_tensor(positions, dtype=torch.float32))
+        positive_int("hidden", hidden)
+        positive_int("context_dim", context_dim)
+        try:
+            positions = torch.as_tensor(positions, dtype=torch.float32)
+        except (TypeError, ValueError, RuntimeError):
+            raise TypeError(f"positions must be a tensor [S] of numbers, got {positions!r}") from None
+        if positions.dim() != 1 or positions.numel() < 2:
+            raise ValueError(f"positions must have shape [S] with S >= 2, got {tuple(positions.shape)}")
+        if not bool(torch.isfinite(positions).all()) or not bool(positions.std() > 0):
+            raise ValueError("positions must be finite and not all equal (the keypoint is scaled by their spread)")
+        self.register_buffer("positions", positions)
         self.score = nn.Conv1d(1, 1, kernel, padding=kernel // 2)
         self.head = nn.Sequential(nn.Linear(1, hidden), nn.Tanh(), nn.Linear(hidden, context_dim), nn.Tanh())
 
@@ -229,6 +260,20 @@ class SpatialSoftmax(nn.Module):
         x = self.keypoint(signal)
         centre, spread = self.positions.mean(), self.positions.std()
         return self.head((x - centre) / spread)
+
+
+class _MLP(nn.Sequential):
+    """``nn.Sequential`` of :meth:`LearnedEncoder.mlp` that names its input's width when it is wrong."""
+
+    def __init__(self, in_key, *layers: nn.Module) -> None:
+        super().__init__(*layers)
+        self.in_key = in_key
+
+    def forward(self, x: Tensor) -> Tensor:
+        n = self[0].in_features
+        if x.shape[-1:] != (n,):
+            raise ValueError(f"the input {self.in_key!r} must have shape [*, {n}] (in_dim), got {tuple(x.shape)}")
+        return super().forward(x)
 
 
 class LearnedEncoder(ContextEncoder):
@@ -273,6 +318,8 @@ class LearnedEncoder(ContextEncoder):
         ``blank=True`` zeroes the output layer: the features start as constants, so a policy
         trained on them starts context-free and the first fits of the encoder can shape
         the features freely (:class:`~replan_torch.RewardWeightedEncoderFit`)."""
+        if isinstance(hidden, numbers.Integral):
+            raise TypeError(f"hidden must be a sequence of layer sizes such as (32,), got {hidden!r}")
         sizes = [positive_int("in_dim", in_dim), *(positive_int("hidden", h) for h in hidden)]
         sizes.append(positive_int("context_dim", context_dim))
         with torch.random.fork_rng():
@@ -283,7 +330,7 @@ class LearnedEncoder(ContextEncoder):
             if blank:
                 nn.init.zeros_(layers[-2].weight)
                 nn.init.zeros_(layers[-2].bias)
-        return cls(nn.Sequential(*layers), [in_key], context_dim, out_key)
+        return cls(_MLP(in_key, *layers), [in_key], context_dim, out_key)
 
     @classmethod
     def keypoint(

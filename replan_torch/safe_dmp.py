@@ -29,12 +29,31 @@ plain DMP's, bit for bit, so an infinitely wide band gives today's :class:`~repl
 from __future__ import annotations
 
 import math
+import operator
 from typing import NamedTuple
 
 import torch
 from torch import Tensor
 
+from replan_torch.checks import as_number
 from replan_torch.dmp import DMP, DMPState, DMPTrajectory
+
+
+def _as_float64(name: str, value, expected: str) -> Tensor:
+    try:
+        return torch.as_tensor(value, dtype=torch.float64)
+    except (TypeError, ValueError, RuntimeError):
+        raise TypeError(f"{name} must be {expected}, got {value!r}") from None
+
+
+def _check_steps(n_steps) -> None:
+    """``ValueError`` unless ``n_steps`` is a whole number >= 1 (an int, a NumPy or a 0-dim tensor integer)."""
+    try:
+        ok = not isinstance(n_steps, bool) and operator.index(n_steps) >= 1
+    except TypeError:
+        ok = False
+    if not ok:
+        raise ValueError(f"n_steps must be a positive integer, got {n_steps!r}")
 
 
 class SafeDMPState(NamedTuple):
@@ -103,23 +122,33 @@ class SafeDMP(DMP):
         super().__init__(n_dofs, n_basis, dt, tau, alpha_s, damping, basis_times)
         if (half_width is None) == (low is None or high is None):
             raise ValueError("give either half_width (a band around the first plan) or both low and high")
-        if not 0.0 < margin <= 1.0:
-            raise ValueError(f"margin must be in (0, 1], got {margin}")
-        if not (math.isfinite(attraction) and attraction >= 0.0):
-            raise ValueError(f"attraction must be a finite number >= 0, got {attraction}")
+        if not 0.0 < as_number(margin) <= 1.0:
+            raise ValueError(f"margin must be in (0, 1], got {margin!r}")
+        if not (math.isfinite(as_number(attraction)) and as_number(attraction) >= 0.0):
+            raise ValueError(f"attraction must be a finite number >= 0, got {attraction!r}")
         self.tracks_plan = half_width is not None
         if self.tracks_plan:
-            delta = torch.as_tensor(half_width, dtype=torch.float64).expand(n_dofs).clone()
+            hw = _as_float64("half_width", half_width, f"a number or a tensor [n_dofs={n_dofs}]")
+            if hw.shape not in ((), (1,), (n_dofs,)):
+                raise ValueError(f"half_width must be a number or have shape ({n_dofs},), got {tuple(hw.shape)}")
+            delta = hw.expand(n_dofs).clone()
+            if not bool((delta > 0).all()):
+                raise ValueError(f"half_width: the band's half-width must be > 0 (inf: no band), got {delta.tolist()}")
             self.centre = None
         else:
-            low, high = (torch.as_tensor(b, dtype=torch.float64) for b in (low, high))
+            low, high = (_as_float64(n, b, f"a tensor [n_dofs={n_dofs}]") for n, b in (("low", low), ("high", high)))
             if low.shape != (n_dofs,) or high.shape != (n_dofs,):
                 raise ValueError(
                     f"low and high must have shape ({n_dofs},), got {tuple(low.shape)}, {tuple(high.shape)}"
                 )
+            if not bool((torch.isfinite(low) & torch.isfinite(high)).all()):
+                raise ValueError(f"low and high must be finite, got {low.tolist()}, {high.tolist()}")
             delta, self.centre = (high - low) / 2, (high + low) / 2
-        if not bool((delta > 0).all()):
-            raise ValueError(f"the band's half-width must be > 0, got {delta.tolist()}")
+            if not bool((delta > 0).all()):
+                raise ValueError(
+                    f"low must be < high in every entry (the band's half-width must be > 0), "
+                    f"got {low.tolist()}, {high.tolist()}"
+                )
         self.delta, self.margin, self.attraction, self.cut = delta, float(margin), float(attraction), bool(cut)
 
     # --- the saturation -------------------------------------------------------------
@@ -151,6 +180,9 @@ class SafeDMP(DMP):
     def reset(self, x0: Tensor, v0: Tensor | None = None) -> SafeDMPState:  # type: ignore[override]
         """Start at ``x0 [*B, n_dofs]`` (at rest, or with the output's scaled velocity ``v0``)."""
         plain = super().reset(x0, v0)
+        for name, value in (("x0", plain.x), ("v0", plain.v)):
+            if not bool(torch.isfinite(value).all()):
+                raise ValueError(f"{name} has non-finite values")
         nan = torch.full_like(x0, float("nan"))
         weights = torch.full((*x0.shape, self.n_basis), float("nan"), dtype=x0.dtype, device=x0.device)
         if self.tracks_plan:
@@ -168,11 +200,23 @@ class SafeDMP(DMP):
 
     def segment(self, state: SafeDMPState, goal: Tensor, weights: Tensor, n_steps: int) -> DMPTrajectory:  # type: ignore[override]
         """Integrate ``n_steps`` with fixed goal and weights; the first call (per batch entry)
-        fixes the plan whose unreplanned trajectory is the band's centre."""
+        fixes the plan whose unreplanned trajectory is the band's centre. A non-finite goal or
+        weights is refused (``ValueError``), an integration that diverges (``dt`` too large for
+        the spring and the attraction) is reported (``FloatingPointError``)."""
         if not isinstance(state, SafeDMPState):
             raise TypeError(f"state must be a SafeDMPState (from SafeDMP.reset), got {type(state).__name__}")
+        _check_steps(n_steps)
         self.check_plan(goal, weights)
-        goal, weights = goal.expand_as(state.x), weights.expand_as(state.ref_weights)
+        try:
+            goal, weights = goal.expand_as(state.x), weights.expand_as(state.ref_weights)
+        except RuntimeError:
+            raise ValueError(
+                f"goal {tuple(goal.shape)} and weights {tuple(weights.shape)} must broadcast to the state's batch "
+                f"{tuple(state.x.shape[:-1])}"
+            ) from None
+        for name, value in (("goal", goal), ("weights", weights)):
+            if not bool(torch.isfinite(value).all()):
+                raise ValueError(f"{name} has non-finite values")
         fresh = torch.isnan(state.ref_goal)
         ref_goal = torch.where(fresh, goal, state.ref_goal)
         ref_weights = torch.where(fresh.unsqueeze(-1), weights, state.ref_weights)
@@ -214,6 +258,11 @@ class SafeDMP(DMP):
             x = zx + gap
             xd = zd + (d1 - 1.0) * (zd - cd)
             xdd = zdd + (d1 - 1.0) * (zdd - cdd) + d2 * (zd - cd) ** 2
+        if not all(bool(torch.isfinite(t).all()) for t in (x, xd, xdd, z, zv)):
+            raise FloatingPointError(
+                f"SafeDMP integration diverged in a segment of {n_steps} steps (non-finite state): dt={self.dt} "
+                f"may be too large for tau={self.tau}, damping={self.damping}, attraction={self.attraction}"
+            )
         final = SafeDMPState(
             x[..., -1, :],
             xd[..., -1, :] * self.tau,
