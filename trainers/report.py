@@ -177,6 +177,9 @@ def main(argv=None) -> None:
             store_run(r, args.store / r.resolve().name, curves, page.pictured(s), page.files())
             for r, s in zip(runs, summaries, strict=True)
         ]
+        if args.command is not None:  # the stored run quotes the command as the page does, so it is made again so
+            summary = json.loads((runs[0] / SUMMARY).read_text()) | {"command": args.command}
+            (runs[0] / SUMMARY).write_text(json.dumps(summary, indent=1) + "\n")
         summaries = [read_summary(r) for r in runs]
         print(f"stored what the {page.name} page needs in " + ", ".join(str(r) for r in runs))
     out_dir = args.out_dir if args.out_dir is not None else runs[0] / REPORT
@@ -186,6 +189,7 @@ def main(argv=None) -> None:
     if out_dir.resolve() == DOCS or all(is_stored(r) for r in runs):  # the committed page's command
         report += " --out-dir docs/results"
     commands = [args.command or s.get("command") or "(command not recorded in summary.json)" for s in summaries]
+    # (with --store, --command is kept in the stored summary: the page made again quotes it too)
     target = out_dir / f"{page.name}.md"
     replaced = quoted_runs(target.read_text()) if target.exists() else None
     out_dir.mkdir(parents=True, exist_ok=True)
