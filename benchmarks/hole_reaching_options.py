@@ -28,6 +28,7 @@ from replan_torch.option_sets import MORE_OPTION_SETS
 from trainers.experiments import experiments
 from trainers.layout import trial_dir
 from trainers.more import run_trial
+from trainers.verdict import hypothesis
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = "perturbed/nonstationary-r4"
@@ -156,8 +157,11 @@ def main(argv=None) -> None:
                 lines.append(
                     f"- {name}: its policy entropy at iteration 100 is {entropy_at(results, 100):.0f} against the "
                     f"thesis schedule's {ref:.0f} (500: {entropy_at(results, 500):.0f} vs "
-                    f"{entropy_at(rows['thesis'][1], 500):.0f}); {cause}. The search distribution shrinks long "
-                    "before the return is reached, and the return stalls (premature convergence)."
+                    f"{entropy_at(rows['thesis'][1], 500):.0f}). "
+                    + hypothesis(
+                        f"{cause}; the search distribution shrinks long before the return is reached, and the return "
+                        "stalls (premature convergence)."
+                    )
                 )
     (args.out / "hole_reaching_options.md").write_text("\n".join(lines) + "\n")
 
