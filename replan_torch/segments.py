@@ -12,7 +12,8 @@ earned. :class:`PlanningSegments` makes the one from the other, as a ``Collector
 - an episode is ``n_plans`` consecutive segments of one env from a reset (``is_init``) to a
   done; episodes cut by the batch's edges are left out (a batch of
   ``frames_per_batch = n_envs * k * episode_steps`` from a fresh reset has none, nor has one of
-  ``Collector(trajs_per_batch=n)``, whose rows are whole episodes).
+  ``Collector(trajs_per_batch=n, traj_format="padded")``, whose rows are whole episodes; TorchRL
+  0.16 makes the flat ``"cat"`` layout the default, which has no episode rows).
 """
 
 from __future__ import annotations

@@ -169,8 +169,8 @@ def test_encoder_context_and_setpoint_actions():
 def test_whole_episodes_from_trajs_per_batch():
     env = _reacher(2, seeds=[7, 8])
     actor = ReplanningActor.for_arm(TASK, _policy(), dt=0.02, segment_steps=L, action_spec=env.action_spec)
-    collector = Collector(env, actor, frames_per_batch=100, trajs_per_batch=3, total_frames=300,
-                          auto_register_policy_transforms=False)  # fmt: skip
+    collector = Collector(env, actor, frames_per_batch=100, trajs_per_batch=3, traj_format="padded",
+                          total_frames=300, auto_register_policy_transforms=False)  # fmt: skip
     data = next(iter(collector))
     collector.shutdown()
     assert data.shape == (3, RHO * L) and PlanningSegments(RHO)(data).shape == (3, RHO)
