@@ -1,18 +1,21 @@
 """Contextual MORE with and without the 2024 options: a contextual quadratic and a contextual Rastrigin.
 
-    python -m benchmarks.contextual --out docs/results      # writes contextual.md and contextual.png
+    python -m benchmarks.contextual --seeds 3 --out docs/results   # runs; writes contextual.json, .md and .png
+    python -m benchmarks.contextual --page --out docs/results      # the page again from contextual.json only
 
 The optimum moves with the context, ``theta*(c) = A c + a0``; the policy must learn
 ``K = A`` and ``b = a0``. Rewards (maximised): ``-(theta - theta*)' Q (theta - theta*)``
 with ``Q`` of condition 100 in a random rotation (quadratic), and
 ``-(10 d + sum_i y_i^2 - 10 cos(2 pi y_i))``, ``y = theta - theta*(c)`` (Rastrigin). The
 measure is the regret of the mean policy, ``E_c[R(theta*(c), c) - R(K c + b, c)]``, on 500
-fixed evaluation contexts.
+fixed evaluation contexts. The runs (their regret curves, CPU seconds and settings) are kept in
+``contextual.json``; the page and its picture are made from that file alone.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import math
 import sys
@@ -74,73 +77,70 @@ def run(task: Task, options: dict, n_iter: int, n_samples: int, buffer_size: int
     return curve
 
 
-def main(argv=None) -> None:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--seeds", type=int, default=5)
-    p.add_argument("--iterations", type=int, default=200)
-    p.add_argument("--param-dim", type=int, default=5)
-    p.add_argument("--context-dim", type=int, default=2)
-    p.add_argument("--n-samples", type=int, default=30)
-    p.add_argument("--buffer-size", type=int, default=150)
-    p.add_argument("--out", type=Path, default=ROOT / "docs" / "results")
-    args = p.parse_args(argv)
-    torch.set_num_threads(1)
-    logging.getLogger("torchrl").setLevel(logging.WARNING)
+def measure(args, command: str) -> dict:
+    """Every (task, option set) over the seeds: the regret curves and the CPU seconds they took."""
+    runs = []
+    for name in TARGETS:
+        for label, options in SETS.items():
+            t0 = time.process_time()
+            curves = [
+                run(
+                    Task(name, args.param_dim, args.context_dim, seed),
+                    options,
+                    args.iterations,
+                    args.n_samples,
+                    args.buffer_size,
+                    seed,
+                )  # fmt: skip
+                for seed in range(args.seeds)
+            ]
+            runs.append(dict(task=name, set=label, curves=curves, cpu_s=time.process_time() - t0))
+            print(name, label, np.median([c[-1] for c in curves]), flush=True)
+    settings = {k: getattr(args, k) for k in ("seeds", "iterations", "param_dim", "context_dim", "n_samples")}
+    settings["buffer_size"] = args.buffer_size
+    return dict(command=command, settings=settings, sets={k: str(v) for k, v in SETS.items()}, runs=runs)
+
+
+def plot(data: dict, path: Path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    curves, cpu = {}, {}
-    for name in TARGETS:
-        for label, options in SETS.items():
-            t0 = time.process_time()
-            curves[name, label] = np.array(
-                [
-                    run(
-                        Task(name, args.param_dim, args.context_dim, seed),
-                        options,
-                        args.iterations,
-                        args.n_samples,
-                        args.buffer_size,
-                        seed,
-                    )  # fmt: skip
-                    for seed in range(args.seeds)
-                ]
-            )
-            cpu[name, label] = time.process_time() - t0
-            print(name, label, np.median(curves[name, label][:, -1]), flush=True)
-
     fig, axes = plt.subplots(1, len(TARGETS), figsize=(11, 4))
     for ax, name in zip(axes, TARGETS, strict=True):
-        for label in SETS:
-            ax.plot(np.arange(1, args.iterations + 1), np.median(curves[name, label], 0), label=label)
+        for r in (r for r in data["runs"] if r["task"] == name):
+            curves = np.array(r["curves"])
+            ax.plot(np.arange(1, curves.shape[1] + 1), np.median(curves, 0), label=r["set"])
         ax.axhline(TARGETS[name], color="k", lw=0.5, ls="--")
         ax.set(yscale="log", xlabel="iteration", ylabel="regret of the mean policy (median over seeds)", title=name)
         ax.grid(alpha=0.3)
     axes[0].legend()
     fig.tight_layout()
-    args.out.mkdir(parents=True, exist_ok=True)
-    fig.savefig(args.out / "contextual.png", dpi=110)
+    fig.savefig(path, dpi=110)
     plt.close(fig)
 
-    command = "python -m benchmarks.contextual " + " ".join(argv if argv is not None else sys.argv[1:])
+
+def render(data: dict) -> str:
+    """The page, from the stored runs alone."""
+    st = data["settings"]
     lines = [
         "# Contextual MORE: thesis vs the 2024 options",
         "",
         "Generated by `benchmarks/contextual.py` from the run",
         "",
-        f"    {command.strip()}",
+        f"    {data['command']}",
         "",
-        f"A context `c ~ N(0, I_{args.context_dim})` moves the optimum `theta*(c) = A c + a0` of a "
-        f"{args.param_dim}-dimensional objective (A, a0 random per seed, a0 ~ N(0, 4 I)); the policy "
-        f"`N(K c + b, Sigma)` starts at `K = 0, b = 0, Sigma = 4 I`. {args.n_samples} new episodes per "
-        f"iteration, the last {args.buffer_size} kept, {args.iterations} iterations, {args.seeds} seeds. "
+        f"A context `c ~ N(0, I_{st['context_dim']})` moves the optimum `theta*(c) = A c + a0` of a "
+        f"{st['param_dim']}-dimensional objective (A, a0 random per seed, a0 ~ N(0, 4 I)); the policy "
+        f"`N(K c + b, Sigma)` starts at `K = 0, b = 0, Sigma = 4 I`. {st['n_samples']} new episodes per "
+        f"iteration, the last {st['buffer_size']} kept, {st['iterations']} iterations, {st['seeds']} seeds. "
         "Quadratic: `R = -(theta - theta*)' Q (theta - theta*)`, Q of condition 100 in a random rotation. "
         "Rastrigin: `R = -(10 d + sum y_i^2 - 10 cos(2 pi y_i))`, `y = theta - theta*(c)`. Measured: the "
-        "regret of the mean policy `K c + b` on 500 fixed contexts.",
+        "regret of the mean policy `K c + b` on 500 fixed contexts. The runs are stored in `contextual.json`; "
+        "`python -m benchmarks.contextual --page` makes this page from them.",
         "",
-        *[f"- {label}: `{options}`" for label, options in SETS.items()],
+        *[f"- {label}: `{options}`" for label, options in data["sets"].items()],
         "",
         "![regret curves](contextual.png)",
         "",
@@ -148,18 +148,45 @@ def main(argv=None) -> None:
         "(median; seeds that reached it) | CPU s |",
         "|---|---|---|---|---|",
     ]
-    for name, target in TARGETS.items():
-        for label in SETS:
-            c = curves[name, label]
-            final = c[:, -1]
-            hits = [int(np.argmax(row <= target)) + 1 for row in c if (row <= target).any()]
-            med = f"{np.median(hits + [math.inf] * (len(c) - len(hits))):.0f}" if hits else "∞"
-            med = "∞" if med == "inf" else med
-            lines.append(
-                f"| {name} (target {target:g}) | {label} | {np.median(final):.2e} [{final.min():.1e}, "
-                f"{final.max():.1e}] | {med} ({len(hits)}/{len(c)}) | {cpu[name, label]:.0f} |"
-            )
-    (args.out / "contextual.md").write_text("\n".join(lines) + "\n")
+    for r in data["runs"]:
+        target = TARGETS[r["task"]]
+        c = np.array(r["curves"])
+        final = c[:, -1]
+        hits = [int(np.argmax(row <= target)) + 1 for row in c if (row <= target).any()]
+        med = f"{np.median(hits + [math.inf] * (len(c) - len(hits))):.0f}" if hits else "∞"
+        med = "∞" if med == "inf" else med
+        lines.append(
+            f"| {r['task']} (target {target:g}) | {r['set']} | {np.median(final):.2e} [{final.min():.1e}, "
+            f"{final.max():.1e}] | {med} ({len(hits)}/{len(c)}) | {r['cpu_s']:.0f} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(prog="python -m benchmarks.contextual", description=__doc__.split("\n\n")[0])
+    p.add_argument("--seeds", type=int, default=5)
+    p.add_argument("--iterations", type=int, default=200)
+    p.add_argument("--param-dim", type=int, default=5)
+    p.add_argument("--context-dim", type=int, default=2)
+    p.add_argument("--n-samples", type=int, default=30)
+    p.add_argument("--buffer-size", type=int, default=150)
+    p.add_argument("--out", type=Path, default=ROOT / "docs" / "results")
+    p.add_argument("--page", action="store_true", help="make the page again from OUT/contextual.json only")
+    args = p.parse_args(argv)
+    torch.set_num_threads(1)
+    logging.getLogger("torchrl").setLevel(logging.WARNING)
+    store = args.out / "contextual.json"
+    if args.page:
+        if not store.exists():
+            raise SystemExit(f"python -m benchmarks.contextual: error: {store} does not exist: run without --page")
+        data = json.loads(store.read_text())
+    else:
+        words = argv if argv is not None else sys.argv[1:]
+        data = measure(args, ("python -m benchmarks.contextual " + " ".join(words)).strip())
+        args.out.mkdir(parents=True, exist_ok=True)
+        store.write_text(json.dumps(data) + "\n")
+    plot(data, args.out / "contextual.png")
+    (args.out / "contextual.md").write_text(render(data))
 
 
 if __name__ == "__main__":

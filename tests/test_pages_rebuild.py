@@ -61,3 +61,13 @@ def test_the_dm_control_page_is_its_stored_data_rendered():
 
     data = json.loads(chunk_actor.DATA.read_text())
     assert chunk_actor.render(data) == chunk_actor.PAGE.read_text()
+
+
+def test_the_contextual_page_is_its_stored_runs_rendered():
+    import json
+
+    from benchmarks import contextual
+
+    data = json.loads((DOCS / "contextual.json").read_text())
+    assert contextual.render(data) == (DOCS / "contextual.md").read_text()
+    assert "python -m benchmarks.contextual" in data["command"]
