@@ -134,6 +134,8 @@ def test_a_stored_run_makes_the_same_page_and_keeps_only_what_the_page_needs(tmp
     (stored / "summary.json").write_text('{"configs": ')  # cut short
     with pytest.raises(SystemExit, match=r"summary.json is damaged \("):
         report.main([str(stored), "--out-dir", str(tmp_path / "mixed")])
+    with pytest.raises(SystemExit, match=r"--command is given once per run \(1\), got 2"):
+        report.main([str(run), "--command", "a", "--command", "b", "--out-dir", str(tmp_path / "mixed")])
     (tmp_path / "a_file").write_text("")
     with pytest.raises(SystemExit, match="--out-dir .*a_file is a file, not a folder"):
         report.main([str(run), "--out-dir", str(tmp_path / "a_file")])

@@ -125,7 +125,10 @@ def main(argv=None) -> None:
         help="output folder of trainers/more.py (with summary.json); the gymnasium page takes one run per env_id",
     )
     p.add_argument(
-        "--command", default=None, help="the command that produced the run (default: the one in summary.json)"
+        "--command",
+        action="append",
+        default=None,
+        help="the command that produced the run (default: the one in summary.json); once per run, in their order",
     )
     p.add_argument(
         "--store",
@@ -156,8 +159,8 @@ def main(argv=None) -> None:
             f"{PROG}: error: several runs make one page only for the gymnasium page (one run per env_id); these "
             "runs make the pages " + ", ".join(x.name for x in pages)
         )
-    if len(args.run) > 1 and args.command is not None:
-        raise SystemExit(f"{PROG}: error: --command names the command of a single run")
+    if args.command is not None and len(args.command) != len(args.run):
+        raise SystemExit(f"{PROG}: error: --command is given once per run ({len(args.run)}), got {len(args.command)}")
     try:
         lacking = page.requirements(args.run, summaries)
     except MissingExtra as err:
@@ -177,9 +180,9 @@ def main(argv=None) -> None:
             store_run(r, args.store / r.resolve().name, curves, page.pictured(s), page.files())
             for r, s in zip(runs, summaries, strict=True)
         ]
-        if args.command is not None:  # the stored run quotes the command as the page does, so it is made again so
-            summary = json.loads((runs[0] / SUMMARY).read_text()) | {"command": args.command}
-            (runs[0] / SUMMARY).write_text(json.dumps(summary, indent=1) + "\n")
+        for run, command in zip(runs, args.command or [], strict=False):  # kept: the page made again quotes it
+            summary = json.loads((run / SUMMARY).read_text()) | {"command": command}
+            (run / SUMMARY).write_text(json.dumps(summary, indent=1) + "\n")
         summaries = [read_summary(r) for r in runs]
         print(f"stored what the {page.name} page needs in " + ", ".join(str(r) for r in runs))
     out_dir = args.out_dir if args.out_dir is not None else runs[0] / REPORT
@@ -188,7 +191,8 @@ def main(argv=None) -> None:
     report = f"python {PROG} " + " ".join(str(r) for r in runs)
     if out_dir.resolve() == DOCS or all(is_stored(r) for r in runs):  # the committed page's command
         report += " --out-dir docs/results"
-    commands = [args.command or s.get("command") or "(command not recorded in summary.json)" for s in summaries]
+    commands = [s.get("command") or "(command not recorded in summary.json)" for s in summaries]
+    commands = args.command or commands
     # (with --store, --command is kept in the stored summary: the page made again quotes it too)
     target = out_dir / f"{page.name}.md"
     replaced = quoted_runs(target.read_text()) if target.exists() else None
