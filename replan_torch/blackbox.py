@@ -15,7 +15,7 @@ import torch
 from tensordict import TensorDict
 from torch import Tensor
 
-from replan_torch.checks import positive_int, positive_number
+from replan_torch.checks import as_vector, positive_int, positive_number
 from replan_torch.more import MORE
 from replan_torch.policy import ReplanningPolicy
 
@@ -51,12 +51,7 @@ class MOREOptimizer:
         seed: int = 0,
         **more_options,
     ) -> None:
-        try:
-            x0 = torch.as_tensor(x0, dtype=torch.float64)
-        except (TypeError, ValueError, RuntimeError):
-            raise TypeError(f"x0 must be a tensor [dim] of numbers, got {x0!r}") from None
-        if x0.dim() != 1 or x0.numel() < 1:
-            raise ValueError(f"x0 must have shape [dim] with dim >= 1, got {tuple(x0.shape)}")
+        x0 = as_vector("x0", x0, torch.float64, "dim")
         if not bool(torch.isfinite(x0).all()):
             raise ValueError(f"x0 has non-finite values at {(~torch.isfinite(x0)).nonzero().flatten().tolist()[:10]}")
         positive_number("sigma0", sigma0)

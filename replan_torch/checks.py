@@ -5,6 +5,8 @@ from __future__ import annotations
 import math
 import numbers
 
+import torch
+
 
 def as_number(value) -> float:
     """``value`` as a ``float``, or NaN where it is not one real number (a bool, a string,
@@ -35,6 +37,18 @@ def positive_int(name: str, value) -> int:
 # How a replanned segment's parameters follow from the action (SPEC §2): ``theta_k = a_k``
 # or ``theta_k = theta_{k-1} + a_k``.
 REPLAN_MODES = ("replace", "add")
+
+
+def as_vector(name: str, value, dtype: torch.dtype, size: str, min_len: int = 1) -> torch.Tensor:
+    """``value`` as a 1-d tensor of at least ``min_len`` numbers (``size`` names its length in the
+    messages, e.g. ``"dim"``); a ``TypeError`` or ``ValueError`` naming ``name`` otherwise."""
+    try:
+        out = torch.as_tensor(value, dtype=dtype)
+    except (TypeError, ValueError, RuntimeError):
+        raise TypeError(f"{name} must be a tensor [{size}] of numbers, got {value!r}") from None
+    if out.dim() != 1 or out.numel() < min_len:
+        raise ValueError(f"{name} must have shape [{size}] with {size} >= {min_len}, got {tuple(out.shape)}")
+    return out
 
 
 def check_replan_mode(value) -> str:

@@ -52,7 +52,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule
 from torch import Tensor, nn
 
-from replan_torch.checks import positive_int, positive_number
+from replan_torch.checks import as_vector, positive_int, positive_number
 
 
 def radial_basis(x: Tensor, centres: Sequence[float] | Tensor, width: float) -> Tensor:
@@ -236,12 +236,7 @@ class SpatialSoftmax(nn.Module):
             raise ValueError(f"kernel must be odd (the scores keep the signal's length), got {kernel}")
         positive_int("hidden", hidden)
         positive_int("context_dim", context_dim)
-        try:
-            positions = torch.as_tensor(positions, dtype=torch.float32)
-        except (TypeError, ValueError, RuntimeError):
-            raise TypeError(f"positions must be a tensor [S] of numbers, got {positions!r}") from None
-        if positions.dim() != 1 or positions.numel() < 2:
-            raise ValueError(f"positions must have shape [S] with S >= 2, got {tuple(positions.shape)}")
+        positions = as_vector("positions", positions, torch.float32, "S", min_len=2)
         if not bool(torch.isfinite(positions).all()) or not bool(positions.std() > 0):
             raise ValueError("positions must be finite and not all equal (the keypoint is scaled by their spread)")
         self.register_buffer("positions", positions)
