@@ -195,3 +195,24 @@ def test_sigkill_of_a_two_worker_run_resumes_bit_for_bit(tmp_path):
     assert steps == list(range(300))
     ckpt = torch.load(trials[1] / "checkpoint.pt", weights_only=False)
     assert ckpt["iteration"] == 300
+
+
+def test_a_trial_resumed_under_another_code_version_records_both(tmp_path, monkeypatch):
+    from trainers import trial, version
+
+    cfg = TrialConfig(n_iterations=4, n_samples=8, buffer_size=16, n_eval=8, checkpoint_every=2)
+    first = run_trial(cfg, tmp_path, progress=False, stop_after=2)
+    assert first["code_versions"] == [version.code_version()] and not first["complete"]
+    monkeypatch.setattr(trial, "code_version", lambda: "0123abcd+modified")  # the code changed meanwhile
+    resumed = run_trial(cfg, tmp_path, progress=False)
+    assert resumed["complete"] and resumed["code_versions"] == [version.code_version(), "0123abcd+modified"]
+    assert read_checkpoint(tmp_path / "checkpoint.pt")["code_versions"] == resumed["code_versions"]
+
+
+def test_a_note_given_to_the_trainer_is_kept_with_the_run(tmp_path):
+    out = tmp_path / "run"
+    main(["--only", "oracle", "--n-iterations", "2", "--trials", "1", "--workers", "1", "--out", str(out),
+          "--note", "  A sentence on this run.  "])  # fmt: skip
+    assert (out / "note.md").read_text() == "A sentence on this run.\n"
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["code_versions"] and "--note" in summary["command"]
