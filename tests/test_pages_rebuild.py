@@ -9,6 +9,11 @@ import pytest
 
 from trainers import report
 
+try:  # imported when the tests are collected: it sets PYGAME_HIDE_SUPPORT_PROMPT, which a test may not
+    import gymnasium  # noqa: F401
+except ImportError:
+    pass
+
 ROOT = Path(__file__).resolve().parents[1]
 DOCS = ROOT / "docs" / "results"
 
@@ -24,8 +29,8 @@ def rebuild_commands() -> list[tuple[str, str]]:
     return out
 
 
-def test_the_hole_reaching_page_is_made_from_stored_data():
-    assert "hole_reaching.md" in {name for name, _ in rebuild_commands()}
+def test_the_pages_made_from_stored_data():
+    assert {"hole_reaching.md", "gymnasium.md"} <= {name for name, _ in rebuild_commands()}
 
 
 @pytest.mark.parametrize("name, command", rebuild_commands(), ids=[n for n, _ in rebuild_commands()])
