@@ -91,13 +91,6 @@ def save_figure(fig, path: Path) -> None:
     plt.close(fig)
 
 
-def compare(x: dict, y: dict, digits: int = 3) -> tuple[str, float]:
-    """``"x vs y, +z s.e."`` of two summary statistics and the difference in standard errors."""
-    se = (x["stderr"] ** 2 + y["stderr"] ** 2) ** 0.5
-    z = (x["mean"] - y["mean"]) / se if se > 0 else float("nan")
-    return f"{x['mean']:.{digits}f} vs {y['mean']:.{digits}f}, {z:+.1f} s.e.", z
-
-
 def std_ratio_interval(
     a: list[float], b: list[float], n_boot: int = 10_000, seed: int = 0
 ) -> tuple[float, float, float]:
