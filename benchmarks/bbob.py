@@ -73,11 +73,11 @@ def run_bipop(f, x0, sigma0, budget, seed) -> list:
     import cma
 
     rng = np.random.default_rng(seed + 11)
-    starts = iter([np.asarray(x0)])  # the first start is the shared x0
+    first = [np.asarray(x0)]  # the first start is the shared x0, the restarts' fresh draws
     trace, state = [], {"n": 0, "best": math.inf}
 
     def x_start():  # pycma calls it at every restart
-        return next(starts, None) if state["n"] == 0 else rng.uniform(-4, 4, len(x0))
+        return first.pop() if first else rng.uniform(-4, 4, len(x0))
 
     def fitness(x):
         if state["n"] >= budget or state["best"] <= FINAL:

@@ -61,3 +61,10 @@ def test_the_claims_section_quotes_the_thesis_and_names_each_test():
     assert '1. "More replanning steps are not better by default." (§5.1, Table 1)' in text
     assert "Test: r4 above r9. Verdict: **holds** (r4 - r9 = +3.000, z = +2.1 > 2)." in text
     assert v.RULE in text
+
+
+def test_as_good_as_misses_only_where_a_loss_is_shown():
+    assert v.not_below(stat(0.0, 1.0), stat(5.0, 1.0)).word == v.MISSES
+    assert v.not_below(stat(0.0, 1.0), stat(0.5, 1.0)).test.endswith("; no loss shown")
+    assert v.not_below(stat(5.0, 1.0), stat(0.0, 1.0)).word == v.UNCLEAR  # better is not "met" on this test
+    assert v.not_below(stat(0.0, 1.0, n=1), stat(5.0, 1.0)).word == v.UNTESTED

@@ -176,13 +176,11 @@ def main(argv=None) -> None:
         if args.store.exists() and not args.store.is_dir():
             raise SystemExit(f"{PROG}: error: --store {args.store} is a file, not a folder")
         curves = page.curves()
+        quoted = args.command or [None] * len(runs)  # kept in the stored summary: the page made again quotes it
         runs = [
-            store_run(r, args.store / r.resolve().name, curves, page.pictured(s), page.files())
-            for r, s in zip(runs, summaries, strict=True)
+            store_run(r, args.store / r.resolve().name, curves, page.pictured(s), page.files(), command)
+            for r, s, command in zip(runs, summaries, quoted, strict=True)
         ]
-        for run, command in zip(runs, args.command or [], strict=False):  # kept: the page made again quotes it
-            summary = json.loads((run / SUMMARY).read_text()) | {"command": command}
-            (run / SUMMARY).write_text(json.dumps(summary, indent=1) + "\n")
         summaries = [read_summary(r) for r in runs]
         print(f"stored what the {page.name} page needs in " + ", ".join(str(r) for r in runs))
     out_dir = args.out_dir if args.out_dir is not None else runs[0] / REPORT

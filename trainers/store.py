@@ -50,19 +50,27 @@ def cut_summary(summary: dict, curves: tuple[str, ...]) -> dict:
 
 
 def store_run(
-    run: Path, dest: Path, curves: tuple[str, ...], pictured: list[tuple[str, int]], files: tuple[str, ...] = ()
+    run: Path,
+    dest: Path,
+    curves: tuple[str, ...],
+    pictured: list[tuple[str, int]],
+    files: tuple[str, ...] = (),
+    command: str | None = None,
 ) -> Path:
     """Copy what a page reads of ``run`` into ``dest`` (replacing what was there); returns ``dest``.
 
     ``curves``: the per-iteration curves the page plots besides the mean return; ``pictured``:
     the ``(configuration, seed)`` trials whose final policies its pictures show; ``files``: glob
-    patterns of other files of the run folder it reads (e.g. ``predictor-*.pt``). The copy is
+    patterns of other files of the run folder it reads (e.g. ``predictor-*.pt``); ``command``: the
+    run's command as the page quotes it, kept in the stored summary (default: the run's own). The copy is
     made in a staging folder and moved in whole, so a failed copy leaves the old one.
     """
     run, dest = Path(run), Path(dest)
     if run.resolve() == dest.resolve():
         return dest
     summary = json.loads((run / SUMMARY).read_text())
+    if command is not None:
+        summary["command"] = command
     missing = [str(policy_path(run, n, s)) for n, s in pictured if not policy_path(run, n, s).exists()]
     if missing:
         raise FileNotFoundError("the page's pictures need the final policies " + ", ".join(missing))

@@ -16,8 +16,9 @@ from trainers.configs import TrialConfig
 from trainers.layout import CURVES, SUMMARY
 
 
-def _stats(values: list[float]) -> dict:
-    t = torch.tensor(values, dtype=torch.float64)
+def trial_stats(values) -> dict:
+    """Mean, std, standard error and n of one number per trial (the summary's statistic)."""
+    t = torch.as_tensor(values, dtype=torch.float64)
     std = float(t.std()) if t.numel() > 1 else 0.0
     return {"mean": float(t.mean()), "std": std, "stderr": std / max(1, t.numel()) ** 0.5, "n": t.numel()}
 
@@ -32,16 +33,16 @@ def summarise(configs: list[TrialConfig], results: list[dict], wall: float) -> d
         curves = torch.tensor([r["history"]["mean_return"] for r in rs], dtype=torch.float64)
         out["configs"][cfg.name] = {
             "config": rs[0]["config"] | {"seed": cfg.seed},
-            "final_return": _stats([r["final_return"] for r in rs]),
-            "eval_return": _stats([r["eval_return"] for r in rs]),
-            "eval": {k: _stats([r["eval"][k] for r in rs]) for k in rs[0]["eval"]},
+            "final_return": trial_stats([r["final_return"] for r in rs]),
+            "eval_return": trial_stats([r["eval_return"] for r in rs]),
+            "eval": {k: trial_stats([r["eval"][k] for r in rs]) for k in rs[0]["eval"]},
             "curves": {
                 k: {"mean": c.mean(0).tolist(), "std": (c.std(0) if len(rs) > 1 else torch.zeros(c.shape[1])).tolist()}
                 for k in rs[0]["history"]
                 if k != "mean_return"
                 for c in [torch.tensor([r["history"][k] for r in rs], dtype=torch.float64)]
             },
-            "trial_wall_seconds": _stats([r["wall"] for r in rs]),
+            "trial_wall_seconds": trial_stats([r["wall"] for r in rs]),
             "trials": {k: [r[k] for r in rs] for k in ("final_return", "eval_return")},
             "curve_mean": curves.mean(0).tolist(),
             "curve_std": (curves.std(0) if len(rs) > 1 else torch.zeros(curves.shape[1])).tolist(),

@@ -106,6 +106,15 @@ def not_greater(a: dict, b: dict, name_a: str = "a", name_b: str = "b", digits: 
     return Verdict(UNCLEAR, v.test + ("; no gain shown" if v.word == UNCLEAR else "; a loss shown"))
 
 
+def not_below(a: dict, b: dict, name_a: str = "a", name_b: str = "b", digits: int = 3) -> Verdict:
+    """The target "``a`` as good as ``b``": it misses where ``b > a`` is shown; otherwise not
+    distinguishable (a difference test cannot show that there is no loss)."""
+    v = greater(b, a, name_b, name_a, digits)
+    if v.word == UNTESTED:
+        return v
+    return Verdict(MISSES, v.test) if v.passed else Verdict(UNCLEAR, v.test + "; no loss shown")
+
+
 def greater_paired(
     a, b, name_a: str = "a", name_b: str = "b", digits: int = 3, seed: int = 0, num_resamples: int = 10_000
 ) -> Verdict:

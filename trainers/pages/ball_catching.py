@@ -25,6 +25,7 @@ from trainers.pages.common import (
     trained_policy,
     trial_policy,
 )
+from trainers.summary import trial_stats
 from trainers.verdict import Claim, Verdict, all_of, claims_section, greater, hypothesis, untested
 
 COORDS = ("x", "y", "z")
@@ -77,12 +78,6 @@ def sensitivities(run: Path, s: dict) -> torch.Tensor:
     )
 
 
-def _stat(values: torch.Tensor) -> dict:
-    n = values.numel()
-    std = float(values.std()) if n > 1 else 0.0
-    return {"mean": float(values.mean()), "stderr": std / n**0.5, "n": n}
-
-
 def fig9_claims(run: Path, s: dict) -> list[tuple[Claim, Verdict]]:
     """Fig. 9's claims on the sensitivities of every trial's final policy (mean ± s.e. over trials)."""
     sens = sensitivities(run, s)
@@ -91,7 +86,7 @@ def fig9_claims(run: Path, s: dict) -> list[tuple[Claim, Verdict]]:
         return [(FIRST_STEP_X, why), (THIRD_STEP_Y, why)]
 
     def gt(step: int, a: int, b: int) -> Verdict:
-        return greater(_stat(sens[:, step, a]), _stat(sens[:, step, b]), COORDS[a], COORDS[b], 2)
+        return greater(trial_stats(sens[:, step, a]), trial_stats(sens[:, step, b]), COORDS[a], COORDS[b], 2)
 
     return [
         (FIRST_STEP_X, all_of([gt(0, 1, 0), gt(0, 2, 0)])),

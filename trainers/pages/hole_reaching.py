@@ -72,14 +72,14 @@ def _fmt(s: dict) -> str:
     return fmt(s, 2)
 
 
-def _names(cfgs: dict, kind: str, replans: list[int]) -> list[str]:
+def _names(kind: str, replans: list[int]) -> list[str]:
     return [f"{kind}-r{r}" for r in replans]
 
 
 def thesis_claims(variant: str, cfgs: dict, replans: list[int]) -> list[tuple[Claim, Verdict]]:
     """The thesis's claims for ``variant`` and their verdicts on the final returns."""
     final = {k: s["final_return"] for k, s in cfgs.items()}
-    ns, st = _names(cfgs, "nonstationary", replans), _names(cfgs, "stationary", replans)
+    ns, st = _names("nonstationary", replans), _names("stationary", replans)
     top = max(ns, key=lambda k: final[k]["mean"])
 
     def gt(a: str, b: str) -> Verdict:

@@ -13,7 +13,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from trainers.pages.common import fmt, plot_band, save_figure
-from trainers.verdict import MISSES, PREMISE, RULE, UNCLEAR, Verdict, greater, premise_fails
+from trainers.verdict import PREMISE, RULE, greater, not_below, premise_fails
 
 PREFIX = "neural_context/tt-"
 CONTEXTS = {"ekf": "EKF estimate (p, v)", "predictor": "learned predictor", "last": "raw last measurement"}
@@ -127,13 +127,10 @@ def section(run: Path, summary: dict, docs: Path) -> list[str]:
     target, ref = get("predictor-stationary-r2"), get("ekf-nonstationary-r2")
     s_ekf, ns_ekf = get("ekf-stationary-r2"), get("ekf-nonstationary-r2")
     premise = greater(rate(ns_ekf), rate(s_ekf), "non-stationary", "stationary") if s_ekf and ns_ekf else None
-    behind = greater(rate(ref), rate(target), "EKF non-stationary", "predictor stationary")
     if premise is not None and not premise.passed:
         verdict = premise_fails(f"on the EKF context the non-stationary policy returns more balls: {premise}")
-    elif behind.passed:
-        verdict = Verdict(MISSES, behind.test)
     else:
-        verdict = Verdict(UNCLEAR, behind.test + "; no loss shown")
+        verdict = not_below(rate(target), rate(ref), "predictor stationary", "EKF non-stationary")
     lines += [
         f"The target and the comparisons (mean-policy return rates; {RULE}):",
         "",

@@ -21,12 +21,12 @@ from trainers.verdict import (
     FAILS,
     MET,
     MISSES,
-    UNCLEAR,
     Claim,
     Verdict,
     claims_section,
     greater,
     hypothesis,
+    not_below,
 )
 
 # The thesis's claims (§6, future work) that the catching bounds test.
@@ -233,8 +233,7 @@ def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str
         )
     safe, box = cfgs["safe"]["eval"], cfgs["box"]["eval"]
     brake, goal, none = cfgs["brake"]["eval"], cfgs["goal"]["eval"], cfgs["none"]["eval"]
-    worse = greater(box["catch_rate"], safe["catch_rate"], "box", "safe DMP")
-    as_well = Verdict(MISSES, worse.test) if worse.passed else Verdict(UNCLEAR, worse.test + "; no loss shown")
+    as_well = not_below(safe["catch_rate"], box["catch_rate"], "safe DMP", "box")
     five = {k: 5 * safe["torque_jump"][k] for k in ("mean", "stderr")} | {"n": safe["torque_jump"]["n"]}
     cut = greater(box["torque_jump"], five, "box", "5 x safe DMP")
     cut = Verdict(MET if cut.passed else MISSES if cut.word == FAILS else cut.word, cut.test)
