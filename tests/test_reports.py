@@ -197,3 +197,16 @@ def test_the_variance_ratio_interval_brackets_the_ratio():
     assert abs(ratio - 0.1) < 1e-12 and lo < ratio < hi and hi < 1  # a tenth of the spread: clear
     ratio, lo, hi = std_ratio_interval(a, [x * 1.1 for x in a])
     assert lo < 1 < hi  # nearly equal spreads: no claim either way
+
+
+def test_safe_replanning_page_judges_its_targets_by_the_rule(tmp_path):
+    run = tmp_path / "run"
+    configs = [dataclasses.replace(c, n_iterations=2) for c in _tiny("safe_replanning")]
+    run_experiment(configs, n_trials=2, out=run, workers=1, command="python x", experiment="safe_replanning")
+    report.main([str(run), "--out-dir", str(tmp_path / "docs")])
+    text = (tmp_path / "docs" / "safe_replanning.md").read_text()
+    assert "## The thesis's claims" in text and "§6" in text
+    target1 = next(line for line in text.splitlines() if line.startswith("- Target 1"))
+    assert "**holds**" not in target1 and ("**misses**" in target1 or "**not distinguishable**" in target1)
+    assert "*Hypothesis, not tested by these runs:*" in text
+    _pictures_agree(tmp_path / "docs" / "safe_replanning.md", tmp_path / "docs")

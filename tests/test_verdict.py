@@ -15,6 +15,9 @@ def test_a_claim_holds_only_beyond_two_combined_standard_errors():
     assert v.greater(stat(-3.0, 1.0), stat(0.0, 1.0)).word == v.FAILS
     assert v.greater(stat(3.0, 1.0, n=1), stat(0.0, 1.0)).word == v.UNTESTED  # one trial: no standard error
     assert "z = +2.1 > 2" in v.greater(stat(3.0, 1.0), stat(0.0, 1.0)).test
+    # Trials without spread (no ball caught in any): equal values are not distinguishable, not untested.
+    assert v.greater(stat(0.0, 0.0), stat(0.0, 0.0)).word == v.UNCLEAR
+    assert v.greater(stat(1.0, 0.0), stat(0.0, 0.0)).word == v.HOLDS
 
 
 def test_a_claim_of_no_difference_never_holds_on_a_difference_test():

@@ -77,8 +77,8 @@ def z_score(a: dict, b: dict) -> float:
         return float("nan")
     se = math.hypot(a["stderr"], b["stderr"])
     diff = a["mean"] - b["mean"]
-    if se == 0:
-        return math.copysign(math.inf, diff) if diff else float("nan")
+    if se == 0:  # no spread in either: equal values do not differ, unequal ones do beyond any doubt
+        return math.copysign(math.inf, diff) if diff else 0.0
     return diff / se
 
 
