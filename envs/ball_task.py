@@ -27,6 +27,7 @@ from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from replan_torch.ball_filter import BallEKF, BallModel
+from replan_torch.ball_tracker import tracker_settings
 from replan_torch.checks import check_replan_mode, positive_int
 from replan_torch.dmp import DMP
 from replan_torch.robots.wam import N_JOINTS, WAMParams, limit_rate, servo_command
@@ -266,6 +267,28 @@ class BallTaskEnv(TrialGenerators, EnvBase):
 
     def _context(self) -> Tensor:
         raise NotImplementedError
+
+    def _context_form(self) -> tuple[str, int]:
+        """What :meth:`_context` makes of the filter: a :class:`~replan_torch.ball_tracker.BallTracker`
+        context kind and its lag in camera frames."""
+        raise NotImplementedError
+
+    def tracker_settings(self) -> dict:
+        """The settings of a :class:`~replan_torch.ball_tracker.BallTracker` that makes this
+        task's context from camera frames on a robot (a saved policy's ``ball_filter``)."""
+        prior, prior_std = self._prior_velocity()
+        kind, lag = self._context_form()
+        return tracker_settings(
+            self.ball_model,
+            self.camera_dt,
+            self.filter_meas_std,
+            self.filter_accel_std,
+            self.filter_bounce_std,
+            prior,
+            prior_std,
+            kind,
+            lag,
+        )
 
     def _begin(self) -> None:
         """Reset the task's per-episode bookkeeping (called at every reset)."""

@@ -1,13 +1,15 @@
 """replan-torch: learning replanning policies with direct policy search (contextual MORE).
 
 What a robot runs needs torch only and is imported at once: the DMPs, the saved policy
-(:mod:`replan_torch.saved_policy`) and :class:`ReplanningController`. The learning side
+(:mod:`replan_torch.saved_policy`), :class:`ReplanningController` and, for the ball tasks,
+:class:`BallTracker`. The learning side
 (the policies as TensorDict modules, MORE, the encoders), which needs tensordict and
 TorchRL, is imported the first time one of its names is used.
 """
 
 import importlib
 
+from replan_torch.ball_tracker import BallTracker
 from replan_torch.controller import ReplanningController
 from replan_torch.dmp import DMP, DMPState, DMPTrajectory
 from replan_torch.reward_model import QuadraticRewardModel, RewardMatrices
@@ -46,6 +48,7 @@ def __getattr__(name: str):
 
 
 __all__ = [
+    "BallTracker",
     "CASStepSizeControl",
     "DMP",
     "DMPChunkActor",

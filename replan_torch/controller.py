@@ -15,13 +15,19 @@ replayed episode gives the same setpoints bit for bit. The work is split so that
 control step is small and fixed: at a replan the parts of the DMP's acceleration that do
 not depend on its state are computed for the whole segment at once
 (:class:`PlanStep`), and a control step is then six in-place operations on preallocated
-buffers (:class:`ControlStep`): after the first segment no tensor or array is allocated in
-a control step of a plain DMP. Both are ``torch.nn.Module`` s that ``torch.export`` takes
-(:meth:`ReplanningController.export`) for a C++ host.
+buffers (:class:`ControlStep`). The controller runs both on memory allocated when it is
+built (the replan's products through ``torch.bmm(out=)``, the rest on NumPy views): after
+the first plan neither a control step nor a replan of a plain DMP allocates a tensor or an
+array (the settling after the movement's end does, once per segment). :class:`PlanStep`,
+:class:`ControlStep` and the ball tasks' :class:`CommandStage` are ``torch.nn.Module`` s that
+``torch.export`` takes (:meth:`ReplanningController.export`,
+:meth:`ReplanningController.export_command_stage`) for a C++ host.
 
 A :class:`~replan_torch.SafeDMP` (a band around the first plan or a fixed range) is
-integrated a segment at a time at the replan, its setpoints then read out step by step;
-``safe_band=False`` runs the plain DMP on the same basis instead.
+integrated a segment at a time at the replan (:meth:`SafeDMP.segment
+<replan_torch.SafeDMP.segment>`, a step loop of torch operations that allocates: such a
+replan takes milliseconds, ``python -m benchmarks.controller_latency``), its setpoints then
+read out step by step; ``safe_band=False`` runs the plain DMP on the same basis instead.
 
 The ball tasks put their setpoints through the WAM's velocity and acceleration limits and
 a joint box before the servos; a saved policy of theirs carries these ``command_limits``
@@ -153,6 +159,52 @@ class ControlStep(nn.Module):
         return x, v, v / self.tau
 
 
+class CommandStage(nn.Module):
+    """The ball tasks' command stage on tensors: one step of
+    :func:`~replan_torch.robots.wam.limit_rate` on the DMP's setpoints, then the box (where it
+    cuts, the desired velocity is zero); the functional form of what
+    :class:`ReplanningController` does in place.
+
+    ``forward(x, xd, q, qd) -> (q, qd, q_out, qd_out)``: the DMP's setpoints ``x, xd``, the
+    command state ``q, qd`` before the step and after it, and the setpoints for the servos.
+
+    Args:
+        limits: a saved policy's ``command_limits``.
+        dtype: the setpoints' dtype.
+    """
+
+    def __init__(self, limits: dict, dtype: torch.dtype) -> None:
+        super().__init__()
+        self.rate = limits["velocity"] is not None
+        self.brake = bool(limits["brake"]) and self.rate
+        self.dt, self.catch_up = float(limits["dt"]), int(limits["catch_up"])
+        none = torch.zeros(0, dtype=dtype)
+        self.register_buffer("vmax", limits["velocity"].to(dtype) if self.rate else none)
+        self.register_buffer("amax", limits["accel"].to(dtype) if self.rate else none)
+        self.register_buffer("low", limits["box"][0].to(dtype))
+        self.register_buffer("high", limits["box"][1].to(dtype))
+
+    def forward(self, x: Tensor, xd: Tensor, q: Tensor, qd: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        if self.rate:  # limit_rate's step, its operations in its order
+            dt, amax, vmax = self.dt, self.amax, self.vmax
+            dv = amax * dt
+            err = x - q - dt * xd
+            closing = torch.minimum(err.abs() / (self.catch_up * dt), torch.sqrt(2 * amax * err.abs()))
+            want = xd + torch.sign(err) * closing
+            v = torch.minimum(torch.maximum(want, qd - dv), qd + dv).clamp(-vmax, vmax)
+            if self.brake:
+                room_hi, room_lo = (self.high - q).clamp_min(0.0), (q - self.low).clamp_min(0.0)
+                stop_hi = -amax * dt + torch.sqrt((amax * dt) ** 2 + 2 * amax * room_hi)
+                stop_lo = -amax * dt + torch.sqrt((amax * dt) ** 2 + 2 * amax * room_lo)
+                v = torch.minimum(torch.maximum(v, -stop_lo), stop_hi)
+            q, qd = q + v * dt, v
+        else:
+            q, qd = x, xd
+        q_out = torch.minimum(torch.maximum(q, self.low), self.high)
+        qd_out = torch.where(q_out != q, torch.zeros_like(qd), qd)
+        return q, qd, q_out, qd_out
+
+
 class ReplanningController:
     """Setpoints at the control rate from a trained replanning policy.
 
@@ -272,12 +324,86 @@ class ReplanningController:
                 consts = (torch.tensor(dt, dtype=f), amax * dt, vmax, -vmax, 2 * amax)
                 consts += (torch.tensor(self.limits["catch_up"] * dt, dtype=f), -amax * dt, (amax * dt) ** 2)
                 self._limit_constants = tuple(t.numpy() for t in consts)
+        self._in_place_setup()
         self.state = None
         self.n = 0  # control steps integrated since the reset
         self.plan_step = -1  # the planning step whose segment is running (-1: none yet)
         self.n_replans = 0
         self._observed = False
         self._seg_start, self._seg_len = 0, 0
+
+    def _in_place_setup(self) -> None:
+        """Buffers and views for :meth:`_plan_in_place`: a plain DMP's replan as
+        :class:`PlanStep` computes it, with the same operations on the same numbers, into
+        memory allocated here (the products through ``torch.bmm(out=)``, the rest on NumPy
+        views), so that a replan allocates nothing either."""
+        b, d, f, p = self.batch_shape, self.n_dofs, self.dtype, self.policy.param_dim
+        nb, c = self.dmp.n_basis, self.policy.context_dim
+        flat = int(math.prod(b))
+        self.x0 = torch.zeros(*b, d, dtype=f)  # the movement's start, set by reset
+        self.s_now = torch.zeros(b, dtype=f)  # the phase at the running segment's start
+        self.action = torch.zeros(*b, p, dtype=torch.float64)
+        self.noise_term = torch.zeros(*b, p, dtype=torch.float64)
+        self.action_cast = torch.zeros(*b, p, dtype=self.context_dtype)
+        self.goal_gap = torch.zeros(*b, d, dtype=f)
+        col = (flat, -1, 1)
+        self._mv = (self.context.view(*col), self.action.view(*col), self.noise.view(*col), self.noise_term.view(*col))
+        self._flat_blocks = [(g.reshape(flat, p, c), bias.numpy(), t.reshape(flat, p, p)) for g, bias, t in self.blocks]
+        if self.policy.action == "goal":
+            weights = self._plans[(self.segment_lengths[0], False)].weights
+            self._weights_t = weights.reshape(flat, d, nb).mT
+        else:
+            self._weights_t = self.theta[..., :-d].reshape(flat, d, nb).mT  # a view: follows theta
+        self._forcing = {n: torch.zeros(flat, n, d, dtype=f) for n in sorted(set(self.segment_lengths))}
+        self._forcing_np = {n: t.numpy().reshape(*b, n, d) for n, t in self._forcing.items()}
+        views = {n: self.drive[:n].movedim(0, -2) for n in self._forcing}  # [*B, n, d]
+        self._drive_view = {n: (v.numpy(), v) for n, v in views.items()}
+        self._basis_flat = [basis.reshape(flat, *basis.shape[-2:]) for _, basis in self._phases]
+        self._s_cols = [s.unsqueeze(-1) for s, _ in self._phases]  # [*B, n, 1]
+        self._np = {
+            "theta": self.theta.numpy(),
+            "goal": self.theta[..., -d:].numpy(),
+            "action": self.action.numpy(),
+            "noise_term": self.noise_term.numpy(),
+            "cast": self.action_cast.numpy(),
+            "gap": self.goal_gap.numpy(),
+            "x0": self.x0.numpy(),
+            "low": self.low.numpy(),
+            "high": self.high.numpy(),
+            "s": self.s_now.numpy(),
+        }
+        self._goal_row = self.theta[..., -d:].unsqueeze(-2)  # [*B, 1, d]: broadcast over the segment
+        self._gap_row = self.goal_gap.unsqueeze(-2)
+
+    def _plan_in_place(self, k: int, n: int) -> None:
+        """Planning step ``k``'s parameters into ``theta`` and its segment's drive (``n`` steps)
+        into ``drive``: :class:`PlanStep`'s operations (the policy's, then :meth:`DMP.drive
+        <replan_torch.DMP.drive>`'s) in its order, on preallocated memory."""
+        a = self._np
+        context, action, noise, noise_term = self._mv
+        gain, bias, tril = self._flat_blocks[0 if self.policy.stationary else k]
+        torch.bmm(gain, context, out=action)  # action = K c + b (+ L noise)
+        np.add(a["action"], bias, out=a["action"])
+        if self.sample:
+            torch.bmm(tril, noise, out=noise_term)
+            np.add(a["action"], a["noise_term"], out=a["action"])
+        np.copyto(a["cast"], a["action"], casting="same_kind")  # cast as the policy casts it
+        if k > 0 and self.policy.replan_mode == "add":
+            np.add(a["theta"], a["cast"], out=a["theta"], casting="same_kind")
+        else:
+            np.copyto(a["theta"], a["cast"], casting="same_kind")
+        np.maximum(a["goal"], a["low"], out=a["goal"])  # the goal within its bounds
+        np.minimum(a["goal"], a["high"], out=a["goal"])
+        # DMP.drive: spring * (g - (g - x0) s + basis @ w')
+        forcing = self._forcing[n]
+        torch.bmm(self._basis_flat[k], self._weights_t, out=forcing)
+        drive, drive_t = self._drive_view[n]
+        np.subtract(a["goal"], a["x0"], out=a["gap"])
+        # The two products that broadcast through torch: NumPy buffers (allocates) for them.
+        torch.mul(self._gap_row, self._s_cols[k], out=drive_t)
+        torch.sub(self._goal_row, drive_t, out=drive_t)
+        np.add(drive, self._forcing_np[n], out=drive)
+        np.multiply(drive, self._constants[0], out=drive)
 
     @classmethod
     def from_objects(cls, policy, dmp: DMP, plan_times: list[int], **kwargs) -> ReplanningController:
@@ -293,6 +419,8 @@ class ReplanningController:
         q0 = torch.as_tensor(q0, dtype=self.dtype).expand(*self.batch_shape, self.n_dofs)
         v0 = None if qd0 is None else torch.as_tensor(qd0, dtype=self.dtype) * self.dmp.tau
         self.state = self.dmp.reset(q0, v0)
+        self.x0.copy_(self.state.x0)
+        self.s_now.copy_(self.state.s)
         self.x.copy_(self.state.x)
         self.v.copy_(self.state.v)
         torch.div(self.v, self.dmp.tau, out=self.qd)
@@ -417,28 +545,30 @@ class ReplanningController:
             if not self._observed:
                 raise RuntimeError(f"no context observed before planning step {k} (control step {self.n})")
             length = self.segment_lengths[k]
-            plan = self._plans[(length, k > 0)]
-            gain, bias, tril = self.blocks[0 if self.policy.stationary else k]
             if self.sample:
                 torch.randn(self.noise.shape, dtype=torch.float64, generator=self.generator, out=self.noise)
-            s, basis = self._phases[k]
-            theta, drive = plan.forward(
-                self.context, gain, bias, tril, self.noise, self.theta, self.low, self.high, s, basis, self.state.x0
-            )
+            if self.stepwise:
+                self._plan_in_place(k, length)
+            else:
+                plan = self._plans[(length, k > 0)]
+                gain, bias, tril = self.blocks[0 if self.policy.stationary else k]
+                s, basis = self._phases[k]
+                args = (self.context, gain, bias, tril, self.noise, self.theta, self.low, self.high, s, basis)
+                theta, _ = plan.forward(*args, self.x0)
+                self.theta.copy_(theta)
             if k == 0 and self.policy.goal_band is not None:  # later goals within the band of the first
-                first = theta[..., -self.n_dofs :]
-                self.low.copy_(first - self.policy.goal_band)
-                self.high.copy_(first + self.policy.goal_band)
-            self.theta.copy_(theta)
+                band, first = float(self.policy.goal_band), self._np["goal"]
+                np.subtract(first, band, out=self._np["low"])
+                np.add(first, band, out=self._np["high"])
             self.plan_step, self.n_replans = k, self.n_replans + 1
-        else:  # after the end: the last plan goes on
-            length, drive = self.max_steps, None
-        goal, weights = self._split(self.theta)
-        if self.stepwise:
-            if drive is None:
-                drive = self.dmp.drive(self.state.s, self.state.x0, goal, weights, length)
-            self.drive[:length].copy_(drive.movedim(-2, 0))
-        else:
+        else:  # after the end: the last plan goes on (this segment's drive is allocated)
+            length = self.max_steps
+            if self.stepwise:
+                goal, weights = self._split(self.theta)
+                drive = self.dmp.drive(self.s_now, self.x0, goal, weights, length)
+                self.drive[:length].copy_(drive.movedim(-2, 0))
+        if not self.stepwise:  # a SafeDMP: the segment integrated now, read out step by step
+            goal, weights = self._split(self.theta)
             traj = self.dmp.segment(self.state, goal, weights, length)
             self.seg_x[:length].copy_(traj.x.movedim(-2, 0))
             self.seg_xd[:length].copy_(traj.xd.movedim(-2, 0))
@@ -447,9 +577,8 @@ class ReplanningController:
 
     def _end_segment(self) -> None:
         """The DMP's state at the end of the segment, as :meth:`DMP.segment` leaves it."""
-        if self.stepwise:
-            s = self.state.s * self.dmp.phase_decay**self._seg_len
-            self.state = type(self.state)(self.x.clone(), self.v.clone(), s, self.state.x0)
+        if self.stepwise:  # the phase is all a plain DMP's next plan needs of it
+            np.multiply(self._np["s"], self.dmp.phase_decay**self._seg_len, out=self._np["s"])
         else:
             self.state = self._next_state
 
@@ -475,3 +604,12 @@ class ReplanningController:
             args = (self.context, gain, bias, tril, self.noise, self.theta, self.low, self.high)
             plans.append(torch.export.export(plan, (*args, *self._phases[k], x)))
         return step, plans, [tuple(t.clone() for t in p) for p in self._phases]
+
+    def export_command_stage(self):
+        """:func:`torch.export.export` of the ball tasks' :class:`CommandStage` on this
+        controller's shapes (``None`` for a policy without ``command_limits``): the step a host
+        applies to each of :meth:`export`'s setpoints before the servos."""
+        if self.limits is None:
+            return None
+        x = torch.zeros(*self.batch_shape, self.n_dofs, dtype=self.dtype)
+        return torch.export.export(CommandStage(self.limits, self.dtype), (x, x.clone(), x.clone(), x.clone()))

@@ -32,6 +32,9 @@ Format, version 1 (a dict):
                      ball tasks): {"velocity", "accel": [n_dofs] limits (None: not limited),
                      "catch_up": steps, "dt", "brake": brake for the box at the acceleration
                      limits, "box": [low, high] where the setpoints are cut}
+    ball_filter      None, or for the ball tasks the settings of the filter that makes the
+                     context from camera frames (:func:`replan_torch.ball_tracker.tracker_settings`;
+                     ``BallTracker.from_settings`` reads them); absent in older files: None
     context_dim      length of the context c_k
     encoder          None (the policy reads the env's context), or {"name", "state"}: the
                      context comes from an encoder (``name``, the trainer's ``--features``)
@@ -82,6 +85,7 @@ class SavedPolicy:
     context_dtype: str = "float64"
     start_q: Tensor | None = None
     command_limits: dict | None = None
+    ball_filter: dict | None = None
     context_dim: int = 0
     encoder: dict | None = None
     task: str = ""
@@ -128,6 +132,7 @@ class SavedPolicy:
         context_dtype: torch.dtype | None = None,
         start_q: Tensor | None = None,
         command_limits: dict | None = None,
+        ball_filter: dict | None = None,
         encoder=None,
         encoder_name: str = "",
         task: str = "",
@@ -153,6 +158,7 @@ class SavedPolicy:
             context_dtype=str(context_dtype or dtype).removeprefix("torch."),
             start_q=None if start_q is None else torch.as_tensor(start_q).clone(),
             command_limits=command_limits,
+            ball_filter=ball_filter,
             encoder=None if encoder is None else {"name": encoder_name, "state": dict(encoder.state_dict())},
             task=task,
             options=dict(options or {}),

@@ -198,7 +198,7 @@ def test_the_exported_computations_give_the_controllers_numbers():
 
 
 @pytest.mark.parametrize("limits", [False, True])
-def test_a_control_step_allocates_no_tensor_or_array_after_the_first_segment(limits):
+def test_control_steps_and_replans_allocate_no_tensor_or_array_after_the_first_plan(limits):
     dmp = DMP(n_dofs=7, n_basis=8, dt=0.002, tau=0.6)
     policy = ReplanningPolicy(3, dmp.param_dim, n_plans=2, init_mean=torch.zeros(dmp.param_dim), init_std=0.1)
     box = [torch.full((7,), -0.1, dtype=torch.float64), torch.full((7,), 0.1, dtype=torch.float64)]
@@ -208,16 +208,17 @@ def test_a_control_step_allocates_no_tensor_or_array_after_the_first_segment(lim
     ctrl.reset(torch.zeros(7))
     ctrl.observe(0.0, torch.tensor([0.5, 0.1, 0.2]))
     ctrl.command(0.004)  # the first plan and a step
-    # torch's CPU allocator: no allocation at all in the steps, some in a replan.
+    # torch's CPU allocator: no allocation at all in the steps nor in the replan at step 150
+    # (the profiler sees a single one: the test below this one).
     with profile(activities=[ProfilerActivity.CPU], profile_memory=True) as prof:
-        for n in range(3, 100):
+        for n in range(3, 200):
             ctrl.command(n * 0.002)
+    assert ctrl.n_replans == 2
     assert not [e for e in prof.events() if e.name == "[memory]"]
-    with profile(activities=[ProfilerActivity.CPU], profile_memory=True) as prof:
-        ctrl.command(0.302)
-    assert [e for e in prof.events() if e.name == "[memory]"]
-    # NumPy and Python: tracemalloc sees every allocation; over many steps the peak rises by
-    # less than one array of 7 numbers would take (the interpreter's transient ints and floats).
+    # NumPy and Python: tracemalloc sees every allocation. Over many steps the peak rises by
+    # less than one array of 7 numbers would take (the interpreter's transient ints and
+    # floats); in the replan by less than a quarter of the segment's drive it writes (the
+    # transient argument lists of its torch calls), and nothing is left.
     ctrl.reset(torch.zeros(7))
     ctrl.observe(0.0, torch.tensor([0.5, 0.1, 0.2]))
     ctrl.command(0.004)
@@ -230,9 +231,29 @@ def test_a_control_step_allocates_no_tensor_or_array_after_the_first_segment(lim
         for n in range(4, 150):
             ctrl.command(n * 0.002)
         current, peak = tracemalloc.get_traced_memory()
+        assert current - base < 64 and peak - base < one_array, (current - base, peak - base)
+        tracemalloc.reset_peak()
+        ctrl.command(0.302)
+        current, peak = tracemalloc.get_traced_memory()
     finally:
         tracemalloc.stop()
-    assert current - base < 64 and peak - base < one_array, (current - base, peak - base)
+    assert ctrl.n_replans == 2
+    assert current - base < 64 and peak - base < ctrl.drive[:150].nbytes / 4, (current - base, peak - base)
+
+
+def test_the_profiler_sees_an_allocation_in_a_control_step():
+    """The check above is not blind: a tensor made in a control step is seen."""
+    dmp = DMP(n_dofs=7, n_basis=8, dt=0.002, tau=0.6)
+    policy = ReplanningPolicy(3, dmp.param_dim, n_plans=2, init_mean=torch.zeros(dmp.param_dim), init_std=0.1)
+    ctrl = ReplanningController.from_objects(policy, dmp, plan_times=[0, 150, 300])
+    ctrl.reset(torch.zeros(7))
+    ctrl.observe(0.0, torch.tensor([0.5, 0.1, 0.2]))
+    ctrl.command(0.004)
+    step = ctrl._step
+    ctrl._step = lambda j: (step(j), ctrl.x.clone())
+    with profile(activities=[ProfilerActivity.CPU], profile_memory=True) as prof:
+        ctrl.command(0.006)
+    assert [e for e in prof.events() if e.name == "[memory]"]
 
 
 def test_a_completed_trial_writes_its_policy_and_the_controller_replays_its_evaluation(tmp_path):
@@ -331,6 +352,21 @@ def test_the_ball_tasks_command_stage_equals_theirs(brake):
     assert (torch.stack(got_q, 1) != torch.stack(got_q, 1).clamp(low, high)).sum() == 0
     assert torch.equal(torch.stack(got_q, 1), expected_q) and torch.equal(torch.stack(got_qd, 1), expected_qd)
     assert bool((expected_q == low).any() | (expected_q == high).any()) or brake  # the box did act
+    # The exported stage on the plain DMP's setpoints gives the same.
+    stage = ctrl.export_command_stage().module()
+    plain = ReplanningController.from_objects(
+        policy, dmp, times, action="goal", weights=weights, batch_shape=(n,), context_dtype=torch.float32
+    )
+    assert plain.export_command_stage() is None
+    plain.reset(start.expand(n, 7))
+    q, qd, out_q, out_qd = start.expand(n, 7).clone(), torch.zeros(n, 7, dtype=torch.float64), [], []
+    for step in range(1, times[-1] + 1):
+        if step - 1 in times[:-1]:
+            plain.observe((step - 1) * 0.002, contexts[:, times.index(step - 1)])
+        q, qd, q_servo, qd_servo = stage(*plain.command(step * 0.002), q, qd)
+        out_q.append(q_servo)
+        out_qd.append(qd_servo)
+    assert torch.equal(torch.stack(out_q, 1), expected_q) and torch.equal(torch.stack(out_qd, 1), expected_qd)
 
 
 def _replay_ball_task(task: str, n_plans: int, **options):

@@ -43,6 +43,7 @@ def saved_policy_of(cfg: TrialConfig, policy, encoder=None, env=None) -> SavedPo
                 "brake": base.brake_at_limits,
                 "box": [b.clone() for b in base.limits],
             }
+            extra["ball_filter"] = base.tracker_settings()
         else:
             raise ValueError(f"the task {cfg.task!r} has no DMP that a saved policy can describe")
         context_dtype = base.observation_spec["context"].dtype if "context" in base.observation_spec.keys() else None

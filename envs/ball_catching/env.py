@@ -427,6 +427,9 @@ class BallCatchingEnv(BallTaskEnv):
         lag = min(self.domain.camera_lag, len(self.estimates) - 1)
         return self.estimates[-1 - lag][:, :3].float()
 
+    def _context_form(self) -> tuple[str, int]:
+        return "position", self.domain.camera_lag
+
     def _begin(self) -> None:
         self.min_distance = torch.full((self.n_envs,), float("inf"), dtype=torch.float64)
         self.peak_torque = torch.zeros(self.n_envs, dtype=torch.float64)

@@ -273,6 +273,9 @@ class TableTennisEnv(BallTaskEnv):
             parts.append(torch.diagonal(self.cov, dim1=-2, dim2=-1).sum(-1, keepdim=True))
         return torch.cat(parts, -1).float()
 
+    def _context_form(self) -> tuple[str, int]:
+        return ("state+trace" if self.trace_context else "state"), 0
+
     def _begin(self) -> None:
         self.min_distance = torch.full((self.n_envs,), float("inf"), dtype=torch.float64)
 
