@@ -1,21 +1,28 @@
-"""The speed page, docs/results/speed.md, from measurements made by this script and by commands.
+"""The speed page, docs/results/speed.md, from measurements stored in results/speed/.
 
-    python -m benchmarks.speed --thesis-summary runs/thesis/summary.json \\
-        --thesis-reference b9a7cf3:docs/results/hole_reaching.md --thesis-page docs/results/hole_reaching.md \\
-        --collectors runs/collectors.json --table-tennis runs/tt_w1/summary.json runs/tt_w2/summary.json
+    python -m benchmarks.speed --measure      # measure MORE.step and the trainer here, store, write the page
+    python -m benchmarks.speed                # the page from what is stored
 
-Measured here (one thread): ``MORE.step`` before (``fit="full"``, ``dual_solver="lbfgsb"``,
-the code paths of the previous release, kept as options) and after (the defaults), the
-two interleaved in one process so that the machine's load hits both alike; the
-incremental fit's agreement with the full refit, by the Gram matrix's rebuild period; and
-the trainer's time per trial-iteration, a configuration's trials batched
-(``trainers/batched.py``) vs one trial alone, for hole reaching and table tennis. Read
-from files: the hole reaching thesis protocol's ``summary.json`` (its ``command`` and
-``wall_seconds``; with ``--thesis-reference``, an earlier full run's page, and
-``--thesis-page``, the page ``trainers/report.py`` wrote from this run, the two runs'
-times per configuration and results cell by cell), ``python -m benchmarks.collectors --json``
-and short table tennis runs' ``summary.json`` files, from which the page extrapolates to
-the protocol and to k workers (said so where it does).
+Stored (each file written by the command that measures it; the page says which):
+
+- ``results/speed/measured.json``, by ``--measure`` (one thread): ``MORE.step`` before
+  (``fit="full"``, ``dual_solver="lbfgsb"``, the code paths of the previous release, kept as
+  options) and after (the defaults), the two interleaved in one process so that the
+  machine's load hits both alike; one Cholesky factorisation of the same size; the
+  incremental fit's agreement with the full refit, by the Gram matrix's rebuild period; the
+  trainer's time per trial-iteration, a configuration's trials batched
+  (``trainers/batched.py``) vs one trial alone, for hole reaching and table tennis.
+- ``results/speed/collectors.json``: ``python -m benchmarks.collectors --ray --json ...``.
+- ``results/speed/controller_latency.json``: ``python -m benchmarks.controller_latency --json ...``.
+- ``results/speed/chunk_actor.json``: ``python -m benchmarks.chunk_actor --json ...``.
+- ``results/speed/table_tennis_timing/*.json``: the ``summary.json`` of short table tennis
+  thesis runs (``--store-timing RUN ...`` copies them), from which the page extrapolates to
+  the protocol and to k workers (said so where it does).
+- The hole reaching thesis protocol: its stored run (``results/hole_reaching/thesis``, its
+  ``command`` and ``wall_seconds``), the page ``trainers/report.py`` wrote from it
+  (``docs/results/hole_reaching.md``) and an earlier full run's page
+  (``results/speed/hole_reaching_reference.md``): the two runs' times per configuration
+  and results cell by cell.
 """
 
 from __future__ import annotations
@@ -28,7 +35,7 @@ import logging
 import math
 import os
 import re
-import subprocess
+import shutil
 import sys
 import tempfile
 import time
@@ -40,6 +47,11 @@ from benchmarks.core import batch_for
 from replan_torch import MORE, QuadraticRewardModel, ReplanningPolicy
 
 ROOT = Path(__file__).resolve().parents[1]
+STORE = ROOT / "results" / "speed"
+THESIS_RUN = ROOT / "results" / "hole_reaching" / "thesis"
+THESIS_PAGE = ROOT / "docs" / "results" / "hole_reaching.md"
+REFERENCE = STORE / "hole_reaching_reference.md"
+REFERENCE_SOURCE = "b9a7cf3:docs/results/hole_reaching.md"  # where the reference page was copied from
 TARGETS = {4: 8.0, 9: 25.0}  # ms: the targets set for MORE.step
 THESIS_TARGET_MIN = 12.0  # the target set for the thesis protocol's wall time
 
@@ -197,66 +209,49 @@ def _seconds_per_trial(markdown: str) -> dict[str, float]:
     return out
 
 
-def _read(spec: str) -> str:
-    """A file, or ``REV:PATH`` of this repository's history (``git show``)."""
-    if Path(spec).exists() or ":" not in spec:
-        return Path(spec).read_text()
-    return subprocess.run(["git", "show", spec], cwd=ROOT, check=True, capture_output=True, text=True).stdout
-
-
-def _thesis_section(args) -> list[str]:
+def _thesis_section() -> list[str]:
     """The hole reaching thesis protocol: its wall time against the target, each configuration's
     time per trial against the reference page's, and the results table against the reference's."""
-    s = json.loads(Path(args.thesis_summary).read_text())
+    s = json.loads((THESIS_RUN / "summary.json").read_text())
     iterations = next(iter(s["configs"].values()))["config"]["n_iterations"]
     trials = sum(c["final_return"]["n"] for c in s["configs"].values())
     minutes = s["wall_seconds"] / 60 * (1000 / iterations)
     how = "" if iterations == 1000 else f"; the protocol's 1000 iterations: {minutes:.1f} min, extrapolated linearly"
     met = "met" if minutes <= THESIS_TARGET_MIN else f"missed: {minutes / THESIS_TARGET_MIN:.1f}x the target"
-    before = ""
-    if args.thesis_reference:  # the reference page's own wall time, as that page states it
-        found = re.search(r"Total wall time ([0-9.]+) min", _read(args.thesis_reference))
-        before = f" (the reference page's run: {found.group(1)} min)" if found else ""
+    old = REFERENCE.read_text()
+    found = re.search(r"Total wall time ([0-9.]+) min", old)
+    before = f" (the reference page's run: {found.group(1)} min)" if found else ""
+    rel = lambda path: path.relative_to(ROOT).as_posix()  # noqa: E731
     out = [
         "",
         "## Hole reaching thesis protocol",
         "",
-        f"`{s.get('command', '?')}`: {trials} trials x {iterations} iterations, {s['wall_seconds'] / 60:.1f} min "
-        f"wall{how}. The target: {THESIS_TARGET_MIN:.0f} min{before} - {met}.",
-    ]
-    if not args.thesis_reference:
-        return out
-    old = _read(args.thesis_reference)
-    before = _seconds_per_trial(old)
-    out += [
+        f"`{s.get('command', '?')}` (stored in `{rel(THESIS_RUN)}`): {trials} trials x {iterations} iterations, "
+        f"{s['wall_seconds'] / 60:.1f} min wall{how}. The target: {THESIS_TARGET_MIN:.0f} min{before} - {met}.",
         "",
-        f"Per configuration, seconds of one trial's loop: the reference page `{args.thesis_reference}` (the "
-        "previous full run, trial by trial, 2 workers) against this run (batched: each trial's share of its "
-        "configuration's batch).",
+        f"Per configuration, seconds of one trial's loop: the reference page `{rel(REFERENCE)}` (the previous full "
+        f"run's page, `{REFERENCE_SOURCE}`: trial by trial, 2 workers) against this run (batched: each trial's "
+        "share of its configuration's batch).",
         "",
         "| configuration | before s / trial | after s / trial | after / before |",
         "|---|---|---|---|",
     ]
+    per_trial = _seconds_per_trial(old)
     for name, c in s["configs"].items():
-        after, b = c["trial_wall_seconds"]["mean"], before.get(name)
+        after, b = c["trial_wall_seconds"]["mean"], per_trial.get(name)
         out.append(f"| {name} | {b if b is not None else ''} | {after:.1f} | {after / b if b else math.nan:.2f} |")
-    if args.thesis_page:
-        n, z = compare_pages(old, Path(args.thesis_page).read_text())
-        far = [(k, v) for k, v in z if abs(v) > 2]
-        out += [
-            "",
-            f"Results against the reference: the {n} mean ± s.e. cells of `{args.thesis_page}` (written by "
-            "`trainers/report.py` from this run) and of the reference page, each cell's difference in combined "
-            f"standard errors: largest |z| {max(abs(v) for _, v in z):.2f}, "
-            f"{sum(abs(v) <= 2 for _, v in z)} of {n} within 2 s.e"
-            + (
-                ""
-                if not far
-                else "; beyond: " + ", ".join(f"{k[0]}/{k[1]} column {k[2]} (z = {v:+.1f})" for k, v in far)
-            )  # fmt: skip
-            + ". The runs share their seeds, but this one's fit rounds differently (the incremental Gram matrix, "
-            "Newton on the dual), and over 1000 iterations the difference grows: agreement is statistical.",
-        ]
+    n, z = compare_pages(old, THESIS_PAGE.read_text())
+    far = [(k, v) for k, v in z if abs(v) > 2]
+    out += [
+        "",
+        f"Results against the reference: the {n} mean ± s.e. cells of `{rel(THESIS_PAGE)}` (written by "
+        "`trainers/report.py` from this run) and of the reference page, each cell's difference in combined "
+        f"standard errors: largest |z| {max(abs(v) for _, v in z):.2f}, "
+        f"{sum(abs(v) <= 2 for _, v in z)} of {n} within 2 s.e"
+        + ("" if not far else "; beyond: " + ", ".join(f"{k[0]}/{k[1]} column {k[2]} (z = {v:+.1f})" for k, v in far))
+        + ". The runs share their seeds, but this one's fit rounds differently (the incremental Gram matrix, "
+        "Newton on the dual), and over 1000 iterations the difference grows: agreement is statistical.",
+    ]
     return out
 
 
@@ -265,7 +260,7 @@ def _workers(summary: dict) -> int:
     return int(m.group(1)) if m else 1
 
 
-def _table_tennis_section(paths: list[str]) -> list[str]:
+def _table_tennis_section(runs: list[dict]) -> list[str]:
     """The table tennis thesis protocol's time from short runs' summary.json (their commands say
     the workers and whether the trials were batched), extrapolated to k Ray workers."""
     from trainers.experiments import experiments
@@ -273,7 +268,6 @@ def _table_tennis_section(paths: list[str]) -> list[str]:
     exp = experiments()["table_tennis_thesis"]
     shape = (len(exp.configs), exp.n_trials, exp.configs[0].n_iterations)
     protocol = math.prod(shape)
-    runs = [json.loads(Path(p).read_text()) for p in paths]
     out = [
         "",
         "## Table tennis thesis protocol ({} configurations x {} trials x {} iterations)".format(*shape),
@@ -307,15 +301,78 @@ def _table_tennis_section(paths: list[str]) -> list[str]:
     return out
 
 
-def page(args, core_rows, drift_value, trainer_rows) -> str:
-    load = os.getloadavg()
+def _controller_section(c: dict) -> list[str]:
+    from benchmarks.controller_latency import table
+
+    return [
+        "",
+        "## Real-time controller: a control step, a replan and the ball filter",
+        "",
+        f"`{c['command']}`: {c['setting']}. The setting is ball catching's (the goal as the action, 4 planning "
+        "steps, the context from the ball filter at the camera's rate); the targets are a control step's 50 us "
+        "and a replan's 500 us at p99; the filter's budget is the camera's period on a core of its own, what a "
+        "replan leaves of a 2 ms cycle in the control loop. Allocations: those torch's CPU allocator makes in one "
+        "episode after the first (torch's profiler); NumPy's and the interpreter's are checked by the tests "
+        "(`tracemalloc`).",
+        "",
+        table(c["rows"]),
+        "",
+        "A plain DMP's control steps and replans allocate nothing. The ball filter is torch code on 6x6 matrices "
+        "(five integration substeps and their Jacobians a frame) and allocates; a safe DMP's replan integrates "
+        "its whole segment in a loop of torch operations: both are far from fitting a control cycle on this "
+        "machine. Run in the same loop, the filter also slows the steps and replans that follow it (their code "
+        "and data no longer in the caches): on a robot it belongs on a core of its own.",
+    ]
+
+
+def _chunk_actor_section(c: dict) -> list[str]:
+    """The chunk actor's cost per env step (``python -m benchmarks.chunk_actor --json ...``)."""
+    ov = c["overhead"]
+    cols = list(dict.fromkeys(k for row in ov.values() for k in row))
+    lines = [
+        "",
+        "## The replanning chunk actor on step-based TorchRL envs: cost per env step",
+        "",
+        f"`{c['command']}` at commit `{c['commit']}` ({c['machine']}). Microseconds per control step of one "
+        f"episode ({c['settings']['overhead_envs']} episodes at once, the best of 5 runs; one episode = 50 control "
+        "steps). *Simulator step*: the env's own `step` without TorchRL; *constant action*: the TorchRL env (a "
+        "`SerialEnv` of the episodes, or one `GymWrapper` over gymnasium's `SyncVectorEnv`) under a policy that "
+        "writes a constant action; *ReplanningActor*: the same env under the chunk actor, whose cost is the "
+        "difference; `GymReplanningEnv`: the same episodes in the project's wrapper env, one TorchRL step per "
+        "planning segment.",
+        "",
+        "| env | " + " | ".join(cols) + " | actor's cost |",
+        "|---" * (len(cols) + 2) + "|",
+    ]
+    for name, row in ov.items():
+        cost = row["TorchRL env step, ReplanningActor"] - row["TorchRL env step, constant action"]
+        cells = [f"{row[col]:.1f}" if col in row else "-" for col in cols]
+        lines.append(f"| {name} | " + " | ".join(cells) + f" | {cost:.1f} |")
+    gym = ov.get("Reacher-v5 (gymnasium)", {})
+    if "GymReplanningEnv (one step per segment)" in gym:
+        wrapper = gym["GymReplanningEnv (one step per segment)"]
+        lines += [
+            "",
+            f"`GymReplanningEnv` runs the same Reacher episodes at {wrapper:.0f} us per env step, simulator included: "
+            f"{gym['TorchRL env step, ReplanningActor'] / wrapper:.1f} times faster than the chunk actor on a "
+            "`SerialEnv`, mostly TorchRL's own per-step cost. The project trains gymnasium arms in it and puts the "
+            "chunk actor on the envs it has no wrapper for (dm_control's reacher: `--task dm_control`).",
+        ]
+    return lines
+
+
+def page(m: dict) -> str:
+    """The page from the stored measurements (``m``: ``measured.json``; the rest read from the store)."""
+    load = m["load"]
+    core_rows, drift_value = m["core_rows"], {(r["n_plans"], r["rebuild"]): r["drift"] for r in m["drift"]}
     out = [
         "# Speed",
         "",
-        f"Written by `python -m benchmarks.speed` ({' '.join(sys.argv[1:]) or 'no arguments'}); torch "
-        f"{torch.__version__}, one thread, {os.cpu_count()} cores (load average {load[0]:.1f} / {load[1]:.1f} / "
-        f"{load[2]:.1f} at the end of the run, this script included; on a shared machine the absolute times "
-        "inflate, the before/after ratios much less, since the two were measured interleaved).",
+        "Written by `python -m benchmarks.speed` from the measurements stored in `results/speed/` (each section "
+        f"names the command that made its numbers). `{m['command']}`: torch {m['torch']}, one thread, "
+        f"{m['cpus']} cores (load average {load[0]:.1f} / {load[1]:.1f} / {load[2]:.1f} at the end of the run, "
+        "this script included; on a shared machine the absolute times inflate, the before/after ratios much "
+        "less, since the two were measured interleaved).",
         "",
         "## MORE.step, buffer 1000, 50 new episodes",
         "",
@@ -323,15 +380,15 @@ def page(args, core_rows, drift_value, trainer_rows) -> str:
         '(`MORE(fit="full", dual_solver="lbfgsb")`). After: the incremental Gram matrix in anchor coordinates, '
         "single-thread OpenBLAS Cholesky, Newton on the dual (the defaults).",
         "",
-        f"Fastest of {args.repeats} calls each (the call least slowed by anything else on the machine).",
+        f"Fastest of {m['repeats']} calls each (the call least slowed by anything else on the machine).",
         "",
         "| n_plans | features | before ms | after ms | of which one Cholesky ms | speed-up | target ms | target met |",
         "|---|---|---|---|---|---|---|---|",
     ]
-    for rho, before, after, p in core_rows:
+    for r in core_rows:
+        rho, before, after, p, chol = r["n_plans"], r["before_ms"], r["after_ms"], r["features"], r["cholesky_ms"]
         target = TARGETS.get(rho)
         met = "" if target is None else ("yes" if after <= target else f"no: {after / target:.2f}x the target")
-        chol = cholesky_ms(p, args.repeats)
         out.append(
             f"| {rho} | {p} | {before:.1f} | {after:.1f} | {chol:.1f} | {before / after:.1f}x | {target or ''} "
             f"| {met} |"
@@ -345,7 +402,7 @@ def page(args, core_rows, drift_value, trainer_rows) -> str:
         "the triangular solves, the eigenvalue projection, the dual.",
         "",
         f"Agreement with the full refit: the largest relative coefficient difference over the {DRIFT_WINDOW} "
-        f"updates after {args.drift_updates} (every phase of the Gram matrix's rebuild cycle), by rebuild period:",
+        f"updates after {m['drift_updates']} (every phase of the Gram matrix's rebuild cycle), by rebuild period:",
         "",
         "| rebuild every | " + " | ".join(f"n_plans = {rho}" for rho in DRIFT_PLANS) + " |",
         "|---|" + "---|" * len(DRIFT_PLANS),
@@ -360,12 +417,12 @@ def page(args, core_rows, drift_value, trainer_rows) -> str:
         "buffer's episodes (1216 > 1000) and the system's condition number (~1e9, set by the ridge) bounds it.",
         "",
         f"## Trainer: ms per trial-iteration, a configuration's trials batched vs one trial alone "
-        f"({args.trainer_iterations} iterations; table tennis {args.tt_iterations})",
+        f"({m['trainer_iterations']} iterations; table tennis {m['tt_iterations']})",
         "",
         "| configuration | trials | batched | one trial alone | speed-up |",
         "|---|---|---|---|---|",
     ]
-    for label, n_trials, batched, alone in trainer_rows:
+    for label, n_trials, batched, alone in m["trainer_rows"]:
         out.append(f"| {label} | {n_trials} | {batched:.0f} | {alone:.0f} | {alone / batched:.2f}x |")
     out += [
         "",
@@ -375,10 +432,9 @@ def page(args, core_rows, drift_value, trainer_rows) -> str:
         "planning steps) and small where the fit or the physics does (the non-stationary r9 policy; table "
         "tennis, whose MuJoCo steps are the same work batched or not).",
     ]
-    if args.thesis_summary:
-        out += _thesis_section(args)
-    if args.collectors:
-        c = json.loads(Path(args.collectors).read_text())
+    out += _thesis_section()
+    if (STORE / "collectors.json").exists():
+        c = json.loads((STORE / "collectors.json").read_text())
         out += [
             "",
             f"## Table tennis collectors, {c['samples']} episodes per iteration (MORE.step and "
@@ -398,22 +454,52 @@ def page(args, core_rows, drift_value, trainer_rows) -> str:
                     f"| {r['backend']} | {r['collectors']} | {r['seconds']:.2f} | {r['collect_seconds']:.2f} | "
                     f"{r['episodes_per_s']:.0f} |"
                 )
-    if args.table_tennis:
-        out += _table_tennis_section(args.table_tennis)
+    timing = sorted((STORE / "table_tennis_timing").glob("*.json"))
+    if timing:
+        out += _table_tennis_section([json.loads(p.read_text()) for p in timing])
+    if (STORE / "chunk_actor.json").exists():
+        out += _chunk_actor_section(json.loads((STORE / "chunk_actor.json").read_text()))
+    if (STORE / "controller_latency.json").exists():
+        out += _controller_section(json.loads((STORE / "controller_latency.json").read_text()))
     return "\n".join(out) + "\n"
 
 
+def measure(args, argv) -> dict:
+    """Measure here what ``measured.json`` holds."""
+    core_rows = []
+    for rho in (1, 4, 9):
+        before, after, p = more_step_times(rho, args.repeats)
+        row = {"n_plans": rho, "features": p, "before_ms": before, "after_ms": after}
+        core_rows.append(row | {"cholesky_ms": cholesky_ms(p, args.repeats)})
+    drifts = [
+        {"n_plans": rho, "rebuild": r, "drift": drift(rho, args.drift_updates, r, DRIFT_WINDOW)}
+        for rho in DRIFT_PLANS
+        for r in REFIT_EVERY
+    ]
+    trainer_rows = trainer_times(args.trainer_iterations, args.tt_iterations)
+    return {
+        "command": " ".join(["python -m benchmarks.speed", *argv]),
+        "torch": torch.__version__,
+        "cpus": os.cpu_count(),
+        "load": list(os.getloadavg()),
+        "repeats": args.repeats,
+        "drift_updates": args.drift_updates,
+        "trainer_iterations": args.trainer_iterations,
+        "tt_iterations": args.tt_iterations,
+        "core_rows": core_rows,
+        "drift": drifts,
+        "trainer_rows": [list(r) for r in trainer_rows],
+    }
+
+
 def main(argv=None) -> None:
+    argv = sys.argv[1:] if argv is None else list(argv)
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--thesis-summary", default=None, help="summary.json of a hole reaching thesis run")
+    p.add_argument("--measure", action="store_true", help="measure MORE.step and the trainer here and store them")
     p.add_argument(
-        "--thesis-reference", default=None, help="a hole reaching page of an earlier full run (a file or REV:PATH)"
-    )
-    p.add_argument("--thesis-page", default=None, help="the hole reaching page written from --thesis-summary's run")
-    p.add_argument("--collectors", default=None, help="the JSON of python -m benchmarks.collectors --json")
-    p.add_argument(
-        "--table-tennis", nargs="+", default=None, help="summary.json of short table tennis thesis runs (any workers)"
-    )
+        "--store-timing", nargs="+", default=None, metavar="RUN",
+        help="copy these short table tennis runs' summary.json into the store (and write the page)",
+    )  # fmt: skip
     p.add_argument("--repeats", type=int, default=15)
     p.add_argument("--drift-updates", type=int, default=100)
     p.add_argument("--trainer-iterations", type=int, default=20)
@@ -422,12 +508,20 @@ def main(argv=None) -> None:
     args = p.parse_args(argv)
     torch.set_num_threads(1)
     logging.getLogger("torchrl").setLevel(logging.WARNING)
-    core_rows = [(rho, *more_step_times(rho, args.repeats)) for rho in (1, 4, 9)]
-    drift_value = {
-        (rho, r): drift(rho, args.drift_updates, r, DRIFT_WINDOW) for rho in DRIFT_PLANS for r in REFIT_EVERY
-    }
-    trainer_rows = trainer_times(args.trainer_iterations, args.tt_iterations)
-    text = page(args, core_rows, drift_value, trainer_rows)
+    STORE.mkdir(parents=True, exist_ok=True)
+    if args.measure:
+        measured = measure(args, argv)
+        (STORE / "measured.json").write_text(json.dumps(measured, indent=1) + "\n")
+    if args.store_timing:
+        (STORE / "table_tennis_timing").mkdir(exist_ok=True)
+        for run in args.store_timing:
+            summary = Path(run) / "summary.json"
+            if not summary.is_file():
+                p.error(f"--store-timing: {summary} is not a file")
+            shutil.copyfile(summary, STORE / "table_tennis_timing" / f"{Path(run).name}.json")
+    if not (STORE / "measured.json").is_file():
+        p.error(f"{STORE / 'measured.json'} is missing: run python -m benchmarks.speed --measure")
+    text = page(json.loads((STORE / "measured.json").read_text()))
     args.out.write_text(text)
     print(text)
 

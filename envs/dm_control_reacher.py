@@ -17,6 +17,11 @@ the joints are the observation's ``position`` (continuous, no unwrapping) and
 ``velocity``; the context the target in polar coordinates around the base, as for
 gymnasium's Reacher-v5, the target found from the fingertip (forward kinematics of the
 joint angles) and ``to_target``.
+
+:class:`ReacherSteps` is that env as the trainer takes a step-based task (``--task
+dm_control``): one TorchRL step per control step, the policy run by the chunk actor
+(:meth:`ReacherSteps.actor`), the collected steps made into MORE's segments
+(:meth:`ReacherSteps.segments`).
 """
 
 from __future__ import annotations
@@ -31,6 +36,7 @@ from torchrl.envs import CatTensors, Compose, InitTracker, SerialEnv, Transform,
 
 from envs.gym_tasks import ArmTask
 
+EPISODE_STEPS = 50  # 1 s episodes of 0.02 s control steps
 LINKS = (0.12, 0.12)  # reacher.xml: the hand at 0.12 m along the arm, the finger 0.12 m along the hand
 CONTROL_STEP = 0.02  # reacher.xml's timestep, one physics step per control step
 
@@ -99,3 +105,61 @@ def make_reacher(n_envs: int = 1, time_limit: float = 1.0, dense: bool = True, t
         return TransformedEnv(env, Compose(*transforms, *([DistanceReward()] if dense else [])))
 
     return TransformedEnv(SerialEnv(n_envs, one), InitTracker())
+
+
+class ReacherSteps(TransformedEnv):
+    """:func:`make_reacher`'s env as a step-based trainer task of ``n_plans`` planning segments.
+
+    Besides the env it gives what the trainer reads of a task: ``context_dim``, ``param_dim``,
+    ``config`` (the :class:`~envs.gym_tasks.ArmTask`, whose ``initial_params`` start the
+    policy), ``n_plans``, ``segment_steps`` and ``episode_steps``; :meth:`actor` puts a
+    :class:`~replan_torch.ReplanningPolicy` on it as an action-chunk actor, and
+    :meth:`segments` turns a collector's steps into MORE's batch.
+    """
+
+    def __init__(self, n_envs: int, n_plans: int, seed: int = 0, dense: bool = True) -> None:
+        if EPISODE_STEPS % n_plans:
+            raise ValueError(f"n_plans must divide the episode's {EPISODE_STEPS} control steps, got {n_plans}")
+        from torchrl.envs import DMControlEnv
+
+        def one() -> TransformedEnv:
+            env = DMControlEnv("reacher", "easy", time_limit=EPISODE_STEPS * CONTROL_STEP)
+            transforms = [CatTensors(["position", "to_target", "velocity"], "observation", del_keys=False)]
+            return TransformedEnv(env, Compose(*transforms, *([DistanceReward()] if dense else [])))
+
+        super().__init__(SerialEnv(n_envs, one), InitTracker())
+        self.n_plans, self.episode_steps = int(n_plans), EPISODE_STEPS
+        self.segment_steps = EPISODE_STEPS // self.n_plans
+        self.config, self.context_dim, self.param_dim = REACHER, 2, REACHER.param_dim
+        self.set_seed(seed)
+
+    def actor(self, policy):
+        """``policy`` as the chunk actor that runs it on this env (its PD law on the torques)."""
+        from replan_torch import ReplanningActor
+
+        return ReplanningActor.for_arm(REACHER, policy, CONTROL_STEP, self.segment_steps, action_spec=self.action_spec)
+
+    def segments(self, batch: TensorDictBase) -> TensorDictBase:
+        """A collector's steps ``[n_envs, episode_steps]`` as MORE's batch ``[n_envs, n_plans]``."""
+        from replan_torch import PlanningSegments
+
+        return PlanningSegments(self.n_plans)(batch)
+
+
+def inverse_kinematics_actor(n_steps: int = EPISODE_STEPS):
+    """A reference actor: one plan without forcing term whose goal is the target's inverse
+    kinematics (the elbow bent one way), tracked by the task's PD law."""
+    from replan_torch import PDController, ReplanningActor, ReplanningPolicy
+    from replan_torch.chunk_actor import arm_dmp
+
+    def goal(obs, q):
+        angle, radius = REACHER.context(obs, q).unbind(-1)
+        elbow = torch.acos(((radius**2 - LINKS[0] ** 2 - LINKS[1] ** 2) / (2 * LINKS[0] * LINKS[1])).clamp(-1, 1))
+        shoulder = angle - torch.atan2(LINKS[1] * elbow.sin(), LINKS[0] + LINKS[1] * elbow.cos())
+        return torch.stack([shoulder, elbow], -1)
+
+    policy = ReplanningPolicy(2, REACHER.param_dim, 1, init_mean=torch.zeros(REACHER.param_dim), init_std=1e-6)
+    policy.module.gain[0, -2:] = torch.eye(2, dtype=torch.float64)  # theta's goal = the "context", the IK goal
+    pd = PDController(REACHER.kp, REACHER.kd, -1.0, 1.0)
+    return ReplanningActor(policy, arm_dmp(REACHER, CONTROL_STEP, n_steps), n_steps, REACHER.joint_state,
+                           context_fn=goal, pd=pd)  # fmt: skip

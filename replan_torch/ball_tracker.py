@@ -21,14 +21,19 @@ the tracker from them. Fed the env's measurements, the tracker gives the env's c
 bit for bit when it runs on the env's batch (the same batched operations); one episode at a
 time, to float64 rounding (batched and single linear algebra round differently).
 
-The filter is torch code that allocates: a host with a hard real-time loop runs it in its
-own thread at the camera's rate and hands the context over.
+One ball (measurements ``[3]``, a number for ``meas_std``) is filtered by the same equations
+in NumPy on 6-number arrays (:class:`_OneBall`), some twenty times faster than the batched
+torch code and equal to it to float64 rounding; a batch of balls goes through
+:class:`~replan_torch.ball_filter.BallEKF` itself. Either allocates its small arrays: a host
+with a hard real-time loop runs the filter beside the control loop (its own thread or core)
+and hands the context over.
 """
 
 from __future__ import annotations
 
 import dataclasses
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -84,6 +89,7 @@ class BallTracker:
         self.prior_velocity, self.prior_std = prior_velocity, float(prior_std)
         self.kind, self.lag, self.context_dtype = context, int(lag), context_dtype
         self.mean = self.cov = None
+        self._one = None  # the NumPy filter of a single ball
         self.estimates: list[Tensor] = []  # the last lag + 1 means, oldest first
         self.frames = 0
 
@@ -106,7 +112,11 @@ class BallTracker:
 
     def detect(self, z: Tensor) -> None:
         """The first measured position ``z [*, 3]`` of the ball: the filter starts from it."""
-        self.mean, self.cov = self.ekf.init(_position(z), self.prior_velocity, velocity_std=self.prior_std)
+        z = _position(z)
+        self.mean, self.cov = self.ekf.init(z, self.prior_velocity, velocity_std=self.prior_std)
+        self._one = _OneBall(self.ekf) if z.shape == (3,) and self.ekf.meas_std.dim() == 0 else None
+        if self._one is not None:
+            self._one.mean, self._one.cov = self.mean.numpy().copy(), self.cov.numpy().copy()
         self.estimates = [self.mean] * (self.lag + 1)  # too few frames yet: the first estimate
         self.frames = 1
 
@@ -114,7 +124,12 @@ class BallTracker:
         """The measured position ``z [*, 3]`` one camera frame after the last."""
         if self.mean is None:
             raise RuntimeError("call detect(z) at the ball's first detection before measure(z)")
-        self.mean, self.cov = self.ekf.update(*self.ekf.predict(self.mean, self.cov), _position(z))
+        z = _position(z)
+        if self._one is not None:
+            self._one.step(z.numpy())
+            self.mean, self.cov = torch.from_numpy(self._one.mean.copy()), torch.from_numpy(self._one.cov)
+        else:
+            self.mean, self.cov = self.ekf.update(*self.ekf.predict(self.mean, self.cov), z)
         self.estimates = [*self.estimates[1:], self.mean]
         self.frames += 1
 
@@ -128,6 +143,66 @@ class BallTracker:
         if self.kind == "state+trace":
             parts.append(torch.diagonal(self.cov, dim1=-2, dim2=-1).sum(-1, keepdim=True))
         return torch.cat(parts, -1).to(self.context_dtype)
+
+
+class _OneBall:
+    """:class:`~replan_torch.ball_filter.BallEKF`'s predict and update for one ball, in NumPy:
+    the same equations in the same order (the ballistic step, its analytic Jacobian, the
+    bounce, the inflation near a bounce, the Joseph form), on arrays of 3 and 6 numbers."""
+
+    def __init__(self, ekf) -> None:
+        m = ekf.model
+        self.h, self.substeps, self.dt = ekf.dt / ekf.substeps, ekf.substeps, ekf.dt
+        self.drag, self.bounce_height = m.drag, m.bounce_height
+        self.table = (*m.table_x, *m.table_y)
+        self.gravity = np.array([0.0, 0.0, -m.gravity])
+        self.flip = np.array([1.0, 1.0, -1.0, m.friction, m.friction, -m.restitution])
+        self.process_cov = ekf.process_cov.numpy()
+        self.meas_cov = ekf.meas_cov.numpy()
+        self.bounce_cov = ekf.bounce_cov.numpy()
+        self.eye3, self.eye6 = np.eye(3), np.eye(6)
+        self.mean = self.cov = None
+
+    def _motion(self, state: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        h, k, hb = self.h, self.drag, self.bounce_height
+        jac = self.eye6.copy()
+        p, v = state[:3].copy(), state[3:].copy()
+        for _ in range(self.substeps):
+            speed = np.sqrt(v @ v + 1e-12)
+            new_v = v + h * (self.gravity - k * speed * v)
+            p = p + h * new_v
+            x0, x1, y0, y1 = self.table
+            hit = p[2] < hb and new_v[2] < 0 and x0 < p[0] < x1 and y0 < p[1] < y1
+            a = self.eye3 - h * k * (speed * self.eye3 + np.outer(v, v) / speed)
+            step = self.eye6.copy()  # [[I, h A], [0, A]]
+            step[:3, 3:] = h * a
+            step[3:, 3:] = a
+            if hit:
+                p[2] = 2 * hb - p[2]
+                new_v = new_v * self.flip[3:]
+                step = self.flip[:, None] * step
+            v = new_v
+            jac = step @ jac
+        return np.concatenate([p, v]), jac
+
+    def step(self, z: np.ndarray) -> None:
+        """Predict one frame ahead, then fuse the measured position ``z [3]``."""
+        mean, cov = self.mean, self.cov
+        new_mean, jac = self._motion(mean)
+        new_cov = jac @ cov @ jac.T + self.process_cov
+        vz = new_mean[5]
+        bounced = mean[5] < 0 and vz > 0
+        imminent = vz < 0 and new_mean[2] - self.bounce_height < -vz * self.dt
+        if bounced or imminent:
+            new_cov = new_cov + self.bounce_cov
+        cov = 0.5 * (new_cov + new_cov.T)
+        innov = z - new_mean[:3]
+        s = cov[:3, :3] + self.meas_cov
+        gain = np.linalg.solve(s, cov[:3, :]).T
+        self.mean = new_mean + gain @ innov
+        ikh = self.eye6.copy()
+        ikh[:, :3] -= gain
+        self.cov = ikh @ cov @ ikh.T + gain @ self.meas_cov @ gain.T
 
 
 def tracker_settings(

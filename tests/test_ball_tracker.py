@@ -110,3 +110,33 @@ def test_bad_settings_are_refused_by_name():
     }
     with pytest.raises(ValueError, match="pass meas_std"):
         BallTracker.from_settings(settings)
+
+
+def test_one_ball_is_filtered_in_numpy_as_the_batched_filter_does():
+    """A single ball takes the NumPy path: the batched torch filter's estimates to float64
+    rounding, through a bounce on the table (the Jacobian's flip and the covariance's inflation)."""
+    from replan_torch.ball_filter import ballistic_step
+
+    model = BallModel()
+    state = torch.tensor([-1.0, 0.1, 1.1, 4.0, 0.2, 0.5], dtype=torch.float64)
+    frames, bounced = [], False
+    for _ in range(80):
+        frames.append(state[:3].clone())
+        for _ in range(5):
+            after = ballistic_step(state, 0.002, model)
+            bounced |= bool(state[5] < 0 < after[5])
+            state = after
+    assert bounced
+    noise = 0.005 * torch.randn(80, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    frames = torch.stack(frames) + noise
+    args = (model, 0.01, 0.02, 0.5, 1.0, torch.zeros(3), 2.0)
+    one, batch = BallTracker(*args, context="state+trace"), BallTracker(*args, context="state+trace")
+    one.detect(frames[0])
+    batch.detect(frames[:1])
+    assert one._one is not None and batch._one is None
+    for f in range(1, 80):
+        one.measure(frames[f])
+        batch.measure(frames[f : f + 1])
+        torch.testing.assert_close(one.mean, batch.mean[0], rtol=0, atol=1e-12)
+        torch.testing.assert_close(one.cov, batch.cov[0], rtol=1e-12, atol=1e-15)
+    assert one.context().shape == (7,)

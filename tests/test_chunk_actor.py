@@ -262,14 +262,3 @@ def test_dm_control_reacher_through_dmcontrolenv():
         data["next", "reward"], -data["next", "to_target"].norm(dim=-1, keepdim=True).to(data["next", "reward"].dtype)
     )
     assert set(data["next", "in_target"].unique().tolist()) <= {0.0, 1.0}
-
-
-def test_dm_control_page_rebuilds_from_its_data():
-    import json
-    from pathlib import Path
-
-    from benchmarks.chunk_actor import DATA, PAGE, render
-
-    if not Path(DATA).exists():
-        pytest.skip("no stored run data")
-    assert render(json.loads(Path(DATA).read_text())) == Path(PAGE).read_text()

@@ -411,3 +411,23 @@ def test_ball_catching_commands_equal_the_envs_bit_for_bit(bound):
 def test_table_tennis_commands_equal_the_envs_bit_for_bit():
     (q_env, qd_env), (q, qd) = _replay_ball_task("table_tennis", 3)
     assert torch.equal(q, q_env) and torch.equal(qd, qd_env)
+
+
+def test_a_batch_of_several_dimensions_gives_the_flat_batchs_commands():
+    env = HoleReachingEnv(n_envs=6, n_plans=3, replan_mode="add", bound="goal")
+    saved = _saved(env, _trained_policy(env, "add"))
+    contexts = torch.rand(6, 3, 3, generator=torch.Generator().manual_seed(3))
+    flat = ReplanningController(saved, batch_shape=(6,))
+    grid = ReplanningController(saved, batch_shape=(2, 3))
+    start = env.config.start_q.to(env.sim_dtype)
+    flat.reset(start.expand(6, 3))
+    grid.reset(start.expand(2, 3, 3))
+    for step in range(1, env.config.n_steps + 1):
+        if step - 1 in env.times[:-1]:
+            c = contexts[:, env.times.index(step - 1)]
+            flat.observe((step - 1) * env.config.dt, c)
+            grid.observe((step - 1) * env.config.dt, c.reshape(2, 3, 3))
+        q, qd = flat.command(step * env.config.dt)
+        q2, qd2 = grid.command(step * env.config.dt)
+        assert torch.equal(q2.reshape(6, 3), q) and torch.equal(qd2.reshape(6, 3), qd)
+    assert flat.n_replans == grid.n_replans == 3

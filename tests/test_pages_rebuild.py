@@ -58,16 +58,6 @@ def test_the_bbob_page_is_made_again_from_its_stored_runs(tmp_path, monkeypatch)
     assert (tmp_path / "docs" / "results" / "bbob.md").read_text() == page
 
 
-def test_the_dm_control_page_is_its_stored_data_rendered():
-    import json
-
-    pytest.importorskip("dm_control")
-    from benchmarks import chunk_actor
-
-    data = json.loads(chunk_actor.DATA.read_text())
-    assert chunk_actor.render(data) == chunk_actor.PAGE.read_text()
-
-
 def test_the_contextual_page_is_its_stored_runs_rendered():
     import json
 
@@ -76,3 +66,11 @@ def test_the_contextual_page_is_its_stored_runs_rendered():
     data = json.loads((DOCS / "contextual.json").read_text())
     assert contextual.render(data) == (DOCS / "contextual.md").read_text()
     assert "python -m benchmarks.contextual" in data["command"]
+
+
+def test_the_speed_page_is_made_again_from_its_stored_measurements(tmp_path):
+    from benchmarks import speed
+
+    out = tmp_path / "speed.md"
+    speed.main(["--out", str(out)])
+    assert out.read_text() == (DOCS / "speed.md").read_text()

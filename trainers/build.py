@@ -1,7 +1,11 @@
 """A configuration turned into its env and its learner: the one reader of the config's task fields.
 
-:func:`make_env` builds the task's TorchRL env (the MuJoCo and gymnasium tasks imported only
-when asked for, so that hole reaching needs neither extra); :func:`make_learner` builds the
+:func:`make_env` builds the task's TorchRL env (the MuJoCo, gymnasium and dm_control tasks
+imported only when asked for, so that hole reaching needs none of their extras). Most tasks'
+envs take one TorchRL step per planning segment; a step-based one (dm_control's reacher)
+says how many control steps its episode has (``episode_steps``), puts the policy on itself as
+an action-chunk actor (``env.actor(policy)``) and turns the collected steps into MORE's batch
+(``env.segments(batch)``): :func:`step_based` tells them apart; :func:`make_learner` builds the
 policy, the reward model, MORE and the context encoder of a trial on that env.
 """
 
@@ -15,7 +19,7 @@ from torchrl.envs import ExcludeTransform, TransformedEnv
 
 from envs.hole_reaching import HoleReachingEnv
 from replan_torch import MORE, QuadraticRewardModel, ReplanningPolicy
-from trainers.configs import TrialConfig, more_options
+from trainers.configs import TASKS, TrialConfig, more_options
 from trainers.features import env_options, make_encoder, make_encoder_fit
 
 
@@ -66,8 +70,12 @@ def _make_env(cfg: TrialConfig, n_envs: int, seed: int, trial_seeds: list[int] |
         return GymReplanningEnv(
             cfg.env_id, n_envs, cfg.n_plans, variant=cfg.variant, replan_mode=cfg.replan_mode, seed=seed
         )
+    if cfg.task == "dm_control":  # step-based: the trainer runs the policy through the chunk actor
+        from envs.dm_control_reacher import ReacherSteps
+
+        return ReacherSteps(n_envs, cfg.n_plans, seed=seed)
     if cfg.task != "hole_reaching":
-        raise ValueError(f"task must be 'hole_reaching', 'table_tennis', 'ball_catching' or 'gym', got {cfg.task!r}")
+        raise ValueError(f"task must be one of {TASKS}, got {cfg.task!r}")
     return HoleReachingEnv(
         n_envs=n_envs,
         n_plans=cfg.n_plans,
@@ -107,3 +115,9 @@ def make_learner(cfg: TrialConfig, env, root: Path) -> Learner:
     model = QuadraticRewardModel(context_dim, env.param_dim, cfg.n_plans, cfg.stationary, ridge=cfg.ridge)
     more = MORE(policy, model, cfg.epsilon, cfg.gamma, cfg.h0, cfg.buffer_size, **more_options(cfg), encoder=encoder)
     return Learner(policy, model, more, encoder, make_encoder_fit(cfg, more))
+
+
+def step_based(env) -> bool:
+    """Whether ``env`` takes one TorchRL step per control step (the policy then runs through
+    ``env.actor``, and ``env.segments`` makes MORE's batch of the steps)."""
+    return getattr(env, "episode_steps", None) is not None

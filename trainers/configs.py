@@ -18,7 +18,7 @@ from envs.hole_reaching.choices import VARIANTS as HOLE_VARIANTS
 from replan_torch.checks import REPLAN_MODES
 from replan_torch.option_sets import MORE_OPTION_SETS, more_arguments
 
-TASKS = ("hole_reaching", "table_tennis", "ball_catching", "gym")
+TASKS = ("hole_reaching", "table_tennis", "ball_catching", "gym", "dm_control")
 HOLE_FEATURES = ("rbf", "fourier", "learned", "learned-mlp")
 TABLE_TENNIS_FEATURES = ("last", "predictor")
 FEATURES = ("default", *HOLE_FEATURES, *TABLE_TENNIS_FEATURES)  # trainers.features.make_encoder
@@ -87,14 +87,15 @@ class TrialConfig:
     name: str = _option("nonstationary-r4", "label of the configuration", _text)
     task: str = _option(
         "hole_reaching",
-        "hole_reaching, table_tennis, ball_catching or gym (a gymnasium arm, --env-id)",
+        "hole_reaching, table_tennis, ball_catching, gym (a gymnasium arm, --env-id) or dm_control (dm_control's "
+        "reacher, one TorchRL step per control step, the policy as an action-chunk actor)",
         _choice(*TASKS),
     )
     variant: str = _option(
         "perturbed",
         "hole reaching variant: static, perturbed or partial (gym: static or perturbed, the target moving once; "
         "the MuJoCo tasks: their task name)",
-        _choice(*HOLE_VARIANTS, "table_tennis", "ball_catching"),
+        _choice(*HOLE_VARIANTS, "table_tennis", "ball_catching", "dm_control"),
     )
     n_plans: int = _option(
         5, "planning steps per episode (1 = no replanning; 5 = the first plan and 4 replans)", _integer(1)
@@ -201,6 +202,8 @@ class TrialConfig:
             raise ValueError(f"variant must be one of {GYM_VARIANTS} for gym, got {self.variant!r}")
         if self.task not in ("hole_reaching", "gym") and self.variant != self.task:
             raise ValueError(f"variant must be {self.task!r} for task {self.task!r}, got {self.variant!r}")
+        if self.task == "dm_control" and 50 % self.n_plans:
+            raise ValueError(f"n_plans must divide dm_control's 50 control steps an episode, got {self.n_plans}")
         if self.oracle and self.task != "hole_reaching":
             hint = " (for a gymnasium arm: --experiment gym)" if self.task == "gym" else ""
             raise ValueError(f"oracle exists for hole_reaching only, got task {self.task!r}{hint}")

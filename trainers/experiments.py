@@ -104,6 +104,19 @@ def _gym(env_id: str, replans: int, **common) -> list[TrialConfig]:
     ]
 
 
+def _dm_control(replans: int, **common) -> list[TrialConfig]:
+    """dm_control's reacher through TorchRL's ``DMControlEnv``, the policy as an action-chunk
+    actor (``envs/dm_control_reacher.py``): no replanning against stationary replanning (by
+    replacement) and non-stationary replanning (by addition)."""
+    base = TrialConfig(task="dm_control", variant="dm_control", init_std=0.5, **common)
+    r = replans
+    return [
+        replace(base, name="no-replanning", n_plans=1),
+        replace(base, name=f"stationary-r{r}", n_plans=r + 1, stationary=True),
+        replace(base, name=f"nonstationary-r{r}-add", n_plans=r + 1, replan_mode="add"),
+    ]
+
+
 def _neural_context_tt(**common) -> list[TrialConfig]:
     """Thesis §3.1 (context features): table tennis with the EKF's context, the learned ball predictor
     and the raw last measurement, each with a stationary and a non-stationary policy (2
@@ -206,6 +219,13 @@ def experiments() -> dict[str, Experiment]:
             "replanning vs stationary (replacement) and non-stationary (addition) with 4 replans, and the static "
             f"goal; {PUSHER_TRIALS} trials x {PUSHER_ITERATIONS} iterations x 50 episodes (last 1000 kept: the "
             "non-stationary model has 946 features)",
+        ),
+        "dm_control": Experiment(
+            _dm_control(4, n_iterations=50, n_samples=30, buffer_size=300, gamma=0.99, n_eval=100),
+            n_trials=3,
+            description="dm_control's reacher (the policy an action-chunk actor on TorchRL's DMControlEnv, one "
+            "TorchRL step per control step): no replanning vs stationary (replacement) and non-stationary "
+            "(addition) with 4 replans; 3 trials x 50 iterations x 30 episodes (last 300 kept)",
         ),
         "neural_context": Experiment(
             _neural_context(n_iterations=NEURAL_CONTEXT_ITERATIONS, n_eval=1000)

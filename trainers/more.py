@@ -8,8 +8,10 @@
 
 The loop (:func:`train`), for one trial or a configuration's trials as one batch: a TorchRL
 ``Collector`` gathers ``n_samples`` complete episodes per trial and iteration (one TorchRL
-step per planning segment), ``MORE.step`` updates each policy in place (``MORE.step_many``
-solves a batch's duals together), metrics go to TorchRL's CSV logger and a checkpoint is
+step per planning segment; on a step-based task, one per control step, the policy run by
+TorchRL's ``MultiStepActorWrapper`` and the steps made into planning segments),
+``MORE.step`` updates each policy in place (``MORE.step_many`` solves a batch's duals
+together), metrics go to TorchRL's CSV logger and a checkpoint is
 written every ``checkpoint_every`` iterations (:mod:`trainers.trial`). An interrupted run,
 even one killed with ``SIGKILL``, resumes from its checkpoints with the same result and the
 same CSVs as an uninterrupted one: every iteration's randomness is seeded from
@@ -35,7 +37,7 @@ from tqdm.auto import tqdm
 from replan_torch import MORE
 from trainers import experiment
 from trainers.batched import blocks_actor, check_batch
-from trainers.build import make_env
+from trainers.build import make_env, step_based
 from trainers.checkpoints import CheckpointError
 from trainers.cli import overrides, parse_args
 from trainers.configs import TrialConfig
@@ -75,10 +77,11 @@ def train(cfgs: list[TrialConfig], out_dirs: list[Path], progress: bool = True, 
 def learn(trials: list[Trial], env, progress: bool = True, stop_after: int | None = None) -> list[dict]:
     """The loop: collect every trial's episodes, update each trial's policy, record, repeat."""
     cfg, n, alone = trials[0].cfg, trials[0].cfg.n_samples, len(trials) == 1
+    steps = step_based(env)  # one TorchRL step per control step: the policy as a chunk actor
     collector = Collector(
         env,
-        trials[0].actor if alone else blocks_actor(trials, n),
-        frames_per_batch=n * len(trials) * cfg.n_plans,  # one complete episode per env
+        env.actor(trials[0].actor) if steps else trials[0].actor if alone else blocks_actor(trials, n),
+        frames_per_batch=n * len(trials) * (env.episode_steps if steps else cfg.n_plans),  # a whole episode an env
         total_frames=-1,
         reset_at_each_iter=True,
         auto_register_policy_transforms=False,
@@ -100,6 +103,8 @@ def learn(trials: list[Trial], env, progress: bool = True, stop_after: int | Non
             seed_iteration(trial, it)
         t_batch = time.perf_counter()
         batch = next(batches)  # [n_trials * n_samples, n_plans]: context, plan_step, action, ("next", "reward")
+        if steps:  # [n_samples, episode_steps] -> the same, a row per planning segment
+            batch = env.segments(batch)
         blocks = [batch] if alone else [batch[i * n : (i + 1) * n] for i in range(len(trials))]
         # A trial alone steps inside record_iteration; a batch's duals are solved in one vectorised solve.
         infos = [None] if alone else MORE.step_many([t.more for t in trials], blocks)

@@ -65,7 +65,8 @@ def saved_policy_of(cfg: TrialConfig, policy, encoder=None, env=None) -> SavedPo
 
 def write_policy(cfg: TrialConfig, policy, encoder, folder: Path) -> Path | None:
     """Write the trial's policy to ``folder``'s :data:`~trainers.layout.POLICY`; ``None`` (and
-    nothing written) for a task without a DMP (the gym tasks)."""
-    if cfg.task == "gym":
+    nothing written) for the arms whose servo law the saved policy does not describe (the
+    gymnasium and dm_control arms: a PD law on torques)."""
+    if cfg.task in ("gym", "dm_control"):
         return None
     return save_policy(Path(folder) / POLICY, saved_policy_of(cfg, policy, encoder))

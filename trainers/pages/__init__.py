@@ -98,6 +98,7 @@ PAGES = {
         Page("gymnasium", ("gym", "gym_pusher"), "trainers.pages.gymnasium", "gym", several_runs=True),
         # a section per task; table tennis's needs MuJoCo
         Page("neural_context", ("neural_context",), "trainers.pages.neural_context", "robots"),
+        Page("dm_control_reacher", ("dm_control",), "trainers.pages.dm_control_reacher", "dm_control"),
     )
 }
 

@@ -1,0 +1,149 @@
+"""The dm_control reacher page: a replanning DMP on a step-based TorchRL env, learned by MORE.
+
+The run is ``python trainers/more.py --experiment dm_control``: dm_control's reacher through
+TorchRL's ``DMControlEnv`` (``envs/dm_control_reacher.py``), one TorchRL step per control step,
+the policy run as an action-chunk actor under TorchRL's ``MultiStepActorWrapper`` and the
+collected steps made into MORE's planning segments (``replan_torch.PlanningSegments``). The
+thesis has no such task: every comparison on the page is the project's own, judged by the
+rule of :mod:`trainers.verdict`. The reference row (the target's inverse kinematics as one
+plan's goal) is evaluated when the page is made, on the trials' evaluation episodes.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import torch
+from torchrl.collectors import Evaluator
+
+from envs.dm_control_reacher import CONTROL_STEP, EPISODE_STEPS, REACHER, ReacherSteps, inverse_kinematics_actor
+from trainers.pages.common import fmt, header
+from trainers.summary import plot_learning_curves
+from trainers.trial import EVAL_SEED
+from trainers.verdict import RULE, greater, greater_paired, target, untested
+
+CURVES_FILE = "dm_control_reacher_curves.png"
+
+
+def requirements(runs: list[Path], summaries: list[dict]) -> list[str]:
+    """A run of dm_control configurations, one of them without replanning, every trial finished."""
+    cfgs = summaries[0]["configs"]
+    lacking = []
+    if any(s["config"]["task"] != "dm_control" for s in cfgs.values()):
+        lacking.append("configurations of the task dm_control only")
+    if not any(s["config"]["n_plans"] == 1 for s in cfgs.values()):
+        lacking.append("a configuration without replanning (n_plans 1)")
+    for name, s in cfgs.items():
+        if not all(math.isfinite(v) for v in s["trials"]["eval_return"]):
+            lacking.append(f"finished trials of {name} (an evaluation is missing)")
+    return lacking
+
+
+def reference(n_eval: int) -> dict[str, float]:
+    """The inverse-kinematics actor's mean returns on the trials' evaluation episodes."""
+    out = {}
+    for key, dense in (("return", True), ("in_target_steps", False)):
+        env = ReacherSteps(n_eval, 1, seed=EVAL_SEED, dense=dense)
+        evaluator = Evaluator(env, inverse_kinematics_actor(), num_trajectories=n_eval, max_steps=EPISODE_STEPS)
+        out[key] = float(evaluator.evaluate_episodes(seed=EVAL_SEED)["episode_reward"].to(torch.float64).mean())
+        evaluator.shutdown()
+        env.close()
+    return out
+
+
+def _label(name: str, s: dict) -> str:
+    c = s["config"]
+    if c["n_plans"] == 1:
+        return "no replanning"
+    kind = "stationary" if c["stationary"] else "non-stationary"
+    return f"{kind}, {c['n_plans'] - 1} replans ({'by addition' if c['replan_mode'] == 'add' else 'by replacement'})"
+
+
+def _first_iteration(s: dict) -> dict:
+    """The first iteration's mean sampled return over the trials, as a trial statistic."""
+    n = s["final_return"]["n"]
+    std = s["curve_std"][0]
+    return {"mean": s["curve_mean"][0], "std": std, "stderr": std / math.sqrt(n), "n": n}
+
+
+def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str, stage: Path) -> str:
+    summary = summaries[0]
+    cfgs = summary["configs"]
+    first = next(iter(cfgs.values()))["config"]
+    n_trials = next(iter(cfgs.values()))["final_return"]["n"]
+    plot_learning_curves(summary, stage / CURVES_FILE)
+    ref = reference(first["n_eval"])
+    lines = header("dm_control's reacher: a replanning DMP as an action-chunk actor, learned by MORE", commands, note)
+    lines += [
+        "dm_control's `reacher-easy` through TorchRL's `DMControlEnv` (`envs/dm_control_reacher.py`): a planar "
+        "2-joint arm with weak motors (gear 0.05, controls in [-1, 1]), the target at a random angle and a radius "
+        f"in [0.05, 0.2] m, the joints at random angles; episodes of {EPISODE_STEPS} control steps of "
+        f"{CONTROL_STEP:g} s. One TorchRL step per control step: the policy runs as an action-chunk actor "
+        "(`replan_torch.ReplanningActor` under TorchRL's `MultiStepActorWrapper`, one chunk per planning "
+        "segment), and MORE learns from the collected steps made into planning segments "
+        "(`replan_torch.PlanningSegments`). The reward is minus the fingertip's distance to the target at each "
+        "step (dm_control's own, 1 while the fingertip is in the target, is sparse: few early episodes earn "
+        "any); both are reported. The context is the target in polar coordinates around the base; the DMP has "
+        f"{REACHER.n_basis} basis functions and a goal a joint ({REACHER.param_dim} parameters a plan), tracked "
+        f"by a PD law (kp {REACHER.kp}, kd {REACHER.kd}) on the torques.",
+        "",
+        f"Protocol: {n_trials} trials x {first['n_iterations']} iterations x {first['n_samples']} episodes, the "
+        f"last {first['buffer_size']} kept; epsilon {first['epsilon']}, gamma {first['gamma']}, h0 {first['h0']}, "
+        f"initial std {first['init_std']}. Each trial's mean policy is evaluated through TorchRL's "
+        f"`Evaluator.evaluate_episodes` on {first['n_eval']} episodes of fixed seeds, the same for every "
+        "configuration and trial. Wall time "
+        f"{summary['wall_seconds'] / 60:.1f} min on this 2-core machine.",
+        "",
+        f"![learning curves]({CURVES_FILE})",
+        "",
+        "Mean ± standard error over trials. *Final*: the mean sampled return of the last 10 iterations; *mean "
+        "policy*: the trained policy's mean on the evaluation episodes, on the distance reward and in control "
+        "steps with the fingertip in the target.",
+        "",
+        "| configuration | planning steps | first iteration | final return | mean-policy return | "
+        "steps in the target | s / trial |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for name, s in cfgs.items():
+        lines.append(
+            f"| {_label(name, s)} | {s['config']['n_plans']} | {fmt(_first_iteration(s), 2)} | "
+            f"{fmt(s['final_return'], 2)} | {fmt(s['eval_return'], 2)} | {fmt(s['eval']['in_target_steps'], 2)} | "
+            f"{s['trial_wall_seconds']['mean']:.0f} |"
+        )
+    lines += [
+        f"| reference: one plan, the goal at the target's inverse kinematics | 1 | - | - | {ref['return']:.2f} | "
+        f"{ref['in_target_steps']:.2f} | - |",
+        "",
+        f"## Checks (the project's own: the thesis has no dm_control task; {RULE})",
+        "",
+    ]
+    base_name = next(n for n, s in cfgs.items() if s["config"]["n_plans"] == 1)
+    base = cfgs[base_name]
+    for name, s in cfgs.items():
+        learned = greater(s["final_return"], _first_iteration(s), "final", "first iteration", 2)
+        lines.append(f"- {_label(name, s)}: MORE improves the sampled return: {learned}.")
+    for name, s in cfgs.items():
+        if s is base:
+            continue
+        pairs = dict(zip(base["seeds"], base["trials"]["eval_return"], strict=True))
+        common = [seed for seed in s["seeds"] if seed in pairs]
+        a = [v for seed, v in zip(s["seeds"], s["trials"]["eval_return"], strict=True) if seed in pairs]
+        b = [pairs[seed] for seed in common]
+        paired = (
+            greater_paired(a, b, "replanning", "no replanning", 2)
+            if len(common) >= 2
+            else untested("fewer than two trials of one seed in both")
+        )
+        unpaired = greater(s["eval_return"], base["eval_return"], "replanning", "no replanning", 2)
+        lines.append(
+            f"- {_label(name, s)} above no replanning, mean policy: {unpaired}; paired by seed (the same "
+            f"initial seeds and evaluation episodes): {paired}."
+        )
+    best_name, best = max(cfgs.items(), key=lambda item: item[1]["eval_return"]["mean"])
+    reach = target(best["eval_return"], ref["return"], what=f"{_label(best_name, best)}, mean policy", digits=2)
+    lines += [
+        f"- The best learned mean policy as good as the inverse-kinematics reference: {reach}.",
+        "",
+    ]
+    return "\n".join(lines)
