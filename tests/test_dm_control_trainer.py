@@ -8,6 +8,10 @@ import pytest
 import torch
 
 pytest.importorskip("dm_control")
+try:  # imported when the tests are collected: it sets PYGAME_HIDE_SUPPORT_PROMPT, which a test may not
+    import gymnasium  # noqa: F401
+except ImportError:
+    pass
 
 from trainers import report  # noqa: E402
 from trainers.configs import TrialConfig  # noqa: E402
