@@ -18,8 +18,9 @@ EXTRA_PACKAGES = {
     "tensorboard": ("tensorboard",),
     "wandb": ("wandb",),
     "distributed": ("ray",),
+    "dm_control": ("dm_control",),
 }
-TASK_EXTRAS = {"table_tennis": "robots", "ball_catching": "robots", "gym": "gym"}
+TASK_EXTRAS = {"table_tennis": "robots", "ball_catching": "robots", "gym": "gym", "dm_control": "dm_control"}
 
 
 class ExtraMissing(RuntimeError):
