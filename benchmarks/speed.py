@@ -251,6 +251,10 @@ def _thesis_section() -> list[str]:
         + ("" if not far else "; beyond: " + ", ".join(f"{k[0]}/{k[1]} column {k[2]} (z = {v:+.1f})" for k, v in far))
         + ". The runs share their seeds, but this one's fit rounds differently (the incremental Gram matrix, "
         "Newton on the dual), and over 1000 iterations the difference grows: agreement is statistical.",
+        "",
+        "The two runs were made at different times on a shared machine whose speed changes with its other "
+        "jobs: their times compare the machine as much as the code. Side-by-side measurements (MORE.step above) "
+        "are the ones to compare code by.",
     ]
     return out
 
@@ -317,11 +321,18 @@ def _controller_section(c: dict) -> list[str]:
         "",
         table(c["rows"]),
         "",
-        "A plain DMP's control steps and replans allocate nothing. The ball filter is torch code on 6x6 matrices "
-        "(five integration substeps and their Jacobians a frame) and allocates; a safe DMP's replan integrates "
-        "its whole segment in a loop of torch operations: both are far from fitting a control cycle on this "
-        "machine. Run in the same loop, the filter also slows the steps and replans that follow it (their code "
-        "and data no longer in the caches): on a robot it belongs on a core of its own.",
+        "Met on this machine: "
+        + ("; ".join(r["call"] for r in c["rows"] if r["p99"] <= r["target_us"]) or "none")
+        + ". Missed: "
+        + (
+            "; ".join(f"{r['call']} ({r['p99'] / r['target_us']:.1f}x)" for r in c["rows"] if r["p99"] > r["target_us"])
+            or "none"
+        )
+        + ". A plain DMP's control steps and replans run on memory allocated when the controller is built; a "
+        "safe DMP's replan integrates its whole segment at once (`SafeDMP.segment`, a loop of torch operations). "
+        "One ball's filter runs in NumPy on arrays of 3 and 6 numbers, which it allocates (NumPy's allocations "
+        "are not in the torch column): a host with a hard real-time loop runs it beside the loop and hands the "
+        "context over.",
     ]
 
 

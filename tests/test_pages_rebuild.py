@@ -68,9 +68,10 @@ def test_the_contextual_page_is_its_stored_runs_rendered():
     assert "python -m benchmarks.contextual" in data["command"]
 
 
-def test_the_speed_page_is_made_again_from_its_stored_measurements(tmp_path):
+def test_the_speed_page_is_made_again_from_its_stored_measurements():
+    import json
+
     from benchmarks import speed
 
-    out = tmp_path / "speed.md"
-    speed.main(["--out", str(out)])
-    assert out.read_text() == (DOCS / "speed.md").read_text()
+    measured = json.loads((speed.STORE / "measured.json").read_text())
+    assert speed.page(measured) == (DOCS / "speed.md").read_text()

@@ -145,5 +145,8 @@ def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str
     lines += [
         f"- The best learned mean policy as good as the inverse-kinematics reference: {reach}.",
         "",
+        f"With {n_trials} trials a paired bootstrap resamples {n_trials} differences only: its interval is coarse, "
+        "and the two tests beside each other use the same trials.",
+        "",
     ]
     return "\n".join(lines)
