@@ -1,21 +1,27 @@
 """Hole reaching (perturbed, 4 replanning steps, non-stationary): iterations to the thesis-protocol return.
 
-    python -m benchmarks.hole_reaching_options      # writes docs/results/hole_reaching_options.md
+    python -m benchmarks.hole_reaching_options          # run, store, write the page
+    python -m benchmarks.hole_reaching_options --page   # the page from the stored data only
 
 The target is the final return of ``perturbed/nonstationary-r4`` on the committed page
-``docs/results/hole_reaching.md`` (mean over the last 10 of 1000 iterations, 10 trials),
-read from that page. Each MORE option set of ``trainers/configs.py`` (``--more-options``)
-runs the same configuration; a trial's iterations to the target is the first iteration at
-which the mean return of the last 10 iterations reaches it. The target: at most
-50 % of the iterations, so the option sets run half the thesis protocol's iterations and
-the thesis's MORE runs all of them, as the reference. Trials resume from their checkpoints
-under ``--runs``.
+``docs/results/hole_reaching.md`` (mean over the last 10 of 1000 iterations, 10 trials: the
+thesis protocol, converged), read from that page. Each MORE option set of
+``trainers/configs.py`` (``--more-options``) runs the same configuration; a trial's
+iterations to the target is the first iteration at which the mean return of the last 10
+iterations reaches it. The target of an option set: the thesis protocol's return within 50 %
+of its iterations, so the option sets run half the iterations and the thesis's MORE runs all
+of them, as the reference; it is judged by the rule of :mod:`trainers.verdict` on the
+return at that iteration over the trials. Trials resume from their checkpoints under
+``--runs``. What the page needs (each trial's return curve, its entropy at iterations 1, 100
+and 500, its final return and wall time, the code version) is stored in
+``results/hole_reaching_options/data.json``; the page is made from that file.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import logging
 import math
 import re
@@ -28,10 +34,13 @@ from replan_torch.option_sets import MORE_OPTION_SETS
 from trainers.experiments import experiments
 from trainers.layout import trial_dir
 from trainers.more import run_trial
-from trainers.verdict import hypothesis
+from trainers.summary import trial_stats
+from trainers.verdict import RULE, hypothesis, target
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = "perturbed/nonstationary-r4"
+DATA = ROOT / "results" / "hole_reaching_options" / "data.json"
+PAGE = ROOT / "docs" / "results" / "hole_reaching_options.md"
 
 
 def page_target(page: Path) -> float:
@@ -45,9 +54,9 @@ def page_target(page: Path) -> float:
     return float(re.match(r"(-?[\d.]+)", cell).group(1))
 
 
-def entropy_at(results: list[dict], iteration: int) -> float:
+def entropy_at(trials: list[dict], iteration: int) -> float:
     """The policy entropy after ``iteration`` iterations, mean over trials."""
-    return float(np.mean([r["history"]["entropy"][iteration - 1] for r in results]))
+    return float(np.mean([t["entropy"][str(iteration)] for t in trials]))
 
 
 def stderr(x: np.ndarray) -> float:
@@ -63,83 +72,107 @@ def iterations_to(curve: list[float], target: float, window: int = 10) -> float:
     return math.inf
 
 
-def main(argv=None) -> None:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--trials", type=int, default=3)
-    p.add_argument("--sets", nargs="+", default=list(MORE_OPTION_SETS), choices=list(MORE_OPTION_SETS))
-    p.add_argument("--runs", type=Path, default=ROOT / "runs" / "hole_options")
-    p.add_argument("--out", type=Path, default=ROOT / "docs" / "results")
-    args = p.parse_args(argv)
+def measure(args, argv) -> dict:
+    """Run (or resume) every option set's trials; what the page needs of them."""
+    from trainers.version import code_version
+
     logging.getLogger("torchrl").setLevel(logging.WARNING)
-    target = page_target(ROOT / "docs" / "results" / "hole_reaching.md")
+    goal = page_target(ROOT / "docs" / "results" / "hole_reaching.md")
     base = next(c for c in experiments()["thesis"].configs if c.name == CONFIG)
-    rows = {}
+    sets = {}
     for name in args.sets:
         n_iter = base.n_iterations if name == "thesis" else base.n_iterations // 2
         cfg = dataclasses.replace(base, more_options=name, n_iterations=n_iter, n_eval=100)
-        results = []
+        trials = []
         for seed in range(args.trials):
             r = run_trial(dataclasses.replace(cfg, seed=seed), trial_dir(args.runs, name, seed), progress=False)
-            results.append(r)
-            print(name, seed, iterations_to(r["history"]["mean_return"], target), r["final_return"], flush=True)
-        rows[name] = (n_iter, results)
+            curve = r["history"]["mean_return"]
+            trials.append(
+                {
+                    "seed": seed,
+                    "mean_return": [float(f"{v:.6g}") for v in curve],
+                    "entropy": {str(i): r["history"]["entropy"][i - 1] for i in (1, 100, 500)},
+                    "final_return": r["final_return"],
+                    "wall": r["wall"],
+                    "code_versions": r["code_versions"],
+                }
+            )
+            print(name, seed, iterations_to(curve, goal), r["final_return"], flush=True)
+        sets[name] = {"n_iterations": n_iter, "options": MORE_OPTION_SETS[name], "trials": trials}
+    return {
+        "command": " ".join(["python -m benchmarks.hole_reaching_options", *argv]),
+        "code_version": code_version(),
+        "target": goal,
+        "config": {k: getattr(base, k) for k in ("epsilon", "gamma", "h0", "init_std", "n_iterations")},
+        "sets": sets,
+    }
 
-    command = "python -m benchmarks.hole_reaching_options " + " ".join(argv if argv is not None else sys.argv[1:])
+
+def render(data: dict) -> str:
+    """The page, from the stored data only (the same data give the same bytes)."""
+    goal, base, sets = data["target"], data["config"], data["sets"]
+    n_trials = len(next(iter(sets.values()))["trials"])
+    limit = base["n_iterations"] // 2
+    versions = sorted({v for s in sets.values() for t in s["trials"] for v in t["code_versions"]})
     lines = [
         "# Hole reaching: iterations to the thesis-protocol return with MORE's option sets",
         "",
         "Generated by `benchmarks/hole_reaching_options.py` from the run",
         "",
-        f"    {command.strip()}",
+        f"    {data['command'].strip()}",
+        "    python -m benchmarks.hole_reaching_options --page",
+        "",
+        f"Made by the code at commit{'s' if len(versions) > 1 else ''} {', '.join(f'`{v}`' for v in versions)}; "
+        "the numbers are stored in `results/hole_reaching_options/data.json`.",
         "",
         f"Configuration `{CONFIG}` of `--experiment thesis` (50 new episodes per iteration, the last 1000 kept, "
-        f"epsilon {base.epsilon}, gamma {base.gamma}, h0 {base.h0}, initial std {base.init_std}), {args.trials} "
-        f"trials (seeds 0..{args.trials - 1}). Target: the final return **{target}** of that configuration on "
-        "[hole_reaching.md](hole_reaching.md) (10 trials x 1000 iterations). Iterations to the target: the first "
-        "iteration at which the mean sampled return of the last 10 iterations reaches it. The option sets run "
-        f"{base.n_iterations // 2} iterations (the target's bound: 50 % of {base.n_iterations}); the thesis's MORE "
-        f"runs all {base.n_iterations}.",
+        f"epsilon {base['epsilon']}, gamma {base['gamma']}, h0 {base['h0']}, initial std {base['init_std']}), "
+        f"{n_trials} trials (seeds 0..{n_trials - 1}). Target: the final return **{goal}** of that configuration "
+        "on [hole_reaching.md](hole_reaching.md) (10 trials x 1000 iterations: the thesis protocol, converged). "
+        "Iterations to the target: the first iteration at which the mean sampled return of the last 10 "
+        f"iterations reaches it. The option sets run {limit} iterations (50 % of {base['n_iterations']}); the "
+        f"thesis's MORE runs all {base['n_iterations']}.",
         "",
-        *[f"- {name}: `{opts}`" for name, opts in MORE_OPTION_SETS.items() if name in rows],
+        *[f"- {name}: `{s['options']}`" for name, s in sets.items()],
         "",
-        "| option set | iterations run | iterations to the target, per trial | median | final return (last 10 "
-        "iterations), mean ± s.e. | return at iteration 500, mean ± s.e. | policy entropy at iteration 100 / "
-        "500 | wall s / trial (with whatever else ran on the machine) |",
+        f"| option set | iterations run | iterations to the target, per trial | median | return at iteration {limit} "
+        "(last 10 iterations), mean ± s.e. | final return (last 10 iterations), mean ± s.e. | policy entropy at "
+        f"iteration 100 / {limit} | wall s / trial (with whatever else ran on the machine) |",
         "|---|---|---|---|---|---|---|---|",
     ]
-    for name, (n_iter, results) in rows.items():
-        its = [iterations_to(r["history"]["mean_return"], target) for r in results]
-        final = np.array([r["final_return"] for r in results])
-        at500 = np.array([np.mean(r["history"]["mean_return"][490:500]) for r in results])
+    at_limit = {}
+    for name, s in sets.items():
+        trials = s["trials"]
+        its = [iterations_to(t["mean_return"], goal) for t in trials]
+        final = np.array([t["final_return"] for t in trials])
+        at = np.array([np.mean(t["mean_return"][limit - 10 : limit]) for t in trials])
+        at_limit[name] = trial_stats(at.tolist())
+        med = np.median(its)
+        counts = ", ".join("never" if not math.isfinite(i) else f"{i:.0f}" for i in its)
+        entropy = f"{entropy_at(trials, 100):.0f} / {entropy_at(trials, limit):.0f}"
         lines.append(
-            f"| {name} | {n_iter} | {', '.join('never' if not math.isfinite(i) else f'{i:.0f}' for i in its)} | "
-            f"{'never' if not math.isfinite(np.median(its)) else f'{np.median(its):.0f}'} | "
-            f"{final.mean():.2f} ± {stderr(final):.2f} | {at500.mean():.2f} ± {stderr(at500):.2f} | "
-            f"{entropy_at(results, 100):.0f} / {entropy_at(results, 500):.0f} | "
-            f"{np.mean([r['wall'] for r in results]):.0f} |"
+            f"| {name} | {s['n_iterations']} | {counts} | {'never' if not math.isfinite(med) else f'{med:.0f}'} | "
+            f"{at.mean():.2f} ± {stderr(at):.2f} | {final.mean():.2f} ± {stderr(final):.2f} | {entropy} | "
+            f"{np.mean([t['wall'] for t in trials]):.0f} |"
         )
-    limit = experiments()["thesis"].configs[0].n_iterations // 2
     lines += [
         "",
-        f"Target: the committed return within {limit} iterations (50 %) in the median trial.",
+        f"Target of each option set: the thesis protocol's return within {limit} iterations (50 %), judged on the "
+        f"return at iteration {limit} over the trials ({RULE}).",
         "",
     ]
-    for name, (_, results) in rows.items():
-        if name == "thesis":
-            continue
-        med = float(np.median([iterations_to(r["history"]["mean_return"], target) for r in results]))
-        verdict = (
-            f"met ({med:.0f} iterations, {100 * med / (2 * limit):.0f} %)"
-            if med <= limit
-            else f"missed: the median trial does not reach {target} within {limit} iterations"
-        )
-        lines.append(f"- {name}: {verdict}")
-    if "thesis" in rows:  # what the entropy did: the evolution path's sets against the schedule
-        ref = entropy_at(rows["thesis"][1], 100)
-        for name, (_, results) in rows.items():
-            if name != "thesis" and entropy_at(results, 100) < ref - 20:
-                drop = (entropy_at(results, 1) - entropy_at(results, 100)) / 99
-                if MORE_OPTION_SETS[name]["entropy_control"] == "path":
+    for name in sets:
+        if name != "thesis":
+            verdict = target(at_limit[name], goal, what=f"return at iteration {limit}", digits=2)
+            lines.append(f"- {name}: {verdict}")
+    if "thesis" in sets:  # what the entropy did: the evolution path's sets against the schedule
+        ref_trials = sets["thesis"]["trials"]
+        ref = entropy_at(ref_trials, 100)
+        for name, s in sets.items():
+            trials = s["trials"]
+            if name != "thesis" and entropy_at(trials, 100) < ref - 20:
+                drop = (entropy_at(trials, 1) - entropy_at(trials, 100)) / 99
+                if s["options"]["entropy_control"] == "path":
                     cause = (
                         f"it falls by {drop:.1f} nats per update: the path's entropy bound lies below the entropy "
                         "whenever the mean's steps are shorter than random ones, and the KL-bounded covariance "
@@ -155,15 +188,31 @@ def main(argv=None) -> None:
                 else:
                     cause = f"it falls by {drop:.1f} nats per update: the path reads the mean's steps as short"
                 lines.append(
-                    f"- {name}: its policy entropy at iteration 100 is {entropy_at(results, 100):.0f} against the "
-                    f"thesis schedule's {ref:.0f} (500: {entropy_at(results, 500):.0f} vs "
-                    f"{entropy_at(rows['thesis'][1], 500):.0f}). "
+                    f"- {name}: its policy entropy at iteration 100 is {entropy_at(trials, 100):.0f} against the "
+                    f"thesis schedule's {ref:.0f} ({limit}: {entropy_at(trials, limit):.0f} vs "
+                    f"{entropy_at(ref_trials, limit):.0f}). "
                     + hypothesis(
                         f"{cause}; the search distribution shrinks long before the return is reached, and the return "
                         "stalls (premature convergence)."
                     )
                 )
-    (args.out / "hole_reaching_options.md").write_text("\n".join(lines) + "\n")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> None:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--page", action="store_true", help="write the page from the stored data only")
+    p.add_argument("--trials", type=int, default=3)
+    p.add_argument("--sets", nargs="+", default=list(MORE_OPTION_SETS), choices=list(MORE_OPTION_SETS))
+    p.add_argument("--runs", type=Path, default=ROOT / "runs" / "hole_options")
+    args = p.parse_args(argv)
+    if not args.page:
+        DATA.parent.mkdir(parents=True, exist_ok=True)
+        DATA.write_text(json.dumps(measure(args, argv), indent=1) + "\n")
+    if not DATA.is_file():
+        p.error(f"{DATA} is missing: run python -m benchmarks.hole_reaching_options")
+    PAGE.write_text(render(json.loads(DATA.read_text())))
 
 
 if __name__ == "__main__":

@@ -75,3 +75,13 @@ def test_the_speed_page_is_made_again_from_its_stored_measurements():
 
     measured = json.loads((speed.STORE / "measured.json").read_text())
     assert speed.page(measured) == (DOCS / "speed.md").read_text()
+
+
+def test_the_hole_reaching_options_page_is_its_stored_runs_rendered():
+    import json
+
+    from benchmarks import hole_reaching_options as options
+
+    data = json.loads(options.DATA.read_text())
+    assert options.render(data) == options.PAGE.read_text()
+    assert data["command"].startswith("python -m benchmarks.hole_reaching_options")
