@@ -354,7 +354,8 @@ class ReplanningController:
             self._weights_t = weights.reshape(flat, d, nb).mT
         else:
             self._weights_t = self.theta[..., :-d].reshape(flat, d, nb).mT  # a view: follows theta
-            assert self._weights_t.untyped_storage().data_ptr() == self.theta.untyped_storage().data_ptr()
+            if self._weights_t.untyped_storage().data_ptr() != self.theta.untyped_storage().data_ptr():
+                raise RuntimeError("the weights must be a view of theta: a copy would not follow the replans")
         self._forcing = {n: torch.zeros(flat, n, d, dtype=f) for n in sorted(set(self.segment_lengths))}
         self._forcing_np = {n: t.numpy().reshape(*b, n, d) for n, t in self._forcing.items()}
         views = {n: self.drive[:n].movedim(0, -2) for n in self._forcing}  # [*B, n, d]
