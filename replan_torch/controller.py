@@ -391,7 +391,8 @@ class ReplanningController:
             np.add(a["action"], a["noise_term"], out=a["action"])
         np.copyto(a["cast"], a["action"], casting="same_kind")  # cast as the policy casts it
         if k > 0 and self.policy.replan_mode == "add":
-            np.add(a["theta"], a["cast"], out=a["theta"], casting="same_kind")
+            # The action cast to the DMP's dtype first, then added in it: theta_prev + action.to(dtype).
+            np.add(a["theta"], a["cast"], out=a["theta"], dtype=a["theta"].dtype, casting="same_kind")
         else:
             np.copyto(a["theta"], a["cast"], casting="same_kind")
         np.maximum(a["goal"], a["low"], out=a["goal"])  # the goal within its bounds

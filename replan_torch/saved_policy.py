@@ -103,6 +103,8 @@ class SavedPolicy:
             raise SavedPolicyError(f"plan_times must have n_plans + 1 = {self.n_plans + 1} entries")
         if self.action not in ACTIONS:
             raise SavedPolicyError(f"action must be one of {ACTIONS}, got {self.action!r}")
+        if self.goal_band is not None and self.goal_bounds is not None:  # no task clamps the goal both ways
+            raise SavedPolicyError("give goal_band (a band around the first goal) or goal_bounds, not both")
         self.context_dim = int(self.gain.shape[-1])
 
     @property

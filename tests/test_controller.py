@@ -431,3 +431,33 @@ def test_a_batch_of_several_dimensions_gives_the_flat_batchs_commands():
         q2, qd2 = grid.command(step * env.config.dt)
         assert torch.equal(q2.reshape(6, 3), q) and torch.equal(qd2.reshape(6, 3), qd)
     assert flat.n_replans == grid.n_replans == 3
+
+
+def test_a_float32_dmp_adds_a_float64_policys_action_as_the_env_does():
+    """theta_k = theta_{k-1} + action.to(float32): the addition in the DMP's dtype (PlanStep's),
+    not in the action's."""
+    dmp = DMP(n_dofs=2, n_basis=3, dt=0.01, tau=1.0)
+    policy = ReplanningPolicy(2, dmp.param_dim, n_plans=3, init_mean=torch.ones(8), init_std=0.1, replan_mode="add")
+    g = torch.Generator().manual_seed(5)
+    policy.module.gain.copy_(torch.randn(policy.module.gain.shape, generator=g, dtype=torch.float64) / 3)
+    kwargs = {"dtype": torch.float32, "context_dtype": torch.float64, "batch_shape": (3,)}
+    ctrl = ReplanningController.from_objects(policy, dmp, plan_times=[0, 20, 40, 60], **kwargs)
+    contexts = torch.rand(3, 3, 2, generator=g, dtype=torch.float64)
+    ctrl.reset(torch.zeros(3, 2))
+    theta = torch.zeros(3, dmp.param_dim, dtype=torch.float32)
+    no_low, no_high = torch.full((3, 2), -torch.inf), torch.full((3, 2), torch.inf)
+    for k, start in enumerate([0, 20, 40]):
+        ctrl.observe(start * 0.01, contexts[:, k])
+        ctrl.command((start + 1) * 0.01)  # the replan of planning step k and one step
+        plan = ctrl._plans[(20, k > 0)]
+        gain, bias, tril = ctrl.blocks[k]
+        theta, _ = plan(contexts[:, k], gain, bias, tril, ctrl.noise, theta, no_low, no_high, *ctrl._phases[k], ctrl.x0)
+        assert torch.equal(ctrl.theta, theta), k
+
+
+def test_a_goal_band_and_goal_bounds_together_are_refused():
+    dmp = DMP(n_dofs=2, n_basis=3, dt=0.01, tau=1.0)
+    policy = ReplanningPolicy(1, dmp.param_dim, n_plans=2, init_mean=torch.ones(8), init_std=0.1)
+    bounds = (torch.full((2,), -1.0), torch.full((2,), 1.0))
+    with pytest.raises(SavedPolicyError, match="goal_band .* or goal_bounds, not both"):
+        ReplanningController.from_objects(policy, dmp, plan_times=[0, 5, 10], goal_band=0.1, goal_bounds=bounds)

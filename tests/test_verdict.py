@@ -71,3 +71,12 @@ def test_as_good_as_misses_only_where_a_loss_is_shown():
     assert v.not_below(stat(0.0, 1.0), stat(0.5, 1.0)).test.endswith("; no loss shown")
     assert v.not_below(stat(5.0, 1.0), stat(0.0, 1.0)).word == v.UNCLEAR  # better is not "met" on this test
     assert v.not_below(stat(0.0, 1.0, n=1), stat(5.0, 1.0)).word == v.UNTESTED
+
+
+def test_too_few_pairs_are_not_tested_by_a_bootstrap():
+    """With n pairs of one sign the bootstrap interval excludes zero whatever their sizes; chance
+    alone gives that with probability 2^(1 - n): below 6 pairs it is not a test."""
+    five = v.greater_paired([0.001, 1.0, 1.0, 1.0, 1.0], [0.0] * 5)
+    assert five.word == v.UNTESTED and "at least 6 pairs" in five.test
+    six = v.greater_paired([1.0, 1.1, 0.9, 1.2, 1.0, 0.8], [0.0] * 6)
+    assert six.word == v.HOLDS

@@ -105,6 +105,9 @@ def learn(trials: list[Trial], env, progress: bool = True, stop_after: int | Non
         batch = next(batches)  # [n_trials * n_samples, n_plans]: context, plan_step, action, ("next", "reward")
         if steps:  # [n_samples, episode_steps] -> the same, a row per planning segment
             batch = env.segments(batch)
+            if batch.shape[0] != n:  # PlanningSegments leaves out episodes cut by the batch's edges
+                raise RuntimeError(f"{batch.shape[0]} whole episodes in a batch of {n}: the env's episodes must last "
+                                   f"{env.episode_steps} control steps")  # fmt: skip
         blocks = [batch] if alone else [batch[i * n : (i + 1) * n] for i in range(len(trials))]
         # A trial alone steps inside record_iteration; a batch's duals are solved in one vectorised solve.
         infos = [None] if alone else MORE.step_many([t.more for t in trials], blocks)

@@ -115,6 +115,12 @@ def not_below(a: dict, b: dict, name_a: str = "a", name_b: str = "b", digits: in
     return Verdict(MISSES, v.test) if v.passed else Verdict(UNCLEAR, v.test + "; no loss shown")
 
 
+# The fewest pairs for which chance alone (each difference's sign a coin flip) puts every
+# difference on one side with probability 2^(1 - n) below 5 %: the bootstrap interval of the
+# mean of fewer pairs excludes zero as soon as their signs agree.
+MIN_PAIRS = 6
+
+
 def greater_paired(
     a, b, name_a: str = "a", name_b: str = "b", digits: int = 3, seed: int = 0, num_resamples: int = 10_000
 ) -> Verdict:
@@ -127,6 +133,12 @@ def greater_paired(
     b = torch.as_tensor(b, dtype=torch.float64)
     if a.shape != b.shape or a.ndim != 1 or a.numel() < 2:
         raise ValueError(f"paired samples must be two 1-d sequences of one length >= 2, got {a.shape}, {b.shape}")
+    if a.numel() < MIN_PAIRS:
+        return Verdict(
+            UNTESTED,
+            f"{a.numel()} pairs: a bootstrap interval of their mean excludes zero whenever all differences share a "
+            f"sign, which chance alone gives with probability 2^(1 - n); it needs at least {MIN_PAIRS} pairs",
+        )
     gen = torch.Generator().manual_seed(seed)
     out = paired_comparison(a, b, confidence=CONFIDENCE, num_resamples=num_resamples, generator=gen)
     est, lo, hi = (float(out[k]) for k in ("estimate", "ci_low", "ci_high"))

@@ -137,16 +137,13 @@ def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str
         )
         unpaired = greater(s["eval_return"], base["eval_return"], "replanning", "no replanning", 2)
         lines.append(
-            f"- {_label(name, s)} above no replanning, mean policy: {unpaired}; paired by seed (the same "
-            f"initial seeds and evaluation episodes): {paired}."
+            f"- {_label(name, s)} above no replanning, mean policy: {unpaired}; paired by seed (a seed's trials "
+            f"meet the same episodes in every iteration): {paired}."
         )
     best_name, best = max(cfgs.items(), key=lambda item: item[1]["eval_return"]["mean"])
     reach = target(best["eval_return"], ref["return"], what=f"{_label(best_name, best)}, mean policy", digits=2)
     lines += [
         f"- The best learned mean policy as good as the inverse-kinematics reference: {reach}.",
-        "",
-        f"With {n_trials} trials a paired bootstrap resamples {n_trials} differences only: its interval is coarse, "
-        "and the two tests beside each other use the same trials.",
         "",
     ]
     return "\n".join(lines)
