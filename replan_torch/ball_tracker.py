@@ -54,7 +54,9 @@ class BallTracker:
         prior_velocity: the prior mean ``[3]`` of the ball's velocity at its detection.
         prior_std: the prior's standard deviation (m/s).
         context: ``"position"``, ``"state"`` or ``"state+trace"`` (see the module).
-        lag: frames between an estimate and its use (``"position"`` only).
+        lag: frames between an estimate and its use (``"position"`` only). The ball tasks keep
+            5 frames of estimates from before the movement's start (``BallTaskEnv.max_lag``): with
+            a larger lag their first context is 5 frames old, this tracker's ``lag`` frames.
         context_dtype: the dtype of the context handed to the policy.
 
     Examples:
