@@ -91,7 +91,8 @@ class BallTracker:
         self.prior_velocity, self.prior_std = prior_velocity, float(prior_std)
         self.kind, self.lag, self.context_dtype = context, int(lag), context_dtype
         self.mean = self.cov = None
-        self._one = None  # the NumPy filter of a single ball
+        self._numpy = _OneBall(self.ekf) if self.ekf.meas_std.dim() == 0 else None  # one ball's filter
+        self._one = None  # the NumPy filter while a single ball is tracked
         self.estimates: list[Tensor] = []  # the last lag + 1 means, oldest first
         self.frames = 0
 
@@ -116,9 +117,7 @@ class BallTracker:
         """The first measured position ``z [*, 3]`` of the ball: the filter starts from it."""
         z = _position(z)
         self.mean, self.cov = self.ekf.init(z, self.prior_velocity, velocity_std=self.prior_std)
-        self._one = _OneBall(self.ekf) if z.shape == (3,) and self.ekf.meas_std.dim() == 0 else None
-        if self._one is not None:
-            self._one.mean, self._one.cov = self.mean.numpy().copy(), self.cov.numpy().copy()
+        self._one = self._numpy if z.shape == (3,) else None
         self.estimates = [self.mean] * (self.lag + 1)  # too few frames yet: the first estimate
         self.frames = 1
 
@@ -127,9 +126,9 @@ class BallTracker:
         if self.mean is None:
             raise RuntimeError("call detect(z) at the ball's first detection before measure(z)")
         z = _position(z)
-        if self._one is not None:
-            self._one.step(z.numpy())
-            self.mean, self.cov = torch.from_numpy(self._one.mean.copy()), torch.from_numpy(self._one.cov)
+        if self._one is not None:  # each step makes new arrays: the estimates kept are never written to
+            mean, cov = self._one.step(self.mean.numpy(), self.cov.numpy(), z.numpy())
+            self.mean, self.cov = torch.from_numpy(mean), torch.from_numpy(cov)
         else:
             self.mean, self.cov = self.ekf.update(*self.ekf.predict(self.mean, self.cov), z)
         self.estimates = [*self.estimates[1:], self.mean]
@@ -163,7 +162,6 @@ class _OneBall:
         self.meas_cov = ekf.meas_cov.numpy()
         self.bounce_cov = ekf.bounce_cov.numpy()
         self.eye3, self.eye6 = np.eye(3), np.eye(6)
-        self.mean = self.cov = None
 
     def _motion(self, state: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         h, k, hb = self.h, self.drag, self.bounce_height
@@ -187,9 +185,9 @@ class _OneBall:
             jac = step @ jac
         return np.concatenate([p, v]), jac
 
-    def step(self, z: np.ndarray) -> None:
-        """Predict one frame ahead, then fuse the measured position ``z [3]``."""
-        mean, cov = self.mean, self.cov
+    def step(self, mean: np.ndarray, cov: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The estimate ``mean [6], cov [6, 6]`` predicted one frame ahead and fused with the
+        measured position ``z [3]`` (new arrays)."""
         new_mean, jac = self._motion(mean)
         new_cov = jac @ cov @ jac.T + self.process_cov
         vz = new_mean[5]
@@ -201,10 +199,9 @@ class _OneBall:
         innov = z - new_mean[:3]
         s = cov[:3, :3] + self.meas_cov
         gain = np.linalg.solve(s, cov[:3, :]).T
-        self.mean = new_mean + gain @ innov
         ikh = self.eye6.copy()
         ikh[:, :3] -= gain
-        self.cov = ikh @ cov @ ikh.T + gain @ self.meas_cov @ gain.T
+        return new_mean + gain @ innov, ikh @ cov @ ikh.T + gain @ self.meas_cov @ gain.T
 
 
 def tracker_settings(
