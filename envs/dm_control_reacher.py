@@ -26,6 +26,7 @@ dm_control``): one TorchRL step per control step, the policy run by the chunk ac
 
 from __future__ import annotations
 
+import functools
 import math
 
 import torch
@@ -94,17 +95,20 @@ class DistanceReward(Transform):
         return observation_spec
 
 
+def _reacher(time_limit: float, dense: bool, task: str) -> TransformedEnv:
+    """One dm_control reacher of ``time_limit`` seconds, its observation entries concatenated
+    (and with ``dense`` the distance reward)."""
+    from torchrl.envs import DMControlEnv
+
+    env = DMControlEnv("reacher", task, time_limit=time_limit)
+    transforms = [CatTensors(["position", "to_target", "velocity"], "observation", del_keys=False)]
+    return TransformedEnv(env, Compose(*transforms, *([DistanceReward()] if dense else [])))
+
+
 def make_reacher(n_envs: int = 1, time_limit: float = 1.0, dense: bool = True, task: str = "easy") -> TransformedEnv:
     """``n_envs`` dm_control reachers (a ``SerialEnv``) of ``time_limit`` seconds (50 control steps
     for 1 s), ready for the chunk actor (module docstring)."""
-    from torchrl.envs import DMControlEnv
-
-    def one() -> TransformedEnv:
-        env = DMControlEnv("reacher", task, time_limit=time_limit)
-        transforms = [CatTensors(["position", "to_target", "velocity"], "observation", del_keys=False)]
-        return TransformedEnv(env, Compose(*transforms, *([DistanceReward()] if dense else [])))
-
-    return TransformedEnv(SerialEnv(n_envs, one), InitTracker())
+    return TransformedEnv(SerialEnv(n_envs, functools.partial(_reacher, time_limit, dense, task)), InitTracker())
 
 
 class ReacherSteps(TransformedEnv):
@@ -113,24 +117,22 @@ class ReacherSteps(TransformedEnv):
     Besides the env it gives what the trainer reads of a task: ``context_dim``, ``param_dim``,
     ``config`` (the :class:`~envs.gym_tasks.ArmTask`, whose ``initial_params`` start the
     policy), ``n_plans``, ``segment_steps`` and ``episode_steps``; :meth:`actor` puts a
-    :class:`~replan_torch.ReplanningPolicy` on it as an action-chunk actor, and
-    :meth:`segments` turns a collector's steps into MORE's batch.
+    :class:`~replan_torch.ReplanningPolicy` on it as an action-chunk actor, :meth:`segments`
+    turns a collector's steps into MORE's batch and :meth:`evaluate` runs an actor on seeded
+    episodes.
     """
 
     def __init__(self, n_envs: int, n_plans: int, seed: int = 0, dense: bool = True) -> None:
         if EPISODE_STEPS % n_plans:
             raise ValueError(f"n_plans must divide the episode's {EPISODE_STEPS} control steps, got {n_plans}")
-        from torchrl.envs import DMControlEnv
+        from replan_torch import PlanningSegments
 
-        def one() -> TransformedEnv:
-            env = DMControlEnv("reacher", "easy", time_limit=EPISODE_STEPS * CONTROL_STEP)
-            transforms = [CatTensors(["position", "to_target", "velocity"], "observation", del_keys=False)]
-            return TransformedEnv(env, Compose(*transforms, *([DistanceReward()] if dense else [])))
-
+        one = functools.partial(_reacher, EPISODE_STEPS * CONTROL_STEP, dense, "easy")
         super().__init__(SerialEnv(n_envs, one), InitTracker())
-        self.n_plans, self.episode_steps = int(n_plans), EPISODE_STEPS
+        self.n_plans, self.episode_steps, self.dense = int(n_plans), EPISODE_STEPS, bool(dense)
         self.segment_steps = EPISODE_STEPS // self.n_plans
         self.config, self.context_dim, self.param_dim = REACHER, 2, REACHER.param_dim
+        self._segments = PlanningSegments(self.n_plans)
         self.set_seed(seed)
 
     def actor(self, policy):
@@ -141,9 +143,25 @@ class ReacherSteps(TransformedEnv):
 
     def segments(self, batch: TensorDictBase) -> TensorDictBase:
         """A collector's steps ``[n_envs, episode_steps]`` as MORE's batch ``[n_envs, n_plans]``."""
-        from replan_torch import PlanningSegments
+        return self._segments(batch)
 
-        return PlanningSegments(self.n_plans)(batch)
+    def evaluate(self, actor_for, seed: int) -> dict[str, float]:
+        """Mean returns of ``actor_for(env)`` over one episode per env, seeded from ``seed``
+        through TorchRL's ``Evaluator.evaluate_episodes`` (the same episodes for every actor): on
+        this env's reward (``"return"``) and on dm_control's own (``"in_target_steps"``, the
+        control steps with the fingertip in the target, from a twin env of the other reward)."""
+        from torchrl.collectors import Evaluator
+
+        n = self.batch_size[0]
+        twin = ReacherSteps(n, self.n_plans, seed=seed, dense=not self.dense)
+        out = {}
+        for env in (self, twin):
+            evaluator = Evaluator(env, actor_for(env), num_trajectories=n, max_steps=self.episode_steps)
+            episodes = evaluator.evaluate_episodes(seed=seed)
+            evaluator.shutdown()
+            out["return" if env.dense else "in_target_steps"] = float(episodes["episode_reward"].double().mean())
+        twin.close()
+        return out
 
 
 def inverse_kinematics_actor(n_steps: int = EPISODE_STEPS):

@@ -89,29 +89,13 @@ def evaluate(policy, cfg: TrialConfig) -> dict[str, float]:
     ``policy``: the :class:`ReplanningPolicy`, or the encoder and policy in sequence."""
     env = make_env(cfg, cfg.n_eval, EVAL_SEED)
     if step_based(env):  # TorchRL's Evaluator on seeded episodes (the same for every configuration)
-        return evaluate_steps(env, policy, cfg)
+        out = env.evaluate(lambda e: e.actor(policy), EVAL_SEED)
+        env.close()
+        return out
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         td = env.rollout(cfg.n_plans, policy, break_when_any_done=False)
     env.close()
     return {"return": float(td["next", "reward"].sum((1, 2)).mean()), **outcomes(td)}
-
-
-def evaluate_steps(env, policy, cfg: TrialConfig) -> dict[str, float]:
-    """A step-based task's evaluation: ``Evaluator.evaluate_episodes`` of the mean policy as
-    the chunk actor, ``n_eval`` episodes seeded from :data:`EVAL_SEED` (so every configuration
-    and trial meets the same ones), on the task's reward and on the env's own (dm_control's
-    reacher: the control steps with the fingertip in the target)."""
-    from torchrl.collectors import Evaluator
-
-    out = {}
-    for key, dense in (("return", True), ("in_target_steps", False)):
-        task = env if dense else type(env)(cfg.n_eval, cfg.n_plans, seed=EVAL_SEED, dense=False)
-        evaluator = Evaluator(task, task.actor(policy), num_trajectories=cfg.n_eval, max_steps=task.episode_steps)
-        episodes = evaluator.evaluate_episodes(seed=EVAL_SEED)
-        evaluator.shutdown()
-        task.close()
-        out[key] = float(episodes["episode_reward"].to(torch.float64).mean())
-    return out
 
 
 def metric_loggers(cfg: TrialConfig, out_dir: Path) -> list:

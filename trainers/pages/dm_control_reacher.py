@@ -14,9 +14,6 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
-import torch
-from torchrl.collectors import Evaluator
-
 from envs.dm_control_reacher import CONTROL_STEP, EPISODE_STEPS, REACHER, ReacherSteps, inverse_kinematics_actor
 from trainers.pages.common import fmt, header
 from trainers.summary import plot_learning_curves
@@ -42,13 +39,9 @@ def requirements(runs: list[Path], summaries: list[dict]) -> list[str]:
 
 def reference(n_eval: int) -> dict[str, float]:
     """The inverse-kinematics actor's mean returns on the trials' evaluation episodes."""
-    out = {}
-    for key, dense in (("return", True), ("in_target_steps", False)):
-        env = ReacherSteps(n_eval, 1, seed=EVAL_SEED, dense=dense)
-        evaluator = Evaluator(env, inverse_kinematics_actor(), num_trajectories=n_eval, max_steps=EPISODE_STEPS)
-        out[key] = float(evaluator.evaluate_episodes(seed=EVAL_SEED)["episode_reward"].to(torch.float64).mean())
-        evaluator.shutdown()
-        env.close()
+    env = ReacherSteps(n_eval, 1, seed=EVAL_SEED)
+    out = env.evaluate(lambda e: inverse_kinematics_actor(), EVAL_SEED)
+    env.close()
     return out
 
 
