@@ -45,7 +45,7 @@ def reference(n_eval: int) -> dict[str, float]:
     return out
 
 
-def _label(name: str, s: dict) -> str:
+def _label(s: dict) -> str:
     c = s["config"]
     if c["n_plans"] == 1:
         return "no replanning"
@@ -98,9 +98,9 @@ def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str
         "steps in the target | s / trial |",
         "|---|---|---|---|---|---|---|",
     ]
-    for name, s in cfgs.items():
+    for s in cfgs.values():
         lines.append(
-            f"| {_label(name, s)} | {s['config']['n_plans']} | {fmt(_first_iteration(s), 2)} | "
+            f"| {_label(s)} | {s['config']['n_plans']} | {fmt(_first_iteration(s), 2)} | "
             f"{fmt(s['final_return'], 2)} | {fmt(s['eval_return'], 2)} | {fmt(s['eval']['in_target_steps'], 2)} | "
             f"{s['trial_wall_seconds']['mean']:.0f} |"
         )
@@ -111,30 +111,28 @@ def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str
         f"## Checks (the project's own: the thesis has no dm_control task; {RULE})",
         "",
     ]
-    base_name = next(n for n, s in cfgs.items() if s["config"]["n_plans"] == 1)
-    base = cfgs[base_name]
-    for name, s in cfgs.items():
+    base = next(s for s in cfgs.values() if s["config"]["n_plans"] == 1)
+    for s in cfgs.values():
         learned = greater(s["final_return"], _first_iteration(s), "final", "first iteration", 2)
-        lines.append(f"- {_label(name, s)}: MORE improves the sampled return: {learned}.")
-    for name, s in cfgs.items():
+        lines.append(f"- {_label(s)}: MORE improves the sampled return: {learned}.")
+    base_by_seed = dict(zip(base["seeds"], base["trials"]["eval_return"], strict=True))
+    for s in cfgs.values():
         if s is base:
             continue
-        pairs = dict(zip(base["seeds"], base["trials"]["eval_return"], strict=True))
-        common = [seed for seed in s["seeds"] if seed in pairs]
-        a = [v for seed, v in zip(s["seeds"], s["trials"]["eval_return"], strict=True) if seed in pairs]
-        b = [pairs[seed] for seed in common]
+        own = zip(s["seeds"], s["trials"]["eval_return"], strict=True)
+        pairs = [(v, base_by_seed[seed]) for seed, v in own if seed in base_by_seed]  # (replanning, none)
         paired = (
-            greater_paired(a, b, "replanning", "no replanning", 2)
-            if len(common) >= 2
+            greater_paired(*zip(*pairs, strict=True), "replanning", "no replanning", 2)
+            if len(pairs) >= 2
             else untested("fewer than two trials of one seed in both")
         )
         unpaired = greater(s["eval_return"], base["eval_return"], "replanning", "no replanning", 2)
         lines.append(
-            f"- {_label(name, s)} above no replanning, mean policy: {unpaired}; paired by seed (a seed's trials "
+            f"- {_label(s)} above no replanning, mean policy: {unpaired}; paired by seed (a seed's trials "
             f"meet the same episodes in every iteration): {paired}."
         )
-    best_name, best = max(cfgs.items(), key=lambda item: item[1]["eval_return"]["mean"])
-    reach = target(best["eval_return"], ref["return"], what=f"{_label(best_name, best)}, mean policy", digits=2)
+    best = max(cfgs.values(), key=lambda c: c["eval_return"]["mean"])
+    reach = target(best["eval_return"], ref["return"], what=f"{_label(best)}, mean policy", digits=2)
     lines += [
         f"- The best learned mean policy as good as the inverse-kinematics reference: {reach}.",
         "",
