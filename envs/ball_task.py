@@ -335,6 +335,7 @@ class BallTaskEnv(TrialGenerators, EnvBase):
     # schedule's time either way (a ball not seen to cross by then starts at the latest).
     trigger: tuple[int, float, float] | None = None
     trigger_window = 10
+    trigger_lag = 0  # camera frames by which the estimates the trigger reads lag (a lagging camera's)
     max_lag = 5  # camera frames of estimates kept before the start (a lagging camera)
 
     @property
@@ -401,6 +402,9 @@ class BallTaskEnv(TrialGenerators, EnvBase):
             axis, plane, sign = self.trigger
             first = nominal - self.trigger_window
             crossed = sign * (means[..., axis] - plane) >= 0  # [n, frames]
+            if self.trigger_lag:  # at frame f the trigger sees the estimate of frame f - lag
+                lag = min(self.trigger_lag, crossed.shape[1])
+                crossed = torch.cat([torch.zeros_like(crossed[:, :lag]), crossed[:, : crossed.shape[1] - lag]], 1)
             frame = torch.arange(crossed.shape[1]) + self.detection_frames
             crossed &= frame >= max(first, self.detection_frames + 2)
             start = torch.where(crossed.any(1), frame[crossed.float().argmax(1)], frame[-1])

@@ -48,20 +48,50 @@ def _drop_into_cup(solref: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return ball[:, 2] - rim[:, 2], np.linalg.norm(ball[:, :2] - rim[:, :2], axis=1), speed
 
 
-def test_the_round_cup_keeps_a_dropped_ball_and_its_restitution_follows_the_damping():
-    """The scene's damped cup keeps a dropped ball at the bottom without adding energy (a drop
-    of 28 cm reaches 2.3 m/s); the cup's restitution falls with the contact's damping ratio
-    over the stable range the results page sweeps (damping ratios below ~0.45 at these
-    stiffnesses gain energy or let the ball through the floor, and come back NaN)."""
-    height, _, speed = _drop_into_cup(CatchSceneConfig().cup_solref)
-    impact = int(np.argmax(height < -0.04))
-    assert impact > 0 and speed.max() < 2.5
-    assert height[impact:].max() < -0.03 and height[-1] < -0.04  # stays at the bottom
-    sweep = ("0.002 0.45", "0.004 0.45", "0.004 0.7", "0.004 1")
+def test_the_cup_is_as_lively_as_a_hard_surface_and_its_restitution_follows_the_damping():
+    """The scene's cup gives back what the table tennis rules ask of a hard surface (e ~ 0.89-0.92,
+    a bounce of 240-260 mm from 305 mm) at the speeds of a drop and a catch, without adding
+    energy; a ball dropped into it bounces; the restitution falls with the contact's damping."""
+    e = cup_restitution(speed=2.45), cup_restitution(speed=5.0)
+    assert all(0.85 < float(x[0]) < 0.93 for x in e)
+    # Dropped from 20 cm (2.0 m/s at the opening) into the tilted cup, the ball bounces about
+    # inside, never faster than it came (no energy gained), and leaves it, as from a hard cup.
+    height, lateral, speed = _drop_into_cup(CatchSceneConfig().cup_solref)
+    inside = np.arange(len(height)) < int(np.argmax(lateral > 0.06))
+    assert inside[400] and speed[inside].max() < 2.05
+    assert height[-1] < -0.5  # it fell out
+    height, lateral, _ = _drop_into_cup("0.004 0.45")  # the dead cup of e ~ 0.27 keeps it
+    assert lateral[-1] < 0.06 and -0.15 < height[-1] < -0.04  # at the bottom after 1 s
+    sweep = ("0.02 0.5", "0.02 0.3", "0.02 0.15", "0.02 0.08", "0.02 0.04")
     e = cup_restitution(solrefs=sweep)
-    assert np.isfinite(e).all() and (np.diff(e) < 0).all() and 0.1 < e[-1] and e[0] < 0.6
+    assert np.isfinite(e).all() and (np.diff(e) > 0).all() and e[0] < 0.35 and e[-1] > 0.85
     assert np.isnan(cup_restitution(solrefs=("0.004 0.05",))).all()  # an unstable contact is not a number
     assert 2 * CatchSceneConfig().ball_radius == CatchSceneConfig().cup_half_width  # the opening: radius 2 r
+
+
+def test_a_ball_that_bounces_out_of_a_tilted_cup_is_a_rebound_not_tunnelling():
+    """With the cup tilted (the catch pose) a lively floor sends the ball out over the rim, after
+    which it falls past the floor's plane outside the cup: that is a valid rebound, measured;
+    only a ball crossing the floor inside the cup's radius is tunnelling."""
+    cfg = CatchingConfig()
+    solref = "0.02 0.04"
+    sc = dataclasses.replace(cfg.scene, cup_solref=solref)
+    sim = BatchedMuJoCo(mujoco.MjModel.from_xml_string(ball_catching_mjcf(sc)), nthread=1)
+    q = prepare(cfg).catch_q.numpy()
+    data = mujoco.MjData(sim.model)
+    data.qpos[:7] = q
+    mujoco.mj_kinematics(sim.model, data)
+    opening, floor = data.site("cup_opening").xpos.copy(), data.site("cup_floor").xpos.copy()
+    axis = (opening - floor) / np.linalg.norm(opening - floor)
+    state = sim.default_state()
+    state[1:8], state[8:11], state[sim.qvel.start + 7 : sim.qvel.start + 10] = q, opening, -2.45 * axis
+    ball = sim.run(state[None], np.tile(q, (1, 2000, 1))).states[0, :, 8:11]
+    sim.close()
+    height = (ball - floor) @ axis
+    lateral = np.linalg.norm((ball - floor) - height[:, None] * axis, axis=1)
+    out = height < -sc.ball_radius
+    assert out.any() and (lateral[out] > sc.cup_half_width + 2 * sc.cup_wall).all()  # it left over the rim
+    assert np.isfinite(cup_restitution(cfg, (solref,))).all()  # the old test read this as tunnelling: NaN
 
 
 def test_shipped_throws_are_the_seeded_throw_model(tmp_path):
@@ -108,12 +138,34 @@ def test_env_specs_policy_size_and_the_joint_box():
     # Where the box cuts the trajectory the desired velocity is zero (thesis §6) ...
     at_bound = np.isclose(np.abs(q_des - start), box, atol=1e-12)
     assert at_bound.any() and (qd_des[at_bound] == 0).all()
-    # ... so the servos brake hard at the bound, with a torque spike; the joints stop at the box
-    # (without the stops they overshot by 3.7 degrees here), within the stops' give.
+    # ... so the servos brake hard at the bound, with a torque spike. The box has no wall (the
+    # joints keep the WAM's ranges): the torque-limited servo brakes, the joints overshoot it, and
+    # the excursion reported is the true one.
     q = np.concatenate([t["q"] for t in env.trajectory[1:]], 1)
-    assert np.abs(q - start).max() < box + math.radians(0.3)
+    assert np.abs(q - start).max() > box + math.radians(1.0)
     assert float(env.excursion.max()) == pytest.approx(np.abs(q - start).max(), rel=1e-6)
     assert float(env.torque_jump.max()) > 0.1
+    # Gravity compensation is inside the motors' limits and nothing else pushes the joints here.
+    torque = np.concatenate([t["sensors"][..., 9:16] for t in env.trajectory[1:]], 1)
+    assert (np.abs(torque) <= np.array(WAMParams().torque_limit) * (1 + 1e-9)).all()
+    assert float(env.stop_torque.max()) == 0.0 and float(env.peak_torque.max()) <= 1.0 + 1e-9
+    env.close()
+
+
+def test_constraint_torques_count_in_the_torque_metrics():
+    """Unbounded replans drive joints into the WAM's own ranges: the joint-limit constraint
+    torques (far beyond the motors' limits) are counted in the peak torque and reported alone."""
+    cfg = CatchingConfig()
+    env = BallCatchingEnv(n_envs=2, n_plans=3, seed=0, nthread=1, bound="none")
+    td = env.reset()
+    for k in range(3):
+        td["action"] = (cfg.initial_params() if k == 0 else torch.full((7,), 3.0)).float().expand(2, -1)
+        out = env.step(td)
+        td = step_mdp(out)
+    last = out["next"]
+    assert (last["stop_torque"] > 5).all()  # several times a motor's limit
+    assert (last["peak_torque"] >= last["stop_torque"] - 1.0).all()  # motor within 1, constraint on top
+    assert (last["torque_saturated"] > 0).all() and (last["torque_saturated"] <= 1).all()
     env.close()
 
 
@@ -203,17 +255,40 @@ def test_transfer_copies_gains_and_biases_and_resets_the_covariance(tmp_path):
     assert (b[key] - a[key]).norm() < (b[key] - init[key]).norm()
 
 
-def test_the_movement_starts_when_the_filtered_ball_crosses_the_plane():
-    env = BallCatchingEnv(n_envs=60, n_plans=3, domain="deploy", seed=5, nthread=1)
+@pytest.mark.parametrize("domain", ["lab", "deploy"])
+def test_the_movement_starts_when_the_filtered_ball_crosses_the_plane(domain):
+    """The trigger reads the estimates the policy reads: under the deployment camera's lag of one
+    frame, the movement starts one frame after the (unseen) newest estimate crossed."""
+    env = BallCatchingEnv(n_envs=60, n_plans=3, domain=domain, seed=5, nthread=1)
     env.record = True
     env.reset()
+    lag = env.domain.camera_lag
+    assert lag == (1 if domain == "deploy" else 0)
     plane = prepare(CatchingConfig()).trigger_x
-    now, before = env.estimates[-1][:, 0], env.estimates[-2][:, 0]
+    now, before = env.estimates[-1 - lag][:, 0], env.estimates[-2 - lag][:, 0]
     assert bool((now <= plane).all() and (before > plane).all())  # the first frame past the plane
+    assert torch.equal(env.reset()["context"][:, 0], env.estimates[-1 - lag][:, 0].float())
     start = env.start_frame.numpy()
     assert np.ptp(start) >= 2  # throws of different speeds start the arm at different times
     # The arm starts later for slower throws: the handed-over time follows the start frame.
     assert np.allclose(env.state[:, 0], start * CatchingConfig().camera_dt, atol=1e-9)
     speed = -torch.as_tensor(env.trajectory[0]["ball"][:, 1, 0] - env.trajectory[0]["ball"][:, 0, 0]).numpy()
     assert np.corrcoef(speed, start)[0, 1] < -0.3
+    env.close()
+
+
+def test_pretraining_is_evaluated_on_fresh_throws_of_its_thrower():
+    """The recorded throws are the training set: a pretrained policy's final evaluation (and the
+    shift's reference) draws fresh throws of the same thrower, the lab."""
+    from trainers.build import evaluation_config, make_env
+
+    cfg = TrialConfig(task="ball_catching", variant="ball_catching", replan_mode="add", n_plans=3)
+    held_out = evaluation_config(cfg)
+    assert held_out.domain == "lab" and evaluation_config(dataclasses.replace(cfg, domain="deploy")).domain == "deploy"
+    env = make_env(held_out, 8, 0)
+    assert env.throws is None and env.domain.thrower == Thrower()
+    assert env.domain.meas_std == make_domain("pretrain").meas_std
+    pos, _, _, _ = env._launch(np.arange(8))
+    recorded = read_throws()[:, :3]
+    assert (torch.cdist(pos, recorded).amin(1) > 1e-4).all()  # none of them is a recorded throw
     env.close()

@@ -65,3 +65,38 @@ def test_the_rate_limit_brakes_for_a_box_instead_of_being_cut():
     # Without the box the same target passes the bound (the test can fail).
     free, _, _ = limit_rate(target, speed.expand(1, steps, 7), q0, qd0, p, dt)
     assert float(free.max()) > 0.5
+
+
+def test_gravity_compensation_counts_inside_the_torque_limits():
+    """As on the robot, the compensation is part of the motor's torque: with a shoulder limit
+    below the arm's weight it can no longer hold the arm (passive compensation outside the limit
+    would), and the joint's motor torque never exceeds its limit."""
+    from replan_torch.robots.wam import wam_actuators_xml, wam_body_xml
+
+    def hold(p, inside):
+        body = wam_body_xml(p, gravcomp=True, gravity_in_limits=inside)
+        sensors = "".join(f'<jointactuatorfrc joint="j{i + 1}"/>' for i in range(7))
+        xml = (
+            '<mujoco><compiler angle="radian" inertiafromgeom="true"/><option timestep="0.002" '
+            f'integrator="implicitfast"/><worldbody>{body}</worldbody><actuator>{wam_actuators_xml(p)}'
+            f"</actuator><sensor>{sensors}</sensor></mujoco>"
+        )
+        model = mujoco.MjModel.from_xml_string(xml)
+        data = mujoco.MjData(model)
+        q0 = np.array([0.0, 1.2, 0.0, 1.0, 0.0, 0.0, 0.0])  # the upper arm near horizontal
+        data.qpos[:], data.ctrl[:] = q0, q0
+        torque = []
+        for _ in range(500):
+            mujoco.mj_step(model, data)
+            torque.append(data.sensordata.copy())
+        return np.abs(data.qpos - q0).max(), np.abs(np.array(torque)).max(0)
+
+    weak = WAMParams(torque_limit=(150.0, 10.0, 40.0, 60.0, 5.0, 5.0, 2.0))
+    drift_out, _ = hold(weak, inside=False)
+    drift_in, torque = hold(weak, inside=True)
+    assert drift_out < 0.02 and drift_in > 0.2  # outside the limit the weight is held for free
+    assert (torque <= np.array(weak.torque_limit) * (1 + 1e-9)).all()
+    drift, torque = hold(WAMParams(), inside=True)  # the real limits hold it
+    assert drift < 0.02 and torque[1] > 10.0  # the shoulder carries the arm's weight
+    with pytest.raises(ValueError, match="gravity_in_limits"):
+        wam_body_xml(gravcomp=False, gravity_in_limits=True)

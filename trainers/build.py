@@ -11,7 +11,7 @@ policy, the reward model, MORE and the context encoder of a trial on that env.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import torch
@@ -32,6 +32,16 @@ def make_env(cfg: TrialConfig, n_envs: int, seed: int, trial_seeds: list[int] | 
     if cfg.features == "default":
         return env
     return TransformedEnv(env, ExcludeTransform("context"))
+
+
+def evaluation_config(cfg: TrialConfig) -> TrialConfig:
+    """The configuration of a trial's final evaluation: ball catching's pretraining is judged on
+    fresh throws of the lab's thrower (held out), not on the recorded throws it learned from."""
+    if cfg.task != "ball_catching":
+        return cfg
+    from envs.ball_catching.choices import HELD_OUT
+
+    return replace(cfg, domain=HELD_OUT.get(cfg.domain, cfg.domain))
 
 
 def _make_env(cfg: TrialConfig, n_envs: int, seed: int, trial_seeds: list[int] | None):

@@ -142,8 +142,8 @@ class TrialConfig:
     )
     domain: str = _option(
         "pretrain",
-        "ball catching domain: pretrain, deploy, or one part of the shift (deploy-thrower, -camera, -lag, "
-        "-filter, -servos)",
+        "ball catching domain: pretrain (the recorded throws; evaluated on fresh ones, lab), lab, deploy, or one "
+        "part of the shift (deploy-thrower, -camera, -lag, -filter, -servos)",
         _choice(*DOMAINS),
     )
     trace: str = _option(

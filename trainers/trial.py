@@ -19,7 +19,7 @@ from torchrl.record.loggers import CSVLogger
 from tqdm.auto import tqdm
 
 from replan_torch import MORE, ReplanningPolicy
-from trainers.build import make_env, make_learner, step_based
+from trainers.build import evaluation_config, make_env, make_learner, step_based
 from trainers.checkpoints import CheckpointError, check_config, load_checkpoint, save_checkpoint, trim_metrics
 from trainers.configs import TrialConfig
 from trainers.extras import ExtraMissing
@@ -87,7 +87,7 @@ def outcomes(batch) -> dict[str, float]:
 def evaluate(policy, cfg: TrialConfig) -> dict[str, float]:
     """Mean return (and the task's outcomes) of the policy's mean on ``n_eval`` fixed episodes;
     ``policy``: the :class:`ReplanningPolicy`, or the encoder and policy in sequence."""
-    env = make_env(cfg, cfg.n_eval, EVAL_SEED)
+    env = make_env(evaluation_config(cfg), cfg.n_eval, EVAL_SEED)
     if step_based(env):  # TorchRL's Evaluator on seeded episodes (the same for every configuration)
         out = env.evaluate(lambda e: e.actor(policy), EVAL_SEED)
         env.close()

@@ -8,7 +8,7 @@ trainer's options can be checked where MuJoCo is not installed.
 
 import importlib
 
-from .choices import BOUNDS, DOMAINS, SHIFT_PARTS
+from .choices import BOUNDS, DOMAINS, HELD_OUT, SHIFT_PARTS
 
 _LAZY = {
     "env": (
@@ -28,7 +28,7 @@ _LAZY = {
 }
 _HOME = {name: module for module, names in _LAZY.items() for name in names}
 
-__all__ = ["BOUNDS", "DOMAINS", "SHIFT_PARTS", *_HOME]
+__all__ = ["BOUNDS", "DOMAINS", "HELD_OUT", "SHIFT_PARTS", *_HOME]
 
 
 def __getattr__(name: str):

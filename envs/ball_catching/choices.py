@@ -5,7 +5,19 @@
 # limit that brakes for it, the DMP goal clamped to the box, the safe DMP (replan_torch.SafeDMP
 # on the box's range, braking as "brake" does) or nothing.
 BOUNDS = ("box", "brake", "goal", "safe", "none")
-# The transfer experiment's domains (make_domain): the lab, the deployment, and each part of
-# the shift between them alone (SHIFT_PARTS).
-DOMAINS = ("pretrain", "deploy", "deploy-thrower", "deploy-camera", "deploy-lag", "deploy-filter", "deploy-servos")
+# The transfer experiment's domains (make_domain): the lab (its recorded throws; "lab": fresh
+# throws of the same thrower), the deployment, and each part of the shift between them alone
+# (SHIFT_PARTS, each on fresh throws).
+DOMAINS = (
+    "pretrain",
+    "lab",
+    "deploy",
+    "deploy-thrower",
+    "deploy-camera",
+    "deploy-lag",
+    "deploy-filter",
+    "deploy-servos",
+)
+# Where a policy learned in a domain is evaluated: pretraining, on throws it did not learn from.
+HELD_OUT = {"pretrain": "lab"}
 SHIFT_PARTS = ("deploy-thrower", "deploy-camera", "deploy-lag", "deploy-filter", "deploy-servos")

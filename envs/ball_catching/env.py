@@ -26,11 +26,13 @@ softer servos), and each part of that shift alone.
 Reward (at the last step): ``-(d / 0.1)^2 + 0.5 * caught``, ``d`` the closest distance of
 the ball's centre to the centre of the cup's opening; ``caught``: the ball ends inside the
 cup. The last step also reports ``min_distance``, ``limit_hit``, ``peak_torque`` (the
-largest servo torque over the torque limit), ``torque_jump``, ``max_excursion``,
-``box_reached``, ``jerk_rms`` (§6's motion metrics, :mod:`envs.motion`) and ``unstable``.
-Where the box cuts the (rate-limited) trajectory the desired velocity is zero, as on the
-thesis's robot; the env's ``bound`` picks that box or one of the alternatives of thesis §6
-(:data:`BOUNDS`).
+largest joint torque over the torque limit, constraint torques included), ``stop_torque``,
+``torque_saturated``, ``torque_jump``, ``max_excursion``, ``box_reached``, ``jerk_rms``
+(§6's motion metrics, :mod:`envs.motion`) and ``unstable``. Where the box cuts the
+(rate-limited) trajectory the desired velocity is zero, as on the thesis's robot; the box
+bounds the command, not the joints (they keep the WAM's ranges), and the torque-limited servo,
+its gravity compensation inside the limit, does the braking. The env's ``bound`` picks that
+box or one of the alternatives of thesis §6 (:data:`BOUNDS`).
 """
 
 from __future__ import annotations
@@ -62,6 +64,8 @@ EPISODE_INFO = (
     "min_distance",
     "limit_hit",
     "peak_torque",
+    "stop_torque",
+    "torque_saturated",
     "torque_jump",
     "max_excursion",
     "box_reached",
@@ -129,12 +133,15 @@ def make_domain(name: str) -> CatchDomain:
     estimates reach the policy one frame late, tracked by a filter still tuned for the lab's
     1 cm; servos at 85 % of the gains. ``deploy-thrower``, ``deploy-camera``,
     ``deploy-lag``, ``deploy-filter`` and ``deploy-servos`` apply one part of that shift
-    alone (fresh throws of the recorded thrower otherwise), to measure what each costs.
+    alone (fresh throws of the recorded thrower otherwise), to measure what each costs;
+    ``lab`` is the pretraining domain on fresh throws of the recorded thrower, the held-out
+    reference those parts are measured against.
     """
     lab = Thrower()
     human = Thrower(release=(3.0, 0.05, 1.27), release_std=0.05, flight_time=(0.46, 0.54), velocity_std=0.08)
     parts = {
         "pretrain": CatchDomain(),
+        "lab": CatchDomain(throws="model", thrower=lab),
         "deploy": CatchDomain(
             throws="model", thrower=human, meas_std=0.02, camera_lag=1, gain_scale=0.85, filter_meas_std=0.01
         ),
@@ -162,7 +169,6 @@ class CatchingConfig:
     camera_dt: float = 0.01
     filter_accel_std: float = 0.5
     joint_range: float = math.radians(10.0)  # around the start configuration
-    joint_stops: bool = True  # the simulated joints stop at the box (not only the setpoints)
     # SafeDMP's soft margin, a share of the box's half-width: all of it, because the output
     # brakes over the margin and the WAM's shoulder (6.8 rad/s^2) needs ~10 degrees to stop
     # from 1.5 rad/s; a narrower margin asks for more and the rate limit then overshoots the box.
@@ -246,16 +252,22 @@ def prepare(cfg: CatchingConfig) -> CatchPrepared:
     return CatchPrepared(ball_model, start_q, catch_q, demo, dmp, weights, goal, trigger_x)
 
 
-def cup_restitution(cfg: CatchingConfig | None = None, solrefs=("0.004 0.45",), speed: float = 2.0) -> np.ndarray:
+def cup_restitution(
+    cfg: CatchingConfig | None = None, solrefs=None, speed: float = 2.45, solimp: str | None = None
+) -> np.ndarray:
     """The cup's restitution for each contact ``solref``: a ball sent from the opening's
     centre at ``speed`` along the cup's axis onto its floor, the cup held at the catch pose;
-    its rebound speed along the axis over its impact speed. NaN where the contact is
-    unstable (the ball gains energy, or passes through the floor within 1 s)."""
+    its rebound speed along the axis over its impact speed. The default speed is a drop from
+    305 mm, the height of the table tennis rules' bounce test. NaN where the contact is
+    unstable: the simulation blows up, the ball gains energy, or it tunnels (passes the cup
+    floor's plane within the cup's radius while still inside the cup: a ball that bounces out
+    over the rim and falls past the floor's plane outside the cup is a valid rebound)."""
     cfg = cfg or CatchingConfig()
+    solrefs = (cfg.scene.cup_solref,) if solrefs is None else tuple(solrefs)
     q = prepare(cfg).catch_q.numpy()
     out = []
     for solref in solrefs:
-        sc = replace(cfg.scene, cup_solref=solref)
+        sc = replace(cfg.scene, cup_solref=solref, cup_solimp=cfg.scene.cup_solimp if solimp is None else solimp)
         sim = BatchedMuJoCo(mujoco.MjModel.from_xml_string(ball_catching_mjcf(sc)), nthread=1)
         data = mujoco.MjData(sim.model)
         data.qpos[:N_JOINTS] = q
@@ -270,10 +282,15 @@ def cup_restitution(cfg: CatchingConfig | None = None, solrefs=("0.004 0.45",), 
         seg = sim.run(state[None], np.tile(q, (1, round(1.0 / sc.timestep), 1)))
         sim.close()
         along = seg.states[0, :, vel : vel + 3] @ axis
-        height = (seg.states[0, :, ball : ball + 3] - floor) @ axis
+        rel = seg.states[0, :, ball : ball + 3] - floor
+        height = rel @ axis
+        lateral = np.linalg.norm(rel - height[:, None] * axis, axis=-1)
         impact = int(np.argmax(along > 0))  # the first time the ball moves out again
         rebound = along[impact : impact + round(0.05 / sc.timestep)].max()
-        ok = impact > 0 and not seg.unstable.any() and rebound < speed and height.min() > -sc.ball_radius
+        # Through the floor: the ball's centre below the floor's plane by its radius while within
+        # the cup's outer radius (a ball that left over the rim falls past that plane outside it).
+        tunnelled = ((height < -sc.ball_radius) & (lateral < sc.cup_half_width + 2 * sc.cup_wall)).any()
+        ok = impact > 0 and not seg.unstable.any() and rebound < speed and not tunnelled
         out.append(rebound / -along[:impact].min() if ok else float("nan"))
     return np.array(out)
 
@@ -312,8 +329,8 @@ class BallCatchingEnv(BallTaskEnv):
         seed: seed of the env's own generator (throws drawn, camera noise).
         nthread: MuJoCo threads.
         bound: how the trajectory is kept near the start (:data:`BOUNDS`): ``"box"`` (the
-            thesis: the setpoints cut at +-``joint_range`` with zero desired velocity, the
-            joints stopping there), ``"brake"`` (the same box, but the rate limit brakes for
+            thesis: the setpoints cut at +-``joint_range`` with zero desired velocity; the
+            servo brakes the joints there), ``"brake"`` (the same box, but the rate limit brakes for
             it at the acceleration limits, so it never cuts), ``"goal"`` (the DMP goal clamped
             to the box), ``"safe"`` (:class:`~replan_torch.SafeDMP` on the box's range, braking
             as ``"brake"``) or ``"none"``.
@@ -324,7 +341,10 @@ class BallCatchingEnv(BallTaskEnv):
 
     Keys: ``"context"`` [3] (filtered ball position), ``"plan_step"`` [1], ``"action"``
     [7], ``("next", "reward")`` [1] and the outcomes ``"caught"``, ``"min_distance"``,
-    ``"limit_hit"``, ``"peak_torque"``, ``"torque_jump"`` (the largest change of a servo's
+    ``"limit_hit"``, ``"peak_torque"`` (the largest joint torque over its limit: the motor's,
+    servo and gravity compensation, plus the joint-limit constraint's), ``"stop_torque"`` (the
+    joint-limit constraint's alone), ``"torque_saturated"`` (the share of control steps at
+    which some motor is at its limit), ``"torque_jump"`` (the largest change of a joint's
     torque within a control step, over its limit), ``"max_excursion"`` (the joints' largest
     actual distance from the start, rad), ``"box_reached"`` (the joints came within 0.1
     degree of the box), ``"jerk_rms"`` (the joints' RMS jerk, rad/s^3), ``"unstable"`` [1]
@@ -358,16 +378,13 @@ class BallCatchingEnv(BallTaskEnv):
         self.box = box
         limits = box if bound in ("box", "brake", "safe") else None
         dmp = make_dmp(cfg, box) if bound == "safe" else task.dmp
-        # The box is also where the joints stop: cutting the setpoints alone lets a joint that
-        # arrives at speed overshoot (by up to 3.7 degrees), since the servo lags its setpoint.
-        stops = wam
-        if cfg.joint_stops and limits is not None:
-            low = torch.maximum(limits[0], torch.tensor(wam.lower, dtype=torch.float64))
-            high = torch.minimum(limits[1], torch.tensor(wam.upper, dtype=torch.float64))
-            stops = replace(wam, lower=tuple(low.tolist()), upper=tuple(high.tolist()))
-        xml = {part: ball_catching_mjcf(cfg.scene, stops, part) for part in ("full", "ball")}
+        # The box bounds the command only: the joints keep the WAM's own ranges (the robot has no
+        # wall at the box), so a joint arriving at speed is braked by its torque-limited servo and
+        # may overshoot; max_excursion reports by how much.
+        xml = {part: ball_catching_mjcf(cfg.scene, wam, part) for part in ("full", "ball")}
         self.throws = read_throws() if self.domain.throws == "dataset" else None
-        self.window_lag = self.domain.camera_lag  # the raw window lags as the filtered context does
+        # The raw window and the movement's trigger lag as the filtered context does.
+        self.window_lag = self.trigger_lag = self.domain.camera_lag
         super().__init__(
             n_envs,
             n_plans,
@@ -435,6 +452,8 @@ class BallCatchingEnv(BallTaskEnv):
         self.peak_torque = torch.zeros(self.n_envs, dtype=torch.float64)
         self.torque_jump = torch.zeros(self.n_envs, dtype=torch.float64)
         self.excursion = torch.zeros(self.n_envs, dtype=torch.float64)
+        self.stop_torque = torch.zeros(self.n_envs, dtype=torch.float64)
+        self.saturated_steps = torch.zeros(self.n_envs, dtype=torch.float64)
         self._prev_torque = None
         self.jerk_sq, self.jerk_steps, self._prev_qd = torch.zeros(self.n_envs, dtype=torch.float64), 0, None
 
@@ -443,8 +462,16 @@ class BallCatchingEnv(BallTaskEnv):
         sensors = torch.as_tensor(seg.sensors)
         distance = (ball - sensors[..., :3]).norm(dim=-1).amin(-1)
         self.min_distance = torch.minimum(self.min_distance, distance)
-        share = sensors[..., 9:16] / self.torque_limit  # servo torque over its limit, [B, T, 7]
+        # Each joint's torque over its limit, [B, T, 7]: its motor's (servo and gravity compensation)
+        # plus its joint-limit constraint's, every torque the joint's structure carries from the
+        # arm (the ball's contacts with the cup weigh 2.7 g and are left out).
+        motor, stop = sensors[..., 9:16] / self.torque_limit, sensors[..., 16:23] / self.torque_limit
+        share = motor + stop
         self.peak_torque = peak(self.peak_torque, share)
+        self.stop_torque = peak(self.stop_torque, stop)
+        # Control steps at which some motor is at its torque limit (within 0.1 %).
+        saturated = (motor[:, self.substeps - 1 :: self.substeps].abs() > 0.999).any(-1)
+        self.saturated_steps += saturated.sum(-1)
         # The largest change of a servo torque within one control step (a share of its limit):
         # the spikes a cut trajectory causes (thesis §6).
         per_step = continued(self._prev_torque, share[:, self.substeps - 1 :: self.substeps])
@@ -483,6 +510,8 @@ class BallCatchingEnv(BallTaskEnv):
             "min_distance": self.min_distance.float()[:, None],
             "limit_hit": self.limited.float()[:, None],
             "peak_torque": self.peak_torque.float()[:, None],
+            "stop_torque": self.stop_torque.float()[:, None],
+            "torque_saturated": (self.saturated_steps / (self.plan_times[-1] - self.stroke_start)).float()[:, None],
             "torque_jump": self.torque_jump.float()[:, None],
             "max_excursion": self.excursion.float()[:, None],
             # the joints reached the +-10 degree box (within 0.1 degree), whatever keeps them near it

@@ -6,11 +6,14 @@ A floor-mounted WAM on a pedestal holds a round cup (a disc floor and a ring of
 model.
 
 The cup's opening is round, of radius ``2 r`` (twice the ball's radius, as the thesis's
-cup: 50 cm^2). It keeps a ball only if its contacts are damped: with ``solref`` damping
-ratio 0.45 a dropped ball rebounds with ``e ~ 0.18`` (measured; the textbook
-``exp(-pi z / sqrt(1 - z^2))`` says 0.21). Contacts damped much less than 0.1 at this
-stiffness gain energy in MuJoCo (the ball leaves at tens of m/s), so the page's sweep of
-the catch rate over the cup's restitution stays within the stable range.
+cup: 50 cm^2). Its contact with the ball is as lively as a hard surface's: no published
+restitution of a table tennis ball in a cup was found, so the cup takes the rules' figure for
+the ball on a hard block (dropped from 305 mm it must bounce 240-260 mm, ``e ~ 0.89-0.92``).
+``solref="0.02 0.04"`` gives ``e = 0.87-0.90`` at 1.5-6 m/s (measured by
+:func:`envs.ball_catching.cup_restitution` along the cup's axis), the ball sinking 1-3 mm into a
+1 cm wall at catching speeds; stiffer time constants at this timestep give erratic
+restitutions, softer ones let the ball sink through the wall. A lively cup does not keep every
+ball it receives: the ball may bounce out, as from a real one.
 """
 
 from __future__ import annotations
@@ -38,10 +41,11 @@ class CatchSceneConfig:
     cup_depth: float = 0.08
     cup_wall: float = 0.005  # half-thickness of the plates
     cup_offset: float = 0.03  # the cup's floor along the end-effector's z axis
-    cup_solref: str = "0.004 0.45"
+    cup_solref: str = "0.02 0.04"  # e ~ 0.87-0.90: a hard surface (module docstring)
+    cup_solimp: str = "0.9 0.95 0.001"  # MuJoCo's default
     timestep: float = 0.0005
-    # The joint stops (at the +-10 degree box when the env has one): stiff, critically damped,
-    # time constant 4 simulation steps, so that a joint arriving at speed stops within ~0.1 deg.
+    # The joint stops at the WAM's own ranges (the +-10 degree box has none: the servo brakes
+    # there): stiff, critically damped, time constant 4 simulation steps.
     stop_solref: str = "0.002 1"
 
     @property
@@ -84,17 +88,28 @@ def ball_catching_mjcf(cfg: CatchSceneConfig | None = None, wam: WAMParams | Non
     if part == "full":
         bx, by, bz = cfg.robot_base
         robot = wam_body_xml(
-            wam, mount="floor", tool=cup_xml(cfg), pos=cfg.robot_base, gravcomp=True, limit_solref=cfg.stop_solref
+            wam,
+            mount="floor",
+            tool=cup_xml(cfg),
+            pos=cfg.robot_base,
+            gravcomp=True,
+            limit_solref=cfg.stop_solref,
+            gravity_in_limits=True,
         )
         robot += f'\n<geom name="pedestal" type="cylinder" size="0.12 {bz / 2:.4g}" pos="{bx} {by} {bz / 2:.4g}"/>'
         actuators = f"<actuator>\n{wam_actuators_xml(wam, ctrl_limited=False)}\n</actuator>"
-        torques = "".join(f'<actuatorfrc name="torque{i + 1}" actuator="servo{i + 1}"/>' for i in range(7))
+        # Each joint's motor torque (servo plus gravity compensation, bounded by the torque limit)
+        # and its joint-limit constraint torque: what the joint's structure carries.
+        torques = "".join(f'<jointactuatorfrc name="torque{i + 1}" joint="j{i + 1}"/>' for i in range(7))
+        torques += "".join(f'<jointlimitfrc name="stop{i + 1}" joint="j{i + 1}"/>' for i in range(7))
         sensors = (
             '<sensor><framepos name="opening_pos" objtype="site" objname="cup_opening"/>'
             '<framezaxis name="cup_axis" objtype="site" objname="cup_opening"/>'
             f'<framepos name="floor_pos" objtype="site" objname="cup_floor"/>{torques}</sensor>'
         )
-        pairs = "".join(f'<pair geom1="ball" geom2="{g}" solref="{cfg.cup_solref}"/>' for g in CUP_WALLS)
+        pairs = "".join(
+            f'<pair geom1="ball" geom2="{g}" solref="{cfg.cup_solref}" solimp="{cfg.cup_solimp}"/>' for g in CUP_WALLS
+        )
     tx, ty, tz = cfg.thrower
     return f"""{scene_header(f"ball_catching_{part}", cfg.timestep)}
 <default><geom contype="0" conaffinity="0" rgba="0.45 0.45 0.5 1"/></default>

@@ -71,6 +71,12 @@ def _capsule(i: int, p: WAMParams) -> str:
     )
 
 
+def _motor_limit(p: WAMParams, i: int) -> str:
+    """Joint ``i``'s motor torque bound on the sum of its actuators and its gravity compensation."""
+    t = p.torque_limit[i]
+    return f' actuatorgravcomp="true" actuatorfrclimited="true" actuatorfrcrange="{-t:.6g} {t:.6g}"'
+
+
 def wam_body_xml(
     p: WAMParams | None = None,
     mount: str = "floor",
@@ -78,6 +84,7 @@ def wam_body_xml(
     pos=(0.0, 0.0, 0.0),
     gravcomp: bool = False,
     limit_solref: str | None = None,
+    gravity_in_limits: bool = False,
 ) -> str:
     """The WAM's kinematic tree as an MJCF ``<body>`` element.
 
@@ -88,8 +95,12 @@ def wam_body_xml(
         tool: MJCF inside the last link, expressed in the end-effector frame (frame 7),
             e.g. a racket or a cup.
         pos: position of the base in the world.
-        gravcomp: compensate the links' weight (the WAM's controller does; MuJoCo applies it
-            as a passive force, outside the actuators' torque limits).
+        gravcomp: compensate the links' weight (the WAM's controller does). MuJoCo applies it
+            as a passive force, outside the actuators' torque limits, unless ``gravity_in_limits``.
+        gravity_in_limits: make the compensation part of each joint's motor torque, as on the
+            robot, where the controller adds it to the servo's command and the motor's limit
+            bounds the sum: MuJoCo's ``actuatorgravcomp`` with the joint's ``actuatorfrcrange``
+            at the torque limit, so that servo plus compensation never exceed it.
         limit_solref: MuJoCo ``solreflimit`` of the joint stops at ``p.lower``/``p.upper``
             (time constant and damping ratio; MuJoCo's default ``"0.02 1"`` lets a fast joint
             sink far into its stop).
@@ -100,6 +111,8 @@ def wam_body_xml(
     quat = (1.0, 0.0, 0.0, 0.0) if mount == "floor" else (0.0, 1.0, 0.0, 0.0)
     comp = ' gravcomp="1"' if gravcomp else ""
     stop = f' solreflimit="{limit_solref}"' if limit_solref else ""  # how hard the joint stops are
+    if gravity_in_limits and not gravcomp:
+        raise ValueError("gravity_in_limits needs gravcomp=True")
     lines = [
         f'<body name="wam_base" pos="{_fmt(pos)}" quat="{_fmt(quat)}">',
         '<geom name="base_geom" type="cylinder" size="0.1 0.05" pos="0 0 0.05" mass="10"/>',
@@ -108,7 +121,7 @@ def wam_body_xml(
     for i in range(N_JOINTS):
         lines += [
             f'<joint name="j{i + 1}" type="hinge" axis="0 0 1" range="{p.lower[i]:.10g} {p.upper[i]:.10g}" '
-            f'limited="true"{stop} armature="0.01" damping="0.1"/>',
+            f'limited="true"{stop}{_motor_limit(p, i) if gravity_in_limits else ""} armature="0.01" damping="0.1"/>',
             _capsule(i, p),
         ]
         child = f'pos="{p.a[i]:.10g} 0 {p.d[i]:.10g}" quat="{_fmt(_quat_rx(p.alpha[i]))}"'
