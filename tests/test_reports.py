@@ -64,9 +64,23 @@ def test_ball_catching_page(tmp_path, monkeypatch):
     text = (tmp_path / "ball_catching.md").read_text()
     assert "| ball_catching/transfer-r2 | deploy | 3 |" in text and "step 3: most sensitive" in text
     assert "| only the deployment's lag |" in text and "| the whole deployment shift |" in text
-    assert "| 0.004 0.45 (the scene's) | 0.3" in text  # the sweep, with the measured restitution
+    assert "| 0.02 0.04 (the scene's) | 0.89" in text  # the sweep, with the measured restitution
+    assert "| fresh throws of the lab's thrower (held out: the reference) |" in text
+    assert "| ball_catching/pretrain-r2 | lab | 3 |" in text  # pretraining judged on fresh throws
     assert (tmp_path / "ball_catching_policy.png").stat().st_size > 10_000
     _pictures_agree(tmp_path / "ball_catching.md", tmp_path)
+    # The page's simulations are kept with the run: made again, it reads them, simulating nothing.
+    assert (run / "page_measurements.json").exists()
+
+    def simulate(*args):
+        raise AssertionError("simulated again")
+
+    monkeypatch.setattr(ball_catching, "_catch_rates", simulate)
+    monkeypatch.setattr(ball_catching, "_torque_split", simulate)
+    again = tmp_path / "again"
+    again.mkdir()
+    report.main([str(run), "--out-dir", str(again), "--command", "python trainers/more.py ..."])
+    assert (again / "ball_catching.md").read_text() == text
 
 
 def _files(folder):

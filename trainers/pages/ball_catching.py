@@ -3,7 +3,9 @@
     python trainers/more.py --experiment ball_catching --out runs/ball_catching
     python trainers/report.py runs/ball_catching --command "python trainers/more.py --experiment ball_catching"
 
-Every number on the page comes from the run's ``summary.json`` and the trials' checkpoints.
+Every number on the page comes from the run's ``summary.json``, the trials' final policies and
+what the page simulates with them (the shift, the cup's restitution, the torques), which is
+simulated once and kept with the run (:func:`trainers.pages.common.measured`).
 """
 
 from __future__ import annotations
@@ -13,11 +15,13 @@ from pathlib import Path
 
 import torch
 
-from envs.ball_catching import make_domain
+from envs.ball_catching import HELD_OUT, make_domain
 from trainers.experiments import experiments
 from trainers.pages.common import (
+    MEASURED,
     fmt,
     header,
+    measured,
     plot_band,
     policies_lacking,
     policy_state,
@@ -39,6 +43,7 @@ COLOURS = {
 }
 
 CURVES = ("catch_rate",)  # per-iteration curves the page reads beside the mean return
+FILES = (MEASURED,)  # the page's simulations of the run
 
 
 def requirements(runs: list[Path], summaries: list[dict]) -> list[str]:
@@ -173,14 +178,26 @@ def plot_policy(state: dict, path: Path, title: str) -> list[str]:
 SWEEP_THROWS = 200  # throws per trial in the shift table and the restitution sweep
 
 
-def catch_rates(run: Path, s: dict, domain: str, config=None, n: int | None = None, seed: int = 17) -> dict:
-    """Mean-policy catch rate of every trial of configuration ``s`` on ``n`` fresh throws of
-    ``domain`` (and a changed task ``config``); mean and standard error over trials."""
+def catch_rates(run: Path, s: dict, domain: str, solref: str | None = None, seed: int = 17) -> dict:
+    """Mean-policy catch rate of every trial of configuration ``s`` on :data:`SWEEP_THROWS` throws
+    of ``domain`` (with the cup's contact ``solref``, default the scene's); mean and standard
+    error over trials. Simulated once per run (:func:`~trainers.pages.common.measured`)."""
+    key = f"catch_rate/{s['config']['name']}/{domain}/{solref or 'scene'}/{SWEEP_THROWS}/{seed}"
+    return measured(run, key, lambda: _catch_rates(run, s, domain, solref, seed))
+
+
+def _catch_rates(run: Path, s: dict, domain: str, solref: str | None, seed: int) -> dict:
+    from dataclasses import replace
+
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-    from envs.ball_catching import BallCatchingEnv
+    from envs.ball_catching import BallCatchingEnv, CatchingConfig
 
-    c, n = s["config"], n or SWEEP_THROWS
+    c, n = s["config"], SWEEP_THROWS
+    config = None
+    if solref is not None:
+        base = CatchingConfig()
+        config = replace(base, scene=replace(base.scene, cup_solref=solref))
     rates = []
     for trial_seed in s["seeds"]:
         env = BallCatchingEnv(n, c["n_plans"], domain=domain, replan_mode=c["replan_mode"], config=config, seed=seed)
@@ -195,47 +212,54 @@ def catch_rates(run: Path, s: dict, domain: str, config=None, n: int | None = No
 
 
 def shift_table(run: Path, cfgs: dict) -> list[str]:
-    """The pretrained policy's catch rate under each part of the deployment shift."""
+    """The pretrained policy's catch rate on its training throws, on fresh throws of the same
+    thrower (the reference) and under each part of the deployment shift, each against the
+    reference."""
     from envs.ball_catching import SHIFT_PARTS
 
     s = cfgs["ball_catching/pretrain-r2"]
+    lab = catch_rates(run, s, "lab")
     rows = [
-        "| throws and robot | pretrained policy's catch rate (mean policy, ± s.e. over trials) |",
-        "|---|---|",
+        "| throws and robot | catch rate (mean policy, ± s.e. over trials) | below the lab's fresh throws? |",
+        "|---|---|---|",
+        f"| the 100 recorded throws (the training set) | {fmt(catch_rates(run, s, 'pretrain'))} | |",
+        f"| fresh throws of the lab's thrower (held out: the reference) | {fmt(lab)} | |",
     ]
-    for domain, label in (
-        [("pretrain", "pretraining domain (recorded throws)")]
-        + [(d, d.replace("deploy-", "only the deployment's ")) for d in SHIFT_PARTS]
-        + [("deploy", "the whole deployment shift")]
-    ):
-        rows.append(f"| {label} | {fmt(catch_rates(run, s, domain))} |")
+    for domain in (*SHIFT_PARTS, "deploy"):
+        alone = domain.replace("deploy-", "only the deployment's ")
+        label = "the whole deployment shift" if domain == "deploy" else alone
+        rates = catch_rates(run, s, domain)
+        rows.append(f"| {label} | {fmt(rates)} | {greater(lab, rates, 'lab', domain)} |")
     return rows
 
 
-def restitution_sweep(run: Path, cfgs: dict) -> list[str]:
-    """The pretrained policy's catch rate in its own domain with cups of other restitutions."""
-    from dataclasses import replace
+SOLREFS = ("0.004 0.45", "0.02 0.5", "0.02 0.3", "0.02 0.15", "0.02 0.08", "0.02 0.04")  # dead to lively
 
+
+def restitution_sweep(run: Path, cfgs: dict) -> list[str]:
+    """The pretrained policy's catch rate on the lab's fresh throws with cups of other restitutions."""
     from envs.ball_catching import CatchingConfig, cup_restitution
 
-    base = CatchingConfig()
-    solrefs = ("0.002 0.45", "0.004 0.45", "0.004 0.7", "0.004 1")
-    e = cup_restitution(base, solrefs)
+    e = measured(run, "cup_restitution/" + ",".join(SOLREFS), lambda: cup_restitution(solrefs=SOLREFS).tolist())
     pre = cfgs["ball_catching/pretrain-r2"]
     rows = [
         "| cup contact `solref` | measured restitution | catch rate (mean policy, ± s.e. over trials) |",
         "|---|---|---|",
     ]
-    for solref, ei in zip(solrefs, e, strict=True):
-        cfg = replace(base, scene=replace(base.scene, cup_solref=solref))
-        mark = " (the scene's)" if solref == base.scene.cup_solref else ""
-        rows.append(f"| {solref}{mark} | {ei:.2f} | {fmt(catch_rates(run, pre, 'pretrain', cfg))} |")
+    scene = CatchingConfig().scene.cup_solref
+    for solref, ei in zip(SOLREFS, e, strict=True):
+        mark = " (the scene's)" if solref == scene else ""
+        rows.append(f"| {solref}{mark} | {ei:.2f} | {fmt(catch_rates(run, pre, 'lab', solref))} |")
     return rows
 
 
 def torque_split(run: Path, s: dict, n: int = 300) -> str:
-    """Peak servo torques of the trained policy's mean with and without the +-10 degree
-    clamp acting (the spikes §6 discusses), on ``n`` throws of its domain."""
+    """Peak joint torques of the trained policy's mean with and without the +-10 degree
+    box cutting its command (the spikes §6 discusses), on ``n`` throws of its domain."""
+    return measured(run, f"torque_split/{s['config']['name']}/{n}", lambda: _torque_split(run, s, n))
+
+
+def _torque_split(run: Path, s: dict, n: int) -> str:
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
     env, policy = trial_policy(run, s, n, seed=13)
@@ -244,12 +268,15 @@ def torque_split(run: Path, s: dict, n: int = 300) -> str:
     env.close()
     limited = last["limit_hit"].squeeze(-1) > 0
     peak, caught = last["peak_torque"].squeeze(-1), last["caught"].squeeze(-1)
+    excursion = last["max_excursion"].squeeze(-1)
     parts = [f"{int(limited.sum())} of {n} episodes hit the limit"]
-    for label, mask in (("with the clamp acting", limited), ("without", ~limited)):
+    for label, mask in (("with the box cutting", limited), ("without", ~limited)):
         if mask.any():
             parts.append(
                 f"{label}: catch rate {float(caught[mask].mean()):.0%}, peak torque mean "
-                f"{float(peak[mask].mean()):.2f} and max {float(peak[mask].max()):.2f} of the limit"
+                f"{float(peak[mask].mean()):.2f} and max {float(peak[mask].max()):.2f} of the limit, the joints "
+                f"{math.degrees(float(excursion[mask].mean())):.1f}° from the start on average, "
+                f"{math.degrees(float(excursion[mask].max())):.1f}° at most"
             )
     return "; ".join(parts)
 
@@ -272,10 +299,13 @@ def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str
         f"{cfgs['ball_catching/transfer-r2']['config']['n_iterations']} iterations. Replanning adds to the DMP "
         "goal (3 planning steps, 84 parameters). The commanded trajectory is held to the WAM's joint velocity and "
         "acceleration limits, then cut to ±10° around the start with the desired velocity zero where it is cut "
-        "(as on the thesis's robot), and the simulated joints stop at the box (stiff joint stops). The movement starts "
-        "when the filtered ball crosses the plane where the "
-        "nominal throw is 0.35 s before the catch. The cup is round, its opening of radius 2 r. Wall time "
-        f"{summary['wall_seconds'] / 60:.1f} min on this 2-core machine.",
+        "(as on the thesis's robot). The box bounds the command only: the joints keep the WAM's own ranges, and "
+        "the torque-limited servos (their gravity compensation inside the limits) brake them, so a joint may "
+        "overshoot the box; the excursions below are the true ones. The movement starts when the filtered ball, "
+        "as the policy sees it (with the camera's lag), crosses the plane where the nominal throw is 0.35 s before "
+        "the catch. The cup is round, its opening of radius 2 r, and as lively as a hard surface (below). "
+        "Pretrained policies are evaluated on fresh throws of the lab's thrower, not on the recorded throws they "
+        f"learned from. Wall time {summary['wall_seconds'] / 60:.1f} min on this 2-core machine.",
         "",
         "The shift from pretraining to deployment (`envs/ball_catching/env.py`, `make_domain`):",
         "",
@@ -291,8 +321,9 @@ def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str
         f"| servo gains (share of nominal) | {pre.gain_scale} | {dep.gain_scale} |",
         f"| noise the filter assumes (m) | the camera's ({pre.meas_std}) | {dep.filter_meas_std} (tuned for the lab) |",
         "",
-        "The pretrained policy (`pretrain-r2`, every trial's mean) under each part of the shift alone, on 200 "
-        "fresh throws:",
+        f"The pretrained policy (`pretrain-r2`, every trial's mean) on {SWEEP_THROWS} throws: on the throws it "
+        "learned from, on fresh throws of the same thrower (the reference), and under each part of the shift "
+        "alone (on fresh throws), each against the reference by the 2 s.e. rule:",
         "",
         *shift_table(run, cfgs),
         "",
@@ -300,21 +331,29 @@ def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str
         "",
         "Final return: mean over the last 10 iterations of the sampled episodes. The other columns: the mean "
         f"policy (no exploration) on the same {any_cfg['n_eval']} evaluation throws of its domain for every "
-        f"trial. Mean ± standard error over {n_trials} trials. Limit: share of episodes whose setpoints were "
-        "clamped by the ±10° box; peak torque: the largest servo torque as a share of its limit.",
+        f"trial (pretraining: fresh throws of the lab's thrower). Mean ± standard error over {n_trials} trials. "
+        "Limit: share of episodes whose setpoints were cut by the ±10° box; peak torque: the largest joint torque "
+        "(motor, gravity compensation included, plus joint-limit constraint) as a share of its limit; stop "
+        "torque: the joint-limit constraint's alone; saturated: the share of control steps at which some motor "
+        "is at its torque limit; max excursion: the joints' largest distance from the start, averaged over "
+        "episodes.",
         "",
-        "| configuration | domain | planning steps | final return | mean-policy return | catch rate | "
-        "min distance (m) | limit hit | peak torque | largest torque jump | max excursion (deg) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| configuration | evaluated on | planning steps | final return | mean-policy return | catch rate | "
+        "min distance (m) | limit hit | peak torque | stop torque | saturated | largest torque jump | "
+        "max excursion (deg) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name, s in cfgs.items():
         e = s["eval"]
         jump = fmt(e["torque_jump"], 2) if "torque_jump" in e else ""
         excursion = f"{math.degrees(e['max_excursion']['mean']):.1f}" if "max_excursion" in e else ""
+        stop = fmt(e["stop_torque"], 2) if "stop_torque" in e else ""
+        saturated = fmt(e["torque_saturated"], 3) if "torque_saturated" in e else ""
+        domain = HELD_OUT.get(s["config"]["domain"], s["config"]["domain"])
         lines.append(
-            f"| {name} | {s['config']['domain']} | {s['config']['n_plans']} | {fmt(s['final_return'])} | "
+            f"| {name} | {domain} | {s['config']['n_plans']} | {fmt(s['final_return'])} | "
             f"{fmt(s['eval_return'])} | {fmt(e['catch_rate'])} | {fmt(e['min_distance'])} | "
-            f"{fmt(e['limit_rate'], 2)} | {fmt(e['peak_torque'], 2)} | {jump} | {excursion} |"
+            f"{fmt(e['limit_rate'], 2)} | {fmt(e['peak_torque'], 2)} | {stop} | {saturated} | {jump} | {excursion} |"
         )
 
     def gt(a: str, b: str) -> str:
@@ -364,31 +403,33 @@ def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str
         "## The ±10° limit and torque spikes (cf. §6)",
         "",
         f"The transferred policy's mean on 300 deployment throws (first trial): {torque_split(run, s)}. The table "
-        "above gives the largest change of a servo torque within one control step (a share of its limit) and the "
-        "joints' largest actual distance from the start (the box cuts the command and the joints stop at it; "
-        "what lies beyond 10° is the stops' give). `docs/results/safe_replanning.md` compares the box with "
-        "the alternatives of §6.",
+        "above gives the largest change of a joint torque within one control step (a share of its limit) and the "
+        "joints' largest actual distance from the start: the box cuts the command, and what lies beyond 10° is how "
+        "far the torque-limited servo lets a joint overshoot while it brakes. `docs/results/safe_replanning.md` "
+        "compares the box with the alternatives of §6.",
         "",
         "## The cup's restitution",
         "",
-        "The pretrained policy in its own domain (200 fresh throws) with cups of other contact damping; restitution "
-        "measured by `envs.ball_catching.cup_restitution` (a ball sent at 2 m/s along the cup's axis). Livelier cups "
-        "cannot be simulated here: damping ratios below ~0.45 at these stiffnesses gain energy or let the ball "
-        "through the floor.",
+        "No published restitution of a table tennis ball in a cup was found; the scene's cup takes the table tennis "
+        "rules' figure for the ball on a hard block (dropped from 305 mm it must bounce 240-260 mm, e ≈ 0.89-0.92). "
+        f"The pretrained policy on {SWEEP_THROWS} fresh throws of the lab's thrower with cups of other contact "
+        "damping, from dead to that lively; restitution measured by `envs.ball_catching.cup_restitution` (a ball "
+        "sent at 2.45 m/s, a drop from 305 mm, along the cup's axis onto its floor at the catch pose).",
         "",
         *restitution_sweep(run, cfgs),
         "",
         "## What limits the catch rate",
         "",
-        f"The best policy here (pretraining, 2 replans) catches {best['catch_rate']['mean']:.0%} of the throws with "
-        f"its mean (the thesis: about 10 % on its real robot). Measured: its setpoints run into the ±10° box in "
+        f"The pretrained policy with 2 replans catches {best['catch_rate']['mean']:.0%} of the lab's fresh throws "
+        f"with its mean (the thesis: about 10 % on its real robot). Measured: its setpoints run into the ±10° box in "
         f"{best['limit_rate']['mean']:.0%} of the episodes, and its mean closest ball-opening distance, "
         f"{100 * best['min_distance']['mean']:.1f} cm, is of the order of the opening's radius "
         f"({100 * half:.0f} cm). "
         + hypothesis(
             "the limits are the box (the catch points spread over a disc of 0.5 m diameter, and the policy pushes "
             "against the box for most balls), the linear map from three filtered positions to seven joint goals, "
-            "which has to serve the whole disc, and, in the deployment domain, the estimate's lag, the doubled "
+            "which has to serve the whole disc, a lively cup that a ball can bounce out of (the sweep above), and, "
+            "in the deployment domain, the estimate's lag, the doubled "
             "camera noise, the softer servos and a budget of 41 iterations of 40 throws for 84 parameters."
         ),
     ]

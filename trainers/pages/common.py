@@ -103,3 +103,23 @@ def std_ratio_interval(
     ratios = ta[ia].std(1) / tb[ib].std(1).clamp_min(1e-12)
     lo, hi = torch.quantile(ratios, torch.tensor([0.025, 0.975], dtype=torch.float64)).tolist()
     return float(ta.std() / tb.std()), lo, hi
+
+
+MEASURED = "page_measurements.json"  # a page's simulations of a run, kept with the run
+
+
+def measured(run: Path, key: str, compute):
+    """What the page simulates of ``run`` under ``key`` (``compute()``, a JSON value): simulated
+    once and kept in the run folder's :data:`MEASURED` with the code version that simulated it,
+    so that the page made again, from the run or from its stored copy (a page lists
+    :data:`MEASURED` in its ``FILES``), reads the same numbers instead of simulating them anew."""
+    import json
+
+    from trainers.version import code_version
+
+    path = Path(run) / MEASURED
+    kept = json.loads(path.read_text()) if path.exists() else {}
+    if key not in kept:
+        kept[key] = {"value": compute(), "code_version": code_version()}
+        path.write_text(json.dumps(kept, indent=1, sort_keys=True) + "\n")
+    return kept[key]["value"]
