@@ -51,6 +51,13 @@ def peak(so_far: Tensor, values: Tensor) -> Tensor:
     return torch.maximum(so_far, values.abs().amax((-1, -2)))
 
 
+def saturated(share: Tensor, tolerance: float = 1e-3) -> Tensor:
+    """Control steps ``[n]`` of a segment at which some motor is at its torque limit: ``share
+    [n, T, D]`` is each joint's motor torque over its limit at the control steps (within
+    ``tolerance`` of 1 counts: the limit clamps the torque onto it)."""
+    return (share.abs() > 1 - tolerance).any(-1).sum(-1).double()
+
+
 def continued(tail: Tensor | None, samples: Tensor) -> Tensor:
     """A segment's samples ``[n, T, D]`` after the previous segment's last ones ``tail [n, k, D]``
     (``None`` in an episode's first segment), so that differences span the segments' seam."""

@@ -248,6 +248,7 @@ def test_transfer_copies_gains_and_biases_and_resets_the_covariance(tmp_path):
     a = torch.load(tmp_path / "bc/pre/seed0/checkpoint.pt", weights_only=False)["policy"]
     b = torch.load(tmp_path / "bc/transfer/seed0/checkpoint.pt", weights_only=False)["policy"]
     assert summary["configs"]["bc/transfer"]["eval"]["catch_rate"]["n"] == 1
+    assert {"stop_torque", "torque_saturated", "peak_torque"} <= set(summary["configs"]["bc/pre"]["eval"])
     # One MORE step moved the transferred policy, but it started from the pretrained K, b:
     # closer to them than to the initial demonstration policy.
     init = ReplanningPolicy(3, 7, 3, False, CatchingConfig().initial_params(), 0.02, "add").state_dict()
@@ -291,4 +292,39 @@ def test_pretraining_is_evaluated_on_fresh_throws_of_its_thrower():
     pos, _, _, _ = env._launch(np.arange(8))
     recorded = read_throws()[:, :3]
     assert (torch.cdist(pos, recorded).amin(1) > 1e-4).all()  # none of them is a recorded throw
+    env.close()
+
+
+def test_the_safe_band_lies_inside_the_box_by_the_servo_tracking_error():
+    """bound="safe" with goals 6 half-widths outside the box, on a random side per joint at each
+    plan: the commands stay in the safe DMP's band, the box shrunk by the servo's tracking error,
+    and the joints' true excursion (``max_excursion``) stays in the box (measured 9.7 degrees;
+    the band's half-widths 7.9 to 9.0 degrees, 5.0 for the soft last wrist joint)."""
+    from envs.ball_catching.env import safe_half_width, servo_tracking_error
+
+    cfg = CatchingConfig()
+    env = BallCatchingEnv(n_envs=8, n_plans=3, seed=0, nthread=1, bound="safe")
+    start, box = prepare(cfg).start_q, cfg.joint_range
+    half = safe_half_width(cfg)
+    edge = servo_tracking_error(cfg, "edge", half_width=half)
+    assert torch.allclose(env.dmp.delta, half) and torch.allclose(env.dmp.centre, start)
+    assert bool((half + edge <= box).all()) and bool((half < box).all())
+    assert float(servo_tracking_error(cfg, "demo").max()) < 0.1 * float(edge.min())  # the demo is slow
+    env.record = True
+    td = env.reset()
+    gen = torch.Generator().manual_seed(1)
+    goal = start.expand(8, -1)
+    for _ in range(3):
+        side = torch.where(torch.rand(8, 7, generator=gen) < 0.5, -1.0, 1.0).double()
+        new = start + side * 7 * box
+        td["action"] = (new - goal).float()  # additive replanning
+        goal = goal + td["action"].double()
+        td = step_mdp(env.step(td))
+    q_des = np.concatenate([t["q_des"] for t in env.trajectory[1:]], 1) - start.numpy()
+    q = np.concatenate([t["q"] for t in env.trajectory[1:]], 1) - start.numpy()
+    assert (np.abs(q_des) <= half.numpy() + 1e-12).all() and not bool(env.limited.any())
+    assert (np.abs(q_des).max((0, 1)) > 0.85 * half.numpy()).all()  # the band is used
+    excursion = td["max_excursion"].squeeze(-1).double()
+    assert torch.allclose(excursion, torch.as_tensor(np.abs(q).max((1, 2))), rtol=1e-6)
+    assert float(excursion.max()) < box
     env.close()

@@ -157,7 +157,22 @@ def test_env_specs_and_the_demonstrated_stroke_returns_the_nominal_ball():
     # fly (first to second plan) and jumps with the bounce (between the second and the third).
     trace = td["context"][..., -1]
     assert bool((trace[:, 1] < trace[:, 0]).all() and (trace[:, 2] > trace[:, 1]).all())
+    # The stroke's motor torques, gravity compensation included, stay inside the limits.
+    assert bool(((last["peak_torque"] > 0.05) & (last["peak_torque"] <= 1.0 + 1e-6)).all())
+    assert bool(((last["torque_saturated"] >= 0) & (last["torque_saturated"] <= 1)).all())
     env.close()
+
+
+def test_gravity_compensation_is_part_of_the_motor_torque():
+    """The arm held at the stroke's start: each joint's motor torque (the sensor the torque
+    metrics read) is the gravity compensation, inside the limit, not a passive force beside it."""
+    model = mujoco.MjModel.from_xml_string(prepare(TableTennisConfig()).xml["full"])
+    data = mujoco.MjData(model)
+    data.qpos[:7] = data.ctrl[:7] = prepare(TableTennisConfig()).stroke.q[0].numpy()
+    mujoco.mj_forward(model, data)
+    torque = data.sensordata[6:13]
+    assert np.allclose(torque, data.qfrc_gravcomp[:7], atol=1e-9) and np.abs(torque[1]) > 1.0
+    assert np.allclose(data.qfrc_passive[:7], -0.0, atol=1e-9)  # no compensation outside the motors
 
 
 def test_the_filter_assumes_one_noise_level_and_starts_after_the_detection_delay():

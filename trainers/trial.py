@@ -41,9 +41,10 @@ def outcomes(batch) -> dict[str, float]:
     """Episode outcomes of a MuJoCo task's batch ``[n, n_plans]``. Table tennis: hit and
     return rates, the landing error of the returned balls (NaN when none came back) and the
     launches redrawn because they hit the net; ball catching: catch rate, mean closest
-    ball-cup distance, how often the +-10 degree limit was hit and the mean peak torque
-    (share of the limit); both: the share of control steps the joint velocity and
-    acceleration limits changed."""
+    ball-cup distance, how often the +-10 degree limit was hit, the mean peak torque (share of
+    the limit, constraint torques included) and the joint-limit constraint's alone; both: the
+    share of control steps at which a motor was at its torque limit and of those whose command
+    the joint velocity and acceleration limits changed."""
     last = batch["next"][:, -1]
     keys = last.keys()
     out = {}
@@ -55,6 +56,9 @@ def outcomes(batch) -> dict[str, float]:
             "return_rate": float(returned.float().mean()),
             "landing_error": float(error.mean()) if error.numel() else float("nan"),
         }
+        for key in ("peak_torque", "torque_saturated"):
+            if key in keys:
+                out[key] = float(last[key].mean())
     if "caught" in keys:
         out = {
             "catch_rate": float(last["caught"].mean()),
@@ -65,7 +69,7 @@ def outcomes(batch) -> dict[str, float]:
             "torque_jump_max": float(last["torque_jump"].max()),
             "max_excursion": float(last["max_excursion"].mean()),
         }
-        for key in ("box_reached", "jerk_rms"):
+        for key in ("box_reached", "jerk_rms", "stop_torque", "torque_saturated"):
             if key in keys:
                 out[key] = float(last[key].mean())
     if "band_reached" in keys:  # hole reaching with a bound (envs.hole_reaching.MOTION_OUTCOMES)

@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import csv
 import functools
+import itertools
 import math
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -50,11 +51,11 @@ from torch import Tensor
 
 from replan_torch.ball_filter import BallModel, aim_velocity, ballistic_step
 from replan_torch.dmp import DMP
-from replan_torch.robots.wam import N_JOINTS, WAMParams, WAMToolKinematics
+from replan_torch.robots.wam import N_JOINTS, WAMParams, WAMToolKinematics, limit_rate, servo_command
 from replan_torch.safe_dmp import SafeDMP
 
 from ..ball_task import BallTaskEnv, quintic
-from ..motion import continued, excursion, jerk_squares, largest_jump, peak, reached, root_mean
+from ..motion import continued, excursion, jerk_squares, largest_jump, peak, reached, root_mean, saturated
 from ..mujoco_batch import BatchedMuJoCo, Segment
 from .choices import BOUNDS
 from .scene import CatchSceneConfig, ball_catching_mjcf
@@ -174,6 +175,19 @@ class CatchingConfig:
     # from 1.5 rad/s; a narrower margin asks for more and the rate limit then overshoots the box.
     safe_margin: float = 1.0
     safe_attraction: float = 1.0  # SafeDMP's pull back into the box, a multiple of the DMP's spring
+    # SafeDMP's goal_reach: the goal its inner DMP sees stays within the band widened by this many
+    # half-widths, so that far-out goals do not wind it up (learned goals lay a median 3.3 half-
+    # widths out): with goals 6 half-widths out its output steps at most 2.5 % of the band per
+    # control step (8.5 % without; the bound 3.1 %) and, held at a far goal, rests at tanh(1.5) =
+    # 90 % of the half-width instead of pinned at the edge.
+    safe_goal_reach: float = 1.0
+    # SafeDMP's band inside the box, shrunk per joint by the servo's tracking error so that the
+    # joints, which lag or overshoot the command by that much, stay in the box (safe_half_width):
+    # "edge": by the error of the fastest approaches to the band's edge that bound="safe" commands,
+    # measured on the band itself (1.0 to 1.9 degrees, 4.8 for the soft last wrist joint); "demo":
+    # by the error while following the demonstration (a slow movement: under 0.04 degrees); "box":
+    # not shrunk (the band is the box).
+    safe_band: str = "edge"
     approach: float = 0.015  # the demonstration moves the cup this far along its axis to the catch
     dmp_damping: float = 25.0
     dmp_alpha_s: float = 4.0
@@ -202,7 +216,9 @@ class CatchPrepared:
 
 def make_dmp(cfg: CatchingConfig, safe_range: tuple[Tensor, Tensor] | None = None) -> DMP:
     """The arm's DMP; with ``safe_range = (low, high)`` the :class:`~replan_torch.SafeDMP` that
-    keeps its output in that range (same basis, so the imitated weights serve both)."""
+    keeps its output in that range shrunk per joint by the servo's tracking error
+    (``cfg.safe_band``, :func:`servo_tracking_error`; same basis, so the imitated weights serve
+    both)."""
     args = (
         N_JOINTS,
         cfg.n_basis,
@@ -214,7 +230,17 @@ def make_dmp(cfg: CatchingConfig, safe_range: tuple[Tensor, Tensor] | None = Non
     if safe_range is None:
         return DMP(*args)
     low, high = safe_range
-    return SafeDMP(*args, low=low, high=high, margin=cfg.safe_margin, attraction=cfg.safe_attraction)
+    if cfg.safe_band != "box":  # inside the box by the servo's tracking error
+        shrink = cfg.joint_range - safe_half_width(cfg)
+        low, high = low + shrink, high - shrink
+    return SafeDMP(
+        *args,
+        low=low,
+        high=high,
+        margin=cfg.safe_margin,
+        attraction=cfg.safe_attraction,
+        goal_reach=cfg.safe_goal_reach,
+    )
 
 
 @functools.lru_cache(maxsize=4)
@@ -250,6 +276,130 @@ def prepare(cfg: CatchingConfig) -> CatchPrepared:
     dmp = make_dmp(cfg)
     weights, goal = dmp.imitate(demo)
     return CatchPrepared(ball_model, start_q, catch_q, demo, dmp, weights, goal, trigger_x)
+
+
+SAFE_BANDS = ("edge", "demo", "box")
+EDGE_DRAWS = 16  # random goal sides of the "edge" movement (each also mirrored)
+
+
+def servo_tracking_error(
+    cfg: CatchingConfig, movement: str = "demo", wam: WAMParams | None = None, half_width: Tensor | None = None
+) -> Tensor:
+    """The servo's largest tracking error ``|q - q_des|`` per joint (rad, ``[7]``) over a
+    movement commanded through :func:`~replan_torch.robots.wam.servo_command` in the full scene
+    (whatever :func:`~envs.ball_catching.scene.ball_catching_mjcf` builds for ``wam``, nominal by
+    default), from rest at the start; ``q`` at the end of each control step against that step's
+    setpoint. Cached per configuration.
+
+    ``movement``: ``"demo"``, the demonstration (``prepare(cfg).demo``, its velocity the backward
+    difference, as the DMP integrates). ``"edge"``, the fastest approaches to the band's edge that
+    ``bound="safe"`` commands: the :class:`~replan_torch.SafeDMP` on the band ``start +-
+    half_width`` (default the box, ``joint_range``; the configuration's margin, attraction and
+    goal reach; the demonstration's weights), every joint's goal far outside on one side or the
+    other at each of the env's three plans (the movement's start, then ``(pre_catch -
+    last_replan_lead) / 2`` apart): the 8 sequences of sides for all joints alike and for
+    alternate joints opposite, and :data:`EDGE_DRAWS` random sides per joint and plan, each also
+    mirrored (48 movements; within 0.2 degrees of the largest errors of 256 random ones), through
+    the rate limit that brakes for the band, as the env commands it: from rest to one edge, and
+    across to the other at speed. The demonstration is slow (under 0.4 rad/s): its error
+    (hundredths of a degree) says little about the edge, which a replanned movement reaches at
+    speed (degrees).
+    """
+    hw = (
+        None
+        if half_width is None
+        else tuple(torch.as_tensor(half_width, dtype=torch.float64).expand(N_JOINTS).tolist())
+    )
+    return torch.tensor(_tracking_error(cfg, movement, wam or WAMParams(), hw), dtype=torch.float64)
+
+
+def safe_half_width(cfg: CatchingConfig, wam: WAMParams | None = None) -> Tensor:
+    """The half-widths ``[7]`` (rad) of bound="safe"'s band around the start, by ``cfg.safe_band``:
+    ``"box"``: ``joint_range``; ``"demo"``: less the demonstration's tracking error; ``"edge"``:
+    a band ``h`` whose own "edge" tracking error :func:`servo_tracking_error` fits between it and
+    the box, ``h + E(h) <= joint_range`` (measured). The error depends on the band (a wider band
+    is approached faster; it is roughly constant for the shoulder and elbow, proportional to ``h``
+    for the soft wrist), so ``h`` is found by secant steps on ``h + E(h) = 0.98 joint_range``
+    for the joints not yet inside, the first assuming ``E`` proportional to ``h`` (at most 6
+    rounds; 3 for the nominal WAM). Cached per configuration."""
+    return torch.tensor(_safe_half_width(cfg, wam or WAMParams()), dtype=torch.float64)
+
+
+@functools.lru_cache(maxsize=8)
+def _safe_half_width(cfg: CatchingConfig, wam: WAMParams) -> tuple[float, ...]:
+    if cfg.safe_band not in SAFE_BANDS:
+        raise ValueError(f"safe_band must be one of {SAFE_BANDS}, got {cfg.safe_band!r}")
+    box = torch.full((N_JOINTS,), cfg.joint_range, dtype=torch.float64)
+    if cfg.safe_band == "box":
+        return tuple(box.tolist())
+    if cfg.safe_band == "demo":
+        return tuple((box - servo_tracking_error(cfg, "demo", wam)).tolist())
+    target = 0.98 * box
+    h, before = box.clone(), None
+    for _ in range(6):
+        error = servo_tracking_error(cfg, "edge", wam, h)
+        over = h + error > box
+        if not bool(over.any()):
+            return tuple(h.tolist())
+        # E(h') ~ error + slope (h' - h): the slope from the last two rounds (first: error / h).
+        slope = error / h if before is None else (error - before[1]) / (h - before[0]).where(h != before[0], 1.0)
+        slope = slope.clamp(0.0, 0.99)
+        before = h, error
+        h = torch.where(over, (target - error + slope * h) / (1 + slope), h)
+        if not bool((h > 0).all()):
+            break
+    raise RuntimeError(f"no band fits the servo's tracking error inside the box (half-widths {h.tolist()} rad)")
+
+
+@functools.lru_cache(maxsize=32)
+def _tracking_error(
+    cfg: CatchingConfig, movement: str, wam: WAMParams, half_width: tuple[float, ...] | None
+) -> tuple[float, ...]:
+    task = prepare(cfg)
+    start = task.start_q
+    if movement == "demo":
+        q_des = task.demo[1:].unsqueeze(0)
+        qd_des = task.demo.diff(dim=0).unsqueeze(0) / cfg.control_dt
+    elif movement == "edge":
+        hw = torch.tensor(half_width or (cfg.joint_range,) * N_JOINTS, dtype=torch.float64)
+        band = (start - hw, start + hw)
+        dmp = make_dmp(replace(cfg, safe_band="box"), band)
+        gen = torch.Generator().manual_seed(0)
+        drawn = torch.where(torch.rand(3, EDGE_DRAWS, N_JOINTS, generator=gen) < 0.5, -1.0, 1.0).double()
+        seq = torch.tensor(list(itertools.product((1.0, -1.0), repeat=3)), dtype=torch.float64).T  # [plans, 8]
+        alike = seq.unsqueeze(-1).expand(-1, -1, N_JOINTS)
+        sides = torch.cat([alike, alike * (-1.0) ** torch.arange(N_JOINTS), drawn, -drawn], 1)  # [plans, n, 7]
+        n = sides.shape[1]
+        gap = round((cfg.pre_catch - cfg.last_replan_lead) / 2 / cfg.control_dt)
+        steps = round((cfg.pre_catch + cfg.end_after_catch) / cfg.control_dt)
+        far = 50 * cfg.joint_range  # beyond any goal reach
+        state, pieces = dmp.reset(start.expand(n, -1)), []
+        for k, length in enumerate((gap, gap, steps - 2 * gap)):
+            piece = dmp.segment(state, start + far * sides[k], task.weights, length)
+            state = piece.final
+            pieces.append(piece)
+        x, xd = torch.cat([p.x for p in pieces], 1), torch.cat([p.xd for p in pieces], 1)
+        zero = torch.zeros(n, N_JOINTS, dtype=torch.float64)
+        q_des, qd_des, _ = limit_rate(x, xd, start.expand(n, -1), zero, wam, cfg.control_dt, box=band)
+        clipped = torch.minimum(torch.maximum(q_des, band[0]), band[1])  # the env's cut (never here)
+        qd_des = torch.where(clipped != q_des, torch.zeros_like(qd_des), qd_des)
+        q_des = clipped
+    else:
+        raise ValueError(f"movement must be 'demo' or 'edge', got {movement!r}")
+    sc = cfg.scene
+    sim = BatchedMuJoCo(mujoco.MjModel.from_xml_string(ball_catching_mjcf(sc, wam, "full")))
+    substeps = round(cfg.control_dt / sc.timestep)
+    state = np.tile(sim.default_state(), (q_des.shape[0], 1))
+    arm = sim.qpos.start
+    state[:, arm : arm + N_JOINTS] = start.numpy()
+    state[:, arm + N_JOINTS : arm + N_JOINTS + 3] = np.add(sc.thrower, (0.0, 0.0, 1.0))  # the ball, far from the cup
+    u = servo_command(q_des, qd_des, wam).numpy().repeat(substeps, axis=1)
+    seg = sim.run(state, u)
+    sim.close()
+    if seg.unstable.any():
+        raise FloatingPointError(f"the simulation of the {movement} movement was unstable")
+    q = torch.as_tensor(seg.states[:, substeps - 1 :: substeps, arm : arm + N_JOINTS])
+    return tuple((q - q_des).abs().amax((0, 1)).tolist())
 
 
 def cup_restitution(
@@ -332,8 +482,9 @@ class BallCatchingEnv(BallTaskEnv):
             thesis: the setpoints cut at +-``joint_range`` with zero desired velocity; the
             servo brakes the joints there), ``"brake"`` (the same box, but the rate limit brakes for
             it at the acceleration limits, so it never cuts), ``"goal"`` (the DMP goal clamped
-            to the box), ``"safe"`` (:class:`~replan_torch.SafeDMP` on the box's range, braking
-            as ``"brake"``) or ``"none"``.
+            to the box), ``"safe"`` (:class:`~replan_torch.SafeDMP` on the box's range shrunk by
+            the servo's tracking error, ``config.safe_band``, braking as ``"brake"`` for that
+            band) or ``"none"``.
         measurement_window: ``W > 0`` adds the raw camera window ``"measurements"``,
             ``"measurement_times"``, ``"measurement_mask"`` to the observation
             (:class:`~envs.ball_task.BallTaskEnv`); it lags by the domain's ``camera_lag``
@@ -378,6 +529,8 @@ class BallCatchingEnv(BallTaskEnv):
         self.box = box
         limits = box if bound in ("box", "brake", "safe") else None
         dmp = make_dmp(cfg, box) if bound == "safe" else task.dmp
+        if bound == "safe":  # the rate limit brakes for the safe DMP's band (inside the box), not the box
+            limits = (dmp.centre - dmp.delta, dmp.centre + dmp.delta)
         # The box bounds the command only: the joints keep the WAM's own ranges (the robot has no
         # wall at the box), so a joint arriving at speed is braked by its torque-limited servo and
         # may overshoot; max_excursion reports by how much.
@@ -469,9 +622,7 @@ class BallCatchingEnv(BallTaskEnv):
         share = motor + stop
         self.peak_torque = peak(self.peak_torque, share)
         self.stop_torque = peak(self.stop_torque, stop)
-        # Control steps at which some motor is at its torque limit (within 0.1 %).
-        saturated = (motor[:, self.substeps - 1 :: self.substeps].abs() > 0.999).any(-1)
-        self.saturated_steps += saturated.sum(-1)
+        self.saturated_steps += saturated(motor[:, self.substeps - 1 :: self.substeps])
         # The largest change of a servo torque within one control step (a share of its limit):
         # the spikes a cut trajectory causes (thesis §6).
         per_step = continued(self._prev_torque, share[:, self.substeps - 1 :: self.substeps])

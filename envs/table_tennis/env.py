@@ -31,7 +31,9 @@ near the target are rewarded in that order:
     returned (over the net onto the opponent's half): ``-min(e, 2) / 2``;
     a simulation that went unstable: ``-3``, and it is counted in ``"unstable"``.
 The final step also carries ``hit``, ``returned``, ``landing_error`` (``min(e, 2)`` of a hit
-ball, else 0), ``unstable`` and ``redrawn`` (how often the cannon's launch was drawn again
+ball, else 0), ``peak_torque`` (the largest motor torque, its gravity compensation included,
+over its limit), ``torque_saturated`` (the share of the stroke's control steps at which some
+motor is at its limit), ``unstable`` and ``redrawn`` (how often the cannon's launch was drawn again
 because its ball hit the net on the way in: such a launch is no episode).
 """
 
@@ -50,11 +52,12 @@ from replan_torch.dmp import DMP
 from replan_torch.robots.wam import N_JOINTS
 
 from ..ball_task import BallTaskEnv
+from ..motion import peak, saturated
 from ..mujoco_batch import BatchedMuJoCo, Segment
 from .scene import SceneConfig, table_tennis_mjcf
 from .stroke import Stroke, plan_stroke
 
-EPISODE_INFO = ("hit", "returned", "landing_error", "unstable", "redrawn")
+EPISODE_INFO = ("hit", "returned", "landing_error", "peak_torque", "torque_saturated", "unstable", "redrawn")
 
 
 @dataclass(frozen=True)
@@ -187,7 +190,8 @@ class TableTennisEnv(BallTaskEnv):
 
     Keys: ``"context"`` [6 or 7], ``"plan_step"`` [1], ``"action"`` [7] (DMP goal, rad),
     ``("next", "reward")`` [1] and the episode's outcome ``"hit"``, ``"returned"``,
-    ``"landing_error"``, ``"unstable"`` [1] (zero before the last step).
+    ``"landing_error"``, ``"peak_torque"``, ``"torque_saturated"``, ``"unstable"`` [1] (zero
+    before the last step).
 
     Examples:
         >>> env = TableTennisEnv(n_envs=4, n_plans=2, seed=0)      # doctest: +SKIP
@@ -243,6 +247,7 @@ class TableTennisEnv(BallTaskEnv):
             trial_seeds=trial_seeds,
         )
         self.flight_sim = BatchedMuJoCo(mujoco.MjModel.from_xml_string(task.xml["flight"]), nthread)
+        self.torque_limit = torch.tensor(self.wam.torque_limit, dtype=torch.float64)
         # Launches are checked until well after the nominal ball has passed the net.
         self.launch_check_steps = round((task.net_time + 0.15) / cfg.scene.timestep)
 
@@ -278,10 +283,15 @@ class TableTennisEnv(BallTaskEnv):
 
     def _begin(self) -> None:
         self.min_distance = torch.full((self.n_envs,), float("inf"), dtype=torch.float64)
+        self.peak_torque = torch.zeros(self.n_envs, dtype=torch.float64)
+        self.saturated_steps = torch.zeros(self.n_envs, dtype=torch.float64)
 
     def _observe(self, seg: Segment) -> None:
         ball = seg.states[:, :, self.ball_qpos.start : self.ball_qpos.start + 3]
         self.min_distance = torch.minimum(self.min_distance, self._paddle_distance(ball, seg.sensors))
+        share = torch.as_tensor(seg.sensors[:, self.substeps - 1 :: self.substeps, 6:13]) / self.torque_limit
+        self.peak_torque = peak(self.peak_torque, share)
+        self.saturated_steps += saturated(share)
 
     # --- outcome ----------------------------------------------------------------------------
     def _paddle_distance(self, ball: np.ndarray, sensors: np.ndarray) -> Tensor:
@@ -329,6 +339,8 @@ class TableTennisEnv(BallTaskEnv):
             "hit": hit.float()[:, None],
             "returned": returned.float()[:, None],
             "landing_error": torch.where(hit, 2 * capped, 0.0).float()[:, None],
+            "peak_torque": self.peak_torque.float()[:, None],
+            "torque_saturated": (self.saturated_steps / (self.plan_times[-1] - self.stroke_start)).float()[:, None],
             "unstable": unstable.float()[:, None],
             "redrawn": self.redrawn.float()[:, None],
         }

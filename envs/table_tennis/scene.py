@@ -95,7 +95,9 @@ def table_tennis_mjcf(cfg: SceneConfig | None = None, wam: WAMParams | None = No
     robot = actuators = sensors = racket_pair = table_pair = ""
     net_pair = f'<pair geom1="ball" geom2="net" solref="{cfg.net_solref}"/>'  # every part: the net is real
     if part == "full":
-        robot = wam_body_xml(wam, mount="ceiling", tool=racket_xml(cfg), pos=cfg.robot_base, gravcomp=True)
+        robot = wam_body_xml(
+            wam, mount="ceiling", tool=racket_xml(cfg), pos=cfg.robot_base, gravcomp=True, gravity_in_limits=True
+        )
         robot += (
             f'\n<geom name="ceiling_mount" type="box" size="0.15 0.15 0.02" rgba="0.4 0.4 0.4 1" '
             f'pos="{cfg.robot_base[0]:.6g} {cfg.robot_base[1]:.6g} {cfg.robot_base[2] + 0.02:.6g}"/>'
@@ -103,7 +105,10 @@ def table_tennis_mjcf(cfg: SceneConfig | None = None, wam: WAMParams | None = No
         actuators = f"<actuator>\n{wam_actuators_xml(wam, ctrl_limited=False)}\n</actuator>"
         sensors = (
             '<sensor><framepos name="paddle_pos" objtype="site" objname="paddle"/>'
-            '<framexaxis name="paddle_normal" objtype="site" objname="paddle"/></sensor>'
+            '<framexaxis name="paddle_normal" objtype="site" objname="paddle"/>'
+            # each joint's motor torque: servo plus gravity compensation, bounded by its limit
+            + "".join(f'<jointactuatorfrc name="torque{i + 1}" joint="j{i + 1}"/>' for i in range(7))
+            + "</sensor>"
         )
         racket_pair = f'<pair geom1="ball" geom2="paddle" solref="{cfg.racket_solref}"/>'
     if part != "flight":
