@@ -19,6 +19,13 @@ from torch import Tensor
 N_JOINTS = 7
 
 
+# The same repository's table tennis file (software/wam_moveit/config/joint_limits_ping_pong.yaml)
+# lowers the accelerations of joints 1-3 to 3.41, 5.25 and 8.5 rad/s^2 (about half; joint 4's
+# is left empty there and is kept at 21.5 here): a stricter set for the same robot,
+# ``WAMParams(accel_limit=STRICT_ACCEL_LIMIT)``.
+STRICT_ACCEL_LIMIT = (3.41, 5.25, 8.5, 21.5, 84.0, 110.0, 100.0)
+
+
 @dataclass(frozen=True)
 class WAMParams:
     """DH table, limits and masses of the WAM (libbarrett values where SPEC names them)."""
@@ -33,11 +40,13 @@ class WAMParams:
     torque_limit: tuple[float, ...] = (150.0, 125.0, 40.0, 60.0, 5.0, 5.0, 2.0)
     # Joint velocity (rad/s) and acceleration (rad/s^2) bounds of the commanded trajectory.
     # Barrett publishes no per-joint figures (its manual gives position and torque limits;
-    # its safety board trips at 1 m/s measured 350 mm from the elbow, configurable). These
-    # are the empirically determined limits of a real WAM swinging a racket, from the
-    # MoveIt configuration of CORE Robotics Lab's wheelchair tennis robot
-    # (software/wam_moveit/config/joint_limits.yaml), the fastest published set found;
-    # the OpenWAM driver's defaults (2.5 rad/s) are deliberately conservative.
+    # its safety board trips at 1 m/s measured 350 mm from the elbow, configurable). These are
+    # the planning limits of a public WAM MoveIt configuration, CORE Robotics Lab's
+    # Wheelchair-Tennis-Robot (software/wam_moveit/config/joint_limits.yaml), not measured
+    # figures: that file is used with default velocity and acceleration scaling factors of 0.5,
+    # so its robot was planned at half these unless a request asked for more. They are the
+    # fastest published set found (the OpenWAM driver's defaults, 2.5 rad/s, are slower); a
+    # stricter set is STRICT_ACCEL_LIMIT.
     velocity_limit: tuple[float, ...] = (3.5, 6.3, 10.0, 10.0, 24.0, 19.0, 27.0)
     accel_limit: tuple[float, ...] = (6.82, 11.5, 17.0, 21.5, 84.0, 110.0, 100.0)
     # PD gains of the position servos: chosen for this simulation, not from the manual.
