@@ -8,7 +8,23 @@ initial trajectory". :class:`SafeDMP` does both parts:
 
 * an inner DMP ``z`` (the ordinary one, replanned as today) whose transformation system
   gains the attracting term ``- kappa C (e - clip(e, -delta, delta))``, ``e = z - c``: outside
-  the band it pulls ``z`` back towards it (so a far-out goal does not wind ``z`` up far away);
+  the band it pulls ``z`` back towards it;
+* optionally (``goal_reach = r``) the goal the inner DMP sees bounded to the band widened by
+  ``r`` half-widths, ``g~ = clip(g, c - (1 + r) delta, c + (1 + r) delta)`` (for a band around
+  the first plan at every step, with ``c`` the centre at the step's start), so that the inner
+  transformation system is ``tau dv/dt = C (g~ - z) - D v - C (g~ - x0) s + C f(s)`` plus the
+  attraction. Without it a goal ``G`` half-widths from the centre winds ``z`` up to rest at
+  ``(G + kappa) / (1 + kappa)`` half-widths (``kappa`` alone only halves the wind-up at ``kappa
+  = 1``), pinning the output at the saturation's edge, and a replan to the other side sends ``z``
+  back across the band at a speed proportional to ``G``; with it ``z`` rests at ``1 + r / (1 +
+  kappa)`` half-widths at most, and its speed is that of a DMP whose input stays within
+  ``A = (1 + r) delta`` of a fixed centre: for the critically damped spring (``omega = sqrt(C) /
+  tau``) ``|dz/dt| <= (2 omega / exp(1)) A``, the L1 norm of its velocity impulse response
+  times ``A`` (without the attraction and the forcing term, which measured below it), and the
+  output moves no faster. In the ball catching task's DMP (2 ms steps, goals 6 half-widths out,
+  replanned every 2 to 25 steps) the largest step of the output is 8.5 % of the band without the
+  bound and 2.5 % with ``r = 1`` (its bound 3.1 %). The goal enters the acceleration only, so
+  bounding it keeps every guarantee below;
 * the output ``x = c + sigma(z - c)`` through a smooth saturation ``sigma`` of the band's
   half-width ``delta`` and soft margin ``m``: the identity on ``|e| <= delta - m`` and
   ``sign(e) (delta - m + m tanh((|e| - delta + m) / m))`` beyond; ``sigma`` is twice
@@ -22,8 +38,10 @@ or the trajectory of the same DMP with the parameters of the first plan and no r
 the saturation can round onto the edge); ``|dx/dt - dc/dt| <= |dz/dt - dc/dt|`` (the band never
 speeds the output up); position and velocity are continuous at every replan (``z``'s are,
 ``c``'s are, and ``x`` is a smooth function of both), the acceleration jumps only as the
-plain DMP's does. Where ``z`` stays within ``delta - m`` of the centre the output *is* the
-plain DMP's, bit for bit, so an infinitely wide band gives today's :class:`~replan_torch.DMP`.
+plain DMP's does (the bounded goal ``g~`` moves with ``c`` continuously between replans).
+Where ``z`` stays within ``delta - m`` of the centre and the goal within ``(1 + r) delta``
+of it the output *is* the plain DMP's, bit for bit, so an infinitely wide band (whatever
+``r``) gives today's :class:`~replan_torch.DMP`.
 """
 
 from __future__ import annotations
@@ -88,6 +106,9 @@ class SafeDMP(DMP):
             equals the plain DMP's within ``delta (1 - margin)`` of the centre.
         attraction: ``kappa``, the attracting term's stiffness as a multiple of the DMP's spring
             ``C`` (``0``: none; the output still stays inside, but ``z`` may wind up).
+        goal_reach: ``r >= 0``: the goal the inner DMP sees is bounded to the band widened by
+            ``r`` half-widths on either side (``inf``, the default: the goal as given), so that
+            far-out goals do not wind ``z`` up and the output moves continuously (module docstring).
         cut: instead of the saturation, *cut* the output at the band (``x = clip(z, c - delta,
             c + delta)``, moving with the band's edge where cut): the thesis's joint box,
             transplanted onto the band for comparison. Its velocity jumps where the cut
@@ -118,6 +139,7 @@ class SafeDMP(DMP):
         margin: float = 0.25,
         attraction: float = 1.0,
         cut: bool = False,
+        goal_reach: float = math.inf,
     ) -> None:
         super().__init__(n_dofs, n_basis, dt, tau, alpha_s, damping, basis_times)
         if (half_width is None) == (low is None or high is None):
@@ -126,6 +148,8 @@ class SafeDMP(DMP):
             raise ValueError(f"margin must be in (0, 1], got {margin!r}")
         if not (math.isfinite(as_number(attraction)) and as_number(attraction) >= 0.0):
             raise ValueError(f"attraction must be a finite number >= 0, got {attraction!r}")
+        if not as_number(goal_reach) >= 0.0:
+            raise ValueError(f"goal_reach must be a number >= 0 (inf: the goal as given), got {goal_reach!r}")
         self.tracks_plan = half_width is not None
         if self.tracks_plan:
             hw = _as_float64("half_width", half_width, f"a number or a tensor [n_dofs={n_dofs}]")
@@ -150,6 +174,7 @@ class SafeDMP(DMP):
                     f"got {low.tolist()}, {high.tolist()}"
                 )
         self.delta, self.margin, self.attraction, self.cut = delta, float(margin), float(attraction), bool(cut)
+        self.goal_reach = float(goal_reach)
 
     # --- the saturation -------------------------------------------------------------
     def _sigma(self, e: Tensor) -> tuple[Tensor, Tensor, Tensor]:
@@ -238,9 +263,23 @@ class SafeDMP(DMP):
             e = z - c_before[..., t, :]
             return -(pull * (e - e.clamp(-delta, delta)))
 
-        inner = super().segment(
-            DMPState(state.z, state.zv, state.s, state.x0), goal, weights, n_steps, attract if pull else None
-        )
+        coupling = attract if pull else None
+        seen = goal  # the goal the inner DMP sees: within the reach of the band (goal_reach)
+        reach = delta * (1.0 + self.goal_reach)  # the seen goal's largest distance from the centre
+        if bool(torch.isfinite(reach).any()):
+            if self.tracks_plan:  # around the moving centre: g~ - g enters as C (g~ - g)(1 - s)
+                g = goal.unsqueeze(-2)
+                bounded = torch.minimum(torch.maximum(g, c_before - reach), c_before + reach)
+                s = self.phases(state.s, n_steps).unsqueeze(-1)
+                shift = self.spring * (bounded - g) * (1.0 - s)
+
+                def shifted(t: int, z: Tensor) -> Tensor:
+                    return shift[..., t, :] + attract(t, z) if pull else shift[..., t, :]
+
+                coupling = shifted
+            else:
+                seen = torch.minimum(torch.maximum(goal, state.c - reach), state.c + reach)
+        inner = super().segment(DMPState(state.z, state.zv, state.s, state.x0), seen, weights, n_steps, coupling)
         zx, zd, zdd = inner.x, inner.xd, inner.xdd
         z, zv = inner.final.x, inner.final.v
         e = zx - c

@@ -19,7 +19,8 @@ Format, version 1 (a dict):
     plan_times       [n_plans + 1] control steps of the planning steps and of the end
     dmp              the DMP: kind ("DMP" or "SafeDMP"), n_dofs, n_basis, dt, tau, alpha_s,
                      damping, centres and widths of the basis (float64, exactly the trained
-                     DMP's), and for a SafeDMP tracks_plan, delta, centre, margin, attraction, cut
+                     DMP's), and for a SafeDMP tracks_plan, delta, centre, margin, attraction, cut,
+                     goal_reach (absent in older files: inf, the goal as given)
     action           "weights_goal" (theta = [w row-major, g]) or "goal" (theta = g, the
                      weights fixed: ``weights`` [n_dofs, n_basis])
     weights          the fixed weights of action "goal" (None otherwise)
@@ -47,6 +48,7 @@ A file of another version is refused with a message naming it.
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 from pathlib import Path
 
@@ -190,6 +192,7 @@ def dmp_to_dict(dmp: DMP) -> dict:
             "margin": dmp.margin,
             "attraction": dmp.attraction,
             "cut": dmp.cut,
+            "goal_reach": dmp.goal_reach,
         }
     return out
 
@@ -202,7 +205,8 @@ def dmp_from_dict(d: dict) -> DMP:
             band = {"half_width": d["delta"]}
         else:
             band = {"low": d["centre"] - d["delta"], "high": d["centre"] + d["delta"]}
-        dmp = SafeDMP(*args, margin=d["margin"], attraction=d["attraction"], cut=d["cut"], **band)
+        reach = d.get("goal_reach", math.inf)
+        dmp = SafeDMP(*args, margin=d["margin"], attraction=d["attraction"], cut=d["cut"], goal_reach=reach, **band)
         dmp.delta = d["delta"].clone()  # exactly, not through low and high
         if not d["tracks_plan"]:
             dmp.centre = d["centre"].clone()

@@ -63,9 +63,10 @@ def _steps_ok(x, xd, xdd, dt):
     return (pos_ok & vel_ok).flatten(-2).all(-1)
 
 
-def test_position_and_velocity_are_continuous_at_replans():
+@pytest.mark.parametrize("goal_reach", [math.inf, 1.0])
+def test_position_and_velocity_are_continuous_at_replans(goal_reach):
     x0 = 0.3 * torch.randn(50, 3, dtype=torch.float64)
-    safe = SafeDMP(**{**KW, "dt": 0.001}, half_width=DELTA, margin=1.0)
+    safe = SafeDMP(**{**KW, "dt": 0.001}, half_width=DELTA, margin=1.0, goal_reach=goal_reach)
     x, xd, xdd, _ = _adversarial(safe, x0, steps=200, goal_std=0.5, weight_std=10.0)
     assert bool(_steps_ok(x, xd, xdd, 0.001).all())
     # The check sees a jump: restarting at rest at a replan breaks it.
@@ -77,7 +78,12 @@ def test_position_and_velocity_are_continuous_at_replans():
 
 def test_an_infinitely_wide_band_is_todays_dmp_bit_for_bit_and_so_is_the_inside():
     x0 = torch.randn(20, 3, dtype=torch.float64)
-    for safe in (SafeDMP(**KW, half_width=float("inf")), SafeDMP(**KW, half_width=DELTA)):
+    for safe in (
+        SafeDMP(**KW, half_width=float("inf")),
+        SafeDMP(**KW, half_width=float("inf"), goal_reach=0.0),  # an infinite band reaches any goal
+        SafeDMP(**KW, half_width=DELTA),
+        SafeDMP(**KW, half_width=DELTA, goal_reach=1.0),  # goals within reach: not bounded
+    ):
         plain = DMP(**KW)
         s1, s2 = safe.reset(x0), plain.reset(x0)
         for k in range(3):  # small replans stay in the identity core of the finite band
@@ -104,11 +110,76 @@ def test_the_attraction_pulls_a_wound_up_movement_back_sooner():
     assert leave[1] < leave[0]
 
 
+def _largest_step(dmp, goal_out, every, n_steps=300, seed=0):
+    """The output's largest change over one step, goals ``goal_out`` half-widths outside the band
+    ``+-DELTA`` around 0 on a random side per DoF, replanned every ``every`` steps."""
+    g = torch.Generator().manual_seed(seed)
+    x0 = torch.zeros(40, 3, dtype=torch.float64)
+    state, pieces = dmp.reset(x0), [x0.unsqueeze(-2)]
+    for _ in range(n_steps // every):
+        side = torch.where(torch.rand(40, 3, generator=g) < 0.5, -1.0, 1.0).double()
+        traj = dmp.segment(state, side * (1 + goal_out) * DELTA, torch.zeros(40, 3, 5, dtype=torch.float64), every)
+        state = traj.final
+        pieces.append(traj.x)
+    return float(torch.cat(pieces, -2).diff(dim=-2).abs().max())
+
+
+def test_a_bounded_goal_keeps_far_out_goals_from_winding_the_inner_dmp_up():
+    """Goals 6 half-widths outside, replanned every 2, 5 or 25 control steps (2 ms, the ball
+    catching task's DMP): with ``goal_reach = r`` the inner DMP's input stays within ``(1 + r)
+    delta`` of the centre, so its speed stays below ``(2 omega / e) (1 + r) delta`` (the critically
+    damped spring's velocity impulse response has L1 norm ``2 omega / e``, ``omega = sqrt(C) / tau``)
+    and the output, never faster than ``z``, moves less than ``dt`` times that per step: 3.1 % of
+    the band at ``r = 1`` (measured 2.5 %). Without the bound the inner DMP winds up and the output
+    steps 8.5 % of the band (2.8 times the bound)."""
+    kw = {**KW, "dt": 0.002, "tau": 0.6}
+    box = {"low": torch.full((3,), -DELTA, dtype=torch.float64), "high": torch.full((3,), DELTA, dtype=torch.float64)}
+    omega = math.sqrt(25.0**2 / 4) / kw["tau"]
+    bound = kw["dt"] * 2 * omega / math.e * (1 + 1.0) * DELTA
+    bounded = SafeDMP(**kw, **box, margin=1.0, attraction=1.0, goal_reach=1.0)
+    wound = SafeDMP(**kw, **box, margin=1.0, attraction=1.0)
+    for every in (2, 5, 25):
+        assert _largest_step(bounded, 6.0, every) <= bound
+    assert _largest_step(wound, 6.0, 25) > 2 * bound
+
+
+def test_a_bounded_goal_around_a_resting_plan_is_the_fixed_range_s():
+    """Around a first plan that stays at the start the band is the fixed range: the goal
+    bounded at every step around the moving centre gives the same output as bounded once."""
+    x0 = torch.zeros(20, 3, dtype=torch.float64)
+    w = torch.zeros(20, 3, 5, dtype=torch.float64)
+    box = {"low": torch.full((3,), -DELTA, dtype=torch.float64), "high": torch.full((3,), DELTA, dtype=torch.float64)}
+    plan, fixed = SafeDMP(**KW, half_width=DELTA, goal_reach=0.5), SafeDMP(**KW, **box, goal_reach=0.5)
+    a, b = plan.rollout(x0, x0, w, 1), fixed.rollout(x0, x0, w, 1)
+    for goal in (5 * DELTA, -3 * DELTA, 0.2 * DELTA):
+        a, b = plan.segment(a.final, x0 + goal, w, 60), fixed.segment(b.final, x0 + goal, w, 60)
+        torch.testing.assert_close(a.x, b.x, rtol=0, atol=1e-12)
+    assert float(b.x.abs().max()) > 0.5 * DELTA
+    unbounded = SafeDMP(**KW, **box)
+    c = unbounded.segment(unbounded.rollout(x0, x0, w, 1).final, x0 + 5 * DELTA, w, 60)
+    assert float((c.final.z - b.final.z).abs().min()) > DELTA  # the bound acted (5 -> 1.5 half-widths)
+
+
+def test_a_bounded_goal_follows_a_moving_centre_to_its_rest():
+    """Around a first plan that moves 3 half-widths, a goal 50 out held until the phase has
+    decayed: the inner DMP rests where the bounded goal's spring and the attraction balance,
+    ``C (c + (1 + r) delta - z) = kappa C (z - c - delta)``: ``z - c = delta (1 + r / (1 + kappa))``."""
+    x0 = torch.zeros(4, 3, dtype=torch.float64)
+    w = torch.zeros(4, 3, 5, dtype=torch.float64)
+    safe = SafeDMP(**KW, half_width=DELTA, goal_reach=0.5, attraction=1.0)
+    first = safe.rollout(x0, x0 + 3 * DELTA, w, 1)
+    end = safe.segment(first.final, x0 + 50 * DELTA, w, 800).final  # 5 tau: the phase is 2e-9
+    torch.testing.assert_close(end.c, x0 + 3 * DELTA, rtol=0, atol=1e-6)
+    torch.testing.assert_close(end.z - end.c, torch.full_like(x0, 1.25 * DELTA), rtol=0, atol=1e-6)
+
+
 def test_bad_arguments_are_named():
     with pytest.raises(ValueError, match="either half_width"):
         SafeDMP(**KW)
     with pytest.raises(ValueError, match="margin"):
         SafeDMP(**KW, half_width=0.1, margin=0.0)
+    with pytest.raises(ValueError, match="goal_reach"):
+        SafeDMP(**KW, half_width=0.1, goal_reach=-1.0)
     with pytest.raises(ValueError, match="half-width must be > 0"):
         SafeDMP(**KW, half_width=0.0)
     with pytest.raises(TypeError, match="SafeDMPState"):

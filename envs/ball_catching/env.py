@@ -186,7 +186,9 @@ class CatchingConfig:
     # "edge": by the error of the fastest approaches to the band's edge that bound="safe" commands,
     # measured on the band itself (1.0 to 1.9 degrees, 4.8 for the soft last wrist joint); "demo":
     # by the error while following the demonstration (a slow movement: under 0.04 degrees); "box":
-    # not shrunk (the band is the box).
+    # not shrunk (the band is the box). Measured with the nominal servos in every domain: the band
+    # is part of the policy's DMP, saved with it and transferred unchanged (with the deployment's
+    # softer servos the joints measured 9.7 degrees from the start at most, inside the box).
     safe_band: str = "edge"
     approach: float = 0.015  # the demonstration moves the cup this far along its axis to the catch
     dmp_damping: float = 25.0
