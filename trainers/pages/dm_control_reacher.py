@@ -6,7 +6,8 @@ the policy run as an action-chunk actor under TorchRL's ``MultiStepActorWrapper`
 collected steps made into MORE's planning segments (``replan_torch.PlanningSegments``). The
 thesis has no such task: every comparison on the page is the project's own, judged by the
 rule of :mod:`trainers.verdict`. The reference row (the target's inverse kinematics as one
-plan's goal) is evaluated when the page is made, on the trials' evaluation episodes.
+plan's goal) is evaluated on the trials' evaluation episodes when the page is first made, and
+kept with the run (:func:`trainers.pages.common.measured`).
 """
 
 from __future__ import annotations
@@ -15,12 +16,13 @@ import math
 from pathlib import Path
 
 from envs.dm_control_reacher import CONTROL_STEP, EPISODE_STEPS, REACHER, ReacherSteps, inverse_kinematics_actor
-from trainers.pages.common import fmt, header
+from trainers.pages.common import MEASURED, fmt, header, measured
 from trainers.summary import plot_learning_curves
 from trainers.trial import EVAL_SEED
 from trainers.verdict import RULE, greater, greater_paired, target, untested
 
 CURVES_FILE = "dm_control_reacher_curves.png"
+FILES = (MEASURED,)  # the reference's evaluation, kept with the run
 
 
 def requirements(runs: list[Path], summaries: list[dict]) -> list[str]:
@@ -66,7 +68,7 @@ def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str
     first = next(iter(cfgs.values()))["config"]
     n_trials = next(iter(cfgs.values()))["final_return"]["n"]
     plot_learning_curves(summary, stage / CURVES_FILE)
-    ref = reference(first["n_eval"])
+    ref = measured(runs[0], f"reference/{first['n_eval']}", lambda: reference(first["n_eval"]))
     lines = header("dm_control's reacher: a replanning DMP as an action-chunk actor, learned by MORE", commands, note)
     lines += [
         "dm_control's `reacher-easy` through TorchRL's `DMControlEnv` (`envs/dm_control_reacher.py`): a planar "

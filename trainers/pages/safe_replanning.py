@@ -25,7 +25,6 @@ from trainers.verdict import (
     Verdict,
     claims_section,
     greater,
-    hypothesis,
     not_below,
 )
 
@@ -134,7 +133,9 @@ def _episodes(run: Path, cfgs: dict) -> dict:
             "q": np.degrees(np.concatenate([p["q"] for p in pieces], 1) - start),
             "q_des": np.degrees(np.concatenate([p["q_des"] for p in pieces], 1) - start),
             "t_des": (t - t[:, :1])[:, every - 1 :: every],
-            "torque": np.concatenate([p["sensors"][..., 9:16] for p in pieces], 1) / env.torque_limit.numpy(),
+            # each joint's torque: its motor's (gravity compensation included) and its joint limit's
+            "torque": np.concatenate([p["sensors"][..., 9:16] + p["sensors"][..., 16:23] for p in pieces], 1)
+            / env.torque_limit.numpy(),
             "caught": last["caught"].squeeze(-1).numpy(),
         }
         env.close()
@@ -142,7 +143,7 @@ def _episodes(run: Path, cfgs: dict) -> dict:
 
 
 def plot_trajectories(episodes: dict, box_deg: float, path: Path) -> int:
-    """Commanded and actual angle of the joint that moves furthest, and its servo torque, for
+    """Commanded and actual angle of the joint that moves furthest, and its torque, for
     every bound on the same throws; returns that joint's index."""
     import matplotlib
 
@@ -171,7 +172,7 @@ def plot_trajectories(episodes: dict, box_deg: float, path: Path) -> int:
         bottom.grid(alpha=0.3)
         top.legend(fontsize=6, loc="best")
     axes[0, 0].set_ylabel("angle from the start (deg)")
-    axes[1, 0].set_ylabel("servo torque (share of its limit)")
+    axes[1, 0].set_ylabel("joint torque (share of its limit)")
     save_figure(fig, path)
     return joint
 
@@ -187,6 +188,9 @@ def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str
     plot_curves(summary["configs"], docs / "safe_replanning_curves.png")
     joint = plot_trajectories(_episodes(run, summary["configs"]), box_deg, docs / "safe_replanning_trajectories.png")
     cc = CatchingConfig()
+    from envs.ball_catching.env import safe_half_width
+
+    band = ", ".join(f"{math.degrees(h):.1f}" for h in safe_half_width(cc).tolist())
     lines = header("Safe replanning (thesis §6)", commands, note) + [
         f"Wall time {summary['wall_seconds'] / 60:.1f} min on this 2-core machine.",
         "",
@@ -197,30 +201,37 @@ def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str
         f"Protocol: every bound learned as `ball_catching/pretrain-r2` is: {n_trials} trials x "
         f"{any_cfg['n_iterations']} iterations x {any_cfg['n_samples']} episodes (the last {any_cfg['buffer_size']} "
         f"kept), epsilon {any_cfg['epsilon']}, initial std {any_cfg['init_std']} rad on the DMP goal, 3 planning "
-        "steps adding to the goal, the 100 recorded throws. The commanded trajectory is held to the WAM's joint "
+        "steps adding to the goal, the 100 recorded throws (evaluated on fresh throws of the same thrower). The "
+        "joints keep the WAM's own ranges (no wall at any bound: the torque-limited servos, their gravity "
+        "compensation inside the limits, brake them). The commanded trajectory is held to the WAM's joint "
         f"velocity and acceleration limits in every configuration. The bounds, all about the same ±{box_deg:.0f}° "
         "around the start:",
         "",
         "- **joint box** (the thesis): the commanded trajectory cut at the box, the desired velocity zero where "
-        "it is cut; the simulated joints stop at the box.",
-        "- **joint box, braking rate limit**: the same box and stops, but the rate limit never heads for the box "
+        "it is cut.",
+        "- **joint box, braking rate limit**: the same box, but the rate limit never heads for the box "
         "faster than the joint can stop before it at its acceleration limit, so the box never cuts.",
         "- **clamped goal**: the DMP goal clamped to the box after every plan; no box on the trajectory.",
-        f"- **safe DMP** (`replan_torch.SafeDMP`): its output kept in the box's range by construction (soft "
-        f"margin {cc.safe_margin:g} of the half-width, attraction {cc.safe_attraction:g} C), braking rate limit "
-        "and stops as above.",
+        f"- **safe DMP** (`replan_torch.SafeDMP`): its output kept by construction in a band inside the box, "
+        "narrower per joint by the servo's tracking error measured at fast approaches to the band's edge "
+        f"(`envs.ball_catching.env.safe_half_width`: half-widths {band} degrees), far-out goals bounded to the "
+        f"band widened by {cc.safe_goal_reach:g} half-width (so that they do not wind its inner DMP up; soft "
+        f"margin {cc.safe_margin:g} of the half-width, attraction {cc.safe_attraction:g} C), the rate limit "
+        "braking for the band.",
         "- **unbounded DMP**: none of these (the WAM's own joint ranges).",
         "",
         f"The mean policy of every trial on the same {any_cfg['n_eval']} evaluation throws; mean ± standard error "
         f"over {n_trials} trials. Limit: share of episodes in which the box cut the command (clamped goal: the goal "
-        f"was clamped); at the box: the joints came within 0.1° of ±{box_deg:.0f}°; torque jump: the largest "
-        "change of a servo torque within one 2 ms control step, as a share of its limit, per episode (mean over "
+        f"was clamped); at the box: the joints came within 0.1° of ±{box_deg:.0f}° (or beyond); peak torque: "
+        "the largest joint torque (motor plus joint-limit constraint) as a share of its limit; stop torque: the "
+        "joint-limit constraint's alone; torque jump: the largest "
+        "change of a joint torque within one 2 ms control step, as a share of its limit, per episode (mean over "
         "episodes; worst: the largest over all evaluation episodes, mean over trials); jerk: RMS of the joints' "
         "jerk over the movement.",
         "",
-        "| bound | final return | mean-policy return | catch rate | limit | at the box | peak torque | "
+        "| bound | final return | mean-policy return | catch rate | limit | at the box | peak torque | stop torque | "
         "torque jump | worst torque jump | jerk RMS (rad/s³) | max excursion (deg) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for b in CATCH:
         s = cfgs[b]
@@ -228,6 +239,7 @@ def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str
         lines.append(
             f"| {LABELS[b]} | {fmt(s['final_return'])} | {fmt(s['eval_return'])} | {fmt(e['catch_rate'])} | "
             f"{fmt(e['limit_rate'], 2)} | {fmt(e['box_reached'], 2)} | {fmt(e['peak_torque'], 2)} | "
+            f"{fmt(e['stop_torque'], 2) if 'stop_torque' in e else ''} | "
             f"{fmt(e['torque_jump'], 3)} | {fmt(e['torque_jump_max'], 3)} | {e['jerk_rms']['mean']:.0f} ± "
             f"{e['jerk_rms']['stderr']:.0f} | {math.degrees(e['max_excursion']['mean']):.1f} |"
         )
@@ -258,9 +270,10 @@ def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str
         "- The unbounded DMP catches more than the box: "
         f"{greater(none['catch_rate'], box['catch_rate'], 'unbounded', 'box')}; "
         f"its joints go {math.degrees(none['max_excursion']['mean']):.0f}° from the start.",
-        f"- The safe DMP's command stays inside the box (limit {safe['limit_rate']['mean']:.2f}), yet the simulated "
-        f"joints reach the box in {safe['box_reached']['mean']:.0%} of the episodes. "
-        + hypothesis("the servo lags behind a command that creeps up to the edge, so that the joint stops engage."),
+        f"- The safe DMP's command stays inside the box (limit {safe['limit_rate']['mean']:.2f}); the simulated "
+        f"joints reach the box in {safe['box_reached']['mean']:.0%} of the episodes (the joint box: "
+        f"{box['box_reached']['mean']:.0%}), and go {math.degrees(safe['max_excursion']['mean']):.1f}° from the "
+        f"start on average (the joint box: {math.degrees(box['max_excursion']['mean']):.1f}°).",
         "",
         f"The same throws under every bound: the first trial's mean policy of each bound on {PLOT_THROWS} throws, "
         f"joint {joint + 1} (the one the bounds move furthest): commanded (dashed) and simulated (solid) angle "
