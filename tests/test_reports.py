@@ -222,5 +222,6 @@ def test_safe_replanning_page_judges_its_targets_by_the_rule(tmp_path):
     assert "## The thesis's claims" in text and "§6" in text
     target1 = next(line for line in text.splitlines() if line.startswith("- Target 1"))
     assert "**holds**" not in target1 and ("**misses**" in target1 or "**not distinguishable**" in target1)
-    assert "*Hypothesis, not tested by these runs:*" in text
+    assert "| stop torque |" in text and "no wall at any bound" in text  # constraint torques shown
+    assert "narrower per joint by the servo's tracking error" in text
     _pictures_agree(tmp_path / "docs" / "safe_replanning.md", tmp_path / "docs")
