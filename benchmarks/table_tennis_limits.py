@@ -7,7 +7,9 @@ For swings (stroke start to hit) of several lengths, the planned demonstration's
 velocity and acceleration as shares of the WAM's limits (``WAMParams``; planning refuses a
 swing above 100 %), then the nominal ball with the demonstration's mean: hit and return
 with the early start (``pre_hit``) and with one plan at the last replanning time (the
-stroke compressed into the time left; the command limited).
+stroke compressed into the time left; the command limited). Beside the quintic's, the
+time-optimal bound (:func:`replan_torch.robots.wam.time_optimal_swing`): the shortest swing
+any trajectory within the limits allows, from the stroke's start and from rest anywhere.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ from benchmarks._timing import setup
 from envs.table_tennis import TableTennisConfig, TableTennisEnv, prepare
 from envs.table_tennis.stroke import limit_usage
 from replan_torch import ReplanningPolicy
+from replan_torch.robots.wam import STRICT_ACCEL_LIMIT, WAMParams, time_optimal_swing
 
 
 def usage(cfg: TableTennisConfig, pre_hit: float) -> tuple[float, float]:
@@ -56,6 +59,25 @@ def main(argv=None) -> None:
         except ValueError as err:  # planning refused: the message carries the shares
             v, a = re.search(r"peak velocity (\d+)%, acceleration (\d+)%", str(err)).groups()
             print(f"| {pre:.2f} | {v}% | {a}% | no |")
+    # The shortest swing any trajectory within the limits allows (each joint alone, bang-bang), against
+    # the quintic's: from the configured stroke's start, and from rest anywhere (the start free).
+    stroke = task.stroke
+    print("\n| time-optimal bound on the swing (s) | WAM limits | stricter limits (joints 1-3 about half) |")
+    print("|---|---|---|")
+    strict = WAMParams(accel_limit=STRICT_ACCEL_LIMIT)
+    for label, d in (
+        ("from the configured stroke's start", stroke.q_hit - stroke.q[0]),
+        ("from rest, the start free", None),
+    ):
+        row = []
+        for p in (WAMParams(), strict):
+            if d is None:  # accelerate straight to the hitting velocity: |v| / a, the slowest joint
+                t = (stroke.qd_hit.abs() / torch.tensor(p.accel_limit, dtype=torch.float64)).max()
+            else:
+                t = time_optimal_swing(d, stroke.qd_hit, p).max()
+            row.append(f"{float(t):.3f}")
+        print(f"| {label} | {row[0]} | {row[1]} |")
+    print(f"| the nominal ball's bounce before the hit | {task.hit_time - task.bounce_time:.3f} | |")
     print("\n| nominal ball, demonstration's mean | hit | returned | share of control steps limited |")
     print("|---|---|---|---|")
     for label, late in (("early start (configured swing)", False), ("late single plan (0.1 s swing)", True)):

@@ -100,3 +100,33 @@ def test_gravity_compensation_counts_inside_the_torque_limits():
     assert drift < 0.02 and torque[1] > 10.0  # the shoulder carries the arm's weight
     with pytest.raises(ValueError, match="gravity_in_limits"):
         wam_body_xml(gravcomp=False, gravity_in_limits=True)
+
+
+def test_the_time_optimal_swing_is_bang_bang_and_its_cases_meet():
+    from replan_torch.robots.wam import time_optimal_swing
+
+    p = WAMParams()
+    a, vm = torch.tensor(p.accel_limit, dtype=torch.float64), torch.tensor(p.velocity_limit, dtype=torch.float64)
+    # From rest to rest over d: the triangle, 2 sqrt(d / a), where its peak stays under the limit.
+    d = 0.1 * vm**2 / a
+    assert torch.allclose(time_optimal_swing(d, torch.zeros(7), p), 2 * torch.sqrt(d / a))
+    # Accelerating all the way to v over exactly v^2 / 2a takes v / a: the forward and back-up cases meet.
+    v = 0.5 * vm
+    d_edge = v**2 / (2 * a)
+    for eps in (-1e-12, 0.0, 1e-12):  # (the back-up time grows as the square root of the shortfall)
+        assert torch.allclose(time_optimal_swing(d_edge + eps, v, p), v / a, atol=1e-5)
+    # A long move cruises at the velocity limit: accelerate, cruise, brake to rest.
+    d_long = 4 * vm**2 / a
+    expected = 2 * vm / a + (d_long - vm**2 / a) / vm
+    assert torch.allclose(time_optimal_swing(d_long, torch.zeros(7), p), expected)
+    # Mirror images take as long; the bound is monotone in the distance at rest-to-rest.
+    assert torch.equal(time_optimal_swing(-d, -v, p), time_optimal_swing(d, v, p))
+    assert (time_optimal_swing(2 * d, torch.zeros(7), p) > time_optimal_swing(d, torch.zeros(7), p)).all()
+    # The bound is a bound: the rate limiter cannot bring a joint to (d, v) sooner.
+    T = float(time_optimal_swing(d_edge, v, p)[0])
+    steps = int(T / 0.002) - 3
+    target_q = torch.zeros(1, steps, 7, dtype=torch.float64) + d_edge
+    q, qd, _ = limit_rate(target_q, v.expand(1, steps, 7), torch.zeros(1, 7), torch.zeros(1, 7), p, 0.002)
+    assert float(qd[0, -1, 0]) < float(v[0]) or float(q[0, -1, 0]) < float(d_edge[0]) - 1e-6
+    with pytest.raises(ValueError, match="velocity limits"):
+        time_optimal_swing(torch.zeros(7), 2 * vm, p)

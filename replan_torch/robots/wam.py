@@ -208,6 +208,40 @@ def limit_rate(
     return torch.stack(qs, -2), torch.stack(qds, -2), torch.stack(hit, -1)
 
 
+def time_optimal_swing(displacement: Tensor, velocity: Tensor, p: WAMParams | None = None) -> Tensor:
+    """The shortest time ``[..., 7]`` in which each joint, alone at its acceleration and velocity
+    limits, moves from rest by ``displacement [..., 7]`` and arrives with ``velocity [..., 7]``:
+    a lower bound on the duration of any swing within the limits (the slowest joint's).
+
+    Bang-bang with a cruise at the velocity limit where needed. With ``d >= 0`` (signs flipped
+    otherwise): the joint accelerates to a peak ``v_p = sqrt(a d + v^2 / 2)`` and brakes to ``v``,
+    ``T = (2 v_p - v) / a`` (``T = (2 v_m - v) / a + (d - (2 v_m^2 - v^2) / 2a) / v_m`` when
+    ``v_p`` exceeds the limit ``v_m``), unless ``v > sqrt(2 a d)``: then it cannot reach ``v``
+    within ``d`` from rest and first backs up to ``-w``, ``w = sqrt((v^2 - 2 a d) / 2)``,
+    ``T = (2 w + v) / a``. The cases meet at ``v = sqrt(2 a d)``, ``T = v / a``.
+
+    Examples:
+        >>> t = time_optimal_swing(torch.zeros(7), torch.tensor(WAMParams().accel_limit) * 0.1)
+        >>> torch.allclose(t, torch.full((7,), 0.1 * (1 + 2**0.5), dtype=torch.float64))  # back up, then accelerate
+        True
+    """
+    p = p or WAMParams()
+    d, v = torch.as_tensor(displacement, dtype=torch.float64), torch.as_tensor(velocity, dtype=torch.float64)
+    a = torch.tensor(p.accel_limit, dtype=torch.float64)
+    vm = torch.tensor(p.velocity_limit, dtype=torch.float64)
+    if bool((v.abs() > vm * (1 + 1e-12)).any()):
+        raise ValueError(f"velocity exceeds the joint velocity limits {p.velocity_limit}: {v.tolist()}")
+    flip = torch.where(d != 0, d.sign(), torch.where(v != 0, v.sign(), torch.ones_like(d)))
+    d, v = d * flip, v * flip  # d >= 0 now
+    vp = torch.sqrt(a * d + v**2 / 2)
+    forward = (v <= 0) | (v**2 <= 2 * a * d)
+    t_forward = (2 * vp - v) / a
+    t_cruise = (2 * vm - v) / a + (d - (2 * vm**2 - v**2) / (2 * a)) / vm
+    w = torch.sqrt(((v**2 - 2 * a * d) / 2).clamp_min(0.0))
+    t_back = (2 * w + v) / a
+    return torch.where(forward, torch.where(vp > vm, t_cruise, t_forward), t_back)
+
+
 def servo_command(q_desired: Tensor, qd_desired: Tensor, p: WAMParams | None = None) -> Tensor:
     """The servo input ``u = q_d + (kd / kp) qdot_d`` that makes :func:`wam_actuators_xml`'s
     servos track a desired joint position *and* velocity (PD with velocity feed-forward)."""
