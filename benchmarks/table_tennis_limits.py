@@ -6,9 +6,9 @@ the joint velocity and acceleration limits, and the late single plan.
 For swings (stroke start to hit) of several lengths, the planned demonstration's peak joint
 velocity and acceleration as shares of the WAM's limits (``WAMParams``; planning refuses a
 swing above 100 %), then the nominal ball with the demonstration's mean: hit and return
-with the early start (``pre_hit``) and with one plan at the last replanning time (the
-stroke compressed into the time left; the command limited). Beside the quintic's, the
-time-optimal bound (:func:`replan_torch.robots.wam.time_optimal_swing`): the shortest swing
+with the early start (``pre_hit``) and with the late single plan (made as late as the stroke,
+compressed into the time left, keeps to the limits: :func:`envs.table_tennis.env.late_plan_lead`).
+Beside the quintic's, the time-optimal bound (:func:`replan_torch.robots.wam.time_optimal_swing`): the shortest swing
 any trajectory within the limits allows, from the stroke's start and from rest anywhere.
 """
 
@@ -22,6 +22,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from benchmarks._timing import setup
 from envs.table_tennis import TableTennisConfig, TableTennisEnv, prepare
+from envs.table_tennis.env import late_plan_lead
 from envs.table_tennis.stroke import limit_usage
 from replan_torch import ReplanningPolicy
 from replan_torch.robots.wam import STRICT_ACCEL_LIMIT, WAMParams, time_optimal_swing
@@ -80,7 +81,8 @@ def main(argv=None) -> None:
     print(f"| the nominal ball's bounce before the hit | {task.hit_time - task.bounce_time:.3f} | |")
     print("\n| nominal ball, demonstration's mean | hit | returned | share of control steps limited |")
     print("|---|---|---|---|")
-    for label, late in (("early start (configured swing)", False), ("late single plan (0.1 s swing)", True)):
+    late_swing = f"late single plan ({late_plan_lead(clean):.2f} s swing, the shortest the limits allow it)"
+    for label, late in (("early start (configured swing)", False), (late_swing, True)):
         r = nominal(clean, late)
         print(f"| {label} | {r['hit']:.0f} | {r['returned']:.0f} | {r['rate_limited']:.0%} |")
 

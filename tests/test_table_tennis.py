@@ -6,8 +6,9 @@ from torchrl.envs.utils import ExplorationType, check_env_specs, set_exploration
 
 from envs.mujoco_batch import BatchedMuJoCo
 from envs.table_tennis import TableTennisConfig, TableTennisEnv, prepare
+from envs.table_tennis.env import late_plan_lead
 from envs.table_tennis.scene import SceneConfig, table_tennis_mjcf
-from envs.table_tennis.stroke import paddle_kinematics, racket_restitution
+from envs.table_tennis.stroke import limit_usage, paddle_kinematics, racket_restitution
 from replan_torch import ReplanningPolicy
 from replan_torch.robots.wam import WAMParams, limit_rate
 
@@ -214,22 +215,26 @@ def test_joint_limits_are_enforced_on_the_commanded_trajectory():
     a = np.diff(np.concatenate([np.zeros((1, 1, 7)), v], 1), axis=1) / dt
     assert (np.abs(v) <= vmax * (1 + 1e-9)).all() and (np.abs(a) <= amax * (1 + 1e-6)).all() and bool(hit.any())
     assert np.abs(q[0, -1].numpy() - 1.0).max() < 0.01 and float(q.max()) < 1.02  # gets there, overshoot < 2 %
-    # In the env: the late single plan compresses the swing 4.5x; its command keeps to the limits.
+    # In the env: the late single plan is made as late as its time-scaled stroke still keeps to the
+    # limits, so it is played as planned (no step limited) and returns the nominal ball.
+    lead = late_plan_lead(CLEAN)
+    assert CLEAN.last_replan_lead < lead < CLEAN.pre_hit
     env = TableTennisEnv(n_envs=3, n_plans=1, config=CLEAN, seed=0, nthread=1, late_start=True)
     env.record = True
     last = _mean_rollout(env, CLEAN)["next"][:, -1]
     q_des = env.trajectory[1]["q_des"]
     v = np.diff(q_des, axis=1) / dt
     a = np.diff(v, axis=1) / dt
-    # The joint range cuts the command last (with zero desired velocity, as the ball catching
-    # box does): away from those cuts the command keeps to the velocity and acceleration limits.
-    lo, hi = (x.numpy() for x in wam.limits)
-    cut = ((q_des <= lo + 1e-9) | (q_des >= hi - 1e-9)).any(-1)
-    near_cut = cut[:, 2:] | cut[:, 1:-1] | cut[:, :-2]
-    assert (np.abs(v) <= vmax * (1 + 1e-6)).all()
-    assert (np.abs(a)[~near_cut] <= amax * (1 + 1e-6)).all()
-    assert float(last["rate_limited"].min()) > 0.5 and float(last["returned"].max()) == 0.0
+    assert (np.abs(v) <= vmax * (1 + 1e-6)).all() and (np.abs(a) <= amax * (1 + 1e-6)).all()
+    assert float(last["rate_limited"].max()) < 0.01 and float(last["hit"].min()) == 1.0
+    assert env.plan_times[0] * CLEAN.control_dt == pytest.approx(prepare(CLEAN).hit_time - lead, abs=1e-9)
     env.close()
+    # A frame later its stroke would not fit the limits: the compressed command is limited.
+    faster = late_plan_lead(CLEAN) - CLEAN.camera_dt
+    task = prepare(CLEAN)
+    replay = task.dmp.rollout(task.stroke.q[0][None], task.goal[None], task.weights[None], task.stroke.q.shape[0])
+    usage = limit_usage(replay.x[0], CLEAN.control_dt)
+    assert max(usage[0], usage[1] ** 0.5) * CLEAN.pre_hit > faster
     with pytest.raises(ValueError, match="late_start plans once"):
         TableTennisEnv(n_envs=2, n_plans=2, late_start=True)
     with pytest.raises(ValueError, match="exceeds the WAM's limits"):

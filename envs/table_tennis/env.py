@@ -40,6 +40,7 @@ because its ball hit the net on the way in: such a launch is no episode).
 from __future__ import annotations
 
 import functools
+import math
 from dataclasses import dataclass, field
 
 import mujoco
@@ -55,7 +56,7 @@ from ..ball_task import BallTaskEnv
 from ..motion import peak, saturated
 from ..mujoco_batch import BatchedMuJoCo, Segment
 from .scene import SceneConfig, table_tennis_mjcf
-from .stroke import Stroke, plan_stroke
+from .stroke import Stroke, limit_usage, plan_stroke
 
 EPISODE_INFO = ("hit", "returned", "landing_error", "peak_torque", "torque_saturated", "unstable", "redrawn")
 
@@ -169,6 +170,23 @@ def make_dmp(cfg: TableTennisConfig, pre_hit: float | None = None) -> DMP:
     return DMP(N_JOINTS, cfg.n_basis, cfg.control_dt, duration, cfg.dmp_alpha_s, cfg.dmp_damping)
 
 
+def late_plan_lead(cfg: TableTennisConfig) -> float:
+    """How long before the nominal hit the late single plan is made: at the latest camera frame
+    from which the demonstrated stroke, time-scaled into the time left (:func:`make_dmp`), keeps
+    to the joint velocity and acceleration limits. Scaling the swing's duration by ``k`` scales
+    its velocities by ``1 / k`` and its accelerations by ``1 / k^2``, so the shortest executable
+    swing is ``pre_hit * max(v, sqrt(a))`` with ``v, a`` the configured swing's peak shares of the
+    limits (:func:`~envs.table_tennis.stroke.limit_usage`), measured on the DMP's own replay of the
+    stroke (the imitation's accelerations exceed the demonstration's by a few per cent)."""
+    task = prepare(cfg)
+    n = task.stroke.q.shape[0]
+    replay = task.dmp.rollout(task.stroke.q[0][None], task.goal[None], task.weights[None], n).x[0]
+    v, a = limit_usage(replay, cfg.control_dt)
+    shortest = cfg.pre_hit * max(v, math.sqrt(a))
+    frame = math.floor((task.hit_time - shortest) / cfg.camera_dt + 1e-9)  # the latest frame early enough
+    return task.hit_time - frame * cfg.camera_dt
+
+
 class TableTennisEnv(BallTaskEnv):
     """Batched table tennis, one TorchRL step per planning segment.
 
@@ -177,9 +195,10 @@ class TableTennisEnv(BallTaskEnv):
         n_plans: planning steps ``rho`` (1 = plan once at the stroke's start).
         trace_context: append the trace of the filter's covariance to the context
             (default: with replanning, as the thesis's non-stationary policy).
-        late_start: plan once, at the last replanning time (``last_replan_lead`` before the
-            nominal hit), and play the stroke in the time left (the *late single plan*
-            baseline: the best information, the least time); needs ``n_plans = 1``.
+        late_start: plan once, as late as the stroke can still be played within the joint
+            limits in the time left (:func:`late_plan_lead`), time-scaled into it (the *late
+            single plan* baseline: the best information an executable stroke can wait for);
+            needs ``n_plans = 1``.
         measurement_window: ``W > 0`` adds the raw camera window ``"measurements"`` ``[W, 3]``,
             ``"measurement_times"`` ``[W]`` and ``"measurement_mask"`` ``[W]`` to the observation
             (:class:`~envs.ball_task.BallTaskEnv`), for learned context encoders.
@@ -216,7 +235,7 @@ class TableTennisEnv(BallTaskEnv):
         if late_start and n_plans != 1:
             raise ValueError(f"late_start plans once: n_plans must be 1, got {n_plans}")
         self.late_start = bool(late_start)
-        pre_hit = cfg.last_replan_lead if late_start else cfg.pre_hit
+        pre_hit = late_plan_lead(cfg) if late_start else cfg.pre_hit
         self.trace_context = n_plans > 1 if trace_context is None else bool(trace_context)
         super().__init__(
             n_envs,
