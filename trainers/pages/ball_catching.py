@@ -424,12 +424,11 @@ def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str
         f"with its mean (the thesis: about 10 % on its real robot). Measured: its setpoints run into the ±10° box in "
         f"{best['limit_rate']['mean']:.0%} of the episodes, and its mean closest ball-opening distance, "
         f"{100 * best['min_distance']['mean']:.1f} cm, is of the order of the opening's radius "
-        f"({100 * half:.0f} cm). "
+        f"({100 * half:.0f} cm); the cup's restitution moves its catch rate by the factors of the sweep above. "
         + hypothesis(
             "the limits are the box (the catch points spread over a disc of 0.5 m diameter, and the policy pushes "
             "against the box for most balls), the linear map from three filtered positions to seven joint goals, "
-            "which has to serve the whole disc, a lively cup that a ball can bounce out of (the sweep above), and, "
-            "in the deployment domain, the estimate's lag, the doubled "
+            "which has to serve the whole disc, and, in the deployment domain, the estimate's lag, the doubled "
             "camera noise, the softer servos and a budget of 41 iterations of 40 throws for 84 parameters."
         ),
     ]
