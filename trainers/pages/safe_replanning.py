@@ -277,7 +277,7 @@ def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str
         "",
         f"The same throws under every bound: the first trial's mean policy of each bound on {PLOT_THROWS} throws, "
         f"joint {joint + 1} (the one the bounds move furthest): commanded (dashed) and simulated (solid) angle "
-        f"from the start, and its servo torque. Dotted: ±{box_deg:.0f}°.",
+        f"from the start, and its joint torque (motor plus joint limit). Dotted: ±{box_deg:.0f}°.",
         "",
         "![trajectories](safe_replanning_trajectories.png)",
         "",
