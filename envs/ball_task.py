@@ -49,6 +49,15 @@ def quintic(p0, v0, p1, v1, duration: float, t: Tensor) -> Tensor:
     return a0 + a1 * s + a3 * s**3 + a4 * s**4 + a5 * s**5
 
 
+def cut_at(q_des: Tensor, qd_des: Tensor, limits: tuple[Tensor, Tensor]) -> tuple[Tensor, Tensor, Tensor]:
+    """The commanded trajectory ``[B, T, 7]`` cut at ``limits = (low, high)``, the desired velocity
+    zero where it is cut (thesis §6: the PD servo then brakes hard); returns the cut positions and
+    velocities and where they were cut."""
+    box = torch.minimum(torch.maximum(q_des, limits[0]), limits[1])
+    cut = box != q_des
+    return box, torch.where(cut, torch.zeros_like(qd_des), qd_des), cut
+
+
 def camera_window(z: Tensor, first: int, ends: Tensor, size: int, camera_dt: float) -> tuple[Tensor, Tensor, Tensor]:
     """The last ``size`` camera frames up to frame ``ends`` (counted from the launch, ``[n]`` or
     ``[n, E]``), oldest first, from the measurements ``z [n, F, 3]`` of frames ``first, first + 1,
@@ -339,6 +348,11 @@ class BallTaskEnv(TrialGenerators, EnvBase):
     max_lag = 5  # camera frames of estimates kept before the start (a lagging camera)
 
     @property
+    def movement_steps(self) -> int:
+        """Control steps from the movement's start to the episode's end."""
+        return self.plan_times[-1] - self.stroke_start
+
+    @property
     def latest_start(self) -> int:
         """The latest control step of the movement's start, from the launch."""
         return self.stroke_start + (self.trigger_window * self.frame if self.trigger else 0)
@@ -475,10 +489,7 @@ class BallTaskEnv(TrialGenerators, EnvBase):
             self.rate_limited_steps += capped.sum(-1)
         # ... then the box: where it cuts the trajectory the desired velocity becomes zero
         # (thesis §6: the PD servo then brakes hard, the torque spikes the thesis reports).
-        lo, hi = self.limits
-        box = torch.minimum(torch.maximum(q_des, lo), hi)
-        cut = box != q_des
-        q_des, qd_des = box, torch.where(cut, torch.zeros_like(qd_des), qd_des)
+        q_des, qd_des, cut = cut_at(q_des, qd_des, self.limits)
         self.limited |= cut.any(-1).any(-1)
         u = servo_command(q_des, qd_des, self.wam).numpy().repeat(self.substeps, axis=1)
         seg = self.full_sim.run(self.state, u)
@@ -503,8 +514,7 @@ class BallTaskEnv(TrialGenerators, EnvBase):
         reward = torch.zeros(n, 1)
         if done:
             reward, info = self._outcome()
-            steps = self.plan_times[-1] - self.stroke_start
-            info["rate_limited"] = (self.rate_limited_steps / steps).float()[:, None]
+            info["rate_limited"] = (self.rate_limited_steps / self.movement_steps).float()[:, None]
         else:
             every = self.frame * self.substeps
             z = self._measure(ball[:, every - 1 :: every])

@@ -54,7 +54,7 @@ from replan_torch.dmp import DMP
 from replan_torch.robots.wam import N_JOINTS, WAMParams, WAMToolKinematics, limit_rate, servo_command
 from replan_torch.safe_dmp import SafeDMP
 
-from ..ball_task import BallTaskEnv, quintic
+from ..ball_task import BallTaskEnv, cut_at, quintic
 from ..motion import continued, excursion, jerk_squares, largest_jump, peak, reached, root_mean, saturated
 from ..mujoco_batch import BatchedMuJoCo, Segment
 from .choices import BOUNDS
@@ -383,9 +383,7 @@ def _tracking_error(
         x, xd = torch.cat([p.x for p in pieces], 1), torch.cat([p.xd for p in pieces], 1)
         zero = torch.zeros(n, N_JOINTS, dtype=torch.float64)
         q_des, qd_des, _ = limit_rate(x, xd, start.expand(n, -1), zero, wam, cfg.control_dt, box=band)
-        clipped = torch.minimum(torch.maximum(q_des, band[0]), band[1])  # the env's cut (never here)
-        qd_des = torch.where(clipped != q_des, torch.zeros_like(qd_des), qd_des)
-        q_des = clipped
+        q_des, qd_des, _ = cut_at(q_des, qd_des, band)  # the env's cut (never here)
     else:
         raise ValueError(f"movement must be 'demo' or 'edge', got {movement!r}")
     sc = cfg.scene
@@ -664,7 +662,7 @@ class BallCatchingEnv(BallTaskEnv):
             "limit_hit": self.limited.float()[:, None],
             "peak_torque": self.peak_torque.float()[:, None],
             "stop_torque": self.stop_torque.float()[:, None],
-            "torque_saturated": (self.saturated_steps / (self.plan_times[-1] - self.stroke_start)).float()[:, None],
+            "torque_saturated": (self.saturated_steps / self.movement_steps).float()[:, None],
             "torque_jump": self.torque_jump.float()[:, None],
             "max_excursion": self.excursion.float()[:, None],
             # the joints reached the +-10 degree box (within 0.1 degree), whatever keeps them near it

@@ -359,7 +359,7 @@ class TableTennisEnv(BallTaskEnv):
             "returned": returned.float()[:, None],
             "landing_error": torch.where(hit, 2 * capped, 0.0).float()[:, None],
             "peak_torque": self.peak_torque.float()[:, None],
-            "torque_saturated": (self.saturated_steps / (self.plan_times[-1] - self.stroke_start)).float()[:, None],
+            "torque_saturated": (self.saturated_steps / self.movement_steps).float()[:, None],
             "unstable": unstable.float()[:, None],
             "redrawn": self.redrawn.float()[:, None],
         }
