@@ -2,9 +2,11 @@
 
     python -m benchmarks.table_tennis [--threads 1]
 
-For a batch of episodes the env simulates three kinds of MuJoCo steps: the ball alone
-before the stroke (0.5 ms), the arm and the ball during it (0.5 ms) and, for balls that
-were hit, their free flight (2 ms). "collector" is a TorchRL ``Collector`` gathering whole
+For a batch of episodes the env simulates five kinds of MuJoCo steps
+(:mod:`envs.table_tennis.physics`): the ball's contact-free flight (RK4, 10 ms), its contacts
+with the table and the net (0.5 ms), the arm alone (2 ms), the arm and the ball near the
+racket (0.5 ms) and, for balls that were hit, their flight on (RK4, 10 ms, the net's contact
+at 2 ms). "collector" is a TorchRL ``Collector`` gathering whole
 episodes from the env with the replanning policy (DMP, servo commands, EKF, outcome:
 everything); "raw" replays the very rollouts of one such batch (its initial states and
 servo commands, recorded) with ``mujoco.rollout`` on the same models, data and threads,
@@ -64,7 +66,8 @@ def measure(env: TableTennisEnv, n: int) -> tuple[float, float, int]:
     )
     batches = iter(collector)
     seconds = median_time(lambda: next(batches), repeats=5, warmup=1)
-    recorder = Recorder([env.ball_sim, env.full_sim, env.flight_sim])
+    sims = [env.ball_flight.free, env.ball_flight.contact, env.arm_sim, env.full_sim]
+    recorder = Recorder([*sims, env.landing_flight.free, env.landing_flight.contact])
     next(batches)  # one more batch, recorded
     collector.shutdown()
     raw = median_time(recorder.replay, repeats=5, warmup=1)

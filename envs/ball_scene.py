@@ -14,12 +14,12 @@ BALL_SENTINEL_Z = -100.0
 BALL_FLUIDCOEF = "0.235 0.25 1.5 1.0 0.375"
 
 
-def scene_header(name: str, timestep: float) -> str:
+def scene_header(name: str, timestep: float, integrator: str = "implicitfast") -> str:
     """The opening of a ball scene: SPEC §6.2's physics (implicitfast, elliptic cones, air)
     and the look of the pictures."""
     return f"""<mujoco model="{name}">
 <compiler angle="radian" inertiafromgeom="true"/>
-<option timestep="{timestep}" integrator="implicitfast" cone="elliptic" density="1.2" viscosity="1.8e-5"
+<option timestep="{timestep}" integrator="{integrator}" cone="elliptic" density="1.2" viscosity="1.8e-5"
  gravity="0 0 -9.81"/>
 <visual><global offwidth="1280" offheight="960"/><headlight ambient="0.35 0.35 0.35"/></visual>
 <asset><texture type="skybox" builtin="gradient" rgb1="0.75 0.8 0.88" rgb2="0.3 0.32 0.38" width="64"

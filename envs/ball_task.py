@@ -335,6 +335,11 @@ class BallTaskEnv(TrialGenerators, EnvBase):
         ``launch_check_steps`` physics steps) make a valid episode; the others are drawn anew."""
         return np.ones(states.shape[0], dtype=bool)
 
+    @property
+    def fly_stride(self) -> int:
+        """Samples of :meth:`_fly`'s flight per camera frame (here its physics steps)."""
+        return self.frame * self.substeps
+
     window_lag = 0  # camera frames between a measurement and its arrival in the window
     launch_check_steps = 0  # physics steps of the ball's flight that _launch_ok looks at
     max_redraws = 20
@@ -362,33 +367,48 @@ class BallTaskEnv(TrialGenerators, EnvBase):
         the movement; launches the task rejects (:meth:`_launch_ok`) are drawn again. Returns
         that flight (``latest_start`` control steps, whatever ``_launch_ok`` looked at; or
         ``nstep`` physics steps, for flights beyond the start) and the number of redraws per
-        episode."""
-        n = self.n_envs
+        episode. The flight's states are the ball model's, ``fly_stride`` per camera frame."""
         stroke_steps = self.latest_start * self.substeps if nstep is None else int(nstep)
         steps = max(stroke_steps, self.launch_check_steps)
+        flights: list[tuple[np.ndarray, Segment]] = []  # (envs, their flights), the redrawn ones last
+
+        def fly(state: np.ndarray, idx: np.ndarray) -> np.ndarray:
+            flights.append((idx, self.ball_sim.run(state, nstep=steps)))
+            return self._launch_ok(flights[-1][1].states)
+
+        state, redrawn = self._draw_launches(fly)
+        seg = flights[0][1]
+        for idx, again in flights[1:]:
+            seg.states[idx], seg.sensors[idx], seg.unstable[idx] = again.states, again.sensors, again.unstable
+        return Segment(seg.states[:, :stroke_steps], seg.sensors[:, :stroke_steps], seg.unstable), redrawn
+
+    def _draw_launches(self, fly) -> tuple[np.ndarray, Tensor]:
+        """Every episode's launch state ``[n, nstate]`` of the ball model, drawn again while
+        ``fly(states, idx)`` (the flights of the envs ``idx``) says a launch is no episode; and the
+        number of redraws per episode. Sets ``launch_pos`` and ``meas_std``."""
+        n = self.n_envs
         qp, qv = self.ball_sim.qpos, self.ball_sim.qvel
         pos, vel, spin, self.meas_std = self._launch(np.arange(n))
         state = np.tile(self.ball_sim.default_state(), (n, 1))
         state[:, qp.start : qp.start + 3] = pos.numpy()
         state[:, qv] = torch.cat([vel, spin], -1).numpy()
-        seg = self.ball_sim.run(state, nstep=steps)
+        idx = np.arange(n)
+        ok = fly(state, idx)
         redrawn = torch.zeros(n, dtype=torch.long)
         for _ in range(self.max_redraws + 1):
-            bad = ~self._launch_ok(seg.states)
-            if not bad.any():
+            if ok.all():
                 break
-            idx = np.nonzero(bad)[0]
+            idx = idx[~ok]
             p, v, w, m = self._launch(idx)
             state[idx, qp.start : qp.start + 3] = p.numpy()
             state[idx, qv] = torch.cat([v, w], -1).numpy()
             self.meas_std[torch.as_tensor(idx)] = m
-            again = self.ball_sim.run(state[idx], nstep=steps)
-            seg.states[idx], seg.sensors[idx], seg.unstable[idx] = again.states, again.sensors, again.unstable
+            ok = fly(state[idx], idx)
             redrawn[idx] += 1
         else:
-            raise RuntimeError(f"{int(bad.sum())} launches were rejected {self.max_redraws} times in a row")
+            raise RuntimeError(f"{int((~ok).sum())} launches were rejected {self.max_redraws} times in a row")
         self.launch_pos = state[:, qp.start : qp.start + 3].copy()
-        return Segment(seg.states[:, :stroke_steps], seg.sensors[:, :stroke_steps], seg.unstable), redrawn
+        return state, redrawn
 
     # --- TorchRL interface ----------------------------------------------------------------------
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDict:
@@ -398,7 +418,7 @@ class BallTaskEnv(TrialGenerators, EnvBase):
         n = self.n_envs
         seg, self.redrawn = self._fly()
         qp, qv = self.ball_sim.qpos, self.ball_sim.qvel
-        every = self.frame * self.substeps  # physics steps per camera frame
+        every = self.fly_stride  # flight samples per camera frame
         frames = np.concatenate([self.launch_pos[:, None], seg.states[:, every - 1 :: every, 1:4]], 1)
         assumed = (
             self.meas_std if self.filter_meas_std is None else torch.full_like(self.meas_std, self.filter_meas_std)
@@ -491,23 +511,7 @@ class BallTaskEnv(TrialGenerators, EnvBase):
         # (thesis §6: the PD servo then brakes hard, the torque spikes the thesis reports).
         q_des, qd_des, cut = cut_at(q_des, qd_des, self.limits)
         self.limited |= cut.any(-1).any(-1)
-        u = servo_command(q_des, qd_des, self.wam).numpy().repeat(self.substeps, axis=1)
-        seg = self.full_sim.run(self.state, u)
-        self.state = seg.final.copy()
-        self.unstable |= torch.as_tensor(seg.unstable)
-        self._observe(seg)
-        ball = seg.states[:, :, self.ball_qpos.start : self.ball_qpos.start + 3]
-        if self.record:
-            self.trajectory.append(
-                {
-                    "ball": ball,
-                    "t": seg.states[:, :, 0],
-                    "q": seg.states[:, :, 1 : 1 + N_JOINTS],
-                    "q_des": q_des.numpy(),
-                    "qd_des": qd_des.numpy(),
-                    "sensors": seg.sensors,
-                }
-            )
+        ball = self._simulate(q_des, qd_des)
         self.plan_step = k + 1
         done = self.plan_step == self.n_plans
         info = {key: torch.zeros(n, 1) for key in self.info_keys}
@@ -516,8 +520,7 @@ class BallTaskEnv(TrialGenerators, EnvBase):
             reward, info = self._outcome()
             info["rate_limited"] = (self.rate_limited_steps / self.movement_steps).float()[:, None]
         else:
-            every = self.frame * self.substeps
-            z = self._measure(ball[:, every - 1 :: every])
+            z = self._measure(ball[:, self.frame - 1 :: self.frame])
             self._track(z)
             if self.window:  # frames of this segment, in seconds since the launch
                 offset = self.plan_times[k] - self.stroke_start + self.frame * (1 + torch.arange(z.shape[1]))
@@ -535,8 +538,32 @@ class BallTaskEnv(TrialGenerators, EnvBase):
             batch_size=self.batch_size,
         )
 
+    def _simulate(self, q_des: Tensor, qd_des: Tensor) -> np.ndarray:
+        """Simulate the segment under the servo setpoints ``q_des, qd_des [B, T, 7]`` (one per
+        control step) from ``self.state``, keep what the task needs (:meth:`_observe`) and return
+        the ball's positions at the control steps ``[B, T, 3]``. Here: the full scene at its
+        physics step (the setpoints held for ``substeps`` steps)."""
+        u = servo_command(q_des, qd_des, self.wam).numpy().repeat(self.substeps, axis=1)
+        seg = self.full_sim.run(self.state, u)
+        self.state = seg.final.copy()
+        self.unstable |= torch.as_tensor(seg.unstable)
+        self._observe(seg)
+        ball = seg.states[:, :, self.ball_qpos.start : self.ball_qpos.start + 3]
+        if self.record:
+            self.trajectory.append(
+                {
+                    "ball": ball,
+                    "t": seg.states[:, :, 0],
+                    "q": seg.states[:, :, 1 : 1 + N_JOINTS],
+                    "q_des": q_des.numpy(),
+                    "qd_des": qd_des.numpy(),
+                    "sensors": seg.sensors,
+                }
+            )
+        return ball[:, self.substeps - 1 :: self.substeps]
+
     def close(self, *args, **kwargs) -> None:
-        for sim in ("ball_sim", "full_sim", "flight_sim"):
+        for sim in ("ball_sim", "full_sim", "arm_sim", "ball_flight", "landing_flight"):
             if hasattr(self, sim):
                 getattr(self, sim).close()
         super().close(*args, **kwargs)

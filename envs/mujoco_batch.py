@@ -8,7 +8,8 @@ MuJoCo handles a diverging simulation by resetting that data to the model's defa
 pose and carrying on, with a warning only in the data; a rollout would hide it. The
 tasks put the ball's default position far below the world
 (:data:`envs.ball_scene.BALL_SENTINEL_Z`) so that a reset is visible in the
-states, and :meth:`BatchedMuJoCo.run` also flags non-finite or absurdly fast states.
+states; a reset also sets the time back to zero, which :meth:`BatchedMuJoCo.run` flags in any
+model, with non-finite or absurdly fast states.
 
 MuJoCo's own warnings go to Python's ``logging`` (logger ``envs.mujoco``) instead of
 stdout and a ``MUJOCO_LOG.TXT`` in the working directory, unless the user has installed
@@ -128,6 +129,9 @@ class BatchedMuJoCo:
         if self.sentinel is not None:
             index, threshold = self.sentinel
             bad |= (states[..., self.qpos.start + index] < threshold).any(1)
+        # A reset also sets the time back to zero: time that fails to advance marks one in any model.
+        times = np.concatenate([initial_state[:, None, 0], states[:, :, 0]], 1)
+        bad |= (np.diff(times, axis=1) <= 0).any(1)
         return Segment(states, sensors, bad)
 
     def close(self) -> None:

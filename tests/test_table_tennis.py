@@ -262,7 +262,7 @@ def test_replanned_setpoints_stay_continuous():
 def test_unstable_simulation_is_detected_and_penalised():
     env = TableTennisEnv(n_envs=3, n_plans=2, config=CLEAN, seed=2, nthread=1)
     td = env.reset()
-    env.state[1, env.full_sim.qvel.start] = 1e9  # a blown-up joint velocity in episode 1
+    env.arm_state[1, env.arm_sim.qvel.start] = 1e9  # a blown-up joint velocity in episode 1
     td["action"] = CLEAN.initial_params().float().expand(3, -1)
     td = step_mdp(env.step(td))
     td["action"] = CLEAN.initial_params().float().expand(3, -1)

@@ -20,6 +20,17 @@ Timeline of an episode (times from the launch):
 One TorchRL step is one planning segment (the machinery shared with ball catching is
 :class:`envs.ball_task.BallTaskEnv`).
 
+Simulation (:mod:`envs.table_tennis.physics`): the ball meets the world only at its contacts
+and the arm meets the ball only at the racket, so the scene is not stepped as a whole at the
+contact's 0.5 ms. At the reset the ball's whole flight is computed alone, contact-free RK4 at
+the camera's 10 ms with its contacts with the table and the net resolved in windows at 0.5 ms
+(:class:`~envs.table_tennis.physics.BallFlight`). The arm runs alone at the servo's 2 ms;
+from a few control steps before the ball comes within ``racket_margin`` of the paddle until
+the two part, the full scene runs at 0.5 ms (a racket window), and a ball leaving it flies on
+alone. A hit ball's flight on to the table is a ``BallFlight`` too (the net's contact at
+2 ms). ``python -m benchmarks.table_tennis_speed`` compares this with the scene stepped as a
+whole at 0.5 ms on the same launches and strokes.
+
 Context: the filtered ball state ``(p, v)`` at the planning step and, with
 ``trace_context`` (the thesis's non-stationary policy), the trace of the filter's covariance.
 
@@ -50,11 +61,12 @@ from torch import Tensor
 
 from replan_torch.ball_filter import BallModel, fit_ball_model
 from replan_torch.dmp import DMP
-from replan_torch.robots.wam import N_JOINTS
+from replan_torch.robots.wam import N_JOINTS, servo_command
 
 from ..ball_task import BallTaskEnv
 from ..motion import peak, saturated
 from ..mujoco_batch import BatchedMuJoCo, Segment
+from .physics import BallFlight, hermite_positions
 from .scene import SceneConfig, table_tennis_mjcf
 from .stroke import Stroke, limit_usage, plan_stroke
 
@@ -92,6 +104,15 @@ class TableTennisConfig:
     detection_delay: float = 0.05
     prior_velocity_std: float = 10.0  # m/s about zero, on every axis
     last_replan_lead: float = 0.1
+    # The full scene takes over from the arm alone racket_lead control steps (on a camera frame)
+    # before the ball first comes within racket_margin of the paddle: the two close at up to
+    # ~25 m/s, 5 cm per control step, so no contact can begin between two samples farther apart.
+    racket_margin: float = 0.1
+    racket_lead: int = 2
+    # The window closes once the two part (the gap growing) at least racket_release apart: a
+    # contact needs them to approach again, which the arm-alone check sees coming.
+    racket_release: float = 0.03
+    racket_chunk: int = 10  # control steps of the full scene between two checks for the release
     end_after_hit: float = 0.1
     landing_horizon: float = 1.2
     dmp_damping: float = 25.0
@@ -124,7 +145,7 @@ class Prepared:
 def prepare(cfg: TableTennisConfig) -> Prepared:
     """Simulate the nominal ball, calibrate the filter's ball model to it, plan and imitate
     the stroke (a few seconds, once per configuration and process)."""
-    xml = {part: table_tennis_mjcf(cfg.scene, part=part) for part in ("full", "ball", "flight")}
+    xml = {part: table_tennis_mjcf(cfg.scene, part=part) for part in ("full", "ball", "flight", "arm")}
     sim = BatchedMuJoCo(mujoco.MjModel.from_xml_string(xml["ball"]), nthread=1)
     state = sim.default_state()
     state[sim.qpos.start : sim.qpos.start + 3] = cfg.cannon_pos
@@ -265,10 +286,21 @@ class TableTennisEnv(BallTaskEnv):
             measurement_window=measurement_window,
             trial_seeds=trial_seeds,
         )
-        self.flight_sim = BatchedMuJoCo(mujoco.MjModel.from_xml_string(task.xml["flight"]), nthread)
+        # The returned ball's flight: contact-free RK4 with the net's contact in windows.
+        self.landing_flight = BallFlight(task.xml["flight"], cfg.scene.flight_timestep, cfg.camera_dt, nthread=nthread)
         self.torque_limit = torch.tensor(self.wam.torque_limit, dtype=torch.float64)
         # Launches are checked until well after the nominal ball has passed the net.
         self.launch_check_steps = round((task.net_time + 0.15) / cfg.scene.timestep)
+        # The simulation's rates (module docstring): the ball between contacts converged, the
+        # arm at the servo's rate, the full scene at the contact's step near the racket.
+        self.ball_flight = BallFlight(task.xml["ball"], cfg.control_dt, cfg.camera_dt, nthread=nthread)
+        self.arm_sim = BatchedMuJoCo(mujoco.MjModel.from_xml_string(task.xml["arm"]), nthread)
+        if round(cfg.control_dt / cfg.scene.arm_timestep) != 1:
+            raise ValueError("the arm's timestep must be the control step (one step per servo command)")
+        # Near the racket: the full scene at its own step, Euler like the arm (a window is short
+        # and the servos' damping far inside explicit stability there too).
+        self.full_sim.model.opt.integrator = mujoco.mjtIntegrator.mjINT_EULER
+        self.end_step = self.plan_times[-1]  # the episode's last control step, from the launch
 
     def _launch_ok(self, states: np.ndarray) -> np.ndarray:
         """A launch is an episode only if its ball passes the net without touching it: a
@@ -288,6 +320,171 @@ class TableTennisEnv(BallTaskEnv):
         spin = cfg.cannon_spin_std * self._randn(idx, 3)
         return pos, vel, spin, meas_std
 
+    # --- simulation ---------------------------------------------------------------------------
+    @property
+    def fly_stride(self) -> int:
+        return self.frame  # the ball's path is kept at the control steps
+
+    def _fly(self, nstep: int | None = None) -> tuple[Segment, Tensor]:
+        """The ball's whole flight from the launch to the episode's end (``self.ball_path``,
+        control steps, :class:`~envs.table_tennis.physics.BallFlight`); launches into the net are
+        drawn again, checked on the contact-free flight at the scene's step (the flight is the
+        true one up to its first contact). Returns the first ``latest_start`` control steps (or
+        ``nstep``) and the redraws."""
+        cfg = self.config
+        fine = self.frame * self.substeps  # the scene's steps per camera frame
+        check_frames = -(-max(self.latest_start * self.substeps, self.launch_check_steps) // fine)
+
+        known = np.empty((self.n_envs, check_frames + 1, 14))
+
+        def fly(state: np.ndarray, idx: np.ndarray) -> np.ndarray:
+            known[idx], _ = self.ball_flight.free_flight(state, check_frames)
+            positions = hermite_positions(known[idx], fine, cfg.camera_dt)  # _launch_ok reads x and z
+            return self._launch_ok(np.concatenate([np.zeros(positions.shape[:2] + (1,)), positions], -1))
+
+        state, redrawn = self._draw_launches(fly)
+        steps = self.latest_start if nstep is None else int(nstep)
+        n_frames = -(-max(steps, self.end_step) // self.frame)
+        path, unstable, _ = self.ball_flight.run(state, n_frames, known=known)
+        self.ball_path, self.ball_unstable = path, unstable
+        return Segment(path[:, 1 : steps + 1], np.zeros((path.shape[0], steps, 0)), unstable), redrawn
+
+    def _arm_state(self, full: np.ndarray) -> np.ndarray:
+        """The arm model's states from the full scene's ``[n, nstate]``."""
+        arm, fq, fv = self.arm_sim, self.full_sim.qpos, self.full_sim.qvel
+        out = np.tile(arm.default_state(), (full.shape[0], 1))
+        out[:, 0] = full[:, 0]
+        out[:, arm.qpos] = full[:, fq.start : fq.start + N_JOINTS]
+        out[:, arm.qvel] = full[:, fv.start : fv.start + N_JOINTS]
+        return out
+
+    def _full_state(self, arm: np.ndarray, ball: np.ndarray) -> np.ndarray:
+        """The full scene's states from the arm model's ``[n, nstate]`` and the ball's ``[n, 14]``."""
+        fq, fv = self.full_sim.qpos, self.full_sim.qvel
+        out = np.tile(self.full_sim.default_state(), (arm.shape[0], 1))
+        out[:, 0] = arm[:, 0]
+        out[:, fq.start : fq.start + N_JOINTS] = arm[:, self.arm_sim.qpos]
+        out[:, fv.start : fv.start + N_JOINTS] = arm[:, self.arm_sim.qvel]
+        out[:, self.ball_qpos] = ball[:, 1:8]
+        out[:, self.ball_qvel] = ball[:, 8:14]
+        return out
+
+    def _simulate(self, q_des: Tensor, qd_des: Tensor) -> np.ndarray:
+        """The segment at the rates of the module's docstring. Away from the ball the arm runs
+        alone at the servo's step beside the ball's own path; ``racket_lead`` control steps (on a
+        camera frame) before the ball first comes within ``racket_margin`` of the paddle the full
+        scene takes over at the contact's step (a *racket window*), ``racket_chunk`` control steps
+        at a time, until the two are ``racket_release`` apart and parting at a chunk's end, from
+        where the arm runs alone again and the ball's path is flown on from its state then.
+        Returns the ball's positions ``[B, T, 3]``."""
+        cfg, n, T = self.config, self.n_envs, q_des.shape[1]
+        u = servo_command(q_des, qd_des, self.wam).numpy()
+        t0 = self.start_frame.numpy() * self.frame + self.plan_times[self.plan_step] - self.stroke_start
+        pos = np.empty((n, T, 3))
+        sensors = np.empty((n, T, self.full_sim.model.nsensordata))
+        q = np.empty((n, T, N_JOINTS))
+        gap = np.full((n, T), np.inf)
+        end = np.empty((n, self.full_sim.nstate))
+        ball_q = slice(self.ball_qpos.start, self.ball_qpos.start + 3)
+        # Work by (model, control step of the segment it starts at): episodes and their states.
+        work: dict[tuple[str, int], list[tuple[np.ndarray, np.ndarray]]] = {}
+        alone, inside = np.flatnonzero(~self.in_window), np.flatnonzero(self.in_window)
+        for key, e, state in (("arm", alone, self.arm_state), ("full", inside, self.state)):
+            if e.size:
+                work[key, 0] = [(e, state[e])]
+        while work:
+            (model, b), items = work.popitem()
+            e, state = np.concatenate([i[0] for i in items]), np.concatenate([i[1] for i in items])
+            steps = (t0[e] + b)[:, None] + 1 + np.arange(T - b)[None]  # from the launch
+            if model == "arm":
+                seg = self.arm_sim.run(state, u[e, b:])
+                self.unstable[e] |= torch.as_tensor(seg.unstable)
+                ball = self.ball_path[e[:, None], steps]
+                pos[e, b:], sensors[e, b:], q[e, b:] = ball[..., 1:4], seg.sensors, seg.states[:, :, self.arm_sim.qpos]
+                g = self._paddle_gap(ball[..., 1:4], seg.sensors).numpy()
+                before = np.concatenate([self.last_gap[e, None], g[:, :-1]], 1)
+                near = (g < cfg.racket_margin) & (g < before)  # within the margin and approaching
+                gap[e, b:] = g
+                self.last_gap[e] = g[:, -1]
+                far = ~near.any(1)
+                self.arm_state[e[far]] = seg.final[far]
+                end[e[far]] = self._full_state(seg.final[far], ball[far, -1])
+                self.in_window[e[far]] = False
+                rows = np.flatnonzero(~far)
+                first = b + near[rows].argmax(1)
+                w = np.maximum(first - cfg.racket_lead, b) // self.frame * self.frame  # on a camera frame
+                w = np.maximum(w, b)
+                for c in np.unique(w):
+                    r = rows[w == c]
+                    arm = state[r] if c == b else seg.states[r, c - b - 1]
+                    ball_now = self.ball_path[e[r], t0[e[r]] + c]
+                    work.setdefault(("full", int(c)), []).append((e[r], self._full_state(arm, ball_now)))
+                    self.closest[e[r]] = np.inf  # a new window
+                continue
+            L = min(T - b, cfg.racket_chunk)
+            seg = self.full_sim.run(state, u[e, b : b + L].repeat(self.substeps, axis=1))
+            at_steps = seg.states[:, self.substeps - 1 :: self.substeps]
+            part = slice(b, b + L)
+            pos[e, part], sensors[e, part] = at_steps[:, :, ball_q], seg.sensors[:, self.substeps - 1 :: self.substeps]
+            q[e, part] = at_steps[:, :, self.full_sim.qpos.start : self.full_sim.qpos.start + N_JOINTS]
+            fine = self._paddle_gap(seg.states[:, :, ball_q], seg.sensors).numpy()
+            g = fine.reshape(e.size, -1, self.substeps).min(-1)
+            gap[e, part] = g
+            self.unstable[e] |= torch.as_tensor(seg.unstable)
+            self.closest[e] = np.minimum(self.closest[e], g.min(1))
+            # Released at the chunk's end: at least racket_release apart and parting (the gap grew
+            # over the last three steps and is past its closest), nothing of the chunk discarded.
+            trail = np.concatenate([self.last_gap[e, None], g], 1)[:, -4:]
+            growing = (np.diff(trail, axis=1) > 0).all(1)
+            out = (g[:, -1] >= cfg.racket_release) & growing & (self.closest[e] < g[:, -1])
+            self.last_gap[e] = g[:, -1]
+            if b + L < T:
+                go, free = e[~out], e[out]
+                if go.size:
+                    work.setdefault(("full", b + L), []).append((go, seg.final[~out]))
+                if free.size:
+                    work.setdefault(("arm", b + L), []).append((free, self._arm_state(seg.final[out])))
+                    self.in_window[free] = False
+            else:
+                self.state[e] = seg.final
+                end[e] = seg.final
+                self.in_window[e] = ~out
+                free = e[out]
+                if free.size:
+                    self.arm_state[free] = self._arm_state(seg.final[out])
+            if out.any():  # the released balls fly on from here on their own
+                er, at = e[out], t0[e[out]] + b + L
+                frames = -(-(self.end_step - int(at.min())) // self.frame)
+                flight, bad, _ = self.ball_flight.run(self._ball_state(seg.final[out]), max(frames, 1))
+                self.unstable[er] |= torch.as_tensor(bad)
+                for i, a0 in enumerate(at):  # the released balls (a few per segment), not the batch
+                    k = min(flight.shape[1], self.ball_path.shape[1] - a0)
+                    self.ball_path[er[i], a0 : a0 + k] = flight[i, :k]
+        self.state = end
+        self.min_distance = torch.minimum(self.min_distance, torch.as_tensor(gap).amin(-1))
+        share = torch.as_tensor(sensors[:, :, 6:13]) / self.torque_limit
+        self.peak_torque = peak(self.peak_torque, share)
+        self.saturated_steps += saturated(share)
+        if self.record:
+            steps = t0[:, None] + 1 + np.arange(T)[None]
+            self.trajectory.append(
+                {
+                    "ball": pos,
+                    "t": steps * cfg.control_dt,
+                    "q": q,
+                    "q_des": q_des.numpy(),
+                    "qd_des": qd_des.numpy(),
+                    "sensors": sensors,
+                }
+            )
+        return pos
+
+    def _ball_state(self, full: np.ndarray) -> np.ndarray:
+        """The ball model's states ``[n, 14]`` from the full scene's."""
+        out = np.empty((full.shape[0], 14))
+        out[:, 0], out[:, 1:8], out[:, 8:14] = full[:, 0], full[:, self.ball_qpos], full[:, self.ball_qvel]
+        return out
+
     def _prior_velocity(self) -> tuple[Tensor, float]:
         return torch.zeros(3, dtype=torch.float64), self.config.prior_velocity_std
 
@@ -304,17 +501,19 @@ class TableTennisEnv(BallTaskEnv):
         self.min_distance = torch.full((self.n_envs,), float("inf"), dtype=torch.float64)
         self.peak_torque = torch.zeros(self.n_envs, dtype=torch.float64)
         self.saturated_steps = torch.zeros(self.n_envs, dtype=torch.float64)
-
-    def _observe(self, seg: Segment) -> None:
-        ball = seg.states[:, :, self.ball_qpos.start : self.ball_qpos.start + 3]
-        self.min_distance = torch.minimum(self.min_distance, self._paddle_distance(ball, seg.sensors))
-        share = torch.as_tensor(seg.sensors[:, self.substeps - 1 :: self.substeps, 6:13]) / self.torque_limit
-        self.peak_torque = peak(self.peak_torque, share)
-        self.saturated_steps += saturated(share)
+        self.arm_state = self._arm_state(self.state)
+        self.in_window = np.zeros(self.n_envs, dtype=bool)
+        self.last_gap = np.full(self.n_envs, np.inf)  # the ball's gap to the paddle at the last control step
+        self.closest = np.full(self.n_envs, np.inf)  # its smallest gap since the racket window opened
+        self.unstable |= torch.as_tensor(self.ball_unstable)
 
     # --- outcome ----------------------------------------------------------------------------
     def _paddle_distance(self, ball: np.ndarray, sensors: np.ndarray) -> Tensor:
         """Closest distance of the ball's surface to the paddle's disc over a segment, ``[B]``."""
+        return self._paddle_gap(ball, sensors).amin(-1)
+
+    def _paddle_gap(self, ball: np.ndarray, sensors: np.ndarray) -> Tensor:
+        """Distance of the ball's surface to the paddle's disc at every sample, ``[B, T]``."""
         sc = self.config.scene
         rel = torch.as_tensor(ball - sensors[..., :3])
         normal = torch.as_tensor(sensors[..., 3:6])
@@ -323,7 +522,7 @@ class TableTennisEnv(BallTaskEnv):
         gap = torch.sqrt(
             along.abs().sub(sc.paddle_half_thickness).clamp_min(0) ** 2 + (radial - sc.paddle_radius).clamp_min(0) ** 2
         )
-        return (gap - sc.ball_radius).clamp_min(0).amin(-1)
+        return (gap - sc.ball_radius).clamp_min(0)
 
     def _outcome(self) -> tuple[Tensor, dict[str, Tensor]]:
         cfg, sc = self.config, self.config.scene
@@ -334,12 +533,12 @@ class TableTennisEnv(BallTaskEnv):
         over_net = torch.zeros(self.n_envs, dtype=torch.bool)
         if bool(hit.any()):
             idx = hit.nonzero().squeeze(-1).numpy()
-            start = np.tile(self.flight_sim.default_state(), (idx.size, 1))
-            start[:, self.flight_sim.qpos] = ball_q[idx]
-            start[:, self.flight_sim.qvel] = ball_v[idx]
-            flight = self.flight_sim.run(start, nstep=round(cfg.landing_horizon / sc.flight_timestep))
-            unstable[idx] |= torch.as_tensor(flight.unstable)
-            path = torch.as_tensor(np.concatenate([ball_q[idx, None, :3], flight.states[:, :, 1:4]], 1))
+            start = np.tile(self.landing_flight.free.default_state(), (idx.size, 1))
+            start[:, 1:8], start[:, 8:14] = ball_q[idx], ball_v[idx]
+            frames = round(cfg.landing_horizon / cfg.camera_dt)
+            flight, bad, _ = self.landing_flight.run(start, frames, below=sc.table_top + sc.ball_radius - 0.05)
+            unstable[idx] |= torch.as_tensor(bad)
+            path = torch.as_tensor(flight[:, :, 1:4])
             land, net_ok = self._landing(path)
             landing[idx], over_net[idx] = land, net_ok
             if self.record:

@@ -96,9 +96,9 @@ def render_episode(
     qpos[:7] = q[hit_frame]
     qpos[7:10] = ball[hit_frame]
     qpos[10:14] = (1.0, 0.0, 0.0, 0.0)
-    trail = [(p, (1.0, 0.5, 0.0, 0.8)) for p in rec["ball_before"][episode][::40]]
-    trail += [(p, (1.0, 0.1, 0.1, 0.9)) for p in ball[:hit_frame:20]]
-    trail += [(p, (0.1, 0.3, 1.0, 0.9)) for p in paddle[::20]]
+    trail = [(p, (1.0, 0.5, 0.0, 0.8)) for p in rec["ball_before"][episode][::10]]  # every 20 ms
+    trail += [(p, (1.0, 0.1, 0.1, 0.9)) for p in ball[:hit_frame:5]]  # every 10 ms
+    trail += [(p, (0.1, 0.3, 1.0, 0.9)) for p in paddle[::5]]
     if episode in rec["flight"]:
         fl = rec["flight"][episode]
         down = np.nonzero(fl[:, 2] < env.config.scene.table_top + env.config.scene.ball_radius)[0]

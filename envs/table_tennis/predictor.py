@@ -85,10 +85,10 @@ def flight_windows(
     env = TableTennisEnv(n_flights, 3, trace_context=False, config=cfg, seed=seed, nthread=nthread)
     try:
         horizon = env.task.hit_time + 0.25  # past the plane for every ball that gets there
-        seg, _ = env._fly(nstep=round(horizon / cfg.scene.timestep))
+        seg, _ = env._fly(nstep=round(horizon / cfg.control_dt))  # the flight at the control steps
     finally:
         env.close()
-    every = env.frame * env.substeps  # physics steps per camera frame
+    every = env.fly_stride  # flight samples per camera frame
     frames = np.concatenate([env.launch_pos[:, None], seg.states[:, every - 1 :: every, 1:4]], 1)
     z = env._measure(frames)  # [n, F, 3], frame f at f * camera_dt
     times = torch.as_tensor(seg.states[:, :, 0])

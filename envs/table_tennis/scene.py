@@ -44,6 +44,11 @@ class SceneConfig:
     racket_mass: float = 0.17
     timestep: float = 0.0005
     flight_timestep: float = 0.002  # the free flight after the stroke: no contacts to resolve
+    # The arm alone, away from the ball: one step per servo command (the WAM's servo computes
+    # its torque once per 2 ms period and holds it), Euler (at this step the servos' damping is
+    # far inside explicit stability, kd dt / I <= 0.01, and implicitfast's derivatives of the
+    # links' air drag would double the step's cost).
+    arm_timestep: float = 0.002
     table_solref: str = "0.064 0.02"
     racket_solref: str = "0.02 0.05"
     net_solref: str = "0.004 1"  # critically damped, stiff enough to stop a 12 m/s ball at 2 ms steps
@@ -71,7 +76,7 @@ def racket_xml(cfg: SceneConfig) -> str:
     )
 
 
-PARTS = ("full", "ball", "flight")
+PARTS = ("full", "ball", "flight", "arm")
 
 
 def table_tennis_mjcf(cfg: SceneConfig | None = None, wam: WAMParams | None = None, part: str = "full") -> str:
@@ -84,17 +89,19 @@ def table_tennis_mjcf(cfg: SceneConfig | None = None, wam: WAMParams | None = No
             ``"ball"``: the ball and the table only, for the flight before the stroke, while
             the arm stands still (4-5x cheaper per step); ``"flight"``: the ball alone, no
             contacts, at ``flight_timestep``, for its flight after the stroke (drag and the
-            spin's Magnus force as in the full scene).
+            spin's Magnus force as in the full scene); ``"arm"``: the WAM with its racket,
+            servos and sensors alone (no ball, no contacts), at ``arm_timestep``, Euler, for the
+            stroke away from the ball.
     """
     if part not in PARTS:
         raise ValueError(f"part must be one of {PARTS}, got {part!r}")
     cfg = cfg or SceneConfig()
     wam = wam or WAMParams()
     top, hl, hw = cfg.table_top, cfg.half_length, cfg.table_width / 2
-    timestep = cfg.flight_timestep if part == "flight" else cfg.timestep
+    timestep = {"flight": cfg.flight_timestep, "arm": cfg.arm_timestep}.get(part, cfg.timestep)
     robot = actuators = sensors = racket_pair = table_pair = ""
     net_pair = f'<pair geom1="ball" geom2="net" solref="{cfg.net_solref}"/>'  # every part: the net is real
-    if part == "full":
+    if part in ("full", "arm"):
         robot = wam_body_xml(
             wam, mount="ceiling", tool=racket_xml(cfg), pos=cfg.robot_base, gravcomp=True, gravity_in_limits=True
         )
@@ -111,12 +118,14 @@ def table_tennis_mjcf(cfg: SceneConfig | None = None, wam: WAMParams | None = No
             + "</sensor>"
         )
         racket_pair = f'<pair geom1="ball" geom2="paddle" solref="{cfg.racket_solref}"/>'
-    if part != "flight":
+    if part == "arm":
+        net_pair = racket_pair = ""
+    if part not in ("flight", "arm"):
         table_pair = (
             f'<pair geom1="ball" geom2="table" solref="{cfg.table_solref}" solreffriction="0.01 1" '
             'solimp="0.99 0.99 0.001"/>'
         )
-    return f"""{scene_header(f"table_tennis_{part}", timestep)}
+    return f"""{scene_header(f"table_tennis_{part}", timestep, "Euler" if part == "arm" else "implicitfast")}
 <default><geom contype="0" conaffinity="0"/></default>
 <worldbody>
 <light pos="0 0 4" dir="0 0 -1" diffuse="0.8 0.8 0.8"/>
@@ -130,7 +139,7 @@ def table_tennis_mjcf(cfg: SceneConfig | None = None, wam: WAMParams | None = No
 <geom name="cannon" type="cylinder" size="0.05 0.15" pos="{-hl - 0.4:.6g} 0 {top + 0.45:.6g}"
  euler="0 1.5707963 0" rgba="0.2 0.6 0.2 1"/>
 {robot}
-{ball_xml(cfg.ball_radius, cfg.ball_mass)}
+{"" if part == "arm" else ball_xml(cfg.ball_radius, cfg.ball_mass)}
 </worldbody>
 <contact>{table_pair}{racket_pair}{net_pair}</contact>
 {actuators}

@@ -61,12 +61,17 @@ class Stroke:
     restitution: float  # the ball-racket restitution the mirror law used
 
 
-def racket_restitution(scene: SceneConfig, q: Tensor, speeds, wam: WAMParams | None = None) -> np.ndarray:
+def racket_restitution(
+    scene: SceneConfig, q: Tensor, speeds, wam: WAMParams | None = None, integrator: str | None = None
+) -> np.ndarray:
     """Normal restitution of the simulated racket, held by its servos at ``q``, for balls
     arriving along its normal at ``speeds`` (m/s), relative to the racket (which recoils by
-    a few cm/s): ``-(v_out - v_racket).n / v_in.n`` when the ball leaves; one rollout."""
+    a few cm/s): ``-(v_out - v_racket).n / v_in.n`` when the ball leaves; one rollout.
+    ``integrator``: MuJoCo's (e.g. ``"Euler"``, the env's racket windows'), else the scene's."""
     speeds = np.asarray(speeds, dtype=np.float64)
     model = mujoco.MjModel.from_xml_string(table_tennis_mjcf(scene, wam, part="full"))
+    if integrator is not None:
+        model.opt.integrator = getattr(mujoco.mjtIntegrator, f"mjINT_{integrator.upper()}")
     sim = BatchedMuJoCo(model, nthread=1)
     data = mujoco.MjData(model)
     data.qpos[:7] = q.numpy()
