@@ -4,7 +4,9 @@ State ``x = (p, v)`` in metres and m/s. Flight: ``dp/dt = v``, ``dv/dt = g - k |
 (quadratic air drag, ``k = rho C_d A / (2 m)``). A bounce on a horizontal plane
 (the table top raised by the ball's radius, within the table's extent) reflects the
 vertical velocity with restitution ``e`` and scales the horizontal one by ``mu``.
-Measurements are noisy positions. The Jacobian of the motion model is the exact,
+Measurements are noisy positions; with ``noise_prior_frames`` the filter also estimates each
+ball's measurement variance from its innovations (an adaptive EKF, :meth:`BallEKF.adapt`).
+A frame the camera missed is a prediction without an update. The Jacobian of the motion model is the exact,
 analytic derivative of the step function that predicts (:func:`ballistic_step_jacobian`;
 tested against autograd), so the flight, the drag and the bounce are linearised
 consistently with what is predicted, at the cost of a few batched 6x6 products.
@@ -157,6 +159,14 @@ class BallEKF:
             is imminent after, a prediction step: the linearisation cannot know on which
             side of the bounce the true ball is.
         substeps: integration steps per ``dt``.
+        noise_prior_frames: ``None``: the measurement noise is ``meas_std``, fixed. A number
+            ``n0 > 0``: each ball's measurement variance is estimated from its innovations
+            (:meth:`adapt`), starting from ``meas_std**2`` with the weight of ``n0`` frames.
+        noise_std_bounds: ``(low, high)`` (m) to which the estimated noise level is clamped.
+
+    An adaptive filter carries a noise state ``[*, 2]`` beside the mean and covariance:
+    the estimated variance per coordinate (m^2) and the weight of the frames behind it
+    (:meth:`init_noise`, :meth:`adapt`; :meth:`update` takes its variance as ``meas_var``).
 
     Examples:
         >>> ekf = BallEKF(BallModel(), dt=0.01, meas_std=0.01)
@@ -175,10 +185,20 @@ class BallEKF:
         accel_std: float = 0.5,
         bounce_std: float = 1.0,
         substeps: int = 5,
+        noise_prior_frames: float | None = None,
+        noise_std_bounds: tuple[float, float] = (0.001, 0.1),
     ) -> None:
         meas_std = torch.as_tensor(meas_std, dtype=torch.float64)
         if dt <= 0 or bool((meas_std <= 0).any()) or accel_std < 0 or substeps < 1:
             raise ValueError("need dt > 0, meas_std > 0, accel_std >= 0 and substeps >= 1")
+        if noise_prior_frames is not None and not noise_prior_frames > 0:
+            raise ValueError(f"noise_prior_frames must be > 0 (or None: a fixed noise), got {noise_prior_frames!r}")
+        low, high = (float(b) for b in noise_std_bounds)
+        if not 0 < low < high:
+            raise ValueError(f"noise_std_bounds must be (low, high) with 0 < low < high, got {noise_std_bounds!r}")
+        self.adaptive = noise_prior_frames is not None
+        self.noise_prior_frames = None if noise_prior_frames is None else float(noise_prior_frames)
+        self.noise_var_bounds = (low**2, high**2)
         self.model, self.dt, self.substeps = model, float(dt), int(substeps)
         self.meas_std, self.accel_std = meas_std, float(accel_std)
         q = torch.zeros(6, 6, dtype=torch.float64)
@@ -215,25 +235,81 @@ class BallEKF:
         new_cov = new_cov + (bounced | imminent)[..., None, None] * self.bounce_cov
         return new_mean, 0.5 * (new_cov + new_cov.transpose(-1, -2))
 
-    def update(self, mean: Tensor, cov: Tensor, z: Tensor) -> tuple[Tensor, Tensor]:
-        """Fuse a measured position ``z [*, 3]``."""
+    def update(self, mean: Tensor, cov: Tensor, z: Tensor, meas_var: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """Fuse a measured position ``z [*, 3]``, with the measurement variance ``meas_var [*]``
+        per coordinate (an adaptive filter's estimate) or, if ``None``, ``meas_std**2``."""
         innov = z.to(torch.float64) - mean[..., :3]
-        s = cov[..., :3, :3] + self.meas_cov
+        r = self.meas_cov if meas_var is None else meas_var[..., None, None] * torch.eye(3, dtype=torch.float64)
+        s = cov[..., :3, :3] + r
         gain = torch.linalg.solve(s, cov[..., :3, :]).transpose(-1, -2)  # P H' S^-1 (S symmetric)
         new_mean = mean + (gain @ innov.unsqueeze(-1)).squeeze(-1)
         eye = torch.eye(6, dtype=torch.float64)
         ikh = eye - torch.cat([gain, torch.zeros_like(gain)], -1)  # I - K H, H = [I 0]
         # Joseph form: stays symmetric positive definite however small P gets.
-        new_cov = ikh @ cov @ ikh.transpose(-1, -2) + gain @ self.meas_cov @ gain.transpose(-1, -2)
+        new_cov = ikh @ cov @ ikh.transpose(-1, -2) + gain @ r @ gain.transpose(-1, -2)
         return new_mean, new_cov
 
-    def filter(self, z: Tensor, velocity: Tensor, velocity_std: float) -> tuple[Tensor, Tensor]:
-        """Filter measurements ``z [*, T, 3]`` taken every ``dt``; returns means ``[*, T, 6]``
-        and covariances ``[*, T, 6, 6]`` after each measurement."""
+    def init_noise(self) -> Tensor:
+        """An adaptive filter's noise state ``[*, 2]`` at the detection: the assumed variance
+        ``meas_std**2`` with the weight of ``noise_prior_frames`` frames."""
+        if not self.adaptive:
+            raise RuntimeError("init_noise is for an adaptive filter: pass noise_prior_frames")
+        var = self.meas_std**2
+        return torch.stack([var, torch.full_like(var, self.noise_prior_frames)], -1)
+
+    def adapt(self, mean: Tensor, cov: Tensor, z: Tensor, noise: Tensor) -> Tensor:
+        """The noise state ``[*, 2]`` after the measured position ``z [*, 3]`` of a predicted
+        estimate ``mean, cov``: a weighted running mean of the per-coordinate variance sample
+        ``(|innovation|^2 - tr(H P H')) / 3`` (the innovation's covariance is ``H P H' + R``),
+        each frame weighted by ``(r / s)^2`` with ``r`` the current estimate and ``s = r +
+        tr(H P H') / 3`` (the sample's variance grows as ``s^2``: the first frames after the
+        detection, with an unknown velocity, and the frames at a bounce count little), clamped to
+        ``noise_std_bounds``."""
+        innov = z.to(torch.float64) - mean[..., :3]
+        hph = torch.diagonal(cov[..., :3, :3], dim1=-2, dim2=-1).sum(-1) / 3
+        var, weight = noise[..., 0], noise[..., 1]
+        sample = (innov * innov).sum(-1) / 3 - hph
+        w = (var / (var + hph)) ** 2
+        weight = weight + w
+        var = (var + w / weight * (sample - var)).clamp(*self.noise_var_bounds)
+        return torch.stack([var, weight], -1)
+
+    def step(
+        self, mean: Tensor, cov: Tensor, z: Tensor, seen: Tensor | None = None, noise: Tensor | None = None
+    ) -> tuple[Tensor, Tensor, Tensor | None]:
+        """One camera frame: predict, then fuse ``z [*, 3]`` where ``seen [*]`` (``None``: every
+        ball was seen); a missed frame is the prediction alone (its covariance grows). An
+        adaptive filter's ``noise [*, 2]`` is adapted first and its variance used in the update.
+        Returns the mean, covariance and noise state (``None`` for a fixed noise)."""
+        pred_mean, pred_cov = self.predict(mean, cov)
+        if self.adaptive:
+            if noise is None:
+                raise ValueError("an adaptive filter needs its noise state (init_noise)")
+            new_noise = self.adapt(pred_mean, pred_cov, z, noise)
+            new_mean, new_cov = self.update(pred_mean, pred_cov, z, meas_var=new_noise[..., 0])
+        else:
+            new_noise = None
+            new_mean, new_cov = self.update(pred_mean, pred_cov, z)
+        if seen is None:
+            return new_mean, new_cov, new_noise
+        seen = torch.as_tensor(seen, dtype=torch.bool)
+        new_mean = torch.where(seen[..., None], new_mean, pred_mean)
+        new_cov = torch.where(seen[..., None, None], new_cov, pred_cov)
+        if new_noise is not None:
+            new_noise = torch.where(seen[..., None], new_noise, noise)
+        return new_mean, new_cov, new_noise
+
+    def filter(
+        self, z: Tensor, velocity: Tensor, velocity_std: float, seen: Tensor | None = None
+    ) -> tuple[Tensor, Tensor]:
+        """Filter measurements ``z [*, T, 3]`` taken every ``dt`` (the first one seen, the
+        others where ``seen [*, T]``, ``None``: all); returns means ``[*, T, 6]`` and
+        covariances ``[*, T, 6, 6]`` after each frame."""
         mean, cov = self.init(z[..., 0, :], velocity, velocity_std)
+        noise = self.init_noise().expand(*mean.shape[:-1], 2) if self.adaptive else None
         means, covs = [mean], [cov]
         for t in range(1, z.shape[-2]):
-            mean, cov = self.update(*self.predict(mean, cov), z[..., t, :])
+            mean, cov, noise = self.step(mean, cov, z[..., t, :], None if seen is None else seen[..., t], noise)
             means.append(mean)
             covs.append(cov)
         return torch.stack(means, -2), torch.stack(covs, -3)

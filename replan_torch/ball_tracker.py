@@ -4,7 +4,8 @@ In simulation the ball tasks filter the camera's noisy ball positions with
 :class:`~replan_torch.ball_filter.BallEKF` and hand the policy a context made from the
 estimate (:mod:`envs.ball_task`). :class:`BallTracker` does the same on a robot, at the
 camera's rate: :meth:`~BallTracker.detect` at the first detection of the ball,
-:meth:`~BallTracker.measure` at every later frame, and :meth:`~BallTracker.context` for
+:meth:`~BallTracker.measure` at every later frame (``measure(None)`` for a frame in which the
+camera missed the ball: a prediction alone, as the envs' filter does), and :meth:`~BallTracker.context` for
 :meth:`ReplanningController.observe <replan_torch.ReplanningController.observe>`.
 
 The context is one of
@@ -13,11 +14,17 @@ The context is one of
   whose estimates reach the policy late);
 - ``"state"``: the estimated position and velocity ``[6]`` (table tennis);
 - ``"state+trace"``: the state and the trace of its covariance ``[7]`` (table tennis with the
-  filter's uncertainty as a feature),
+  filter's uncertainty as a feature; dominated by the velocity block, m^2/s^2),
+- ``"state+logtrace"``: the state and ``log tr P_pp`` ``[7]``, the natural log of the trace of the
+  covariance's position block (the sum of the three position variances, in m^2): the
+  uncertainty of the position estimate on a scale on which a linear policy's gain acts
+  evenly from millimetres to centimetres,
 
 cast to the env's context dtype (float32). A saved policy of a ball task carries the
 tracker's settings (``SavedPolicy.ball_filter``); :meth:`BallTracker.from_settings` builds
-the tracker from them. Fed the env's measurements, the tracker gives the env's contexts
+the tracker from them. With ``noise_prior_frames`` the filter estimates the camera's noise
+from its innovations (an adaptive EKF, :meth:`~replan_torch.ball_filter.BallEKF.adapt`), as
+the env's filter does. Fed the env's measurements, the tracker gives the env's contexts
 bit for bit when it runs on the env's batch (the same batched operations); one episode at a
 time, to float64 rounding (batched and single linear algebra round differently).
 
@@ -39,7 +46,7 @@ from torch import Tensor
 
 from replan_torch.ball_filter import BallEKF, BallModel
 
-CONTEXTS = ("position", "state", "state+trace")
+CONTEXTS = ("position", "state", "state+trace", "state+logtrace")
 
 
 class BallTracker:
@@ -49,15 +56,17 @@ class BallTracker:
         model: the ball's motion model (:class:`~replan_torch.ball_filter.BallModel`).
         camera_dt: seconds between camera frames.
         meas_std: the measurement noise the filter assumes (m): a number, or a tensor with
-            one value per tracked ball.
+            one value per tracked ball; an adaptive filter's estimate starts there.
         accel_std, bounce_std: :class:`~replan_torch.ball_filter.BallEKF`'s process noise.
         prior_velocity: the prior mean ``[3]`` of the ball's velocity at its detection.
         prior_std: the prior's standard deviation (m/s).
-        context: ``"position"``, ``"state"`` or ``"state+trace"`` (see the module).
+        context: ``"position"``, ``"state"``, ``"state+trace"`` or ``"state+logtrace"`` (see the module).
         lag: frames between an estimate and its use (``"position"`` only). The ball tasks keep
             5 frames of estimates from before the movement's start (``BallTaskEnv.max_lag``): with
             a larger lag their first context is 5 frames old, this tracker's ``lag`` frames.
         context_dtype: the dtype of the context handed to the policy.
+        noise_prior_frames, noise_std_bounds: the adaptive noise estimate
+            (:class:`~replan_torch.ball_filter.BallEKF`); ``None``: the noise stays ``meas_std``.
 
     Examples:
         >>> tracker = BallTracker(BallModel(), 0.01, 0.02, 0.5, 1.0, torch.zeros(3), 2.0, context="state")
@@ -79,6 +88,8 @@ class BallTracker:
         context: str = "state",
         lag: int = 0,
         context_dtype: torch.dtype = torch.float32,
+        noise_prior_frames: float | None = None,
+        noise_std_bounds: tuple[float, float] = (0.001, 0.1),
     ) -> None:
         if context not in CONTEXTS:
             raise ValueError(f"context must be one of {CONTEXTS}, got {context!r}")
@@ -87,10 +98,18 @@ class BallTracker:
         prior_velocity = torch.as_tensor(prior_velocity, dtype=torch.float64)
         if prior_velocity.shape != (3,):
             raise ValueError(f"prior_velocity must have shape (3,), got {tuple(prior_velocity.shape)}")
-        self.ekf = BallEKF(model, camera_dt, meas_std, accel_std, bounce_std)
+        self.ekf = BallEKF(
+            model,
+            camera_dt,
+            meas_std,
+            accel_std,
+            bounce_std,
+            noise_prior_frames=noise_prior_frames,
+            noise_std_bounds=noise_std_bounds,
+        )
         self.prior_velocity, self.prior_std = prior_velocity, float(prior_std)
         self.kind, self.lag, self.context_dtype = context, int(lag), context_dtype
-        self.mean = self.cov = None
+        self.mean = self.cov = self.noise = None  # noise: the adaptive filter's state [*, 2]
         self._numpy = _OneBall(self.ekf) if self.ekf.meas_std.dim() == 0 else None  # one ball's filter
         self._one = None  # the NumPy filter while a single ball is tracked
         self.estimates: list[Tensor] = []  # the last lag + 1 means, oldest first
@@ -109,28 +128,49 @@ class BallTracker:
             )
         model = BallModel(**settings["model"])
         args = (settings["camera_dt"], std, settings["accel_std"], settings["bounce_std"])
+        # Settings saved before the adaptive filter have neither key: a fixed noise.
+        adaptive = {"noise_prior_frames": settings.get("noise_prior_frames")}
+        if settings.get("noise_std_bounds") is not None:
+            adaptive["noise_std_bounds"] = tuple(settings["noise_std_bounds"])
         return cls(
-            model, *args, settings["prior_velocity"], settings["prior_std"], settings["context"], settings["lag"]
+            model,
+            *args,
+            settings["prior_velocity"],
+            settings["prior_std"],
+            settings["context"],
+            settings["lag"],
+            **adaptive,
         )
 
     def detect(self, z: Tensor) -> None:
         """The first measured position ``z [*, 3]`` of the ball: the filter starts from it."""
         z = _position(z)
         self.mean, self.cov = self.ekf.init(z, self.prior_velocity, velocity_std=self.prior_std)
+        self.noise = self.ekf.init_noise().expand(*z.shape[:-1], 2).clone() if self.ekf.adaptive else None
         self._one = self._numpy if z.shape == (3,) else None
         self.estimates = [self.mean] * (self.lag + 1)  # too few frames yet: the first estimate
         self.frames = 1
 
-    def measure(self, z: Tensor) -> None:
-        """The measured position ``z [*, 3]`` one camera frame after the last."""
+    def measure(self, z: Tensor | None, seen: bool | Tensor = True) -> None:
+        """The camera frame one frame after the last: the measured position ``z [*, 3]``, fused
+        where ``seen`` (a bool, or ``[*]`` per ball); ``z = None``: the camera missed the ball(s),
+        the estimate is predicted alone (its covariance grows)."""
         if self.mean is None:
             raise RuntimeError("call detect(z) at the ball's first detection before measure(z)")
+        if z is None:
+            z, seen = torch.zeros_like(self.mean[..., :3]), False
         z = _position(z)
+        seen = torch.as_tensor(seen, dtype=torch.bool)
         if self._one is not None:  # each step makes new arrays: the estimates kept are never written to
-            mean, cov = self._one.step(self.mean.numpy(), self.cov.numpy(), z.numpy())
+            if seen.dim():
+                raise ValueError(f"seen must be a bool for one ball, got shape {tuple(seen.shape)}")
+            noise = None if self.noise is None else self.noise.numpy()
+            mean, cov, noise = self._one.step(self.mean.numpy(), self.cov.numpy(), z.numpy(), bool(seen), noise)
             self.mean, self.cov = torch.from_numpy(mean), torch.from_numpy(cov)
+            self.noise = None if noise is None else torch.from_numpy(noise)
         else:
-            self.mean, self.cov = self.ekf.update(*self.ekf.predict(self.mean, self.cov), z)
+            seen = seen.expand(self.mean.shape[:-1])
+            self.mean, self.cov, self.noise = self.ekf.step(self.mean, self.cov, z, seen, self.noise)
         self.estimates = [*self.estimates[1:], self.mean]
         self.frames += 1
 
@@ -143,13 +183,22 @@ class BallTracker:
         parts = [self.mean]
         if self.kind == "state+trace":
             parts.append(torch.diagonal(self.cov, dim1=-2, dim2=-1).sum(-1, keepdim=True))
+        elif self.kind == "state+logtrace":
+            parts.append(log_position_trace(self.cov)[..., None])
         return torch.cat(parts, -1).to(self.context_dtype)
+
+
+def log_position_trace(cov: Tensor) -> Tensor:
+    """``log tr P_pp`` ``[*]`` of covariances ``cov [*, 6, 6]``: the natural log of the summed
+    variances of the position estimate (m^2), the ``"state+logtrace"`` context's last entry."""
+    return torch.log(torch.diagonal(cov[..., :3, :3], dim1=-2, dim2=-1).sum(-1))
 
 
 class _OneBall:
     """:class:`~replan_torch.ball_filter.BallEKF`'s predict and update for one ball, in NumPy:
     the same equations in the same order (the ballistic step, its analytic Jacobian, the
-    bounce, the inflation near a bounce, the Joseph form), on arrays of 3 and 6 numbers."""
+    bounce, the inflation near a bounce, the adaptive noise estimate, the Joseph form; a missed
+    frame is the prediction alone), on arrays of 3 and 6 numbers."""
 
     def __init__(self, ekf) -> None:
         m = ekf.model
@@ -162,6 +211,7 @@ class _OneBall:
         self.meas_cov = ekf.meas_cov.numpy()
         self.bounce_cov = ekf.bounce_cov.numpy()
         self.eye3, self.eye6 = np.eye(3), np.eye(6)
+        self.var_bounds = ekf.noise_var_bounds
 
     def _motion(self, state: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         h, k, hb = self.h, self.drag, self.bounce_height
@@ -185,9 +235,12 @@ class _OneBall:
             jac = step @ jac
         return np.concatenate([p, v]), jac
 
-    def step(self, mean: np.ndarray, cov: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The estimate ``mean [6], cov [6, 6]`` predicted one frame ahead and fused with the
-        measured position ``z [3]`` (new arrays)."""
+    def step(
+        self, mean: np.ndarray, cov: np.ndarray, z: np.ndarray, seen: bool = True, noise: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """The estimate ``mean [6], cov [6, 6]`` predicted one frame ahead and, if ``seen``, fused
+        with the measured position ``z [3]``; an adaptive filter's ``noise [2]`` adapted first
+        (:meth:`BallEKF.adapt <replan_torch.ball_filter.BallEKF.adapt>`). New arrays."""
         new_mean, jac = self._motion(mean)
         new_cov = jac @ cov @ jac.T + self.process_cov
         vz = new_mean[5]
@@ -196,12 +249,24 @@ class _OneBall:
         if bounced or imminent:
             new_cov = new_cov + self.bounce_cov
         cov = 0.5 * (new_cov + new_cov.T)
+        if not seen:
+            return new_mean, cov, None if noise is None else noise.copy()
         innov = z - new_mean[:3]
-        s = cov[:3, :3] + self.meas_cov
+        r = self.meas_cov
+        if noise is not None:
+            hph = (cov[0, 0] + cov[1, 1] + cov[2, 2]) / 3
+            var, weight = noise
+            sample = (innov @ innov) / 3 - hph
+            w = (var / (var + hph)) ** 2
+            weight = weight + w
+            var = min(max(var + w / weight * (sample - var), self.var_bounds[0]), self.var_bounds[1])
+            noise = np.array([var, weight])
+            r = var * self.eye3
+        s = cov[:3, :3] + r
         gain = np.linalg.solve(s, cov[:3, :]).T
         ikh = self.eye6.copy()
         ikh[:, :3] -= gain
-        return new_mean + gain @ innov, ikh @ cov @ ikh.T + gain @ self.meas_cov @ gain.T
+        return new_mean + gain @ innov, ikh @ cov @ ikh.T + gain @ r @ gain.T, noise
 
 
 def tracker_settings(
@@ -214,6 +279,8 @@ def tracker_settings(
     prior_std: float,
     context: str,
     lag: int = 0,
+    noise_prior_frames: float | None = None,
+    noise_std_bounds: tuple[float, float] | None = None,
 ) -> dict:
     """The settings :meth:`BallTracker.from_settings` reads (a saved policy's ``ball_filter``):
     plain numbers, lists and tensors, so that ``torch.load(weights_only=True)`` reads them."""
@@ -227,6 +294,8 @@ def tracker_settings(
         "prior_std": float(prior_std),
         "context": context,
         "lag": int(lag),
+        "noise_prior_frames": None if noise_prior_frames is None else float(noise_prior_frames),
+        "noise_std_bounds": None if noise_std_bounds is None else [float(b) for b in noise_std_bounds],
     }
 
 
