@@ -1,7 +1,8 @@
 """What the MuJoCo ball tasks share (table tennis §5.3, ball catching §5.4).
 
-A ball flies; a camera measures its position every ``camera_dt`` with Gaussian noise and
-an EKF filters it; a WAM follows a DMP through PD servos with velocity feed-forward and
+A ball flies; a camera measures its position every ``camera_dt`` with Gaussian noise, from
+a detection delay on, missing some frames (:meth:`BallTaskEnv._visible`), and an EKF filters
+it (a missed frame is a prediction alone); a WAM follows a DMP through PD servos with velocity feed-forward and
 torque limits. One TorchRL step is one planning segment, integrated for the whole batch
 by ``mujoco.rollout`` threads (:class:`envs.mujoco_batch.BatchedMuJoCo`):
 
@@ -58,15 +59,20 @@ def cut_at(q_des: Tensor, qd_des: Tensor, limits: tuple[Tensor, Tensor]) -> tupl
     return box, torch.where(cut, torch.zeros_like(qd_des), qd_des), cut
 
 
-def camera_window(z: Tensor, first: int, ends: Tensor, size: int, camera_dt: float) -> tuple[Tensor, Tensor, Tensor]:
+def camera_window(
+    z: Tensor, first: int, ends: Tensor, size: int, camera_dt: float, seen: Tensor | None = None
+) -> tuple[Tensor, Tensor, Tensor]:
     """The last ``size`` camera frames up to frame ``ends`` (counted from the launch, ``[n]`` or
     ``[n, E]``), oldest first, from the measurements ``z [n, F, 3]`` of frames ``first, first + 1,
-    ...``. Frames before ``first`` (before the first detection) are padding: zero measurements and
+    ...``. Frames before ``first`` (before the first detection) and frames where ``seen [n, F]``
+    (aligned with ``z``; ``None``: all seen) is ``False`` are padding: zero measurements and
     times, mask ``False``. Returns the measurements ``[..., size, 3]``, their times (s since the
     launch) ``[..., size]`` and the mask ``[..., size]``."""
     idx = ends[..., None] - first - size + 1 + torch.arange(size)  # index into z, oldest first
     valid = idx >= 0
     rows = torch.arange(z.shape[0]).view(-1, *[1] * (idx.dim() - 1))
+    if seen is not None:
+        valid = valid & seen[rows, idx.clamp_min(0)]
     meas = z[rows, idx.clamp_min(0)]
     times = (idx + first).double() * camera_dt
     return torch.where(valid[..., None], meas, 0.0), torch.where(valid, times, 0.0), valid
@@ -93,9 +99,20 @@ class BallTaskEnv(TrialGenerators, EnvBase):
             ``"rate_limited"``, the share of control steps whose command the joint
             velocity and acceleration limits changed.
         filter_meas_std: the measurement noise the filter assumes (m); ``None``: each ball's
-            true camera noise (a filter told what it cannot know).
-        detection_delay: seconds of flight before the camera's first detection; tracking
-            starts there from a generic prior (:meth:`_prior_velocity`).
+            true camera noise (a filter told what it cannot know). With ``filter_noise_prior``
+            it is where the filter's estimate of each ball's noise starts.
+        filter_noise_prior: ``None``: the filter keeps ``filter_meas_std``. A number ``n0 > 0``:
+            an adaptive EKF estimates each ball's noise from its innovations, starting from
+            ``filter_meas_std`` with the weight of ``n0`` frames, clamped to
+            ``filter_noise_bounds`` (m) (:meth:`~replan_torch.ball_filter.BallEKF.adapt`).
+        detection_delay: seconds of flight before the camera's first detection, or a range
+            ``(low, high)`` from which each episode draws its delay, uniformly on camera frames;
+            tracking starts there from a generic prior (:meth:`_prior_velocity`).
+        miss_prob: the probability that the camera misses a frame after the first detection
+            (each frame independently; a missed frame is a filter prediction without update).
+        occlusion_distance: frames at which the ball's centre is within this distance (m) of
+            the tool's (the paddle's, the cup's opening) are missed too (the arm hides the ball);
+            0: never. Before the movement the arm rests at its start, the tool at ``rest_tool``.
         enforce_rate_limits: bound the commanded trajectory by the WAM's joint velocity and
             acceleration limits (:func:`replan_torch.robots.wam.limit_rate`).
         brake_at_limits: the rate limit also brakes for ``joint_limits`` (never heads for one
@@ -110,7 +127,8 @@ class BallTaskEnv(TrialGenerators, EnvBase):
             learned context encoders (:mod:`replan_torch.encoders`).
         trial_seeds: several independent trials in one batch (:mod:`trainers.batched`):
             ``n_envs`` is split into ``len(trial_seeds)`` equal blocks of consecutive envs,
-            each drawing its launches, redraws and camera noise from a generator of its own
+            each drawing its launches, redraws, camera noise, detection delays and missed frames from a
+            generator of its own
             (seeded with its entry; :meth:`set_trial_seeds` re-seeds them), so that each
             block's episodes are those of an env of the block's size seeded alone.
     """
@@ -142,12 +160,16 @@ class BallTaskEnv(TrialGenerators, EnvBase):
         seed: int | None = None,
         nthread: int | None = None,
         filter_meas_std: float | None = None,
-        detection_delay: float = 0.0,
+        detection_delay: float | tuple[float, float] = 0.0,
         enforce_rate_limits: bool = True,
         goal_bounds: tuple[Tensor, Tensor] | None = None,
         brake_at_limits: bool = False,
         measurement_window: int = 0,
         trial_seeds: list[int] | None = None,
+        miss_prob: float = 0.0,
+        occlusion_distance: float = 0.0,
+        filter_noise_prior: float | None = None,
+        filter_noise_bounds: tuple[float, float] = (0.001, 0.1),
     ) -> None:
         check_replan_mode(replan_mode)
         n_envs, n_plans = positive_int("n_envs", n_envs), positive_int("n_plans", n_plans)
@@ -168,7 +190,9 @@ class BallTaskEnv(TrialGenerators, EnvBase):
         if not isinstance(measurement_window, int) or isinstance(measurement_window, bool) or measurement_window < 0:
             raise ValueError(f"measurement_window must be an int >= 0, got {measurement_window!r}")
         self.window = int(measurement_window)
-        self.detection_frames = round(detection_delay / camera_dt)
+        self._camera_settings(
+            detection_delay, camera_dt, miss_prob, occlusion_distance, filter_noise_prior, filter_noise_bounds
+        )
         self._schedule(event_time, pre_event, last_replan_lead, end_after, control_dt, camera_dt, timestep)
         self.ball_sim = BatchedMuJoCo(
             mujoco.MjModel.from_xml_string(xml["ball"]), nthread, sentinel=(2, BALL_SENTINEL_Z / 2)
@@ -193,7 +217,7 @@ class BallTaskEnv(TrialGenerators, EnvBase):
         self.frame = round(camera_dt / control_dt)  # control steps per camera frame
         start = round((event - pre) / camera_dt) * self.frame
         last = round((event - lead) / camera_dt) * self.frame
-        if start < self.frame * (self.detection_frames + 2):
+        if start < self.frame * (self.detection_range[1] + 2):  # the latest detection
             raise ValueError("the movement would start before the camera has seen the ball twice; lower pre_event")
         if self.n_plans > 1 and last <= start:
             raise ValueError("no time to replan between the movement's start and last_replan_lead")
@@ -203,6 +227,28 @@ class BallTaskEnv(TrialGenerators, EnvBase):
             raise ValueError(f"n_plans = {self.n_plans} planning steps do not fit on distinct camera frames")
         self.plan_times = plans + [round(event / control_dt) + round(after / control_dt)]
         self.stroke_start = start
+
+    def _camera_settings(self, delay, camera_dt, miss_prob, occlusion, noise_prior, noise_bounds) -> None:
+        """Check and keep the camera's and the filter's measurement settings."""
+        lo, hi = (delay, delay) if isinstance(delay, (int, float)) else tuple(delay)
+        if not 0 <= lo <= hi:
+            raise ValueError(
+                f"detection_delay must be >= 0, or a range (low, high) with 0 <= low <= high; got {delay!r}"
+            )
+        self.detection_range = (round(lo / camera_dt), round(hi / camera_dt))  # camera frames from the launch
+        if not 0 <= miss_prob < 1:
+            raise ValueError(f"miss_prob must be in [0, 1), got {miss_prob!r}")
+        if not occlusion >= 0:
+            raise ValueError(f"occlusion_distance must be >= 0, got {occlusion!r}")
+        if noise_prior is not None and not noise_prior > 0:
+            raise ValueError(f"filter_noise_prior must be > 0 frames (or None: a fixed noise), got {noise_prior!r}")
+        if not 0 < noise_bounds[0] < noise_bounds[1]:
+            raise ValueError(f"filter_noise_bounds must be (low, high) with 0 < low < high, got {noise_bounds!r}")
+        if noise_prior is not None and self.filter_meas_std is None:
+            raise ValueError("filter_noise_prior estimates the noise from filter_meas_std on: it must not be None")
+        self.miss_prob, self.occlusion_distance = float(miss_prob), float(occlusion)
+        self.filter_noise_prior = None if noise_prior is None else float(noise_prior)
+        self.filter_noise_bounds = (float(noise_bounds[0]), float(noise_bounds[1]))
 
     def _make_specs(self) -> None:
         b = self.batch_size
@@ -227,24 +273,26 @@ class BallTaskEnv(TrialGenerators, EnvBase):
             "measurement_mask": Bounded(low=0, high=1, shape=(*b, w), dtype=torch.bool),
         }
 
-    def _window_init(self, z: Tensor, start: Tensor) -> None:
+    def _window_init(self, z: Tensor, start: Tensor, seen: Tensor) -> None:
         """The window at the movement's start from the measurements ``z [n, F, 3]`` of frames
-        ``detection_frames ..`` and each episode's start frame ``start [n]`` (from the launch)."""
+        ``0 ..`` from the launch, which of them the camera saw (``seen [n, F]``: from the
+        detection on, not missed) and each episode's start frame ``start [n]``."""
         if not self.window:
             return
         w = self.window + self.window_lag  # kept; the newest window_lag frames are not yet seen
-        self.meas_window, self.meas_times, self.meas_mask = camera_window(
-            z, self.detection_frames, start, w, self.camera_dt
-        )
+        self.meas_window, self.meas_times, self.meas_mask = camera_window(z, 0, start, w, self.camera_dt, seen)
 
-    def _window_push(self, z: Tensor, times: Tensor) -> None:
-        """Append frames ``z [n, F, 3]`` taken at ``times [n, F]`` and keep the last ``W``."""
+    def _window_push(self, z: Tensor, times: Tensor, seen: Tensor | None = None) -> None:
+        """Append frames ``z [n, F, 3]`` taken at ``times [n, F]`` and keep the last ``W``; a
+        missed frame (``seen [n, F]`` ``False``) is padding (zeros, mask ``False``)."""
         if not self.window:
             return
         w = self.window + self.window_lag
+        seen = torch.ones(times.shape, dtype=torch.bool) if seen is None else seen
+        z, times = torch.where(seen[..., None], z, 0.0), torch.where(seen, times, 0.0)
         self.meas_window = torch.cat([self.meas_window, z], 1)[:, -w:]
         self.meas_times = torch.cat([self.meas_times, times], 1)[:, -w:]
-        self.meas_mask = torch.cat([self.meas_mask, torch.ones(times.shape, dtype=torch.bool)], 1)[:, -w:]
+        self.meas_mask = torch.cat([self.meas_mask, seen], 1)[:, -w:]
 
     def _window_out(self) -> dict[str, Tensor]:
         if not self.window:
@@ -297,6 +345,8 @@ class BallTaskEnv(TrialGenerators, EnvBase):
             prior_std,
             kind,
             lag,
+            noise_prior_frames=self.filter_noise_prior,
+            noise_std_bounds=self.filter_noise_bounds,
         )
 
     def _begin(self) -> None:
@@ -310,22 +360,98 @@ class BallTaskEnv(TrialGenerators, EnvBase):
         raise NotImplementedError
 
     # --- tracking -----------------------------------------------------------------------------
+    rest_tool: Tensor | None = None  # the tool's position [3] while the arm rests at its start
+
     def _measure(self, positions: np.ndarray) -> Tensor:
         """Noisy camera measurements of true positions ``[B, F, 3]``."""
         p = torch.as_tensor(positions, dtype=torch.float64)
         return p + self.meas_std[:, None, None] * self._randn(np.arange(p.shape[0]), *p.shape[1:])
 
-    def _filter(self, mean: Tensor, cov: Tensor, z: Tensor) -> tuple[list[Tensor], list[Tensor]]:
-        """The filter's means and covariances after each camera frame of ``z [B, F, 3]``."""
-        means, covs = [], []
-        for f in range(z.shape[1]):
-            mean, cov = self.ekf.update(*self.ekf.predict(mean, cov), z[:, f])
+    def _visible(self, ball: np.ndarray | Tensor, tool: np.ndarray | Tensor | None) -> Tensor:
+        """Which camera frames ``[B, F]`` of the true ball positions ``ball [B, F, 3]`` the camera
+        saw: each missed with ``miss_prob`` (one uniform draw per frame, drawn only if
+        ``miss_prob > 0``), and hidden where the ball's centre is within ``occlusion_distance``
+        of the tool's positions ``tool [B, F, 3]`` at those frames (``None``: nothing hides it)."""
+        ball = torch.as_tensor(ball, dtype=torch.float64)
+        b, f = ball.shape[:2]
+        seen = torch.ones(b, f, dtype=torch.bool)
+        if self.miss_prob > 0:
+            u = self._draw(np.arange(b), lambda g, k: torch.rand(k, f, generator=g, dtype=torch.float64))
+            seen &= u >= self.miss_prob
+        if self.occlusion_distance > 0 and tool is not None:
+            gap = (ball - torch.as_tensor(tool, dtype=torch.float64)).norm(dim=-1)
+            seen &= gap > self.occlusion_distance
+        return seen
+
+    def _detection(self, idx: np.ndarray) -> Tensor:
+        """Each episode's frame of the first detection ``[len(idx)]`` (from the launch), drawn
+        uniformly in ``detection_range`` (no draw where the range is one frame)."""
+        lo, hi = self.detection_range
+        if lo == hi:
+            return torch.full((len(idx),), lo, dtype=torch.long)
+        return self._draw(idx, lambda g, k: torch.randint(lo, hi + 1, (k,), generator=g))
+
+    def _camera_flight(self, frames: np.ndarray) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor | None]:
+        """The camera and the filter over the flight before the movement, ``frames [n, F, 3]``
+        the true ball positions at the camera frames from the launch (the arm at rest). Draws,
+        in this order, each episode's detection frame, the measurement noise and the missed
+        frames, and builds the filter (``self.ekf``). Returns the measurements ``z [n, F, 3]``,
+        ``seen [n, F]`` (the frames the filter fused: the detection and the later frames not
+        missed), and the filter's means ``[n, F, 6]``, covariances ``[n, F, 6, 6]`` and noise states
+        ``[n, F, 2]`` (``None`` for a fixed noise) after each frame (before the detection: the
+        first estimate)."""
+        n, nf = frames.shape[:2]
+        self.detect_frame = self._detection(np.arange(n))
+        assumed = (
+            self.meas_std if self.filter_meas_std is None else torch.full_like(self.meas_std, self.filter_meas_std)
+        )
+        self.ekf = BallEKF(
+            self.ball_model,
+            self.camera_dt,
+            assumed,
+            self.filter_accel_std,
+            self.filter_bounce_std,
+            noise_prior_frames=self.filter_noise_prior,
+            noise_std_bounds=self.filter_noise_bounds,
+        )
+        z = self._measure(frames)
+        tool = None if self.rest_tool is None else self.rest_tool.expand(n, nf, 3)
+        frame = torch.arange(nf)
+        detect = self.detect_frame[:, None]
+        # The detection is a frame the camera saw, by definition; misses are of the frames after it.
+        seen = (self._visible(frames, tool) & (frame > detect)) | (frame == detect)
+        rows = torch.arange(n)
+        prior, prior_std = self._prior_velocity()
+        mean, cov = self.ekf.init(z[rows, self.detect_frame], prior, velocity_std=prior_std)
+        noise = self.ekf.init_noise() if self.ekf.adaptive else None
+        first = int(self.detect_frame.min())
+        means, covs, noises = [mean] * (first + 1), [cov] * (first + 1), [noise] * (first + 1)
+        for f in range(first + 1, nf):  # every episode in one batch: from its own detection on
+            m, c, nz = self.ekf.step(mean, cov, z[:, f], seen[:, f], noise)
+            after = frame[f] > self.detect_frame
+            mean, cov = torch.where(after[:, None], m, mean), torch.where(after[:, None, None], c, cov)
+            noise = None if noise is None else torch.where(after[:, None], nz, noise)
             means.append(mean)
             covs.append(cov)
-        return means, covs
+            noises.append(noise)
+        stacked = torch.stack(noises, 1) if self.ekf.adaptive else None
+        return z, seen, torch.stack(means, 1), torch.stack(covs, 1), stacked
 
-    def _track(self, z: Tensor) -> None:
-        means, covs = self._filter(self.mean, self.cov, z)
+    def _filter(
+        self, mean: Tensor, cov: Tensor, z: Tensor, seen: Tensor | None = None, noise: Tensor | None = None
+    ) -> tuple[list[Tensor], list[Tensor], Tensor | None]:
+        """The filter's means and covariances after each camera frame of ``z [B, F, 3]``, fused
+        where ``seen [B, F]`` (``None``: every frame), and the noise state after the last (an
+        adaptive filter's, from ``noise [B, 2]``; else ``None``)."""
+        means, covs = [], []
+        for f in range(z.shape[1]):
+            mean, cov, noise = self.ekf.step(mean, cov, z[:, f], None if seen is None else seen[:, f], noise)
+            means.append(mean)
+            covs.append(cov)
+        return means, covs, noise
+
+    def _track(self, z: Tensor, seen: Tensor | None = None) -> None:
+        means, covs, self.noise = self._filter(self.mean, self.cov, z, seen, self.noise)
         if means:
             self.mean, self.cov = means[-1], covs[-1]
         self.estimates += means
@@ -400,33 +526,28 @@ class BallTaskEnv(TrialGenerators, EnvBase):
         qp, qv = self.ball_sim.qpos, self.ball_sim.qvel
         every = self.frame * self.substeps  # physics steps per camera frame
         frames = np.concatenate([self.launch_pos[:, None], seg.states[:, every - 1 :: every, 1:4]], 1)
-        assumed = (
-            self.meas_std if self.filter_meas_std is None else torch.full_like(self.meas_std, self.filter_meas_std)
-        )
-        self.ekf = BallEKF(self.ball_model, self.camera_dt, assumed, self.filter_accel_std, self.filter_bounce_std)
-        z = self._measure(frames)[:, self.detection_frames :]  # unseen until the first detection
-        prior, prior_std = self._prior_velocity()
-        mean, cov = self.ekf.init(z[:, 0], prior, velocity_std=prior_std)
-        means, covs = self._filter(mean, cov, z[:, 1:])
-        means, covs = torch.stack([mean, *means], 1), torch.stack([cov, *covs], 1)  # per frame since the detection
+        z, seen, means, covs, noises = self._camera_flight(frames)  # per frame from the launch
+        detect = self.detect_frame
         # The movement's start, per episode, in camera frames from the launch.
         nominal = self.stroke_start // self.frame
         start = torch.full((n,), nominal, dtype=torch.long)
         if self.trigger is not None:
             axis, plane, sign = self.trigger
             first = nominal - self.trigger_window
-            crossed = sign * (means[..., axis] - plane) >= 0  # [n, frames]
+            frame = torch.arange(means.shape[1])
+            # [n, frames]; no estimate before the detection (there the first one is repeated)
+            crossed = (sign * (means[..., axis] - plane) >= 0) & (frame >= detect[:, None])
             if self.trigger_lag:  # at frame f the trigger sees the estimate of frame f - lag
                 lag = min(self.trigger_lag, crossed.shape[1])
                 crossed = torch.cat([torch.zeros_like(crossed[:, :lag]), crossed[:, : crossed.shape[1] - lag]], 1)
-            frame = torch.arange(crossed.shape[1]) + self.detection_frames
-            crossed &= frame >= max(first, self.detection_frames + 2)
+            crossed &= (frame >= first) & (frame >= detect[:, None] + 2)
             start = torch.where(crossed.any(1), frame[crossed.float().argmax(1)], frame[-1])
         self.start_frame = start
-        self._window_init(z, start)
+        self._window_init(z, start, seen)
         rows = torch.arange(n)
-        k = start - self.detection_frames
+        k = start  # means are per frame from the launch
         self.mean, self.cov = means[rows, k], covs[rows, k]
+        self.noise = None if noises is None else noises[rows, k]
         lags = [torch.clamp(k - j, min=0) for j in range(self.max_lag, -1, -1)]
         self.estimates = [means[rows, i] for i in lags]
         # Hand the ball over to the full scene, with the arm at the movement's start, at rest.
@@ -518,11 +639,14 @@ class BallTaskEnv(TrialGenerators, EnvBase):
         else:
             every = self.frame * self.substeps
             z = self._measure(ball[:, every - 1 :: every])
-            self._track(z)
+            # Measurement path (BallTaskEnv._visible): the frames the camera saw, from the ball's and
+            # the tool's positions at the camera frames (the first sensor: the paddle, the cup's opening).
+            seen = self._visible(ball[:, every - 1 :: every], seg.sensors[:, every - 1 :: every, 0:3])
+            self._track(z, seen)
             if self.window:  # frames of this segment, in seconds since the launch
                 offset = self.plan_times[k] - self.stroke_start + self.frame * (1 + torch.arange(z.shape[1]))
                 times = (self.start_frame[:, None] * self.frame + offset) * self.control_dt
-                self._window_push(z, times.double())
+                self._window_push(z, times.double(), seen)
         flag = torch.full((n, 1), done, dtype=torch.bool)
         return TensorDict(
             context=self._context(),

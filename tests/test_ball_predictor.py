@@ -30,20 +30,21 @@ def test_the_window_holds_the_last_camera_frames_and_changes_nothing_else():
     frame = env.frame * env.control_dt  # one camera frame, s
     for k in range(3):
         plan_time = env.plan_times[k] * env.control_dt
-        # The newest entry is the frame of the planning step; valid entries are consecutive
-        # frames, the padding (before the first detection) comes first and is zero.
-        assert torch.allclose(t[:, k, -1].double(), torch.full((6,), plan_time, dtype=torch.float64), atol=1e-6)
+        # The window's entries are its frames in order, the newest the planning step's (unless
+        # the camera missed it); the padding (before the first detection, and the missed frames)
+        # is zero.
         valid = mask[:, k]
-        assert bool((valid[:, 1:] >= valid[:, :-1]).all())  # False ... False True ... True
-        dt = t[:, k, 1:] - t[:, k, :-1]
-        both = valid[:, 1:] & valid[:, :-1]
-        assert torch.allclose(dt[both].double(), torch.full_like(dt[both].double(), frame), atol=1e-5)
+        slot = torch.arange(32) - 31  # frames before the planning step
+        expected = plan_time + slot.double() * frame
+        assert torch.allclose(t[:, k].double()[valid], expected.expand(6, -1)[valid], atol=1e-5)
         assert bool((meas[:, k][~valid] == 0).all()) and bool((t[:, k][~valid] == 0).all())
-    first_seen = 1 + round(env.plan_times[0] / env.frame) - env.detection_frames
-    assert int(mask[0, 0].sum()) == first_seen  # every frame since the detection
-    for k in (1, 2):  # every frame since, up to the window's length
-        seen = first_seen + (env.plan_times[k] - env.plan_times[0]) // env.frame
-        assert mask[:, k].sum(-1).tolist() == [min(32, seen)] * 6
+        detected = env.detect_frame.double()[:, None] * frame
+        assert bool(((expected[None] >= detected - 1e-9) | ~valid).all())  # nothing before the detection
+        since = (plan_time - detected.squeeze(1)) / frame + 1  # frames since the detection
+        count = valid.sum(-1).double()
+        # The camera misses 5 % of the frames; at most all of the window's frames since the detection.
+        assert bool((count <= since.clamp_max(32) + 1e-9).all() and (count >= 0.7 * since.clamp_max(32)).all())
+    assert bool(mask[torch.arange(6), 0, 31 - (env.start_frame - env.detect_frame)].all())  # the detection
     # The measurements are the filtered ball's neighbourhood (2 cm-ish camera noise).
     assert float((meas[:, :, -1] - td["context"][..., :3]).norm(dim=-1).max()) < 0.15
 

@@ -9,64 +9,109 @@ from replan_torch import BallTracker, ReplanningPolicy, load_policy, save_policy
 from replan_torch.ball_filter import BallModel
 
 
-def _recorded(task: str, n_plans: int, **options):
-    """Two episodes of a ball task with a random policy: the env, its contexts per planning
-    step, every batch of camera frames it measured (the reset's first) and the saved policy."""
+def _recorded(task: str, n_plans: int, config=None, n_envs: int = 2, **options):
+    """Episodes of a ball task with a random policy: the env, its contexts per planning step,
+    every batch of camera frames it measured and which of them the camera saw (the reset's
+    first; the reset's as :meth:`BallTaskEnv._visible` drew them, before the detection) and the
+    saved policy. ``config``: a table tennis configuration (the env then built here)."""
     pytest.importorskip("mujoco")
     from trainers.build import make_env
     from trainers.configs import TrialConfig
     from trainers.policy_file import saved_policy_of
 
     cfg = TrialConfig(task=task, variant=task, n_plans=n_plans, n_eval=2, **options)
-    env = make_env(cfg, 2, 5)
+    if config is None:
+        env = make_env(cfg, n_envs, 5)
+    else:
+        from envs.table_tennis import TableTennisEnv
+
+        env = TableTennisEnv(n_envs, n_plans, config=config, seed=5, nthread=1)
     frames, measure = [], env._measure
     env._measure = lambda p: frames.append(measure(p)) or frames[-1]
+    visible, visible_of = [], env._visible
+    env._visible = lambda b, t: visible.append(visible_of(b, t)) or visible[-1]
     policy = ReplanningPolicy(env.context_dim, env.param_dim, n_plans, False, env.config.initial_params(), 0.05)
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         td = env.rollout(n_plans, policy, break_when_any_done=False)
     saved = saved_policy_of(cfg, policy, env=env)
-    return env, td["context"], frames, saved
+    return env, td["context"], frames, visible, saved
 
 
-def _track(tracker, env, frames, episodes):
-    """The tracker's contexts at each planning step from the env's frames of ``episodes``."""
-    first = frames[0][episodes, env.detection_frames :]
-    k = env.start_frame[episodes] - env.detection_frames  # frames filtered before the movement
-    tracker.detect(first[..., 0, :])
-    for f in range(1, int(k.max()) + 1):
-        tracker.measure(first[..., f, :])
+def _track(tracker, env, frames, visible, episodes):
+    """The tracker's contexts at each planning step from the env's frames of ``episodes`` (one
+    episode, or several with one detection frame), a missed frame measured as ``None`` (one
+    ball) or with ``seen`` (a batch)."""
+    one = episodes.dim() == 0
+    detect = int(env.detect_frame[episodes].max())
+    assert bool((env.detect_frame[episodes] == detect).all())
+    start = int(env.start_frame[episodes].max())
+    assert bool((env.start_frame[episodes] == start).all())
+
+    def measure(z, seen):
+        if one:
+            tracker.measure(z if bool(seen) else None)
+        else:
+            tracker.measure(z, seen=seen)
+
+    tracker.detect(frames[0][episodes, detect])
+    for f in range(detect + 1, start + 1):
+        measure(frames[0][episodes, f], visible[0][episodes, f])
     contexts = [tracker.context()]
-    for z in frames[1:]:
+    for z, seen in zip(frames[1:], visible[1:], strict=True):
         for f in range(z.shape[1]):
-            tracker.measure(z[episodes, f])
+            measure(z[episodes, f], seen[episodes, f])
         contexts.append(tracker.context())
     return torch.stack(contexts, -2)
 
 
 def test_table_tennis_contexts_from_its_frames_bit_for_bit(tmp_path):
-    env, contexts, frames, saved = _recorded("table_tennis", 3)
-    assert saved.ball_filter["context"] == "state+trace"
+    """A batch with one detection delay, missed frames and the adaptive noise estimate: the
+    batched tracker gives the env's contexts bit for bit."""
+    from envs.table_tennis import TableTennisConfig
+
+    config = TableTennisConfig(detection_delay=0.05, miss_prob=0.2)
+    env, contexts, frames, visible, saved = _recorded("table_tennis", 3, config=config, n_envs=3)
+    assert saved.ball_filter["context"] == "state+logtrace" and saved.ball_filter["noise_prior_frames"] == 5.0
     saved = load_policy(save_policy(tmp_path / "policy.pt", saved))  # the settings survive the file
-    assert bool((env.start_frame == env.start_frame[0]).all())  # one start: the env's batch replayed
-    std = torch.full((2,), env.filter_meas_std, dtype=torch.float64)  # the env's per-ball tensor: its arithmetic
+    assert not bool(torch.cat(visible, 1).all())  # some frames were missed
+    std = torch.full((3,), env.filter_meas_std, dtype=torch.float64)  # the env's per-ball tensor: its arithmetic
     tracker = BallTracker.from_settings(saved.ball_filter, meas_std=std)
-    got = _track(tracker, env, frames, torch.arange(2))
-    env.close()
+    got = _track(tracker, env, frames, visible, torch.arange(3))
     assert torch.equal(got, contexts)
+    assert torch.equal(tracker.noise, env.noise)  # the noise estimates too
+    env.close()
+
+
+def test_table_tennis_contexts_one_ball_at_a_time_with_its_own_delay_and_misses():
+    """The default camera (a detection delay per ball, missed frames, the adaptive noise
+    estimate): each episode alone through the NumPy filter gives the env's contexts to float32
+    rounding of float64 results, and the tracker's noise estimate is the env's."""
+    env, contexts, frames, visible, saved = _recorded("table_tennis", 3, n_envs=6)
+    assert len(set(env.detect_frame.tolist())) > 1  # the delays differ
+    assert not bool(torch.cat(visible, 1).all())
+    for i in range(6):
+        tracker = BallTracker.from_settings(saved.ball_filter)
+        got = _track(tracker, env, frames, visible, torch.tensor(i))
+        assert tracker._one is not None  # the NumPy path
+        torch.testing.assert_close(got, contexts[i], rtol=1e-6, atol=1e-6)
+        torch.testing.assert_close(tracker.noise, env.noise[i], rtol=1e-9, atol=0)
+    env.close()
 
 
 @pytest.mark.parametrize("domain", ["pretrain", "deploy-lag"])
 def test_ball_catching_contexts_from_its_frames_one_ball_at_a_time(domain):
     """Each episode alone (its own start, by the trigger): the env's contexts to float64
     rounding, with the camera's lag where the domain has one."""
-    env, contexts, frames, saved = _recorded("ball_catching", 4, domain=domain)
+    env, contexts, frames, visible, saved = _recorded("ball_catching", 4, domain=domain)
     assert saved.ball_filter["context"] == "position"
     assert saved.ball_filter["lag"] == (1 if domain == "deploy-lag" else 0)
+    assert saved.ball_filter["noise_prior_frames"] is None  # ball catching: a fixed noise ...
+    assert bool(torch.cat(visible, 1).all())  # ... and no missed frame
     true_std = env.meas_std.clone()
     for i in range(2):
         std = true_std[i] if saved.ball_filter["meas_std"] is None else None  # the env knew the true noise
         tracker = BallTracker.from_settings(saved.ball_filter, meas_std=std)
-        got = _track(tracker, env, frames, torch.tensor(i))
+        got = _track(tracker, env, frames, visible, torch.tensor(i))
         torch.testing.assert_close(got, contexts[i], rtol=0, atol=1e-6)
     env.close()
 
@@ -130,13 +175,24 @@ def test_one_ball_is_filtered_in_numpy_as_the_batched_filter_does():
     noise = 0.005 * torch.randn(80, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
     frames = torch.stack(frames) + noise
     args = (model, 0.01, 0.02, 0.5, 1.0, torch.zeros(3), 2.0)
-    one, batch = BallTracker(*args, context="state+trace"), BallTracker(*args, context="state+trace")
-    one.detect(frames[0])
-    batch.detect(frames[:1])
-    assert one._one is not None and batch._one is None
-    for f in range(1, 80):
-        one.measure(frames[f])
-        batch.measure(frames[f : f + 1])
-        torch.testing.assert_close(one.mean, batch.mean[0], rtol=0, atol=1e-12)
-        torch.testing.assert_close(one.cov, batch.cov[0], rtol=1e-12, atol=1e-15)
-    assert one.context().shape == (7,)
+    missed = {5, 6, 7, 30, 41, 42}  # a run of misses early, one at the bounce's side, ...
+    for adaptive in (None, 5.0):
+        kw = {"noise_prior_frames": adaptive}
+        one, batch = (
+            BallTracker(*args, context="state+logtrace", **kw),
+            BallTracker(*args, context="state+logtrace", **kw),
+        )
+        one.detect(frames[0])
+        batch.detect(frames[:1])
+        assert one._one is not None and batch._one is None
+        for f in range(1, 80):
+            seen = f not in missed
+            one.measure(frames[f] if seen else None)
+            batch.measure(frames[f : f + 1], seen=torch.tensor([seen]))
+            torch.testing.assert_close(one.mean, batch.mean[0], rtol=0, atol=1e-12)
+            torch.testing.assert_close(one.cov, batch.cov[0], rtol=1e-12, atol=1e-15)
+            if adaptive:
+                torch.testing.assert_close(one.noise, batch.noise[0], rtol=1e-12, atol=0)
+        assert one.context().shape == (7,)
+        torch.testing.assert_close(one.context(), batch.context()[0])
+    assert 0.003 < float(one.noise[0].sqrt()) < 0.008  # the adaptive run moved from 2 cm toward the true 5 mm

@@ -154,10 +154,11 @@ def test_env_specs_and_the_demonstrated_stroke_returns_the_nominal_ball():
     assert float(last["landing_error"].max()) < 0.10
     assert float(td["next", "reward"].sum(1).min()) > -0.06
     assert not bool(last["unstable"].any()) and float(last["rate_limited"].max()) == 0.0  # a feasible swing
-    # The filter's uncertainty (the last context entry) shrinks while the camera sees the ball
-    # fly (first to second plan) and jumps with the bounce (between the second and the third).
+    # The filter's uncertainty (the last context entry, log tr P_pp) shrinks while the camera sees
+    # the ball fly (first to second plan). (The bounce inflates the velocity block mostly: whether
+    # the position's variance is larger at the third plan than at the second differs by ball.)
     trace = td["context"][..., -1]
-    assert bool((trace[:, 1] < trace[:, 0]).all() and (trace[:, 2] > trace[:, 1]).all())
+    assert bool((trace[:, 1] < trace[:, 0]).all())
     # The stroke's motor torques, gravity compensation included, stay inside the limits.
     assert bool(((last["peak_torque"] > 0.05) & (last["peak_torque"] <= 1.0 + 1e-6)).all())
     assert bool(((last["torque_saturated"] >= 0) & (last["torque_saturated"] <= 1)).all())
@@ -176,18 +177,22 @@ def test_gravity_compensation_is_part_of_the_motor_torque():
     assert np.allclose(data.qfrc_passive[:7], -0.0, atol=1e-9)  # no compensation outside the motors
 
 
-def test_the_filter_assumes_one_noise_level_and_starts_after_the_detection_delay():
+def test_the_filter_starts_from_one_noise_level_after_each_balls_detection_delay():
     env = TableTennisEnv(n_envs=8, n_plans=1, seed=4, nthread=1)
     env.record = True
-    env.max_lag = 100  # keep every estimate since the first detection
+    env.max_lag = 100  # keep every estimate since the launch (before the detection: the first)
     env.reset()
     assert env.meas_std.std() > 0.003  # the cameras' true noise differs from ball to ball ...
     assert bool((env.ekf.meas_std == env.config.filter_meas_std).all())  # ... the filter is not told
+    lo, hi = (round(d / env.camera_dt) for d in env.config.detection_delay)
+    assert bool(((env.detect_frame >= lo) & (env.detect_frame <= hi)).all()) and env.detect_frame.unique().numel() > 1
     flight, t = env.trajectory[0]["ball"], env.trajectory[0]["t"]
-    first = env.estimates[0][:, :3].numpy()
-    seen = flight[:, int(np.argmin(np.abs(t[0] - env.config.detection_delay)))]
+    rows = np.arange(8)
+    first = torch.stack(env.estimates, 1)[rows, -1 - env.start_frame + env.detect_frame, :3].numpy()
+    step = np.abs(t[0][None] - env.detect_frame.numpy()[:, None] * env.camera_dt).argmin(1)
+    seen = flight[rows, step]  # the true ball at each episode's detection
     assert np.abs(first - seen).max() < 0.15 and np.linalg.norm(first - env.launch_pos, axis=1).min() > 0.2
-    assert bool((env.estimates[0][:, 3:] == 0).all())  # the generic prior: no velocity known
+    assert bool((torch.stack(env.estimates, 1)[:, 0, 3:] == 0).all())  # the generic prior: no velocity known
     env.close()
 
 

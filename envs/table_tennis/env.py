@@ -8,7 +8,9 @@ on the opponent's half. The policy's action is the DMP's goal (7 joint angles).
 
 Timeline of an episode (times from the launch):
     ``0 .. t_1``: the ball flies, a camera measures its position every ``camera_dt`` with
-    Gaussian noise (its level drawn per episode), an EKF filters it; the arm waits.
+    Gaussian noise (its level drawn per episode), from a detection delay drawn per episode on,
+    missing frames at random and where the ball is near the paddle; an adaptive EKF filters it
+    (estimating each ball's noise level from its innovations); the arm waits.
     ``t_1 = t_hit - pre_hit``: the stroke starts, *before* the bounce, because the arm
     needs that long to reach the ball (its joint acceleration limits, enforced on the
     commanded trajectory); first planning step.
@@ -21,7 +23,10 @@ One TorchRL step is one planning segment (the machinery shared with ball catchin
 :class:`envs.ball_task.BallTaskEnv`).
 
 Context: the filtered ball state ``(p, v)`` at the planning step and, with
-``trace_context`` (the thesis's non-stationary policy), the trace of the filter's covariance.
+``trace_context`` (the thesis's non-stationary policy), the filter's uncertainty: by default
+``log tr P_pp``, the log of the trace of the covariance's position block (``"state+logtrace"``,
+:func:`~replan_torch.ball_tracker.log_position_trace`), or the trace of the whole covariance
+(``TableTennisConfig.uncertainty_feature = "trace"``, the earlier ``"state+trace"``).
 
 Reward (at the last step), ordered so that hitting, returning over the net and landing
 near the target are rewarded in that order:
@@ -49,6 +54,7 @@ import torch
 from torch import Tensor
 
 from replan_torch.ball_filter import BallModel, fit_ball_model
+from replan_torch.ball_tracker import log_position_trace
 from replan_torch.dmp import DMP
 from replan_torch.robots.wam import N_JOINTS
 
@@ -56,7 +62,7 @@ from ..ball_task import BallTaskEnv
 from ..motion import peak, saturated
 from ..mujoco_batch import BatchedMuJoCo, Segment
 from .scene import SceneConfig, table_tennis_mjcf
-from .stroke import Stroke, limit_usage, plan_stroke
+from .stroke import Stroke, limit_usage, paddle_kinematics, plan_stroke
 
 EPISODE_INFO = ("hit", "returned", "landing_error", "peak_torque", "torque_saturated", "unstable", "redrawn")
 
@@ -85,11 +91,21 @@ class TableTennisConfig:
     meas_std_range: tuple[float, float] = (0.005, 0.03)  # per episode: lighting, distance
     filter_accel_std: float = 0.5  # white process noise for the spin the model lacks (measured best)
     filter_bounce_std: float = 0.5
-    # The filter is not told each ball's camera noise: it assumes one level for all (inside
-    # meas_std_range) and starts after a detection delay from a generic prior that knows
-    # neither the launch point nor the cannon's aim.
+    # The filter is not told each ball's camera noise: it starts from one level for all (inside
+    # meas_std_range) and, with filter_noise_prior (frames of weight), estimates each ball's from
+    # its innovations, clamped to filter_noise_bounds (None: keeps filter_meas_std). It starts at
+    # the first detection from a generic prior that knows neither the launch point nor the aim.
     filter_meas_std: float = 0.02
-    detection_delay: float = 0.05
+    filter_noise_prior: float | None = 5.0
+    filter_noise_bounds: tuple[float, float] = (0.001, 0.1)
+    # A camera system's measurement process varies from ball to ball: the first detection comes
+    # after a delay drawn per episode (a number: fixed), uniformly on camera frames; after it the
+    # camera misses each frame with miss_prob, and every frame in which the ball's centre is
+    # within occlusion_distance of the paddle's (the racket and arm hide it).
+    detection_delay: float | tuple[float, float] = (0.03, 0.08)
+    miss_prob: float = 0.05
+    occlusion_distance: float = 0.2
+    uncertainty_feature: str = "logtrace"  # the trace context's last entry: "logtrace" or "trace"
     prior_velocity_std: float = 10.0  # m/s about zero, on every axis
     last_replan_lead: float = 0.1
     end_after_hit: float = 0.1
@@ -99,6 +115,29 @@ class TableTennisConfig:
     n_basis: int = 10
     ik_reference: tuple[float, ...] = (0.0, 0.8, 0.0, 1.5, 0.0, 0.0, 0.0)
     unstable_reward: float = -3.0
+
+    def __post_init__(self) -> None:
+        lo, hi = self.meas_std_range
+        if not 0 < lo <= hi:
+            raise ValueError(f"meas_std_range must be (low, high) with 0 < low <= high, got {self.meas_std_range!r}")
+        if not self.filter_meas_std > 0:
+            raise ValueError(f"filter_meas_std must be > 0, got {self.filter_meas_std!r}")
+        delay = self.detection_delay
+        lo, hi = (delay, delay) if isinstance(delay, (int, float)) else tuple(delay)
+        if not 0 <= lo <= hi:
+            raise ValueError(f"detection_delay must be >= 0 or (low, high) with 0 <= low <= high, got {delay!r}")
+        if not 0 <= self.miss_prob < 1:
+            raise ValueError(f"miss_prob must be in [0, 1), got {self.miss_prob!r}")
+        if not self.occlusion_distance >= 0:
+            raise ValueError(f"occlusion_distance must be >= 0, got {self.occlusion_distance!r}")
+        if self.filter_noise_prior is not None and not self.filter_noise_prior > 0:
+            raise ValueError(f"filter_noise_prior must be > 0 (frames) or None, got {self.filter_noise_prior!r}")
+        if not 0 < self.filter_noise_bounds[0] < self.filter_noise_bounds[1]:
+            raise ValueError(
+                f"filter_noise_bounds must be (low, high) with 0 < low < high, got {self.filter_noise_bounds!r}"
+            )
+        if self.uncertainty_feature not in ("logtrace", "trace"):
+            raise ValueError(f"uncertainty_feature must be 'logtrace' or 'trace', got {self.uncertainty_feature!r}")
 
     def initial_params(self) -> Tensor:
         """The DMP goal of the demonstration: the policy's initial mean (§4.2)."""
@@ -193,8 +232,9 @@ class TableTennisEnv(BallTaskEnv):
     Args:
         n_envs: episodes simulated at once (the env's batch size).
         n_plans: planning steps ``rho`` (1 = plan once at the stroke's start).
-        trace_context: append the trace of the filter's covariance to the context
-            (default: with replanning, as the thesis's non-stationary policy).
+        trace_context: append the filter's uncertainty to the context, as
+            ``config.uncertainty_feature`` says (default: with replanning, as the thesis's
+            non-stationary policy).
         late_start: plan once, as late as the stroke can still be played within the joint
             limits in the time left (:func:`late_plan_lead`), time-scaled into it (the *late
             single plan* baseline: the best information an executable stroke can wait for);
@@ -264,7 +304,14 @@ class TableTennisEnv(BallTaskEnv):
             detection_delay=cfg.detection_delay,
             measurement_window=measurement_window,
             trial_seeds=trial_seeds,
+            miss_prob=cfg.miss_prob,
+            occlusion_distance=cfg.occlusion_distance,
+            filter_noise_prior=cfg.filter_noise_prior,
+            filter_noise_bounds=cfg.filter_noise_bounds,
         )
+        # The paddle while the arm rests at the stroke's start (the flight before the movement
+        # is simulated without the arm): where it may hide the ball then.
+        self.rest_tool = paddle_kinematics(cfg.scene, self.wam)(task.stroke.q[0][None])[0][0]
         self.flight_sim = BatchedMuJoCo(mujoco.MjModel.from_xml_string(task.xml["flight"]), nthread)
         self.torque_limit = torch.tensor(self.wam.torque_limit, dtype=torch.float64)
         # Launches are checked until well after the nominal ball has passed the net.
@@ -293,12 +340,16 @@ class TableTennisEnv(BallTaskEnv):
 
     def _context(self) -> Tensor:
         parts = [self.mean]
-        if self.trace_context:
+        if self.trace_context and self.config.uncertainty_feature == "logtrace":
+            parts.append(log_position_trace(self.cov)[:, None])
+        elif self.trace_context:
             parts.append(torch.diagonal(self.cov, dim1=-2, dim2=-1).sum(-1, keepdim=True))
         return torch.cat(parts, -1).float()
 
     def _context_form(self) -> tuple[str, int]:
-        return ("state+trace" if self.trace_context else "state"), 0
+        if not self.trace_context:
+            return "state", 0
+        return ("state+logtrace" if self.config.uncertainty_feature == "logtrace" else "state+trace"), 0
 
     def _begin(self) -> None:
         self.min_distance = torch.full((self.n_envs,), float("inf"), dtype=torch.float64)

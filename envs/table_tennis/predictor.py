@@ -33,7 +33,7 @@ import torch
 from tensordict import TensorDict
 from torch import Tensor, nn
 
-from replan_torch.ball_filter import BallEKF, ballistic_step
+from replan_torch.ball_filter import ballistic_step
 
 from ..ball_task import camera_window
 from .env import TableTennisConfig, TableTennisEnv
@@ -90,25 +90,21 @@ def flight_windows(
         env.close()
     every = env.frame * env.substeps  # physics steps per camera frame
     frames = np.concatenate([env.launch_pos[:, None], seg.states[:, every - 1 :: every, 1:4]], 1)
-    z = env._measure(frames)  # [n, F, 3], frame f at f * camera_dt
     times = torch.as_tensor(seg.states[:, :, 0])
     truth = torch.as_tensor(np.concatenate([seg.states[:, :, 1:4], seg.states[:, :, 8:11]], -1))
     target, ok = crossing(times, truth, cfg.hit_x)
     first, last = env.plan_times[0] // env.frame, env.plan_times[env.n_plans - 1] // env.frame
     ends = torch.arange(first, last + 1) if every_frame else torch.tensor(env.plan_times[:-1]) // env.frame
+    # The env's camera (its detection delays and missed frames) and filter over the frames up to the
+    # last window's; the flights have no arm, so nothing hides the ball. [n, F, ...], frame f at f * camera_dt.
+    env.rest_tool = None
+    z, seen, means, _, _ = env._camera_flight(frames[:, : int(ends.max()) + 1])
     meas, t, mask = camera_window(  # [n, E, W, ...]: the env's own windows (BallTaskEnv._window_init)
-        z[:, env.detection_frames :], env.detection_frames, ends.expand(n_flights, -1), window, cfg.camera_dt
+        z, 0, ends.expand(n_flights, -1), window, cfg.camera_dt, seen
     )
     keep = ok & ~torch.as_tensor(seg.unstable)
     n_ends = ends.numel()
-    # The env's filter over the same measurements (its assumed noise, prior and delay).
-    assumed = torch.full((n_flights,), cfg.filter_meas_std, dtype=torch.float64)
-    env.ekf = BallEKF(env.ball_model, cfg.camera_dt, assumed, cfg.filter_accel_std, cfg.filter_bounce_std)
-    seen = z[:, env.detection_frames : int(ends.max()) + 1]
-    prior, prior_std = env._prior_velocity()
-    mean, cov = env.ekf.init(seen[:, 0], prior, velocity_std=prior_std)
-    means, _ = env._filter(mean, cov, seen[:, 1:])
-    filtered = torch.stack([mean, *means], 1)[:, ends - env.detection_frames]  # [n, E, 6]
+    filtered = means[:, ends]  # [n, E, 6]: the env's filter (its assumed noise, prior, delays)
     out = TensorDict(
         measurements=meas.float(),
         measurement_times=t.float(),
