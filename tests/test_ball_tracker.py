@@ -71,7 +71,7 @@ def test_table_tennis_contexts_from_its_frames_bit_for_bit(tmp_path):
 
     config = TableTennisConfig(detection_delay=0.05, miss_prob=0.2)
     env, contexts, frames, visible, saved = _recorded("table_tennis", 3, config=config, n_envs=3)
-    assert saved.ball_filter["context"] == "state+logtrace" and saved.ball_filter["noise_prior_frames"] == 5.0
+    assert saved.ball_filter["context"] == "state+logtrace" and saved.ball_filter["noise_prior_frames"] == 1.0
     saved = load_policy(save_policy(tmp_path / "policy.pt", saved))  # the settings survive the file
     assert not bool(torch.cat(visible, 1).all())  # some frames were missed
     std = torch.full((3,), env.filter_meas_std, dtype=torch.float64)  # the env's per-ball tensor: its arithmetic

@@ -96,7 +96,9 @@ class TableTennisConfig:
     # its innovations, clamped to filter_noise_bounds (None: keeps filter_meas_std). It starts at
     # the first detection from a generic prior that knows neither the launch point nor the aim.
     filter_meas_std: float = 0.02
-    filter_noise_prior: float | None = 5.0
+    filter_noise_prior: float | None = (
+        1.0  # the assumed level weighs as one frame (measured best of 0.5-5 on synthetic flights)
+    )
     filter_noise_bounds: tuple[float, float] = (0.001, 0.1)
     # A camera system's measurement process varies from ball to ball: the first detection comes
     # after a delay drawn per episode (a number: fixed), uniformly on camera frames; after it the
