@@ -123,7 +123,7 @@ class BallTaskEnv(TrialGenerators, EnvBase):
             beside the filtered ``context``: ``"measurements"`` ``[W, 3]`` (the last ``W``
             frames up to the planning step, oldest first), ``"measurement_times"`` ``[W]``
             (seconds since the launch) and ``"measurement_mask"`` ``[W]`` (``False`` on the
-            padding before the first detection, where measurements and times are 0). For
+            padding before the first detection and on missed frames, where measurements and times are 0). For
             learned context encoders (:mod:`replan_torch.encoders`).
         trial_seeds: several independent trials in one batch (:mod:`trainers.batched`):
             ``n_envs`` is split into ``len(trial_seeds)`` equal blocks of consecutive envs,

@@ -182,10 +182,8 @@ def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str
         "",
         "The task (`envs/table_tennis/`): a cannon shoots balls with noisy position, velocity and spin over a net "
         "that collides (the nominal ball clears it by 13 cm; a launch whose ball hits the net on the way in is "
-        f"drawn again: {redrawn:.3f} redraws per evaluation episode). The camera's noise is drawn per ball; the "
-        f"EKF does not know it: it assumes {tt.filter_meas_std * 100:.0f} cm for every ball, and starts "
-        f"{tt.detection_delay * 1000:.0f} ms after the launch from a prior that knows neither the launch point nor "
-        f"the aim (velocity 0 ± {tt.prior_velocity_std:.0f} m/s). The commanded joint trajectory is held to joint "
+        f"drawn again: {redrawn:.3f} redraws per evaluation episode). {_camera_sentence(tt)} The commanded joint "
+        "trajectory is held to joint "
         f"velocity limits {wam.velocity_limit} rad/s and acceleration limits {wam.accel_limit} rad/s^2 (Barrett "
         "publishes no per-joint figures; these are the planning limits of a public WAM MoveIt configuration, "
         "CORE Robotics Lab's wheelchair tennis robot, which plans at half of them by default: see "
@@ -250,3 +248,31 @@ def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str
     ]
     lines += pictures(run, summary, docs)
     return "\n".join(lines)
+
+
+def _camera_sentence(tt) -> str:
+    """The page's account of the camera and the filter, from the task's configuration."""
+    delay = tt.detection_delay
+    lo, hi = (delay, delay) if isinstance(delay, (int, float)) else delay
+    when = f"{lo * 1000:.0f} ms" if lo == hi else f"{lo * 1000:.0f}-{hi * 1000:.0f} ms (drawn per ball)"
+    misses = (
+        f"; it misses {tt.miss_prob:.0%} of the frames at random"
+        + (
+            f" and those with the ball within {tt.occlusion_distance:.2f} m of the paddle"
+            if tt.occlusion_distance
+            else ""
+        )
+        if tt.miss_prob or tt.occlusion_distance
+        else ""
+    )
+    told = (
+        f"it starts from {tt.filter_meas_std * 100:.0f} cm for every ball and estimates each ball's level from its "
+        "innovations (an adaptive EKF)"
+        if tt.filter_noise_prior is not None
+        else f"it assumes {tt.filter_meas_std * 100:.0f} cm for every ball"
+    )
+    return (
+        f"The camera's noise is drawn per ball; the EKF is not told it: {told}. The camera first sees the ball "
+        f"{when} after the launch{misses}; the EKF starts there from a prior that knows neither the launch point nor "
+        f"the aim (velocity 0 ± {tt.prior_velocity_std:.0f} m/s)."
+    )
