@@ -1,12 +1,24 @@
 """A configuration's trials run as one batch give each trial's numbers of the trial run alone."""
 
 import dataclasses
+import math
 
 import pytest
 import torch
 
 from trainers.configs import TrialConfig
 from trainers.more import run_trial, run_trials_batched
+
+
+def _same(a, b) -> bool:
+    """Equal, NaN equal to NaN (a metric of an iteration without a hit, such as the landing error)."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        return a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
+    if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)):
+        return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b, strict=True))
+    if isinstance(a, float) and isinstance(b, float) and math.isnan(a) and math.isnan(b):
+        return True
+    return a == b
 
 
 def _assert_batched_equals_alone(tmp_path, base: TrialConfig, eval_key: str) -> None:
@@ -16,8 +28,8 @@ def _assert_batched_equals_alone(tmp_path, base: TrialConfig, eval_key: str) -> 
     alone = [run_trial(c, tmp_path / "alone" / f"seed{c.seed}", progress=False) for c in cfgs]
     batched = run_trials_batched(cfgs, [tmp_path / "batched" / f"seed{c.seed}" for c in cfgs], progress=False)
     for a, b, c in zip(alone, batched, cfgs, strict=True):
-        assert a["history"] == b["history"]
-        assert a[eval_key] == b[eval_key] and a["final_return"] == b["final_return"]
+        assert _same(a["history"], b["history"])
+        assert _same(a[eval_key], b[eval_key]) and a["final_return"] == b["final_return"]
         ca = torch.load(tmp_path / "alone" / f"seed{c.seed}" / "checkpoint.pt", weights_only=False)
         cb = torch.load(tmp_path / "batched" / f"seed{c.seed}" / "checkpoint.pt", weights_only=False)
         for k in ca["policy"]:
