@@ -305,6 +305,29 @@ def _table_tennis_section(runs: list[dict]) -> list[str]:
     return out
 
 
+def _table_tennis_physics_section(m: dict) -> list[str]:
+    from benchmarks import table_tennis_speed as tts
+
+    doc = tts.__doc__.split("\n\n")
+    return [
+        "",
+        "## Table tennis simulation: the multi-rate scheme against the scene stepped whole at 0.5 ms",
+        "",
+        f"`{m.get('command', 'python -m benchmarks.table_tennis_speed --reference ...')}` (the reference: "
+        f"`{Path(m['reference']).name}`, a checkout of the code before the scheme; load average "
+        f"{m.get('load', [float('nan')])[0]:.1f} at its end). The env (`envs/table_tennis/physics.py`) flies the "
+        "ball alone between its contacts (RK4 at 20 ms, converged) with its table and net contacts "
+        "at the scene's 0.5 ms, runs the arm alone at the servo's 2 ms and the full scene at 0.5 ms only while "
+        "the ball is near the racket.",
+        "",
+        " ".join(line.strip() for line in doc[-1].splitlines()),
+        "",
+        tts.table(m),
+        "",
+        *tts.verdicts(m),
+    ]
+
+
 def _controller_section(c: dict) -> list[str]:
     from benchmarks.controller_latency import table
 
@@ -468,6 +491,8 @@ def page(m: dict) -> str:
     timing = sorted((STORE / "table_tennis_timing").glob("*.json"))
     if timing:
         out += _table_tennis_section([json.loads(p.read_text()) for p in timing])
+    if (STORE / "table_tennis_physics.json").exists():
+        out += _table_tennis_physics_section(json.loads((STORE / "table_tennis_physics.json").read_text()))
     if (STORE / "chunk_actor.json").exists():
         out += _chunk_actor_section(json.loads((STORE / "chunk_actor.json").read_text()))
     if (STORE / "controller_latency.json").exists():

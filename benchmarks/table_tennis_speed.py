@@ -14,14 +14,14 @@ interleaved so that the machine's load falls on both alike:
   seconds per trial-iteration (a 100-episode share), the median over the rounds;
 - **physics**: the same launches (the env's seed) under the same strokes (the demonstration's
   goal at every planning step, and goals perturbed by fixed draws) in both versions, the
-  episodes' outcomes compared; and the reference against itself with its cannon moved by 1 mm
-  and by 0.1 mm (immaterial beside the cannon's 2 cm spread and the camera's 5-30 mm noise),
+  episodes' outcomes compared; and the reference against itself with every launch raised by
+  1 mm and by 0.1 mm (the stroke kept; immaterial beside the cannon's 2 cm spread and the camera's 5-30 mm noise),
   which measures how far single episodes move under any change of the simulation. The racket's
   restitution is compared at the scene's and the racket windows' integrators.
 
 The tolerance: the new version's hit and return rates within two combined standard errors of
 the reference's on the same launches, its episodes differing from the reference's (hit, or
-return) no more often than the reference's own with its cannon moved by 1 mm, and the racket's
+return) no more often than the reference's own with its launches raised by 1 mm, and the racket's
 restitution within 0.01.
 """
 
@@ -38,6 +38,13 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 OUTCOMES = ("hit", "returned", "landing_error", "peak_torque", "torque_saturated", "rate_limited", "unstable")
 STROKES = ("demonstration", "perturbed")
+FIXED_CAMERA = {
+    "detection_delay": 0.05,
+    "miss_prob": 0.0,
+    "occlusion_distance": 0.0,
+    "filter_noise_prior": None,
+    "uncertainty_feature": "trace",
+}
 
 
 # --- the child: runs inside one code version ------------------------------------------------------
@@ -51,11 +58,19 @@ def _child(task: str, n_envs: int, n_plans: int, shift_mm: float, iterations: in
 
     torch.set_num_threads(1)
     cfg = TableTennisConfig()
-    if shift_mm:
-        x, y, z = cfg.cannon_pos
-        cfg = replace(cfg, cannon_pos=(x, y, z + shift_mm / 1000))
-    goal = TableTennisConfig().initial_params()
+    # The camera of the reference where a version has a varying one: the launches and the strokes
+    # are then drawn alike in both, and only the simulation differs.
+    cfg = replace(cfg, **{k: v for k, v in FIXED_CAMERA.items() if hasattr(cfg, k)})
+    goal = cfg.initial_params()
     env = TableTennisEnv(n_envs=n_envs, n_plans=n_plans, config=cfg, seed=0, nthread=1)
+    if shift_mm:  # every launch raised, the nominal ball (and so the stroke) kept
+        launch = env._launch
+
+        def raised(idx):
+            pos, vel, spin, meas_std = launch(idx)
+            return pos + torch.tensor([0.0, 0.0, shift_mm / 1000], dtype=pos.dtype), vel, spin, meas_std
+
+        env._launch = raised
     gen = torch.Generator().manual_seed(1)
     noise = torch.randn(n_plans, n_envs, goal.numel(), generator=gen, dtype=torch.float64)
 
@@ -142,8 +157,8 @@ def measure(reference: Path, rounds: int, n_envs: int) -> dict:
         physics[str(n_plans)] = {
             "reference": compare(ref, ref),
             "new": compare(ref, run_child(new, "physics", n_envs, n_plans)),
-            "reference, cannon +1 mm": compare(ref, run_child(reference, "physics", n_envs, n_plans, 1.0)),
-            "reference, cannon +0.1 mm": compare(ref, run_child(reference, "physics", n_envs, n_plans, 0.1)),
+            "reference, launches +1 mm": compare(ref, run_child(reference, "physics", n_envs, n_plans, 1.0)),
+            "reference, launches +0.1 mm": compare(ref, run_child(reference, "physics", n_envs, n_plans, 0.1)),
         }
     restitution = run_child(new, "restitution", 2, 1)
     return {
@@ -192,6 +207,37 @@ def table(m: dict) -> str:
     return "\n".join(lines)
 
 
+def verdicts(m: dict) -> list[str]:
+    """The tolerance of the module's docstring, checked on the measurements."""
+    med = {k: sorted(v)[len(v) // 2] for k, v in m["speed"].items()}
+    speedup = med["reference"] / med["new"]
+    out = [f"- speed-up {speedup:.2f}x against the target of 4x: {'met' if speedup >= 4 else 'missed'}."]
+    worst_z, over = 0.0, []
+    for n_plans, rows in m["physics"].items():
+        for stroke in STROKES:
+            new, own = rows["new"][stroke], rows["reference, launches +1 mm"][stroke]
+            worst_z = max(worst_z, abs(new["hit_z"]), abs(new["returned_z"]))
+            for key in ("hit", "returned"):
+                if new[f"{key}_differ"] > own[f"{key}_differ"]:
+                    over.append(
+                        f"{n_plans} planning steps, {stroke}, {key}: {new[f'{key}_differ']:.3f} of the episodes "
+                        f"differ from the reference, {own[f'{key}_differ']:.3f} with its launches raised by 1 mm"
+                    )
+    out.append(
+        f"- hit and return rates: the largest |z| against the reference {worst_z:.1f}: "
+        f"{'within' if worst_z <= 2 else 'beyond'} 2 combined standard errors."
+    )
+    if over:
+        out.append("- episodes differing more often than the reference's own under a 1 mm change: " + "; ".join(over))
+    else:
+        out.append("- no outcome differs more often from the reference's than the reference's own under a 1 mm change.")
+    r = m["restitution"]
+    if "windows" in r:
+        gap = max(abs(a - b) for a, b in zip(r["scene"], r["windows"], strict=True))
+        out.append(f"- racket restitution: largest difference {gap:.4f}: {'within' if gap <= 0.01 else 'beyond'} 0.01.")
+    return out
+
+
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--reference", type=Path, help="a checkout of the code to compare with")
@@ -211,15 +257,18 @@ def main(argv=None) -> None:
         print(json.dumps(out | {"code": str(Path(envs.__file__).resolve().parents[1])}))
         return
     if args.render:
-        print(table(json.loads(args.render.read_text())))
+        m = json.loads(args.render.read_text())
+        print(table(m) + "\n\n" + "\n".join(verdicts(m)))
         return
     if args.reference is None or not (args.reference / "envs" / "table_tennis").is_dir():
         p.error("--reference must be a checkout of this repository (git worktree add DIR COMMIT)")
     m = measure(args.reference.resolve(), args.rounds, args.n_envs)
+    m["command"] = " ".join(["python -m benchmarks.table_tennis_speed", *(argv or sys.argv[1:])])
+    m["load"] = list(os.getloadavg())
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(m, indent=1))
-    print(table(m))
+    print(table(m) + "\n\n" + "\n".join(verdicts(m)))
 
 
 if __name__ == "__main__":

@@ -25,7 +25,7 @@ One TorchRL step is one planning segment (the machinery shared with ball catchin
 Simulation (:mod:`envs.table_tennis.physics`): the ball meets the world only at its contacts
 and the arm meets the ball only at the racket, so the scene is not stepped as a whole at the
 contact's 0.5 ms. At the reset the ball's whole flight is computed alone, contact-free RK4 at
-the camera's 10 ms with its contacts with the table and the net resolved in windows at 0.5 ms
+20 ms (two camera frames) with its contacts with the table and the net resolved in windows at 0.5 ms
 (:class:`~envs.table_tennis.physics.BallFlight`). The arm runs alone at the servo's 2 ms;
 from a few control steps before the ball comes within ``racket_margin`` of the paddle until
 the two part, the full scene runs at 0.5 ms (a racket window), and a ball leaving it flies on
@@ -92,10 +92,11 @@ class TableTennisConfig:
     target: tuple[float, float] = (-0.7, 0.0)  # on the opponent's half
     hit_x: float = 1.4  # the demonstration hits the nominal ball in this plane
     return_flight_time: float = 0.55
-    # Stroke start to hit. Within the WAM's acceleration limits the swing needs at least
-    # ~0.40 s, far more than the 0.20 s from the nominal bounce to the hit: the first plan
-    # must be made before the bounce (measured by planning shorter swings: plan_stroke refuses
-    # them; python -m benchmarks.table_tennis_limits prints the table).
+    # Stroke start to hit. The planned (quintic) swing keeps to the WAM's limits from ~0.40 s;
+    # no trajectory within them reaches the hitting state in under 0.34 s from the stroke's
+    # start pose, 0.25 s from rest anywhere (the time-optimal bound, time_optimal_swing), and
+    # the nominal ball bounces 0.20 s before the hit: the first plan must be made before the
+    # bounce whatever the swing's shape (python -m benchmarks.table_tennis_limits).
     pre_hit: float = 0.45
     post_hit: float = 0.45  # the follow-through to rest (the simulation ends end_after_hit after the hit)
     control_dt: float = 0.002  # the servo setpoints' rate (500 Hz, the WAM's)

@@ -4,9 +4,9 @@ The scene's reference integration steps everything, arm and ball together, at th
 0.5 ms (SPEC §6.2). Most of an episode needs no such step: the ball meets the world only at
 its contacts (table, net, racket), and between them its flight is a smooth ODE (gravity,
 MuJoCo's ellipsoid drag and the spin's Magnus force) whose time scales are tenths of a second.
-:class:`BallFlight` therefore integrates the ball alone, contacts off, with RK4 at the
-camera's frame interval (10 ms: the flight converged; the 0.5 ms scheme itself is ~0.6 mm
-off it after 0.3 s, ``python -m benchmarks.table_tennis_speed``), and resolves every
+:class:`BallFlight` therefore integrates the ball alone, contacts off, with RK4 at two camera
+frames (20 ms: the flight converged, within 1e-7 m of RK4 at 1 ms; the 0.5 ms scheme itself is
+~0.6 mm off it after 0.3 s, ``tests/test_table_tennis_physics.py``), and resolves every
 contact with the table or the net in the ball's own scene at its own 0.5 ms step, in a
 window that opens a frame before the contact-free path first comes within ``margin`` of
 the geom and closes when the ball is clear of it again.
@@ -50,12 +50,15 @@ def hermite(frames: np.ndarray, stride: int, dt: float) -> np.ndarray:
     positions and velocities, the quaternion normalised-linear, the spin and the time linear."""
     a, b = frames[:, :-1, None], frames[:, 1:, None]  # [B, F, 1, 14]
     s, h00, h10, h01, h11 = _weights(stride)
-    d00, d10, d01, d11 = 6 * s**2 - 6 * s, 3 * s**2 - 4 * s + 1, -6 * s**2 + 6 * s, 3 * s**2 - 2 * s
+    d00, d10, d11 = 6 * s**2 - 6 * s, 3 * s**2 - 4 * s + 1, 3 * s**2 - 2 * s
     p0, v0, p1, v1 = a[..., POS], a[..., VEL], b[..., POS], b[..., VEL]
-    out = a + s * (b - a)  # time, spin (and the quaternion, normalised below)
+    out = np.empty((*a.shape[:2], stride, frames.shape[-1]))
+    out[..., 0:1] = a[..., 0:1] + s * (b[..., 0:1] - a[..., 0:1])
     out[..., POS] = h00 * p0 + h10 * dt * v0 + h01 * p1 + h11 * dt * v1
-    out[..., VEL] = (d00 * p0 + d01 * p1) / dt + d10 * v0 + d11 * v1
-    out[..., QUAT] /= np.linalg.norm(out[..., QUAT], axis=-1, keepdims=True)
+    quat = a[..., QUAT] + s * (b[..., QUAT] - a[..., QUAT])
+    out[..., QUAT] = quat / np.linalg.norm(quat, axis=-1, keepdims=True)
+    out[..., VEL] = d00 * (p0 - p1) / dt + d10 * v0 + d11 * v1  # d01 = -d00
+    out[..., SPIN] = a[..., SPIN] + s * (b[..., SPIN] - a[..., SPIN])
     out = out.reshape(frames.shape[0], -1, frames.shape[-1])
     return np.concatenate([frames[:, :1], out], 1)
 
@@ -73,6 +76,8 @@ class BallFlight:
         window_frames: frames simulated at the scene's step per window (extended while the
             ball is not clear of every contact geom at its end).
         nthread: MuJoCo threads.
+        rk4_frames: frames per RK4 step; the frames between from the interpolant (at 2, 20 ms
+            steps: within 1e-7 m and 4e-6 m/s of RK4 at 1 ms over 0.4 s, spun at ~100 rad/s).
 
     Examples:
         >>> from envs.table_tennis.env import prepare, TableTennisConfig  # doctest: +SKIP
@@ -87,12 +92,14 @@ class BallFlight:
         margin: float = 0.03,
         window_frames: int = 2,
         nthread: int | None = None,
+        rk4_frames: int = 2,
     ) -> None:
         fine = mujoco.MjModel.from_xml_string(ball_xml)
         self.contact = BatchedMuJoCo(fine, nthread, sentinel=(2, BALL_SENTINEL_Z / 2))
         free = mujoco.MjModel.from_xml_string(ball_xml)
         free.opt.integrator = mujoco.mjtIntegrator.mjINT_RK4
-        free.opt.timestep = frame_dt
+        free.opt.timestep = rk4_frames * frame_dt
+        self.rk4_frames = int(rk4_frames)
         free.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_CONTACT
         self.free = BatchedMuJoCo(free, nthread, sentinel=(2, BALL_SENTINEL_Z / 2))
         self.stride = round(frame_dt / control_dt)
@@ -121,8 +128,11 @@ class BallFlight:
 
     def free_flight(self, start: np.ndarray, n_frames: int) -> tuple[np.ndarray, np.ndarray]:
         """The contact-free flight from ``start [B, 14]``: frames ``[B, n_frames + 1, 14]``, unstable ``[B]``."""
-        seg = self.free.run(start, nstep=n_frames)
-        return np.concatenate([start[:, None], seg.states], 1), seg.unstable
+        k = self.rk4_frames
+        seg = self.free.run(start, nstep=-(-n_frames // k))
+        steps = np.concatenate([start[:, None], seg.states], 1)
+        frames = steps if k == 1 else hermite(steps, k, k * self.frame_dt)
+        return frames[:, : n_frames + 1], seg.unstable
 
     def run(
         self,
@@ -199,10 +209,10 @@ class BallFlight:
             at[idx] = np.minimum(f0, n_frames)
         # Free intervals from the frames (windowed intervals keep their simulated samples).
         smooth = hermite(frames, S, self.frame_dt)
-        free_rows = np.repeat(~windowed, S, axis=1)
-        path[:, 0] = frames[:, 0]
-        path[:, 1:][free_rows] = smooth[:, 1:][free_rows]
-        return path, unstable, windows
+        if windowed.any():
+            free_rows = np.repeat(~windowed, S, axis=1)[..., None]
+            smooth[:, 1:] = np.where(free_rows, smooth[:, 1:], path[:, 1:])
+        return smooth, unstable, windows
 
     def close(self) -> None:
         self.contact.close()

@@ -159,8 +159,11 @@ def _find(cfgs: dict, suffix: str) -> dict | None:
 
 
 def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str, docs: Path) -> str:
+    import torch
+
     from envs.table_tennis import TableTennisConfig, prepare
-    from replan_torch.robots.wam import WAMParams
+    from envs.table_tennis.env import late_plan_lead
+    from replan_torch.robots.wam import WAMParams, time_optimal_swing
 
     (run,), (summary,) = runs, summaries
     plot_curves(summary, docs / "table_tennis_curves.png")
@@ -173,6 +176,9 @@ def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str
     tt = TableTennisConfig()
     task, wam = prepare(tt), WAMParams()
     redrawn = sum(s["eval"].get("redrawn", {"mean": 0.0})["mean"] for s in cfgs.values()) / len(cfgs)
+    stroke = task.stroke
+    from_start = float(time_optimal_swing(stroke.q_hit - stroke.q[0], stroke.qd_hit, wam).max())
+    from_rest = float((stroke.qd_hit.abs() / torch.tensor(wam.accel_limit, dtype=torch.float64)).max())
     lines = header("Table tennis results (thesis §5.3)", commands, note) + [
         f"Protocol of this run: {n_trials} trials x {any_cfg['n_iterations']} iterations x {any_cfg['n_samples']} "
         f"new episodes per iteration, the last {any_cfg['buffer_size']} kept; epsilon {any_cfg['epsilon']}, "
@@ -187,10 +193,13 @@ def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str
         f"velocity limits {wam.velocity_limit} rad/s and acceleration limits {wam.accel_limit} rad/s^2 (Barrett "
         "publishes no per-joint figures; these are the planning limits of a public WAM MoveIt configuration, "
         "CORE Robotics Lab's wheelchair tennis robot, which plans at half of them by default: see "
-        "`replan_torch/robots/wam.py`). Within them the swing "
-        "to the hit needs at least 0.40 s (`python -m benchmarks.table_tennis_limits`), while the nominal ball "
+        f"`replan_torch/robots/wam.py`). Within them no swing reaches the hitting state in under {from_start:.2f} s "
+        f"from the stroke's start pose, {from_rest:.2f} s from rest anywhere (the time-optimal bound, "
+        "`time_optimal_swing`; `python -m benchmarks.table_tennis_limits`), while the nominal ball "
         f"bounces {task.hit_time - task.bounce_time:.2f} s before the hit: the first plan is made "
-        f"{tt.pre_hit} s before the nominal hit, before the bounce. The stroke planner uses the racket's "
+        f"{tt.pre_hit} s before the nominal hit, before the bounce, whatever the swing's shape. The late single "
+        f"plan is made {late_plan_lead(tt):.2f} s before the hit, as late as the demonstrated stroke, time-scaled "
+        "into the time left, still keeps to the limits. The stroke planner uses the racket's "
         f"restitution measured in the simulation ({task.stroke.restitution:.3f} at the demonstration's impact). "
         "The non-stationary policy replans twice, with the filter's newer estimate and (unless `no-trace`) its "
         "covariance's trace in the context. Reward: miss `-2 - min(d, 1)`, hit but not returned "
