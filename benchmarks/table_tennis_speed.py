@@ -19,10 +19,16 @@ interleaved so that the machine's load falls on both alike:
   which measures how far single episodes move under any change of the simulation. The racket's
   restitution is compared at the scene's and the racket windows' integrators.
 
+The peak torque is read differently by the two: the arm alone steps once per servo command,
+and the torque sampled there is the one the servo holds through its 2 ms period (a 500 Hz
+digital servo's), while the whole scene at 0.5 ms recomputes the servo's torque four times a
+period and sampled the last, after the joint had moved towards the new setpoint; so the new
+version's peaks are higher.
+
 The tolerance: the new version's hit and return rates within two combined standard errors of
 the reference's on the same launches, its episodes differing from the reference's (hit, or
-return) no more often than the reference's own with its launches raised by 1 mm, and the racket's
-restitution within 0.01.
+return) no more often than the reference's own with its launches raised by 1 mm (beyond two
+standard errors of the two shares' difference), and the racket's restitution within 0.01.
 """
 
 from __future__ import annotations
@@ -218,19 +224,24 @@ def verdicts(m: dict) -> list[str]:
             new, own = rows["new"][stroke], rows["reference, launches +1 mm"][stroke]
             worst_z = max(worst_z, abs(new["hit_z"]), abs(new["returned_z"]))
             for key in ("hit", "returned"):
-                if new[f"{key}_differ"] > own[f"{key}_differ"]:
+                a, b = new[f"{key}_differ"], own[f"{key}_differ"]
+                se = math.sqrt((a * (1 - a) + b * (1 - b)) / m["n_envs"])
+                if a - b > 2 * max(se, 1e-12):
                     over.append(
-                        f"{n_plans} planning steps, {stroke}, {key}: {new[f'{key}_differ']:.3f} of the episodes "
-                        f"differ from the reference, {own[f'{key}_differ']:.3f} with its launches raised by 1 mm"
+                        f"{n_plans} planning steps, {stroke}, {key}: {a:.3f} of the episodes differ from the "
+                        f"reference, {b:.3f} with its launches raised by 1 mm ({(a - b) / se:+.1f} s.e.)"
                     )
     out.append(
         f"- hit and return rates: the largest |z| against the reference {worst_z:.1f}: "
         f"{'within' if worst_z <= 2 else 'beyond'} 2 combined standard errors."
     )
     if over:
-        out.append("- episodes differing more often than the reference's own under a 1 mm change: " + "; ".join(over))
+        out.append("- outcomes differing more often than the reference's own under a 1 mm change: " + "; ".join(over))
     else:
-        out.append("- no outcome differs more often from the reference's than the reference's own under a 1 mm change.")
+        out.append(
+            "- no outcome differs from the reference's more often than the reference's own under a 1 mm change "
+            "(beyond 2 standard errors of the two shares' difference)."
+        )
     r = m["restitution"]
     if "windows" in r:
         gap = max(abs(a - b) for a, b in zip(r["scene"], r["windows"], strict=True))

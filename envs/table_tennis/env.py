@@ -124,10 +124,11 @@ class TableTennisConfig:
     prior_velocity_std: float = 10.0  # m/s about zero, on every axis
     last_replan_lead: float = 0.1
     # The full scene takes over from the arm alone racket_lead control steps (on a camera frame)
-    # before the ball first comes within racket_margin of the paddle: the two close at up to
-    # ~25 m/s, 5 cm per control step, so no contact can begin between two samples farther apart.
-    racket_margin: float = 0.1
-    racket_lead: int = 2
+    # before the ball first comes within racket_margin of the paddle (and approaches it): the two
+    # close at no more than ~20 m/s (the incoming ball's 7, a paddle swung within the joint
+    # velocity limits), 4 cm per control step, so no contact can begin after a sample farther out.
+    racket_margin: float = 0.06
+    racket_lead: int = 1
     # The window closes once the two part (the gap growing) at least racket_release apart: a
     # contact needs them to approach again, which the arm-alone check sees coming.
     racket_release: float = 0.03
@@ -343,7 +344,8 @@ class TableTennisEnv(BallTaskEnv):
         self.launch_check_steps = round((task.net_time + 0.15) / cfg.scene.timestep)
         # The simulation's rates (module docstring): the ball between contacts converged, the
         # arm at the servo's rate, the full scene at the contact's step near the racket.
-        self.ball_flight = BallFlight(task.xml["ball"], cfg.control_dt, cfg.camera_dt, nthread=nthread)
+        # The incoming ball moves at most ~8 m/s, 1.6 cm per control step: a 2 cm margin.
+        self.ball_flight = BallFlight(task.xml["ball"], cfg.control_dt, cfg.camera_dt, margin=0.02, nthread=nthread)
         self.arm_sim = BatchedMuJoCo(mujoco.MjModel.from_xml_string(task.xml["arm"]), nthread)
         if round(cfg.control_dt / cfg.scene.arm_timestep) != 1:
             raise ValueError("the arm's timestep must be the control step (one step per servo command)")

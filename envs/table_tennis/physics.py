@@ -8,8 +8,8 @@ MuJoCo's ellipsoid drag and the spin's Magnus force) whose time scales are tenth
 frames (20 ms: the flight converged, within 1e-7 m of RK4 at 1 ms; the 0.5 ms scheme itself is
 ~0.6 mm off it after 0.3 s, ``tests/test_table_tennis_physics.py``), and resolves every
 contact with the table or the net in the ball's own scene at its own 0.5 ms step, in a
-window that opens a frame before the contact-free path first comes within ``margin`` of
-the geom and closes when the ball is clear of it again.
+window that opens at the last frame before the contact-free path first comes within ``margin``
+of the geom and closes when the ball is clear of it again.
 
 Between camera frames the path is the cubic Hermite interpolant of the frames' positions
 and velocities (its velocity the interpolant's derivative: both third-order in the frame
@@ -71,7 +71,7 @@ class BallFlight:
             with boxes), at the contact's timestep.
         control_dt: the interval of the returned path (a whole number of the scene's steps).
         frame_dt: the RK4 step (a whole number of ``control_dt``).
-        margin: a contact window opens one frame before the contact-free path's first control
+        margin: a contact window opens at the frame before the contact-free path's first control
             sample within ``margin`` of a contact geom (the ball moves ~1.5 cm per 2 ms).
         window_frames: frames simulated at the scene's step per window (extended while the
             ball is not clear of every contact geom at its end).
@@ -186,7 +186,9 @@ class BallFlight:
                 continue
             idx, first = idx[touches], near[touches].argmax(1)
             virgin[idx] = False
-            begin = np.maximum(at[idx], at[idx] + first // S - 1)  # a frame before the sample's interval
+            # The window opens at the frame that begins the first near sample's interval: that frame
+            # is the sample before it (or a chunk's start), still at least the margin away.
+            begin = at[idx] + first // S
             state = frames[idx, begin]
             f0, live = begin.copy(), np.ones(idx.size, dtype=bool)
             while live.any():  # windows, extended while a ball is still at a geom at a window's end
