@@ -3,9 +3,9 @@
     python -m benchmarks.table_tennis [--threads 1]
 
 For a batch of episodes the env simulates five kinds of MuJoCo steps
-(:mod:`envs.table_tennis.physics`): the ball's contact-free flight (RK4, 20 ms), its contacts
+(:mod:`envs.table_tennis.physics`): the ball's contact-free flight (RK4, 40 ms), its contacts
 with the table and the net (0.5 ms), the arm alone (2 ms), the arm and the ball near the
-racket (0.5 ms) and, for balls that were hit, their flight on (RK4, 20 ms, the net's contact
+racket (0.5 ms) and, for balls that were hit, their flight on (RK4, 40 ms, the net's contact
 at 2 ms). "collector" is a TorchRL ``Collector`` gathering whole
 episodes from the env with the replanning policy (DMP, servo commands, EKF, outcome:
 everything); "raw" replays the very rollouts of one such batch (its initial states and

@@ -52,7 +52,8 @@ def test_the_contact_free_flight_is_converged_and_close_to_the_fine_scheme():
     fine.opt.integrator, fine.opt.timestep = mujoco.mjtIntegrator.mjINT_RK4, 0.001
     fine.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_CONTACT
     ref = BatchedMuJoCo(fine, nthread=1).run(state, nstep=300).states[:, 9::10]
-    assert np.abs(frames[:, 1:, 1:4] - ref[:, :, 1:4]).max() < 1e-7
+    assert np.abs(frames[:, 1:, 1:4] - ref[:, :, 1:4]).max() < 5e-6
+    assert np.abs(frames[:, 1:, 8:11] - ref[:, :, 8:11]).max() < 5e-4
     # The scene's own 0.5 ms scheme is within a millimetre of it after 0.3 s (its discretisation).
     scene = sim.run(state, nstep=600).states[:, 19::20]
     gap = np.linalg.norm(frames[:, 1:, 1:4] - scene[:, :, 1:4], axis=-1)

@@ -25,7 +25,7 @@ One TorchRL step is one planning segment (the machinery shared with ball catchin
 Simulation (:mod:`envs.table_tennis.physics`): the ball meets the world only at its contacts
 and the arm meets the ball only at the racket, so the scene is not stepped as a whole at the
 contact's 0.5 ms. At the reset the ball's whole flight is computed alone, contact-free RK4 at
-20 ms (two camera frames) with its contacts with the table and the net resolved in windows at 0.5 ms
+40 ms (four camera frames) with its contacts with the table and the net resolved in windows at 0.5 ms
 (:class:`~envs.table_tennis.physics.BallFlight`). The arm runs alone at the servo's 2 ms;
 from a few control steps before the ball comes within ``racket_margin`` of the paddle until
 the two part, the full scene runs at 0.5 ms (a racket window), and a ball leaving it flies on

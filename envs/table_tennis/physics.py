@@ -4,8 +4,8 @@ The scene's reference integration steps everything, arm and ball together, at th
 0.5 ms (SPEC §6.2). Most of an episode needs no such step: the ball meets the world only at
 its contacts (table, net, racket), and between them its flight is a smooth ODE (gravity,
 MuJoCo's ellipsoid drag and the spin's Magnus force) whose time scales are tenths of a second.
-:class:`BallFlight` therefore integrates the ball alone, contacts off, with RK4 at two camera
-frames (20 ms: the flight converged, within 1e-7 m of RK4 at 1 ms; the 0.5 ms scheme itself is
+:class:`BallFlight` therefore integrates the ball alone, contacts off, with RK4 at four camera
+frames (40 ms: the flight converged, within 2e-6 m of RK4 at 1 ms; the 0.5 ms scheme itself is
 ~0.6 mm off it after 0.3 s, ``tests/test_table_tennis_physics.py``), and resolves every
 contact with the table or the net in the ball's own scene at its own 0.5 ms step, in a
 window that opens at the last frame before the contact-free path first comes within ``margin``
@@ -76,8 +76,8 @@ class BallFlight:
         window_frames: frames simulated at the scene's step per window (extended while the
             ball is not clear of every contact geom at its end).
         nthread: MuJoCo threads.
-        rk4_frames: frames per RK4 step; the frames between from the interpolant (at 2, 20 ms
-            steps: within 1e-7 m and 4e-6 m/s of RK4 at 1 ms over 0.4 s, spun at ~100 rad/s).
+        rk4_frames: frames per RK4 step; the frames between from the interpolant (at 4, 40 ms
+            steps: within 2e-6 m and 2e-4 m/s of RK4 at 1 ms over 0.4 s, spun at ~100 rad/s).
 
     Examples:
         >>> from envs.table_tennis.env import prepare, TableTennisConfig  # doctest: +SKIP
@@ -92,7 +92,7 @@ class BallFlight:
         margin: float = 0.03,
         window_frames: int = 2,
         nthread: int | None = None,
-        rk4_frames: int = 2,
+        rk4_frames: int = 4,
     ) -> None:
         fine = mujoco.MjModel.from_xml_string(ball_xml)
         self.contact = BatchedMuJoCo(fine, nthread, sentinel=(2, BALL_SENTINEL_Z / 2))
