@@ -314,11 +314,14 @@ def _table_tennis_physics_section(m: dict) -> list[str]:
         "## Table tennis simulation: the multi-rate scheme against the scene stepped whole at 0.5 ms",
         "",
         f"`{m.get('command', 'python -m benchmarks.table_tennis_speed --reference ...')}` (the reference: "
-        f"`{Path(m['reference']).name}`, a checkout of the code before the scheme; load average "
+        f"`{m.get('reference_commit', Path(m['reference']).name)}`, a checkout of the code before the scheme; "
+        "load average "
         f"{m.get('load', [float('nan')])[0]:.1f} at its end). The env (`envs/table_tennis/physics.py`) flies the "
         "ball alone between its contacts (RK4 at 40 ms, converged) with its table and net contacts "
         "at the scene's 0.5 ms, runs the arm alone at the servo's 2 ms and the full scene at 0.5 ms only while "
         "the ball is near the racket.",
+        "",
+        " ".join(line.strip() for line in doc[-2].splitlines()),
         "",
         " ".join(line.strip() for line in doc[-1].splitlines()),
         "",

@@ -276,6 +276,11 @@ def main(argv=None) -> None:
     m = measure(args.reference.resolve(), args.rounds, args.n_envs)
     m["command"] = " ".join(["python -m benchmarks.table_tennis_speed", *(argv or sys.argv[1:])])
     m["load"] = list(os.getloadavg())
+    head = subprocess.run(
+        ["git", "-C", str(args.reference), "rev-parse", "--short", "HEAD"], capture_output=True, text=True
+    )
+    if head.returncode == 0:
+        m["reference_commit"] = head.stdout.strip()
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(m, indent=1))
