@@ -59,6 +59,9 @@ def hermite(frames: np.ndarray, stride: int, dt: float) -> np.ndarray:
     out[..., QUAT] = quat / np.linalg.norm(quat, axis=-1, keepdims=True)
     out[..., VEL] = d00 * (p0 - p1) / dt + d10 * v0 + d11 * v1  # d01 = -d00
     out[..., SPIN] = a[..., SPIN] + s * (b[..., SPIN] - a[..., SPIN])
+    # Each interval's last point is its frame, bit for bit (a + 1 (b - a) rounds otherwise): a
+    # flight restarted from it is then the flight continued, whatever else is in the batch.
+    out[:, :, -1] = b[:, :, 0]
     out = out.reshape(frames.shape[0], -1, frames.shape[-1])
     return np.concatenate([frames[:, :1], out], 1)
 
@@ -138,7 +141,7 @@ class BallFlight:
         self,
         start: np.ndarray,
         n_frames: int,
-        chunk: int = 10,
+        chunk: int = 12,
         below: float | None = None,
         known: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -150,6 +153,8 @@ class BallFlight:
 
         Returns the path ``[B, n_frames * stride + 1, 14]`` at ``control_dt``, ``unstable [B]`` and
         the number of contact windows per ball ``[B]``."""
+        if chunk % self.rk4_frames:  # a chunk restarts RK4 from its last frame: one of its steps
+            raise ValueError(f"chunk must be a multiple of rk4_frames = {self.rk4_frames}, got {chunk}")
         n, S, W = start.shape[0], self.stride, self.window_frames
         frames = np.empty((n, n_frames + 1, start.shape[1]))
         frames[:, 0] = start
