@@ -564,10 +564,6 @@ class TableTennisEnv(BallTaskEnv):
         self.unstable |= torch.as_tensor(self.ball_unstable)
 
     # --- outcome ----------------------------------------------------------------------------
-    def _paddle_distance(self, ball: np.ndarray, sensors: np.ndarray) -> Tensor:
-        """Closest distance of the ball's surface to the paddle's disc over a segment, ``[B]``."""
-        return self._paddle_gap(ball, sensors).amin(-1)
-
     def _paddle_gap(self, ball: np.ndarray, sensors: np.ndarray) -> Tensor:
         """Distance of the ball's surface to the paddle's disc at every sample, ``[B, T]``."""
         sc = self.config.scene
@@ -582,16 +578,15 @@ class TableTennisEnv(BallTaskEnv):
 
     def _outcome(self) -> tuple[Tensor, dict[str, Tensor]]:
         cfg, sc = self.config, self.config.scene
-        ball_q, ball_v = self.state[:, self.ball_qpos], self.state[:, self.ball_qvel]
+        ball_v = self.state[:, self.ball_qvel]
         unstable = self.unstable.clone()
         hit = torch.as_tensor(ball_v[:, 0] < 0) & ~unstable  # only the racket can send it back
         landing = torch.full((self.n_envs, 2), float("nan"), dtype=torch.float64)
         over_net = torch.zeros(self.n_envs, dtype=torch.bool)
         if bool(hit.any()):
             idx = hit.nonzero().squeeze(-1).numpy()
-            start = np.tile(self.landing_flight.free.default_state(), (idx.size, 1))
-            start[:, 1:8], start[:, 8:14] = ball_q[idx], ball_v[idx]
             frames = round(cfg.landing_horizon / cfg.camera_dt)
+            start = self._ball_state(self.state[idx])
             flight, bad, _ = self.landing_flight.run(start, frames, below=sc.table_top + sc.ball_radius - 0.05)
             unstable[idx] |= torch.as_tensor(bad)
             path = torch.as_tensor(flight[:, :, 1:4])
