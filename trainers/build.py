@@ -44,6 +44,16 @@ def evaluation_config(cfg: TrialConfig) -> TrialConfig:
     return replace(cfg, domain=HELD_OUT.get(cfg.domain, cfg.domain))
 
 
+def table_tennis_config(cfg: TrialConfig):
+    """The table tennis task's constants for ``cfg``: the task's own, with the filter's process
+    noise replaced where ``cfg`` sets one."""
+    from envs.table_tennis import TableTennisConfig
+
+    if cfg.filter_accel_std:
+        return TableTennisConfig(filter_accel_std=cfg.filter_accel_std)
+    return TableTennisConfig()
+
+
 def _make_env(cfg: TrialConfig, n_envs: int, seed: int, trial_seeds: list[int] | None):
     threads = cfg.sim_threads or None
     if cfg.task == "table_tennis":
@@ -59,6 +69,7 @@ def _make_env(cfg: TrialConfig, n_envs: int, seed: int, trial_seeds: list[int] |
             nthread=threads,
             late_start=cfg.late_start,
             trial_seeds=trial_seeds,
+            config=table_tennis_config(cfg),
             **env_options(cfg),
         )
     if cfg.task == "ball_catching":

@@ -154,6 +154,12 @@ class TrialConfig:
     late_start: bool = _option(
         False, "table tennis: plan once at the last replanning time (the late single plan; n_plans 1)", _boolean
     )
+    filter_accel_std: float = _option(
+        0.0,
+        "table tennis: the ball filter's white process noise for the spin its model lacks (m/s^2); 0: the "
+        "task's own (TableTennisConfig.filter_accel_std, the value the filter sweep chose)",
+        _real(0.0, open_low=False),
+    )
     bound: str = _option(
         "auto",
         "how the replanned movement is kept near its start (thesis §6): auto (ball catching: box; hole reaching: "
@@ -209,6 +215,8 @@ class TrialConfig:
             raise ValueError(f"oracle exists for hole_reaching only, got task {self.task!r}{hint}")
         if self.late_start and (self.task != "table_tennis" or self.n_plans != 1):
             raise ValueError("late_start is a table_tennis option with n_plans 1")
+        if self.filter_accel_std and self.task != "table_tennis":
+            raise ValueError(f"filter_accel_std is a table_tennis option, got task {self.task!r}")
         if self.bound != "auto" and self.task not in ("ball_catching", "hole_reaching"):
             raise ValueError(f"bound is a ball_catching and hole_reaching option, got task {self.task!r}")
         if self.bound == "brake" and self.task != "ball_catching":

@@ -52,6 +52,20 @@ def _table_tennis(replans: int, **common) -> list[TrialConfig]:
     ]
 
 
+# The filter sweep (thesis §5.3: the filter was tuned "to maximize the performance of policy
+# search without replanning"): the process noise on a factor-2 grid about the task's value.
+# With its noise estimate the filter's assumed camera noise is a one-frame prior only, so the
+# process noise is what is left to tune.
+TT_FILTER_ACCEL_STDS = (0.125, 0.25, 0.5, 1.0, 2.0)
+TT_FILTER_ITERATIONS = 100
+
+
+def _table_tennis_filter(**common) -> list[TrialConfig]:
+    """No replanning with the ball filter's process noise swept (:data:`TT_FILTER_ACCEL_STDS`)."""
+    base = TrialConfig(task="table_tennis", variant="table_tennis", init_std=0.1, n_plans=1, **common)
+    return [replace(base, name=f"table_tennis_filter/accel-{a:g}", filter_accel_std=a) for a in TT_FILTER_ACCEL_STDS]
+
+
 def _ball_catching(**common) -> list[TrialConfig]:
     """§5.4: pretrain on the recorded throws, transfer K, b to the deployment domain with a
     fresh Sigma, against learning there from scratch and against no replanning."""
@@ -238,6 +252,13 @@ def experiments() -> dict[str, Experiment]:
             f"({TT_NEURAL_CONTEXT_ITERATIONS} iterations x 100 samples, last 500 kept) with the EKF context, the "
             "learned ball predictor and the raw last measurement, stationary and non-stationary with 2 replans, "
             "and no replanning",
+        ),
+        "table_tennis_filter": Experiment(
+            _table_tennis_filter(n_iterations=TT_FILTER_ITERATIONS, n_samples=100, buffer_size=500, n_eval=500),
+            n_trials=6,  # the fewest for a paired comparison by seed (trainers.verdict.MIN_PAIRS)
+            description="thesis §5.3's filter tuning: no replanning with the ball filter's process noise "
+            f"{', '.join(f'{a:g}' for a in TT_FILTER_ACCEL_STDS)} m/s^2, 6 trials x {TT_FILTER_ITERATIONS} "
+            "iterations x 100 samples (last 500 kept)",
         ),
         "table_tennis_thesis": Experiment(
             _table_tennis(2, n_iterations=1000, n_samples=100, buffer_size=500, n_eval=1000),

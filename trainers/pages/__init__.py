@@ -92,6 +92,7 @@ PAGES = {
     for page in (
         Page("hole_reaching", ("quick", "thesis"), "trainers.pages.hole_reaching"),
         Page("table_tennis", ("table_tennis", "table_tennis_thesis"), "trainers.pages.table_tennis", "robots"),
+        Page("table_tennis_filter", ("table_tennis_filter",), "trainers.pages.table_tennis_filter", "robots"),
         Page("ball_catching", ("ball_catching",), "trainers.pages.ball_catching", "robots"),
         # on ball catching (MuJoCo) and hole reaching
         Page("safe_replanning", ("safe_replanning",), "trainers.pages.safe_replanning", "robots"),
