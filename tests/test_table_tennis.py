@@ -342,3 +342,23 @@ def test_more_learns_to_hit_more_balls(tmp_path):
     assert sum(ret[-5:]) / 5 > sum(ret[:5]) / 5 + 0.1, ret
     assert out["eval"]["hit_rate"] > 0.58, out["eval"]
     assert out["eval"]["unstable_rate"] == 0.0
+
+
+def test_the_trial_option_sets_the_filters_process_noise():
+    """``filter_accel_std`` of a trial reaches the env's filter (the filter sweep's knob): on the
+    same balls and camera frames, more process noise trusts the flight model less and leaves
+    a larger position covariance at the first plan; 0 keeps the task's own value."""
+    import dataclasses
+
+    from trainers.build import make_env
+    from trainers.configs import TrialConfig
+
+    base = TrialConfig(task="table_tennis", variant="table_tennis", n_plans=1, trace="on", sim_threads=1)
+    low, high = (make_env(dataclasses.replace(base, filter_accel_std=a), 4, seed=3) for a in (0.125, 2.0))
+    assert (low.filter_accel_std, high.filter_accel_std) == (0.125, 2.0)
+    ctx_low, ctx_high = low.reset()["context"], high.reset()["context"]
+    torch.testing.assert_close(ctx_low[:, :3], ctx_high[:, :3], atol=0.05, rtol=0)  # the same balls
+    assert (ctx_high[:, -1] > ctx_low[:, -1]).all()  # log tr P_pp
+    assert make_env(base, 2, seed=0).filter_accel_std == TableTennisConfig().filter_accel_std
+    with pytest.raises(ValueError, match="filter_accel_std is a table_tennis option"):
+        TrialConfig(filter_accel_std=1.0)
