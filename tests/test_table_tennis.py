@@ -1,3 +1,5 @@
+import dataclasses
+
 import mujoco
 import numpy as np
 import pytest
@@ -10,7 +12,7 @@ from envs.table_tennis.env import late_plan_lead
 from envs.table_tennis.scene import SceneConfig, table_tennis_mjcf
 from envs.table_tennis.stroke import limit_usage, paddle_kinematics, racket_restitution
 from replan_torch import ReplanningPolicy
-from replan_torch.robots.wam import WAMParams, limit_rate
+from replan_torch.robots.wam import STRICT_ACCEL_LIMIT, WAMParams, limit_rate
 
 # The cannon without noise: the nominal ball the demonstration was planned for.
 CLEAN = TableTennisConfig(cannon_pos_std=1e-9, cannon_vel_std=(1e-9,) * 3, cannon_spin_std=0.0)
@@ -362,3 +364,54 @@ def test_the_trial_option_sets_the_filters_process_noise():
     assert make_env(base, 2, seed=0).filter_accel_std == TableTennisConfig().filter_accel_std
     with pytest.raises(ValueError, match="filter_accel_std is a table_tennis option"):
         TrialConfig(filter_accel_std=1.0)
+
+
+STRICT = WAMParams(accel_limit=STRICT_ACCEL_LIMIT)
+
+
+def test_the_default_robot_is_the_wam_with_its_default_limits():
+    """``TableTennisConfig.wam`` left out is ``WAMParams()`` given: the same cache key of
+    ``prepare``, the same demonstration and scene when prepared afresh, the same episodes."""
+    implicit, explicit = TableTennisConfig(), TableTennisConfig(wam=WAMParams())
+    assert implicit == explicit and hash(implicit) == hash(explicit)
+    cached, fresh = prepare(implicit), prepare.__wrapped__(explicit)  # fresh: planned again, not the cache's
+    assert cached.xml == fresh.xml and cached.hit_time == fresh.hit_time
+    for a, b in ((cached.stroke.q, fresh.stroke.q), (cached.goal, fresh.goal), (cached.weights, fresh.weights)):
+        assert torch.equal(a, b)
+    outs = []
+    for cfg in (implicit, explicit):
+        env = TableTennisEnv(n_envs=4, n_plans=2, config=cfg, seed=2, nthread=1)
+        outs.append(_mean_rollout(env, cfg)["next"])
+        env.close()
+    for key in ("reward", "hit", "returned", "landing_error", "peak_torque", "rate_limited"):
+        assert torch.equal(outs[0][key], outs[1][key]), key
+
+
+def test_a_stricter_robot_plays_the_default_stroke_through_its_rate_limiter():
+    """With ``STRICT_ACCEL_LIMIT`` the demonstration is still the one planned for the default
+    limits (none within the strict ones reaches the hit in time), which exceeds the strict
+    limits: the rate limiter changes the demonstration's mean on most control steps, and what it
+    commands keeps to the strict accelerations across the planning steps, from rest on, where
+    the default robot plays the same stroke unlimited. A late single plan does not exist there."""
+    strict = dataclasses.replace(CLEAN, wam=STRICT)
+    demo, default_demo = prepare(strict), prepare(CLEAN)
+    assert demo.xml == default_demo.xml  # the rate limits are the controller's, not the model's
+    assert torch.equal(demo.stroke.q, default_demo.stroke.q) and torch.equal(demo.goal, default_demo.goal)
+    assert limit_usage(demo.stroke.q, CLEAN.control_dt, STRICT)[1] > 1.5  # 164 % of joint 1's strict limit
+    limited = {}
+    for name, cfg in (("default", CLEAN), ("strict", strict)):
+        env = TableTennisEnv(n_envs=2, n_plans=2, config=cfg, seed=0, nthread=1)
+        assert env.wam == cfg.wam
+        env.record = True
+        limited[name] = _mean_rollout(env, cfg)["next", "rate_limited"][:, -1]
+        rest = np.tile(demo.stroke.q[0].numpy(), (2, 2, 1))  # the arm at rest at the stroke's start
+        q_des = np.concatenate([rest] + [seg["q_des"] for seg in env.trajectory if "q_des" in seg], 1)
+        v = np.diff(q_des, axis=1) / cfg.control_dt
+        a = np.diff(v, axis=1) / cfg.control_dt
+        assert (np.abs(v) <= np.array(cfg.wam.velocity_limit) * (1 + 1e-6)).all()
+        assert (np.abs(a) <= np.array(cfg.wam.accel_limit) * (1 + 1e-6)).all(), name
+        env.close()
+    assert float(limited["default"].max()) == 0.0
+    assert float(limited["strict"].min()) > 0.5  # measured 87 % of the movement's control steps
+    with pytest.raises(ValueError, match="no late single plan"):
+        TableTennisEnv(n_envs=2, n_plans=1, config=strict, late_start=True)

@@ -57,7 +57,7 @@ from __future__ import annotations
 
 import functools
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import mujoco
 import numpy as np
@@ -67,7 +67,7 @@ from torch import Tensor
 from replan_torch.ball_filter import BallModel, fit_ball_model
 from replan_torch.ball_tracker import log_position_trace
 from replan_torch.dmp import DMP
-from replan_torch.robots.wam import N_JOINTS, servo_command
+from replan_torch.robots.wam import N_JOINTS, WAMParams, servo_command
 
 from ..ball_task import BallTaskEnv
 from ..motion import peak, saturated
@@ -140,6 +140,17 @@ class TableTennisConfig:
     n_basis: int = 10
     ik_reference: tuple[float, ...] = (0.0, 0.8, 0.0, 1.5, 0.0, 0.0, 0.0)
     unstable_reward: float = -3.0
+    # The simulated robot: its joint velocity and acceleration limits bound the commanded
+    # trajectory (BallTaskEnv's rate limiter), its torque limits the motors and the torque counts.
+    # The demonstration is planned for the default limits whatever these are (demo_wam): the
+    # nominal ball is hit 0.611 s after its launch and the movement cannot start before the camera
+    # has seen the ball twice (0.10 s at the latest detection), at most 0.511 s of swing, while
+    # within the stricter STRICT_ACCEL_LIMIT no swing reaches the hitting state from the stroke's
+    # start pose in under 0.695 s (time_optimal_swing; from rest anywhere 0.492 s, a bang-bang
+    # bound), and the planner's quintic needs 0.738 s (its peak acceleration, 164 % of the strict
+    # limit at pre_hit, falls as 1 / pre_hit). A stricter robot plays the default stroke through
+    # its rate limiter instead (python -m benchmarks.table_tennis_limits).
+    wam: WAMParams = field(default_factory=WAMParams)
 
     def __post_init__(self) -> None:
         lo, hi = self.meas_std_range
@@ -163,6 +174,13 @@ class TableTennisConfig:
             )
         if self.uncertainty_feature not in ("logtrace", "trace"):
             raise ValueError(f"uncertainty_feature must be 'logtrace' or 'trace', got {self.uncertainty_feature!r}")
+
+    @property
+    def demo_wam(self) -> WAMParams:
+        """The robot the demonstration is planned for: :attr:`wam` with the default joint
+        velocity and acceleration limits (see the comment on :attr:`wam`)."""
+        default = WAMParams()
+        return replace(self.wam, velocity_limit=default.velocity_limit, accel_limit=default.accel_limit)
 
     def initial_params(self) -> Tensor:
         """The DMP goal of the demonstration: the policy's initial mean (§4.2)."""
@@ -188,7 +206,7 @@ class Prepared:
 def prepare(cfg: TableTennisConfig) -> Prepared:
     """Simulate the nominal ball, calibrate the filter's ball model to it, plan and imitate
     the stroke (a few seconds, once per configuration and process)."""
-    xml = {part: table_tennis_mjcf(cfg.scene, part=part) for part in ("full", "ball", "flight", "arm")}
+    xml = {part: table_tennis_mjcf(cfg.scene, cfg.wam, part=part) for part in ("full", "ball", "flight", "arm")}
     sim = BatchedMuJoCo(mujoco.MjModel.from_xml_string(xml["ball"]), nthread=1)
     state = sim.default_state()
     state[sim.qpos.start : sim.qpos.start + 3] = cfg.cannon_pos
@@ -216,6 +234,7 @@ def prepare(cfg: TableTennisConfig) -> Prepared:
         cfg.control_dt,
         torch.tensor(cfg.ik_reference, dtype=torch.float64),
         ball_model,
+        wam=cfg.demo_wam,
     )
     dmp = make_dmp(cfg)
     weights, goal = dmp.imitate(stroke.q)
@@ -241,12 +260,19 @@ def late_plan_lead(cfg: TableTennisConfig) -> float:
     its velocities by ``1 / k`` and its accelerations by ``1 / k^2``, so the shortest executable
     swing is ``pre_hit * max(v, sqrt(a))`` with ``v, a`` the configured swing's peak shares of the
     limits (:func:`~envs.table_tennis.stroke.limit_usage`), measured on the DMP's own replay of the
-    stroke (the imitation's accelerations exceed the demonstration's by a few per cent)."""
+    stroke (the imitation's accelerations exceed the demonstration's by a few per cent). The limits
+    are the simulated robot's (``cfg.wam``); where the stroke needs longer than ``pre_hit`` within
+    them (a stricter robot than the one it was planned for) there is no late plan: a ValueError."""
     task = prepare(cfg)
     n = task.stroke.q.shape[0]
     replay = task.dmp.rollout(task.stroke.q[0][None], task.goal[None], task.weights[None], n).x[0]
-    v, a = limit_usage(replay, cfg.control_dt)
+    v, a = limit_usage(replay, cfg.control_dt, cfg.wam)
     shortest = cfg.pre_hit * max(v, math.sqrt(a))
+    if shortest > cfg.pre_hit:
+        raise ValueError(
+            f"no late single plan: within the robot's limits (TableTennisConfig.wam) the demonstrated stroke "
+            f"needs a swing of {shortest:.3f} s, longer than its pre_hit {cfg.pre_hit} s"
+        )
     frame = math.floor((task.hit_time - shortest) / cfg.camera_dt + 1e-9)  # the latest frame early enough
     return task.hit_time - frame * cfg.camera_dt
 
@@ -333,6 +359,7 @@ class TableTennisEnv(BallTaskEnv):
             occlusion_distance=cfg.occlusion_distance,
             filter_noise_prior=cfg.filter_noise_prior,
             filter_noise_bounds=cfg.filter_noise_bounds,
+            wam=cfg.wam,
         )
         # The paddle while the arm rests at the stroke's start (the flight before the movement
         # is simulated without the arm): where it may hide the ball then.
