@@ -415,3 +415,26 @@ def test_a_stricter_robot_plays_the_default_stroke_through_its_rate_limiter():
     assert float(limited["strict"].min()) > 0.5  # measured 87 % of the movement's control steps
     with pytest.raises(ValueError, match="no late single plan"):
         TableTennisEnv(n_envs=2, n_plans=1, config=strict, late_start=True)
+
+
+def test_the_trial_option_sets_the_robots_joint_limits():
+    """``limits="strict"`` of a trial gives the env the strict robot (with ``filter_accel_std``
+    too, where both are set); ``"default"`` the task's own; either is a table tennis option."""
+    from trainers.build import make_env, table_tennis_config
+    from trainers.cli import overrides, parse_args
+    from trainers.configs import TrialConfig
+
+    base = TrialConfig(task="table_tennis", variant="table_tennis", n_plans=1, sim_threads=1)
+    assert table_tennis_config(base) == TableTennisConfig()
+    strict = dataclasses.replace(base, limits="strict")
+    assert table_tennis_config(strict) == TableTennisConfig(wam=STRICT)
+    both = table_tennis_config(dataclasses.replace(strict, filter_accel_std=1.0))
+    assert both == TableTennisConfig(wam=STRICT, filter_accel_std=1.0)
+    env = make_env(strict, 2, seed=0)
+    assert env.wam == STRICT and env.config.wam == STRICT
+    env.close()
+    assert overrides(parse_args(["--experiment", "table_tennis", "--limits", "strict"]))["limits"] == "strict"
+    with pytest.raises(ValueError, match="limits is a table_tennis option"):
+        TrialConfig(limits="strict")
+    with pytest.raises(ValueError, match="limits must be one of 'default', 'strict'"):
+        dataclasses.replace(base, limits="tight")

@@ -46,12 +46,18 @@ def evaluation_config(cfg: TrialConfig) -> TrialConfig:
 
 def table_tennis_config(cfg: TrialConfig):
     """The table tennis task's constants for ``cfg``: the task's own, with the filter's process
-    noise replaced where ``cfg`` sets one."""
+    noise replaced where ``cfg`` sets one and the robot's joint limits the stricter set with
+    ``limits="strict"`` (the rate limiter's; the demonstration stays the default's,
+    :class:`~envs.table_tennis.TableTennisConfig`'s ``wam``)."""
     from envs.table_tennis import TableTennisConfig
+    from replan_torch.robots.wam import STRICT_ACCEL_LIMIT, WAMParams
 
+    changes = {}
     if cfg.filter_accel_std:
-        return TableTennisConfig(filter_accel_std=cfg.filter_accel_std)
-    return TableTennisConfig()
+        changes["filter_accel_std"] = cfg.filter_accel_std
+    if cfg.limits == "strict":
+        changes["wam"] = WAMParams(accel_limit=STRICT_ACCEL_LIMIT)
+    return TableTennisConfig(**changes)
 
 
 def _make_env(cfg: TrialConfig, n_envs: int, seed: int, trial_seeds: list[int] | None):

@@ -95,7 +95,7 @@ USAGE = "trainers/more.py [--experiment NAME] [--only TEXT] [--trials N] [--seed
 GROUPS = {
     "the task": (
         "task", "variant", "n_plans", "stationary", "oracle", "replan_mode", "domain", "trace", "late_start",
-        "filter_accel_std", "bound", "env_id", "init_from",
+        "filter_accel_std", "limits", "bound", "env_id", "init_from",
     ),
     "the learner (MORE)": (
         "n_iterations", "n_samples", "buffer_size", "epsilon", "gamma", "h0", "init_std", "more_options", "ridge",

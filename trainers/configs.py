@@ -22,6 +22,7 @@ TASKS = ("hole_reaching", "table_tennis", "ball_catching", "gym", "dm_control")
 HOLE_FEATURES = ("rbf", "fourier", "learned", "learned-mlp")
 TABLE_TENNIS_FEATURES = ("last", "predictor")
 FEATURES = ("default", *HOLE_FEATURES, *TABLE_TENNIS_FEATURES)  # trainers.features.make_encoder
+LIMITS = ("default", "strict")  # table tennis: the robot's joint limits, trainers.build.table_tennis_config
 
 
 # Each field's check returns None for a valid value, else what a valid value is; the same
@@ -160,6 +161,13 @@ class TrialConfig:
         "task's own (TableTennisConfig.filter_accel_std, the value the filter sweep chose)",
         _real(0.0, open_low=False),
     )
+    limits: str = _option(
+        "default",
+        "table tennis: the robot's joint limits, which its rate limiter holds the commanded trajectory to: "
+        "default (the WAM's, WAMParams) or strict (joints 1-3 about half the acceleration, STRICT_ACCEL_LIMIT); "
+        "the demonstration is planned for the default either way (no stroke within the strict ones is in time)",
+        _choice(*LIMITS),
+    )
     bound: str = _option(
         "auto",
         "how the replanned movement is kept near its start (thesis §6): auto (ball catching: box; hole reaching: "
@@ -217,6 +225,8 @@ class TrialConfig:
             raise ValueError("late_start is a table_tennis option with n_plans 1")
         if self.filter_accel_std and self.task != "table_tennis":
             raise ValueError(f"filter_accel_std is a table_tennis option, got task {self.task!r}")
+        if self.limits != "default" and self.task != "table_tennis":
+            raise ValueError(f"limits is a table_tennis option, got task {self.task!r}")
         if self.bound != "auto" and self.task not in ("ball_catching", "hole_reaching"):
             raise ValueError(f"bound is a ball_catching and hole_reaching option, got task {self.task!r}")
         if self.bound == "brake" and self.task != "ball_catching":
