@@ -9,7 +9,10 @@ swing above 100 %), then the nominal ball with the demonstration's mean: hit and
 with the early start (``pre_hit``) and with the late single plan (made as late as the stroke,
 compressed into the time left, keeps to the limits: :func:`envs.table_tennis.env.late_plan_lead`).
 Beside the quintic's, the time-optimal bound (:func:`replan_torch.robots.wam.time_optimal_swing`): the shortest swing
-any trajectory within the limits allows, from the stroke's start and from rest anywhere.
+any trajectory within the limits allows, from the stroke's start and from rest anywhere. With the stricter
+set (``STRICT_ACCEL_LIMIT``) that bound exceeds the swing the ball leaves, so the strict robot's only
+experiment is the default's stroke played through its rate limiter (``TableTennisConfig.wam``): the
+nominal table's last row.
 """
 
 from __future__ import annotations
@@ -40,7 +43,7 @@ def nominal(cfg: TableTennisConfig, late: bool) -> dict:
     with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
         last = env.rollout(1, policy, break_when_any_done=False)["next"][:, -1]
     env.close()
-    return {k: float(last[k][0]) for k in ("hit", "returned", "rate_limited")}
+    return {k: float(last[k][0]) for k in ("hit", "returned", "landing_error", "rate_limited")}
 
 
 def main(argv=None) -> None:
@@ -79,12 +82,25 @@ def main(argv=None) -> None:
             row.append(f"{float(t):.3f}")
         print(f"| {label} | {row[0]} | {row[1]} |")
     print(f"| the nominal ball's bounce before the hit | {task.hit_time - task.bounce_time:.3f} | |")
-    print("\n| nominal ball, demonstration's mean | hit | returned | share of control steps limited |")
-    print("|---|---|---|---|")
+    # The movement may start once the camera has seen the ball twice (BallTaskEnv._schedule).
+    latest_seen = (round(max(clean.detection_delay) / clean.camera_dt) + 2) * clean.camera_dt
+    longest = f"{task.hit_time - latest_seen:.3f}"
+    print(f"| the longest swing the ball allows (seen twice at the latest detection) | {longest} | {longest} |")
+    print("\n| nominal ball, demonstration's mean | hit | returned | landing error (m) | control steps limited |")
+    print("|---|---|---|---|---|")
     late_swing = f"late single plan ({late_plan_lead(clean):.2f} s swing, the shortest the limits allow it)"
-    for label, late in (("early start (configured swing)", False), (late_swing, True)):
-        r = nominal(clean, late)
-        print(f"| {label} | {r['hit']:.0f} | {r['returned']:.0f} | {r['rate_limited']:.0%} |")
+    on_strict = replace(clean, wam=strict)
+    rows = [("early start (configured swing)", clean, False), (late_swing, clean, True)]
+    rows.append(("early start on the strict robot (the same stroke, rate-limited)", on_strict, False))
+    for label, cfg, late in rows:
+        r = nominal(cfg, late)
+        outcome = f"{r['hit']:.0f} | {r['returned']:.0f} | {r['landing_error']:.3f} | {r['rate_limited']:.0%}"
+        print(f"| {label} | {outcome} |")
+    try:
+        late_plan_lead(on_strict)
+    except ValueError as err:  # the stroke needs longer than pre_hit within the strict limits
+        need = re.search(r"swing of ([\d.]+) s", str(err)).group(1)
+        print(f"| late single plan on the strict robot | none: the stroke needs a {need} s swing | | | |")
 
 
 if __name__ == "__main__":
