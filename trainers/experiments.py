@@ -52,6 +52,18 @@ def _table_tennis(replans: int, **common) -> list[TrialConfig]:
     ]
 
 
+def _table_tennis_strict(replans: int, **common) -> list[TrialConfig]:
+    """No replanning and the non-stationary policy on a robot with the stricter joint limits
+    (``limits="strict"``): the demonstrated stroke played through its rate limiter, since no
+    stroke within them reaches the hit in the time the ball allows. Named apart so that
+    ``--only no-replanning`` on the main pair does not pick them up."""
+    base = TrialConfig(task="table_tennis", variant="table_tennis", init_std=0.1, limits="strict", **common)
+    return [
+        replace(base, name="table_tennis_strict/no-replanning", n_plans=1),
+        replace(base, name=f"table_tennis_strict/nonstationary-r{replans}", n_plans=replans + 1),
+    ]
+
+
 # The filter sweep (thesis §5.3: the filter was tuned "to maximize the performance of policy
 # search without replanning"): the process noise on a factor-2 grid about the task's value.
 # With its noise estimate the filter's assumed camera noise is a one-frame prior only, so the
@@ -261,9 +273,11 @@ def experiments() -> dict[str, Experiment]:
             "iterations x 100 samples (last 500 kept)",
         ),
         "table_tennis_thesis": Experiment(
-            _table_tennis(2, n_iterations=1000, n_samples=100, buffer_size=500, n_eval=1000),
+            _table_tennis(2, n_iterations=1000, n_samples=100, buffer_size=500, n_eval=1000)
+            + _table_tennis_strict(2, n_iterations=1000, n_samples=100, buffer_size=500, n_eval=1000),
             n_trials=7,
             description="thesis §5.3: 7 trials x 1000 iterations x 100 samples (last 500 kept), "
-            "no replanning vs non-stationary with 2 replans, and the ablations",
+            "no replanning vs non-stationary with 2 replans, the ablations, and the pair on a robot with "
+            "stricter joint limits",
         ),
     }

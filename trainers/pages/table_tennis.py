@@ -13,9 +13,11 @@ from pathlib import Path
 
 from envs.table_tennis.plots import plot_paths_3d, record_episode, render_episode
 from trainers.pages.common import (
+    MEASURED,
     first_trials,
     fmt,
     header,
+    measured,
     plot_band,
     policies_lacking,
     save_figure,
@@ -25,6 +27,21 @@ from trainers.pages.common import (
 from trainers.verdict import Claim, Verdict, claims_section, greater, interval_below, untested
 
 OUTCOMES = ("hit_rate", "return_rate", "landing_error")
+FILES = (MEASURED,)  # the uncertainty feature's correlations, simulated once and kept with the run
+UNCERTAINTY_EPISODES = 300
+
+
+def uncertainty(n_plans: int, n_episodes: int = UNCERTAINTY_EPISODES) -> dict[str, list[float]]:
+    """Per planning step, the correlation across episodes of the context's uncertainty feature
+    with the filter's true position error and with the ball's true camera noise
+    (:func:`envs.table_tennis.uncertainty.uncertainty_correlations`, the demonstration's stroke)."""
+    from envs.table_tennis import TableTennisEnv
+    from envs.table_tennis.uncertainty import uncertainty_correlations
+
+    env = TableTennisEnv(n_envs=100, n_plans=n_plans, seed=0, nthread=1)
+    out = uncertainty_correlations(env, n_episodes)
+    env.close()
+    return {"error": out["error"].tolist(), "noise": out["noise"].tolist()}
 
 
 def requirements(runs: list[Path], summaries: list[dict]) -> list[str]:
@@ -214,17 +231,43 @@ def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str
         "control steps whose command the joint limits changed.",
         "",
         "| configuration | planning steps | final return | mean-policy return | hit rate | return rate | "
-        "landing error (m) | limited | std of final return over trials | s / trial |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "landing error (m) | limited | peak torque / limit | torque saturated | std of final return over trials "
+        "| s / trial |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name, s in cfgs.items():
         e = s["eval"]
-        limited = fmt(e["rate_limited"], 2) if "rate_limited" in e else ""
+        limited, peak, saturated = (
+            fmt(e[k], 2) if k in e else "" for k in ("rate_limited", "peak_torque", "torque_saturated")
+        )
         lines.append(
             f"| {name} | {s['config']['n_plans']} | {fmt(s['final_return'])} | {fmt(s['eval_return'])} | "
-            f"{fmt(e['hit_rate'])} | {fmt(e['return_rate'])} | {fmt(e['landing_error'])} | {limited} | "
-            f"{s['final_return']['std']:.3f} | {s['trial_wall_seconds']['mean']:.0f} |"
+            f"{fmt(e['hit_rate'])} | {fmt(e['return_rate'])} | {fmt(e['landing_error'])} | {limited} | {peak} | "
+            f"{saturated} | {s['final_return']['std']:.3f} | {s['trial_wall_seconds']['mean']:.0f} |"
         )
+    lines += [
+        "",
+        "Peak torque: the largest motor torque of the stroke, gravity compensation included, over its joint's "
+        "limit; torque saturated: the share of the stroke's control steps at which some motor is at its limit.",
+    ]
+    n_plans = ns["config"]["n_plans"]
+    corr = measured(run, f"uncertainty/{n_plans}/{UNCERTAINTY_EPISODES}", lambda: uncertainty(n_plans))
+    lines += [
+        "",
+        "## What the uncertainty feature carries",
+        "",
+        f"The replanning policy's context ends with `{tt.uncertainty_feature}` of the filter's position covariance. "
+        f"Across {UNCERTAINTY_EPISODES} episodes (the demonstration's stroke, `envs.table_tennis.uncertainty`), "
+        "its Pearson correlation at each planning step with the filter's true position error and with the ball's "
+        "true camera noise (which the filter is not told):",
+        "",
+        "| planning step | with the true position error | with the true camera noise |",
+        "|---|---|---|",
+        *(
+            f"| {k + 1} | {e:+.2f} | {n:+.2f} |"
+            for k, (e, n) in enumerate(zip(corr["error"], corr["noise"], strict=True))
+        ),
+    ]
     lines += ["", *claims_section(thesis_claims(cfgs, ns, none), "final returns over trials")]
     lines += [
         "This project's own comparisons (not claims of the thesis), on the mean policies' returns, by the same rule:",
