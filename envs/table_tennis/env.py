@@ -103,8 +103,8 @@ class TableTennisConfig:
     camera_dt: float = 0.01
     meas_std_range: tuple[float, float] = (0.005, 0.03)  # per episode: lighting, distance
     # White process noise for the spin the model lacks: the best mean-policy return without
-    # replanning of the grid 0.125-2 m/s^2 (thesis §5.3's tuning; the table tennis filter page),
-    # though no value of it is distinguishable from another there.
+    # replanning of the grid 0.125-2 m/s^2 (thesis §5.3's tuning; the table tennis filter page,
+    # where the returns differ by a few hundredths).
     filter_accel_std: float = 0.125
     filter_bounce_std: float = 0.5
     # The filter is not told each ball's camera noise: it starts from one level for all (inside

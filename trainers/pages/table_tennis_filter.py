@@ -117,11 +117,16 @@ def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str
         if _accel(best) == configured
         else f"the sweep's best by the mean is {_accel(best):g} m/s^2, **not** the configured {configured:g} m/s^2"
     )
+    edge = (
+        f" It is the grid's {'smallest' if best is rows[0] else 'largest'} value: beyond it the sweep tried none."
+        if best in (rows[0], rows[-1])
+        else ""
+    )
     lines += [
         "",
         f"## The choice (the project's own comparisons; {RULE})",
         "",
-        f"- The highest mean-policy return: {_accel(best):g} m/s^2 ({fmt(best['eval_return'])}); {chosen}.",
+        f"- The highest mean-policy return: {_accel(best):g} m/s^2 ({fmt(best['eval_return'])}); {chosen}.{edge}",
     ]
     by_seed = dict(zip(best["seeds"], best["trials"]["eval_return"], strict=True))
     for s in rows:
