@@ -37,7 +37,7 @@ def _pictures_agree(page, folder):
 
 def test_table_tennis_page_without_gl_keeps_the_3d_plots(tmp_path, monkeypatch, capsys):
     run = tmp_path / "run"
-    run_experiment(_tiny("table_tennis", n_iterations=2), n_trials=1, out=run, workers=1, command="python x")
+    run_experiment(_tiny("table_tennis_thesis", n_iterations=2), n_trials=1, out=run, workers=1, command="python x")
     docs = tmp_path / "docs"
     docs.mkdir()
     (docs / "table_tennis_scene.png").write_bytes(b"an old rendering")  # the new page has none: removed
@@ -46,6 +46,10 @@ def test_table_tennis_page_without_gl_keeps_the_3d_plots(tmp_path, monkeypatch, 
     text = (docs / "table_tennis.md").read_text()
     assert "| table_tennis/nonstationary-r2 | 3 |" in text and "    python x" in text
     assert "## The thesis's claims" in text
+    # the stricter robot's pair has a section of its own and pictures apart from the default robot's
+    assert "## A robot with stricter joint limits" in text and "| table_tennis_strict/nonstationary-r2 |" in text
+    assert "On the stricter robot, replanning above no replanning: not tested" in text  # one trial
+    assert (docs / "table_tennis_paths_strict-no-replanning.png").exists()
     printed = capsys.readouterr().out
     assert "table tennis page: no rendered scene (" in printed and "the 3-D plots stand in" in printed
     assert (docs / "table_tennis_curves.png").stat().st_size > 10_000

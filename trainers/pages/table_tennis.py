@@ -49,7 +49,7 @@ def requirements(runs: list[Path], summaries: list[dict]) -> list[str]:
     and the first trials' checkpoints."""
     (run,), (summary,) = runs, summaries
     plans = [s["config"]["n_plans"] for s in summary["configs"].values()]
-    lacking = [] if 1 in plans else ["a configuration without replanning (n_plans 1)"]
+    lacking = [] if MAIN + "no-replanning" in summary["configs"] else [f"the configuration {MAIN}no-replanning"]
     lacking += [] if any(n > 1 for n in plans) else ["a configuration with replanning (n_plans > 1)"]
     return lacking + policies_lacking(run, summary, list(summary["configs"]))
 
@@ -73,13 +73,16 @@ def plot_curves(summary: dict, path: Path) -> None:
     palette = iter(["tab:orange", "tab:green", "tab:purple", "tab:brown", "tab:pink"])
     for name, s in summary["configs"].items():
         short = name.split("/", 1)[-1]
-        # The thesis's pair keeps its colours: black without replanning, blue with it.
-        color = {"no-replanning": "black", "nonstationary-r2": "tab:blue"}.get(short) or next(palette)
-        label = name.split("/", 1)[-1]
+        # The thesis's pair keeps its colours, black without replanning and blue with it; the
+        # stricter robot's pair the same colours, dashed.
+        pair = {"no-replanning": "black", "nonstationary-r2": "tab:blue"}
+        color = pair.get(short) if name.startswith((MAIN, STRICT)) and short in pair else next(palette)
+        style = "--" if name.startswith(STRICT) else "-"
+        label = f"{short}, stricter robot" if name.startswith(STRICT) else short
         series = [("mean return", s["curve_mean"], s["curve_std"])]
         series += [(k.replace("_", " "), s["curves"][k]["mean"], s["curves"][k]["std"]) for k in OUTCOMES[:2]]
         for ax, (title, m, sd) in zip(axes, series, strict=True):
-            plot_band(ax, m, sd, color, label, alpha=0.15)
+            plot_band(ax, m, sd, color, label, style=style, alpha=0.15)
             ax.set_title(f"table tennis: {title} of the iteration's samples", fontsize=10)
             ax.set_xlabel("iteration")
             ax.grid(alpha=0.3)
@@ -120,7 +123,7 @@ def pictures(run: Path, summary: dict, docs: Path) -> list[str]:
         "",
     ]
     for name, (env, rec) in recs.items():
-        short = name.split("/", 1)[-1]
+        short = ("strict-" if name.startswith(STRICT) else "") + name.split("/", 1)[-1]
         file = f"table_tennis_paths_{short}.png"
         title = f"{short}: 6 balls, {int(rec['hit'][:6].sum())} hit, {int(rec['returned'][:6].sum())} returned"
         plot_paths_3d(env, rec, list(range(6)), docs / file, title)
@@ -171,8 +174,12 @@ def thesis_claims(cfgs: dict, ns: dict, none: dict) -> list[tuple[Claim, Verdict
     return out
 
 
-def _find(cfgs: dict, suffix: str) -> dict | None:
-    return next((s for name, s in cfgs.items() if name.split("/", 1)[-1] == suffix), None)
+MAIN, STRICT = "table_tennis/", "table_tennis_strict/"  # the default robot's configurations; the stricter robot's
+
+
+def _find(cfgs: dict, suffix: str, prefix: str = MAIN) -> dict | None:
+    """The configuration ``prefix + suffix`` of the run, if it has it."""
+    return cfgs.get(prefix + suffix)
 
 
 def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str, docs: Path) -> str:
@@ -187,7 +194,11 @@ def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str
     cfgs = summary["configs"]
     any_cfg = next(iter(cfgs.values()))["config"]
     none = _find(cfgs, "no-replanning")
-    ns = next(s for s in cfgs.values() if s["config"]["n_plans"] > 1 and s["config"].get("trace", "auto") != "off")
+    ns = next(
+        s
+        for name, s in cfgs.items()
+        if not name.startswith(STRICT) and s["config"]["n_plans"] > 1 and s["config"].get("trace", "auto") != "off"
+    )
     n_trials = none["final_return"]["n"]
     full = summary["wall_seconds"] * (7 / n_trials) * (1000 / any_cfg["n_iterations"]) / 3600
     tt = TableTennisConfig()
@@ -200,8 +211,20 @@ def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str
         f"Protocol of this run: {n_trials} trials x {any_cfg['n_iterations']} iterations x {any_cfg['n_samples']} "
         f"new episodes per iteration, the last {any_cfg['buffer_size']} kept; epsilon {any_cfg['epsilon']}, "
         f"gamma {any_cfg['gamma']}, h0 {any_cfg['h0']}, initial std {any_cfg['init_std']} rad on the DMP goal. "
-        f"Wall time {summary['wall_seconds'] / 60:.1f} min on this 2-core machine; the thesis protocol (7 trials x "
-        f"1000 iterations, `--experiment table_tennis_thesis`) would take about {full:.1f} h here.",
+        f"Wall time {summary['wall_seconds'] / 60:.1f} min on this 2-core machine"
+        + (
+            ". This is the thesis's protocol (§5.3: \"7 trials of 1000 episodes [...] Each episode, 100 samples are "
+            'generated. For the policy update, the last 500 samples are used."; its "episode" is an iteration '
+            "here), which ran the pair without and with replanning; the ablations and the stricter robot are this "
+            "project's own."
+            if (n_trials, any_cfg["n_iterations"], any_cfg["n_samples"], any_cfg["buffer_size"]) == (7, 1000, 100, 500)
+            else f"; the thesis protocol (7 trials x 1000 iterations, `--experiment table_tennis_thesis`) would take "
+            f"about {full:.1f} h here."
+        ),
+        "",
+        f"The ball filter's process noise is {_filter_noise(none)} m/s^2 in every configuration: the value tuned "
+        "for policy search without replanning, as the thesis tuned its filter, on "
+        "[the filter page](table_tennis_filter.md).",
         "",
         "The task (`envs/table_tennis/`): a cannon shoots balls with noisy position, velocity and spin over a net "
         "that collides (the nominal ball clears it by 13 cm; a launch whose ball hits the net on the way in is "
@@ -287,8 +310,9 @@ def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str
             continue
         short_a, short_b = (c["config"]["name"].split("/", 1)[-1] for c in (a, b))
         lines.append(f"- {label}: {greater(a['eval_return'], b['eval_return'], short_a, short_b)}.")
-    rates = ", ".join(f"{n.split('/', 1)[-1]} {s['eval']['return_rate']['mean']:.0%}" for n, s in cfgs.items())
+    rates = ", ".join(f"{n} {s['eval']['return_rate']['mean']:.0%}" for n, s in cfgs.items())
     lines += ["", f"Return rates of the mean policies: {rates}."]
+    lines += strict_section(cfgs, none)
     lines += [
         "",
         "## Learning curves (cf. Fig. 6)",
@@ -300,6 +324,63 @@ def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str
     ]
     lines += pictures(run, summary, docs)
     return "\n".join(lines)
+
+
+def _filter_noise(s: dict) -> str:
+    """The filter's process noise a configuration ran with (0 in its config: the task's own)."""
+    from envs.table_tennis import TableTennisConfig
+
+    return f"{s['config'].get('filter_accel_std') or TableTennisConfig().filter_accel_std:g}"
+
+
+def strict_section(cfgs: dict, none: dict) -> list[str]:
+    """The stricter robot's pair: why no stroke within its limits is in time, and what policy
+    search makes of the default stroke played through its rate limiter (the project's own)."""
+    strict_none, strict_ns = _find(cfgs, "no-replanning", STRICT), _find(cfgs, "nonstationary-r2", STRICT)
+    if strict_none is None and strict_ns is None:
+        return []
+    from envs.table_tennis import prepare
+    from envs.table_tennis.stroke import limit_usage
+    from replan_torch.robots.wam import time_optimal_swing
+    from trainers.build import table_tennis_config
+    from trainers.configs import TrialConfig
+
+    tt = table_tennis_config(TrialConfig(**(strict_none or strict_ns)["config"]))
+    task = prepare(tt)
+    stroke = task.stroke
+    from_start = float(time_optimal_swing(stroke.q_hit - stroke.q[0], stroke.qd_hit, tt.wam).max())
+    seen = (round(max(tt.detection_delay) / tt.camera_dt) + 2) * tt.camera_dt  # BallTaskEnv._schedule
+    _, accel = limit_usage(stroke.q, tt.control_dt, tt.wam)
+    lines = [
+        "",
+        "## A robot with stricter joint limits (the project's own)",
+        "",
+        f"The stricter set about halves the acceleration limits of joints 1-3 (`STRICT_ACCEL_LIMIT`, "
+        f"{tt.wam.accel_limit} rad/s^2; `replan_torch/robots/wam.py` names its source). Within it no swing reaches "
+        f"the hitting state from the stroke's start pose in under {from_start:.2f} s (the time-optimal bound), "
+        f"while the nominal ball allows at most {task.hit_time - seen:.2f} s once the camera has seen it twice at "
+        "the latest detection: no stroke planned within these limits is in time, and there is no late single plan. "
+        f"So this robot plays the default robot's demonstration (which needs {accel:.0%} of its acceleration "
+        "limits) through its rate limiter, and policy search adapts the goal to the limited stroke.",
+        "",
+        "| configuration | mean-policy return | hit rate | return rate | landing error (m) | limited |",
+        "|---|---|---|---|---|---|",
+    ]
+    for s in (strict_none, strict_ns):
+        if s is not None:
+            e = s["eval"]
+            lines.append(
+                f"| {s['config']['name']} | {fmt(s['eval_return'])} | {fmt(e['hit_rate'])} | "
+                f"{fmt(e['return_rate'])} | {fmt(e['landing_error'])} | {fmt(e['rate_limited'], 2)} |"
+            )
+    lines.append("")
+    if strict_none is not None and strict_ns is not None:
+        v = greater(strict_ns["eval_return"], strict_none["eval_return"], "nonstationary-r2", "no-replanning")
+        lines.append(f"- On the stricter robot, replanning above no replanning: {v}.")
+    if strict_none is not None:
+        v = greater(none["eval_return"], strict_none["eval_return"], "default robot", "stricter robot")
+        lines.append(f"- Without replanning, the default robot above the stricter one: {v}.")
+    return lines
 
 
 def _camera_sentence(tt) -> str:
