@@ -1,15 +1,20 @@
-"""Table tennis (non-stationary, 2 replans): iterations to the committed page's return with MORE's option sets.
+"""Table tennis (non-stationary, 2 replans): iterations to the thesis-protocol return with MORE's option sets.
 
-    python -m benchmarks.table_tennis_options    # writes docs/results/table_tennis_options.md
+    python -m benchmarks.table_tennis_options          # run, store, write the page
+    python -m benchmarks.table_tennis_options --page   # the page from the stored data only
 
-The target is the final return of ``table_tennis/nonstationary-r2`` on the committed page
-``docs/results/table_tennis.md`` (mean over the last 10 iterations of that page's run),
-read from that page, as ``benchmarks/hole_reaching_options.py`` does for hole reaching.
-Each MORE option set of ``trainers/configs.py`` (``--more-options``) runs the same
-configuration for half the page's iterations (the target's bound: 50 %); the thesis's MORE
-is the page's own run (``--reference-run``, made by the command on
-``docs/results/table_tennis.md``; its mean curve). Trials resume from their checkpoints
-under ``--runs``.
+The target is the final return of ``table_tennis/nonstationary-r2`` in the stored run of the
+table tennis page (``results/table_tennis/<run>/summary.json``: mean over the last 10 of 1000
+iterations, 7 trials: the thesis protocol, converged), and the thesis's MORE is that run itself
+(its mean curve over the trials). Each other MORE option set of ``trainers/configs.py``
+(``--more-options``) runs the same configuration for half the protocol's iterations; a trial's
+iterations to the target is the first iteration at which the mean return of the last 10
+iterations reaches it, and an option set meets the target where its return at that half-way
+iteration is above it by the rule of :mod:`trainers.verdict`. Trials resume from their
+checkpoints under ``--runs``. What the page needs (each trial's return curve, its entropy at
+iterations 1, 100 and the last, its final return, the mean policy's return rate, its wall time
+and code version; the reference's curve) is stored in ``results/table_tennis_options/data.json``;
+the page is made from that file, as ``benchmarks/hole_reaching_options.py`` makes hole reaching's.
 """
 
 from __future__ import annotations
@@ -19,7 +24,6 @@ import dataclasses
 import json
 import logging
 import math
-import re
 import sys
 from pathlib import Path
 
@@ -30,104 +34,161 @@ from replan_torch.option_sets import MORE_OPTION_SETS
 from trainers.experiments import experiments
 from trainers.layout import trial_dir
 from trainers.more import run_trial
+from trainers.summary import trial_stats
+from trainers.verdict import RULE, target
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = "table_tennis/nonstationary-r2"
+EXPERIMENT = "table_tennis_thesis"
+REFERENCE = ROOT / "results" / "table_tennis" / "tt_thesis"  # the table tennis page's stored run
+DATA = ROOT / "results" / "table_tennis_options" / "data.json"
+PAGE = ROOT / "docs" / "results" / "table_tennis_options.md"
 
 
-def page_target(page: Path) -> tuple[float, int]:
-    """The configuration's final return on the page, and the iterations of the page's run."""
-    text = page.read_text()
-    header = next(line for line in text.splitlines() if line.startswith("| configuration |"))
-    column = [c.strip() for c in header.strip("|").split("|")].index("final return")
-    row = next(line for line in text.splitlines() if line.startswith(f"| {CONFIG} |"))
-    cell = [c.strip() for c in row.strip("|").split("|")][column]
-    iterations = int(re.search(r"(\d+) trials x (\d+) iterations x", text).group(2))
-    return float(re.match(r"(-?[\d.]+)", cell).group(1)), iterations
+def reference(run: Path) -> dict:
+    """The thesis protocol's ``CONFIG`` in a stored run: its final return (the target), mean curve
+    and trials; a one-line error naming the file when the run lacks it."""
+    path = run / "summary.json"
+    if not path.is_file():
+        raise SystemExit(f"{path} is missing: the thesis protocol's run (--experiment {EXPERIMENT}) is stored there")
+    summary = json.loads(path.read_text())
+    if CONFIG not in summary["configs"]:
+        raise SystemExit(f"{path} has no {CONFIG}: run the protocol's configuration and store the run first")
+    s = summary["configs"][CONFIG]
+    return {
+        "run": str(run.relative_to(ROOT)) if run.is_relative_to(ROOT) else str(run),
+        "final_return": s["final_return"],
+        "curve_mean": s["curve_mean"],
+        "n_iterations": s["config"]["n_iterations"],
+        "code_versions": s.get("code_versions", summary.get("code_versions", [])),
+    }
 
 
-def main(argv=None) -> None:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--trials", type=int, default=3)
-    sets = [s for s in MORE_OPTION_SETS if s != "thesis"]
-    p.add_argument("--sets", nargs="+", default=sets, choices=sets)
-    p.add_argument("--runs", type=Path, default=ROOT / "runs" / "tt_options")
-    p.add_argument("--out", type=Path, default=ROOT / "docs" / "results")
-    p.add_argument(
-        "--reference-run", type=Path, default=ROOT / "runs" / "tt", help="the committed page's run (its summary.json)"
-    )
-    args = p.parse_args(argv)
+def measure(args, argv) -> dict:
+    """Run (or resume) every option set's trials; what the page needs of them."""
+    from trainers.version import code_version
+
     logging.getLogger("torchrl").setLevel(logging.WARNING)
-    target, page_iterations = page_target(ROOT / "docs" / "results" / "table_tennis.md")
-    page_exp = experiments()["table_tennis"]
-    base = next(c for c in page_exp.configs if c.name == CONFIG)
-    n_iter = page_iterations // 2
-    rows = {}
+    ref = reference(args.reference_run)
+    goal = ref["final_return"]["mean"]
+    base = next(c for c in experiments()[EXPERIMENT].configs if c.name == CONFIG)
+    n_iter = ref["n_iterations"] // 2
+    sets = {}
     for name in args.sets:
         cfg = dataclasses.replace(base, more_options=name, n_iterations=n_iter, n_eval=100, sim_threads=1)
-        results = []
+        trials = []
         for seed in range(args.trials):
             r = run_trial(dataclasses.replace(cfg, seed=seed), trial_dir(args.runs, name, seed), progress=False)
-            results.append(r)
-            print(name, seed, iterations_to(r["history"]["mean_return"], target), r["final_return"], flush=True)
-        rows[name] = results
+            curve = r["history"]["mean_return"]
+            trials.append(
+                {
+                    "seed": seed,
+                    "mean_return": [float(f"{v:.6g}") for v in curve],
+                    "entropy": {str(i): r["history"]["entropy"][i - 1] for i in (1, 100, n_iter)},
+                    "final_return": r["final_return"],
+                    "return_rate": r["eval"]["return_rate"],
+                    "wall": r["wall"],
+                    "code_versions": r["code_versions"],
+                }
+            )
+            print(name, seed, iterations_to(curve, goal), r["final_return"], flush=True)
+        sets[name] = {"n_iterations": n_iter, "options": MORE_OPTION_SETS[name], "trials": trials}
+    return {
+        "command": " ".join(["python -m benchmarks.table_tennis_options", *argv]),
+        "code_version": code_version(),
+        "target": goal,
+        "reference": ref,
+        "config": {k: getattr(base, k) for k in ("n_samples", "buffer_size", "epsilon", "gamma", "h0", "init_std")},
+        "sets": sets,
+    }
 
-    command = "python -m benchmarks.table_tennis_options " + " ".join(argv if argv is not None else sys.argv[1:])
+
+def render(data: dict) -> str:
+    """The page, from the stored data only (the same data give the same bytes)."""
+    goal, base, sets, ref = data["target"], data["config"], data["sets"], data["reference"]
+    n_trials = len(next(iter(sets.values()))["trials"])
+    limit = next(iter(sets.values()))["n_iterations"]
+    versions = sorted({v for s in sets.values() for t in s["trials"] for v in t["code_versions"]})
+    curve = ref["curve_mean"]
+    # The reference reaches its own final return by its last iteration: the tolerance is the stored
+    # curve's rounding (6 significant digits), which can put its last 10 a hair below the target.
+    reached = iterations_to(curve, goal - 1e-5 * abs(goal))
     lines = [
-        "# Table tennis: iterations to the committed return with MORE's option sets",
+        "# Table tennis: iterations to the thesis-protocol return with MORE's option sets",
         "",
         "Generated by `benchmarks/table_tennis_options.py` from the run",
         "",
-        f"    {command.strip()}",
+        f"    {data['command'].strip()}",
+        "    python -m benchmarks.table_tennis_options --page",
         "",
-        f"Configuration `{CONFIG}` of `--experiment table_tennis` ({base.n_samples} new episodes per iteration, "
-        f"the last {base.buffer_size} kept, epsilon {base.epsilon}, initial std {base.init_std}), {args.trials} "
-        f"trials (seeds 0..{args.trials - 1}), {n_iter} iterations each: half of the {page_iterations} of the "
-        f"committed page's run. Target: that configuration's final return **{target}** on "
-        f"[table_tennis.md](table_tennis.md) (the thesis's MORE, {page_exp.n_trials} trials). Iterations to the "
-        "target: the first iteration at which the mean sampled return of the last 10 iterations reaches it.",
+        f"Made by the code at commit{'s' if len(versions) > 1 else ''} {', '.join(f'`{v}`' for v in versions)}; "
+        f"the reference run by {', '.join(f'`{v}`' for v in ref['code_versions'])}. The numbers are stored in "
+        "`results/table_tennis_options/data.json`.",
         "",
-        *[f"- {name}: `{MORE_OPTION_SETS[name]}`" for name in rows],
+        f"Configuration `{CONFIG}` of `--experiment {EXPERIMENT}` ({base['n_samples']} new episodes per iteration, "
+        f"the last {base['buffer_size']} kept, epsilon {base['epsilon']}, gamma {base['gamma']}, h0 {base['h0']}, "
+        f"initial std {base['init_std']}), {n_trials} trials (seeds 0..{n_trials - 1}). Target: the final return "
+        f"**{goal:.3f}** of that configuration in the table tennis page's run (`{ref['run']}`, "
+        f"{ref['final_return']['n']} trials x {ref['n_iterations']} iterations: the thesis protocol, converged), "
+        "whose thesis MORE is the reference row. Iterations to the target: the first iteration at which the mean "
+        f"sampled return of the last 10 iterations reaches it. The option sets run {limit} iterations (50 %).",
         "",
-        "| option set | iterations to the target, per trial | median | final return (last 10 iterations), "
-        "mean ± s.e. | return rate of the mean policy (100 balls) | policy entropy at the end | wall s / trial |",
+        *[f"- {name}: `{s['options']}`" for name, s in sets.items()],
+        "",
+        f"| option set | iterations to the target, per trial | median | return at iteration {limit} (last 10 "
+        "iterations), mean ± s.e. | return rate of the mean policy (100 balls) | policy entropy at iteration "
+        f"100 / {limit} | wall s / trial (with whatever else ran on the machine) |",
         "|---|---|---|---|---|---|---|",
+        f"| thesis (the page's run, its mean curve over {ref['final_return']['n']} trials) | "
+        f"{reached:.0f} (of its mean curve) | | {np.mean(curve[limit - 10 : limit]):.3f} | | | |",
     ]
-    ref = args.reference_run / "summary.json"
-    if ref.exists():  # the thesis's MORE: the page's own run, its mean curve over the 7 trials
-        reference = json.loads(ref.read_text())["configs"][CONFIG]
-        curve = reference["curve_mean"]
+    at_limit = {}
+    for name, s in sets.items():
+        trials = s["trials"]
+        its = [iterations_to(t["mean_return"], goal) for t in trials]
+        at = np.array([np.mean(t["mean_return"][limit - 10 : limit]) for t in trials])
+        rate = np.array([t["return_rate"] for t in trials])
+        at_limit[name] = trial_stats(at.tolist())
+        med = np.median(its)
+        counts = ", ".join("never" if not math.isfinite(i) else f"{i:.0f}" for i in its)
         lines.append(
-            f"| thesis (the page's run, `{args.reference_run.name}`: its mean curve over "
-            f"{reference['final_return']['n']} trials) | "
-            f"{len(curve)} (its final return is the target) | | "
-            f"at iteration {n_iter}: {np.mean(curve[n_iter - 10 : n_iter]):.3f}; at {len(curve)}: "
-            f"{np.mean(curve[-10:]):.3f} | | | |"
+            f"| {name} | {counts} | {'never' if not math.isfinite(med) else f'{med:.0f}'} | "
+            f"{at.mean():.3f} ± {stderr(at):.3f} | {rate.mean():.3f} ± {stderr(rate):.3f} | "
+            f"{entropy_at(trials, 100):.0f} / {entropy_at(trials, limit):.0f} | "
+            f"{np.mean([t['wall'] for t in trials]):.0f} |"
         )
-    for name, results in rows.items():
-        its = [iterations_to(r["history"]["mean_return"], target) for r in results]
-        final = np.array([r["final_return"] for r in results])
-        rate = np.array([r["eval"]["return_rate"] for r in results])
-        med = float(np.median(its))
-        lines.append(
-            f"| {name} | {', '.join('never' if not math.isfinite(i) else f'{i:.0f}' for i in its)} | "
-            f"{'never' if not math.isfinite(med) else f'{med:.0f}'} | {final.mean():.3f} ± {stderr(final):.3f} | "
-            f"{rate.mean():.3f} ± {stderr(rate):.3f} | {entropy_at(results, n_iter):.1f} | "
-            f"{np.mean([r['wall'] for r in results]):.0f} |"
-        )
-    goal = f"Target: the committed return within {n_iter} iterations (50 %) in the median trial."
-    lines += ["", goal, ""]
-    for name, results in rows.items():
-        med = float(np.median([iterations_to(r["history"]["mean_return"], target) for r in results]))
-        lines.append(
-            f"- {name}: "
-            + (
-                f"met ({med:.0f} iterations, {100 * med / page_iterations:.0f} % of the page's)"
-                if med <= n_iter
-                else f"missed: the median trial does not reach {target} within {n_iter} iterations"
-            )
-        )
-    (args.out / "table_tennis_options.md").write_text("\n".join(lines) + "\n")
+    lines += [
+        "",
+        f"Target of each option set: the thesis protocol's return within {limit} iterations (50 %), judged on the "
+        f"return at iteration {limit} over the trials ({RULE}).",
+        "",
+    ]
+    for name in sets:
+        lines.append(f"- {name}: {target(at_limit[name], goal, what=f'return at iteration {limit}', digits=3)}")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> None:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    sets = [s for s in MORE_OPTION_SETS if s != "thesis"]  # the thesis's MORE is the reference run
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--page", action="store_true", help="write the page from the stored data only")
+    p.add_argument("--trials", type=int, default=3)
+    p.add_argument("--sets", nargs="+", default=sets, choices=sets)
+    p.add_argument("--runs", type=Path, default=ROOT / "runs" / "tt_options")
+    p.add_argument(
+        "--reference-run",
+        type=Path,
+        default=REFERENCE,
+        help="the stored run of the thesis protocol whose final return is the target (its summary.json)",
+    )
+    args = p.parse_args(argv)
+    if not args.page:
+        DATA.parent.mkdir(parents=True, exist_ok=True)
+        DATA.write_text(json.dumps(measure(args, argv), indent=1) + "\n")
+    if not DATA.is_file():
+        p.error(f"{DATA} is missing: run python -m benchmarks.table_tennis_options")
+    PAGE.write_text(render(json.loads(DATA.read_text())))
 
 
 if __name__ == "__main__":
