@@ -286,8 +286,8 @@ def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str
             f"min {'hole reaching' if task == 'hole' else 'table tennis' if task == 'tt' else task}"
             for task, cfgs in tasks.items()
         )
-        + f" (this invocation: {summary['wall_seconds'] / 60:.1f} min), on this 2-core machine shared with other "
-        "jobs, so the times per trial are longer than the machine alone needs.",
+        + f" (this invocation: {summary['wall_seconds'] / 60:.1f} min), on this 2-core machine, the run's workers "
+        "side by side on its two cores.",
         "",
     ]
     for task, cfgs in tasks.items():
