@@ -229,3 +229,47 @@ def test_safe_replanning_page_judges_its_targets_by_the_rule(tmp_path):
     assert "| stop torque |" in text and "no wall at any bound" in text  # constraint torques shown
     assert "narrower per joint by the servo's tracking error" in text
     _pictures_agree(tmp_path / "docs" / "safe_replanning.md", tmp_path / "docs")
+
+
+def test_table_tennis_options_target_is_the_stored_protocol_run(tmp_path):
+    """The options page's target is the stored protocol run's converged return: a run without the
+    configuration is refused in one line naming the file, and the page judges each option set by
+    the verdict rule on its return at half the protocol's iterations."""
+    import json
+
+    import numpy as np
+
+    from benchmarks import table_tennis_options as options
+
+    (tmp_path / "summary.json").write_text(json.dumps({"configs": {"table_tennis/no-replanning": {}}}))
+    with pytest.raises(SystemExit, match=r"summary.json has no table_tennis/nonstationary-r2"):
+        options.reference(tmp_path)
+    with pytest.raises(SystemExit, match=r"summary.json is missing"):
+        options.reference(tmp_path / "absent")
+
+    def trial(seed, end):
+        curve = np.linspace(-1.5, end, 500).round(6).tolist()
+        return {"seed": seed, "mean_return": curve, "entropy": {"1": -10, "100": -20, "500": -30},
+                "final_return": end, "return_rate": 0.6, "wall": 10.0, "code_versions": ["abc"]}  # fmt: skip
+
+    reference = np.linspace(-1.5, -1.0, 1000).round(6).tolist()
+    data = {
+        "command": "python -m benchmarks.table_tennis_options",
+        "target": float(np.mean(reference[-10:])),
+        "reference": {
+            "run": "results/table_tennis/x",
+            "final_return": {"mean": float(np.mean(reference[-10:])), "stderr": 0.01, "n": 7},
+            "curve_mean": reference,
+            "n_iterations": 1000,
+            "code_versions": ["def"],
+        },  # fmt: skip
+        "config": {"n_samples": 100, "buffer_size": 500, "epsilon": 0.5, "gamma": 0.999, "h0": -75, "init_std": 0.1},
+        "sets": {
+            "all": {"n_iterations": 500, "options": {}, "trials": [trial(s, -0.9 - 0.01 * s) for s in range(3)]},
+            "path": {"n_iterations": 500, "options": {}, "trials": [trial(s, -1.3 - 0.01 * s) for s in range(3)]},
+        },
+    }
+    page = options.render(data)
+    assert "| thesis (the page's run, its mean curve over 7 trials) | 1000 (of its mean curve) |" in page
+    assert "- all: met (" in page and "- path: misses (" in page
+    assert options.render(data) == page  # the same data, the same bytes
