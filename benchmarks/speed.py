@@ -270,7 +270,9 @@ def _table_tennis_section(runs: list[dict]) -> list[str]:
     from trainers.experiments import experiments
 
     exp = experiments()["table_tennis_thesis"]
-    shape = (len(exp.configs), exp.n_trials, exp.configs[0].n_iterations)
+    # The thesis's configurations and their ablations: the stricter robot's pair is the project's own.
+    configs = [c for c in exp.configs if c.limits == "default"]
+    shape = (len(configs), exp.n_trials, configs[0].n_iterations)
     protocol = math.prod(shape)
     out = [
         "",
@@ -295,12 +297,12 @@ def _table_tennis_section(runs: list[dict]) -> list[str]:
             f"Two workers against one: {per[(1, False)] / per[(2, False)]:.2f}x (one worker's MuJoCo runs on both "
             f"cores, two workers' on one each). Extrapolated to k Ray workers of one core each, on machines of "
             f"their own: a worker's speed in the 2-worker run ({one_core:.2f} s per trial-iteration) held, at most "
-            f"{exp.n_trials * len(exp.configs)} tasks (trials) side by side:",
+            f"{exp.n_trials * len(configs)} tasks (trials) side by side:",
             "",
             "| Ray workers | protocol wall time |",
             "|---|---|",
         ]
-        for k in (4, 8, 16, exp.n_trials * len(exp.configs)):
+        for k in (4, 8, 16, exp.n_trials * len(configs)):
             out.append(f"| {k} | {protocol * one_core / k / 3600:.1f} h |")
     return out
 
