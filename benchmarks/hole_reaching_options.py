@@ -72,6 +72,21 @@ def iterations_to(curve: list[float], target: float, window: int = 10) -> float:
     return math.inf
 
 
+def trial_record(r: dict, seed: int, entropy_iterations: tuple[int, ...], **extra) -> dict:
+    """What an options page keeps of a trial's result ``r``: its return curve (6 significant
+    digits), its entropy after ``entropy_iterations``, final return, wall time and code version;
+    ``extra`` adds the page's own fields."""
+    return {
+        "seed": seed,
+        "mean_return": [float(f"{v:.6g}") for v in r["history"]["mean_return"]],
+        "entropy": {str(i): r["history"]["entropy"][i - 1] for i in entropy_iterations},
+        "final_return": r["final_return"],
+        **extra,
+        "wall": r["wall"],
+        "code_versions": r["code_versions"],
+    }
+
+
 def measure(args, argv) -> dict:
     """Run (or resume) every option set's trials; what the page needs of them."""
     from trainers.version import code_version
@@ -87,16 +102,7 @@ def measure(args, argv) -> dict:
         for seed in range(args.trials):
             r = run_trial(dataclasses.replace(cfg, seed=seed), trial_dir(args.runs, name, seed), progress=False)
             curve = r["history"]["mean_return"]
-            trials.append(
-                {
-                    "seed": seed,
-                    "mean_return": [float(f"{v:.6g}") for v in curve],
-                    "entropy": {str(i): r["history"]["entropy"][i - 1] for i in (1, 100, 500)},
-                    "final_return": r["final_return"],
-                    "wall": r["wall"],
-                    "code_versions": r["code_versions"],
-                }
-            )
+            trials.append(trial_record(r, seed, (1, 100, 500)))
             print(name, seed, iterations_to(curve, goal), r["final_return"], flush=True)
         sets[name] = {"n_iterations": n_iter, "options": MORE_OPTION_SETS[name], "trials": trials}
     return {

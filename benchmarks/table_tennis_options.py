@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.hole_reaching_options import entropy_at, iterations_to, stderr
+from benchmarks.hole_reaching_options import entropy_at, iterations_to, stderr, trial_record
 from replan_torch.option_sets import MORE_OPTION_SETS
 from trainers.experiments import experiments
 from trainers.layout import trial_dir
@@ -80,17 +80,7 @@ def measure(args, argv) -> dict:
         for seed in range(args.trials):
             r = run_trial(dataclasses.replace(cfg, seed=seed), trial_dir(args.runs, name, seed), progress=False)
             curve = r["history"]["mean_return"]
-            trials.append(
-                {
-                    "seed": seed,
-                    "mean_return": [float(f"{v:.6g}") for v in curve],
-                    "entropy": {str(i): r["history"]["entropy"][i - 1] for i in (1, 100, n_iter)},
-                    "final_return": r["final_return"],
-                    "return_rate": r["eval"]["return_rate"],
-                    "wall": r["wall"],
-                    "code_versions": r["code_versions"],
-                }
-            )
+            trials.append(trial_record(r, seed, (1, 100, n_iter), return_rate=r["eval"]["return_rate"]))
             print(name, seed, iterations_to(curve, goal), r["final_return"], flush=True)
         sets[name] = {"n_iterations": n_iter, "options": MORE_OPTION_SETS[name], "trials": trials}
     return {
