@@ -12,6 +12,8 @@ from __future__ import annotations
 from pathlib import Path
 
 from envs.table_tennis.plots import plot_paths_3d, record_episode, render_episode
+from trainers.build import table_tennis_config
+from trainers.configs import TrialConfig
 from trainers.pages.common import (
     MEASURED,
     first_trials,
@@ -327,10 +329,8 @@ def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str
 
 
 def _filter_noise(s: dict) -> str:
-    """The filter's process noise a configuration ran with (0 in its config: the task's own)."""
-    from envs.table_tennis import TableTennisConfig
-
-    return f"{s['config'].get('filter_accel_std') or TableTennisConfig().filter_accel_std:g}"
+    """The filter's process noise a configuration ran with, as the trainer resolves it."""
+    return f"{table_tennis_config(TrialConfig(**s['config'])).filter_accel_std:g}"
 
 
 def strict_section(cfgs: dict, none: dict) -> list[str]:
@@ -342,8 +342,6 @@ def strict_section(cfgs: dict, none: dict) -> list[str]:
     from envs.table_tennis import prepare
     from envs.table_tennis.stroke import limit_usage
     from replan_torch.robots.wam import time_optimal_swing
-    from trainers.build import table_tennis_config
-    from trainers.configs import TrialConfig
 
     tt = table_tennis_config(TrialConfig(**(strict_none or strict_ns)["config"]))
     task = prepare(tt)

@@ -19,6 +19,8 @@ import math
 from pathlib import Path
 
 from envs.table_tennis import TableTennisConfig
+from trainers.build import table_tennis_config
+from trainers.configs import TrialConfig
 from trainers.pages.common import fmt, header, save_figure
 from trainers.verdict import RULE, greater_paired, untested
 
@@ -44,8 +46,8 @@ def requirements(runs: list[Path], summaries: list[dict]) -> list[str]:
 
 
 def _accel(s: dict) -> float:
-    """The process noise a configuration's filter used (0 in the config: the task's own)."""
-    return s["config"].get("filter_accel_std") or TableTennisConfig().filter_accel_std
+    """The process noise a configuration's filter used, as the trainer resolves it."""
+    return table_tennis_config(TrialConfig(**s["config"])).filter_accel_std
 
 
 def plot_sweep(rows: list[dict], path: Path) -> None:
