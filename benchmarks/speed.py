@@ -45,6 +45,7 @@ import torch
 
 from benchmarks.core import batch_for
 from replan_torch import MORE, QuadraticRewardModel, ReplanningPolicy
+from trainers.layout import NOTE
 
 ROOT = Path(__file__).resolve().parents[1]
 STORE = ROOT / "results" / "speed"
@@ -54,6 +55,8 @@ REFERENCE = STORE / "hole_reaching_reference.md"
 REFERENCE_SOURCE = "b9a7cf3:docs/results/hole_reaching.md"  # where the reference page was copied from
 TARGETS = {4: 8.0, 9: 25.0}  # ms: the targets set for MORE.step
 THESIS_TARGET_MIN = 12.0  # the target set for the thesis protocol's wall time
+TT_RUN = ROOT / "results" / "table_tennis" / "tt_thesis"  # the table tennis thesis protocol's stored run
+TT_TARGET_H = 2.5  # the target set for the table tennis protocol's wall time on this 2-core machine
 
 
 def more_step_times(rho: int, repeats: int) -> tuple[float, float, int]:
@@ -304,6 +307,45 @@ def _table_tennis_section(runs: list[dict]) -> list[str]:
         ]
         for k in (4, 8, 16, exp.n_trials * len(configs)):
             out.append(f"| {k} | {protocol * one_core / k / 3600:.1f} h |")
+    if (TT_RUN / "summary.json").exists():
+        note = TT_RUN / NOTE
+        note = " ".join(note.read_text().split()) if note.exists() else None
+        out += _table_tennis_run_section(json.loads((TT_RUN / "summary.json").read_text()), note, configs)
+    return out
+
+
+def _table_tennis_run_section(summary: dict, note: str | None, configs: list) -> list[str]:
+    """The table tennis protocol as it was run: each thesis configuration's loop time (its
+    trials' walls summed: a batch of trials shares one rollout, split evenly between them),
+    and the protocol's time on two workers, the sum halved (both cores busy throughout)."""
+    ran = summary["configs"]
+    missing = [c.name for c in configs if c.name not in ran]
+    if missing:
+        return ["", f"The protocol's stored run (`{TT_RUN.relative_to(ROOT)}`) lacks {', '.join(missing)}."]
+    out = [
+        "",
+        f"### The protocol as run (`{TT_RUN.relative_to(ROOT)}`)",
+        "",
+        f"`{summary.get('command', '?')}`" + (f". The run's note: {note}" if note else ""),
+        "",
+        "| configuration | trials x iterations | loop time, one worker (h) | s / trial-iteration |",
+        "|---|---|---|---|",
+    ]
+    hours = 0.0
+    for c in configs:
+        s = ran[c.name]
+        loop = s["trial_wall_seconds"]["mean"] * s["trial_wall_seconds"]["n"]
+        its = s["trial_wall_seconds"]["n"] * s["config"]["n_iterations"]
+        hours += loop / 3600
+        out.append(f"| {c.name} | {s['trial_wall_seconds']['n']} x {s['config']['n_iterations']} | "
+                   f"{loop / 3600:.2f} | {loop / its:.2f} |")  # fmt: skip
+    verdict = "met" if hours / 2 <= TT_TARGET_H else "missed"
+    out += [
+        "",
+        f"The {len(configs)} configurations' loops: {hours:.2f} h of one worker, {hours / 2:.2f} h on this machine's "
+        f"two workers kept busy (set-up and evaluations left out), against the {TT_TARGET_H:g} h target: "
+        f"**{verdict}**. A configuration that ran beside more workers than cores shows a longer loop than its own.",
+    ]
     return out
 
 

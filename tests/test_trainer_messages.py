@@ -82,7 +82,10 @@ def test_a_failure_in_a_worker_ends_the_run_with_its_message(tmp_path):
 
 
 @pytest.mark.skipif(not hasattr(os, "killpg"), reason="needs process groups to send Ctrl-C to the workers too")
-def test_ctrl_c_is_one_line_and_the_rerun_says_it_resumes(tmp_path):
+@pytest.mark.parametrize("stop", ["ctrl-c", "kill"])
+def test_a_stop_is_one_line_keeps_every_iteration_and_the_rerun_says_it_resumes(tmp_path, stop):
+    """Ctrl-C reaches the trainer and its workers (a terminal's process group); ``kill <pid>``
+    (SIGTERM) reaches the trainer alone, the only way to stop a run in the background."""
     args = ["--only", "no-replanning", "--trials", "2", "--workers", "2", "--n-iterations", "400"]
     args += ["--checkpoint-every", "5", "--n-samples", "10", "--buffer-size", "20", "--n-eval", "10"]
     out = tmp_path / "run"
@@ -98,12 +101,22 @@ def test_ctrl_c_is_one_line_and_the_rerun_says_it_resumes(tmp_path):
     while not trial.exists():
         assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()
         time.sleep(0.1)
-    os.killpg(proc.pid, signal.SIGINT)
+    if stop == "ctrl-c":
+        os.killpg(proc.pid, signal.SIGINT)
+    else:
+        os.kill(proc.pid, signal.SIGTERM)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 130
     assert "Traceback" not in err
     last = [line for line in err.replace("\r", "\n").splitlines() if line.strip()][-1]
     assert last.startswith("trainers/more.py: interrupted at ") and "rerun the same command to resume" in last
+    # The workers stopped between iterations and checkpointed there: every iteration logged is in a checkpoint.
+    for seed in trial.parents[1].glob("seed*"):
+        csv = seed / "metrics" / "scalars" / "mean_return.csv"
+        if not csv.exists():  # a trial that had not begun
+            continue
+        rows = csv.read_text().splitlines()
+        assert load_checkpoint(seed)["iteration"] == len(rows), seed.name
     # --n-iterations is not part of a trial's identity: a shorter rerun resumes the same trials and finishes them.
     reached = max(
         load_checkpoint(d)["iteration"] for d in trial.parents[1].glob("seed*") if (d / "checkpoint.pt").exists()

@@ -15,6 +15,7 @@ message (:class:`JobFailed`); Ctrl-C stops the workers and raises :class:`Interr
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import multiprocessing as mp
@@ -181,11 +182,12 @@ def run_experiment(
         bar = tqdm(total=total, initial=sum(starts.values()), desc=experiment or "trial-iterations", unit="it")
         results = []
         try:
-            # Transferred configurations start from others' checkpoints: those run in a second stage.
-            for stage in ([j for j in jobs if not j.transferred], [j for j in jobs if j.transferred]):
-                if stage:
-                    stage = sorted(stage, key=lambda j: j.cost, reverse=True)  # the longest first
-                    results += _run_stage(stage, train, workers, backend, address, bar)
+            with stop_on_sigterm():
+                # Transferred configurations start from others' checkpoints: those run in a second stage.
+                for stage in ([j for j in jobs if not j.transferred], [j for j in jobs if j.transferred]):
+                    if stage:
+                        stage = sorted(stage, key=lambda j: j.cost, reverse=True)  # the longest first
+                        results += _run_stage(stage, train, workers, backend, address, bar)
         except KeyboardInterrupt:
             raise Interrupted(
                 f"interrupted at {bar.n} of {total} trial-iterations; the checkpoints in {out} are kept: "
@@ -201,6 +203,26 @@ def run_experiment(
             summary["command"] = command
         write_summary(summary, out)
     return summary
+
+
+@contextlib.contextmanager
+def stop_on_sigterm():
+    """``kill <pid>`` (SIGTERM) stops the run as Ctrl-C does: each worker ends its current
+    iteration, writes its checkpoints and exits. A run started in the background (``nohup
+    ... &``) ignores Ctrl-C, so without this its only way to stop would lose every iteration
+    since the last periodic checkpoint. Only the main thread can set a handler."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def interrupt(signum, frame):
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def _run_stage(stage: list[Job], train, workers: int, backend: str, address: str | None, bar) -> list[dict]:

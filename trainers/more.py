@@ -12,7 +12,8 @@ step per planning segment; on a step-based task, one per control step, the polic
 TorchRL's ``MultiStepActorWrapper`` and the steps made into planning segments),
 ``MORE.step`` updates each policy in place (``MORE.step_many`` solves a batch's duals
 together), metrics go to TorchRL's CSV logger and a checkpoint is
-written every ``checkpoint_every`` iterations (:mod:`trainers.trial`). An interrupted run,
+written every ``checkpoint_every`` iterations (:mod:`trainers.trial`), and by each worker
+when a run is stopped (Ctrl-C, or SIGTERM: ``kill <pid>``) between iterations. An interrupted run,
 even one killed with ``SIGKILL``, resumes from its checkpoints with the same result and the
 same CSVs as an uninterrupted one: every iteration's randomness is seeded from
 ``(seed, iteration)``. Around it: the configuration turned into env and learner
@@ -45,7 +46,15 @@ from trainers.experiments import experiments
 from trainers.extras import ExtraMissing
 from trainers.layout import NOTE
 from trainers.summary import results_table
-from trainers.trial import Trial, finish_trial, iteration_seed, record_iteration, seed_iteration, setup_trial
+from trainers.trial import (
+    Trial,
+    checkpoint_trial,
+    finish_trial,
+    iteration_seed,
+    record_iteration,
+    seed_iteration,
+    setup_trial,
+)
 from trainers.workers import RunLocked, report_progress, stop_requested
 
 
@@ -93,7 +102,10 @@ def learn(trials: list[Trial], env, progress: bool = True, stop_after: int | Non
     bar = tqdm(range(start, end), desc=desc, disable=not progress, leave=False, initial=start, total=end)
     spent = [0.0] * len(trials)  # each trial's share of the wall time: a shared rollout split evenly
     for it in bar:
-        if stop_requested():  # Ctrl-C in the parent of this worker: stop between iterations
+        if stop_requested():  # Ctrl-C or SIGTERM in the parent of this worker: stop between iterations
+            for i, trial in enumerate(trials):  # with every finished iteration kept, not only the periodic ones
+                if it > trial.start and it % trial.cfg.checkpoint_every:
+                    checkpoint_trial(trial, it, spent[i])
             raise KeyboardInterrupt
         if alone:
             env.set_seed(iteration_seed(cfg.seed, it))

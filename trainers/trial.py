@@ -220,17 +220,24 @@ def record_iteration(trial: Trial, it: int, batch, end: int, elapsed: float, inf
     if not bool(info["solved"]):
         tqdm.write(f"{cfg.name} seed {cfg.seed} iteration {it}: {info['message']}")
     if (it + 1) % cfg.checkpoint_every == 0 or it + 1 == end:
-        state = {
-            "config": dataclasses.asdict(cfg),
-            "policy": trial.policy.state_dict(),
-            "encoder": None if trial.encoder is None else trial.encoder.state_dict(),
-            "more": trial.more.state_dict(),
-            "history": history,
-            "iteration": it + 1,
-            "wall": trial.wall + elapsed,
-            "code_versions": trial.code_versions,
-        }
-        save_checkpoint(state, trial.out_dir)
+        checkpoint_trial(trial, it + 1, elapsed)
+
+
+def checkpoint_trial(trial: Trial, done: int, elapsed: float) -> None:
+    """Write the trial's checkpoint after ``done`` iterations (``elapsed``: seconds of this
+    call so far): also outside the periodic ones, when a run is stopped between iterations."""
+    cfg = trial.cfg
+    state = {
+        "config": dataclasses.asdict(cfg),
+        "policy": trial.policy.state_dict(),
+        "encoder": None if trial.encoder is None else trial.encoder.state_dict(),
+        "more": trial.more.state_dict(),
+        "history": trial.history,
+        "iteration": done,
+        "wall": trial.wall + elapsed,
+        "code_versions": trial.code_versions,
+    }
+    save_checkpoint(state, trial.out_dir)
 
 
 def finish_trial(trial: Trial, elapsed: float) -> dict:

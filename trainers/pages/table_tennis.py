@@ -202,6 +202,7 @@ def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str
         if not name.startswith(STRICT) and s["config"]["n_plans"] > 1 and s["config"].get("trace", "auto") != "off"
     )
     n_trials = none["final_return"]["n"]
+    loops = sum(s["trial_wall_seconds"]["mean"] * s["trial_wall_seconds"]["n"] for s in cfgs.values())
     full = summary["wall_seconds"] * (7 / n_trials) * (1000 / any_cfg["n_iterations"]) / 3600
     tt = TableTennisConfig()
     task, wam = prepare(tt), WAMParams()
@@ -213,7 +214,9 @@ def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str
         f"Protocol of this run: {n_trials} trials x {any_cfg['n_iterations']} iterations x {any_cfg['n_samples']} "
         f"new episodes per iteration, the last {any_cfg['buffer_size']} kept; epsilon {any_cfg['epsilon']}, "
         f"gamma {any_cfg['gamma']}, h0 {any_cfg['h0']}, initial std {any_cfg['init_std']} rad on the DMP goal. "
-        f"Wall time {summary['wall_seconds'] / 60:.1f} min on this 2-core machine"
+        f"Wall time of the command {summary['wall_seconds'] / 60:.1f} min on this 2-core machine; the trials' "
+        f"loops took {loops / 3600:.1f} h of one worker in all (a trial resumed from an earlier command's "
+        "checkpoints counts that command's time in its loop, not in the command's wall time)"
         + (
             ". This is the thesis's protocol (§5.3: \"7 trials of 1000 episodes [...] Each episode, 100 samples are "
             'generated. For the policy update, the last 500 samples are used."; its "episode" is an iteration '
