@@ -3,8 +3,10 @@
     python trainers/more.py --experiment table_tennis --out runs/table_tennis
     python trainers/report.py runs/table_tennis --command "python trainers/more.py --experiment table_tennis ..."
 
-Every number on the page comes from the run's ``summary.json``; the pictures come from the
-final policies of the first trial of each configuration, run on fixed episodes.
+The results come from the run's ``summary.json``; the uncertainty feature's correlations from
+episodes simulated once and kept with the run (``page_measurements.json``); the task's timing
+and limits from its configuration; the pictures from the final policies of the first trial of
+each configuration, run on fixed episodes.
 """
 
 from __future__ import annotations
@@ -139,7 +141,7 @@ IMPROVES = Claim(
     "In this experiment, the average performance of the non-stationary policy significantly improves upon the "
     "non-replanning policy.",
     "§5.3, Fig. 6",
-    "the non-stationary policy (2 replans, the filter's trace in the context, as in the thesis) ends above no "
+    "the non-stationary replanning policy (the filter's trace in its context, as in the thesis) ends above no "
     "replanning.",
 )
 LESS_VARIABLE = Claim(
@@ -151,9 +153,12 @@ LESS_VARIABLE = Claim(
 WAITING = Claim(
     "A trivial approach to solve this issue would be to wait until the state measurement is accurate enough before "
     "determining a trajectory [23]. Unfortunately, this strategy is infeasible because of the robot's physical "
-    "limitations.",
+    "limitations. Because the robot's acceleration is limited, the trajectory must be initiated before the "
+    "measurement becomes accurate enough.",
     "§5.3",
-    "replanning ends above one plan made late, when the estimate is better (`late-single-plan`).",
+    "indirectly: the shortest swing the limits allow against the time the ball leaves (the task section above), "
+    "and replanning ends above one plan made as late as the limits allow, when the estimate is better "
+    "(`late-single-plan`).",
 )
 
 
@@ -227,12 +232,12 @@ def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str
             f"about {full:.1f} h here."
         ),
         "",
-        f"The ball filter's process noise is {_filter_noise(none)} m/s^2 in every configuration: the value tuned "
+        f"The ball filter's process noise (m/s^2) is {_filter_noise(cfgs)}: the value tuned "
         "for policy search without replanning, as the thesis tuned its filter, on "
         "[the filter page](table_tennis_filter.md).",
         "",
         "The task (`envs/table_tennis/`): a cannon shoots balls with noisy position, velocity and spin over a net "
-        "that collides (the nominal ball clears it by 13 cm; a launch whose ball hits the net on the way in is "
+        "that collides (the nominal ball clears it; a launch whose ball hits the net on the way in is "
         f"drawn again: {redrawn:.3f} redraws per evaluation episode). {_camera_sentence(tt)} The commanded joint "
         "trajectory is held to joint "
         f"velocity limits {wam.velocity_limit} rad/s and acceleration limits {wam.accel_limit} rad/s^2 (Barrett "
@@ -242,14 +247,17 @@ def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str
         f"from the stroke's start pose, {from_rest:.2f} s from rest anywhere (the time-optimal bound, "
         "`time_optimal_swing`; `python -m benchmarks.table_tennis_limits`), while the nominal ball "
         f"bounces {task.hit_time - task.bounce_time:.2f} s before the hit: the first plan is made "
-        f"{tt.pre_hit} s before the nominal hit, before the bounce, whatever the swing's shape. The late single "
+        f"{tt.pre_hit} s before the nominal hit, before the bounce"
+        + (", whatever the swing's shape" if from_rest > task.hit_time - task.bounce_time else "")
+        + ". The late single "
         f"plan is made {late_plan_lead(tt):.2f} s before the hit, as late as the demonstrated stroke, time-scaled "
         "into the time left, still keeps to the limits. The stroke planner uses the racket's "
         f"restitution measured in the simulation ({task.stroke.restitution:.3f} at the demonstration's impact). "
-        "The non-stationary policy replans twice, with the filter's newer estimate and (unless `no-trace`) its "
-        "covariance's trace in the context. Reward: miss `-2 - min(d, 1)`, hit but not returned "
+        f"The non-stationary policy replans {ns['config']['n_plans'] - 1} times, with the filter's newer estimate "
+        "and (unless `no-trace`) its covariance's trace in the context. Reward: miss `-2 - min(d, 1)`, hit but not "
+        "returned "
         "`-1 - min(e, 2)/2`, returned `-min(e, 2)/2` (`d`: closest ball-paddle distance, `e`: distance of the "
-        "landing point from the target).",
+        f"landing point from the target); an episode whose simulation went unstable `{tt.unstable_reward:g}`.",
         "",
         "## Final numbers",
         "",
@@ -331,9 +339,13 @@ def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str
     return "\n".join(lines)
 
 
-def _filter_noise(s: dict) -> str:
-    """The filter's process noise a configuration ran with, as the trainer resolves it."""
-    return f"{table_tennis_config(TrialConfig(**s['config'])).filter_accel_std:g}"
+def _filter_noise(cfgs: dict) -> str:
+    """The filter's process noise the configurations ran with, as the trainer resolves it: one
+    value where all share it, else each configuration's."""
+    noise = {name: table_tennis_config(TrialConfig(**s["config"])).filter_accel_std for name, s in cfgs.items()}
+    if len(set(noise.values())) == 1:
+        return f"{next(iter(noise.values())):g} in every configuration"
+    return "; ".join(f"{v:g} for {name}" for name, v in noise.items())
 
 
 def strict_section(cfgs: dict, none: dict) -> list[str]:
@@ -343,6 +355,7 @@ def strict_section(cfgs: dict, none: dict) -> list[str]:
     if strict_none is None and strict_ns is None:
         return []
     from envs.table_tennis import prepare
+    from envs.table_tennis.env import late_plan_lead
     from envs.table_tennis.stroke import limit_usage
     from replan_torch.robots.wam import time_optimal_swing
 
@@ -352,17 +365,26 @@ def strict_section(cfgs: dict, none: dict) -> list[str]:
     from_start = float(time_optimal_swing(stroke.q_hit - stroke.q[0], stroke.qd_hit, tt.wam).max())
     seen = (round(max(tt.detection_delay) / tt.camera_dt) + 2) * tt.camera_dt  # BallTaskEnv._schedule
     _, accel = limit_usage(stroke.q, tt.control_dt, tt.wam)
+    in_time = (
+        "no stroke planned within these limits is in time"
+        if from_start > task.hit_time - seen
+        else "a stroke planned within these limits can be in time"
+    )
+    try:
+        late = f"the latest single plan within them is made {late_plan_lead(tt):.2f} s before the hit"
+    except ValueError:
+        late = "and there is no late single plan within them"
     lines = [
         "",
         "## A robot with stricter joint limits (the project's own)",
         "",
-        f"The stricter set about halves the acceleration limits of joints 1-3 (`STRICT_ACCEL_LIMIT`, "
-        f"{tt.wam.accel_limit} rad/s^2; `replan_torch/robots/wam.py` names its source). Within it no swing reaches "
+        f"The stricter set about halves the acceleration limits of joints 1-3 ({tt.wam.accel_limit} rad/s^2: "
+        "`STRICT_ACCEL_LIMIT` in `replan_torch/robots/wam.py`, which names its source). Within it no swing reaches "
         f"the hitting state from the stroke's start pose in under {from_start:.2f} s (the time-optimal bound), "
         f"while the nominal ball allows at most {task.hit_time - seen:.2f} s once the camera has seen it twice at "
-        "the latest detection: no stroke planned within these limits is in time, and there is no late single plan. "
-        f"So this robot plays the default robot's demonstration (which needs {accel:.0%} of its acceleration "
-        "limits) through its rate limiter, and policy search adapts the goal to the limited stroke.",
+        f"the latest detection: {in_time}, {late}. This robot plays the default robot's demonstration (which "
+        f"needs {accel:.0%} of its acceleration limits) through its rate limiter, and policy search learns the "
+        "goals of what the limiter lets through.",
         "",
         "| configuration | mean-policy return | hit rate | return rate | landing error (m) | limited |",
         "|---|---|---|---|---|---|",
