@@ -273,3 +273,19 @@ def test_table_tennis_options_target_is_the_stored_protocol_run(tmp_path):
     assert "| thesis (the page's run, its mean curve over 7 trials) | 1000 (of its mean curve) |" in page
     assert "- all: met (" in page and "- path: misses (" in page
     assert options.render(data) == page  # the same data, the same bytes
+
+
+def test_publishing_a_page_removes_its_old_pictures_but_not_another_pages(tmp_path):
+    from trainers.report import publish
+
+    docs, stage = tmp_path / "docs", tmp_path / "docs" / "stage"
+    stage.mkdir(parents=True)
+    (docs / "table_tennis_filter.md").write_text("![sweep](table_tennis_filter_sweep.png)\n")
+    for old in ("table_tennis_filter_sweep.png", "table_tennis_paths_gone.png", "table_tennis_curves.png"):
+        (docs / old).write_bytes(b"old")
+    (stage / "table_tennis.md").write_text("![curves](table_tennis_curves.png)\n")
+    (stage / "table_tennis_curves.png").write_bytes(b"new")
+    publish(stage, docs, "table_tennis_")
+    assert (docs / "table_tennis_filter_sweep.png").read_bytes() == b"old"  # the filter page's
+    assert not (docs / "table_tennis_paths_gone.png").exists()  # a picture the page no longer has
+    assert (docs / "table_tennis_curves.png").read_bytes() == b"new"

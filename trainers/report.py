@@ -32,6 +32,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import shutil
 import tempfile
 from pathlib import Path
@@ -61,12 +62,19 @@ def quoted_runs(page: str) -> list[str]:
 
 def publish(stage: Path, out_dir: Path, prefix: str) -> list[Path]:
     """Move the staged page and pictures into ``out_dir``; remove ``prefix*`` pictures the page
-    no longer has. Returns the files written."""
+    no longer has and no other page there shows (``table_tennis_filter.md`` shares the table
+    tennis page's prefix). Returns the files written."""
     out_dir.mkdir(parents=True, exist_ok=True)
     staged = sorted(p for p in stage.iterdir() if p.is_file())
     names = {p.name for p in staged}
+    shown = {
+        Path(target).name
+        for page in out_dir.glob("*.md")
+        if page.name not in names
+        for target in re.findall(r"!\[[^\]]*\]\(([^)]+)\)", page.read_text())
+    }
     for old in out_dir.glob(f"{prefix}*.png"):
-        if old.name not in names:
+        if old.name not in names and old.name not in shown:
             old.unlink()
     written = []
     for p in staged:
