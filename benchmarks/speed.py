@@ -46,6 +46,7 @@ import torch
 from benchmarks.core import batch_for
 from replan_torch import MORE, QuadraticRewardModel, ReplanningPolicy
 from trainers.layout import NOTE
+from trainers.summary import loop_seconds
 
 ROOT = Path(__file__).resolve().parents[1]
 STORE = ROOT / "results" / "speed"
@@ -165,7 +166,7 @@ def trainer_times(iterations: int, tt_iterations: int) -> list[tuple[str, int, f
 def _loop_seconds(summary: dict, workers: int) -> float:
     """Seconds per trial-iteration of the trials' loops (set-up and evaluation left out), ``workers``
     trials side by side: the mean trial's loop time per iteration over the workers."""
-    walls = [s["trial_wall_seconds"]["mean"] * s["trial_wall_seconds"]["n"] for s in summary["configs"].values()]
+    walls = [loop_seconds(s) for s in summary["configs"].values()]
     trials = sum(s["trial_wall_seconds"]["n"] for s in summary["configs"].values())
     iterations = next(iter(summary["configs"].values()))["config"]["n_iterations"]
     return sum(walls) / (trials * iterations) / workers
@@ -315,9 +316,9 @@ def _table_tennis_section(runs: list[dict]) -> list[str]:
 
 
 def _table_tennis_run_section(summary: dict, note: str | None, configs: list) -> list[str]:
-    """The table tennis protocol as it was run: each thesis configuration's loop time (its
-    trials' walls summed: a batch of trials shares one rollout, split evenly between them),
-    and the protocol's time on two workers, the sum halved (both cores busy throughout)."""
+    """The table tennis protocol as it was run: each thesis configuration's loop time
+    (:func:`~trainers.summary.loop_seconds`) and the protocol's time on two workers, the sum
+    halved (both cores busy throughout)."""
     ran = summary["configs"]
     missing = [c.name for c in configs if c.name not in ran]
     if missing:
@@ -334,7 +335,7 @@ def _table_tennis_run_section(summary: dict, note: str | None, configs: list) ->
     hours = 0.0
     for c in configs:
         s = ran[c.name]
-        loop = s["trial_wall_seconds"]["mean"] * s["trial_wall_seconds"]["n"]
+        loop = loop_seconds(s)
         its = s["trial_wall_seconds"]["n"] * s["config"]["n_iterations"]
         hours += loop / 3600
         out.append(f"| {c.name} | {s['trial_wall_seconds']['n']} x {s['config']['n_iterations']} | "

@@ -66,7 +66,7 @@ def test_the_neural_context_page(tmp_path):
     assert re.search(r"mean-policy returns: \*\*-?\d+%\*\* \(95 % bootstrap interval", text)
     words = re.findall(r"\(95 % bootstrap interval over trials [^)]*\): \*\*([a-z ]+)\*\*", text)
     assert len(words) == 1 and words[0] in ("met", "misses", "not distinguishable"), words  # one verdict, by the rule
-    assert set(re.findall(r"!\[[^\]]*\]\(([^)]+)\)", text)) == {"neural_context_curves.png"}
+    assert report.shown_pictures(text) == {"neural_context_curves.png"}
     assert (docs / "neural_context_curves.png").stat().st_size > 10_000
     with pytest.raises(SystemExit, match="configuration neural_context/hole-oracle"):
         run_experiment(configs[:1], n_trials=1, out=tmp_path / "one", workers=1)

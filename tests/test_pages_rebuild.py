@@ -1,7 +1,6 @@
 """Every committed results page made from stored data (``results/``) is made again by the command
 it quotes, byte for byte: no page holds a number its stored runs and its generator do not give."""
 
-import re
 import shlex
 from pathlib import Path
 
@@ -40,7 +39,7 @@ def test_a_page_is_made_again_from_its_stored_runs_byte_for_byte(name, command, 
     monkeypatch.chdir(ROOT)  # the stored runs are named relative to the checkout
     report.main([*argv[:-2], "--out-dir", str(tmp_path)])
     assert (tmp_path / name).read_text() == (DOCS / name).read_text()
-    shown = set(re.findall(r"!\[[^\]]*\]\(([^)]+)\)", (tmp_path / name).read_text()))
+    shown = report.shown_pictures((tmp_path / name).read_text())
     assert shown <= {p.name for p in tmp_path.glob("*.png")}
 
 

@@ -3,7 +3,6 @@ from runs that can make them, never half-written, and into the run's own folder 
 
 import dataclasses
 import json
-import re
 import subprocess
 import sys
 from pathlib import Path
@@ -28,7 +27,7 @@ def _tiny(name: str, **changes):
 
 def _pictures_agree(page, folder):
     """Every picture the page shows is in its folder, and every picture of the page's task there is shown."""
-    shown = set(re.findall(r"!\[[^\]]*\]\(([^)]+)\)", page.read_text()))
+    shown = report.shown_pictures(page.read_text())
     task = page.stem
     present = {p.name for p in folder.glob(f"{task}*.png")}
     assert shown == present, (shown, present)

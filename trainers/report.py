@@ -60,6 +60,14 @@ def quoted_runs(page: str) -> list[str]:
     return [c for c in block if not c.startswith(f"python {PROG}")]
 
 
+PICTURE = re.compile(r"!\[[^\]]*\]\(([^)]+)\)")  # a Markdown image: ![alt](file)
+
+
+def shown_pictures(markdown: str) -> set[str]:
+    """The files of the pictures a Markdown page shows."""
+    return set(PICTURE.findall(markdown))
+
+
 def publish(stage: Path, out_dir: Path, prefix: str) -> list[Path]:
     """Move the staged page and pictures into ``out_dir``; remove ``prefix*`` pictures the page
     no longer has and no other page there shows (``table_tennis_filter.md`` shares the table
@@ -71,7 +79,7 @@ def publish(stage: Path, out_dir: Path, prefix: str) -> list[Path]:
         Path(target).name
         for page in out_dir.glob("*.md")
         if page.name not in names
-        for target in re.findall(r"!\[[^\]]*\]\(([^)]+)\)", page.read_text())
+        for target in shown_pictures(page.read_text())
     }
     for old in out_dir.glob(f"{prefix}*.png"):
         if old.name not in names and old.name not in shown:

@@ -23,6 +23,13 @@ def trial_stats(values) -> dict:
     return {"mean": float(t.mean()), "std": std, "stderr": std / max(1, t.numel()) ** 0.5, "n": t.numel()}
 
 
+def loop_seconds(s: dict) -> float:
+    """A configuration's trials' loop times summed (``s``: its entry in ``summary.json``; set-up
+    and evaluation left out). A batch of trials shares one rollout, split evenly between them, so
+    the sum is the batch's loop time."""
+    return s["trial_wall_seconds"]["mean"] * s["trial_wall_seconds"]["n"]
+
+
 def summarise(configs: list[TrialConfig], results: list[dict], wall: float) -> dict:
     by_name: dict[str, list[dict]] = {}
     for r in results:

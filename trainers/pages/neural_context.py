@@ -17,6 +17,7 @@ import torch
 
 from trainers.experiments import experiments
 from trainers.pages.common import fmt, header, plot_band, save_figure
+from trainers.summary import loop_seconds
 from trainers.verdict import RULE, greater, hypothesis, interval_target
 
 PREFIX = "neural_context/"
@@ -282,7 +283,7 @@ def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str
         "learned encoder changes. "
         "Trial wall times summed over the run: "
         + ", ".join(
-            f"{sum(c['trial_wall_seconds']['mean'] * c['trial_wall_seconds']['n'] for c in cfgs.values()) / 60:.0f} "
+            f"{sum(loop_seconds(c) for c in cfgs.values()) / 60:.0f} "
             f"min {'hole reaching' if task == 'hole' else 'table tennis' if task == 'tt' else task}"
             for task, cfgs in tasks.items()
         )

@@ -28,6 +28,7 @@ from trainers.pages.common import (
     std_ratio_interval,
     trial_policy,
 )
+from trainers.summary import loop_seconds
 from trainers.verdict import Claim, Verdict, claims_section, greater, interval_below, untested
 
 OUTCOMES = ("hit_rate", "return_rate", "landing_error")
@@ -207,7 +208,7 @@ def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str
         if not name.startswith(STRICT) and s["config"]["n_plans"] > 1 and s["config"].get("trace", "auto") != "off"
     )
     n_trials = none["final_return"]["n"]
-    loops = sum(s["trial_wall_seconds"]["mean"] * s["trial_wall_seconds"]["n"] for s in cfgs.values())
+    loops = sum(loop_seconds(s) for s in cfgs.values())
     full = summary["wall_seconds"] * (7 / n_trials) * (1000 / any_cfg["n_iterations"]) / 3600
     tt = TableTennisConfig()
     task, wam = prepare(tt), WAMParams()
