@@ -28,6 +28,7 @@ import torch
 
 from benchmarks._more_sets import ALL_OPTIONS, ALL_OPTIONS_CAS, CAS, PATH, THESIS
 from replan_torch.blackbox import MOREOptimizer
+from trainers.layout import folder
 
 ROOT = Path(__file__).resolve().parents[1]
 TARGETS = 10.0 ** np.arange(2.0, -8.01, -0.2)  # COCO's 51 precision targets, 1e2 .. 1e-8
@@ -481,7 +482,7 @@ def main(argv=None) -> None:
     p.add_argument("--noise", type=float, default=0.1, help="std of the additive Gaussian noise")
     p.add_argument("--algorithms", nargs="+", default=ALGORITHMS, choices=ALGORITHMS)
     p.add_argument("--noisy-algorithms", nargs="+", default=[*MORE_SETS, "CMA-ES"], choices=ALGORITHMS)
-    p.add_argument("--out", type=Path, default=ROOT / "docs" / "results")
+    p.add_argument("--out", type=folder, default=ROOT / "docs" / "results")
     p.add_argument("--report-only", action="store_true", help="rewrite the page from bbob_runs.json")
     args = p.parse_args(argv)
     torch.set_num_threads(1)

@@ -21,9 +21,10 @@ import platform
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import torch
+
+from trainers.layout import output_file
 
 N_STEPS, SEGMENT = 50, 10  # 1 s episodes of 0.02 s control steps; 5 planning segments of 10 steps
 
@@ -137,7 +138,7 @@ def _commit() -> str:
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--n-envs", type=int, default=8, help="episodes run at once")
-    p.add_argument("--json", type=Path, default=None, help="also store the numbers here (for the speed page)")
+    p.add_argument("--json", type=output_file, default=None, help="also store the numbers here (for the speed page)")
     args = p.parse_args(argv)
     logging.getLogger("torchrl").setLevel(logging.WARNING)
     torch.set_num_threads(1)

@@ -23,13 +23,13 @@ import os
 import statistics
 import sys
 import time
-from pathlib import Path
 
 import torch
 from torchrl.collectors import Collector, MultiSyncCollector
 
 from envs.table_tennis import TableTennisEnv
 from replan_torch import MORE, QuadraticRewardModel, ReplanningPolicy
+from trainers.layout import output_file
 
 N_PLANS = 3
 
@@ -81,7 +81,7 @@ def main(argv=None) -> list[dict]:
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--iterations", type=int, default=6)
     p.add_argument("--samples", type=int, default=100)
-    p.add_argument("--json", type=Path, default=None)
+    p.add_argument("--json", type=output_file, default=None)
     p.add_argument("--ray", action="store_true", help="also Collector(backend='ray', num_collectors=1, 2)")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)

@@ -29,6 +29,7 @@ from torch import Tensor
 
 from benchmarks._more_sets import ALL_OPTIONS, ALL_OPTIONS_CAS, CAS, PATH, THESIS
 from replan_torch import MORE, ReplanningPolicy
+from trainers.layout import folder
 
 ROOT = Path(__file__).resolve().parents[1]
 F64 = torch.float64
@@ -170,7 +171,7 @@ def main(argv=None) -> None:
     p.add_argument("--context-dim", type=int, default=2)
     p.add_argument("--n-samples", type=int, default=30)
     p.add_argument("--buffer-size", type=int, default=150)
-    p.add_argument("--out", type=Path, default=ROOT / "docs" / "results")
+    p.add_argument("--out", type=folder, default=ROOT / "docs" / "results")
     p.add_argument("--page", action="store_true", help="make the page again from OUT/contextual.json only")
     args = p.parse_args(argv)
     torch.set_num_threads(1)

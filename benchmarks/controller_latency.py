@@ -40,7 +40,6 @@ import json
 import os
 import sys
 import time
-from pathlib import Path
 
 import torch
 from torch.profiler import ProfilerActivity, profile
@@ -49,6 +48,7 @@ from replan_torch import DMP, BallTracker, ReplanningController, SafeDMP, SavedP
 from replan_torch.ball_filter import BallModel, ballistic_step
 from replan_torch.robots.wam import WAMParams
 from replan_torch.saved_policy import dmp_to_dict
+from trainers.layout import output_file
 
 N_JOINTS, N_BASIS, DT, TAU = 7, 8, 0.002, 0.6
 PLAN_TIMES = [0, 40, 75, 115, 300]
@@ -181,7 +181,9 @@ def quantiles(ns: list[int]) -> dict[str, float]:
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--episodes", type=int, default=200, help="movements timed (300 control steps, 4 replans each)")
-    p.add_argument("--json", type=Path, default=None, help="also write the table's numbers here (for the speed page)")
+    p.add_argument(
+        "--json", type=output_file, default=None, help="also write the table's numbers here (for the speed page)"
+    )
     args = p.parse_args(argv)
     if hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})

@@ -32,7 +32,7 @@ import numpy as np
 
 from replan_torch.option_sets import MORE_OPTION_SETS
 from trainers.experiments import experiments
-from trainers.layout import trial_dir
+from trainers.layout import folder, trial_dir
 from trainers.more import run_trial
 from trainers.summary import trial_stats
 from trainers.verdict import RULE, hypothesis, target
@@ -70,6 +70,30 @@ def iterations_to(curve: list[float], target: float, window: int = 10) -> float:
         if c[max(0, i - window + 1) : i + 1].mean() >= target:
             return float(i + 1)
     return math.inf
+
+
+def entropy_collapse(options: dict, drop: float) -> str:
+    """Why an option set's policy entropy fell by ``drop`` nats per update, far faster than the
+    thesis's schedule lets it: a hypothesis, which no run of an options page tests."""
+    if options.get("entropy_control") == "path":
+        cause = (
+            f"it falls by {drop:.1f} nats per update: the path's entropy bound lies below the entropy "
+            "whenever the mean's steps are shorter than random ones, and the KL-bounded covariance "
+            "step goes down to it"
+        )
+    elif drop > 1.0:
+        # CAS-MORE's path changes the entropy by at most 1 nat per update (MORE's
+        # path_max_change): the rest of the fall is the covariance's own KL-bounded step.
+        cause = (
+            f"it falls by {drop:.1f} nats per update, more than the path's largest change (1 nat): "
+            "without an entropy bound the covariance takes its whole KL-bounded step"
+        )
+    else:
+        cause = f"it falls by {drop:.1f} nats per update: the path reads the mean's steps as short"
+    return hypothesis(
+        f"{cause}; the search distribution shrinks long before the return is reached, and the return "
+        "stalls (premature convergence)."
+    )
 
 
 def trial_record(r: dict, seed: int, entropy_iterations: tuple[int, ...], **extra) -> dict:
@@ -178,29 +202,10 @@ def render(data: dict) -> str:
             trials = s["trials"]
             if name != "thesis" and entropy_at(trials, 100) < ref - 20:
                 drop = (entropy_at(trials, 1) - entropy_at(trials, 100)) / 99
-                if s["options"]["entropy_control"] == "path":
-                    cause = (
-                        f"it falls by {drop:.1f} nats per update: the path's entropy bound lies below the entropy "
-                        "whenever the mean's steps are shorter than random ones, and the KL-bounded covariance "
-                        "step goes down to it"
-                    )
-                elif drop > 1.0:
-                    # CAS-MORE's path changes the entropy by at most 1 nat per update (MORE's
-                    # path_max_change): the rest of the fall is the covariance's own KL-bounded step.
-                    cause = (
-                        f"it falls by {drop:.1f} nats per update, more than the path's largest change (1 nat): "
-                        "without an entropy bound the covariance takes its whole KL-bounded step"
-                    )
-                else:
-                    cause = f"it falls by {drop:.1f} nats per update: the path reads the mean's steps as short"
                 lines.append(
                     f"- {name}: its policy entropy at iteration 100 is {entropy_at(trials, 100):.0f} against the "
                     f"thesis schedule's {ref:.0f} ({limit}: {entropy_at(trials, limit):.0f} vs "
-                    f"{entropy_at(ref_trials, limit):.0f}). "
-                    + hypothesis(
-                        f"{cause}; the search distribution shrinks long before the return is reached, and the return "
-                        "stalls (premature convergence)."
-                    )
+                    f"{entropy_at(ref_trials, limit):.0f}). " + entropy_collapse(s["options"], drop)
                 )
     return "\n".join(lines) + "\n"
 
@@ -211,7 +216,7 @@ def main(argv=None) -> None:
     p.add_argument("--page", action="store_true", help="write the page from the stored data only")
     p.add_argument("--trials", type=int, default=3)
     p.add_argument("--sets", nargs="+", default=list(MORE_OPTION_SETS), choices=list(MORE_OPTION_SETS))
-    p.add_argument("--runs", type=Path, default=ROOT / "runs" / "hole_options")
+    p.add_argument("--runs", type=folder, default=ROOT / "runs" / "hole_options")
     args = p.parse_args(argv)
     if not args.page:
         DATA.parent.mkdir(parents=True, exist_ok=True)

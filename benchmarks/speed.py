@@ -45,7 +45,7 @@ import torch
 
 from benchmarks.core import batch_for
 from replan_torch import MORE, QuadraticRewardModel, ReplanningPolicy
-from trainers.layout import NOTE
+from trainers.layout import NOTE, output_file
 from trainers.summary import loop_seconds
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -588,7 +588,7 @@ def main(argv=None) -> None:
     p.add_argument("--drift-updates", type=int, default=100)
     p.add_argument("--trainer-iterations", type=int, default=20)
     p.add_argument("--tt-iterations", type=int, default=3, help="table tennis iterations of the trainer timing")
-    p.add_argument("--out", type=Path, default=ROOT / "docs" / "results" / "speed.md")
+    p.add_argument("--out", type=output_file, default=ROOT / "docs" / "results" / "speed.md")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
     logging.getLogger("torchrl").setLevel(logging.WARNING)

@@ -29,10 +29,10 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.hole_reaching_options import entropy_at, iterations_to, stderr, trial_record
+from benchmarks.hole_reaching_options import entropy_at, entropy_collapse, iterations_to, stderr, trial_record
 from replan_torch.option_sets import MORE_OPTION_SETS
 from trainers.experiments import experiments
-from trainers.layout import trial_dir
+from trainers.layout import folder, trial_dir
 from trainers.more import run_trial
 from trainers.summary import trial_stats
 from trainers.verdict import RULE, target
@@ -155,6 +155,21 @@ def render(data: dict) -> str:
     ]
     for name in sets:
         lines.append(f"- {name}: {target(at_limit[name], goal, what=f'return at iteration {limit}', digits=3)}")
+    # What the entropy did. The reference run keeps no entropy curve; the thesis's schedule bounds
+    # each update's entropy below by gamma (H - h0) + h0, so from a set's own entropy H_1 after its
+    # first iteration the least it allows after i iterations is h0 + gamma^(i-1) (H_1 - h0).
+    h0, gamma = base["h0"], base["gamma"]
+    for name, s in sets.items():
+        trials = s["trials"]
+        floor = {i: h0 + gamma ** (i - 1) * (entropy_at(trials, 1) - h0) for i in (100, limit)}
+        if entropy_at(trials, 100) < floor[100] - 20:
+            drop = (entropy_at(trials, 1) - entropy_at(trials, 100)) / 99
+            lines.append(
+                f"- {name}: its policy entropy at iteration 100 is {entropy_at(trials, 100):.0f}, where the thesis's "
+                f"schedule (gamma {gamma}, h0 {h0}) allows no less than {floor[100]:.0f} from the same start "
+                f"(iteration {limit}: {entropy_at(trials, limit):.0f} vs {floor[limit]:.0f}). "
+                + entropy_collapse(s["options"], drop)
+            )
     return "\n".join(lines) + "\n"
 
 
@@ -165,7 +180,7 @@ def main(argv=None) -> None:
     p.add_argument("--page", action="store_true", help="write the page from the stored data only")
     p.add_argument("--trials", type=int, default=3)
     p.add_argument("--sets", nargs="+", default=sets, choices=sets)
-    p.add_argument("--runs", type=Path, default=ROOT / "runs" / "tt_options")
+    p.add_argument("--runs", type=folder, default=ROOT / "runs" / "tt_options")
     p.add_argument(
         "--reference-run",
         type=Path,

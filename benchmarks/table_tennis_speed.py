@@ -41,6 +41,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from trainers.layout import output_file
+
 ROOT = Path(__file__).resolve().parents[1]
 OUTCOMES = ("hit", "returned", "landing_error", "peak_torque", "torque_saturated", "rate_limited", "unstable")
 STROKES = ("demonstration", "perturbed")
@@ -254,7 +256,7 @@ def main(argv=None) -> None:
     p.add_argument("--reference", type=Path, help="a checkout of the code to compare with")
     p.add_argument("--rounds", type=int, default=3, help="interleaved speed rounds (3 timed iterations each)")
     p.add_argument("--n-envs", type=int, default=1000, help="episodes per physics comparison")
-    p.add_argument("--json", type=Path, help="write the measurements here")
+    p.add_argument("--json", type=output_file, help="write the measurements here")
     p.add_argument("--render", type=Path, help="print the table of stored measurements instead")
     p.add_argument("--child", help=argparse.SUPPRESS)
     p.add_argument("--n-plans", type=int, default=3, help=argparse.SUPPRESS)

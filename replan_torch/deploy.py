@@ -130,6 +130,8 @@ def main(argv=None) -> None:
     p.add_argument("--episode", type=int, default=0, help="which of the trainer's evaluation episodes")
     p.add_argument("--out", type=Path, help="the picture (default: deploy-episode<I>.png beside the policy)")
     args = p.parse_args(argv)
+    if args.out is not None and args.out.is_dir():
+        p.error(f"--out {args.out} is a folder; it names the picture's file")
     path = find_policy(args.run, args.config, args.seed)
     saved = load_policy(path)
     root = args.run if args.run.is_dir() else path.parent

@@ -1,7 +1,9 @@
-"""Bad input to the library's constructors and fit gets a clear error naming the argument."""
+"""Bad input to the library's constructors and fit, and to the commands' output paths, gets a clear
+error naming the argument."""
 
 import math
 import re
+from pathlib import Path
 
 import pytest
 import torch
@@ -13,6 +15,8 @@ from replan_torch.blackbox import MOREOptimizer
 from replan_torch.dmp import DMP
 from replan_torch.encoders import LearnedEncoder, RadialBasisEncoder, RandomFourierEncoder
 from replan_torch.safe_dmp import SafeDMP
+
+ROOT = Path(__file__).resolve().parents[1]
 
 try:  # imported with the module, as test_gym_replanning does: gymnasium sets an environment variable on import
     import gymnasium as gym
@@ -331,3 +335,39 @@ def test_moving_target_wants_its_ranges(kwargs, message):
     with pytest.raises(ValueError, match=message):
         MovingTarget(env, **({"index": 2} | kwargs))
     env.close()
+
+
+# Every command that writes somewhere: a file where a folder goes (or a folder where a file goes)
+# is refused while the arguments are read, naming the option, before anything runs or is written.
+OUTPUTS = [
+    ("trainers.more", ["--out", "{file}"], "argument --out: {file} is a file, not a folder"),
+    ("trainers.more", ["--out", "{file}/run"], "argument --out: {file}/run cannot be a folder: {file} is a file"),
+    ("trainers.report", ["{root}/results/hole_reaching/thesis", "--out-dir", "{file}"], "--out-dir {file} is a file"),
+    ("trainers.report", ["{root}/results/hole_reaching/thesis", "--store", "{file}/s"], "--store {file}/s cannot be a"),
+    ("benchmarks.bbob", ["--out", "{file}"], "argument --out: {file} is a file, not a folder"),
+    ("benchmarks.contextual", ["--out", "{file}"], "argument --out: {file} is a file, not a folder"),
+    ("benchmarks.hole_reaching_options", ["--runs", "{file}"], "argument --runs: {file} is a file, not a folder"),
+    ("benchmarks.table_tennis_options", ["--runs", "{file}"], "argument --runs: {file} is a file, not a folder"),
+    ("benchmarks.speed", ["--out", "{folder}"], "argument --out: {folder} is a folder, not a file"),
+    ("benchmarks.chunk_actor", ["--json", "{folder}"], "argument --json: {folder} is a folder, not a file"),
+    ("benchmarks.collectors", ["--json", "{file}/x.json"], "{file}/x.json cannot be written: {file} is a file"),
+    ("benchmarks.controller_latency", ["--json", "{folder}"], "argument --json: {folder} is a folder, not a file"),
+    ("benchmarks.table_tennis_speed", ["--json", "{folder}"], "argument --json: {folder} is a folder, not a file"),
+    ("replan_torch.deploy", ["{root}/results/hole_reaching/thesis", "--out", "{folder}"], "--out {folder} is a folder"),
+]
+
+
+@pytest.mark.parametrize("module, argv, message", OUTPUTS, ids=[f"{m} {a[-2]}" for m, a, _ in OUTPUTS])
+def test_an_output_path_of_the_wrong_kind_is_refused_before_anything_runs(module, argv, message, tmp_path, capsys):
+    import importlib
+
+    file, folder = tmp_path / "a_file", tmp_path / "a_folder"
+    file.write_text("")
+    folder.mkdir()
+    before = sorted(tmp_path.rglob("*"))
+    main = importlib.import_module(module).main
+    with pytest.raises(SystemExit) as stop:
+        main([a.format(file=file, folder=folder, root=ROOT) for a in argv])
+    said = (str(stop.value.code) if not isinstance(stop.value.code, int) else "") + capsys.readouterr().err
+    assert message.format(file=file, folder=folder) in said
+    assert "Traceback" not in said and sorted(tmp_path.rglob("*")) == before

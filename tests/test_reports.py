@@ -246,9 +246,10 @@ def test_table_tennis_options_target_is_the_stored_protocol_run(tmp_path):
     with pytest.raises(SystemExit, match=r"summary.json is missing"):
         options.reference(tmp_path / "absent")
 
-    def trial(seed, end):
+    def trial(seed, end, collapse=False):
         curve = np.linspace(-1.5, end, 500).round(6).tolist()
-        return {"seed": seed, "mean_return": curve, "entropy": {"1": -10, "100": -20, "500": -30},
+        entropy = {"1": -10, "100": -120, "500": -600} if collapse else {"1": -10, "100": -20, "500": -30}
+        return {"seed": seed, "mean_return": curve, "entropy": entropy,
                 "final_return": end, "return_rate": 0.6, "wall": 10.0, "code_versions": ["abc"]}  # fmt: skip
 
     reference = np.linspace(-1.5, -1.0, 1000).round(6).tolist()
@@ -265,12 +266,22 @@ def test_table_tennis_options_target_is_the_stored_protocol_run(tmp_path):
         "config": {"n_samples": 100, "buffer_size": 500, "epsilon": 0.5, "gamma": 0.999, "h0": -75, "init_std": 0.1},
         "sets": {
             "all": {"n_iterations": 500, "options": {}, "trials": [trial(s, -0.9 - 0.01 * s) for s in range(3)]},
-            "path": {"n_iterations": 500, "options": {}, "trials": [trial(s, -1.3 - 0.01 * s) for s in range(3)]},
+            "path": {
+                "n_iterations": 500,
+                "options": {"entropy_control": "path"},
+                "trials": [trial(s, -1.3 - 0.01 * s, collapse=True) for s in range(3)],
+            },
         },
     }
     page = options.render(data)
     assert "| thesis (the page's run, its mean curve over 7 trials) | 1000 (of its mean curve) |" in page
     assert "- all: met (" in page and "- path: misses (" in page
+    # The schedule allows no less than -75 + 0.999^99 (-10 + 75) = -16 at iteration 100: the path's
+    # -120 is explained, as a hypothesis; the thesis-like -20 is not.
+    collapse = next(line for line in page.splitlines() if line.startswith("- path: its policy entropy"))
+    assert "is -120, where the thesis's schedule (gamma 0.999, h0 -75) allows no less than -16" in collapse
+    assert "*Hypothesis, not tested by these runs:* it falls by 1.1 nats per update" in collapse
+    assert not any(line.startswith("- all: its policy entropy") for line in page.splitlines())
     assert options.render(data) == page  # the same data, the same bytes
 
 

@@ -10,10 +10,10 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import difflib
-from pathlib import Path
 
 from trainers.configs import TrialConfig
 from trainers.experiments import Experiment, experiments
+from trainers.layout import folder
 
 TRUE, FALSE = ("true", "yes", "1"), ("false", "no", "0")
 DESCRIPTION = (
@@ -152,7 +152,9 @@ def build_parser(experiment: str = "quick") -> argparse.ArgumentParser:
         metavar="N",
         help="seed of the first trial; trial k uses seed N + k (default: 0)",
     )
-    run.add_argument("--out", type=Path, default=None, metavar="DIR", help="output folder (default: runs/<experiment>)")
+    run.add_argument(
+        "--out", type=folder, default=None, metavar="DIR", help="output folder (default: runs/<experiment>)"
+    )
     run.add_argument(
         "--note",
         default=None,

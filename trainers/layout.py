@@ -17,6 +17,7 @@ folders down.
 
 from __future__ import annotations
 
+import argparse
 from pathlib import Path
 
 SUMMARY = "summary.json"
@@ -48,3 +49,34 @@ def run_of(trial: Path, name: str) -> Path:
     (a trial run alone, outside a run folder, is its own)."""
     depth = len(Path(name).parts)
     return trial.parents[depth] if len(trial.parents) > depth else trial
+
+
+def file_in_the_way(path: Path) -> Path | None:
+    """The file at ``path`` or at one of its parents, which stops a folder being made there."""
+    return next((p for p in (path, *path.parents) if p.exists() and not p.is_dir()), None)
+
+
+def folder(text: str) -> Path:
+    """An argparse type for an output folder: refused while parsing, before anything is written,
+    where a file stands at it or at one of its parents."""
+    path = Path(text)
+    blocking = file_in_the_way(path)
+    if blocking is not None:
+        raise argparse.ArgumentTypeError(
+            f"{text} is a file, not a folder"
+            if blocking == path
+            else f"{text} cannot be a folder: {blocking} is a file"
+        )
+    return path
+
+
+def output_file(text: str) -> Path:
+    """An argparse type for a file to write: refused while parsing where a folder stands at it or a
+    file at one of its parents."""
+    path = Path(text)
+    if path.is_dir():
+        raise argparse.ArgumentTypeError(f"{text} is a folder, not a file")
+    blocking = file_in_the_way(path.parent)
+    if blocking is not None:
+        raise argparse.ArgumentTypeError(f"{text} cannot be written: {blocking} is a file, not a folder")
+    return path

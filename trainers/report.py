@@ -37,7 +37,7 @@ import shutil
 import tempfile
 from pathlib import Path
 
-from trainers.layout import REPORT, SUMMARY
+from trainers.layout import REPORT, SUMMARY, file_in_the_way
 from trainers.pages import MissingExtra, find_page
 from trainers.store import STORE, read_note, store_run
 from trainers.version import UNKNOWN
@@ -162,6 +162,11 @@ def main(argv=None) -> None:
         "committed page and says which run's page it replaced)",
     )
     args = p.parse_args(argv)
+    for option, path in (("--store", args.store), ("--out-dir", args.out_dir)):
+        blocking = None if path is None else file_in_the_way(path)
+        if blocking is not None:  # before anything is written
+            why = "is a file, not a folder" if blocking == path else f"cannot be a folder: {blocking} is a file"
+            raise SystemExit(f"{PROG}: error: {option} {path} {why}")
     summaries = [read_summary(run) for run in args.run]
     pages = []
     for run, summary in zip(args.run, summaries, strict=True):
@@ -189,8 +194,6 @@ def main(argv=None) -> None:
     if args.store is not None:
         if len({r.resolve().name for r in runs}) < len(runs):
             raise SystemExit(f"{PROG}: error: --store keeps each run under its folder's name; these runs share one")
-        if args.store.exists() and not args.store.is_dir():
-            raise SystemExit(f"{PROG}: error: --store {args.store} is a file, not a folder")
         curves = page.curves()
         quoted = args.command or [None] * len(runs)  # kept in the stored summary: the page made again quotes it
         runs = [
@@ -200,8 +203,6 @@ def main(argv=None) -> None:
         summaries = [read_summary(r) for r in runs]
         print(f"stored what the {page.name} page needs in " + ", ".join(str(r) for r in runs))
     out_dir = args.out_dir if args.out_dir is not None else runs[0] / REPORT
-    if out_dir.exists() and not out_dir.is_dir():
-        raise SystemExit(f"{PROG}: error: --out-dir {out_dir} is a file, not a folder")
     report = f"python {PROG} " + " ".join(str(r) for r in runs)
     if out_dir.resolve() == DOCS or all(is_stored(r) for r in runs):  # the committed page's command
         report += " --out-dir docs/results"
