@@ -47,6 +47,7 @@ from benchmarks.core import batch_for
 from replan_torch import MORE, QuadraticRewardModel, ReplanningPolicy
 from trainers.layout import NOTE, output_file
 from trainers.summary import loop_seconds
+from trainers.verdict import hypothesis, timing_cell, timing_target
 
 ROOT = Path(__file__).resolve().parents[1]
 STORE = ROOT / "results" / "speed"
@@ -67,7 +68,7 @@ def more_step_times(rho: int, repeats: int) -> tuple[float, float, int]:
     mores = {}
     for name, kwargs in (("before", {"fit": "full", "dual_solver": "lbfgsb"}), ("after", {})):
         policy = ReplanningPolicy(3, 12, rho, init_mean=torch.zeros(12), init_std=0.3)
-        more = MORE(policy, QuadraticRewardModel(3, 12, rho), epsilon=0.5, gamma=0.999, buffer_size=1000, **kwargs)
+        more = MORE(policy, QuadraticRewardModel(3, 12, rho), epsilon=0.5, gamma=0.999, buffer_size=BUFFER, **kwargs)
         for _ in range(20):  # fill the buffer
             more.step(batch_for(policy, 50))
         mores[name] = more
@@ -83,6 +84,7 @@ def more_step_times(rho: int, repeats: int) -> tuple[float, float, int]:
 
 REFIT_EVERY = (10, 25, 50)  # the Gram matrix's rebuild periods measured (MORE's default: 25)
 DRIFT_PLANS, DRIFT_WINDOW = (4, 9), 50
+BUFFER = 1000  # episodes MORE keeps in the timed updates and the agreement runs
 
 
 def cholesky_ms(p: int, repeats: int) -> float:
@@ -111,7 +113,7 @@ def drift(rho: int, updates: int, refit_every: int, window: int = DRIFT_WINDOW) 
     torch.manual_seed(1)
     policy = ReplanningPolicy(3, 12, rho, init_mean=torch.zeros(12), init_std=0.3)
     more = MORE(
-        policy, QuadraticRewardModel(3, 12, rho), epsilon=0.5, gamma=0.999, buffer_size=1000, refit_every=refit_every
+        policy, QuadraticRewardModel(3, 12, rho), epsilon=0.5, gamma=0.999, buffer_size=BUFFER, refit_every=refit_every
     )
     worst = 0.0
     for k in range(updates + window):
@@ -221,7 +223,7 @@ def _thesis_section() -> list[str]:
     trials = sum(c["final_return"]["n"] for c in s["configs"].values())
     minutes = s["wall_seconds"] / 60 * (1000 / iterations)
     how = "" if iterations == 1000 else f"; the protocol's 1000 iterations: {minutes:.1f} min, extrapolated linearly"
-    met = "met" if minutes <= THESIS_TARGET_MIN else f"missed: {minutes / THESIS_TARGET_MIN:.1f}x the target"
+    met = timing_target(minutes, THESIS_TARGET_MIN, " min")
     old = REFERENCE.read_text()
     found = re.search(r"Total wall time ([0-9.]+) min", old)
     before = f" (the reference page's run: {found.group(1)} min)" if found else ""
@@ -231,7 +233,7 @@ def _thesis_section() -> list[str]:
         "## Hole reaching thesis protocol",
         "",
         f"`{s.get('command', '?')}` (stored in `{rel(THESIS_RUN)}`): {trials} trials x {iterations} iterations, "
-        f"{s['wall_seconds'] / 60:.1f} min wall{how}. The target: {THESIS_TARGET_MIN:.0f} min{before} - {met}.",
+        f"{s['wall_seconds'] / 60:.1f} min wall{how}. The target: {THESIS_TARGET_MIN:.0f} min{before}: {met}.",
         "",
         f"Per configuration, seconds of one trial's loop: the reference page `{rel(REFERENCE)}` (the previous full "
         f"run's page, `{REFERENCE_SOURCE}`: trial by trial, 2 workers) against this run (batched: each trial's "
@@ -253,12 +255,17 @@ def _thesis_section() -> list[str]:
         f"standard errors: largest |z| {max(abs(v) for _, v in z):.2f}, "
         f"{sum(abs(v) <= 2 for _, v in z)} of {n} within 2 s.e"
         + ("" if not far else "; beyond: " + ", ".join(f"{k[0]}/{k[1]} column {k[2]} (z = {v:+.1f})" for k, v in far))
-        + ". The runs share their seeds, but this one's fit rounds differently (the incremental Gram matrix, "
-        "Newton on the dual), and over 1000 iterations the difference grows: agreement is statistical.",
+        + ". The runs share their seeds. "
+        + hypothesis(
+            "this one's fit rounds differently (the incremental Gram matrix, Newton on the dual), and over the "
+            "iterations the difference grows, so the agreement can only be statistical."
+        ),
         "",
-        "The two runs were made at different times on a shared machine whose speed changes with its other "
-        "jobs: their times compare the machine as much as the code. Side-by-side measurements (MORE.step above) "
-        "are the ones to compare code by.",
+        "The two runs were made at different times on a shared machine. "
+        + hypothesis(
+            "its speed changes with its other jobs, so these times compare the machine as much as the code; "
+            "side-by-side measurements (MORE.step above) are the ones to compare code by."
+        ),
     ]
     return out
 
@@ -340,12 +347,13 @@ def _table_tennis_run_section(summary: dict, note: str | None, configs: list) ->
         hours += loop / 3600
         out.append(f"| {c.name} | {s['trial_wall_seconds']['n']} x {s['config']['n_iterations']} | "
                    f"{loop / 3600:.2f} | {loop / its:.2f} |")  # fmt: skip
-    verdict = "met" if hours / 2 <= TT_TARGET_H else "missed"
+    verdict = timing_target(hours / 2, TT_TARGET_H, " h", digits=2)
     out += [
         "",
         f"The {len(configs)} configurations' loops: {hours:.2f} h of one worker, {hours / 2:.2f} h on this machine's "
         f"two workers kept busy (set-up and evaluations left out), against the {TT_TARGET_H:g} h target: "
-        f"**{verdict}**. A configuration that ran beside more workers than cores shows a longer loop than its own.",
+        f"**{verdict.word}** ({verdict.test}). "
+        + hypothesis("a configuration that ran beside more workers than cores shows a longer loop than its own."),
     ]
     return out
 
@@ -366,7 +374,7 @@ def _table_tennis_physics_section(m: dict) -> list[str]:
         "at the scene's 0.5 ms, runs the arm alone at the servo's 2 ms and the full scene at 0.5 ms only while "
         "the ball is near the racket.",
         "",
-        " ".join(line.strip() for line in doc[-2].splitlines()),
+        hypothesis(_lower_first(" ".join(line.strip() for line in doc[-2].splitlines()))),
         "",
         " ".join(line.strip() for line in doc[-1].splitlines()),
         "",
@@ -392,11 +400,15 @@ def _controller_section(c: dict) -> list[str]:
         "",
         table(c["rows"]),
         "",
-        "Met on this machine: "
-        + ("; ".join(r["call"] for r in c["rows"] if r["p99"] <= r["target_us"]) or "none")
-        + ". Missed: "
+        "Met on this machine (p99 within the target, a single timing each): "
+        + ("; ".join(r["call"] for r in c["rows"] if timing_target(r["p99"], r["target_us"]).passed) or "none")
+        + ". Misses: "
         + (
-            "; ".join(f"{r['call']} ({r['p99'] / r['target_us']:.1f}x)" for r in c["rows"] if r["p99"] > r["target_us"])
+            "; ".join(
+                f"{r['call']} ({r['p99'] / r['target_us']:.1f}x)"
+                for r in c["rows"]
+                if not timing_target(r["p99"], r["target_us"]).passed
+            )
             or "none"
         )
         + ". A plain DMP's control steps and replans run on memory allocated when the controller is built; a "
@@ -433,14 +445,64 @@ def _chunk_actor_section(c: dict) -> list[str]:
     gym = ov.get("Reacher-v5 (gymnasium)", {})
     if "GymReplanningEnv (one step per segment)" in gym:
         wrapper = gym["GymReplanningEnv (one step per segment)"]
+        ratio = gym["TorchRL env step, ReplanningActor"] / wrapper
         lines += [
             "",
             f"`GymReplanningEnv` runs the same Reacher episodes at {wrapper:.0f} us per env step, simulator included: "
-            f"{gym['TorchRL env step, ReplanningActor'] / wrapper:.1f} times faster than the chunk actor on a "
-            "`SerialEnv`, mostly TorchRL's own per-step cost. The project trains gymnasium arms in it and puts the "
-            "chunk actor on the envs it has no wrapper for (dm_control's reacher: `--task dm_control`).",
+            f"the chunk actor on a `SerialEnv` takes {ratio:.1f} times as long (one timing each). "
+            + hypothesis("the difference is mostly TorchRL's own per-step cost.")
+            + " The project trains gymnasium arms in the wrapper and puts the chunk actor on the envs it has no "
+            "wrapper for (dm_control's reacher: `--task dm_control`).",
         ]
     return lines
+
+
+def _lower_first(text: str) -> str:
+    return text[:1].lower() + text[1:]
+
+
+def _round2(x: float) -> float:
+    return float(f"{x:.2g}")
+
+
+def _agreement_text(drift_value: dict, features: dict) -> str:
+    """What the agreement table shows, computed from it; why, as a hypothesis."""
+    spread = max(
+        max(drift_value[(rho, r)] for r in REFIT_EVERY) / min(drift_value[(rho, r)] for r in REFIT_EVERY)
+        for rho in DRIFT_PLANS
+    )
+    few, many = DRIFT_PLANS[0], DRIFT_PLANS[-1]
+    growth = [drift_value[(many, r)] / drift_value[(few, r)] for r in REFIT_EVERY]
+    more_than = "more than" if features.get(many, 0) > BUFFER else "no more than"
+    return (
+        f"Across the rebuild periods the largest difference stays within a factor {spread:.1f} at each number of "
+        f"planning steps; from {few} to {many} planning steps it grows by a factor {_round2(min(growth)):,.0f} to "
+        f"{_round2(max(growth)):,.0f}. "
+        + hypothesis(
+            f"at {many} planning steps the model's {features.get(many, '?')} features are {more_than} the buffer's "
+            f"{BUFFER} episodes, and the conditioning the ridge leaves, not the rebuild period, bounds the agreement."
+        )
+    )
+
+
+def _batching_text(rows: list) -> str:
+    """Where batching the trials paid, from the trainer table (one timing each, no spread)."""
+    gain = {label: alone / batched for label, _, batched, alone in rows}
+    best, worst = max(gain, key=gain.get), min(gain, key=gain.get)
+    slower = [label for label, g in gain.items() if g < 1]
+    return (
+        "Batched, the env, the collector and the sampling run once for all the trials, and their duals are "
+        "solved together (`MORE.step_many`); each trial's model fit is still its own dense solve. In these timings "
+        f"(one each, no spread) batching gains most for {best} ({gain[best]:.2f}x) and least for {worst} "
+        f"({gain[worst]:.2f}x)"
+        + (f"; {', '.join(slower)} {'is' if len(slower) == 1 else 'are'} slower batched than alone" if slower else "")
+        + ". "
+        + hypothesis(
+            "the gain is largest where the env's Python dominates and small where the model fit or the physics "
+            "does: stacking the trials does not change a fit's flops, and table tennis's MuJoCo steps are the same "
+            "work batched or not."
+        )
+    )
 
 
 def page(m: dict) -> str:
@@ -453,10 +515,13 @@ def page(m: dict) -> str:
         "Written by `python -m benchmarks.speed` from the measurements stored in `results/speed/` (each section "
         f"names the command that made its numbers). `{m['command']}`: torch {m['torch']}, one thread, "
         f"{m['cpus']} cores (load average {load[0]:.1f} / {load[1]:.1f} / {load[2]:.1f} at the end of the run, "
-        "this script included; on a shared machine the absolute times inflate, the before/after ratios much "
-        "less, since the two were measured interleaved).",
+        "this script included). "
+        + hypothesis(
+            "on a shared machine the absolute times inflate, the before/after ratios much less, since the two "
+            "were measured interleaved."
+        ),
         "",
-        "## MORE.step, buffer 1000, 50 new episodes",
+        f"## MORE.step, buffer {BUFFER}, 50 new episodes",
         "",
         "Before: the full refit (torch features and Gram matrix, MKL) and SciPy's L-BFGS-B on the dual "
         '(`MORE(fit="full", dual_solver="lbfgsb")`). After: the incremental Gram matrix in anchor coordinates, '
@@ -470,7 +535,7 @@ def page(m: dict) -> str:
     for r in core_rows:
         rho, before, after, p, chol = r["n_plans"], r["before_ms"], r["after_ms"], r["features"], r["cholesky_ms"]
         target = TARGETS.get(rho)
-        met = "" if target is None else ("yes" if after <= target else f"no: {after / target:.2f}x the target")
+        met = "" if target is None else timing_cell(timing_target(after, target, " ms"))
         out.append(
             f"| {rho} | {p} | {before:.1f} | {after:.1f} | {chol:.1f} | {before / after:.1f}x | {target or ''} "
             f"| {met} |"
@@ -495,8 +560,7 @@ def page(m: dict) -> str:
             for r in REFIT_EVERY
         ),
         "",
-        "The rebuild period does not change the agreement; at 9 planning steps the features outnumber the "
-        "buffer's episodes (1216 > 1000) and the system's condition number (~1e9, set by the ridge) bounds it.",
+        _agreement_text(drift_value, {r["n_plans"]: r["features"] for r in core_rows}),
         "",
         f"## Trainer: ms per trial-iteration, a configuration's trials batched vs one trial alone "
         f"({m['trainer_iterations']} iterations; table tennis {m['tt_iterations']})",
@@ -506,14 +570,7 @@ def page(m: dict) -> str:
     ]
     for label, n_trials, batched, alone in m["trainer_rows"]:
         out.append(f"| {label} | {n_trials} | {batched:.0f} | {alone:.0f} | {alone / batched:.2f}x |")
-    out += [
-        "",
-        "Batched, the env, the collector and the sampling run once for all the trials, and their duals are "
-        "solved together (`MORE.step_many`); each trial's model fit is still its own dense solve (stacking the "
-        "trials would not change its flops), so the gain is largest where the env's Python dominates (few "
-        "planning steps) and small where the fit or the physics does (the non-stationary r9 policy; table "
-        "tennis, whose MuJoCo steps are the same work batched or not).",
-    ]
+    out += ["", _batching_text(m["trainer_rows"])]
     out += _thesis_section()
     if (STORE / "collectors.json").exists():
         c = json.loads((STORE / "collectors.json").read_text())

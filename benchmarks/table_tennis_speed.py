@@ -42,6 +42,7 @@ import sys
 from pathlib import Path
 
 from trainers.layout import output_file
+from trainers.verdict import timing_target
 
 ROOT = Path(__file__).resolve().parents[1]
 OUTCOMES = ("hit", "returned", "landing_error", "peak_torque", "torque_saturated", "rate_limited", "unstable")
@@ -219,7 +220,7 @@ def verdicts(m: dict) -> list[str]:
     """The tolerance of the module's docstring, checked on the measurements."""
     med = {k: sorted(v)[len(v) // 2] for k, v in m["speed"].items()}
     speedup = med["reference"] / med["new"]
-    out = [f"- speed-up {speedup:.2f}x against the target of 4x: {'met' if speedup >= 4 else 'missed'}."]
+    out = [f"- speed-up against the target of 4x: {timing_target(speedup, 4, 'x', higher_is_better=True, digits=2)}."]
     worst_z, over = 0.0, []
     for n_plans, rows in m["physics"].items():
         for stroke in STROKES:

@@ -1,4 +1,4 @@
-"""The safe DMP (thesis §6): inside its band under any replans, continuous, today's DMP when the band is wide."""
+"""The safe DMP (thesis §6): inside its band under any replans, continuous, the plain DMP when the band is wide."""
 
 import math
 
@@ -37,7 +37,7 @@ def test_adversarial_replans_stay_inside_a_band_around_the_first_plan(attraction
     # The band's centre: the same DMP with the first plan and no replanning.
     centre = DMP(**KW).rollout(x0, plans[0][0], plans[0][1], x.shape[-2]).x
     assert float((x - centre).abs().max()) <= DELTA + 1e-12
-    # The same replans drive today's DMP far outside (the test can fail).
+    # The same replans drive the plain DMP far outside (the test can fail).
     plain_x, *_ = _adversarial(DMP(**KW), x0)
     assert float((plain_x - centre).abs().max()) > 10 * DELTA
 

@@ -171,7 +171,7 @@ class TrialConfig:
     bound: str = _option(
         "auto",
         "how the replanned movement is kept near its start (thesis §6): auto (ball catching: box; hole reaching: "
-        "today's DMP), box (ball catching: the thesis's cut at +-10 degrees, zero desired velocity there; hole "
+        "the plain DMP), box (ball catching: the thesis's cut at +-10 degrees, zero desired velocity there; hole "
         "reaching: the trajectory cut at a band around the first plan), brake (ball catching: the rate limit "
         "brakes for the box), goal (the DMP goal clamped), safe (the safe DMP), none",
         _choice("auto", *dict.fromkeys((*CATCH_BOUNDS, *HOLE_BOUNDS))),

@@ -10,6 +10,10 @@ the test beside the word:
   ``b`` where TorchRL's ``paired_comparison`` 95 % bootstrap interval of the mean difference
   ``a - b`` lies above zero (:func:`greater_paired`).
 
+- **A single timing** (or speed-up) against its budget: met where it is within the budget
+  (:func:`timing_target`). One timing on a shared machine has no spread, so the comparison is
+  the whole test, and the verdict says it is a single timing.
+
 Otherwise the page says "not distinguishable" (or "misses", for a target): a test that cannot
 tell two things apart shows neither that they differ nor that they are the same, so a claim of
 *no* difference (:func:`not_greater`) never "holds" on a difference test; it "does not hold"
@@ -225,6 +229,31 @@ def target(value: dict, goal: float, higher_is_better: bool = True, what: str = 
     if z < -Z:
         return Verdict(MISSES, test)
     return Verdict(UNCLEAR, test + f", |z| <= {Z:g}")
+
+
+def timing_target(
+    measured: float, budget: float, unit: str = "", higher_is_better: bool = False, digits: int = 1
+) -> Verdict:
+    """A single timing against its budget (``higher_is_better`` for a speed-up against its
+    least): met where it is within it, missed otherwise, with the ratio to the budget.
+
+    Examples:
+        >>> str(timing_target(45.1, 25, " ms"))
+        'misses (45.1 ms against 25 ms, a single timing: 1.80x the budget)'
+        >>> str(timing_target(4.44, 4, "x", higher_is_better=True, digits=2))
+        'met (4.44x against at least 4x, a single timing)'
+    """
+    within = measured >= budget if higher_is_better else measured <= budget
+    least = "at least " if higher_is_better else ""
+    test = f"{measured:.{digits}f}{unit} against {least}{budget:g}{unit}, a single timing"
+    if within:
+        return Verdict(MET, test)
+    return Verdict(MISSES, test + f": {measured / budget:.2f}x the budget")
+
+
+def timing_cell(verdict: Verdict) -> str:
+    """A timing verdict in a table's cell: the word, and the ratio to the budget when missed."""
+    return verdict.word if verdict.passed else f"{verdict.word}: {verdict.test.rsplit(': ', 1)[-1]}"
 
 
 def premise_fails(why: str) -> Verdict:

@@ -138,7 +138,7 @@ class HoleReachingEnv(TrialGenerators, EnvBase):
             generator (seeded with its entry; :meth:`set_trial_seeds` re-seeds them), so
             that every block sees the random numbers of an env of ``n_envs / n_trials`` envs
             run alone with that seed (tests/test_batched_trials.py).
-        bound: ``None`` (today's DMP, nothing more reported) or how the replanned movement is
+        bound: ``None`` (the plain DMP, nothing more reported) or how the replanned movement is
             kept within ``config.band`` of the first plan's trajectory (thesis §6): ``"none"``,
             ``"goal"`` (later goals clamped to the first plan's goal +- band), ``"box"`` (the
             trajectory cut at the band) or ``"safe"`` (:class:`~replan_torch.SafeDMP`). With a

@@ -1,5 +1,5 @@
 """A learned ball predictor for table tennis: from the camera's raw measurement window to
-the ball's state where it reaches the hitting plane (issue 11, thesis §3.1).
+the ball's state where it reaches the hitting plane (thesis §3.1).
 
 Thesis §3.1: a stationary policy fails when a context's meaning changes along the movement.
 The EKF's estimate ``(p, v)`` at a planning step means "the ball now", which is a different

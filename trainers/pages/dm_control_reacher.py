@@ -136,7 +136,7 @@ def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str
     best = max(cfgs.values(), key=lambda c: c["eval_return"]["mean"])
     reach = target(best["eval_return"], ref["return"], what=f"{_label(best)}, mean policy", digits=2)
     lines += [
-        f"- The best learned mean policy as good as the inverse-kinematics reference: {reach}.",
+        f"- The best learned mean policy above the inverse-kinematics reference: {reach}.",
         "",
     ]
     return "\n".join(lines)

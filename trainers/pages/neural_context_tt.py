@@ -13,7 +13,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from trainers.pages.common import fmt, plot_band, save_figure
-from trainers.verdict import PREMISE, RULE, greater, not_below, premise_fails
+from trainers.verdict import PREMISE, RULE, greater, hypothesis, not_below, premise_fails, timing_target
 
 PREFIX = "neural_context/tt-"
 CONTEXTS = {"ekf": "EKF estimate (p, v)", "predictor": "learned predictor", "last": "raw last measurement"}
@@ -165,10 +165,13 @@ def section(run: Path, summary: dict, docs: Path) -> list[str]:
             return sum(c[-5:]) / 5 - sum(c[-10:-5]) / 5
 
         lines += [
-            f"With {any_cfg['n_iterations']} iterations the non-stationary policy, three times the parameters, "
-            f"was still learning: its sampled mean return rose by {rise(ns_ekf):+.3f} from the 5 iterations before "
-            f"the last 5 to the last 5 (stationary: {rise(s_ekf):+.3f}). The predictor's own effect is the "
-            "stationary pair, predictor against EKF context, above.",
+            f"In {any_cfg['n_iterations']} iterations the non-stationary policy's sampled mean return rose by "
+            f"{rise(ns_ekf):+.3f} from the 5 iterations before the last 5 to the last 5 (stationary: "
+            f"{rise(s_ekf):+.3f}). "
+            + hypothesis(
+                "the non-stationary policy, with a sub-policy per planning step, was still learning when the run ended."
+            )
+            + " The predictor's own effect is the stationary pair, predictor against EKF context, above.",
             "",
         ]
     from envs.table_tennis.predictor import errors_by_planning_step
@@ -181,8 +184,8 @@ def section(run: Path, summary: dict, docs: Path) -> list[str]:
     t_run = info["wall_s"]
     lines += [
         f"The predictor (`{info['file']}`): {info['n_train']} windows of simulated flights, a fifth of the flights "
-        f"held out. Training it took {t_run:.0f} s of wall time in the run (target under 5 minutes: "
-        f"{'met' if t_run < 300 else 'missed'}; a single timing on a shared machine, so no interval). "
+        f"held out. Training it took {t_run:.0f} s of wall time in the run (target: under 5 minutes, "
+        f"{timing_target(t_run, 300, ' s', digits=0)}; on a shared machine, so no interval). "
         "Its RMS error at the policy's three planning steps on 400 new "
         "flights, against the hand-made predictor, the EKF's estimate carried to the plane by the filter's own ball "
         "model (`envs.table_tennis.predictor.extrapolate`):",

@@ -376,7 +376,9 @@ def reach_section(run: Path, summary: dict, docs: Path | None = None) -> list[st
         "",
         "- The band cut returns more than the safe DMP: "
         f"{greater(box['eval_return'], safe['eval_return'], 'cut', 'safe DMP', 2)}; "
-        f"the safe DMP's largest acceleration jump is {ratio:.1f}x smaller.",
+        "the cut's largest acceleration jump above the safe DMP's: "
+        f"{greater(box['eval']['accel_jump'], safe['eval']['accel_jump'], 'cut', 'safe DMP', 2)} "
+        f"(a ratio of {ratio:.1f}).",
         f"- Staying near the first plan costs return (unbounded above the safe DMP): "
         f"{greater(cfgs['none']['eval_return'], safe['eval_return'], 'unbounded', 'safe DMP', 2)}; the unbounded "
         f"policy leaves a {hc.band} rad band around its first plan in {left:.0%} of the episodes.",
