@@ -367,7 +367,8 @@ def write_page(runs: list, out: Path, command: str, args) -> None:
         "dimension) pair the median evaluations to 1e-8 of the MORE set must be at most 1.5 times the baseline's "
         f"({' and '.join(baselines) or 'no baseline ran'}). A pair counts only where the baseline reached 1e-8 "
         "(on more than half the instances): where it did not, there is no runtime to compare with, and the pair is "
-        "listed apart, neither met nor missed.",
+        f"listed apart, neither met nor missed. The rule compares medians of {len(args.instances)} instances and has "
+        "no uncertainty test: a pair near the 1.5 ratio could fall either side on other instances.",
         "",
     ]
     missed = set()
@@ -432,7 +433,7 @@ def write_page(runs: list, out: Path, command: str, args) -> None:
             f"## Noisy (additive N(0, {args.noise}^2)): the best precision of the mean during the run",
             "",
             "Median over instances of the best noise-free precision of the recommendation during the run; "
-            "bold: below CMA-ES's.",
+            f"bold: below CMA-ES's median (medians of {len(args.instances)} instances, no uncertainty test).",
             "",
         ]
         n_algs = [a for a in algs if any(r["alg"] == a for r in noisy)]
@@ -452,7 +453,7 @@ def write_page(runs: list, out: Path, command: str, args) -> None:
                 lines.append(f"| F{fid} | " + " | ".join(cells) + " |")
             lines += [
                 "",
-                "Functions where the median precision is below CMA-ES's: "
+                "Functions where the median precision is below CMA-ES's (no uncertainty test): "
                 + ", ".join(f"{a} {wins[a]}/{len(args.noisy_functions)}" for a in n_algs if a != "CMA-ES"),
                 "",
             ]

@@ -5,7 +5,7 @@
 
 The target is the final return of ``perturbed/nonstationary-r4`` on the committed page
 ``docs/results/hole_reaching.md`` (mean over the last 10 of 1000 iterations, 10 trials: the
-thesis protocol, converged), read from that page. Each MORE option set of
+thesis protocol's end), read from that page. Each MORE option set of
 ``trainers/configs.py`` (``--more-options``) runs the same configuration; a trial's
 iterations to the target is the first iteration at which the mean return of the last 10
 iterations reaches it. The target of an option set: the thesis protocol's return within 50 %
@@ -41,6 +41,7 @@ ROOT = Path(__file__).resolve().parents[1]
 CONFIG = "perturbed/nonstationary-r4"
 DATA = ROOT / "results" / "hole_reaching_options" / "data.json"
 PAGE = ROOT / "docs" / "results" / "hole_reaching_options.md"
+PROTOCOL = ROOT / "results" / "hole_reaching" / "thesis" / "summary.json"  # the hole reaching page's stored run
 
 
 def page_target(page: Path) -> float:
@@ -141,6 +142,9 @@ def measure(args, argv) -> dict:
 def render(data: dict) -> str:
     """The page, from the stored data only (the same data give the same bytes)."""
     goal, base, sets = data["target"], data["config"], data["sets"]
+    # The protocol run behind the target, as stored for its page: its trials and sizes.
+    protocol = json.loads(PROTOCOL.read_text())["configs"][CONFIG]
+    sizes = protocol["config"]
     n_trials = len(next(iter(sets.values()))["trials"])
     limit = base["n_iterations"] // 2
     versions = sorted({v for s in sets.values() for t in s["trials"] for v in t["code_versions"]})
@@ -155,10 +159,12 @@ def render(data: dict) -> str:
         f"Made by the code at commit{'s' if len(versions) > 1 else ''} {', '.join(f'`{v}`' for v in versions)}; "
         "the numbers are stored in `results/hole_reaching_options/data.json`.",
         "",
-        f"Configuration `{CONFIG}` of `--experiment thesis` (50 new episodes per iteration, the last 1000 kept, "
+        f"Configuration `{CONFIG}` of `--experiment thesis` ({sizes['n_samples']} new episodes per iteration, the "
+        f"last {sizes['buffer_size']} kept, "
         f"epsilon {base['epsilon']}, gamma {base['gamma']}, h0 {base['h0']}, initial std {base['init_std']}), "
         f"{n_trials} trials (seeds 0..{n_trials - 1}). Target: the final return **{goal}** of that configuration "
-        "on [hole_reaching.md](hole_reaching.md) (10 trials x 1000 iterations: the thesis protocol, converged). "
+        f"on [hole_reaching.md](hole_reaching.md) ({protocol['final_return']['n']} trials x "
+        f"{sizes['n_iterations']} iterations: the thesis protocol's end). "
         "Iterations to the target: the first iteration at which the mean sampled return of the last 10 "
         f"iterations reaches it. The option sets run {limit} iterations (50 % of {base['n_iterations']}); the "
         f"thesis's MORE runs all {base['n_iterations']}.",

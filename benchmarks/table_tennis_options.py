@@ -5,7 +5,7 @@
 
 The target is the final return of ``table_tennis/nonstationary-r2`` in the stored run of the
 table tennis page (``results/table_tennis/<run>/summary.json``: mean over the last 10 of 1000
-iterations, 7 trials: the thesis protocol, converged), and the thesis's MORE is that run itself
+iterations, 7 trials: the thesis protocol's end), and the thesis's MORE is that run itself
 (its mean curve over the trials). Each other MORE option set of ``trainers/configs.py``
 (``--more-options``) runs the same configuration for half the protocol's iterations; a trial's
 iterations to the target is the first iteration at which the mean return of the last 10
@@ -119,7 +119,7 @@ def render(data: dict) -> str:
         f"the last {base['buffer_size']} kept, epsilon {base['epsilon']}, gamma {base['gamma']}, h0 {base['h0']}, "
         f"initial std {base['init_std']}), {n_trials} trials (seeds 0..{n_trials - 1}). Target: the final return "
         f"**{goal:.3f}** of that configuration in the table tennis page's run (`{ref['run']}`, "
-        f"{ref['final_return']['n']} trials x {ref['n_iterations']} iterations: the thesis protocol, converged), "
+        f"{ref['final_return']['n']} trials x {ref['n_iterations']} iterations: the thesis protocol's end), "
         "whose thesis MORE is the reference row. Iterations to the target: the first iteration at which the mean "
         f"sampled return of the last 10 iterations reaches it. The option sets run {limit} iterations (50 %).",
         "",

@@ -293,17 +293,17 @@ def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str
         f"Protocol: {n_trials} trials; {any_cfg['n_samples']} new episodes per iteration, the last "
         f"{any_cfg['buffer_size']} kept; epsilon {any_cfg['epsilon']}; initial std {any_cfg['init_std']} rad on "
         f"the DMP goal, reset on transfer to {cfgs['ball_catching/transfer-r2']['config']['init_std']} rad (a scaled "
-        "identity that explores more than the converged policy, as the thesis did). Pretraining: "
+        "identity, as the thesis did). Pretraining: "
         f"{cfgs['ball_catching/pretrain-r2']['config']['n_iterations']} iterations on the 100 recorded throws "
         "(`envs/data/ball_catching_throws.csv`); deployment: "
         f"{cfgs['ball_catching/transfer-r2']['config']['n_iterations']} iterations. Replanning adds to the DMP "
-        "goal (3 planning steps, 84 parameters). The commanded trajectory is held to the WAM's joint velocity and "
+        f"goal ({any_cfg['n_plans']} planning steps). The commanded trajectory is held to the WAM's joint velocity and "
         "acceleration limits, then cut to ±10° around the start with the desired velocity zero where it is cut "
         "(as on the thesis's robot). The box bounds the command only: the joints keep the WAM's own ranges, and "
         "the torque-limited servos (their gravity compensation inside the limits) brake them, so a joint may "
         "overshoot the box; the excursions below are the true ones. The movement starts when the filtered ball, "
         "as the policy sees it (with the camera's lag), crosses the plane where the nominal throw is 0.35 s before "
-        "the catch. The cup is round, its opening of radius 2 r, and as lively as a hard surface (below). "
+        "the catch. The cup is round, its opening of radius 2 r; its restitution is measured below. "
         "Pretrained policies are evaluated on fresh throws of the lab's thrower, not on the recorded throws they "
         f"learned from. Wall time {summary['wall_seconds'] / 60:.1f} min on this 2-core machine.",
         "",
@@ -398,6 +398,8 @@ def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str
     from envs.ball_catching import CatchSceneConfig
 
     half = CatchSceneConfig().cup_half_width
+    transfer = cfgs["ball_catching/transfer-r2"]["config"]
+    replans = cfgs["ball_catching/pretrain-r2"]["config"]["n_plans"] - 1
     lines += [
         "",
         "## The ±10° limit and torque spikes (cf. §6)",
@@ -420,16 +422,19 @@ def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str
         "",
         "## What limits the catch rate",
         "",
-        f"The pretrained policy with 2 replans catches {best['catch_rate']['mean']:.0%} of the lab's fresh throws "
+        f"The pretrained policy with {replans} replans catches {best['catch_rate']['mean']:.0%} of the lab's fresh "
+        "throws "
         f"with its mean (the thesis: about 10 % on its real robot). Measured: its setpoints run into the ±10° box in "
         f"{best['limit_rate']['mean']:.0%} of the episodes, and its mean closest ball-opening distance, "
-        f"{100 * best['min_distance']['mean']:.1f} cm, is of the order of the opening's radius "
-        f"({100 * half:.0f} cm); the cup's restitution moves its catch rate by the factors of the sweep above. "
+        f"{100 * best['min_distance']['mean']:.1f} cm, is {best['min_distance']['mean'] / half:.1f} times the "
+        f"opening's radius ({100 * half:.0f} cm); the sweep above shows how the cup's restitution changes the "
+        "catch rate. "
         + hypothesis(
             "the limits are the box (the catch points spread over a disc of 0.5 m diameter, and the policy pushes "
             "against the box for most balls), the linear map from three filtered positions to seven joint goals, "
-            "which has to serve the whole disc, and, in the deployment domain, the estimate's lag, the doubled "
-            "camera noise, the softer servos and a budget of 41 iterations of 40 throws for 84 parameters."
+            "which has to serve the whole disc, and, in the deployment domain, the estimate's lag, the camera "
+            f"noise ({dep.meas_std / pre.meas_std:.1f}x the pretraining's), the servos at {dep.gain_scale:.0%} of "
+            f"the gains and a budget of {transfer['n_iterations']} iterations of {transfer['n_samples']} throws."
         ),
     ]
     return "\n".join(lines)

@@ -25,7 +25,7 @@ from envs.gym_replanning import GymReplanningEnv
 from envs.gym_tasks import arm_task
 from trainers.pages.common import fmt
 from trainers.summary import plot_learning_curves
-from trainers.verdict import RULE, greater
+from trainers.verdict import RULE, greater, hypothesis
 
 IK_EPISODES = 500  # episodes of the inverse-kinematics reference per row
 IK_SEED = 1_000_003
@@ -194,8 +194,9 @@ def perturbation_cost(cfgs: dict, target: str) -> str | None:
     won = best["eval_return"]["mean"] - moved["mean"]
     share = f", {100 * won / cost:.0f} % of the cost" if cost > 0 else ""
     return (
-        f"The moving {target} costs the policy without replanning {cost:.2f} of mean-policy return (static "
-        f"{static['mean']:.2f}, perturbed {moved['mean']:.2f}). The best replanning configuration ({_label(best)}) "
+        f"The moving {target} changes the mean-policy return of the policy without replanning by {-cost:+.2f} "
+        f"(static {static['mean']:.2f}, perturbed {moved['mean']:.2f}; static above perturbed: "
+        f"{greater(static, moved, 'static', 'perturbed', 2)}). The best replanning configuration ({_label(best)}) "
         f"changes the perturbed return by {won:+.2f}{share}; that it wins any back: "
         f"{greater(best['eval_return'], moved, 'replanning', 'no replanning', 2)}."
     )
@@ -325,12 +326,13 @@ def section(summary: dict, docs: Path) -> list[str]:
         pays = greater(stat(most), stat(once), f"{max(plans)} plans", "1 plan", 2)
         lines += [
             "",
-            f"Reaching the moved target costs torque, and Reacher-v5's reward charges `sum(u^2)` per step at "
-            f"weight {w_ctrl:g} against the fingertip's distance at weight {w_dist:g}. With exact inverse "
-            f"kinematics, replanning {max(plans) - 1} times cuts the final distance on the moving target from "
+            f"Reacher-v5's reward charges `sum(u^2)` per step at weight {w_ctrl:g} against the fingertip's "
+            f"distance at weight {w_dist:g}. With exact inverse kinematics, replanning {max(plans) - 1} times "
+            f"changes the final distance on the moving target from "
             f"{once['final_distance']:.4f} m to {most['final_distance']:.4f} m and changes the return from "
             f"{once['return']:.2f} to {most['return']:.2f}. That chasing the target at this DMP's speed pays under "
-            f"this reward: {pays}.",
+            f"this reward: {pays}. "
+            + hypothesis("reaching the moved target costs torque, which the reward charges against the distance."),
             "",
         ]
     if env_id == "Pusher-v5":

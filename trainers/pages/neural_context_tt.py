@@ -82,6 +82,9 @@ def section(run: Path, summary: dict, docs: Path) -> list[str]:
         return []
     plot_curves(summary, docs / "neural_context_tt_curves.png")
     any_cfg = next(iter(cs.values()))["config"]
+    plans = max(c["config"]["n_plans"] for c in cs.values())  # the replanning configurations'
+    from trainers.features import WINDOW
+
     n_trials = len(next(iter(cs.values()))["seeds"])
     lines = [
         "## Table tennis: a learned ball predictor for a stationary policy (thesis §3.1)",
@@ -89,12 +92,12 @@ def section(run: Path, summary: dict, docs: Path) -> list[str]:
         f"Protocol: {n_trials} trials x {any_cfg['n_iterations']} iterations x {any_cfg['n_samples']} new episodes "
         f"per iteration (the last {any_cfg['buffer_size']} kept), epsilon {any_cfg['epsilon']}, gamma "
         f"{any_cfg['gamma']}, initial std {any_cfg['init_std']} rad on the DMP goal; the table tennis page's task "
-        "(`envs/table_tennis/`), replanning twice, no covariance trace in any context. Contexts: the EKF's "
+        f"(`envs/table_tennis/`), {plans - 1} replans, no covariance trace in any context. Contexts: the EKF's "
         "estimate `(p, v)` of the ball now (the env's); the learned predictor's estimate of the ball where it "
         "reaches the hitting plane (`y, z`, velocity, arrival time; standardised), from the raw window of the "
-        "last 32 camera frames (`envs/table_tennis/predictor.py`, trained once per run before the trials and "
-        "kept fixed); the raw last camera measurement (3 numbers). The stationary policy shares one "
-        "sub-policy over the 3 planning steps (a third of the parameters).",
+        f"last {WINDOW} camera frames (`envs/table_tennis/predictor.py`, trained once per run before the trials "
+        "and kept fixed); the raw last camera measurement (3 numbers). The stationary policy shares one "
+        f"sub-policy over the {plans} planning steps (1/{plans} of the parameters).",
         "",
         f"Mean-policy numbers on the same {any_cfg['n_eval']} evaluation balls for every trial; mean ± standard "
         "error over trials; final return: the sampled episodes of the last 10 iterations.",

@@ -200,8 +200,9 @@ def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str
         "",
         f"Protocol: every bound learned as `ball_catching/pretrain-r2` is: {n_trials} trials x "
         f"{any_cfg['n_iterations']} iterations x {any_cfg['n_samples']} episodes (the last {any_cfg['buffer_size']} "
-        f"kept), epsilon {any_cfg['epsilon']}, initial std {any_cfg['init_std']} rad on the DMP goal, 3 planning "
-        "steps adding to the goal, the 100 recorded throws (evaluated on fresh throws of the same thrower). The "
+        f"kept), epsilon {any_cfg['epsilon']}, initial std {any_cfg['init_std']} rad on the DMP goal, "
+        f"{any_cfg['n_plans']} planning steps adding to the goal, the 100 recorded throws (evaluated on fresh "
+        "throws of the same thrower). The "
         "joints keep the WAM's own ranges (no wall at any bound: the torque-limited servos, their gravity "
         "compensation inside the limits, brake them). The commanded trajectory is held to the WAM's joint "
         f"velocity and acceleration limits in every configuration. The bounds, all about the same ±{box_deg:.0f}° "
@@ -210,7 +211,8 @@ def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str
         "- **joint box** (the thesis): the commanded trajectory cut at the box, the desired velocity zero where "
         "it is cut.",
         "- **joint box, braking rate limit**: the same box, but the rate limit never heads for the box "
-        "faster than the joint can stop before it at its acceleration limit, so the box never cuts.",
+        "faster than the joint can stop before it at its acceleration limit, so that the box need not cut "
+        f"(it cut in {cfgs['brake']['eval']['limit_rate']['mean']:.0%} of the episodes).",
         "- **clamped goal**: the DMP goal clamped to the box after every plan; no box on the trajectory.",
         f"- **safe DMP** (`replan_torch.SafeDMP`): its output kept by construction in a band inside the box, "
         "narrower per joint by the servo's tracking error measured at fast approaches to the band's edge "
@@ -270,7 +272,8 @@ def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str
         "- The unbounded DMP catches more than the box: "
         f"{greater(none['catch_rate'], box['catch_rate'], 'unbounded', 'box')}; "
         f"its joints go {math.degrees(none['max_excursion']['mean']):.0f}° from the start.",
-        f"- The safe DMP's command stays inside the box (limit {safe['limit_rate']['mean']:.2f}); the simulated "
+        f"- The safe DMP's command {'stays inside' if safe['limit_rate']['mean'] == 0 else 'reaches'} the box "
+        f"(limit {safe['limit_rate']['mean']:.2f}); the simulated "
         f"joints reach the box in {safe['box_reached']['mean']:.0%} of the episodes (the joint box: "
         f"{box['box_reached']['mean']:.0%}), and go {math.degrees(safe['max_excursion']['mean']):.1f}° from the "
         f"start on average (the joint box: {math.degrees(box['max_excursion']['mean']):.1f}°).",
@@ -342,7 +345,8 @@ def reach_section(run: Path, summary: dict, docs: Path | None = None) -> list[st
         "## Perturbed hole reaching",
         "",
         f"Protocol: {len(cfgs['none']['seeds'])} trials x {c['n_iterations']} iterations x {c['n_samples']} "
-        f"episodes (the last {c['buffer_size']} kept), non-stationary policy with 4 replans by replacement, "
+        f"episodes (the last {c['buffer_size']} kept), non-stationary policy with {c['n_plans'] - 1} replans by "
+        f"{c['replan_mode'].replace('replace', 'replacement').replace('add', 'addition')}, "
         f"epsilon {c['epsilon']}, initial std {c['init_std']}. The hole moves once during the movement, so the "
         f"replans must change the plan; the bounds hold the joints within {hc.band} rad of the trajectory of the "
         "first plan without replanning: **band cut** (the joint box's way: the trajectory clipped to the band, "

@@ -233,9 +233,8 @@ def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str
             f"about {full:.1f} h here."
         ),
         "",
-        f"The ball filter's process noise (m/s^2) is {_filter_noise(cfgs)}: the value tuned "
-        "for policy search without replanning, as the thesis tuned its filter, on "
-        "[the filter page](table_tennis_filter.md).",
+        f"The ball filter's process noise (m/s^2) is {_filter_noise(cfgs)}; "
+        "[the filter page](table_tennis_filter.md) sweeps it under policy search without replanning.",
         "",
         "The task (`envs/table_tennis/`): a cannon shoots balls with noisy position, velocity and spin over a net "
         "that collides (the nominal ball clears it; a launch whose ball hits the net on the way in is "
@@ -361,6 +360,9 @@ def strict_section(cfgs: dict, none: dict) -> list[str]:
     from replan_torch.robots.wam import time_optimal_swing
 
     tt = table_tennis_config(TrialConfig(**(strict_none or strict_ns)["config"]))
+    from replan_torch.robots.wam import WAMParams
+
+    ratios = " / ".join(f"{a / b:.2f}" for a, b in zip(tt.wam.accel_limit, WAMParams().accel_limit, strict=True))
     task = prepare(tt)
     stroke = task.stroke
     from_start = float(time_optimal_swing(stroke.q_hit - stroke.q[0], stroke.qd_hit, tt.wam).max())
@@ -379,7 +381,7 @@ def strict_section(cfgs: dict, none: dict) -> list[str]:
         "",
         "## A robot with stricter joint limits (the project's own)",
         "",
-        f"The stricter set about halves the acceleration limits of joints 1-3 ({tt.wam.accel_limit} rad/s^2: "
+        f"The stricter set scales the acceleration limits by {ratios} ({tt.wam.accel_limit} rad/s^2: "
         "`STRICT_ACCEL_LIMIT` in `replan_torch/robots/wam.py`, which names its source). Within it no swing reaches "
         f"the hitting state from the stroke's start pose in under {from_start:.2f} s (the time-optimal bound), "
         f"while the nominal ball allows at most {task.hit_time - seen:.2f} s once the camera has seen it twice at "

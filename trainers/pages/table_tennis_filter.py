@@ -115,9 +115,11 @@ def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str
             f"{fmt(e['landing_error'])} |"
         )
     chosen = (
-        f"the configured {configured:g} m/s^2 is the sweep's best by the mean"
+        f"the configured {configured:g} m/s^2 has the sweep's highest mean (the paired tests below say whether "
+        "it is distinguishable)"
         if _accel(best) == configured
-        else f"the sweep's best by the mean is {_accel(best):g} m/s^2, **not** the configured {configured:g} m/s^2"
+        else f"the sweep's highest mean is at {_accel(best):g} m/s^2, **not** at the configured {configured:g} m/s^2 "
+        "(the paired tests below say whether it is distinguishable)"
     )
     edge = (
         f" It is the grid's {'smallest' if best is rows[0] else 'largest'} value: beyond it the sweep tried none."
