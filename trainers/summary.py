@@ -8,6 +8,7 @@ page (:mod:`trainers.pages`) knows what it reads.
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import torch
@@ -34,7 +35,8 @@ def summarise(configs: list[TrialConfig], results: list[dict], wall: float) -> d
     by_name: dict[str, list[dict]] = {}
     for r in results:
         by_name.setdefault(r["config"]["name"], []).append(r)
-    out = {"wall_seconds": wall, "configs": {}}
+    # The machine's cores, so that a page can say what its wall times were measured on.
+    out = {"wall_seconds": wall, "cpus": os.cpu_count(), "configs": {}}
     for cfg in configs:
         rs = by_name[cfg.name]
         curves = torch.tensor([r["history"]["mean_return"] for r in rs], dtype=torch.float64)

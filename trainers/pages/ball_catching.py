@@ -28,6 +28,7 @@ from trainers.pages.common import (
     save_figure,
     trained_policy,
     trial_policy,
+    wall_time,
 )
 from trainers.summary import trial_stats
 from trainers.verdict import Claim, Verdict, all_of, claims_section, greater, hypothesis, untested
@@ -305,7 +306,7 @@ def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str
         "as the policy sees it (with the camera's lag), crosses the plane where the nominal throw is 0.35 s before "
         "the catch. The cup is round, its opening of radius 2 r; its restitution is measured below. "
         "Pretrained policies are evaluated on fresh throws of the lab's thrower, not on the recorded throws they "
-        f"learned from. Wall time {summary['wall_seconds'] / 60:.1f} min on this 2-core machine.",
+        f"learned from. Wall time {wall_time(summary)}.",
         "",
         "The shift from pretraining to deployment (`envs/ball_catching/env.py`, `make_domain`):",
         "",

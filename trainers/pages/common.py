@@ -23,6 +23,13 @@ def header(title: str, commands: list[str], note: str) -> list[str]:
     ]
 
 
+def wall_time(summary: dict) -> str:
+    """The run's wall time and the machine it was measured on, as far as the run recorded it."""
+    cpus = summary.get("cpus")
+    machine = f"a {cpus}-core machine" if cpus else "the machine that ran it (its core count not recorded)"
+    return f"{summary['wall_seconds'] / 60:.1f} min on {machine}"
+
+
 def first_trials(summary: dict, names) -> list[tuple[str, int]]:
     """``(configuration, seed)`` of the first trial of each of ``names`` that the run has."""
     return [(n, summary["configs"][n]["seeds"][0]) for n in names if n in summary["configs"]]

@@ -16,7 +16,7 @@ import math
 from pathlib import Path
 
 from envs.dm_control_reacher import CONTROL_STEP, EPISODE_STEPS, REACHER, ReacherSteps, inverse_kinematics_actor
-from trainers.pages.common import MEASURED, fmt, header, measured
+from trainers.pages.common import MEASURED, fmt, header, measured, wall_time
 from trainers.summary import plot_learning_curves
 from trainers.trial import EVAL_SEED
 from trainers.verdict import RULE, greater, greater_paired, target, untested
@@ -88,7 +88,7 @@ def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str
         f"initial std {first['init_std']}. Each trial's mean policy is evaluated through TorchRL's "
         f"`Evaluator.evaluate_episodes` on {first['n_eval']} episodes of fixed seeds, the same for every "
         "configuration and trial. Wall time "
-        f"{summary['wall_seconds'] / 60:.1f} min on this 2-core machine.",
+        f"{wall_time(summary)}.",
         "",
         f"![learning curves]({CURVES_FILE})",
         "",

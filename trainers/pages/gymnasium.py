@@ -23,7 +23,7 @@ import torch
 
 from envs.gym_replanning import GymReplanningEnv
 from envs.gym_tasks import arm_task
-from trainers.pages.common import fmt
+from trainers.pages.common import fmt, wall_time
 from trainers.summary import plot_learning_curves
 from trainers.verdict import RULE, greater, hypothesis
 
@@ -263,7 +263,7 @@ def section(summary: dict, docs: Path) -> list[str]:
         f"iterations x {first['n_samples']} episodes, the last {first['buffer_size']} kept; epsilon "
         f"{first['epsilon']}, gamma {first['gamma']}, h0 {first['h0']}, initial std {first['init_std']}; "
         f"evaluation of each trial's mean policy on {first['n_eval']} fixed episodes. Wall time "
-        f"{summary['wall_seconds'] / 60:.1f} min on this 2-core machine.",
+        f"{wall_time(summary)}.",
         "",
         "### Final returns",
         "",

@@ -16,7 +16,7 @@ from envs.hole_reaching.plots import plot_episode
 from replan_torch import ReplanningPolicy
 from trainers.build import make_env
 from trainers.configs import TrialConfig
-from trainers.pages.common import first_trials, fmt, header, policies_lacking, policy_state
+from trainers.pages.common import first_trials, fmt, header, policies_lacking, policy_state, wall_time
 from trainers.summary import plot_learning_curves
 from trainers.verdict import Claim, Verdict, all_of, claims_section, greater, not_greater, untested
 
@@ -247,7 +247,7 @@ def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str
         f"iteration, the last {any_cfg['buffer_size']} kept; epsilon {any_cfg['epsilon']}, gamma {any_cfg['gamma']}, "
         f"h0 {any_cfg['h0']}, initial std {any_cfg['init_std']}. Replanning steps are the planning steps after the "
         "first (4 replanning steps = 5 planning steps), spaced uniformly over the 200 control steps. "
-        f"Total wall time {summary['wall_seconds'] / 60:.1f} min on this 2-core machine"
+        f"Total wall time {wall_time(summary)}"
         + (
             "."
             if abs(hours * 3600 - summary["wall_seconds"]) < 1

@@ -16,7 +16,16 @@ from pathlib import Path
 import torch
 
 from trainers.experiments import experiments
-from trainers.pages.common import first_trials, fmt, header, plot_band, policies_lacking, save_figure, trial_policy
+from trainers.pages.common import (
+    first_trials,
+    fmt,
+    header,
+    plot_band,
+    policies_lacking,
+    save_figure,
+    trial_policy,
+    wall_time,
+)
 from trainers.verdict import (
     FAILS,
     MET,
@@ -192,7 +201,7 @@ def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str
 
     band = ", ".join(f"{math.degrees(h):.1f}" for h in safe_half_width(cc).tolist())
     lines = header("Safe replanning (thesis §6)", commands, note) + [
-        f"Wall time {summary['wall_seconds'] / 60:.1f} min on this 2-core machine.",
+        f"Wall time {wall_time(summary)}.",
         "",
         "![learning curves](safe_replanning_curves.png)",
         "",

@@ -27,6 +27,7 @@ from trainers.pages.common import (
     save_figure,
     std_ratio_interval,
     trial_policy,
+    wall_time,
 )
 from trainers.summary import loop_seconds
 from trainers.verdict import Claim, Verdict, claims_section, greater, interval_below, untested
@@ -220,7 +221,7 @@ def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str
         f"Protocol of this run: {n_trials} trials x {any_cfg['n_iterations']} iterations x {any_cfg['n_samples']} "
         f"new episodes per iteration, the last {any_cfg['buffer_size']} kept; epsilon {any_cfg['epsilon']}, "
         f"gamma {any_cfg['gamma']}, h0 {any_cfg['h0']}, initial std {any_cfg['init_std']} rad on the DMP goal. "
-        f"Wall time of the command {summary['wall_seconds'] / 60:.1f} min on this 2-core machine; the trials' "
+        f"Wall time of the command {wall_time(summary)}; the trials' "
         f"loops took {loops / 3600:.1f} h of one worker in all (a trial resumed from an earlier command's "
         "checkpoints counts that command's time in its loop, not in the command's wall time)"
         + (

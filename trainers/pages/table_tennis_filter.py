@@ -21,7 +21,7 @@ from pathlib import Path
 from envs.table_tennis import TableTennisConfig
 from trainers.build import table_tennis_config
 from trainers.configs import TrialConfig
-from trainers.pages.common import fmt, header, save_figure
+from trainers.pages.common import fmt, header, save_figure, wall_time
 from trainers.verdict import RULE, greater_paired, untested
 
 CURVES_FILE = "table_tennis_filter_sweep.png"
@@ -97,7 +97,7 @@ def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str
         f"(the last {first['buffer_size']} kept), initial std {first['init_std']}; each trial's mean policy is "
         f"evaluated on {first['n_eval']} episodes of fixed seeds, the same for every value. The thesis's runs "
         f"have 1000 iterations: these are {first['n_iterations']}, so the comparison is of early learning. Wall "
-        f"time {summary['wall_seconds'] / 60:.1f} min on this 2-core machine.",
+        f"time {wall_time(summary)}.",
         "",
         f"![the sweep]({CURVES_FILE})",
         "",
