@@ -385,16 +385,19 @@ def _table_tennis_physics_section(m: dict) -> list[str]:
 
 
 def _controller_section(c: dict) -> list[str]:
-    from benchmarks.controller_latency import table
+    from benchmarks.controller_latency import PLAN_TIMES, table
+
+    step_us, replan_us = ({r["call"]: r["target_us"] for r in c["rows"]}[k] for k in ("control step", "replan"))
 
     return [
         "",
         "## Real-time controller: a control step, a replan and the ball filter",
         "",
-        f"`{c['command']}`: {c['setting']}. The setting is ball catching's (the goal as the action, 4 planning "
-        "steps, the context from the ball filter at the camera's rate); the targets are a control step's 50 us "
-        "and a replan's 500 us at p99; the filter's budget is the camera's period on a core of its own, what a "
-        "replan leaves of a 2 ms cycle in the control loop. Allocations: those torch's CPU allocator makes in one "
+        f"`{c['command']}`: {c['setting']}. The setting is ball catching's (the goal as the action, "
+        f"{len(PLAN_TIMES) - 1} planning steps, the context from the ball filter at the camera's rate); the targets "
+        f"are a control step's {step_us} us and a replan's {replan_us} us at p99; the filter's budget is the "
+        "camera's period on a core of its own, what a replan leaves of a 2 ms cycle in the control loop. "
+        "Allocations: those torch's CPU allocator makes in one "
         "episode after the first (torch's profiler); NumPy's and the interpreter's are checked by the tests "
         "(`tracemalloc`).",
         "",
