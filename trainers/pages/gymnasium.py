@@ -154,8 +154,11 @@ def still_arm_section(cfgs: dict, env_id: str, n_eval: int) -> list[str]:
         "### A reference: the arm held still",
         "",
         f"The initial plan (goal = the arm's start, no forcing term), not learned, on the {n_eval} evaluation "
-        "episodes of the mean policies: the arm stays clear of the cylinder, so its final distance is the "
-        "cylinder's starting distance to the (moved) goal. Computed by this page's script when it is made.",
+        "episodes of the mean policies, computed by this page's script when it is made. "
+        + hypothesis(
+            "the arm stays clear of the cylinder, so its final distance is the cylinder's starting distance to the "
+            "(moved) goal."
+        ),
         "",
         "| variant | return (± s.e.) | final distance (m) | best learned final distance (m) |",
         "|---|---|---|---|",
