@@ -15,6 +15,8 @@ checkpoints under ``--runs``. What the page needs (each trial's return curve, it
 iterations 1, 100 and the last, its final return, the mean policy's return rate, its wall time
 and code version; the reference's curve) is stored in ``results/table_tennis_options/data.json``;
 the page is made from that file, as ``benchmarks/hole_reaching_options.py`` makes hole reaching's.
+The reference run keeps no entropy curve, so the page compares each set's entropy with the least
+the thesis's schedule (``gamma``, ``h0``) allows from the set's own first iteration.
 """
 
 from __future__ import annotations

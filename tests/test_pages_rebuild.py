@@ -84,3 +84,24 @@ def test_the_hole_reaching_options_page_is_its_stored_runs_rendered():
     data = json.loads(options.DATA.read_text())
     assert options.render(data) == options.PAGE.read_text()
     assert data["command"].startswith("python -m benchmarks.hole_reaching_options")
+
+
+def test_the_table_tennis_options_page_is_its_stored_runs_rendered():
+    import json
+
+    from benchmarks import table_tennis_options as options
+
+    data = json.loads(options.DATA.read_text())
+    assert options.render(data) == options.PAGE.read_text()
+    assert data["command"].startswith("python -m benchmarks.table_tennis_options")
+    # The target is the stored protocol run's converged return, as the table tennis page has it.
+    assert data["target"] == options.reference(options.REFERENCE)["final_return"]["mean"]
+
+
+# The pages a generator of their own renders from stored data, each rebuilt by a test above.
+RENDERED = {"bbob.md", "contextual.md", "speed.md", "hole_reaching_options.md", "table_tennis_options.md"}
+
+
+def test_every_results_page_is_rebuilt_by_a_test():
+    pages = {p.name for p in DOCS.glob("*.md")}
+    assert pages == RENDERED | {name for name, _ in rebuild_commands()}
