@@ -296,7 +296,8 @@ def test_gymnasium_page_from_tiny_runs(tmp_path, monkeypatch):
         assert "a higher mean-policy return than no replanning: " in part and "CPU s" not in part  # timings elsewhere
         assert f"![learning curves](gymnasium_{env_id}_curves.png)" in part
         assert (docs / f"gymnasium_{env_id}_curves.png").stat().st_size > 10_000
-        assert "The moving " in part and "of mean-policy return (static" in part and "Rise of the mean" in part
+        assert "The moving " in part and "return of the policy without replanning by" in part
+        assert "Rise of the mean" in part
     assert "| perturbed | 5 |" in reacher and "inverse kinematics" in reacher  # the reference rows
     assert "inverse kinematics" not in pusher and "slid along its joint `goal_slidex`" in pusher
     assert "### A reference: the arm held still" in pusher and "| perturbed | -" in pusher
