@@ -24,7 +24,7 @@ from scipy.optimize import brentq, minimize
 from threadpoolctl import ThreadpoolController
 from torch import Tensor
 
-from replan_torch.dual_newton import newton_dual
+from replan_torch.dual_newton import ETA_MIN, newton_dual, upper_bound
 
 _LOG_2PI = math.log(2.0 * math.pi)
 # L-BFGS-B calls BLAS on vectors of length 2: with several BLAS threads (and other
@@ -137,14 +137,15 @@ class WhitenedDual:
             sol = WhitenedDual.solve_many([self], [x0], kl_tol, entropy_tol)[0]
             if sol.success:
                 return sol
-        x0 = np.array([max(float(x0[0]), 1e-6), max(float(x0[1]), 0.0)])
+        upper = float(upper_bound(self.lam))  # Newton's bound, relative to the model's curvature
+        x0 = np.array([min(max(float(x0[0]), 1e-6), upper), min(max(float(x0[1]), 0.0), upper)])
         with _BLAS.limit(limits=1, user_api="blas"):
             res = minimize(
                 self,
                 x0,
                 jac=True,
                 method="L-BFGS-B",
-                bounds=[(1e-10, 1e12), (0.0, 1e12)],
+                bounds=[(ETA_MIN, upper), (0.0, upper)],
                 options={"ftol": 1e-15, "gtol": 1e-11, "maxiter": 2000, "maxls": 50},
             )
         eta, omega = float(res.x[0]), float(res.x[1])

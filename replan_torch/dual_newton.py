@@ -23,6 +23,14 @@ ETA_MIN = 1e-10  # the L-BFGS-B solve's bounds
 BOUND_MAX = 1e12
 
 
+def upper_bound(lam: np.ndarray) -> np.ndarray:
+    """The multipliers' upper bound per row, ``BOUND_MAX`` times the model's largest curvature
+    (at least 1): the dual depends on ``eta`` through ``eta - 2 lam``, so a fixed bound stops
+    short of the optimum when the whitened curvature is huge (a collapsed search distribution:
+    curvatures of 1e11 were seen), and the update is then refused although it is feasible."""
+    return BOUND_MAX * np.maximum(1.0, np.abs(lam).max(-1))
+
+
 def dual_parts(eta, omega, lam, q, epsilon, beta):
     """Value, gradient ``(g_e, g_o)``, Hessian ``(h_ee, h_eo, h_oo)``, KL and entropy, per row."""
     n = lam.shape[-1]
@@ -59,6 +67,7 @@ def newton_dual(lam, q, epsilon, beta, x0, max_iter: int = 100, rtol: float = 1e
     """
     eta = np.maximum(np.asarray(x0, dtype=np.float64)[:, 0], 1e-6)
     omega = np.maximum(np.asarray(x0, dtype=np.float64)[:, 1], 0.0)
+    upper = upper_bound(lam)
     done = np.zeros(eta.shape, dtype=bool)
     for _ in range(max_iter):
         value, (g_e, g_o), (h_ee, h_eo, h_oo), _, _ = dual_parts(eta, omega, lam, q, epsilon, beta)
@@ -75,8 +84,8 @@ def newton_dual(lam, q, epsilon, beta, x0, max_iter: int = 100, rtol: float = 1e
         # Close to the optimum Newton's step is exact to its square: take it whole and stop
         # (a line search there only sees the dual's rounding).
         small = ~done & (np.abs(step_e) <= rtol * eta) & (np.abs(step_o) <= rtol * np.maximum(omega, 1.0))
-        eta = np.where(small, np.clip(eta + step_e, ETA_MIN, BOUND_MAX), eta)
-        omega = np.where(small, np.clip(omega + step_o, 0.0, BOUND_MAX), omega)
+        eta = np.where(small, np.clip(eta + step_e, ETA_MIN, upper), eta)
+        omega = np.where(small, np.clip(omega + step_o, 0.0, upper), omega)
         done |= small
         if done.all():
             break
@@ -84,8 +93,8 @@ def newton_dual(lam, q, epsilon, beta, x0, max_iter: int = 100, rtol: float = 1e
         accepted = done.copy()
         new_e, new_o = eta, omega
         for _ in range(40):  # backtracking (Armijo), per row
-            cand_e = np.clip(eta + t * step_e, ETA_MIN, BOUND_MAX)
-            cand_o = np.clip(omega + t * step_o, 0.0, BOUND_MAX)
+            cand_e = np.clip(eta + t * step_e, ETA_MIN, upper)
+            cand_o = np.clip(omega + t * step_o, 0.0, upper)
             with np.errstate(invalid="ignore", divide="ignore"):
                 cand_v = dual_parts(cand_e, cand_o, lam, q, epsilon, beta)[0]
             ok = ~accepted & np.isfinite(cand_v) & (cand_v <= value + 1e-4 * t * slope) & (cand_v < value)

@@ -57,3 +57,20 @@ def test_solve_checks_its_method_and_sizes():
     if a.n != b.n:
         with pytest.raises(ValueError, match="same size"):
             WhitenedDual.solve_many([a, b], [(1.0, 0.0)] * 2)
+
+
+@pytest.mark.parametrize("method", ["newton", "lbfgsb"])
+def test_a_huge_whitened_curvature_is_still_solved(method):
+    """A collapsed search distribution can leave one whitened curvature of ~1e11 (seen in table
+    tennis with the full option set): the update is feasible only for eta beyond 1e12, where a
+    fixed bound on the multipliers refused it; the bound scales with the curvature."""
+    lam = -np.array([7e11, *np.linspace(13.0, 400.0, 20)])
+    ruu = torch.diag(torch.as_tensor(lam, dtype=F64)).unsqueeze(0)
+    n = lam.size
+    beta = 0.5 * n * (math.log(2 * math.pi) + 1) - 1.7  # the old policy's entropy is 29.80
+    dual = WhitenedDual(ruu, torch.zeros(1, n, 1, dtype=F64), torch.zeros(1, n, dtype=F64),
+                        torch.zeros(1, 1, dtype=F64), torch.ones(1, 1, 1, dtype=F64), 0.1, beta)  # fmt: skip
+    assert dual.kl(1e12, 0.0) > 0.1  # the old bound: no feasible multiplier below it
+    sol = dual.solve((1.0, 0.0), method=method)
+    assert sol.success, sol.message
+    assert sol.eta > 1e12 and sol.kl <= 0.1 * (1 + 1e-4) and sol.entropy >= beta - 1e-6
