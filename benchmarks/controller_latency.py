@@ -49,7 +49,7 @@ from replan_torch.ball_filter import BallModel, ballistic_step
 from replan_torch.robots.wam import WAMParams
 from replan_torch.saved_policy import dmp_to_dict
 from trainers.layout import output_file
-from trainers.verdict import timing_cell, timing_target
+from trainers.verdict import timing_cell
 
 N_JOINTS, N_BASIS, DT, TAU = 7, 8, 0.002, 0.6
 PLAN_TIMES = [0, 40, 75, 115, 300]
@@ -235,7 +235,7 @@ def table(rows: list[dict]) -> str:
         "|---|---:|---:|---:|---:|---:|---|---:|",
     ]
     for r in rows:
-        met = timing_cell(timing_target(r["p99"], r["target_us"], " us"))
+        met = timing_cell(r["p99"], r["target_us"])
         out.append(
             f"| {r['call']} | {r['n']} | {r['p50']:.1f} | {r['p99']:.1f} | {r['max']:.1f} | {r['target_us']} | {met} "
             f"| {r['allocated']} |"

@@ -46,7 +46,7 @@ import torch
 from benchmarks.core import batch_for
 from replan_torch import MORE, QuadraticRewardModel, ReplanningPolicy
 from trainers.layout import NOTE, output_file
-from trainers.summary import loop_seconds
+from trainers.summary import loop_seconds, workers
 from trainers.verdict import hypothesis, timing_cell, timing_target
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -270,11 +270,6 @@ def _thesis_section() -> list[str]:
     return out
 
 
-def _workers(summary: dict) -> int:
-    m = re.search(r"--workers (\d+)", summary.get("command", ""))
-    return int(m.group(1)) if m else 1
-
-
 def _table_tennis_section(runs: list[dict]) -> list[str]:
     """The table tennis thesis protocol's time from short runs' summary.json (their commands say
     the workers and whether the trials were batched), extrapolated to k Ray workers."""
@@ -297,7 +292,7 @@ def _table_tennis_section(runs: list[dict]) -> list[str]:
     ]
     per = {}
     for s in runs:
-        w = _workers(s)
+        w = workers(s)
         sec = _loop_seconds(s, w)
         per.setdefault((w, "--batch-trials true" in s.get("command", "")), sec)
         out.append(f"| `{s.get('command', '?')}` | {sec:.2f} | {protocol * sec / 3600:.1f} h |")
@@ -388,6 +383,7 @@ def _controller_section(c: dict) -> list[str]:
     from benchmarks.controller_latency import PLAN_TIMES, table
 
     step_us, replan_us = ({r["call"]: r["target_us"] for r in c["rows"]}[k] for k in ("control step", "replan"))
+    missed = [r for r in c["rows"] if not timing_target(r["p99"], r["target_us"]).passed]
 
     return [
         "",
@@ -404,16 +400,9 @@ def _controller_section(c: dict) -> list[str]:
         table(c["rows"]),
         "",
         "Met on this machine (p99 within the target, a single timing each): "
-        + ("; ".join(r["call"] for r in c["rows"] if timing_target(r["p99"], r["target_us"]).passed) or "none")
+        + ("; ".join(r["call"] for r in c["rows"] if r not in missed) or "none")
         + ". Misses: "
-        + (
-            "; ".join(
-                f"{r['call']} ({r['p99'] / r['target_us']:.1f}x)"
-                for r in c["rows"]
-                if not timing_target(r["p99"], r["target_us"]).passed
-            )
-            or "none"
-        )
+        + ("; ".join(f"{r['call']} ({r['p99'] / r['target_us']:.1f}x)" for r in missed) or "none")
         + ". A plain DMP's control steps and replans run on memory allocated when the controller is built; a "
         "safe DMP's replan integrates its whole segment at once (`SafeDMP.segment`, a loop of torch operations). "
         "One ball's filter runs in NumPy on arrays of 3 and 6 numbers, which it allocates (NumPy's allocations "
@@ -538,7 +527,7 @@ def page(m: dict) -> str:
     for r in core_rows:
         rho, before, after, p, chol = r["n_plans"], r["before_ms"], r["after_ms"], r["features"], r["cholesky_ms"]
         target = TARGETS.get(rho)
-        met = "" if target is None else timing_cell(timing_target(after, target, " ms"))
+        met = "" if target is None else timing_cell(after, target)
         out.append(
             f"| {rho} | {p} | {before:.1f} | {after:.1f} | {chol:.1f} | {before / after:.1f}x | {target or ''} "
             f"| {met} |"

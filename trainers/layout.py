@@ -56,18 +56,22 @@ def file_in_the_way(path: Path) -> Path | None:
     return next((p for p in (path, *path.parents) if p.exists() and not p.is_dir()), None)
 
 
+def not_a_folder(path: Path) -> str | None:
+    """Why no folder can be made at ``path`` (a file stands at it or at one of its parents), or
+    ``None`` where one can."""
+    blocking = file_in_the_way(path)
+    if blocking is None:
+        return None
+    return "is a file, not a folder" if blocking == path else f"cannot be a folder: {blocking} is a file"
+
+
 def folder(text: str) -> Path:
     """An argparse type for an output folder: refused while parsing, before anything is written,
     where a file stands at it or at one of its parents."""
-    path = Path(text)
-    blocking = file_in_the_way(path)
-    if blocking is not None:
-        raise argparse.ArgumentTypeError(
-            f"{text} is a file, not a folder"
-            if blocking == path
-            else f"{text} cannot be a folder: {blocking} is a file"
-        )
-    return path
+    why = not_a_folder(Path(text))
+    if why is not None:
+        raise argparse.ArgumentTypeError(f"{text} {why}")
+    return Path(text)
 
 
 def output_file(text: str) -> Path:

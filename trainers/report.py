@@ -37,7 +37,7 @@ import shutil
 import tempfile
 from pathlib import Path
 
-from trainers.layout import REPORT, SUMMARY, file_in_the_way
+from trainers.layout import REPORT, SUMMARY, not_a_folder
 from trainers.pages import MissingExtra, find_page
 from trainers.store import STORE, read_note, store_run
 from trainers.version import UNKNOWN
@@ -163,9 +163,8 @@ def main(argv=None) -> None:
     )
     args = p.parse_args(argv)
     for option, path in (("--store", args.store), ("--out-dir", args.out_dir)):
-        blocking = None if path is None else file_in_the_way(path)
-        if blocking is not None:  # before anything is written
-            why = "is a file, not a folder" if blocking == path else f"cannot be a folder: {blocking} is a file"
+        why = None if path is None else not_a_folder(path)
+        if why is not None:  # before anything is written
             raise SystemExit(f"{PROG}: error: {option} {path} {why}")
     summaries = [read_summary(run) for run in args.run]
     pages = []

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 from pathlib import Path
 
 import torch
@@ -29,6 +30,12 @@ def loop_seconds(s: dict) -> float:
     and evaluation left out). A batch of trials shares one rollout, split evenly between them, so
     the sum is the batch's loop time."""
     return s["trial_wall_seconds"]["mean"] * s["trial_wall_seconds"]["n"]
+
+
+def workers(summary: dict) -> int:
+    """The worker processes a run's recorded command asked for (1 where it names none)."""
+    found = re.search(r"--workers (\d+)", summary.get("command", ""))
+    return int(found.group(1)) if found else 1
 
 
 def summarise(configs: list[TrialConfig], results: list[dict], wall: float) -> dict:

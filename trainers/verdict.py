@@ -251,9 +251,10 @@ def timing_target(
     return Verdict(MISSES, test + f": {measured / budget:.2f}x the budget")
 
 
-def timing_cell(verdict: Verdict) -> str:
-    """A timing verdict in a table's cell: the word, and the ratio to the budget when missed."""
-    return verdict.word if verdict.passed else f"{verdict.word}: {verdict.test.rsplit(': ', 1)[-1]}"
+def timing_cell(measured: float, budget: float, higher_is_better: bool = False) -> str:
+    """:func:`timing_target`'s word in a table's cell, with the ratio to the budget when missed."""
+    word = timing_target(measured, budget, higher_is_better=higher_is_better).word
+    return word if word == MET else f"{word}: {measured / budget:.2f}x the budget"
 
 
 def premise_fails(why: str) -> Verdict:

@@ -11,14 +11,13 @@ experiment and the page grows a section for them. Every number comes from ``summ
 
 from __future__ import annotations
 
-import re
 from pathlib import Path
 
 import torch
 
 from trainers.experiments import experiments
 from trainers.pages.common import fmt, header, plot_band, save_figure, wall_time
-from trainers.summary import loop_seconds
+from trainers.summary import loop_seconds, workers
 from trainers.verdict import RULE, greater, hypothesis, interval_target
 
 PREFIX = "neural_context/"
@@ -278,8 +277,7 @@ def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str
     tasks = _tasks(summary)
     plot_curves(tasks, docs / "neural_context_curves.png")
     lines = header("Neural context features (thesis §3.1)", commands, note)
-    found = re.search(r"--workers (\d+)", summary.get("command", ""))
-    workers = int(found.group(1)) if found else 1
+    n_workers = workers(summary)
     lines += [
         "A context encoder (`replan_torch.encoders`) turns raw observations into the context a replanning "
         "policy reads; MORE fits its model on the features the policy used and re-encodes its buffer when a "
@@ -290,7 +288,7 @@ def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str
             f"min {'hole reaching' if task == 'hole' else 'table tennis' if task == 'tt' else task}"
             for task, cfgs in tasks.items()
         )
-        + f" (this invocation: {wall_time(summary)}, {workers} worker{'s' if workers != 1 else ''} side by side).",
+        + f" (this invocation: {wall_time(summary)}, {n_workers} worker{'s' if n_workers != 1 else ''} side by side).",
         "",
     ]
     for task, cfgs in tasks.items():

@@ -358,11 +358,9 @@ def strict_section(cfgs: dict, none: dict) -> list[str]:
     from envs.table_tennis import prepare
     from envs.table_tennis.env import late_plan_lead
     from envs.table_tennis.stroke import limit_usage
-    from replan_torch.robots.wam import time_optimal_swing
+    from replan_torch.robots.wam import WAMParams, time_optimal_swing
 
     tt = table_tennis_config(TrialConfig(**(strict_none or strict_ns)["config"]))
-    from replan_torch.robots.wam import WAMParams
-
     ratios = " / ".join(f"{a / b:.2f}" for a, b in zip(tt.wam.accel_limit, WAMParams().accel_limit, strict=True))
     task = prepare(tt)
     stroke = task.stroke
