@@ -104,6 +104,16 @@ THIRD_STEP_Y = Claim(
 )
 
 
+ALL_STEPS = Claim(
+    "This image visualizes the gain matrix K and bias b of the final policy for ball catching (brighter means "
+    "higher absolute value). It clearly shows that all three planning steps are relevant.",
+    "§5.4, Fig. 9",
+    "at each planning step, the final mean policy's return on the same throws falls when what that step sees is "
+    "replaced by its mean over the throws (the step's gains then do nothing; its bias stays): each step's use of "
+    "its observation is worth return.",
+)
+
+
 def context_spread_measurement(run: Path, s: dict, seed: int = 17) -> Measurement:
     """The spread of the context at each planning step: per trial, the standard deviation over
     :data:`SWEEP_THROWS` throws of the configuration's own domain of each ball coordinate the policy
@@ -114,23 +124,29 @@ def context_spread_measurement(run: Path, s: dict, seed: int = 17) -> Measuremen
     return Measurement(run, key, lambda: _context_spread(run, s, seed), what)
 
 
-def _mean_policy_rollouts(run: Path, s: dict, domain: str, config, seed: int):
+def _mean_policy_rollouts(run: Path, s: dict, domain: str, config, seed: int, variants=(None,)):
     """Per trial of configuration ``s`` (in seed order), the rollout ``[SWEEP_THROWS, steps]`` of its
-    final mean policy on throws of ``domain`` (env seed ``seed``) with the env's ``config``."""
+    final mean policy on throws of ``domain`` (env seed ``seed``) with the env's ``config``; with
+    ``variants`` (functions of the policy and the previous variants' rollouts of that trial giving the
+    policy to roll out, ``None`` the policy itself) a list of rollouts per trial, each on the same throws."""
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
     from replan_torch.envs.ball_catching import BallCatchingEnv
 
     c = s["config"]
     for trial_seed in s["seeds"]:
-        env = BallCatchingEnv(
-            SWEEP_THROWS, c["n_plans"], domain=domain, replan_mode=c["replan_mode"], config=config, seed=seed
-        )
-        policy = trained_policy(run, s, trial_seed, env)
-        with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
-            td = env.rollout(env.n_plans, policy, break_when_any_done=False)
-        env.close()
-        yield td
+        out = []
+        for variant in variants:
+            env = BallCatchingEnv(
+                SWEEP_THROWS, c["n_plans"], domain=domain, replan_mode=c["replan_mode"], config=config, seed=seed
+            )
+            policy = trained_policy(run, s, trial_seed, env)
+            if variant is not None:
+                policy = variant(policy, out)
+            with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
+                out.append(env.rollout(env.n_plans, policy, break_when_any_done=False))
+            env.close()
+        yield out[0] if variants == (None,) else out
 
 
 def _context_spread(run: Path, s: dict, seed: int) -> dict:
@@ -138,6 +154,53 @@ def _context_spread(run: Path, s: dict, seed: int) -> dict:
     rollouts = _mean_policy_rollouts(run, s, c["domain"], run_config(c), seed)
     spreads = [td["context"].double().std(0).tolist() for td in rollouts]  # context [throws, steps, 3]
     return {"values": spreads, "seeds": list(s["seeds"])}
+
+
+def context_ablation_measurement(run: Path, s: dict, seed: int = 17) -> Measurement:
+    """Whether each planning step uses what it sees: per trial, the final mean policy's mean return on
+    :data:`SWEEP_THROWS` throws of the configuration's domain as it is (``full``), and with what planning
+    step ``k`` sees replaced by that step's mean context over the same throws (``mean_context[k]``):
+    the step's plan then ignores the ball's variation and keeps the rest of its sub-policy."""
+    c = s["config"]
+    key = f"context_ablation/{c['name']}/{c['domain']}/{SWEEP_THROWS}/{seed}"
+    what = f"{c['name']}'s return with each planning step's context replaced by its mean"
+    return Measurement(run, key, lambda: _context_ablation(run, s, seed), what)
+
+
+def _sees_mean(step: int):
+    """A variant of the mean policy (:func:`_mean_policy_rollouts`) whose planning step ``step`` sees
+    the mean over the throws of that step's context in the first rollout (the policy as it is)."""
+
+    def variant(policy, before):
+        value = before[0]["context"][:, step].mean(0)
+
+        def act(td):
+            seen = td["context"]
+            at = td["plan_step"] == step  # [throws, 1]: one planning step per call, all throws alike
+            td["context"] = torch.where(at, value.to(seen.dtype), seen)
+            out = policy(td)
+            out["context"] = seen  # the rollout records what the env observed
+            return out
+
+        return act
+
+    return variant
+
+
+def _context_ablation(run: Path, s: dict, seed: int) -> dict:
+    c = s["config"]
+    variants = (None, *(_sees_mean(k) for k in range(c["n_plans"])))
+    full, ablated = [], []
+    for tds in _mean_policy_rollouts(run, s, c["domain"], run_config(c), seed, variants):
+        returns = [float(td["next", "reward"].double().sum((1, 2)).mean()) for td in tds]
+        full.append(returns[0])
+        ablated.append(returns[1:])
+    return {"full": full, "mean_context": [list(r) for r in zip(*ablated, strict=True)], "seeds": list(s["seeds"])}
+
+
+def _mean_se(values: list[float]) -> str:
+    t = torch.tensor(values, dtype=torch.float64)
+    return f"{float(t.mean()):.3f} ± {float(t.std() / t.numel() ** 0.5):.3f}"
 
 
 def sensitivities(run: Path, s: dict) -> torch.Tensor:
@@ -161,7 +224,15 @@ def fig9_claims(run: Path, s: dict) -> list[tuple[Claim, object]]:
     sens = sensitivities(run, s)
     if sens.shape[1] < 3:
         why = untested(f"the policy has {sens.shape[1]} planning steps, the thesis's 3")
-        return [(FIRST_STEP_X, why), (THIRD_STEP_Y, why)]
+        return [(FIRST_STEP_X, why), (THIRD_STEP_Y, why), (ALL_STEPS, why)]
+    ablation = read(context_ablation_measurement(run, s))
+    if ablation["seeds"] != list(s["seeds"]):
+        raise ValueError(f"the stored context ablation is of seeds {ablation['seeds']}, the run's are {s['seeds']}")
+    full = per_trial(ablation["full"], s["seeds"])
+    steps = [
+        greater(full, per_trial(r, s["seeds"]), "as learned", f"step {k + 1} sees its mean", 3)
+        for k, r in enumerate(ablation["mean_context"])
+    ]
 
     def gt(step: int, a: int, b: int):
         column = lambda c: per_trial(sens[:, step, c].tolist(), s["seeds"])  # noqa: E731
@@ -170,6 +241,7 @@ def fig9_claims(run: Path, s: dict) -> list[tuple[Claim, object]]:
     return [
         (FIRST_STEP_X, all_of([gt(0, 1, 0), gt(0, 2, 0)])),
         (THIRD_STEP_Y, all_of([gt(2, 1, 0), gt(2, 1, 2)])),
+        (ALL_STEPS, all_of(steps)),
     ]
 
 
@@ -435,6 +507,7 @@ def measurements(runs: list[Path], summaries: list[dict]) -> list[Measurement]:
     out.append(restitution_measurement(run, sweep_solrefs(pre)))
     out += [catch_rate_measurement(run, pre, "lab", solref) for solref in SOLREFS]  # the run's own: "lab"
     out.append(context_spread_measurement(run, cfgs["ball_catching/transfer-r2"]))  # Fig. 9's sensitivities
+    out.append(context_ablation_measurement(run, cfgs["ball_catching/transfer-r2"]))  # ... and its steps' use
     return out + [torque_split_measurement(run, cfgs["ball_catching/transfer-r2"])]
 
 
@@ -571,7 +644,8 @@ def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str
         "",
         *claims_section(
             claims,
-            f"sensitivities of the {transfer['final_return']['n']} trials' final transferred policies, paired by trial",
+            f"sensitivities of the {transfer['final_return']['n']} trials' final transferred policies (claims 1 and "
+            f"2) and their mean policies' returns on {SWEEP_THROWS} deployment throws (claim 3), paired by trial",
         ),
         f'The thesis\'s real robot caught "roughly 10% of throws" (§5.4); the transferred policy here catches '
         f"{fmt(transfer['eval']['catch_rate'])} of simulated deployment throws (a reference, not a test: the "
@@ -608,6 +682,15 @@ def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str
             + ", ".join(f"{COORDS[c]} {float(sens[k, c]):.3f} ({1000 * float(spread[k, c]):.0f})" for c in range(3))
             for k in range(sens.shape[0])
         ),
+    ]
+    ablation = read(context_ablation_measurement(run, s))
+    lines += [
+        "",
+        f"What each planning step's observation is worth (claim 3): the mean policies' return on {SWEEP_THROWS} "
+        f"deployment throws as learned, {_mean_se(ablation['full'])}, and with what one step sees replaced by its "
+        "mean over the throws: "
+        + ", ".join(f"step {k + 1} {_mean_se(r)}" for k, r in enumerate(ablation["mean_context"]))
+        + " (mean ± s.e. over the trials).",
     ]
     best = cfgs["ball_catching/pretrain-r2"]["eval"]
     from replan_torch.envs.ball_catching import CatchSceneConfig

@@ -103,3 +103,30 @@ def test_a_page_reading_a_measurement_its_run_lacks_gets_one_line(tmp_path, monk
     assert f"measure it with {report.COMMAND} {run} --measure --out-dir {tmp_path / 'docs'}" in message
     assert message.endswith("(but the hole_reaching page's measurements() do not list it: the page's bug)")
     assert not (tmp_path / "docs" / "hole_reaching.md").exists()
+
+
+def test_the_context_ablation_shows_one_planning_step_the_mean_and_records_what_the_env_observed():
+    """Fig. 9's third claim: the variant of the mean policy replaces the context of its planning
+    step only, by the mean of that step's context in the first rollout, and the rollout keeps the
+    observed context."""
+    import torch
+    from tensordict import TensorDict
+
+    from replan_torch.pages import ball_catching
+
+    seen = []
+
+    def policy(td):
+        seen.append(td["context"].clone())
+        td["action"] = td["context"].sum(-1, keepdim=True)
+        return td
+
+    first = TensorDict(context=torch.tensor([[[1.0, 2, 3], [0, 0, 0]], [[3.0, 4, 5], [2, 2, 2]]]), batch_size=[2, 2])
+    act = ball_catching._sees_mean(1)(policy, [first])
+    observed = torch.tensor([[7.0, 8, 9], [4, 5, 6]])
+    for step, expected in ((0, observed), (1, torch.tensor([1.0, 1, 1]).expand(2, 3))):
+        td = TensorDict(context=observed.clone(), plan_step=torch.full((2, 1), step), batch_size=[2])
+        out = act(td)
+        assert torch.equal(seen[-1], expected)
+        assert torch.equal(out["context"], observed)
+        assert torch.equal(out["action"], expected.sum(-1, keepdim=True))
