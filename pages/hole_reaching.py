@@ -34,12 +34,14 @@ from replan_torch.pages.verdict import (
     greater,
     judge,
     not_greater,
+    per_trial,
     rule_section,
+    similar,
     untested,
 )
 from replan_torch.trainers.build import make_env
 from replan_torch.trainers.configs import TrialConfig
-from replan_torch.trainers.summary import plot_learning_curves
+from replan_torch.trainers.summary import curve_noise, plot_learning_curves
 
 # Thesis Table 1 (perturbed hole reaching, final rewards on the thesis's own reward scale),
 # quoted for comparison of the ordering, not of the values.
@@ -65,6 +67,13 @@ NONSTATIONARY_BEST = Claim(
     "The best performance was reached with a non-stationary replanning policy (blue).",
     "§5.1, Fig. 3",
     "the best non-stationary policy ends above every stationary one and no replanning.",
+)
+STATIONARY_NOISE = Claim(
+    "The average rewards are affected by a similar level of noise as the non-replanning version.",
+    "§5.1, Fig. 3, on stationary r4",
+    "stationary r4's mean-return curve is as noisy as no replanning's at the end of the trials (per trial the "
+    "standard deviation of the curve's changes from one iteration to the next over the second half, over √2; "
+    "a claim of no difference: a difference test can refute it, not prove it).",
 )
 TABLE1_NONSTATIONARY = Claim(
     "As listed in Table 1, more replanning steps are not better by default.",
@@ -98,6 +107,20 @@ def _names(kind: str, replans: list[int]) -> list[str]:
     return [f"{kind}-r{r}" for r in replans]
 
 
+def noise(s: dict) -> dict:
+    """A configuration's curve noise (:func:`replan_torch.trainers.summary.curve_noise`) over its trials;
+    a run stored before the trials kept it gives the noise of its mean curve over trials, reported."""
+    if "curve_noise" in s.get("trials", {}):
+        return per_trial(s["trials"]["curve_noise"], s.get("seeds"))
+    value = curve_noise(s["curve_mean"])
+    why = (
+        f"{s['config']['name'].split('/')[-1]}'s mean curve over its {len(s['seeds'])} trials has noise {value:.3f}; "
+        "the stored run keeps no trial's own, so this is reported, untested until the run is made again"
+    )
+    nan = float("nan")  # no spread over trials to plan a next run from
+    return {"mean": value, "std": nan, "stderr": nan, "n": len(s["seeds"]), "why": why}
+
+
 def thesis_claims(variant: str, cfgs: dict, replans: list[int]) -> list[tuple[Claim, object]]:
     """The thesis's claims for ``variant`` and their verdicts on the final returns."""
     final = {k: s["final_return"] for k, s in cfgs.items()}
@@ -116,6 +139,13 @@ def thesis_claims(variant: str, cfgs: dict, replans: list[int]) -> list[tuple[Cl
         return [
             (NO_REPLANNING, all_of(gt(k, "no-replanning") for k in [*st, *ns])),
             (STATIONARY_R4, missing("stationary-r4") or gt("stationary-r4", "no-replanning")),
+            (
+                STATIONARY_NOISE,
+                missing("stationary-r4")
+                or similar(
+                    noise(cfgs["stationary-r4"]), noise(cfgs["no-replanning"]), "stationary-r4", "no-replanning", 3
+                ),
+            ),  # fmt: skip
             (NONSTATIONARY_BEST, beats_all),
             (
                 TABLE1_NONSTATIONARY,

@@ -424,6 +424,21 @@ def not_greater(a: dict, b: dict, name_a: str = "a", name_b: str = "b", digits: 
     return Combined([greater(a, b, name_a, name_b, digits)], rule)
 
 
+def similar(a: dict, b: dict, name_a: str = "a", name_b: str = "b", digits: int = 3) -> Combined:
+    """The claim "``a`` is like ``b``": it does not hold where a difference either way is shown;
+    otherwise not distinguishable (a difference test cannot show that there is none)."""
+
+    def rule(parts) -> Verdict:
+        (v,) = parts
+        if v.word in (HOLDS, FAILS):
+            return Verdict(FAILS, v.test.replace("; the opposite holds", "") + "; a difference shown")
+        if v.word == UNTESTED:
+            return Verdict(v.word, v.test)
+        return Verdict(UNCLEAR, v.test + "; no difference shown")
+
+    return Combined([greater(a, b, name_a, name_b, digits)], rule)
+
+
 def not_below(a: dict, b: dict, name_a: str = "a", name_b: str = "b", digits: int = 3) -> Combined:
     """The target "``a`` as good as ``b``": it misses where ``b > a`` is shown; otherwise not
     distinguishable (a difference test cannot show that there is no loss)."""

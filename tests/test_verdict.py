@@ -206,3 +206,22 @@ def test_the_rule_is_calibrated(capsys):
         print(f"\nfalse positives at α = {v.ALPHA} ({v.REPS} samples each, Monte Carlo error ±{err:.2%})")
         for kind, n, normal, skewed in rows:
             print(f"  {kind:>14} n={str(n):>7}: normal {normal:.2%}, lognormal {skewed:.2%}")
+
+
+def test_a_claim_of_alike_fails_on_a_difference_either_way_and_is_never_shown():
+    a = v.per_trial([1.0, 1.1, 0.9, 1.05, 0.95], seeds=range(5))
+    up = v.per_trial([2.0, 2.2, 1.9, 2.1, 2.05], seeds=range(5))
+    near = v.per_trial([1.02, 1.0, 0.97, 1.1, 0.9], seeds=range(5))
+    claims = [v.similar(a, up, "a", "up"), v.similar(up, a, "up", "a"), v.similar(a, near, "a", "near")]
+    v.judge("claims", *claims)
+    assert [c.word for c in claims] == [v.FAILS, v.FAILS, v.UNCLEAR]
+    assert "the opposite holds" not in claims[0].test and claims[0].test.endswith("a difference shown")
+
+
+def test_the_curve_noise_is_the_noise_of_one_iteration_about_a_slow_trend():
+    from replan_torch.trainers.summary import curve_noise
+
+    rng = np.random.default_rng(0)
+    curve = (np.linspace(-10, -1, 2000) + rng.normal(0, 0.5, 2000)).tolist()
+    assert curve_noise(curve) == pytest.approx(0.5, rel=0.05)
+    assert math.isnan(curve_noise([1.0, 2.0]))

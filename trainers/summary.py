@@ -53,6 +53,17 @@ def _last(curve: list[float], window: int = 10) -> float:
     return sum(tail) / max(1, len(tail))
 
 
+def curve_noise(curve: list[float]) -> float:
+    """How noisy a trial's mean-return curve is at its end: the standard deviation of its changes
+    from one iteration to the next over the second half of the trial, divided by sqrt(2) (the noise
+    of one iteration's mean where the underlying curve changes slowly; the thesis's "noise" of the
+    average rewards, §5.1)."""
+    tail = torch.tensor(curve[len(curve) // 2 :], dtype=torch.float64)
+    if tail.numel() < 3:
+        return float("nan")
+    return float(tail.diff().std() / 2**0.5)
+
+
 def summarise(configs: list[TrialConfig], results: list[dict], wall: float) -> dict:
     by_name: dict[str, list[dict]] = {}
     for r in results:
@@ -80,6 +91,7 @@ def summarise(configs: list[TrialConfig], results: list[dict], wall: float) -> d
                 "eval_return": [r["eval_return"] for r in rs],
                 "eval": {k: [r["eval"][k] for r in rs] for k in rs[0]["eval"]},
                 "refused": [refused(r["history"]) for r in rs],
+                "curve_noise": [curve_noise(r["history"]["mean_return"]) for r in rs],
                 "final": {k: [_last(r["history"][k]) for r in rs] for k in rs[0]["history"] if k != "mean_return"},
             },
             "curve_mean": curves.mean(0).tolist(),
