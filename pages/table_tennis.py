@@ -307,8 +307,9 @@ WAITING = Claim(
     "measurement becomes accurate enough.",
     "§5.3",
     "indirectly: the shortest swing the limits allow against the time the ball leaves (the task section above), "
-    "and replanning ends above one plan made as late as the limits allow, when the estimate is better "
-    "(`late-single-plan`).",
+    "and replanning ends above one plan made when the estimate is better, as late as the demonstrated stroke, "
+    "time-scaled into the time left, keeps to the limits (`late-single-plan`; a swing of another shape, as short "
+    "as the time-optimal bound, could start later: no configuration plays one).",
 )
 
 
@@ -390,7 +391,7 @@ def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str
         "`time_optimal_swing`; `python -m benchmarks.table_tennis_limits`), while the nominal ball "
         f"bounces {gap:.2f} s before the hit: the first plan is made "
         f"{tt.pre_hit} s before the nominal hit, before the bounce"
-        + (", whatever the swing's shape" if from_rest > gap else "")
+        + (", whatever the swing's shape, for this hitting state" if from_rest > gap else "")
         + ". The late single "
         f"plan is made {task['late_plan_lead']:.2f} s before the hit, as late as the demonstrated stroke, time-scaled "
         "into the time left, still keeps to the limits. The stroke planner uses the racket's "
