@@ -242,6 +242,49 @@ def band_measurement(run: Path, band: str = "edge") -> Measurement:
     return Measurement(run, key, compute, f"the safe DMP's band ({band})")
 
 
+ADVERSARY_PLANS, ADVERSARY_N = (3, 23), 8  # planning steps and episodes per family of the adversarial replans
+
+
+def adversary_measurement(run: Path, band: str = "edge") -> Measurement:
+    """The run's safe band against adversarial replans instead of learned ones
+    (:func:`replan_torch.envs.ball_catching.adversary.adversary_table`: far goals alternating sides,
+    random far goals, goals just past the band, resonant periods; both servo sets; additive replans):
+    per row the share of episodes in which a joint reaches the box and the largest excursion."""
+
+    def compute() -> list[dict]:
+        from replan_torch.envs.ball_catching import CatchingConfig
+        from replan_torch.envs.ball_catching.adversary import adversary_table
+
+        return adversary_table(plans=ADVERSARY_PLANS, n=ADVERSARY_N, config=CatchingConfig(safe_band=band))
+
+    key = f"adversary/{band}/{','.join(map(str, ADVERSARY_PLANS))}/{ADVERSARY_N}"
+    return Measurement(run, key, compute, f"the safe DMP's band ({band}) against adversarial replans")
+
+
+def adversary_sentence(rows: list[dict], box_deg: float) -> str:
+    """What the adversary's table says, in one sentence for the page."""
+    worst = max(rows, key=lambda r: (r["box_reached"], r["max_excursion_deg"]))
+    reached = [r for r in rows if r["box_reached"] > 0]
+    servos = {"lab": "the nominal servos", "deploy-servos": "the deployment's softer servos"}
+    head = (
+        f"Against adversarial replans instead of learned ones ({ADVERSARY_N} episodes per family of goal sequences: "
+        "far goals alternating sides at every plan, random far goals, goals just past the band, resonant periods; "
+        f"{' and '.join(map(str, ADVERSARY_PLANS))} planning steps; both servo sets; "
+        "`replan_torch.envs.ball_catching.adversary`), the same band "
+    )
+    if not reached:
+        return head + (
+            f"keeps every joint off the box in every case (largest excursion {worst['max_excursion_deg']:.2f}° "
+            f"of {box_deg:.0f}°)."
+        )
+    return head + (
+        f"lets a joint reach the box in {len(reached)} of {len(rows)} cases, at most in {worst['box_reached']:.0%} "
+        f"of the episodes ({worst['family']} goals, {worst['n_plans']} planning steps, {servos[worst['domain']]}; "
+        f"largest excursion {worst['max_excursion_deg']:.2f}°): the 0 % above holds for the policies learned, "
+        "not for every policy the safe DMP can be given."
+    )
+
+
 # How the page says the band was made (run_band): "edge"'s is the pages' made before the option.
 BAND_TEXT = {
     "edge": "narrower per joint by the servo's tracking error measured at fast approaches to the band's edge",
@@ -257,7 +300,8 @@ def measurements(runs: list[Path], summaries: list[dict]) -> list[Measurement]:
     """The page's simulations of the run: the safe DMP's band and the two trajectory plots'."""
     (run,), (summary,) = runs, summaries
     band = band_measurement(run, run_band(summary))
-    return [band, trajectories_measurement(run, summary), reach_measurement(run, summary)]
+    adversary = adversary_measurement(run, run_band(summary))
+    return [band, trajectories_measurement(run, summary), reach_measurement(run, summary), adversary]
 
 
 def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str, docs: Path) -> str:
@@ -368,7 +412,8 @@ def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str
         f"(limit {safe['limit_rate']['mean']:.2f}); the simulated "
         f"joints reach the box in {safe['box_reached']['mean']:.0%} of the episodes (the joint box: "
         f"{box['box_reached']['mean']:.0%}), and go {math.degrees(safe['max_excursion']['mean']):.1f}° from the "
-        f"start on average (the joint box: {math.degrees(box['max_excursion']['mean']):.1f}°).",
+        f"start on average (the joint box: {math.degrees(box['max_excursion']['mean']):.1f}°). "
+        + adversary_sentence(read(adversary_measurement(run, run_band(summary))), box_deg),
         "",
         f"The same throws under every bound: the first trial's mean policy of each bound on {PLOT_THROWS} throws, "
         f"joint {joint + 1} (the one the bounds move furthest): commanded (dashed) and simulated (solid) angle "
