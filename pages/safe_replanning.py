@@ -261,8 +261,9 @@ def adversary_measurement(run: Path, band: str = "edge") -> Measurement:
     return Measurement(run, key, compute, f"the safe DMP's band ({band}) against adversarial replans")
 
 
-def adversary_sentence(rows: list[dict], box_deg: float) -> str:
-    """What the adversary's table says, in one sentence for the page."""
+def adversary_sentence(rows: list[dict], box_deg: float, learned: float) -> str:
+    """What the adversary's table says, in one sentence for the page (``learned``: the share of the
+    learned policies' episodes that reach the box)."""
     worst = max(rows, key=lambda r: (r["box_reached"], r["max_excursion_deg"]))
     reached = [r for r in rows if r["box_reached"] > 0]
     servos = {"lab": "the nominal servos", "deploy-servos": "the deployment's softer servos"}
@@ -280,8 +281,8 @@ def adversary_sentence(rows: list[dict], box_deg: float) -> str:
     return head + (
         f"lets a joint reach the box in {len(reached)} of {len(rows)} cases, at most in {worst['box_reached']:.0%} "
         f"of the episodes ({worst['family']} goals, {worst['n_plans']} planning steps, {servos[worst['domain']]}; "
-        f"largest excursion {worst['max_excursion_deg']:.2f}°): the 0 % above holds for the policies learned, "
-        "not for every policy the safe DMP can be given."
+        f"largest excursion {worst['max_excursion_deg']:.2f}°): the {learned:.0%} above is of the policies learned, "
+        "not of every policy the safe DMP can be given."
     )
 
 
@@ -413,7 +414,7 @@ def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str
         f"joints reach the box in {safe['box_reached']['mean']:.0%} of the episodes (the joint box: "
         f"{box['box_reached']['mean']:.0%}), and go {math.degrees(safe['max_excursion']['mean']):.1f}° from the "
         f"start on average (the joint box: {math.degrees(box['max_excursion']['mean']):.1f}°). "
-        + adversary_sentence(read(adversary_measurement(run, run_band(summary))), box_deg),
+        + adversary_sentence(read(adversary_measurement(run, run_band(summary))), box_deg, safe["box_reached"]["mean"]),
         "",
         f"The same throws under every bound: the first trial's mean policy of each bound on {PLOT_THROWS} throws, "
         f"joint {joint + 1} (the one the bounds move furthest): commanded (dashed) and simulated (solid) angle "
