@@ -62,15 +62,17 @@ FILES = MEASURED_FILES  # the page's simulations of the run
 
 def run_cup(config: dict) -> str:
     """The cup a configuration ran with (``cup``; runs made before the option: the hard one)."""
-    return config.get("cup", "hard")
+    from replan_torch.envs.ball_catching.task import BallCatchingTask
+
+    return config.get("cup", BallCatchingTask.stored_defaults["cup"])
 
 
 def run_config(config: dict):
     """The task's constants a stored configuration ran with (its cup and safe band; runs made
     before those options: the hard cup, the "edge" band)."""
-    from replan_torch.envs.ball_catching.task import catching_config
+    from replan_torch.envs.ball_catching.task import BallCatchingTask, catching_config
 
-    return catching_config(run_cup(config), config.get("safe_band", "edge"))
+    return catching_config(run_cup(config), config.get("safe_band", BallCatchingTask.stored_defaults["safe_band"]))
 
 
 def requirements(runs: list[Path], summaries: list[dict]) -> list[str]:

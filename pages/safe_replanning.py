@@ -225,7 +225,9 @@ def plot_trajectories(shown: dict, box_deg: float, path: Path) -> int:
 def run_band(summary: dict) -> str:
     """How the safe DMP's band was made in the run (``safe_band`` of its catch-safe configuration;
     runs made before the option: "edge")."""
-    return summary["configs"][CATCH["safe"]]["config"].get("safe_band", "edge")
+    from replan_torch.envs.ball_catching.task import BallCatchingTask
+
+    return summary["configs"][CATCH["safe"]]["config"].get("safe_band", BallCatchingTask.stored_defaults["safe_band"])
 
 
 def band_measurement(run: Path, band: str = "edge") -> Measurement:

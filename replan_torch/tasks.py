@@ -105,6 +105,9 @@ class Task:
         batch_by_default: a configuration's trials run as one batch unless told otherwise.
         threaded: its env takes ``threads`` (simulation threads per trial; the trainer shares
             the cores between its workers).
+        stored_defaults: for an option whose default changed after runs were stored without it
+            (they predate the option), the value those runs had: a stored configuration that
+            lacks it is read with this value, not today's default.
     """
 
     name: str = ""
@@ -113,6 +116,7 @@ class Task:
     batchable: bool = False
     batch_by_default: bool = False
     threaded: bool = False
+    stored_defaults: Mapping[str, object] = {}
 
     def make_env(self, cfg, n_envs: int, seed: int, trial_seeds: list[int] | None = None, threads: int | None = None):
         """The task's TorchRL env of ``n_envs`` episodes for the trial configuration ``cfg``

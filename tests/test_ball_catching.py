@@ -50,15 +50,15 @@ def _drop_into_cup(solref: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 def test_the_cups_restitutions_are_their_cited_figures_and_follow_the_damping():
-    """The compliant cup gives back what the ball's cited restitution on a compliant surface says
-    (0.78, the racket's; no cup measurement exists), the hard cup (the default, the stored runs')
-    the table tennis rules' figure for a steel block (e ~ 0.89-0.92), at the speeds of a drop and a
+    """The compliant cup (the default) gives back what the ball's cited restitution on a compliant
+    surface says (0.78, the racket's; no cup measurement exists), the hard cup (the cup of the runs
+    stored before it) the table tennis rules' figure for a steel block (e ~ 0.89-0.92), at the speeds of a drop and a
     catch; a ball dropped into the hard cup bounces out, into a dead one stays; the restitution
     falls with the contact's damping."""
-    assert CatchSceneConfig().cup_solref == CUPS["hard"]
+    assert CatchSceneConfig().cup_solref == CUPS["compliant"]
     for speed in (2.45, 5.0):
-        assert 0.74 < float(cup_restitution(solrefs=(CUPS["compliant"],), speed=speed)[0]) < 0.82
-        assert 0.85 < float(cup_restitution(speed=speed)[0]) < 0.93
+        assert 0.74 < float(cup_restitution(speed=speed)[0]) < 0.82
+        assert 0.85 < float(cup_restitution(solrefs=(CUPS["hard"],), speed=speed)[0]) < 0.93
     # Dropped from 20 cm (2.0 m/s at the opening) into the tilted hard cup, the ball bounces about
     # inside, never faster than it came (no energy gained), and leaves it.
     height, lateral, speed = _drop_into_cup(CUPS["hard"])
@@ -411,3 +411,19 @@ def test_the_funnel_says_which_step_loses_the_balls():
     assert 0 < f["reachable"] < 1  # the disc is wider than the box reaches
     assert f["caught"] <= f["entered"] <= 1 and f["lost"]["reach"] == pytest.approx(1 - f["reachable"])
     assert f["weakest"] == max(f["lost"], key=f["lost"].get)
+
+
+def test_a_stored_configuration_from_before_the_cup_and_band_options_reads_as_it_ran():
+    """Today's defaults are the compliant cup and the worst-case band; a configuration stored
+    before those options (neither key) is read with the hard cup and the edge band it ran with,
+    and one that names them keeps them."""
+    from replan_torch.trainers.configs import TrialConfig
+
+    fresh = TrialConfig.make("ball_catching", name="x")
+    assert (fresh.cup, fresh.safe_band) == ("compliant", "worst")
+    stored = {k: v for k, v in fresh.to_dict().items() if k not in ("cup", "safe_band")}
+    old = TrialConfig.from_dict(stored, strict=False)
+    assert (old.cup, old.safe_band) == ("hard", "edge")
+    assert old.identity() != fresh.identity()  # a checkpoint of the old run does not resume as a new one
+    named = TrialConfig.from_dict(fresh.to_dict(), strict=False)
+    assert (named.cup, named.safe_band) == ("compliant", "worst")

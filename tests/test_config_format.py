@@ -14,7 +14,7 @@ import pytest
 import torch
 
 from replan_torch.trainers.checkpoints import load_checkpoint, save_checkpoint
-from replan_torch.trainers.configs import TrialConfig
+from replan_torch.trainers.configs import TrialConfig, task_of
 from replan_torch.trainers.more import run_trial
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -37,8 +37,10 @@ def _stored_configs():
 def test_every_stored_configuration_reads_back(where, config):
     cfg = TrialConfig.from_dict(config, strict=False)
     flat, defaults = cfg.to_dict(), TrialConfig.make(config["task"]).to_dict()
-    # Every option with the value stored; one the run predates, at its default.
-    assert flat == {k: config.get(k, defaults[k]) for k in flat}, where
+    # Every option with the value stored; one the run predates, at the value it had then (the task's
+    # stored_defaults: a default changed since) or else at its default.
+    then = defaults | dict(task_of(config["task"]).stored_defaults)
+    assert flat == {k: config.get(k, then[k]) for k in flat}, where
     assert TrialConfig.from_dict(flat) == cfg  # and its own form reads back strictly
 
 

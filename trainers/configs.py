@@ -102,7 +102,9 @@ class TrialConfig:
     def from_dict(cls, values: dict, strict: bool = True) -> TrialConfig:
         """A configuration from flat option values (:meth:`to_dict`'s form). ``strict=False`` reads
         a stored one: options that no longer belong to its task are left out (a run or checkpoint
-        of an earlier version stored every task's options, those of other tasks at their defaults)."""
+        of an earlier version stored every task's options, those of other tasks at their defaults),
+        and an option it predates takes the value it had then (``Task.stored_defaults``), not
+        today's default."""
         if "task" not in values:
             raise ValueError("a configuration names its task ('task')")
         task = task_of(values["task"])
@@ -111,6 +113,8 @@ class TrialConfig:
         for key in values:
             if strict and key not in own and key not in trial:
                 raise ValueError(_not_an_option(key, task.name))
+        if not strict:
+            values = {k: v for k, v in task.stored_defaults.items() if k in own} | values
         config = task.options(**{k: v for k, v in values.items() if k in own})
         return cls(**{k: v for k, v in values.items() if k in trial}, task_config=config)
 

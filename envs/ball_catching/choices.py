@@ -21,12 +21,12 @@ DOMAINS = (
 # Where a policy learned in a domain is evaluated: pretraining, on throws it did not learn from.
 HELD_OUT = {"pretrain": "lab"}
 SHIFT_PARTS = ("deploy-thrower", "deploy-camera", "deploy-lag", "deploy-filter", "deploy-servos")
-# The cup's contact solref per cup (envs/ball_catching/scene.py says why): the hard one (e ~ 0.89,
-# the default, with which the stored runs were made) and the compliant cup (e ~ 0.78, the cited figure
-# nearest a cup's; the default once the stored runs are made again with it).
+# The cup's contact solref per cup (envs/ball_catching/scene.py says why): the compliant cup (e ~ 0.78,
+# the cited figure nearest a cup's; the default) and the hard one (e ~ 0.89, the ball on a steel block,
+# with which the runs stored before it were made).
 CUPS = {"compliant": "0.015 0.08", "hard": "0.02 0.04"}
 # How bound="safe"'s band is kept inside the box (CatchingConfig.safe_band, safe_half_width): by the
-# worst case over every command the safe DMP can produce, by the tracking error of fast approaches
-# to the band's edge (the default, with which the stored runs were made), of the demonstration, or
-# not at all.
+# worst case over every command the safe DMP can produce (the default), by the tracking error of fast
+# approaches to the band's edge (with which the runs stored before it were made), of the
+# demonstration, or not at all.
 SAFE_BANDS = ("worst", "edge", "demo", "box")

@@ -196,9 +196,9 @@ class CatchingConfig:
     # (far goals alternating sides at every camera frame carry the deployment's softer servos to
     # the box in 17 % of episodes). "worst": by the worst case over *every* command the safe DMP
     # can produce through the rate limit, for the nominal and for the softest servos of any
-    # domain (safe_half_width): no command sequence carries a joint to the box. "edge" is the
-    # default, the stored runs' band ("worst" becomes it when they are made again).
-    safe_band: str = "edge"
+    # domain (safe_half_width): no command sequence carries a joint to the box. "worst" is the
+    # default; the runs stored before it were made with "edge".
+    safe_band: str = "worst"
     # "worst"'s room between the joints' worst-case excursion and the box (rad): the box_reached
     # criterion's 0.1 degree plus 0.1 degree for the servo's linearisation (the worst commands
     # simulated in the full scene stay within 0.05 degrees of the linear bound: worst_case_check).

@@ -126,11 +126,12 @@ def run_funnel(run: Path, s: dict, domain: str | None = None, n: int = 200, seed
 
     from .choices import HELD_OUT
     from .env import BallCatchingEnv
-    from .task import catching_config
+    from .task import BallCatchingTask, catching_config
 
     c = s["config"]
     domain = domain or HELD_OUT.get(c["domain"], c["domain"])
-    config = catching_config(c.get("cup", "hard"), c.get("safe_band", "edge"))
+    stored = BallCatchingTask.stored_defaults  # a configuration stored before the options
+    config = catching_config(c.get("cup", stored["cup"]), c.get("safe_band", stored["safe_band"]))
     bound = c.get("bound", "auto")
     per = []
     for trial_seed in s["seeds"]:

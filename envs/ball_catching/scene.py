@@ -10,7 +10,7 @@ cup: 50 cm^2). Its contact with the ball is one of :data:`CUPS` (``CatchSceneCon
 the task's ``cup`` option), measured by :func:`replan_torch.envs.ball_catching.cup_restitution`
 (a ball sent along the cup's axis onto its floor at the catch pose):
 
-* ``"compliant"``, ``solref="0.015 0.08"``: ``e = 0.77-0.80`` at 1.5-5 m/s, the
+* ``"compliant"`` (the default), ``solref="0.015 0.08"``: ``e = 0.77-0.80`` at 1.5-5 m/s, the
   contact lasting 3.5-4 ms, the ball sinking 1.6-5.3 mm into the 1 cm wall. No measured
   restitution of a table tennis ball on a thin plastic or paper cup wall was found (searched:
   beer pong measurements, ball on thin plates and polymer walls; none gives a number). The most
@@ -30,8 +30,8 @@ the task's ``cup`` option), measured by :func:`replan_torch.envs.ball_catching.c
 * ``"hard"``, ``solref="0.02 0.04"``: ``e = 0.87-0.90`` at 1.5-6 m/s, contact 2.5 ms, the ball
   sinking 1-3 mm: the table tennis rules' figure for the ball on a steel block (dropped from
   305 mm it must bounce 240-260 mm, ``e ~ 0.89-0.92``; ITTF Technical Leaflet T3, B.7), the
-  liveliest surface there is. The default: the stored results were made with it (the compliant
-  cup becomes the default when they are made again).
+  liveliest surface there is. The runs stored before the compliant cup became the default were
+  made with it.
 
 Softer time constants let the ball sink through the wall. A cup does not keep every ball it
 receives: the ball may bounce out, as from a real one; the env reports how often
@@ -65,7 +65,7 @@ class CatchSceneConfig:
     cup_depth: float = 0.08
     cup_wall: float = 0.005  # half-thickness of the plates
     cup_offset: float = 0.03  # the cup's floor along the end-effector's z axis
-    cup_solref: str = CUPS["hard"]  # e ~ 0.89, the ball on a steel block (module docstring; CUPS)
+    cup_solref: str = CUPS["compliant"]  # e ~ 0.78, the cited figure nearest a cup's (module docstring; CUPS)
     cup_solimp: str = "0.9 0.95 0.001"  # MuJoCo's default
     timestep: float = 0.0005
     # The joint stops at the WAM's own ranges (the +-10 degree box has none: the servo brakes

@@ -29,17 +29,17 @@ class BallCatchingOptions:
         choice("auto", *BOUNDS),
     )
     cup: str = option(
-        "hard",
-        "the cup's contact (envs/ball_catching/scene.py): hard (e ~ 0.89, the ball on a steel block; the stored "
-        "results' cup) or compliant (e ~ 0.78, the ball's cited restitution on a compliant surface; no measurement "
-        "of a cup exists)",
+        "compliant",
+        "the cup's contact (envs/ball_catching/scene.py): compliant (e ~ 0.78, the ball's cited restitution on a "
+        "compliant surface; no measurement of a cup exists) or hard (e ~ 0.89, the ball on a steel block; the cup "
+        "of the runs stored before the compliant one)",
         choice(*CUPS),
     )
     safe_band: str = option(
-        "edge",
+        "worst",
         "bound=safe's band inside the +-10 degree box (envs/ball_catching/env.py, safe_half_width): worst (by the "
         "servos' worst case over every command the safe DMP can produce), edge (by the tracking error of fast "
-        "approaches to its edge; the stored results' band), demo, box",
+        "approaches to its edge; the band of the runs stored before worst), demo, box",
         choice(*SAFE_BANDS),
     )
 
@@ -55,6 +55,8 @@ class BallCatchingTask(Task):
     extras = {"robots": ("mujoco", "pytorch_kinematics")}
     batchable = True
     threaded = True
+    # Runs stored before these options were made with the hard cup and the edge band.
+    stored_defaults = {"cup": "hard", "safe_band": "edge"}
 
     def make_env(self, cfg, n_envs, seed, trial_seeds=None, threads=None):
         from .env import BallCatchingEnv
@@ -87,15 +89,19 @@ class BallCatchingTask(Task):
         return {
             "ball_catching": Experiment(
                 _ball_catching(n_samples=40, buffer_size=400, init_std=0.05, n_eval=500),
-                n_trials=5,
+                # 12: the trials for which the 5-trial run's difference between replanning and none in
+                # deployment would be detected with 80 % power (its page's power calculation)
+                n_trials=12,
                 description="thesis §5.4: pretrain 106 iterations on 100 recorded throws (2 replans by addition, "
                 "and without replanning), transfer K, b to a shifted deployment domain for 41 iterations, "
-                "against 41 iterations from scratch there; 40 samples per iteration, 5 trials",
+                "against 41 iterations from scratch there; 40 samples per iteration, 12 trials",
             ),
             "safe_replanning": Experiment(
                 _safe_replanning(n_iterations=106, n_samples=40, buffer_size=400, init_std=0.05, n_eval=500),
-                n_trials=5,
-                description="thesis §6, 5 trials: ball catching with the joint box (cut, zero desired velocity), "
+                # 10: the trials for which the 5-trial run's torque-jump and acceleration-jump differences
+                # would be detected with 80 % power (its page's power calculation; 4 to 9 trials)
+                n_trials=10,
+                description="thesis §6, 10 trials: ball catching with the joint box (cut, zero desired velocity), "
                 "the box with a braking rate limit, the clamped goal, the safe DMP and no bound, each pretrained as "
                 "ball_catching/pretrain-r2 (106 iterations x 40 samples, 2 replans by addition); perturbed hole "
                 "reaching (1000 iterations x 50 samples, 4 replans) with a band around the first plan cut, the goal "
@@ -104,7 +110,7 @@ class BallCatchingTask(Task):
         }
 
 
-def catching_config(cup: str = "hard", safe_band: str = "edge"):
+def catching_config(cup: str = "compliant", safe_band: str = "worst"):
     """The task's constants with the named cup (:data:`~replan_torch.envs.ball_catching.CUPS`) and
     safe band (:data:`~replan_torch.envs.ball_catching.SAFE_BANDS`)."""
     from .env import CatchingConfig
