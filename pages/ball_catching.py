@@ -42,6 +42,7 @@ from replan_torch.pages.verdict import (
     next_run,
     per_trial,
     rule_section,
+    target,
     untested,
 )
 from replan_torch.trainers.configs import configurations
@@ -114,6 +115,26 @@ ALL_STEPS = Claim(
     "replaced by its mean over the throws (the step's gains then do nothing; its bias stays): each step's use of "
     "its observation is worth return.",
 )
+
+
+TOUCH = Claim(
+    "The resulting policy can reliably touch the ball and catch the ball in roughly 10% of throws although this "
+    "number is hard to determine exactly since it strongly depends on the throw distribution of an individual "
+    "person.",
+    "§5.4",
+    "the transferred policy's mean touches the ball with the cup (a contact of ball and cup) in more than 80 % of "
+    "the deployment's evaluation throws (this page's reading of \"reliably\"; the catch rate is compared below, "
+    "not tested: the thesis's throws and robot are not these).",
+)
+RELIABLY = 0.8  # the touch rate the page reads "reliably" as
+
+
+def touch_claim(s: dict):
+    """:data:`TOUCH`'s verdict on the touch rates of configuration ``s``'s trials (runs that stored none
+    before the catch's steps were declared: not tested)."""
+    if "touch_rate" not in s["eval"]:
+        return untested("the stored run predates the catch's steps (touched, entered, bounced out)")
+    return target(s["eval"]["touch_rate"], RELIABLY, what="touch rate", claim=True)
 
 
 def context_spread_measurement(run: Path, s: dict, seed: int = 17) -> Measurement:
@@ -550,7 +571,7 @@ def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str
         return greater(cfgs[a]["eval"]["catch_rate"], cfgs[b]["eval"]["catch_rate"], *short)
 
     # The verdicts first, judged as two families: the thesis's claims and the page's own comparisons.
-    claims = fig9_claims(run, transfer)
+    claims = [*fig9_claims(run, transfer), (TOUCH, touch_claim(transfer))]
     own = [
         ("transferred above learned from scratch in deployment",
          gt("ball_catching/transfer-r2", "ball_catching/scratch-r2")),
@@ -647,7 +668,8 @@ def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str
         *claims_section(
             claims,
             f"sensitivities of the {transfer['final_return']['n']} trials' final transferred policies (claims 1 and "
-            f"2) and their mean policies' returns on {SWEEP_THROWS} deployment throws (claim 3), paired by trial",
+            f"2) and their mean policies' returns on {SWEEP_THROWS} deployment throws (claim 3), paired by trial, "
+            "and their touch rates on the evaluation throws (claim 4)",
         ),
         f'The thesis\'s real robot caught "roughly 10% of throws" (§5.4); the transferred policy here catches '
         f"{fmt(transfer['eval']['catch_rate'])} of simulated deployment throws (a reference, not a test: the "

@@ -488,14 +488,16 @@ def all_of(verdicts) -> Combined:
     return Combined(verdicts, _all_of)
 
 
-def target(value: dict, goal, higher_is_better: bool = True, what: str = "", digits: int = 3) -> Comparison:
+def target(
+    value: dict, goal, higher_is_better: bool = True, what: str = "", digits: int = 3, claim: bool = False
+) -> Comparison:
     """A target on a statistic over trials: met where the trials are shown beyond ``goal`` in
     the good direction, missed where they are shown short of it; otherwise not distinguishable.
     ``goal`` is a number (the one-sample t-test) or a measured run's statistic over trials
-    (Welch's t-test with its trials)."""
+    (Welch's t-test with its trials); ``claim``: a claim's words (holds, does not hold)."""
     sign = 1.0 if higher_is_better else -1.0
     side = ">" if higher_is_better else "<"
-    words = (MET, MISSES)
+    words = (HOLDS, FAILS) if claim else (MET, MISSES)
     if isinstance(goal, dict):  # a measured run's mean: Welch's test with its trials
         goal = {k: v for k, v in goal.items() if k != "seeds"} | {"seeds": None}
         a, b = (value, goal) if higher_is_better else (goal, value)
