@@ -137,6 +137,48 @@ def touch_claim(s: dict):
     return target(s["eval"]["touch_rate"], RELIABLY, what="touch rate", claim=True)
 
 
+FUNNEL = ("ball_catching/pretrain-r2", "ball_catching/transfer-r2")  # the configurations the funnel follows
+
+
+def funnel_measurement(run: Path, s: dict, seed: int = 17) -> Measurement:
+    """Where configuration ``s``'s mean policies lose their balls
+    (:func:`replan_torch.envs.ball_catching.funnel.run_funnel`: reach inside the box, entry,
+    retention) on :data:`SWEEP_THROWS` throws of its evaluation domain, every trial."""
+    c = s["config"]
+    key = f"funnel/{c['name']}/{SWEEP_THROWS}/{seed}"
+
+    def compute() -> dict:
+        from replan_torch.envs.ball_catching.funnel import run_funnel
+
+        return run_funnel(run, s, n=SWEEP_THROWS, seed=seed)
+
+    return Measurement(run, key, compute, f"where {c['name']} loses its balls")
+
+
+def funnel_table(run: Path, cfgs: dict) -> list[str]:
+    """The funnel's shares per configuration of :data:`FUNNEL`, mean ± s.e. over trials."""
+    rows = [
+        "| configuration | evaluated on | reachable in the box | touched | entered | caught | lost: reach | "
+        "lost: aim (reachable, not entered) | lost: retention (entered, not caught) | weakest step |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for name in FUNNEL:
+        s = cfgs[name]
+        f = read(funnel_measurement(run, s))
+        per = f["trials"]
+
+        def cell(get) -> str:
+            return _mean_se([get(p) for p in per])
+
+        domain = HELD_OUT.get(s["config"]["domain"], s["config"]["domain"])
+        rows.append(
+            f"| {name} | {domain} | {cell(lambda p: p['reachable'])} | {cell(lambda p: p['touched'])} | "
+            f"{cell(lambda p: p['entered'])} | {cell(lambda p: p['caught'])} | {cell(lambda p: p['lost']['reach'])} | "
+            f"{cell(lambda p: p['lost']['entry'])} | {cell(lambda p: p['lost']['retention'])} | {f['weakest']} |"
+        )
+    return rows
+
+
 def context_spread_measurement(run: Path, s: dict, seed: int = 17) -> Measurement:
     """The spread of the context at each planning step: per trial, the standard deviation over
     :data:`SWEEP_THROWS` throws of the configuration's own domain of each ball coordinate the policy
@@ -531,6 +573,7 @@ def measurements(runs: list[Path], summaries: list[dict]) -> list[Measurement]:
     out += [catch_rate_measurement(run, pre, "lab", solref) for solref in SOLREFS]  # the run's own: "lab"
     out.append(context_spread_measurement(run, cfgs["ball_catching/transfer-r2"]))  # Fig. 9's sensitivities
     out.append(context_ablation_measurement(run, cfgs["ball_catching/transfer-r2"]))  # ... and its steps' use
+    out += [funnel_measurement(run, cfgs[name]) for name in FUNNEL]  # where the balls are lost
     return out + [torque_split_measurement(run, cfgs["ball_catching/transfer-r2"])]
 
 
@@ -759,6 +802,15 @@ def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str
             f"noise ({dep.meas_std / pre.meas_std:.1f}x the pretraining's), the servos at {dep.gain_scale:.0%} of "
             f"the gains and a budget of {transfer['n_iterations']} iterations of {transfer['n_samples']} throws."
         ),
+        "",
+        f"Where the balls are lost: the mean policies of every trial on {SWEEP_THROWS} throws of their evaluation "
+        "domain (`replan_torch.envs.ball_catching.funnel`), followed through the catch's steps: a ball's catch "
+        "point (where its free flight crosses the catch disc's plane) is reachable where some joint configuration "
+        "inside the ±10° box puts the cup's opening on it (1 cm tolerance, the cup's orientation left free: the "
+        "most the box allows); lost at the aim: reachable but not entered; at retention: entered but not caught "
+        "(shares of all throws, ± s.e. over trials).",
+        "",
+        *funnel_table(run, cfgs),
         "",
         "## Trials for the next run",
         "",
