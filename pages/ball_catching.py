@@ -167,7 +167,7 @@ def funnel_table(run: Path, cfgs: dict) -> list[str]:
         f = read(funnel_measurement(run, s))
         per = f["trials"]
 
-        def cell(get) -> str:
+        def cell(get, per=per) -> str:
             return _mean_se([get(p) for p in per])
 
         domain = HELD_OUT.get(s["config"]["domain"], s["config"]["domain"])
