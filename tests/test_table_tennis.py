@@ -244,6 +244,20 @@ def test_joint_limits_are_enforced_on_the_commanded_trajectory():
     assert max(usage[0], usage[1] ** 0.5) * CLEAN.pre_hit > faster
     with pytest.raises(ValueError, match="late_start plans once"):
         TableTennisEnv(n_envs=2, n_plans=2, late_start=True)
+    # A single plan at a chosen time (the plan-time sweep): made at the nearest camera frame, with the
+    # estimate there; later than the late plan, the time-scaled stroke is held to the limits and the
+    # rate limiter acts, and the nominal ball is not returned in time.
+    env = TableTennisEnv(n_envs=3, n_plans=1, config=CLEAN, seed=0, nthread=1, late_start=True, plan_lead=0.34)
+    env.record = True
+    last = _mean_rollout(env, CLEAN)["next"][:, -1]
+    assert env.plan_lead == pytest.approx(0.341, abs=1e-9)
+    assert env.plan_times[0] * CLEAN.control_dt == pytest.approx(prepare(CLEAN).hit_time - env.plan_lead, abs=1e-9)
+    assert float(last["rate_limited"].min()) > 0.05 and float(last["returned"].max()) == 0.0
+    env.close()
+    with pytest.raises(ValueError, match="plan_lead must put the plan between"):
+        TableTennisEnv(n_envs=2, n_plans=1, config=CLEAN, late_start=True, plan_lead=0.05)
+    with pytest.raises(ValueError, match="it needs late_start"):
+        TableTennisEnv(n_envs=2, n_plans=1, config=CLEAN, plan_lead=0.3)
     with pytest.raises(ValueError, match="exceeds the WAM's limits"):
         prepare(TableTennisConfig(pre_hit=0.2))
 

@@ -392,6 +392,24 @@ def late_plan_lead(cfg: TableTennisConfig) -> float:
     return task.hit_time - frame * cfg.camera_dt
 
 
+def plan_lead_at(cfg: TableTennisConfig, lead: float) -> float:
+    """A single plan's lead ``lead`` (s before the nominal hit) moved to the camera frame nearest
+    it (not before the first plan's time), where the plan's estimate is made; between the first
+    plan's ``pre_hit`` and the last replanning's ``last_replan_lead``, else a ValueError. A lead shorter than
+    :func:`late_plan_lead`'s time-scales the stroke past the joint limits: the rate limiter then
+    holds it to them, and the stroke arrives late (what waiting for a better estimate costs)."""
+    task = prepare(cfg)
+    first = math.ceil((task.hit_time - cfg.pre_hit) / cfg.camera_dt - 1e-9)  # the first frame at the first plan
+    frame = max(round((task.hit_time - lead) / cfg.camera_dt), first)
+    at = task.hit_time - frame * cfg.camera_dt
+    if not cfg.last_replan_lead - 1e-9 <= at <= cfg.pre_hit + 1e-9:
+        raise ValueError(
+            f"plan_lead must put the plan between the last replanning's lead {cfg.last_replan_lead} s and the first "
+            f"plan's {cfg.pre_hit} s before the hit, got {lead} s (frame at {at:.3f} s)"
+        )
+    return at
+
+
 class TableTennisEnv(BallTaskEnv):
     """Batched table tennis, one TorchRL step per planning segment.
 
@@ -403,8 +421,11 @@ class TableTennisEnv(BallTaskEnv):
             non-stationary policy).
         late_start: plan once, as late as the stroke can still be played within the joint
             limits in the time left (:func:`late_plan_lead`), time-scaled into it (the *late
-            single plan* baseline: the best information an executable stroke can wait for);
+            single plan* baseline: the best information the time-scaled stroke can wait for);
             needs ``n_plans = 1``.
+        plan_lead: with ``late_start``, plan once this long before the nominal hit instead
+            (s, moved to the nearest camera frame: :func:`plan_lead_at`), the stroke
+            time-scaled into the time left and held to the limits by the rate limiter.
         measurement_window: ``W > 0`` adds the raw camera window ``"measurements"`` ``[W, 3]``,
             ``"measurement_times"`` ``[W]`` and ``"measurement_mask"`` ``[W]`` to the observation
             (:class:`~replan_torch.envs.ball_task.BallTaskEnv`), for learned context encoders.
@@ -436,13 +457,20 @@ class TableTennisEnv(BallTaskEnv):
         late_start: bool = False,
         measurement_window: int = 0,
         trial_seeds: list[int] | None = None,
+        plan_lead: float | None = None,
     ) -> None:
         self.config = cfg = config or TableTennisConfig()
         self.task = task = prepare(cfg)
         if late_start and n_plans != 1:
             raise ValueError(f"late_start plans once: n_plans must be 1, got {n_plans}")
+        if plan_lead is not None and not late_start:
+            raise ValueError("plan_lead sets the single plan's time: it needs late_start")
         self.late_start = bool(late_start)
-        pre_hit = late_plan_lead(cfg) if late_start else cfg.pre_hit
+        if not late_start:
+            pre_hit = cfg.pre_hit
+        else:
+            pre_hit = late_plan_lead(cfg) if plan_lead is None else plan_lead_at(cfg, plan_lead)
+        self.plan_lead = pre_hit
         self.trace_context = n_plans > 1 if trace_context is None else bool(trace_context)
         super().__init__(
             n_envs,

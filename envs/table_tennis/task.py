@@ -59,6 +59,13 @@ class TableTennisOptions:
         choice(*CONTACTS),
     )
     late_start: bool = option(False, "plan once at the last replanning time (the late single plan; n_plans 1)", boolean)
+    plan_lead: float = option(
+        0.0,
+        "with late_start: plan once this long before the nominal hit (s, moved to the nearest camera frame; the "
+        "stroke time-scaled into the time left, held to the joint limits by the rate limiter); 0: as late as the "
+        "time-scaled stroke keeps to the limits",
+        real(0.0, open_low=False),
+    )
     filter_accel_std: float = option(
         0.0,
         "the ball filter's white process noise for the spin its model lacks (m/s^2); 0: the task's own "
@@ -122,6 +129,8 @@ class TableTennisTask(Task):
     def check(self, cfg) -> None:
         if cfg.task_config.late_start and cfg.n_plans != 1:
             raise ValueError("late_start plans once, at the last replanning time: it needs n_plans 1")
+        if cfg.task_config.plan_lead and not cfg.task_config.late_start:
+            raise ValueError("plan_lead sets the late single plan's time: it needs late_start true")
 
     def make_env(self, cfg, n_envs, seed, trial_seeds=None, threads=None):
         from .env import TableTennisEnv
@@ -135,6 +144,7 @@ class TableTennisTask(Task):
             seed=seed,
             nthread=threads,
             late_start=o.late_start,
+            plan_lead=o.plan_lead or None,
             trial_seeds=trial_seeds,
             config=table_tennis_config(o),
             measurement_window=WINDOW if o.features != "default" else 0,
