@@ -282,12 +282,12 @@ def _table_tennis_section(runs: list[dict]) -> list[str]:
     from replan_torch.trainers.configs import configurations
 
     exp = experiments()["table_tennis_thesis"]
-    # The thesis's configurations and their ablations; the stricter robot's pair, the gated uncertainty
-    # features and the lab camera are the project's own.
+    # The thesis's pair and their ablations, which the stored short runs timed; the stricter robot's
+    # pair, the stationary policy and the gated uncertainty features are later configurations.
     configs = [
         c
         for c in configurations("table_tennis_thesis")
-        if c.limits == "default" and c.camera == "drawn" and c.uncertainty == "logtrace"
+        if c.limits == "default" and not c.stationary and c.uncertainty == "logtrace"
     ]
     shape = (len(configs), exp.n_trials, configs[0].n_iterations)
     protocol = math.prod(shape)

@@ -33,9 +33,11 @@ from replan_torch.pages.common import (
 )
 from replan_torch.pages.verdict import (
     Claim,
+    all_of,
     claims_section,
     greater,
     judge,
+    not_greater,
     rule_section,
     std_ratio_below,
     untested,
@@ -300,6 +302,13 @@ LESS_VARIABLE = Claim(
     "the standard deviation over trials of the final return, replanning over no replanning, is below 1 (the "
     "trials paired by seed).",
 )
+STATIONARY = Claim(
+    "Because the context is time-dependent, a stationary policy cannot be used for this task.",
+    "§5.3",
+    "a stationary policy on the non-stationary one's context (the same replans and trace) ends below the "
+    "non-stationary policy and no higher than no replanning (the second part a claim of no gain: a difference "
+    "test can refute it, not prove it).",
+)
 WAITING = Claim(
     "A trivial approach to solve this issue would be to wait until the state measurement is accurate enough before "
     "determining a trajectory [23]. Unfortunately, this strategy is infeasible because of the robot's physical "
@@ -324,6 +333,22 @@ def thesis_claims(cfgs: dict, ns: dict, none: dict) -> list[tuple[Claim, object]
         if late is not None
         else (WAITING, untested("late-single-plan not run"))
     )
+    stat = _find(cfgs, name.replace("nonstationary", "stationary"))
+    if stat is None:
+        out.append((STATIONARY, untested(f"{name.replace('nonstationary', 'stationary')} not run")))
+    else:
+        short = stat["config"]["name"].split("/", 1)[-1]
+        out.append(
+            (
+                STATIONARY,
+                all_of(
+                    [
+                        greater(ns["final_return"], stat["final_return"], name, short),
+                        not_greater(stat["final_return"], none["final_return"], short, "no-replanning"),
+                    ]
+                ),
+            )
+        )
     return out
 
 

@@ -100,10 +100,10 @@ def test_gated_contexts_from_its_frames_bit_for_bit_and_one_ball_at_a_time(tmp_p
 
 
 def test_table_tennis_contexts_one_ball_at_a_time_with_its_own_delay_and_misses():
-    """The default camera (a detection delay per ball, missed frames, the adaptive noise
+    """The drawn camera (a detection delay per ball, missed frames, the adaptive noise
     estimate): each episode alone through the NumPy filter gives the env's contexts to float32
     rounding of float64 results, and the tracker's noise estimate is the env's."""
-    env, contexts, frames, visible, saved = _recorded("table_tennis", 3, n_envs=6)
+    env, contexts, frames, visible, saved = _recorded("table_tennis", 3, n_envs=6, camera="drawn")
     assert len(set(env.detect_frame.tolist())) > 1  # the delays differ
     assert not bool(torch.cat(visible, 1).all())
     for i in range(6):

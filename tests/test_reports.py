@@ -63,7 +63,7 @@ def test_ball_catching_page(tmp_path, monkeypatch):
     text = (tmp_path / "ball_catching.md").read_text()
     assert "| ball_catching/transfer-r2 | deploy | 3 |" in text and "step 3: the largest gains on" in text
     assert "| only the deployment's lag |" in text and "| the whole deployment shift |" in text
-    assert "| 0.02 0.04 (the scene's) | 0.89" in text  # the sweep, with the measured restitution
+    assert "| 0.015 0.08 (the scene's) | 0.7" in text  # the sweep with the run's compliant cup, measured
     assert "| fresh throws of the lab's thrower (held out: the reference) |" in text
     assert "| ball_catching/pretrain-r2 | lab | 3 |" in text  # pretraining judged on fresh throws
     assert (tmp_path / "ball_catching_policy.png").stat().st_size > 10_000
@@ -239,7 +239,7 @@ def test_safe_replanning_page_judges_its_targets_by_the_rule(tmp_path):
     target1 = next(line for line in text.splitlines() if line.startswith("- Target 1"))
     assert "**holds**" not in target1 and ("**misses**" in target1 or "**not distinguishable**" in target1)
     assert "| stop torque |" in text and "no wall at any bound" in text  # constraint torques shown
-    assert "narrower per joint by the servo's tracking error" in text
+    assert "narrower per joint by the servos' worst-case excursion" in text  # the run's band: the worst case
     _pictures_agree(tmp_path / "docs" / "safe_replanning.md", tmp_path / "docs")
 
 

@@ -245,14 +245,17 @@ def test_joint_limits_are_enforced_on_the_commanded_trajectory():
     with pytest.raises(ValueError, match="late_start plans once"):
         TableTennisEnv(n_envs=2, n_plans=2, late_start=True)
     # A single plan at a chosen time (the plan-time sweep): made at the nearest camera frame, with the
-    # estimate there; later than the late plan, the time-scaled stroke is held to the limits and the
-    # rate limiter acts, and the nominal ball is not returned in time.
+    # estimate there; later than the late plan, the time-scaled stroke is held to the limits (the rate
+    # limiter acts on most of its steps) and its command stays within them.
     env = TableTennisEnv(n_envs=3, n_plans=1, config=CLEAN, seed=0, nthread=1, late_start=True, plan_lead=0.34)
     env.record = True
     last = _mean_rollout(env, CLEAN)["next"][:, -1]
     assert env.plan_lead == pytest.approx(0.341, abs=1e-9)
     assert env.plan_times[0] * CLEAN.control_dt == pytest.approx(prepare(CLEAN).hit_time - env.plan_lead, abs=1e-9)
-    assert float(last["rate_limited"].min()) > 0.05 and float(last["returned"].max()) == 0.0
+    q_des = env.trajectory[1]["q_des"]
+    v = np.diff(q_des, axis=1) / dt
+    assert float(last["rate_limited"].min()) > 0.5 and (np.abs(v) <= vmax * (1 + 1e-6)).all()
+    assert (np.abs(np.diff(v, axis=1) / dt) <= amax * (1 + 1e-6)).all()
     env.close()
     with pytest.raises(ValueError, match="plan_lead must put the plan between"):
         TableTennisEnv(n_envs=2, n_plans=1, config=CLEAN, late_start=True, plan_lead=0.05)
@@ -433,13 +436,18 @@ def test_a_stricter_robot_plays_the_default_stroke_through_its_rate_limiter():
 
 def test_the_trial_option_sets_the_robots_joint_limits():
     """``limits="strict"`` of a trial gives the env the strict robot (with ``filter_accel_std``
-    too, where both are set); ``"default"`` the task's own; either is a table tennis option."""
+    too, where both are set); ``"default"`` the task's own; either is a table tennis option. The
+    task's defaults are the lab camera and the measured contacts; with the drawn camera and
+    MuJoCo's contact its constants are ``TableTennisConfig()``'s."""
+    from replan_torch.envs.table_tennis.env import lab_camera_config
     from replan_torch.envs.table_tennis.task import table_tennis_config
     from replan_torch.trainers.build import make_env
     from replan_torch.trainers.cli import overrides, parse_args
     from replan_torch.trainers.configs import TrialConfig
 
-    base = TrialConfig.make("table_tennis", n_plans=1, sim_threads=1)
+    fresh = TrialConfig.make("table_tennis", n_plans=1, sim_threads=1)
+    assert table_tennis_config(fresh.task_config) == lab_camera_config(scene=SceneConfig.measured())
+    base = fresh.replace(camera="drawn", contacts="mujoco")
     assert table_tennis_config(base.task_config) == TableTennisConfig()
     strict = base.replace(limits="strict")
     assert table_tennis_config(strict.task_config) == TableTennisConfig(wam=STRICT)

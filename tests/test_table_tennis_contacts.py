@@ -190,13 +190,15 @@ def test_the_default_contacts_are_the_stored_runs_and_measured_ones_a_choice():
 def test_the_contacts_option_reaches_the_scene():
     """``contacts="measured"`` of a trial gives the env's configuration the measured contacts' scene
     (whose MJCF, as ``prepare`` writes it, bounces the flights on the table by the impulse; an env
-    built from it is ~20 s of planning), ``"mujoco"`` the task's own; the option is checked."""
+    built from it is ~20 s of planning; the task's default), ``"mujoco"`` ``TableTennisConfig``'s own;
+    the option is checked."""
     from replan_torch.envs.table_tennis import TableTennisConfig
     from replan_torch.envs.table_tennis.task import table_tennis_config
     from replan_torch.trainers.configs import TrialConfig
 
-    base = TrialConfig.make("table_tennis", n_plans=1, sim_threads=1)
-    assert base.task_config.contacts == "mujoco" and table_tennis_config(base.task_config) == TableTennisConfig()
+    assert TrialConfig.make("table_tennis", n_plans=1).task_config.contacts == "measured"
+    base = TrialConfig.make("table_tennis", n_plans=1, sim_threads=1, contacts="mujoco", camera="drawn")
+    assert table_tennis_config(base.task_config) == TableTennisConfig()
     measured = base.replace(contacts="measured")
     assert table_tennis_config(measured.task_config) == TableTennisConfig(scene=MEASURED)
     camera = table_tennis_config(measured.replace(camera="lab").task_config)

@@ -47,15 +47,17 @@ class TableTennisOptions:
         choice(*UNCERTAINTY),
     )
     camera: str = option(
-        "drawn",
-        "the camera: drawn (a noise level per ball drawn in 5-30 mm, the stored runs') or lab (four cameras whose "
-        "per-frame noise follows from the ball's distance and occlusions, 2.0 mm mean; the filter told only that)",
+        "lab",
+        "the camera: lab (four cameras whose per-frame noise follows from the ball's distance and occlusions, "
+        "2.0 mm mean; the filter told only that) or drawn (a noise level per ball drawn in 5-30 mm, the camera of "
+        "the runs stored before the lab camera)",
         choice(*CAMERAS),
     )
     contacts: str = option(
-        "mujoco",
-        "the ball's bounce on the table: mujoco (MuJoCo's soft contact, the stored runs') or measured (an impulse "
-        "with the table's measured restitution 0.907 and friction 0.25, SceneConfig.measured)",
+        "measured",
+        "the ball's bounce on the table: measured (an impulse with the table's measured restitution 0.907 and "
+        "friction 0.25, SceneConfig.measured) or mujoco (MuJoCo's soft contact at its default friction 1, the "
+        "contact of the runs stored before the measured one)",
         choice(*CONTACTS),
     )
     late_start: bool = option(False, "plan once at the last replanning time (the late single plan; n_plans 1)", boolean)
@@ -125,6 +127,8 @@ class TableTennisTask(Task):
     extras = {"robots": ("mujoco", "pytorch_kinematics")}
     batchable = True
     threaded = True
+    # Runs stored before the lab camera and the measured contacts were the defaults had neither.
+    stored_defaults = {"camera": "drawn", "contacts": "mujoco"}
 
     def check(self, cfg) -> None:
         if cfg.task_config.late_start and cfg.n_plans != 1:
@@ -207,12 +211,13 @@ class TableTennisTask(Task):
             ),
             "table_tennis_thesis": Experiment(
                 _table_tennis(2, n_iterations=1000, n_samples=100, buffer_size=500, n_eval=1000)
-                + _table_tennis_strict(2, n_iterations=1000, n_samples=100, buffer_size=500, n_eval=1000)
-                + _table_tennis_camera(2, n_iterations=1000, n_samples=100, buffer_size=500, n_eval=1000),
+                + _table_tennis_context(2, n_iterations=1000, n_samples=100, buffer_size=500, n_eval=1000)
+                + _table_tennis_strict(2, n_iterations=1000, n_samples=100, buffer_size=500, n_eval=1000),
                 n_trials=7,
                 description="thesis §5.3: 7 trials x 1000 iterations x 100 samples (last 500 kept), "
-                "no replanning vs non-stationary with 2 replans, the ablations, the pair on a robot with "
-                "stricter joint limits, and the gated uncertainty features and the lab camera",
+                "no replanning vs non-stationary with 2 replans, the ablations (trace, late single plan), a "
+                "stationary policy on the same context, the gated uncertainty features, and the pair on a robot "
+                "with stricter joint limits",
             ),
         }
 
@@ -279,21 +284,16 @@ def _table_tennis_strict(replans: int, **common) -> list[dict]:
     ]
 
 
-def _table_tennis_camera(replans: int, **common) -> list[dict]:
-    """The uncertainty features a linear policy can use and the lab camera: the non-stationary
-    policy with the gated features (``uncertainty="gated"``) on the drawn camera (beside the
-    main ``nonstationary-r{replans}`` with ``log tr P_pp``), and on the lab camera
-    (``camera="lab"``) no replanning, the non-stationary policy with ``log tr P_pp``, with the
-    gated features and without either. Named ``table_tennis/...`` with distinct short names
-    (the results page keys its pictures by what follows the slash)."""
+def _table_tennis_context(replans: int, **common) -> list[dict]:
+    """What the context can do: a stationary policy on the non-stationary one's context (thesis §5.3:
+    "a stationary policy cannot be used for this task", the context being time-dependent) and the
+    gated uncertainty features (``uncertainty="gated"``), with which a linear policy's gain on the
+    estimate depends on the filter's uncertainty."""
     base = {"task": "table_tennis", "init_std": 0.1, **common}
-    ns, lab = f"table_tennis/nonstationary-r{replans}", {**base, "camera": "lab"}
+    ns = f"table_tennis/nonstationary-r{replans}"
     return [
+        dict(base, name=f"table_tennis/stationary-r{replans}", n_plans=replans + 1, stationary=True),
         dict(base, name=f"{ns}-gated", n_plans=replans + 1, uncertainty="gated"),
-        dict(lab, name="table_tennis/lab-no-replanning", n_plans=1),
-        dict(lab, name=f"table_tennis/lab-nonstationary-r{replans}", n_plans=replans + 1),
-        dict(lab, name=f"table_tennis/lab-nonstationary-r{replans}-gated", n_plans=replans + 1, uncertainty="gated"),
-        dict(lab, name=f"table_tennis/lab-nonstationary-r{replans}-no-trace", n_plans=replans + 1, trace="off"),
     ]
 
 
