@@ -179,6 +179,66 @@ def funnel_table(run: Path, cfgs: dict) -> list[str]:
     return rows
 
 
+# The stored run made before the compliant cup and the worst-case band (5 trials, the hard cup), which
+# a page of a later run shows beside its own numbers; relative to the checkout (the report's folder).
+PREVIOUS = Path("results/ball_catching/bc")
+# Why an option's value changed from the previous run's: the options whose default changed since.
+CHANGED = {
+    "cup": "the cup's restitution from the cited figure nearest a cup's (the ball on a compliant surface, "
+    "e ~ 0.78) instead of the ball on a steel block (e ~ 0.89)",
+    "safe_band": "the safe DMP's band from the servos' worst case over every command instead of tracking errors "
+    "measured on fast approaches (only bound=safe uses it)",
+}
+
+
+def previous_section(run: Path, summary: dict) -> list[str]:
+    """The previous stored run's numbers beside this run's, with what changed between them and why;
+    nothing where this run is that one or it is not there."""
+    import json
+
+    from replan_torch.trainers.configs import TrialConfig
+
+    if not (PREVIOUS / "summary.json").is_file() or run.resolve() == PREVIOUS.resolve():
+        return []
+    old = json.loads((PREVIOUS / "summary.json").read_text())
+    names = [n for n in summary["configs"] if n in old["configs"]]
+    if not names:
+        return []
+
+    def options(s: dict) -> dict:
+        return TrialConfig.from_dict(s["config"], strict=False).to_dict()
+
+    first = names[0]
+    a, b = options(old["configs"][first]), options(summary["configs"][first])
+    changed = [k for k in a if k not in ("seed", "name") and a[k] != b.get(k)]
+    why = [f"- `{k}`: {a[k]} -> {b[k]}" + (f" ({CHANGED[k]})" if k in CHANGED else "") for k in changed]
+    n_old = len(old["configs"][first]["seeds"])
+    n_new = len(summary["configs"][first]["seeds"])
+    lines = [
+        "",
+        "## Against the previous stored run",
+        "",
+        f"The previous stored run (`{PREVIOUS}`, {n_old} trials, code "
+        f"{', '.join(f'`{v}`' for v in old.get('code_versions', []))}) beside this one ({n_new} trials). What "
+        "its configurations ran with that this run's do not:",
+        "",
+        *(why or ["- no option differs"]),
+        "",
+        "Other changes of the code between the two versions act too; mean ± s.e. over each run's trials:",
+        "",
+        "| configuration | final return, previous | final return, this run | catch rate, previous | catch rate, "
+        "this run |",
+        "|---|---|---|---|---|",
+    ]
+    for name in names:
+        o, s = old["configs"][name], summary["configs"][name]
+        lines.append(
+            f"| {name} | {fmt(o['final_return'])} | {fmt(s['final_return'])} | {fmt(o['eval']['catch_rate'])} | "
+            f"{fmt(s['eval']['catch_rate'])} |"
+        )
+    return lines
+
+
 def context_spread_measurement(run: Path, s: dict, seed: int = 17) -> Measurement:
     """The spread of the context at each planning step: per trial, the standard deviation over
     :data:`SWEEP_THROWS` throws of the configuration's own domain of each ball coordinate the policy
@@ -706,6 +766,7 @@ def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str
             "",
             *steps,
         ]
+    lines += previous_section(run, summary)
     lines += [
         "",
         *claims_section(
