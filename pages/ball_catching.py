@@ -26,6 +26,7 @@ from replan_torch.pages.common import (
     plot_band,
     policies_lacking,
     policy_state,
+    previous_run,
     read,
     save_figure,
     trained_policy,
@@ -192,51 +193,12 @@ CHANGED = {
 
 
 def previous_section(run: Path, summary: dict) -> list[str]:
-    """The previous stored run's numbers beside this run's, with what changed between them and why;
-    nothing where this run is that one or it is not there."""
-    import json
-
-    from replan_torch.trainers.configs import TrialConfig
-
-    if not (PREVIOUS / "summary.json").is_file() or run.resolve() == PREVIOUS.resolve():
-        return []
-    old = json.loads((PREVIOUS / "summary.json").read_text())
-    names = [n for n in summary["configs"] if n in old["configs"]]
-    if not names:
-        return []
-
-    def options(s: dict) -> dict:
-        return TrialConfig.from_dict(s["config"], strict=False).to_dict()
-
-    first = names[0]
-    a, b = options(old["configs"][first]), options(summary["configs"][first])
-    changed = [k for k in a if k not in ("seed", "name") and a[k] != b.get(k)]
-    why = [f"- `{k}`: {a[k]} -> {b[k]}" + (f" ({CHANGED[k]})" if k in CHANGED else "") for k in changed]
-    n_old = len(old["configs"][first]["seeds"])
-    n_new = len(summary["configs"][first]["seeds"])
-    lines = [
-        "",
-        "## Against the previous stored run",
-        "",
-        f"The previous stored run (`{PREVIOUS}`, {n_old} trials, code "
-        f"{', '.join(f'`{v}`' for v in old.get('code_versions', []))}) beside this one ({n_new} trials). What "
-        "its configurations ran with that this run's do not:",
-        "",
-        *(why or ["- no option differs"]),
-        "",
-        "Other changes of the code between the two versions act too; mean ± s.e. over each run's trials:",
-        "",
-        "| configuration | final return, previous | final return, this run | catch rate, previous | catch rate, "
-        "this run |",
-        "|---|---|---|---|---|",
+    """The previous stored run's numbers beside this run's (:func:`~replan_torch.pages.common.previous_run`)."""
+    columns = [
+        ("final return", lambda s: fmt(s["final_return"])),
+        ("catch rate", lambda s: fmt(s["eval"]["catch_rate"])),
     ]
-    for name in names:
-        o, s = old["configs"][name], summary["configs"][name]
-        lines.append(
-            f"| {name} | {fmt(o['final_return'])} | {fmt(s['final_return'])} | {fmt(o['eval']['catch_rate'])} | "
-            f"{fmt(s['eval']['catch_rate'])} |"
-        )
-    return lines
+    return previous_run(run, summary, PREVIOUS, CHANGED, columns)
 
 
 def context_spread_measurement(run: Path, s: dict, seed: int = 17) -> Measurement:

@@ -261,3 +261,49 @@ def _store(run: Path, key: str, value, version: str) -> None:
     partial = run / f".{MEASURED}.partial"
     partial.write_text(json.dumps(kept, indent=1, sort_keys=True) + "\n")
     os.replace(partial, run / MEASURED)
+
+
+def previous_run(run: Path, summary: dict, previous: Path, changed: dict[str, str], columns) -> list[str]:
+    """A page's section "Against the previous stored run": the stored run ``previous`` (relative to
+    the checkout) beside ``run``, the options its configurations ran with that ``run``'s do not (with
+    why, from ``changed``: option -> reason), and per configuration of both each of ``columns``
+    (``(label, function of a configuration's summary entry -> cell)``) of both runs. Nothing where
+    ``run`` is ``previous`` or ``previous`` is not there."""
+    from replan_torch.trainers.configs import TrialConfig
+
+    if not (previous / "summary.json").is_file() or run.resolve() == previous.resolve():
+        return []
+    old = json.loads((previous / "summary.json").read_text())
+    names = [n for n in summary["configs"] if n in old["configs"]]
+    if not names:
+        return []
+
+    def options(s: dict) -> dict:
+        return TrialConfig.from_dict(s["config"], strict=False).to_dict()
+
+    a, b = options(old["configs"][names[0]]), options(summary["configs"][names[0]])
+    why = [
+        f"- `{k}`: {a[k]} -> {b.get(k)}" + (f" ({changed[k]})" if k in changed else "")
+        for k in a
+        if k not in ("seed", "name") and a[k] != b.get(k)
+    ]
+    trials = (len(old["configs"][names[0]]["seeds"]), len(summary["configs"][names[0]]["seeds"]))
+    lines = [
+        "",
+        "## Against the previous stored run",
+        "",
+        f"The previous stored run (`{previous}`, {trials[0]} trials, code "
+        f"{', '.join(f'`{v}`' for v in old.get('code_versions', []))}) beside this one ({trials[1]} trials). What "
+        "its configurations ran with that this run's do not:",
+        "",
+        *(why or ["- no option differs"]),
+        "",
+        "Other changes of the code between the two versions act too; mean ± s.e. over each run's trials:",
+        "",
+        "| configuration | " + " | ".join(f"{label}, previous | {label}, this run" for label, _ in columns) + " |",
+        "|---|" + "---|---|" * len(columns),
+    ]
+    for name in names:
+        o, s = old["configs"][name], summary["configs"][name]
+        lines.append(f"| {name} | " + " | ".join(f"{get(o)} | {get(s)}" for _, get in columns) + " |")
+    return lines

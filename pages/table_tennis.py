@@ -26,6 +26,7 @@ from replan_torch.pages.common import (
     header,
     plot_band,
     policies_lacking,
+    previous_run,
     read,
     save_figure,
     trial_policy,
@@ -288,6 +289,21 @@ def measurements(runs: list[Path], summaries: list[dict]) -> list[Measurement]:
     return out + [episodes_measurement(run, summary, name) for name in summary["configs"]]
 
 
+# The stored run made before the lab camera and the measured contacts, which a page of a later run shows
+# beside its own numbers (relative to the checkout), and why the options changed since.
+PREVIOUS = Path("results/table_tennis/tt_thesis")
+CHANGED = {
+    "camera": "per-frame noise from a lab's four-camera geometry calibrated to its published 2.0 mm accuracy "
+    "(Tebbe et al. 2018), instead of one noise level per ball drawn in 5-30 mm",
+    "contacts": "the table bounce as an impulse with the ITTF's restitution and a measured friction of 0.25 "
+    "(Nakashima et al. 2010), instead of MuJoCo's soft contact at its default friction 1",
+}
+PREVIOUS_COLUMNS = [
+    ("final return", lambda s: fmt(s["final_return"])),
+    ("return rate", lambda s: fmt(s["eval"]["return_rate"])),
+]
+
+
 # The thesis's claims (§5.3), in its words, and how the page tests each.
 IMPROVES = Claim(
     "In this experiment, the average performance of the non-stationary policy significantly improves upon the "
@@ -472,6 +488,7 @@ def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str
             for k, (e, n) in enumerate(zip(corr["error"], corr["noise"], strict=True))
         ),
     ]
+    lines += previous_run(run, summary, PREVIOUS, CHANGED, PREVIOUS_COLUMNS)
     lines += ["", *claims_section(claims, "final returns over trials")]
     lines += [
         "This project's own comparisons (not claims of the thesis), on the mean policies' returns, by the same rule:",
