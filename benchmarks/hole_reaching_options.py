@@ -98,13 +98,16 @@ def entropy_collapse(options: dict, drop: float) -> str:
 
 def trial_record(r: dict, seed: int, entropy_iterations: tuple[int, ...], **extra) -> dict:
     """What an options page keeps of a trial's result ``r``: its return curve (6 significant
-    digits), its entropy after ``entropy_iterations``, final return, wall time and code version;
-    ``extra`` adds the page's own fields."""
+    digits), its entropy after ``entropy_iterations``, final return, the updates MORE refused,
+    wall time and code version; ``extra`` adds the page's own fields."""
+    from replan_torch.trainers.summary import refused
+
     return {
         "seed": seed,
         "mean_return": [float(f"{v:.6g}") for v in r["history"]["mean_return"]],
         "entropy": {str(i): r["history"]["entropy"][i - 1] for i in entropy_iterations},
         "final_return": r["final_return"],
+        "refused": refused(r["history"]),
         **extra,
         "wall": r["wall"],
         "code_versions": r["code_versions"],
