@@ -26,6 +26,7 @@ from replan_torch.pages.common import (
     header,
     plot_band,
     policies_lacking,
+    previous_run,
     read,
     save_figure,
     trial_policy,
@@ -244,6 +245,26 @@ def band_measurement(run: Path, band: str = "edge") -> Measurement:
     return Measurement(run, key, compute, f"the safe DMP's band ({band})")
 
 
+# The stored run made before the worst-case band and the compliant cup, which a page of a later run
+# shows beside its own numbers (relative to the checkout), and why the options changed since.
+PREVIOUS = Path("results/safe_replanning/safe")
+CHANGED = {
+    "safe_band": "the safe DMP's band from the servos' worst case over every command it can produce, so that no "
+    "command sequence carries a joint to the box, instead of tracking errors measured on fast approaches",
+    "cup": "the cup's restitution from the cited figure nearest a cup's (e ~ 0.78) instead of a steel block's "
+    "(e ~ 0.89)",
+}
+
+
+def _eval_cell(key: str):
+    return lambda s: fmt(s["eval"][key]) if key in s["eval"] else ""
+
+
+PREVIOUS_COLUMNS = [
+    ("final return", lambda s: fmt(s["final_return"])),
+    ("catch rate", _eval_cell("catch_rate")),
+    ("largest torque jump", _eval_cell("torque_jump")),
+]
 ADVERSARY_PLANS, ADVERSARY_N = (3, 23), 8  # planning steps and episodes per family of the adversarial replans
 
 
@@ -425,6 +446,8 @@ def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str
         "![trajectories](safe_replanning_trajectories.png)",
         "",
         *reach_section(run, summary, own, docs),
+        *previous_run(run, summary, PREVIOUS, CHANGED, PREVIOUS_COLUMNS),
+        "",
         "## Trials for the next run",
         "",
         "The comparisons this run does not decide, each with the effect it is about (this run's difference) and the "
