@@ -256,6 +256,10 @@ CHANGED = {
 }
 
 
+def _with_blank(lines: list[str]) -> list[str]:
+    return [*lines, ""] if lines else []
+
+
 def _eval_cell(key: str):
     return lambda s: fmt(s["eval"][key]) if key in s["eval"] else ""
 
@@ -446,8 +450,7 @@ def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str
         "![trajectories](safe_replanning_trajectories.png)",
         "",
         *reach_section(run, summary, own, docs),
-        *previous_run(run, summary, PREVIOUS, CHANGED, PREVIOUS_COLUMNS),
-        "",
+        *_with_blank(previous_run(run, summary, PREVIOUS, CHANGED, PREVIOUS_COLUMNS)),
         "## Trials for the next run",
         "",
         "The comparisons this run does not decide, each with the effect it is about (this run's difference) and the "
