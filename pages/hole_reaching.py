@@ -110,8 +110,9 @@ def _names(kind: str, replans: list[int]) -> list[str]:
 def noise(s: dict) -> dict:
     """A configuration's curve noise (:func:`replan_torch.trainers.summary.curve_noise`) over its trials;
     a run stored before the trials kept it gives the noise of its mean curve over trials, reported."""
-    if "curve_noise" in s.get("trials", {}):
-        return per_trial(s["trials"]["curve_noise"], s.get("seeds"))
+    kept = s.get("trials", {}).get("curve_noise")
+    if kept is not None and None not in kept:
+        return per_trial(kept, s.get("seeds"))
     value = curve_noise(s["curve_mean"])
     why = (
         f"{s['config']['name'].split('/')[-1]}'s mean curve over its {len(s['seeds'])} trials has noise {value:.3f}; "

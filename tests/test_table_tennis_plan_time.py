@@ -11,18 +11,24 @@ pytest.importorskip("mujoco")
 
 def test_the_plan_time_sweep_runs_stores_and_renders_its_page(tmp_path):
     from benchmarks import table_tennis_plan_time as sweep
+    from replan_torch.envs.table_tennis.env import plan_lead_at
+    from replan_torch.envs.table_tennis.task import table_tennis_config
+    from replan_torch.trainers.configs import configurations
 
     data, page = tmp_path / "data.json", tmp_path / "page.md"
     args = ["--leads", "0.36", "--trials", "1", "--iterations", "4", "--n-eval", "10"]
     sweep.main([*args, "--runs", str(tmp_path / "runs"), "--data", str(data), "--out", str(page)])
     stored = json.loads(data.read_text())
     (lead,) = stored["leads"].values()
-    assert lead["plan_at"] == pytest.approx(0.361, abs=1e-9) and len(lead["trials"]) == 1
+    late = next(c for c in configurations(sweep.EXPERIMENT) if c.name == sweep.LATE)
+    tt = table_tennis_config(late.task_config)
+    assert lead["plan_at"] == pytest.approx(plan_lead_at(tt, 0.36), abs=1e-12)
+    assert abs(lead["plan_at"] - 0.36) <= tt.camera_dt / 2 + 1e-9 and len(lead["trials"]) == 1
     assert len(lead["trials"][0]["mean_return"]) == 4
     t = stored["timing"]
     assert t["time_optimal"] < t["late_plan"] < t["first_plan"]
     text = page.read_text()
-    assert "| 0.361 |" in text and "- one plan at 0.361 s:" in text
+    assert f"| {lead['plan_at']:.3f} |" in text and f"- one plan at {lead['plan_at']:.3f} s:" in text
     sweep.main(["--page", "--data", str(data), "--out", str(page)])
     assert page.read_text() == text
 

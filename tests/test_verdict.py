@@ -224,4 +224,4 @@ def test_the_curve_noise_is_the_noise_of_one_iteration_about_a_slow_trend():
     rng = np.random.default_rng(0)
     curve = (np.linspace(-10, -1, 2000) + rng.normal(0, 0.5, 2000)).tolist()
     assert curve_noise(curve) == pytest.approx(0.5, rel=0.05)
-    assert math.isnan(curve_noise([1.0, 2.0]))
+    assert curve_noise([1.0, 2.0]) is None  # too short: no spread of changes

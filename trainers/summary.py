@@ -53,14 +53,15 @@ def _last(curve: list[float], window: int = 10) -> float:
     return sum(tail) / max(1, len(tail))
 
 
-def curve_noise(curve: list[float]) -> float:
+def curve_noise(curve: list[float]) -> float | None:
     """How noisy a trial's mean-return curve is at its end: the standard deviation of its changes
     from one iteration to the next over the second half of the trial, divided by sqrt(2) (the noise
     of one iteration's mean where the underlying curve changes slowly; the thesis's "noise" of the
-    average rewards, §5.1)."""
+    average rewards, §5.1). ``None`` for a trial too short to have two changes in its second half
+    (JSON's null, which compares equal to itself where NaN would not)."""
     tail = torch.tensor(curve[len(curve) // 2 :], dtype=torch.float64)
     if tail.numel() < 3:
-        return float("nan")
+        return None
     return float(tail.diff().std() / 2**0.5)
 
 
