@@ -107,19 +107,29 @@ def _names(kind: str, replans: list[int]) -> list[str]:
     return [f"{kind}-r{r}" for r in replans]
 
 
-def noise(s: dict) -> dict:
+def noise(s: dict) -> dict | None:
     """A configuration's curve noise (:func:`replan_torch.trainers.summary.curve_noise`) over its trials;
     a run stored before the trials kept it gives the noise of its mean curve over trials, reported."""
     kept = s.get("trials", {}).get("curve_noise")
     if kept is not None and None not in kept:
         return per_trial(kept, s.get("seeds"))
     value = curve_noise(s["curve_mean"])
+    if value is None:  # a run too short to have a curve noise
+        return None
     why = (
         f"{s['config']['name'].split('/')[-1]}'s mean curve over its {len(s['seeds'])} trials has noise {value:.3f}; "
         "the stored run keeps no trial's own, so this is reported, untested until the run is made again"
     )
     nan = float("nan")  # no spread over trials to plan a next run from
     return {"mean": value, "std": nan, "stderr": nan, "n": len(s["seeds"]), "why": why}
+
+
+def _similar_noise(cfgs: dict):
+    """:data:`STATIONARY_NOISE`'s verdict: stationary r4's curve noise like no replanning's."""
+    a, b = noise(cfgs["stationary-r4"]), noise(cfgs["no-replanning"])
+    if a is None or b is None:
+        return untested("the trials are too short to have a curve noise (two changes in their second half)")
+    return similar(a, b, "stationary-r4", "no-replanning", 3)
 
 
 def thesis_claims(variant: str, cfgs: dict, replans: list[int]) -> list[tuple[Claim, object]]:
@@ -140,13 +150,7 @@ def thesis_claims(variant: str, cfgs: dict, replans: list[int]) -> list[tuple[Cl
         return [
             (NO_REPLANNING, all_of(gt(k, "no-replanning") for k in [*st, *ns])),
             (STATIONARY_R4, missing("stationary-r4") or gt("stationary-r4", "no-replanning")),
-            (
-                STATIONARY_NOISE,
-                missing("stationary-r4")
-                or similar(
-                    noise(cfgs["stationary-r4"]), noise(cfgs["no-replanning"]), "stationary-r4", "no-replanning", 3
-                ),
-            ),  # fmt: skip
+            (STATIONARY_NOISE, missing("stationary-r4") or _similar_noise(cfgs)),
             (NONSTATIONARY_BEST, beats_all),
             (
                 TABLE1_NONSTATIONARY,
