@@ -46,7 +46,7 @@ from replan_torch.pages.verdict import (
     target,
     untested,
 )
-from replan_torch.trainers.configs import configurations
+from replan_torch.trainers.configs import TrialConfig, configurations
 
 COORDS = ("x", "y", "z")
 # A colour per configuration: pretraining and its transfer apart, replanning in blues and purples.
@@ -64,17 +64,16 @@ FILES = MEASURED_FILES  # the page's simulations of the run
 
 def run_cup(config: dict) -> str:
     """The cup a configuration ran with (``cup``; runs made before the option: the hard one)."""
-    from replan_torch.envs.ball_catching.task import BallCatchingTask
-
-    return config.get("cup", BallCatchingTask.stored_defaults["cup"])
+    return TrialConfig.from_dict(config, strict=False).cup
 
 
 def run_config(config: dict):
     """The task's constants a stored configuration ran with (its cup and safe band; runs made
     before those options: the hard cup, the "edge" band)."""
-    from replan_torch.envs.ball_catching.task import BallCatchingTask, catching_config
+    from replan_torch.envs.ball_catching.task import catching_config
 
-    return catching_config(run_cup(config), config.get("safe_band", BallCatchingTask.stored_defaults["safe_band"]))
+    options = TrialConfig.from_dict(config, strict=False)  # an option the run predates: the value it ran with
+    return catching_config(options.cup, options.safe_band)
 
 
 def requirements(runs: list[Path], summaries: list[dict]) -> list[str]:
@@ -286,8 +285,7 @@ def _context_ablation(run: Path, s: dict, seed: int) -> dict:
 
 
 def _mean_se(values: list[float]) -> str:
-    t = torch.tensor(values, dtype=torch.float64)
-    return f"{float(t.mean()):.3f} ± {float(t.std() / t.numel() ** 0.5):.3f}"
+    return fmt(per_trial(values))
 
 
 def sensitivities(run: Path, s: dict) -> torch.Tensor:

@@ -226,9 +226,9 @@ def plot_trajectories(shown: dict, box_deg: float, path: Path) -> int:
 def run_band(summary: dict) -> str:
     """How the safe DMP's band was made in the run (``safe_band`` of its catch-safe configuration;
     runs made before the option: "edge")."""
-    from replan_torch.envs.ball_catching.task import BallCatchingTask
+    from replan_torch.trainers.configs import TrialConfig
 
-    return summary["configs"][CATCH["safe"]]["config"].get("safe_band", BallCatchingTask.stored_defaults["safe_band"])
+    return TrialConfig.from_dict(summary["configs"][CATCH["safe"]]["config"], strict=False).safe_band
 
 
 def band_measurement(run: Path, band: str = "edge") -> Measurement:

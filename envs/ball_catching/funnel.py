@@ -123,15 +123,16 @@ def run_funnel(run: Path, s: dict, domain: str | None = None, n: int = 200, seed
     the run used (runs made before the ``cup`` option: the hard one): each share's mean over
     trials, the trials' values and the step that loses the most on average."""
     from replan_torch.pages.common import trained_policy
+    from replan_torch.trainers.configs import TrialConfig
 
     from .choices import HELD_OUT
     from .env import BallCatchingEnv
-    from .task import BallCatchingTask, catching_config
+    from .task import catching_config
 
     c = s["config"]
     domain = domain or HELD_OUT.get(c["domain"], c["domain"])
-    stored = BallCatchingTask.stored_defaults  # a configuration stored before the options
-    config = catching_config(c.get("cup", stored["cup"]), c.get("safe_band", stored["safe_band"]))
+    options = TrialConfig.from_dict(c, strict=False)  # an option the run predates: the value it ran with
+    config = catching_config(options.cup, options.safe_band)
     bound = c.get("bound", "auto")
     per = []
     for trial_seed in s["seeds"]:
