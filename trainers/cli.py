@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import difflib
+import os
 import sys
 
 from replan_torch import tasks
@@ -261,7 +262,11 @@ def quiet_interrupt() -> None:
 
     def stop(signum, frame):
         sys.stderr.write("trainers/more.py: interrupted while starting; nothing was run\n")
-        raise SystemExit(130)
+        sys.stderr.flush()
+        # Not SystemExit: the signal can land inside a callback (a weakref's, during an import),
+        # where Python prints the exception as "ignored" and goes on. Nothing has been written
+        # yet, so ending the process at once loses nothing.
+        os._exit(130)
 
     signal.signal(signal.SIGINT, stop)
 
