@@ -244,15 +244,35 @@ def task_numbers(tt) -> dict:
 
 def task_measurement(run: Path, summary: dict, strict: bool = False) -> Measurement:
     """The task's simulated numbers (:func:`task_numbers`): of the default robot (the page's
-    task section, ``TableTennisConfig()``) or of the stricter robot's configurations."""
-    from replan_torch.envs.table_tennis import TableTennisConfig
-
-    if not strict:
-        return Measurement(run, "task/default", lambda: task_numbers(TableTennisConfig()), "the task's timing")
+    task section: the run's own constants) or of the stricter robot's configurations."""
     cfgs = summary["configs"]
+    if not strict:
+        tt = _task_config(_default(cfgs))
+        return Measurement(run, "task/default", lambda: task_numbers(tt), "the task's timing")
     s = _find(cfgs, "no-replanning", STRICT) or _find(cfgs, "nonstationary-r2", STRICT)
     name = s["config"]["name"]
     return Measurement(run, f"task/{name}", lambda: task_numbers(_task_config(s)), "the stricter robot's timing")
+
+
+# The hitting states the page's swing sentence searches (envs/table_tennis/reach.py's defaults).
+REACH_SEARCH = None
+
+
+def reach_measurement(run: Path, summary: dict) -> Measurement:
+    """The shortest swing within the joint limits to any hitting state that returns the
+    default robot's nominal ball (:func:`~replan_torch.envs.table_tennis.reach.fastest_return`)."""
+    from replan_torch.envs.table_tennis.reach import fastest_return
+
+    tt = _task_config(_default(summary["configs"]))
+    return Measurement(
+        run, "reach/default", lambda: fastest_return(tt, REACH_SEARCH), "the shortest swing to any returning hit"
+    )
+
+
+def _default(cfgs: dict) -> dict:
+    """The default robot's configuration whose task constants the page states (they are the
+    same in each of the default robot's configurations but for the policy's context)."""
+    return _find(cfgs, "no-replanning") or _replanning(cfgs)
 
 
 def uncertainty_measurement(run: Path, summary: dict) -> Measurement:
@@ -282,7 +302,7 @@ def measurements(runs: list[Path], summaries: list[dict]) -> list[Measurement]:
     """The page's simulations of the run: the task's numbers, the uncertainty feature's
     correlations and the pictures' episodes."""
     (run,), (summary,) = runs, summaries
-    out = [task_measurement(run, summary)]
+    out = [task_measurement(run, summary), reach_measurement(run, summary)]
     if _has_strict(summary["configs"]):
         out.append(task_measurement(run, summary, strict=True))
     out.append(uncertainty_measurement(run, summary))
@@ -377,9 +397,6 @@ def _find(cfgs: dict, suffix: str, prefix: str = MAIN) -> dict | None:
 
 
 def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str, docs: Path) -> str:
-    from replan_torch.envs.table_tennis import TableTennisConfig
-    from replan_torch.robots.wam import WAMParams
-
     (run,), (summary,) = runs, summaries
     plot_curves(summary, docs / "table_tennis_curves.png")
     cfgs = summary["configs"]
@@ -395,8 +412,10 @@ def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str
     ]
     loops = sum(loop_seconds(s) for s in cfgs.values())
     full = summary["wall_seconds"] * (7 / n_trials) * (1000 / any_cfg["n_iterations"]) / 3600
-    tt, wam = TableTennisConfig(), WAMParams()
+    tt = _task_config(_default(cfgs))  # the run's own constants, as its trials resolved them
+    wam = tt.wam
     task = read(task_measurement(run, summary))  # the task's numbers that come of a simulation
+    reach = read(reach_measurement(run, summary))
     redrawn = sum(s["eval"].get("redrawn", {"mean": 0.0})["mean"] for s in cfgs.values()) / len(cfgs)
     from_start, from_rest = task["swing_from_start"], task["swing_from_rest"]
     gap = task["hit_time"] - task["bounce_time"]
@@ -433,7 +452,7 @@ def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str
         f"bounces {gap:.2f} s before the hit: the first plan is made "
         f"{tt.pre_hit} s before the nominal hit, before the bounce"
         + (", whatever the swing's shape, for this hitting state" if from_rest > gap else "")
-        + ". The late single "
+        + f". {_reach_sentence(reach)} The late single "
         f"plan is made {task['late_plan_lead']:.2f} s before the hit, as late as the demonstrated stroke, time-scaled "
         "into the time left, still keeps to the limits. The stroke planner uses the racket's "
         f"restitution measured in the simulation ({task['restitution']:.3f} at the demonstration's impact). "
@@ -609,6 +628,33 @@ def strict_section(run: Path, summary: dict, strict: list) -> list[str]:
     return lines
 
 
+def _reach_sentence(r: dict) -> str:
+    """The page's account of the shortest swing to any hitting state that returns the nominal ball."""
+    at = r["least_margin_at"]
+    where = (
+        f"a hit {at['hit_after_bounce']:.2f} s after the bounce, the ball landing at "
+        f"({at['landing'][0]:.1f}, {at['landing'][1]:.1f}) m after {at['flight_time']:.2f} s"
+    )
+    if r["least_margin"] < 0:
+        verdict = (
+            f"so the bounce does not force the swing's start for every return: {r['after_bounce']} of them can be "
+            f"reached by a swing that starts after the bounce, the earliest {-r['least_margin']:.3f} s after it "
+            f"({where})"
+        )
+    else:
+        verdict = f"each needs its swing to start at least {r['least_margin']:.3f} s before the bounce (least: {where})"
+    return (
+        f"Over {r['states']} hitting states that return the nominal ball ({r['reached']} within the arm's reach: "
+        "hit points on its path after the bounce, landing points across the opponent's half, flight times of "
+        "0.4-0.7 s, either face; the paddle moving along its normal without turning, as the demonstration's; "
+        "`envs/table_tennis/reach.py`) the shortest swing from the waiting pose within the joint limits takes "
+        f"{r['bound']:.3f} s, {verdict}; with only the paddle's speed along the normal asked (its sideways velocity "
+        f"free), a swing could start {abs(r['normal_speed_only_least_margin']):.3f} s "
+        + ("after" if r["normal_speed_only_least_margin"] < 0 else "before")
+        + " the bounce."
+    )
+
+
 def _camera_sentence(tt) -> str:
     """The page's account of the camera and the filter, from the task's configuration."""
     delay = tt.detection_delay
@@ -630,8 +676,42 @@ def _camera_sentence(tt) -> str:
         if tt.filter_noise_prior is not None
         else f"it assumes {tt.filter_meas_std * 100:.0f} cm for every ball"
     )
+    if tt.camera == "lab":
+        cam = tt.lab_camera
+        noise = (
+            f"The camera is a lab's: {len(cam.positions)} cameras (as in the Tuebingen labs; placed by this project "
+            f"at the corners of a {2 * max(abs(c[0]) for c in cam.positions):.1f} m x "
+            f"{2 * max(abs(c[1]) for c in cam.positions):.1f} m rectangle about the table, "
+            f"{cam.positions[0][2]:.1f} m up) triangulate the ball, each ray's direction off by "
+            f"{cam.angular_std * 1000:.3f} mrad, calibrated so that the mean error over the nominal flight is the "
+            "2.0 mm Tebbe et al. (GCPR 2018) measured on their four-camera system; each camera fails to detect "
+            f"the ball in {cam.detect_fail:.0%} of its frames (Gomez-Gonzalez et al., Robotics 2019), the paddle and "
+            f"the arm hide it, and a frame seen by fewer than {cam.min_cameras} cameras is missed, so the noise "
+            "changes within a flight with the ball's distance and the lines of sight (`LabCamera`, `envs/ball_task.py`)"
+        )
+        told = f"it assumes the system's nominal {tt.filter_meas_std * 1000:.1f} mm per axis for every frame" + (
+            " and estimates each ball's level from its innovations (an adaptive EKF)"
+            if tt.filter_noise_prior is not None
+            else ""
+        )
+    else:
+        noise = "The camera's noise is drawn per ball"
     return (
-        f"The camera's noise is drawn per ball; the EKF is not told it: {told}. The camera first sees the ball "
+        f"{noise}; the EKF is not told it: {told}. The camera first sees the ball "
         f"{when} after the launch{misses}; the EKF starts there from a prior that knows neither the launch point nor "
-        f"the aim (velocity 0 ± {tt.prior_velocity_std:.0f} m/s)."
+        f"the aim (velocity 0 ± {tt.prior_velocity_std:.0f} m/s). {_contacts_sentence(tt.scene)}"
+    )
+
+
+def _contacts_sentence(scene) -> str:
+    """The page's account of the table's bounce, from the scene's constants."""
+    if scene.table_impulse:
+        return (
+            f"The table's bounce is an impulse with restitution {scene.table_restitution} (the ITTF's rule: about "
+            f"23 cm from 30 cm) and Coulomb friction {scene.table_friction} (Nakashima et al., ACC 2010), its sliding "
+            "and rolling as their model has them (`envs/table_tennis/scene.py` names the sources)."
+        )
+    return (
+        f"The table's bounce is MuJoCo's soft contact (solref `{scene.table_solref}`) at the pair's default friction "
+        "1, resolved in 0.5 ms windows."
     )

@@ -317,19 +317,33 @@ class Prepared:
     goal: Tensor  # [7]
 
 
-@functools.lru_cache(maxsize=4)
-def prepare(cfg: TableTennisConfig) -> Prepared:
-    """Simulate the nominal ball, calibrate the filter's ball model to it, plan and imitate
-    the stroke (a few seconds, once per configuration and process)."""
-    xml = {part: table_tennis_mjcf(cfg.scene, cfg.wam, part=part) for part in ("full", "ball", "flight", "arm")}
-    sim = BatchedMuJoCo(mujoco.MjModel.from_xml_string(xml["ball"]), nthread=1)
+def nominal_flight(cfg: TableTennisConfig, ball_xml: str | None = None) -> tuple[Tensor, Tensor]:
+    """The nominal ball (the cannon without noise) simulated for 1.2 s in the scene's ball-only
+    model: times ``[T]`` from the launch and states ``[T, 6]`` (position, velocity)."""
+    xml = ball_xml or table_tennis_mjcf(cfg.scene, cfg.wam, part="ball")
+    sim = BatchedMuJoCo(mujoco.MjModel.from_xml_string(xml), nthread=1)
     state = sim.default_state()
     state[sim.qpos.start : sim.qpos.start + 3] = cfg.cannon_pos
     state[sim.qvel.start : sim.qvel.start + 3] = cfg.cannon_vel
     seg = sim.run(state[None], nstep=round(1.2 / cfg.scene.timestep))
     sim.close()
     times = torch.as_tensor(seg.states[0, :, 0])
-    ball = torch.as_tensor(np.concatenate([seg.states[0, :, 1:4], seg.states[0, :, 8:11]], -1))
+    return times, torch.as_tensor(np.concatenate([seg.states[0, :, 1:4], seg.states[0, :, 8:11]], -1))
+
+
+def nominal_bounce_time(times: Tensor, ball: Tensor) -> float:
+    """When the nominal ball (:func:`nominal_flight`) bounces on the robot's half: its first
+    upturn of the vertical velocity."""
+    vz = ball[:, 5]
+    return float(times[int(torch.argmax(((vz[1:] > 0) & (vz[:-1] < 0)).int())) + 1])
+
+
+@functools.lru_cache(maxsize=4)
+def prepare(cfg: TableTennisConfig) -> Prepared:
+    """Simulate the nominal ball, calibrate the filter's ball model to it, plan and imitate
+    the stroke (a few seconds, once per configuration and process)."""
+    xml = {part: table_tennis_mjcf(cfg.scene, cfg.wam, part=part) for part in ("full", "ball", "flight", "arm")}
+    times, ball = nominal_flight(cfg, xml["ball"])
     template = BallModel(
         bounce_height=cfg.scene.table_top + cfg.scene.ball_radius,
         table_x=(-cfg.scene.half_length, cfg.scene.half_length),
@@ -353,9 +367,8 @@ def prepare(cfg: TableTennisConfig) -> Prepared:
     )
     dmp = make_dmp(cfg)
     weights, goal = dmp.imitate(stroke.q)
-    net_time = float(times[int(np.argmax(seg.states[0, :, 1] > 0))])
-    vz = seg.states[0, :, 10]
-    bounce_time = float(times[int(np.argmax((vz[1:] > 0) & (vz[:-1] < 0))) + 1])
+    net_time = float(times[int(torch.argmax((ball[:, 0] > 0).int()))])
+    bounce_time = nominal_bounce_time(times, ball)
     return Prepared(xml, ball_model, stroke, hit_time, net_time, bounce_time, dmp, weights, goal)
 
 

@@ -443,17 +443,28 @@ class WAMToolKinematics:
         [3]``, near ``q_ref``, inside the joint limits: the best of ``restarts`` L-BFGS runs
         (one batch) in coordinates that map onto the limits. The cost is the pose error in
         mm and centiradians squared plus ``near`` times ``|q - q_ref|^2``."""
+        q, total, _, _ = self.inverse_all(point[None], direction[None], q_ref, restarts, near)
+        return q[0, total[0].argmin()]
+
+    def inverse_all(
+        self, point: Tensor, direction: Tensor, q_ref: Tensor, restarts: int = 64, near: float = 1e-2
+    ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """:meth:`inverse` for ``point, direction [N, 3]`` at once, keeping every restart (they
+        land on different points of the arm's self-motion): ``q [N, restarts, 7]``, the cost,
+        the position error (m) and the axis error (``|axis - direction|``) ``[N, restarts]``."""
         lo, hi = self.params.limits
+        n = point.shape[0]
         gen = torch.Generator().manual_seed(0)
-        noise = 0.5 * torch.randn(restarts - 1, N_JOINTS, dtype=torch.float64, generator=gen)
-        starts = torch.cat([q_ref[None], q_ref + noise])
+        noise = 0.5 * torch.randn(n, restarts - 1, N_JOINTS, dtype=torch.float64, generator=gen)
+        starts = torch.cat([q_ref.expand(n, 1, N_JOINTS), q_ref + noise], 1)
         z = torch.atanh((2 * (starts - lo) / (hi - lo) - 1).clamp(-0.95, 0.95)).requires_grad_(True)
+        point, direction = point[:, None], direction[:, None]
 
         def cost(z):
             q = lo + (hi - lo) * (torch.tanh(z) + 1) / 2  # inside the limits by construction
             pos, axis = self(q)
             per = ((pos - point) / 0.001).pow(2).sum(-1) + ((axis - direction) / 0.01).pow(2).sum(-1)
-            return per + near * (q - q_ref).pow(2).sum(-1), q
+            return per + near * (q - q_ref).pow(2).sum(-1), q, pos, axis
 
         opt = torch.optim.LBFGS([z], max_iter=300, line_search_fn="strong_wolfe", tolerance_grad=1e-12)
 
@@ -465,5 +476,5 @@ class WAMToolKinematics:
 
         opt.step(closure)
         with torch.no_grad():
-            total, q = cost(z)
-        return q[total.argmin()].detach()
+            total, q, pos, axis = cost(z)
+        return q.detach(), total, (pos - point).norm(dim=-1), (axis - direction).norm(dim=-1)
