@@ -12,7 +12,11 @@ Beside the quintic's, the time-optimal bound (:func:`replan_torch.robots.wam.tim
 any trajectory within the limits allows, from the stroke's start and from rest anywhere. With the stricter
 set (``STRICT_ACCEL_LIMIT``) that bound exceeds the swing the ball leaves, so the strict robot's only
 experiment is the default's stroke played through its rate limiter (``TableTennisConfig.wam``): the
-nominal table's last row.
+nominal table's last row. Then the same question for every hitting state that returns the
+nominal ball, not only the demonstration's (:func:`replan_torch.envs.table_tennis.reach.fastest_return`,
+a few minutes): the shortest swing from the waiting pose and the least margin over the time the
+ball leaves after its bounce (negative: a swing starting after the bounce reaches that state).
+The task's default constants (its camera and contacts), the nominal ball without noise.
 """
 
 from __future__ import annotations
@@ -27,7 +31,9 @@ from benchmarks._timing import setup
 from replan_torch import ReplanningPolicy
 from replan_torch.envs.table_tennis import TableTennisConfig, TableTennisEnv, prepare
 from replan_torch.envs.table_tennis.env import late_plan_lead
+from replan_torch.envs.table_tennis.reach import fastest_return
 from replan_torch.envs.table_tennis.stroke import limit_usage
+from replan_torch.envs.table_tennis.task import TableTennisOptions, table_tennis_config
 from replan_torch.robots.wam import STRICT_ACCEL_LIMIT, WAMParams, time_optimal_swing
 
 
@@ -48,7 +54,8 @@ def nominal(cfg: TableTennisConfig, late: bool) -> dict:
 
 def main(argv=None) -> None:
     setup(__doc__, argv)
-    clean = TableTennisConfig(cannon_pos_std=1e-9, cannon_vel_std=(1e-9,) * 3, cannon_spin_std=0.0)
+    quiet = {"cannon_pos_std": 1e-9, "cannon_vel_std": (1e-9,) * 3, "cannon_spin_std": 0.0}
+    clean = replace(table_tennis_config(TableTennisOptions()), **quiet)  # the task's defaults, the nominal ball
     task = prepare(clean)
     print(
         f"nominal ball: bounce {task.hit_time - task.bounce_time:.2f} s before the hit; configured swing "
@@ -86,6 +93,19 @@ def main(argv=None) -> None:
     latest_seen = (round(max(clean.detection_delay) / clean.camera_dt) + 2) * clean.camera_dt
     longest = f"{task.hit_time - latest_seen:.3f}"
     print(f"| the longest swing the ball allows (seen twice at the latest detection) | {longest} | {longest} |")
+    # Any hitting state that returns the nominal ball, not only the demonstration's (reach.py)
+    r = fastest_return(clean)
+    print(f"\nOver {r['states']} hitting states that return the nominal ball ({r['reached']} within reach):")
+    print("\n| shortest swing from the waiting pose (s) | hit after the bounce (s) | landing (m) | flight (s) |")
+    print("|---|---|---|---|")
+    for label, key, at in (
+        ("over every state", r["bound"], r["bound_at"]),
+        ("least margin over the time from the bounce", r["least_margin"], r["least_margin_at"]),
+        ("least margin, the normal speed alone asked", r["normal_speed_only_least_margin"], r["normal_speed_only_at"]),
+    ):
+        landing = f"({at['landing'][0]:.1f}, {at['landing'][1]:.1f})"
+        print(f"| {label}: {key:.3f} | {at['hit_after_bounce']:.2f} | {landing} | {at['flight_time']:.2f} |")
+    print(f"\n{r['after_bounce']} of them can be reached by a swing that starts after the bounce (margin < 0).")
     print("\n| nominal ball, demonstration's mean | hit | returned | landing error (m) | control steps limited |")
     print("|---|---|---|---|---|")
     late_swing = f"late single plan ({late_plan_lead(clean):.2f} s swing, the shortest the limits allow it)"
