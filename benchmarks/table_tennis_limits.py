@@ -96,15 +96,15 @@ def main(argv=None) -> None:
     # Any hitting state that returns the nominal ball, not only the demonstration's (reach.py)
     r = fastest_return(clean)
     print(f"\nOver {r['states']} hitting states that return the nominal ball ({r['reached']} within reach):")
-    print("\n| shortest swing from the waiting pose (s) | hit after the bounce (s) | landing (m) | flight (s) |")
-    print("|---|---|---|---|")
+    print("\n| from the waiting pose | s | hit after the bounce (s) | landing (m) | flight (s) |")
+    print("|---|---|---|---|---|")
     for label, key, at in (
-        ("over every state", r["bound"], r["bound_at"]),
-        ("least margin over the time from the bounce", r["least_margin"], r["least_margin_at"]),
+        ("the shortest swing", r["bound"], r["bound_at"]),
+        ("least margin: swing minus time from the bounce", r["least_margin"], r["least_margin_at"]),
         ("least margin, the normal speed alone asked", r["normal_speed_only_least_margin"], r["normal_speed_only_at"]),
     ):
         landing = f"({at['landing'][0]:.1f}, {at['landing'][1]:.1f})"
-        print(f"| {label}: {key:.3f} | {at['hit_after_bounce']:.2f} | {landing} | {at['flight_time']:.2f} |")
+        print(f"| {label} | {key:.3f} | {at['hit_after_bounce']:.2f} | {landing} | {at['flight_time']:.2f} |")
     print(f"\n{r['after_bounce']} of them can be reached by a swing that starts after the bounce (margin < 0).")
     print("\n| nominal ball, demonstration's mean | hit | returned | landing error (m) | control steps limited |")
     print("|---|---|---|---|---|")

@@ -51,17 +51,19 @@ FILES = MEASURED_FILES  # the page's simulations (pictures' episodes, correlatio
 UNCERTAINTY_EPISODES = 300
 
 
-def uncertainty(n_plans: int, n_episodes: int = UNCERTAINTY_EPISODES) -> dict[str, list[float]]:
+def uncertainty(tt, n_plans: int, n_episodes: int = UNCERTAINTY_EPISODES) -> dict[str, list[float]]:
     """Per planning step, the correlation across episodes of the context's uncertainty feature
-    with the filter's true position error and with the ball's true camera noise
-    (:func:`replan_torch.envs.table_tennis.uncertainty.uncertainty_correlations`, the demonstration's stroke)."""
+    with the filter's true position error and with the ball's true camera noise, and the partial
+    correlation with the error given the noise level, for the task ``tt`` (a
+    :class:`TableTennisConfig`; :func:`replan_torch.envs.table_tennis.uncertainty.uncertainty_correlations`,
+    the demonstration's stroke)."""
     from replan_torch.envs.table_tennis import TableTennisEnv
     from replan_torch.envs.table_tennis.uncertainty import uncertainty_correlations
 
-    env = TableTennisEnv(n_envs=100, n_plans=n_plans, seed=0, nthread=1)
+    env = TableTennisEnv(n_envs=100, n_plans=n_plans, config=tt, seed=0, nthread=1)
     out = uncertainty_correlations(env, n_episodes)
     env.close()
-    return {"error": out["error"].tolist(), "noise": out["noise"].tolist()}
+    return {k: out[k].tolist() for k in ("error", "noise", "partial")}
 
 
 def requirements(runs: list[Path], summaries: list[dict]) -> list[str]:
@@ -276,11 +278,12 @@ def _default(cfgs: dict) -> dict:
 
 
 def uncertainty_measurement(run: Path, summary: dict) -> Measurement:
-    n_plans = _replanning(summary["configs"])["config"]["n_plans"]
+    s = _replanning(summary["configs"])
+    n_plans, tt = s["config"]["n_plans"], _task_config(s)
     return Measurement(
         run,
         f"uncertainty/{n_plans}/{UNCERTAINTY_EPISODES}",
-        lambda: uncertainty(n_plans),
+        lambda: uncertainty(tt, n_plans),
         "the uncertainty feature's correlations",
     )
 
@@ -498,12 +501,25 @@ def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str
         f"Across {UNCERTAINTY_EPISODES} episodes (the demonstration's stroke, "
         "`replan_torch.envs.table_tennis.uncertainty`), "
         "its Pearson correlation at each planning step with the filter's true position error and with the ball's "
-        "true camera noise (which the filter is not told):",
+        "true camera noise (which the filter is not told; "
+        + (
+            "with the lab camera the mean of its per-frame noise over the frames fused so far"
+            if tt.camera == "lab"
+            else "the ball's drawn level"
+        )
+        + ")"
+        + (
+            ", and what it tells of the error beyond that level: the partial correlation with the error, the "
+            "noise level held fixed:"
+            if "partial" in corr
+            else ":"
+        ),
         "",
-        "| planning step | with the true position error | with the true camera noise |",
-        "|---|---|---|",
+        "| planning step | with the true position error | with the true camera noise |"
+        + (" with the error, the noise held fixed |" if "partial" in corr else ""),
+        "|---|---|---|" + ("---|" if "partial" in corr else ""),
         *(
-            f"| {k + 1} | {e:+.2f} | {n:+.2f} |"
+            f"| {k + 1} | {e:+.2f} | {n:+.2f} |" + (f" {corr['partial'][k]:+.2f} |" if "partial" in corr else "")
             for k, (e, n) in enumerate(zip(corr["error"], corr["noise"], strict=True))
         ),
     ]

@@ -49,6 +49,7 @@ def test_table_tennis_page_without_gl_keeps_the_3d_plots(tmp_path, monkeypatch, 
     # the run's own task: the lab camera and the measured contacts, the defaults; the swing searched over hits
     assert "The camera is a lab's: 4 cameras" in text and "The table's bounce is an impulse" in text
     assert "hitting states that return the nominal ball" in text
+    assert "the noise held fixed |" in text and "per-frame noise over the frames fused so far" in text
     # the stricter robot's pair has a section of its own and pictures apart from the default robot's
     assert "## A robot with stricter joint limits" in text and "| table_tennis_strict/nonstationary-r2 |" in text
     assert "On the stricter robot, replanning above no replanning: not tested" in text  # one trial
