@@ -460,7 +460,15 @@ def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str
         "into the time left, still keeps to the limits. The stroke planner uses the racket's "
         f"restitution measured in the simulation ({task['restitution']:.3f} at the demonstration's impact). "
         f"The non-stationary policy replans {ns['config']['n_plans'] - 1} times, with the filter's newer estimate "
-        "and (unless `no-trace`) its covariance's trace in the context. Reward: miss `-2 - min(d, 1)`, hit but not "
+        "and (unless `no-trace`) its covariance's trace in the context"
+        + (
+            "; `gated` has the estimate s, l = log(tr P / (3 sigma_0^2)) (the position trace over the filter's starting noise) "
+            "and l s in it, so that the linear policy's gain on the estimate depends on the uncertainty "
+            "(`gated_context`, `replan_torch/robots/ball_tracker.py`)"
+            if _find(cfgs, "nonstationary-r2-gated")
+            else ""
+        )
+        + ". Reward: miss `-2 - min(d, 1)`, hit but not "
         "returned "
         "`-1 - min(e, 2)/2`, returned `-min(e, 2)/2` (`d`: closest ball-paddle distance, `e`: distance of the "
         f"landing point from the target); an episode whose simulation went unstable `{tt.unstable_reward:g}`.",
@@ -558,6 +566,8 @@ def own_comparisons(cfgs: dict, ns: dict, none: dict) -> list[tuple[str, object]
             _find(cfgs, ns["config"]["name"].split("/", 1)[-1] + "-no-trace"),
         ),
         ("the trace helps without replanning", _find(cfgs, "no-replanning-trace"), none),
+        # the uncertainty in a form a linear policy can use: its gain on the estimate depends on it
+        ("the gated uncertainty features help the replanning policy", _find(cfgs, "nonstationary-r2-gated"), ns),
         ("planning early (no replanning) beats one late plan", none, _find(cfgs, "late-single-plan")),
     ]
     for label, a, b in pairs:

@@ -34,7 +34,9 @@ def test_table_tennis_page_without_gl_keeps_the_3d_plots(tmp_path, monkeypatch, 
     from replan_torch.envs.table_tennis.reach import HitSearch
     from replan_torch.pages import table_tennis
 
-    tiny = HitSearch(hit_step=0.1, landing_x=(-0.7,), landing_y=(0.0,), flight_times=(0.55,), restarts=4)
+    tiny = HitSearch(
+        hit_step=0.1, landing_x=(-0.7,), landing_y=(0.0,), flight_times=(0.55,), restarts=4, refine=2, refine_restarts=8
+    )
     monkeypatch.setattr(table_tennis, "REACH_SEARCH", tiny)  # the page's search of hitting states, small
     run = tmp_path / "run"
     run_experiment(_tiny("table_tennis_thesis", n_iterations=2), n_trials=1, out=run, workers=1, command="python x")
@@ -50,6 +52,7 @@ def test_table_tennis_page_without_gl_keeps_the_3d_plots(tmp_path, monkeypatch, 
     assert "The camera is a lab's: 4 cameras" in text and "The table's bounce is an impulse" in text
     assert "hitting states that return the nominal ball" in text
     assert "the noise held fixed |" in text and "per-frame noise over the frames fused so far" in text
+    assert "- the gated uncertainty features help the replanning policy: " in text
     # the stricter robot's pair has a section of its own and pictures apart from the default robot's
     assert "## A robot with stricter joint limits" in text and "| table_tennis_strict/nonstationary-r2 |" in text
     assert "On the stricter robot, replanning above no replanning: not tested" in text  # one trial

@@ -5,6 +5,7 @@ import torch
 
 from replan_torch.envs.table_tennis.reach import (
     HitSearch,
+    _box_meets_plane,
     _feasible,
     _jacobians,
     fastest_return,
@@ -34,6 +35,24 @@ def test_the_velocity_interval_is_where_the_bang_bang_time_fits():
         assert (late | at_limit)[rows].all()
 
 
+def test_the_polygon_test_agrees_with_a_linear_programme():
+    from scipy.optimize import linprog
+
+    gen = torch.Generator().manual_seed(1)
+    m = 300
+    null = torch.linalg.qr(torch.randn(m, 7, 2, generator=gen, dtype=torch.float64))[0]
+    null[:20, 3] = 0.0  # a joint the self-motion does not move
+    base = torch.randn(m, 7, generator=gen, dtype=torch.float64)
+    lo = -torch.rand(m, 7, generator=gen, dtype=torch.float64) * 1.5
+    hi = lo + torch.rand(m, 7, generator=gen, dtype=torch.float64) * 2.0
+    got = _box_meets_plane(base, null, lo, hi)
+    for k in range(m):
+        a_ub, b_ub = torch.cat([null[k], -null[k]]), torch.cat([hi[k] - base[k], base[k] - lo[k]])
+        res = linprog([0.0, 0.0], A_ub=a_ub.numpy(), b_ub=b_ub.numpy(), bounds=[(None, None)] * 2)
+        assert bool(got[k]) == (res.status == 0), k
+    assert 0 < int(got.sum()) < m  # both answers occur
+
+
 @pytest.fixture(scope="module")
 def stroke():
     from replan_torch.envs.table_tennis.env import prepare
@@ -61,11 +80,24 @@ def test_the_swing_bound_of_the_strokes_own_hitting_state_is_exact(stroke):
     d = st.q_hit[None] - st.q[0]
     assert _feasible(d, bound, jac, twist, cfg.wam, exact=True).all()
     assert not _feasible(d, bound * (1 - 1e-4), jac, twist, cfg.wam, exact=True).any()
+    # by brute force: the least over the plane of paddle-moving velocities of the slowest joint's time
+    from replan_torch.envs.table_tennis.reach import _paddle_velocities
+
+    base, null, regular = _paddle_velocities(jac, twist)
+    assert regular.all()
+    z = torch.stack(torch.meshgrid(*(torch.linspace(-6, 6, 801, dtype=torch.float64),) * 2, indexing="ij"), -1)
+    v = base[0] + z.reshape(-1, 2) @ null[0].T
+    vm = torch.tensor(cfg.wam.velocity_limit, dtype=torch.float64)
+    v = v[(v.abs() <= vm).all(-1)]
+    brute = time_optimal_swing(d.expand_as(v), v, cfg.wam).amax(-1).min()
+    assert bound <= brute + 1e-9 and brute - bound < 2e-3  # the grid's step, 15 mrad/s, costs at most this
 
 
 def test_the_search_finds_hitting_states_and_says_when_each_swing_must_start(stroke):
     cfg, st = stroke
-    search = HitSearch(hit_step=0.1, landing_x=(-0.7,), landing_y=(0.0,), flight_times=(0.55,), restarts=4)
+    search = HitSearch(
+        hit_step=0.1, landing_x=(-0.7,), landing_y=(0.0,), flight_times=(0.55,), restarts=4, refine=2, refine_restarts=8
+    )
     r = fastest_return(cfg, search)
     assert r["reached"] >= 1 and r["configurations"] >= r["reached"] and r["states"] >= r["reached"]
     # the shortest swing bounds every margin from below; asking only the normal speed can only shorten it

@@ -13,7 +13,9 @@ module searches them:
   ``s = (v_out.n + e v_in.n) / (1 + e)`` (the mirror law of the stroke planner, ``e`` the
   racket's restitution measured for the stroke), either face of the paddle;
 - the arm's configurations putting the paddle there (inverse kinematics from restarts about
-  the waiting pose, each restart a point of the arm's self-motion).
+  the waiting pose, each restart a point of the arm's self-motion, each polished alone by
+  Gauss-Newton steps); the states nearest to being reached after the bounce are searched
+  again with more restarts.
 
 For a hitting configuration ``q`` the bound is the shortest time in which the arm, from rest
 at the waiting pose ``q0`` and within each joint's velocity and acceleration limits, reaches
@@ -32,8 +34,15 @@ in the seven joint velocities; whether it meets the box of intervals is whether 
 that plane is empty, checked exactly at its corners; ``T*`` by bisection, between the bound
 that asks only the normal speed (a sum of intervals) and the time of one admissible ``qd``
 (the planner's).
-The arm's dynamics, its torque limits and collisions are left out: ``T*`` is the kinematic
-limit, what no trajectory within the joint limits can beat.
+
+The arm's dynamics, its torque limits, its joints' position limits along the way and collisions
+are left out: ``T*`` is the kinematic limit for that configuration. The paddle's own motion is
+the demonstration's because its contact has friction (MuJoCo's pair default, 1): a sideways
+velocity would change the return; beside it the time that asks only the normal speed (a
+frictionless paddle's) is reported. A state's bound is the least ``T*`` over the
+configurations found for it, the self-motion searched by restarts only, so it estimates the
+least over the self-motion from above: a negative margin shows a swing that starts after the
+bounce exists; a positive one does not prove that none does.
 
     python -m benchmarks.table_tennis_limits      # prints the search's result beside the stroke's bound
 """
@@ -62,6 +71,8 @@ class HitSearch:
     landing_y: tuple[float, ...] = (-0.5, 0.0, 0.5)
     flight_times: tuple[float, ...] = (0.4, 0.55, 0.7)  # s from the hit to the landing
     restarts: int = 8  # inverse kinematics restarts per state and face
+    refine: int = 20  # the states of least margin searched again ...
+    refine_restarts: int = 96  # ... with this many restarts
     position_tol: float = 1e-3  # m: a configuration counts when the paddle is this close ...
     normal_tol: float = 1e-2  # ... and its face normal within this (|n_paddle - n|, about rad)
 
@@ -75,7 +86,8 @@ def joint_velocity_interval(d: Tensor, time: Tensor, p: WAMParams, iters: int = 
     t = time[..., None].expand_as(d)
     # the velocity reached fastest: full acceleration all the way (capped), in d's direction
     fast = d.sign() * torch.minimum(torch.sqrt(2 * a * d.abs()), vm)
-    feasible = time_optimal_swing(d, fast, p) <= t * (1 + 1e-12)
+    # (the time at ``fast`` sits on a square-root cusp: its rounding is some 1e-8 s)
+    feasible = time_optimal_swing(d, fast, p) <= t + 1e-7
 
     def edge(inside: Tensor, outside: Tensor) -> Tensor:  # T_j rises from inside towards outside
         for _ in range(iters):
@@ -108,7 +120,8 @@ def _box_meets_plane(base: Tensor, null: Tensor, lo: Tensor, hi: Tensor) -> Tens
     i, k = torch.triu_indices(14, 14, 1)
     pair = torch.stack([a[:, i], a[:, k]], -2)  # [M, 91, 2, 2]
     det = torch.linalg.det(pair)
-    meet = det.abs() > 1e-12
+    size = pair.norm(dim=-1).prod(-1)  # |a_i| |a_k|: two lines meet where they are not parallel
+    meet = (size > 1e-24) & (det.abs() > 1e-9 * size)
     eye = torch.eye(2, dtype=pair.dtype).expand_as(pair)
     z = torch.linalg.solve(torch.where(meet[..., None, None], pair, eye), torch.stack([c[:, i], c[:, k]], -1))
     keeps = (torch.einsum("mej,mpj->mpe", a, z) <= c[:, None] + 1e-9 * (1 + c.abs()[:, None])).all(-1)
@@ -162,7 +175,8 @@ def swing_bounds(q: Tensor, q0: Tensor, jac: Tensor, twist: Tensor, p: WAMParams
 
 def swing_bound(q, q0, jac, twist, p: WAMParams, lower: Tensor, upper: Tensor, iters: int = 30) -> Tensor:
     """``T*`` of the module's docstring ``[M]`` (the arguments as :func:`swing_bounds`'s and its
-    two bounds); infinite where no joint velocity within the limits moves the paddle so."""
+    two bounds); infinite where no joint velocity within the limits moves the paddle so within
+    :data:`HORIZON`, or the pose is singular (the Jacobian of rank below 5)."""
     d = q - q0
     hi = upper.clamp_max(HORIZON)
     reachable = _feasible(d, hi, jac, twist, p, exact=True)
@@ -221,22 +235,41 @@ def fastest_return(cfg: TableTennisConfig, search: HitSearch | None = None) -> d
     # either face of the paddle: its axis along the normal or against it
     faces = torch.cat([normal, -normal])
     paddle = paddle_kinematics(scene, wam)
-    q, _, pos_err, axis_err = paddle.inverse_all(torch.cat([start, start]), faces, q0, restarts=search.restarts)
-    ok = (pos_err < search.position_tol) & (axis_err < search.normal_tol)
-    state, restart = ok.nonzero(as_tuple=True)
+    points, faces = torch.cat([start, start]), torch.cat([normal, -normal])
+    twists = torch.cat([speed[:, None] * normal, torch.zeros_like(normal)], -1).repeat(2, 1)
+    avails = (t_hit[idx] - bounce).repeat(2)  # from the bounce to the state's hit
+
+    def configurations(states: Tensor, restarts: int) -> tuple[Tensor, Tensor]:
+        """The arm's configurations found for ``states`` (polished, within the tolerances) and their states."""
+        q, _, _, _ = paddle.inverse_all(points[states], faces[states], q0, restarts=restarts)
+        q, pos_err, axis_err = _polish(paddle, q.reshape(-1, 7), points[states].repeat_interleave(restarts, 0),
+                                       faces[states].repeat_interleave(restarts, 0))  # fmt: skip
+        ok = (pos_err < search.position_tol) & (axis_err < search.normal_tol)
+        return q[ok], states.repeat_interleave(restarts)[ok]
+
+    qs, state = configurations(torch.arange(points.shape[0]), search.restarts)
     if not state.numel():
         raise ValueError("no hitting state of the search is within the arm's reach")
-    qs = q[state, restart]
-    twist = torch.cat([speed[:, None] * normal, torch.zeros_like(normal)], -1).repeat(2, 1)[state]
+    # The arm's self-motion is searched by restarts only, so the states nearest the bounce are
+    # searched again with more of them (the bound of a state is the least over its configurations).
+    jac = _jacobians(paddle, qs)
+    lower, upper = swing_bounds(qs, q0, jac, twists[state], wam)
+    exact = swing_bound(qs, q0, jac, twists[state], wam, lower, upper)
+    first = torch.full((points.shape[0],), torch.inf, dtype=torch.float64)
+    first = first.scatter_reduce(0, state, exact - avails[state], "amin")
+    again = torch.argsort(first)[: search.refine]
+    more_q, more_state = configurations(again[first[again].isfinite()], search.refine_restarts)
+    qs, state = torch.cat([qs, more_q]), torch.cat([state, more_state])
+    twist, avail = twists[state], avails[state]
     jac = _jacobians(paddle, qs)
     lower, upper = swing_bounds(qs, q0, jac, twist, wam)
-    avail = (t_hit[idx] - bounce).repeat(2)[state]  # from the bounce to the state's hit
     exact = swing_bound(qs, q0, jac, twist, wam, lower, upper)
     i, j, r = int(exact.argmin()), int((exact - avail).argmin()), int((lower - avail).argmin())
 
     def where(m: int) -> dict:
-        k = int(state[m]) % normal.shape[0]
-        return {"hit_after_bounce": float(avail[m]), "landing": target[k, :2].tolist(), "flight_time": float(flight[k])}
+        k, face = int(state[m]) % normal.shape[0], "front" if int(state[m]) < normal.shape[0] else "back"
+        at = {"hit_after_bounce": float(avail[m]), "landing": target[k, :2].tolist(), "flight_time": float(flight[k])}
+        return at | {"face": face}
 
     return {
         "states": 2 * normal.shape[0],
@@ -251,6 +284,23 @@ def fastest_return(cfg: TableTennisConfig, search: HitSearch | None = None) -> d
         "normal_speed_only_least_margin": float(lower[r] - avail[r]),
         "normal_speed_only_at": where(r),
     }
+
+
+def _polish(paddle, q: Tensor, point: Tensor, direction: Tensor, steps: int = 8):
+    """Gauss-Newton steps on each configuration alone (the batched L-BFGS of the inverse
+    kinematics shares one line search over the batch and stops short on some): ``q [M, 7]``
+    inside the joint limits with its paddle at ``point`` facing ``direction`` (``[M, 3]``); returns
+    the configurations, their position errors (m) and normal errors."""
+    lo, hi = paddle.params.limits
+    for _ in range(steps):
+        with torch.no_grad():
+            pos, axis = paddle(q)
+        residual = torch.cat([pos - point, axis - direction], -1)
+        step = (torch.linalg.pinv(_jacobians(paddle, q), rtol=1e-6) @ residual[..., None])[..., 0]
+        q = torch.minimum(torch.maximum(q - step, lo), hi)
+    with torch.no_grad():
+        pos, axis = paddle(q)
+    return q, (pos - point).norm(dim=-1), (axis - direction).norm(dim=-1)
 
 
 def _jacobians(paddle, q: Tensor) -> Tensor:
