@@ -462,9 +462,9 @@ def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str
         f"The non-stationary policy replans {ns['config']['n_plans'] - 1} times, with the filter's newer estimate "
         "and (unless `no-trace`) its covariance's trace in the context"
         + (
-            "; `gated` has the estimate s, l = log(tr P / (3 sigma_0^2)) (the position trace over the filter's starting noise) "
-            "and l s in it, so that the linear policy's gain on the estimate depends on the uncertainty "
-            "(`gated_context`, `replan_torch/robots/ball_tracker.py`)"
+            "; `gated` has the estimate s, l = log(tr P / (3 sigma_0^2)) (the position trace over the filter's "
+            "starting noise) and l s in it, so that the linear policy's gain on the estimate depends on the "
+            "uncertainty (`gated_context`, `replan_torch/robots/ball_tracker.py`)"
             if _find(cfgs, "nonstationary-r2-gated")
             else ""
         )
@@ -658,7 +658,9 @@ def _reach_sentence(r: dict) -> str:
     """The page's account of the shortest swing to any hitting state that returns the nominal ball."""
     at = r["least_margin_at"]
     where = (
-        f"a hit {at['hit_after_bounce']:.2f} s after the bounce, the ball landing at "
+        f"a hit {at['hit_after_bounce']:.2f} s after the bounce"
+        + (" with the paddle's back face" if at.get("face") == "back" else "")
+        + ", the ball landing at "
         f"({at['landing'][0]:.1f}, {at['landing'][1]:.1f}) m after {at['flight_time']:.2f} s"
     )
     if r["least_margin"] < 0:
@@ -668,14 +670,18 @@ def _reach_sentence(r: dict) -> str:
             f"({where})"
         )
     else:
-        verdict = f"each needs its swing to start at least {r['least_margin']:.3f} s before the bounce (least: {where})"
+        verdict = (
+            f"each needs its swing, in the configurations found, to start at least {r['least_margin']:.3f} s before "
+            f"the bounce (least: {where})"
+        )
     return (
         f"Over {r['states']} hitting states that return the nominal ball ({r['reached']} within the arm's reach: "
         "hit points on its path after the bounce, landing points across the opponent's half, flight times of "
         "0.4-0.7 s, either face; the paddle moving along its normal without turning, as the demonstration's; "
-        "`envs/table_tennis/reach.py`) the shortest swing from the waiting pose within the joint limits takes "
-        f"{r['bound']:.3f} s, {verdict}; with only the paddle's speed along the normal asked (its sideways velocity "
-        f"free), a swing could start {abs(r['normal_speed_only_least_margin']):.3f} s "
+        "`envs/table_tennis/reach.py`; the arm's self-motion searched by restarts, so each time is the shortest "
+        f"found) the shortest swing from the waiting pose within the joint limits takes {r['bound']:.3f} s, "
+        f"{verdict}; with only the paddle's speed along the normal asked (its sideways velocity free), a swing "
+        f"could start {abs(r['normal_speed_only_least_margin']):.3f} s "
         + ("after" if r["normal_speed_only_least_margin"] < 0 else "before")
         + " the bounce."
     )
