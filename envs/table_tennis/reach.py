@@ -232,9 +232,8 @@ def fastest_return(cfg: TableTennisConfig, search: HitSearch | None = None) -> d
     rel = v_out - v_in[idx]
     normal = rel / rel.norm(dim=-1, keepdim=True)
     speed = ((v_out * normal).sum(-1) + e * (v_in[idx] * normal).sum(-1)) / (1 + e)
-    # either face of the paddle: its axis along the normal or against it
-    faces = torch.cat([normal, -normal])
     paddle = paddle_kinematics(scene, wam)
+    # every state twice, once for each face of the paddle: its axis along the normal or against it
     points, faces = torch.cat([start, start]), torch.cat([normal, -normal])
     twists = torch.cat([speed[:, None] * normal, torch.zeros_like(normal)], -1).repeat(2, 1)
     avails = (t_hit[idx] - bounce).repeat(2)  # from the bounce to the state's hit
