@@ -581,10 +581,7 @@ def own_comparisons(cfgs: dict, ns: dict, none: dict) -> list[tuple[str, object]
 def _filter_noise(cfgs: dict) -> str:
     """The filter's process noise the configurations ran with, as the trainer resolves it: one
     value where all share it, else each configuration's."""
-    noise = {
-        name: table_tennis_config(TrialConfig.from_dict(s["config"], strict=False).task_config).filter_accel_std
-        for name, s in cfgs.items()
-    }
+    noise = {name: _task_config(s).filter_accel_std for name, s in cfgs.items()}
     if len(set(noise.values())) == 1:
         return f"{next(iter(noise.values())):g} in every configuration"
     return "; ".join(f"{v:g} for {name}" for name, v in noise.items())

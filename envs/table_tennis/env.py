@@ -331,13 +331,6 @@ def nominal_flight(cfg: TableTennisConfig, ball_xml: str | None = None) -> tuple
     return times, torch.as_tensor(np.concatenate([seg.states[0, :, 1:4], seg.states[0, :, 8:11]], -1))
 
 
-def nominal_bounce_time(times: Tensor, ball: Tensor) -> float:
-    """When the nominal ball (:func:`nominal_flight`) bounces on the robot's half: its first
-    upturn of the vertical velocity."""
-    vz = ball[:, 5]
-    return float(times[int(torch.argmax(((vz[1:] > 0) & (vz[:-1] < 0)).int())) + 1])
-
-
 @functools.lru_cache(maxsize=4)
 def prepare(cfg: TableTennisConfig) -> Prepared:
     """Simulate the nominal ball, calibrate the filter's ball model to it, plan and imitate
@@ -368,7 +361,8 @@ def prepare(cfg: TableTennisConfig) -> Prepared:
     dmp = make_dmp(cfg)
     weights, goal = dmp.imitate(stroke.q)
     net_time = float(times[int(torch.argmax((ball[:, 0] > 0).int()))])
-    bounce_time = nominal_bounce_time(times, ball)
+    vz = ball[:, 5]  # the bounce on the robot's half: the first upturn of the vertical velocity
+    bounce_time = float(times[int(torch.argmax(((vz[1:] > 0) & (vz[:-1] < 0)).int())) + 1])
     return Prepared(xml, ball_model, stroke, hit_time, net_time, bounce_time, dmp, weights, goal)
 
 

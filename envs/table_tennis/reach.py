@@ -57,7 +57,7 @@ from torch import Tensor
 from replan_torch.robots.ball_filter import BallModel, aim_velocity, ballistic_step
 from replan_torch.robots.wam import WAMParams, time_optimal_swing
 
-from .env import TableTennisConfig, nominal_bounce_time, nominal_flight, prepare
+from .env import TableTennisConfig, nominal_flight, prepare
 from .stroke import paddle_kinematics
 
 
@@ -209,7 +209,7 @@ def fastest_return(cfg: TableTennisConfig, search: HitSearch | None = None) -> d
     search = search or HitSearch()
     task = prepare(cfg)
     times, ball = nominal_flight(cfg)
-    bounce = nominal_bounce_time(times, ball)
+    bounce = task.bounce_time
     model, scene, wam = task.ball_model, cfg.scene, cfg.wam
     q0, e = task.stroke.q[0], task.stroke.restitution
     # hit points on the path after the bounce
@@ -249,20 +249,23 @@ def fastest_return(cfg: TableTennisConfig, search: HitSearch | None = None) -> d
     qs, state = configurations(torch.arange(points.shape[0]), search.restarts)
     if not state.numel():
         raise ValueError("no hitting state of the search is within the arm's reach")
+
     # The arm's self-motion is searched by restarts only, so the states nearest the bounce are
     # searched again with more of them (the bound of a state is the least over its configurations).
-    jac = _jacobians(paddle, qs)
-    lower, upper = swing_bounds(qs, q0, jac, twists[state], wam)
-    exact = swing_bound(qs, q0, jac, twists[state], wam, lower, upper)
+    def bounds(qs: Tensor, state: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """Each configuration's Jacobian, its time asking only the normal speed, and ``T*``."""
+        jac = _jacobians(paddle, qs)
+        lower, upper = swing_bounds(qs, q0, jac, twists[state], wam)
+        return jac, lower, swing_bound(qs, q0, jac, twists[state], wam, lower, upper)
+
+    jac, lower, exact = bounds(qs, state)
     first = torch.full((points.shape[0],), torch.inf, dtype=torch.float64)
     first = first.scatter_reduce(0, state, exact - avails[state], "amin")
     again = torch.argsort(first)[: search.refine]
     more_q, more_state = configurations(again[first[again].isfinite()], search.refine_restarts)
-    qs, state = torch.cat([qs, more_q]), torch.cat([state, more_state])
+    parts = zip((qs, state, jac, lower, exact), (more_q, more_state, *bounds(more_q, more_state)), strict=True)
+    qs, state, jac, lower, exact = (torch.cat(pair) for pair in parts)
     twist, avail = twists[state], avails[state]
-    jac = _jacobians(paddle, qs)
-    lower, upper = swing_bounds(qs, q0, jac, twist, wam)
-    exact = swing_bound(qs, q0, jac, twist, wam, lower, upper)
     i, j, r = int(exact.argmin()), int((exact - avail).argmin()), int((lower - avail).argmin())
 
     def where(m: int) -> dict:
