@@ -37,12 +37,13 @@ from replan_torch.trainers.more import run_trial
 ROOT = Path(__file__).resolve().parents[1]
 EXPERIMENT = "table_tennis_thesis"
 LATE, REPLANNING, NONE = "table_tennis/late-single-plan", "table_tennis/nonstationary-r2", "table_tennis/no-replanning"
-REFERENCE = ROOT / "results" / "table_tennis" / "tt_thesis"  # the table tennis page's stored run
+REFERENCE = ROOT / "results" / "table_tennis" / "tt_measured"  # the table tennis page's stored run
 DATA = ROOT / "results" / "table_tennis_plan_time" / "data.json"
 PAGE = ROOT / "docs" / "results" / "table_tennis_plan_time.md"
-# Seconds before the nominal hit: the first plan's time (0.45), steps of 20 ms, the latest time the
-# time-scaled stroke keeps to the limits (about 0.42) and the time-optimal bound (about 0.34).
-LEADS = (0.45, 0.43, 0.42, 0.40, 0.38, 0.36, 0.34)
+# Seconds before the nominal hit: the first plan's time (0.45), the latest time the time-scaled
+# stroke keeps to the limits (0.444 on the task's defaults), then steps of 20 ms down to the
+# time-optimal bound from the stroke's start pose (0.355): a plan later than that cannot hit in time.
+LEADS = (0.45, 0.44, 0.42, 0.40, 0.38, 0.36)
 TAIL = 100  # iterations over which a lead's curves are checked for having flattened (at most half the run)
 
 

@@ -128,7 +128,7 @@ TASKS: dict[str, BaselineTask] = {
             "table tennis (2 replans)",
             "table_tennis_thesis",
             "table_tennis/nonstationary-r2",
-            "results/table_tennis/tt_thesis/summary.json",
+            "results/table_tennis/tt_measured/summary.json",
             "table_tennis/no-replanning",
             "the ball returned (`returned`: it lands on the opponent's side)",
             _returned,
