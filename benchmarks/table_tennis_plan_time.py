@@ -40,10 +40,11 @@ LATE, REPLANNING, NONE = "table_tennis/late-single-plan", "table_tennis/nonstati
 REFERENCE = ROOT / "results" / "table_tennis" / "tt_measured"  # the table tennis page's stored run
 DATA = ROOT / "results" / "table_tennis_plan_time" / "data.json"
 PAGE = ROOT / "docs" / "results" / "table_tennis_plan_time.md"
-# Seconds before the nominal hit: the first plan's time (0.45), the latest time the time-scaled
-# stroke keeps to the limits (0.444 on the task's defaults), then steps of 20 ms down to the
-# time-optimal bound from the stroke's start pose (0.355): a plan later than that cannot hit in time.
-LEADS = (0.45, 0.44, 0.42, 0.40, 0.38, 0.36)
+# Seconds before the nominal hit, each moved to its camera frame (10 ms apart): the first plan's
+# time (0.45; its frame, 0.444, is also the latest the time-scaled stroke keeps to the limits on the
+# task's defaults), then about 10 and 20 ms steps down to the time-optimal bound from the stroke's
+# start pose (0.355): a plan later than that cannot hit in time whatever its shape.
+LEADS = (0.45, 0.43, 0.42, 0.40, 0.38, 0.36)
 TAIL = 100  # iterations over which a lead's curves are checked for having flattened (at most half the run)
 
 
@@ -97,6 +98,12 @@ def measure(args, argv) -> dict:
     logging.getLogger("torchrl").setLevel(logging.WARNING)
     ref = reference(args.reference_run)
     base = next(c for c in configurations(EXPERIMENT) if c.name == LATE)
+    frames = [plan_lead_at(table_tennis_config(base.task_config), lead) for lead in args.leads]
+    if len({round(f, 9) for f in frames}) < len(frames):
+        raise SystemExit(
+            f"--leads {' '.join(map(str, args.leads))} put two plans at the same camera frame "
+            f"({', '.join(f'{f:.3f}' for f in frames)} s before the hit): give one lead per frame"
+        )
     leads = {}
     for lead in args.leads:
         cfg = base.replace(plan_lead=lead, n_iterations=args.iterations, n_eval=args.n_eval, sim_threads=1)

@@ -39,3 +39,13 @@ def test_a_plan_time_without_the_single_plan_is_refused():
     with pytest.raises(ValueError, match="plan_lead sets the late single plan's time: it needs late_start true"):
         TrialConfig.make("table_tennis", name="x", n_plans=1, plan_lead=0.3)
     assert TrialConfig.make("table_tennis", name="x", n_plans=1, late_start=True, plan_lead=0.3).plan_lead == 0.3
+
+
+def test_two_plan_times_at_one_camera_frame_are_refused(tmp_path):
+    from benchmarks import table_tennis_plan_time as sweep
+
+    with pytest.raises(SystemExit, match="put two plans at the same camera frame"):
+        sweep.main(
+            ["--leads", "0.45", "0.44", "--trials", "1", "--iterations", "4", "--data", str(tmp_path / "d.json")]
+        )
+    assert not (tmp_path / "d.json").exists()
