@@ -41,7 +41,8 @@ from replan_torch.trainers.more import run_trial
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = "table_tennis/nonstationary-r2"
 EXPERIMENT = "table_tennis_thesis"
-REFERENCE = ROOT / "results" / "table_tennis" / "tt_thesis"  # the table tennis page's stored run
+# (the earlier camera and contacts: the page compares with the run on the task the sets ran on)
+REFERENCE = ROOT / "results" / "table_tennis" / "tt_thesis"  # the protocol run on these sets' task
 DATA = ROOT / "results" / "table_tennis_options" / "data.json"
 PAGE = ROOT / "docs" / "results" / "table_tennis_options.md"
 
@@ -128,7 +129,7 @@ def render(data: dict) -> str:
         f"Configuration `{CONFIG}` of `--experiment {EXPERIMENT}` ({base['n_samples']} new episodes per iteration, "
         f"the last {base['buffer_size']} kept, epsilon {base['epsilon']}, gamma {base['gamma']}, h0 {base['h0']}, "
         f"initial std {base['init_std']}), {n_trials} trials (seeds 0..{n_trials - 1}). Target: the final return "
-        f"**{goal:.3f}** of that configuration in the table tennis page's run (`{ref['run']}`, "
+        f"**{goal:.3f}** of that configuration in the stored protocol run on the same task (`{ref['run']}`, "
         f"{ref['final_return']['n']} trials x {ref['n_iterations']} iterations: the thesis protocol's end), "
         "whose thesis MORE is the reference row. Iterations to the target: the first iteration at which the mean "
         f"sampled return of the last 10 iterations reaches it. The option sets run {limit} iterations (50 %).",
