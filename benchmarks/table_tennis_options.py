@@ -41,8 +41,8 @@ from replan_torch.trainers.more import run_trial
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = "table_tennis/nonstationary-r2"
 EXPERIMENT = "table_tennis_thesis"
-# (the earlier camera and contacts: the page compares with the run on the task the sets ran on)
-REFERENCE = ROOT / "results" / "table_tennis" / "tt_thesis"  # the protocol run on these sets' task
+# The stored protocol run on the task these sets ran on (the earlier camera and contacts).
+REFERENCE = ROOT / "results" / "table_tennis" / "tt_thesis"
 DATA = ROOT / "results" / "table_tennis_options" / "data.json"
 PAGE = ROOT / "docs" / "results" / "table_tennis_options.md"
 
