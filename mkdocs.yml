@@ -77,6 +77,7 @@ nav:
       - Hole reaching, MORE's options: results/hole_reaching_options.md
       - Table tennis: results/table_tennis.md
       - Table tennis, the ball filter: results/table_tennis_filter.md
+      - Table tennis, one plan made later: results/table_tennis_plan_time.md
       - Table tennis, MORE's options: results/table_tennis_options.md
       - Ball catching: results/ball_catching.md
       - Safe replanning: results/safe_replanning.md

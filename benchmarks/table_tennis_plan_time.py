@@ -169,6 +169,25 @@ def _change(curve: list[float], tail: int, w: int) -> float:
     return float(np.mean(curve[n - w :]) - np.mean(curve[n - tail : n - tail + w]))
 
 
+def _best_sentence(data: dict, best: str) -> str:
+    """Where the best single plan lies in the sweep, and whether the sweep found where waiting stops paying."""
+    leads = data["leads"]
+    at = {k: v["plan_at"] for k, v in leads.items()}
+    mean = {k: float(np.mean([tr["final_return"] for tr in v["trials"]])) for k, v in leads.items()}
+    first, last = max(at, key=at.get), min(at, key=at.get)
+    out = f"The best single plan is made {at[best]:.3f} s before the hit"
+    if best == last and len(leads) > 1:
+        out += (
+            f", the latest plan time tested: a single plan's return still rises as it waits ({mean[first]:.3f} at "
+            f"{at[first]:.3f} s, {mean[last]:.3f} at {at[last]:.3f} s), so this sweep does not find the time at which "
+            "waiting stops paying"
+        )
+    replanning = float(np.mean(data["reference"]["configs"][REPLANNING]["final_return"]))
+    if replanning > max(mean.values()):
+        out += f"; replanning's mean ({replanning:.3f}) stays above every single plan's"
+    return out + "."
+
+
 def render(data: dict, picture: str) -> str:
     """The page, from the stored data only (the same data give the same bytes)."""
     ref, t, n_it = data["reference"], data["timing"], data["n_iterations"]
@@ -237,7 +256,7 @@ def render(data: dict, picture: str) -> str:
         "",
         *[f"- one plan at {key} s: {v}" for key, v in verdicts.items()],
         "",
-        f"The best single plan is made {data['leads'][best]['plan_at']:.3f} s before the hit.",
+        _best_sentence(data, best),
         "",
         *rule_section([family]),
     ]

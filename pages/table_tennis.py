@@ -357,7 +357,8 @@ WAITING = Claim(
     "indirectly: the shortest swing the limits allow against the time the ball leaves (the task section above), "
     "and replanning ends above one plan made when the estimate is better, as late as the demonstrated stroke, "
     "time-scaled into the time left, keeps to the limits (`late-single-plan`; a swing of another shape, as short "
-    "as the time-optimal bound, could start later: no configuration plays one).",
+    "as the time-optimal bound, could start later: no configuration plays one; single plans made later still, "
+    "down to the time-optimal bound, are on [their own page](table_tennis_plan_time.md)).",
 )
 
 

@@ -123,9 +123,28 @@ def test_the_table_tennis_options_page_is_its_stored_runs_rendered():
     assert data["target"] == options.reference(options.REFERENCE)["final_return"]["mean"]
 
 
+def test_the_plan_time_page_is_its_stored_trials_rendered():
+    import copy
+    import json
+
+    from benchmarks import table_tennis_plan_time as sweep
+
+    data = json.loads(sweep.DATA.read_text())
+    picture = sweep.PAGE.with_suffix(".png").name
+    text = sweep.render(data, picture)
+    assert text == sweep.PAGE.read_text()
+    assert data["command"].startswith("python -m benchmarks.table_tennis_plan_time")
+    # The page compares with the table tennis page's run, and computes its numbers from the trials.
+    assert data["reference"]["run"] == "results/table_tennis/tt_measured"
+    changed = copy.deepcopy(data)
+    next(iter(changed["leads"].values()))["trials"][0]["final_return"] += 0.05
+    assert sweep.render(changed, picture) != text
+
+
 # The pages a generator of their own renders from stored data, each rebuilt by a test above or in
 # its generator's test file (tests/test_cas_more_reference.py, tests/test_baselines.py).
 RENDERED = {"bbob.md", "contextual.md", "speed.md", "hole_reaching_options.md", "table_tennis_options.md"}
+RENDERED |= {"table_tennis_plan_time.md"}
 RENDERED |= {"cas_more_reference.md", "baselines.md"} & {p.name for p in DOCS.glob("*.md")}
 
 
