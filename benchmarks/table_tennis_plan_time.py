@@ -3,18 +3,19 @@
     python -m benchmarks.table_tennis_plan_time            # run, store, write the page
     python -m benchmarks.table_tennis_plan_time --page     # the page from the stored data only
 
-Thesis §5.3: waiting for an accurate estimate before planning "is infeasible because of the
-robot's physical limitations". Here each of a sweep of plan times gets one plan (the late single
-plan of ``table_tennis/late-single-plan`` with ``plan_lead``: the filter's estimate at that camera
-frame, the demonstrated stroke time-scaled into the time left and held to the joint limits by the
-rate limiter), from the first plan's time, past the latest time the time-scaled stroke keeps to
-the limits, down to just above the time-optimal bound (the shortest swing any shape could make
-from the stroke's start pose), one camera frame per plan time. Each lead runs ``--trials`` trials of ``--iterations`` iterations at the
-protocol's other settings; the reference is the table tennis page's stored run
-(``results/table_tennis/<run>/summary.json``): its replanning policy's final return after 1000
-iterations, its trials the test's. Whether a lead's curves have flattened is reported (the change of
-the mean return over the last 100 iterations). Trials resume from their checkpoints under
-``--runs``; what the page needs is stored in ``results/table_tennis_plan_time/data.json``.
+Thesis §5.3: waiting for an accurate estimate before planning "is infeasible because of the robot's
+physical limitations". Here each of a sweep of plan times gets one plan (the late single plan of
+``table_tennis/late-single-plan`` with ``plan_lead``: the filter's estimate at that camera frame,
+the demonstrated stroke time-scaled into the time left and held to the joint limits by the rate
+limiter), from the first plan's time, past the latest time the time-scaled stroke keeps to the
+limits, down to just above the time-optimal bound (the shortest swing any shape could make from the
+stroke's start pose), one camera frame per plan time. Each lead runs ``--trials`` trials of
+``--iterations`` iterations at the protocol's other settings; the reference is the table tennis
+page's stored run (``results/table_tennis/<run>/summary.json``): its replanning policy's final
+return after 1000 iterations, its trials the test's. Whether a lead's curves have flattened is
+reported (the change of the mean return over the last 100 iterations). Trials resume from their
+checkpoints under ``--runs``; what the page needs is stored in
+``results/table_tennis_plan_time/data.json``.
 """
 
 from __future__ import annotations

@@ -202,3 +202,25 @@ def test_the_command_line_stores_each_run_once_and_runs_the_sweeps_best(tmp_path
     main(["--run", "bbrl-ppo", "reacher", "--seeds", "0", "1", "2", *results])  # the stored seeds are skipped
     assert calls == [("bbrl-ppo", "reacher", "lr0.001-clip0.1-w128", 2, 1)]
     assert "stored, skipped" in capsys.readouterr().out
+
+
+def test_cma_es_is_evaluated_at_its_mean_as_a_candidate_not_in_pycmas_coordinates():
+    # After pycma rescales its coordinates (alleviate_conditioning, which long runs trigger), es.mean
+    # is no longer a candidate; the evaluation must use the mean in the candidates' coordinates.
+    import cma
+    import numpy as np
+
+    from benchmarks.baselines.learners import distribution_mean
+
+    es = cma.CMAEvolutionStrategy(np.ones(3), 0.5, {"seed": 1, "verbose": -9, "popsize": 8})
+    for _ in range(30):
+        x = es.ask()
+        es.tell(x, [float(v[0] ** 2 + 1e6 * v[1] ** 2 + v[2] ** 2) for v in x])
+    es.alleviate_conditioning(condition=1.0)
+    assert not es.gp.isidentity
+    candidates = np.asarray(es.ask())
+    mean = distribution_mean(es)
+    assert np.allclose(mean, es.gp.pheno(es.mean))
+    assert not np.allclose(mean, es.mean)  # the internal mean is elsewhere
+    # the candidates scatter about it (within a few of their own standard deviations)
+    assert np.all(np.abs(candidates.mean(0) - mean) < 3 * candidates.std(0) + 1e-12)
