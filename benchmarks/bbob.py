@@ -27,6 +27,7 @@ import numpy as np
 import torch
 
 from benchmarks._more_sets import ALL_OPTIONS, ALL_OPTIONS_CAS, CAS, CAS_MORE, PATH, THESIS
+from benchmarks._pycma import distribution_mean
 from replan_torch.blackbox import MOREOptimizer
 from replan_torch.trainers.layout import folder
 
@@ -149,7 +150,7 @@ def run_cma(f, x0, sigma0, budget, noise, rng, seed, lq: bool) -> list:
             es.countevals = state["n"]
             es.inject([surrogate.model.xopt])
         if noise > 0:
-            prec = float(f(np.asarray(es.mean)[None])[0])
+            prec = float(f(distribution_mean(es)[None])[0])
         else:
             prec = state["best"]
         # An evaluation inside the population may hit the target before the population ends.

@@ -210,7 +210,7 @@ def test_cma_es_is_evaluated_at_its_mean_as_a_candidate_not_in_pycmas_coordinate
     import cma
     import numpy as np
 
-    from benchmarks.baselines.learners import distribution_mean
+    from benchmarks._pycma import distribution_mean
 
     es = cma.CMAEvolutionStrategy(np.ones(3), 0.5, {"seed": 1, "verbose": -9, "popsize": 8})
     for _ in range(30):

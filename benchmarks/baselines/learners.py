@@ -64,6 +64,7 @@ from torchrl.modules import MLP, IndependentNormal, ProbabilisticActor, TanhNorm
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
+from benchmarks._pycma import distribution_mean
 from replan_torch.trainers.build import evaluation_config, make_env
 from replan_torch.trainers.configs import task_of
 from replan_torch.trainers.seeding import seeded
@@ -418,13 +419,6 @@ def ppo_steps(
 
 
 # --- CMA-ES on one plan ----------------------------------------------------------------------
-def distribution_mean(es) -> np.ndarray:
-    """The mean of pycma's search distribution as a candidate solution (``es.result.xfavorite``),
-    not ``es.mean``: that lives in pycma's internal coordinates, which differ from the
-    candidates' once it has rescaled them to alleviate a large condition number."""
-    return np.asarray(es.result.xfavorite)
-
-
 def cmaes(
     task: BaselineTask,
     setting: dict,
@@ -469,8 +463,6 @@ def cmaes(
     env.close()
     t0 = time.perf_counter()
     eval_env = make_env(evaluation_config(cfg), n_eval, EVAL_SEED)
-    # The distribution's mean as a candidate: pycma keeps `es.mean` in its internal coordinates, which
-    # its `alleviate_conditioning` changes on long runs; `result.xfavorite` is the mean as a solution.
     ret, ok, last = play(eval_env, distribution_mean(es))
     eval_env.close()
     return {
