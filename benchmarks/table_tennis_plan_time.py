@@ -99,16 +99,16 @@ def measure(args, argv) -> dict:
     logging.getLogger("torchrl").setLevel(logging.WARNING)
     ref = reference(args.reference_run)
     base = next(c for c in configurations(EXPERIMENT) if c.name == LATE)
-    frames = [plan_lead_at(table_tennis_config(base.task_config), lead) for lead in args.leads]
+    cfgs = [base.replace(plan_lead=lead, n_iterations=args.iterations, n_eval=args.n_eval, sim_threads=1)
+            for lead in args.leads]  # fmt: skip
+    frames = [plan_lead_at(table_tennis_config(c.task_config), c.plan_lead) for c in cfgs]
     if len({round(f, 9) for f in frames}) < len(frames):
         raise SystemExit(
             f"--leads {' '.join(map(str, args.leads))} put two plans at the same camera frame "
             f"({', '.join(f'{f:.3f}' for f in frames)} s before the hit): give one lead per frame"
         )
     leads = {}
-    for lead in args.leads:
-        cfg = base.replace(plan_lead=lead, n_iterations=args.iterations, n_eval=args.n_eval, sim_threads=1)
-        at = plan_lead_at(table_tennis_config(cfg.task_config), lead)
+    for lead, cfg, at in zip(args.leads, cfgs, frames, strict=True):
         trials = []
         for seed in range(args.trials):
             r = run_trial(dataclasses.replace(cfg, seed=seed), trial_dir(args.runs, f"lead-{lead:.3f}", seed),
@@ -170,12 +170,12 @@ def _change(curve: list[float], tail: int, w: int) -> float:
     return float(np.mean(curve[n - w :]) - np.mean(curve[n - tail : n - tail + w]))
 
 
-def _best_sentence(data: dict, best: str) -> str:
+def _best_sentence(data: dict) -> str:
     """Where the best single plan lies in the sweep, and whether the sweep found where waiting stops paying."""
     leads = data["leads"]
     at = {k: v["plan_at"] for k, v in leads.items()}
     mean = {k: float(np.mean([tr["final_return"] for tr in v["trials"]])) for k, v in leads.items()}
-    first, last = max(at, key=at.get), min(at, key=at.get)
+    first, last, best = max(at, key=at.get), min(at, key=at.get), max(mean, key=mean.get)
     out = f"The best single plan is made {at[best]:.3f} s before the hit"
     if best == last and len(leads) > 1:
         out += (
@@ -243,7 +243,6 @@ def render(data: dict, picture: str) -> str:
         )
         at = f"{lead['plan_at']:.3f}"
         verdicts[at] = greater(refs[REPLANNING], per_trial(f.tolist()), "replanning", f"one plan at {at} s")
-    best = max(data["leads"], key=lambda k: np.mean([tr["final_return"] for tr in data["leads"][k]["trials"]]))
     family = judge("this page's comparisons", *verdicts.values())
     lines += [
         "",
@@ -257,7 +256,7 @@ def render(data: dict, picture: str) -> str:
         "",
         *[f"- one plan at {key} s: {v}" for key, v in verdicts.items()],
         "",
-        _best_sentence(data, best),
+        _best_sentence(data),
         "",
         *rule_section([family]),
     ]
