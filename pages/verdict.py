@@ -700,9 +700,11 @@ def rule_section(families: list[Family], level: str = "##") -> list[str]:
     reported = [c for c in untested if c.untested == REPORTED]
     if reported:
         lines[-1] += (
-            f" {len(reported)} of the page's comparisons are of numbers whose stored run keeps no per-trial values: "
-            "they are reported (mean ± s.e.), untested until the run is made again."
-        )
+            " 1 of the page's comparisons is of a number whose stored run keeps no per-trial values: it is"
+            if len(reported) == 1
+            else f" {len(reported)} of the page's comparisons are of numbers whose stored run keeps no per-trial "
+            "values: they are"
+        ) + " reported (mean ± s.e.), untested until the run is made again."
     if len(untested) > len(reported):
         lines[-1] += f" {len(untested) - len(reported)} more are not tested, each saying why."
     if not kinds:

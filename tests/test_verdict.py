@@ -100,7 +100,10 @@ def test_a_number_without_per_trial_values_is_reported_not_tested():
     assert c.word == v.UNTESTED and "reported, untested until its run is made again" in c.test
     assert c.family.m == 0 and c.family.planned == [c]
     text = "\n".join(v.rule_section([c.family]))
-    assert "1 of the page's comparisons are of numbers whose stored run keeps no per-trial values" in text
+    assert "1 of the page's comparisons is of a number whose stored run keeps no per-trial values: it is" in text
+    other = {"mean": 0.0, "stderr": 0.003, "n": 5}
+    two = judged(v.greater(reported, other, "box", "goal"), v.greater(reported, other, "box", "none"))
+    assert "2 of the page's comparisons are of numbers" in "\n".join(v.rule_section([two[0].family]))
 
 
 def test_a_summary_keeps_its_statistics_per_trial():

@@ -107,12 +107,15 @@ def more_reference(task, name: str | None = None) -> dict:
 
 def _more_success(s: dict) -> tuple[dict | None, dict | None]:
     """MORE's success rate where its run stored one (table tennis's return rate): the last 10
-    iterations' (of its mean curve over trials) and the mean policy's (mean ± s.e. over trials,
-    no per-trial values: reported, untested); ``None`` where it stored none."""
+    iterations' (of its mean curve over trials) and the mean policy's (its trials' values with
+    their seeds where the run kept them, else mean ± s.e. only: reported, untested); ``None``
+    where it stored none."""
     if "return_rate" not in s.get("eval", {}):
         return None, None
     last = s["curves"]["return_rate"]["mean"][-FINAL_WINDOW:]
-    return {"mean": sum(last) / len(last), "stderr": math.nan, "n": 1}, dict(s["eval"]["return_rate"])
+    kept = s.get("trials", {}).get("eval", {}).get("return_rate")
+    policy = per_trial(kept, s.get("seeds")) if kept is not None else dict(s["eval"]["return_rate"])
+    return {"mean": sum(last) / len(last), "stderr": math.nan, "n": 1}, policy
 
 
 def _runs(records: list[dict], method: str, task: str, budget: int, setting: dict | None) -> list[dict]:
@@ -378,11 +381,13 @@ def _task_lines(data: dict) -> list[str]:
     if ref["success"][0] is None:
         lines += ["MORE's runs stored no success rate (their env reported no outcome to read it from): a dash.", ""]
     else:
+        kept = "values" in ref["success"][1]
         lines += [
-            "MORE's success: the last iterations' of its mean curve over trials, and the mean policy's over its trials "
-            "(its run kept no per-trial value of it: its comparison is reported, not tested).",
+            "MORE's success: the last iterations' of its mean curve over trials, and the mean policy's over its trials"
+            + (" (paired with a baseline's by seed)." if kept else
+               " (its run kept no per-trial value of it: its comparison is reported, not tested)."),
             "",
-        ]
+        ]  # fmt: skip
     if verdicts:
         lines += ["Against MORE (the baseline's seeds paired with MORE's trials of the same seeds):", "", *verdicts, ""]
     lines += _curve_table(ref, curves)
