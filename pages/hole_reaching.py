@@ -23,6 +23,7 @@ from replan_torch.pages.common import (
     header,
     policies_lacking,
     policy_state,
+    previous_run,
     read,
     wall_time,
 )
@@ -49,6 +50,15 @@ THESIS_TABLE1 = {"stationary": (-70.0, -64.3, -82.8), "nonstationary": (-44.4, -
 EPISODE = "perturbed/nonstationary-r4"  # the trial whose learned episode the page shows
 CURVES: tuple[str, ...] = ()  # the page plots the mean return only
 FILES = MEASURED_FILES  # the episode picture's simulation, kept with the run
+
+# The stored protocol run a page of a later run shows beside its own numbers (relative to the
+# checkout): its options are the same, its code older (the section names both versions), and it
+# keeps no per-trial curve noise or refusals, which a later run does.
+PREVIOUS = Path("results/hole_reaching/thesis")
+PREVIOUS_COLUMNS = [
+    ("final return", lambda s: fmt(s["final_return"])),
+    ("mean-policy return", lambda s: fmt(s["eval_return"])),
+]
 
 # The thesis's claims (§5.1, §5.2), in its words, and how the page tests each. "r<k>": k
 # replanning steps; the comparisons are of the final return, the thesis's measure.
@@ -360,5 +370,6 @@ def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str
             picture,
             "",
         ]
-    page += rule_section(families)
+    page += previous_run(run, summary, PREVIOUS, {}, PREVIOUS_COLUMNS)
+    page += ["", *rule_section(families)] if page[-1] else rule_section(families)
     return "\n".join(page)

@@ -130,3 +130,22 @@ def test_the_context_ablation_shows_one_planning_step_the_mean_and_records_what_
         assert torch.equal(seen[-1], expected)
         assert torch.equal(out["context"], observed)
         assert torch.equal(out["action"], expected.sum(-1, keepdim=True))
+
+
+def test_a_later_run_shows_the_previous_stored_run_beside_its_own_numbers(tmp_path):
+    summary = json.loads((STORED / "summary.json").read_text())
+    name = "perturbed/nonstationary-r4"
+    later = json.loads(json.dumps(summary))
+    for cfg in later["configs"].values():  # a run's option: every configuration's
+        cfg["config"]["epsilon"] = 0.4
+    later["configs"][name]["final_return"]["mean"] = -7.25
+    prev = STORED.relative_to(ROOT)
+    lines = common.previous_run(tmp_path, later, STORED, {"epsilon": "a test's reason"}, hole_reaching.PREVIOUS_COLUMNS)
+    text = "\n".join(lines)
+    assert "## Against the previous stored run" in text and f"`{prev}`" in text.replace(str(ROOT) + "/", "")
+    assert "- `epsilon`: 0.5 -> 0.4 (a test's reason)" in text
+    row = next(line for line in lines if line.startswith(f"| {name} |"))
+    old = common.fmt(summary["configs"][name]["final_return"])
+    assert row.split(" | ")[1:3] == [old, common.fmt(later["configs"][name]["final_return"])]
+    assert common.previous_run(STORED, summary, STORED, {}, hole_reaching.PREVIOUS_COLUMNS) == []  # itself: none
+    assert hole_reaching.PREVIOUS == prev
