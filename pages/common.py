@@ -268,12 +268,15 @@ def previous_run(run: Path, summary: dict, previous: Path, changed: dict[str, st
     the checkout) beside ``run``, the options its configurations ran with that ``run``'s do not (with
     why, from ``changed``: option -> reason), and per configuration of both each of ``columns``
     (``(label, function of a configuration's summary entry -> cell)``) of both runs. Nothing where
-    ``run`` is ``previous`` or ``previous`` is not there."""
+    ``run`` is ``previous`` (or a copy of it: the same command, wall time and code versions) or
+    ``previous`` is not there."""
     from replan_torch.trainers.configs import TrialConfig
 
     if not (previous / "summary.json").is_file() or run.resolve() == previous.resolve():
         return []
     old = json.loads((previous / "summary.json").read_text())
+    if all(old.get(k) == summary.get(k) for k in ("command", "wall_seconds", "code_versions")):
+        return []
     names = [n for n in summary["configs"] if n in old["configs"]]
     if not names:
         return []

@@ -135,7 +135,7 @@ def test_the_context_ablation_shows_one_planning_step_the_mean_and_records_what_
 def test_a_later_run_shows_the_previous_stored_run_beside_its_own_numbers(tmp_path):
     summary = json.loads((STORED / "summary.json").read_text())
     name = "perturbed/nonstationary-r4"
-    later = json.loads(json.dumps(summary))
+    later = json.loads(json.dumps(summary)) | {"code_versions": ["0123abcd"], "wall_seconds": 1.0}
     for cfg in later["configs"].values():  # a run's option: every configuration's
         cfg["config"]["epsilon"] = 0.4
     later["configs"][name]["final_return"]["mean"] = -7.25
@@ -148,4 +148,5 @@ def test_a_later_run_shows_the_previous_stored_run_beside_its_own_numbers(tmp_pa
     old = common.fmt(summary["configs"][name]["final_return"])
     assert row.split(" | ")[1:3] == [old, common.fmt(later["configs"][name]["final_return"])]
     assert common.previous_run(STORED, summary, STORED, {}, hole_reaching.PREVIOUS_COLUMNS) == []  # itself: none
+    assert common.previous_run(tmp_path, summary, STORED, {}, hole_reaching.PREVIOUS_COLUMNS) == []  # nor a copy
     assert hole_reaching.PREVIOUS == prev
