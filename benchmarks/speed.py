@@ -57,8 +57,11 @@ REFERENCE = STORE / "hole_reaching_reference.md"
 REFERENCE_SOURCE = "b9a7cf3:docs/results/hole_reaching.md"  # where the reference page was copied from
 TARGETS = {4: 8.0, 9: 25.0}  # ms: the targets set for MORE.step
 THESIS_TARGET_MIN = 12.0  # the target set for the thesis protocol's wall time
-TT_RUN = ROOT / "results" / "table_tennis" / "tt_thesis"  # the table tennis thesis protocol's stored run
+TT_RUN = ROOT / "results" / "table_tennis" / "tt_measured"  # the table tennis thesis protocol's stored run (its newest)
 TT_TARGET_H = 2.5  # the target set for the table tennis protocol's wall time on this 2-core machine
+# s per trial-iteration: the bound set for the protocol's slowest configuration once its contacts and
+# camera became the measured ones (the speed the physics round was to keep).
+TT_ITERATION_TARGET_S = 0.63
 
 
 def more_step_times(rho: int, repeats: int) -> tuple[float, float, int]:
@@ -345,12 +348,13 @@ def _table_tennis_run_section(summary: dict, note: str | None, configs: list) ->
         "| configuration | trials x iterations | loop time, one worker (h) | s / trial-iteration |",
         "|---|---|---|---|",
     ]
-    hours = 0.0
+    hours, slowest = 0.0, 0.0
     for c in configs:
         s = ran[c.name]
         loop = loop_seconds(s)
         its = s["trial_wall_seconds"]["n"] * s["config"]["n_iterations"]
         hours += loop / 3600
+        slowest = max(slowest, loop / its)
         out.append(f"| {c.name} | {s['trial_wall_seconds']['n']} x {s['config']['n_iterations']} | "
                    f"{loop / 3600:.2f} | {loop / its:.2f} |")  # fmt: skip
     verdict = timing_target(hours / 2, TT_TARGET_H, " h", digits=2)
@@ -360,6 +364,10 @@ def _table_tennis_run_section(summary: dict, note: str | None, configs: list) ->
         f"two workers kept busy (set-up and evaluations left out), against the {TT_TARGET_H:g} h target: "
         f"**{verdict.word}** ({verdict.test}). "
         + hypothesis("a configuration that ran beside more workers than cores shows a longer loop than its own."),
+        "",
+        f"The slowest configuration's loop against the bound of {TT_ITERATION_TARGET_S:g} s per trial-iteration set "
+        "for the protocol on its measured contacts and lab camera (the speed the new physics was to keep): "
+        f"**{(v := timing_target(slowest, TT_ITERATION_TARGET_S, ' s', digits=2)).word}** ({v.test}).",
     ]
     return out
 
