@@ -353,6 +353,8 @@ def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str
         "target 2": as_target(greater(box["torque_jump"], scaled(safe["torque_jump"], 5), "box", "5 x safe DMP")),
         "braking": greater(brake["torque_jump"], safe["torque_jump"], "braking box", "safe DMP"),
         "unbounded catches": greater(none["catch_rate"], box["catch_rate"], "unbounded", "box"),
+        # what the safe DMP's narrower band costs the policy, in the return it is learned on
+        "band cost": greater(cfgs["box"]["eval_return"], cfgs["safe"]["eval_return"], "box", "safe DMP"),
         **reach_comparisons(summary),
     }
     families = [
@@ -434,6 +436,7 @@ def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str
         f"{ratio:.1f}x smaller per episode, {worst:.1f}x in the worst episode).",
         f"- What the braking rate limit alone does (same box, no safe DMP), a smaller torque jump with the safe DMP: "
         f"{own['braking']}.",
+        f"- What the band costs in return: the box's mean policy returns more than the safe DMP's: {own['band cost']}.",
         f"- The unbounded DMP catches more than the box: {own['unbounded catches']}; "
         f"its joints go {math.degrees(none['max_excursion']['mean']):.0f}° from the start.",
         f"- The safe DMP's command {'stays inside' if safe['limit_rate']['mean'] == 0 else 'reaches'} the box "
