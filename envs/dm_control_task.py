@@ -3,7 +3,7 @@
 The env (:class:`~replan_torch.envs.dm_control_reacher.ReacherSteps`, TorchRL's ``DMControlEnv``)
 takes one TorchRL step per control step; the trainer runs the policy through the env's
 action-chunk actor and makes the collected steps into MORE's planning segments. The
-``dm_control`` extra installs dm_control.
+``dm-control`` extra installs dm_control.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ class DMControlReacherTask(Task):
     """dm_control's reacher: a planar 2-joint arm reaching a random target."""
 
     name = "dm_control"
-    extras = {"dm_control": ("dm_control",)}
+    extras = {"dm-control": ("dm_control",)}  # the extra by its normalised name: pip 23.2 ignores ".[dm_control]"
 
     def label(self, options) -> str:
         return "dm_control reacher"

@@ -40,8 +40,22 @@ def test_a_missing_extra_is_one_line_before_any_worker_starts(tmp_path, monkeypa
     assert not any(tmp_path.rglob("seed*"))  # no trial was set up
 
 
+def test_every_extra_the_trainer_names_is_one_of_the_package_by_its_normalised_name():
+    """The install line a missing extra prints must install it: pip 23.2 ignores ``.[dm_control]``
+    where the package provides ``dm-control`` (its metadata's normalised name), so each name must
+    be one the installed package's metadata provides, as it spells it."""
+    from importlib.metadata import metadata
+
+    from replan_torch import tasks
+
+    provided = set(metadata("replan-torch").get_all("Provides-Extra"))
+    named = set(extras.EXTRA_PACKAGES) | {e for task in tasks.tasks().values() for e in task.extras}
+    assert named <= provided and "dm-control" in named
+
+
 @pytest.mark.parametrize(
-    ("task", "extra", "module"), [("table_tennis", "robots", "mujoco"), ("gym", "gym", "gymnasium")]
+    ("task", "extra", "module"),
+    [("table_tennis", "robots", "mujoco"), ("gym", "gym", "gymnasium"), ("dm_control", "dm-control", "dm_control")],
 )
 def test_a_task_without_its_extra_is_named(task, extra, module, tmp_path, monkeypatch):
     monkeypatch.setattr(extras, "_installed", _missing(module))
