@@ -140,7 +140,7 @@ TASKS: dict[str, BaselineTask] = {
             "Reacher-v5, moving target (4 replans)",
             "gym",
             "perturbed/nonstationary-r4-add",
-            "results/gymnasium/gym/summary.json",
+            "results/gymnasium/gym2/summary.json",
             "perturbed/no-replanning",
             f"the fingertip within {REACHER_TOLERANCE:g} m of the target at the episode's end (`final_distance`)",
             _reached,
