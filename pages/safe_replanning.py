@@ -453,7 +453,7 @@ def make(runs: list[Path], summaries: list[dict], commands: list[str], note: str
         "![trajectories](safe_replanning_trajectories.png)",
         "",
         *reach_section(run, summary, own, docs),
-        *_with_blank(previous_run(run, summary, PREVIOUS, CHANGED, PREVIOUS_COLUMNS)),
+        *_with_blank(previous_run(run, summary, PREVIOUS, CHANGED, PREVIOUS_COLUMNS)[1:]),  # reach_section ends blank
         "## Trials for the next run",
         "",
         "The comparisons this run does not decide, each with the effect it is about (this run's difference) and the "
