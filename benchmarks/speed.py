@@ -18,7 +18,7 @@ Stored (each file written by the command that measures it; the page says which):
 - ``results/speed/table_tennis_timing/*.json``: the ``summary.json`` of short table tennis
   thesis runs (``--store-timing RUN ...`` copies them), from which the page extrapolates to
   the protocol and to k workers (said so where it does).
-- The hole reaching thesis protocol: its stored run (``results/hole_reaching/thesis``, its
+- The hole reaching thesis protocol: its stored run (``results/hole_reaching/thesis2``, its
   ``command`` and ``wall_seconds``), the page ``replan_torch.pages.report`` wrote from it
   (``docs/results/hole_reaching.md``) and an earlier full run's page
   (``results/speed/hole_reaching_reference.md``): the two runs' times per configuration
@@ -51,7 +51,7 @@ from replan_torch.trainers.summary import loop_seconds, workers
 
 ROOT = Path(__file__).resolve().parents[1]
 STORE = ROOT / "results" / "speed"
-THESIS_RUN = ROOT / "results" / "hole_reaching" / "thesis"
+THESIS_RUN = ROOT / "results" / "hole_reaching" / "thesis2"
 THESIS_PAGE = ROOT / "docs" / "results" / "hole_reaching.md"
 REFERENCE = STORE / "hole_reaching_reference.md"
 REFERENCE_SOURCE = "b9a7cf3:docs/results/hole_reaching.md"  # where the reference page was copied from

@@ -15,7 +15,8 @@ from replan_torch.pages import MissingMeasurement, common, hole_reaching, report
 from replan_torch.trainers import version
 
 ROOT = Path(__file__).resolve().parents[1]
-STORED = ROOT / "results" / "hole_reaching" / "thesis"  # the smallest stored run with a picture's simulation
+STORED = ROOT / "results" / "hole_reaching" / "thesis2"  # the smallest stored run with a picture's simulation
+EARLIER = ROOT / "results" / "hole_reaching" / "thesis"  # the stored run the hole reaching page shows beside it
 KEY = "episode/perturbed/nonstationary-r4/200/7"
 
 
@@ -62,7 +63,7 @@ def test_the_provenance_names_the_code_of_the_simulations_where_it_is_not_the_ru
 def _stored_copy(tmp_path, monkeypatch) -> Path:
     """The stored hole reaching run without its measurements, in a ``results/`` of its own."""
     store = tmp_path / "results"
-    run = store / "hole_reaching" / "thesis"
+    run = store / "hole_reaching" / "thesis2"
     shutil.copytree(STORED, run, ignore=shutil.ignore_patterns("page_measurements.*"))
     monkeypatch.setattr(report, "STORE", store)  # the copy is a stored run
     return run
@@ -133,20 +134,21 @@ def test_the_context_ablation_shows_one_planning_step_the_mean_and_records_what_
 
 
 def test_a_later_run_shows_the_previous_stored_run_beside_its_own_numbers(tmp_path):
-    summary = json.loads((STORED / "summary.json").read_text())
+    summary = json.loads((EARLIER / "summary.json").read_text())
     name = "perturbed/nonstationary-r4"
     later = json.loads(json.dumps(summary)) | {"code_versions": ["0123abcd"], "wall_seconds": 1.0}
     for cfg in later["configs"].values():  # a run's option: every configuration's
         cfg["config"]["epsilon"] = 0.4
     later["configs"][name]["final_return"]["mean"] = -7.25
-    prev = STORED.relative_to(ROOT)
-    lines = common.previous_run(tmp_path, later, STORED, {"epsilon": "a test's reason"}, hole_reaching.PREVIOUS_COLUMNS)
+    prev = EARLIER.relative_to(ROOT)
+    why = {"epsilon": "a test's reason"}
+    lines = common.previous_run(tmp_path, later, EARLIER, why, hole_reaching.PREVIOUS_COLUMNS)
     text = "\n".join(lines)
     assert "## Against the previous stored run" in text and f"`{prev}`" in text.replace(str(ROOT) + "/", "")
     assert "- `epsilon`: 0.5 -> 0.4 (a test's reason)" in text
     row = next(line for line in lines if line.startswith(f"| {name} |"))
     old = common.fmt(summary["configs"][name]["final_return"])
     assert row.split(" | ")[1:3] == [old, common.fmt(later["configs"][name]["final_return"])]
-    assert common.previous_run(STORED, summary, STORED, {}, hole_reaching.PREVIOUS_COLUMNS) == []  # itself: none
-    assert common.previous_run(tmp_path, summary, STORED, {}, hole_reaching.PREVIOUS_COLUMNS) == []  # nor a copy
+    assert common.previous_run(EARLIER, summary, EARLIER, {}, hole_reaching.PREVIOUS_COLUMNS) == []  # itself: none
+    assert common.previous_run(tmp_path, summary, EARLIER, {}, hole_reaching.PREVIOUS_COLUMNS) == []  # nor a copy
     assert hole_reaching.PREVIOUS == prev
